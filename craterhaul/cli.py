@@ -1,0 +1,65 @@
+"""The one command line, `craterhaul SUBCOMMAND ...`.
+
+Each subcommand lives in `craterhaul.commands.<name>` with `add_arguments(parser)` and
+`run(args) -> int`; modules are imported only when their command runs, so a broken optional
+part never stops the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from craterhaul.errors import UserError
+from craterhaul.profile import ProfileError
+
+SUBCOMMANDS: dict[str, str] = {
+    "simulate": "run a mission in one process and write summary.json and plots",
+    "grip": "analyse microspine grip on a rough surface (paper Fig. 3)",
+    "plan": "plan the team's hops over terrain with OMPL (paper Fig. 9)",
+    "optimize": "NSGA-II configuration design (paper Fig. 8)",
+    "sil": "run a mission as separate processes over Zenoh",
+    "fsw": "run one robot's flight software process",
+    "plant": "run the plant simulator process",
+    "ground": "run the ground station process",
+    "gcs": "operator console for robots on the bus",
+    "review": "review a telemetry log (MCAP)",
+}
+
+
+def _load(name: str):
+    return importlib.import_module(f"craterhaul.commands.{name}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="craterhaul", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, help_text in SUBCOMMANDS.items():
+        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            try:
+                module = _load(name)
+            except ModuleNotFoundError as error:
+                print(f"craterhaul {name}: not available in this build ({error.name})", file=sys.stderr)
+                return 2
+            module.add_arguments(command_parser)
+            command_parser.set_defaults(handler=module.run)
+    args = parser.parse_args(argv)
+    if getattr(args, "handler", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.handler(args) or 0)
+    except (ProfileError, UserError) as error:
+        print(f"craterhaul {args.command}: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"craterhaul {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,300 @@
+"""Mission profiles: one TOML file is one whole scenario.
+
+Every section is a frozen dataclass whose fields carry their own limits; `load_profile` checks
+every key, type and range before anything runs, and raises `ProfileError` with a one-line
+message naming the key path, the value and what is allowed. Components receive the typed
+`Profile`, never raw dictionaries.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ProfileError(ValueError):
+    """A profile that cannot be run: the message is one line naming key, value and what is allowed."""
+
+
+def param(default: Any = dataclasses.MISSING, *, doc: str = "", gt: float | None = None,
+          ge: float | None = None, lt: float | None = None, le: float | None = None,
+          choices: tuple[Any, ...] | None = None, length: int | None = None,
+          factory: Any = None) -> Any:
+    """A profile field with its limits; `length` fixes the size of a list field."""
+    meta = {"doc": doc, "gt": gt, "ge": ge, "lt": lt, "le": le, "choices": choices, "length": length}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _describe_limits(meta: dict[str, Any]) -> str:
+    parts = []
+    for key, sign in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+        if meta.get(key) is not None:
+            parts.append(f"{sign} {meta[key]:g}")
+    return " and ".join(parts)
+
+
+def _check_number(path: str, value: Any, meta: dict[str, Any]) -> None:
+    if not math.isfinite(value):
+        raise ProfileError(f"{path} = {value!r}: must be a finite number")
+    bad = ((meta.get("gt") is not None and not value > meta["gt"])
+           or (meta.get("ge") is not None and not value >= meta["ge"])
+           or (meta.get("lt") is not None and not value < meta["lt"])
+           or (meta.get("le") is not None and not value <= meta["le"]))
+    if bad:
+        raise ProfileError(f"{path} = {value!r}: must be {_describe_limits(meta)}")
+
+
+def _coerce(path: str, value: Any, kind: Any, meta: dict[str, Any]) -> Any:
+    """Check `value` against the annotation `kind`, converting ints to floats where floats are asked."""
+    origin = typing.get_origin(kind)
+    if origin in (types.UnionType, typing.Union):
+        options = typing.get_args(kind)
+        if value is None and type(None) in options:
+            return None
+        kind = next(k for k in options if k is not type(None))
+        origin = typing.get_origin(kind)
+    if origin is list:
+        (item_kind,) = typing.get_args(kind)
+        if not isinstance(value, list):
+            raise ProfileError(f"{path} = {value!r}: must be a list")
+        if meta.get("length") is not None and len(value) != meta["length"]:
+            raise ProfileError(f"{path} = {value!r}: must have {meta['length']} entries, not {len(value)}")
+        item_meta = {**meta, "length": None}
+        return [_coerce(f"{path}[{i}]", v, item_kind, item_meta) for i, v in enumerate(value)]
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ProfileError(f"{path} = {value!r}: must be a number")
+        value = float(value)
+        _check_number(path, value, meta)
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProfileError(f"{path} = {value!r}: must be an integer")
+        _check_number(path, value, meta)
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise ProfileError(f"{path} = {value!r}: must be true or false")
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ProfileError(f"{path} = {value!r}: must be a string")
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        allowed = ", ".join(repr(c) for c in meta["choices"])
+        raise ProfileError(f"{path} = {value!r}: must be one of {allowed}")
+    return value
+
+
+def build_section(cls: type, raw: Any, path: str) -> Any:
+    """Build the dataclass `cls` from the table `raw`, rejecting unknown keys and bad values."""
+    if not isinstance(raw, dict):
+        raise ProfileError(f"{path} = {raw!r}: must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in raw:
+        if key not in fields:
+            allowed = ", ".join(sorted(fields))
+            raise ProfileError(f"{path}.{key}: unknown key (allowed: {allowed})")
+    values = {}
+    for name, f in fields.items():
+        key_path = f"{path}.{name}" if path else name
+        if name in raw:
+            kind = hints[name]
+            if dataclasses.is_dataclass(kind):
+                values[name] = build_section(kind, raw[name], key_path)
+            else:
+                values[name] = _coerce(key_path, raw[name], kind, dict(f.metadata))
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ProfileError(f"{key_path}: missing (required)")
+    return cls(**values)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections. Units are SI unless the key says otherwise (…_deg, …_um).
+
+
+@dataclass(frozen=True)
+class MissionSection:
+    name: str = param("mission", doc="a name for logs and plots")
+    seed: int = param(1, ge=0, doc="the one seed every random draw of the run derives from")
+    time_limit_s: float = param(900.0, gt=0, doc="sim time after which the mission counts as failed")
+    goal_tolerance_m: float = param(0.25, gt=0, doc="payload distance to goal that counts as arrived")
+
+
+@dataclass(frozen=True)
+class EnvironmentSection:
+    gravity_m_s2: float = param(1.62, gt=0, le=30, doc="g: Earth 9.81, Moon 1.62, Mars 3.71")
+    slope_deg: float = param(15.0, ge=0, lt=90, doc="theta, the plane's inclination")
+    extent_x_m: list[float] = param(factory=lambda: [0.0, 10.0], length=2, doc="slope region across")
+    extent_y_m: list[float] = param(factory=lambda: [0.0, 12.0], length=2, doc="slope region up-slope")
+
+
+@dataclass(frozen=True)
+class PayloadSection:
+    mass_kg: float = param(10.0, gt=0, doc="M")
+    inertia_kg_m2: float = param(5.0, gt=0, doc="I about the payload's normal axis")
+    radius_m: float = param(1.0, gt=0, doc="rim radius; tether nodes lie on it")
+    start: list[float] = param(factory=lambda: [3.0, 2.0, 0.0], length=3, doc="R_0 in the slope frame")
+    goal: list[float] = param(factory=lambda: [3.1, 8.4, 0.0], length=3, doc="R_final")
+    friction_n_s_m: float = param(20.0, ge=0, doc="mu_v of eq. 4, viscous drag of the sliding payload")
+    torsion_stiffness_n_m_rad: float = param(2.0, ge=0, doc="k_r of eq. 1")
+    torsion_damping_n_m_s_rad: float = param(10.0, ge=0, doc="c_r of eq. 1")
+
+
+@dataclass(frozen=True)
+class RobotsSection:
+    count: int = param(3, ge=1, le=64, doc="N")
+    mass_kg: float = param(1.0, gt=0, doc="m_r")
+    radius_m: float = param(0.15, gt=0, doc="sphere radius (collision only; dynamics are point masses)")
+    thrust_max_n: float = param(12.0, gt=0, doc="||T||_max of eq. 9")
+    attach_angles_deg: list[float] = param(factory=lambda: [60.0, 90.0, 120.0],
+                                           doc="rim node of each tether, angle from the payload's x axis")
+
+
+@dataclass(frozen=True)
+class TetherSection:
+    stiffness_n_m: float = param(20.0, gt=0, doc="k_t of eq. 2")
+    damping_n_s_m: float = param(4.0, ge=0, doc="c_t of eq. 2")
+    rest_length_m: float = param(1.0, gt=0, doc="l_0 of eq. 2")
+
+
+@dataclass(frozen=True)
+class ContactSection:
+    stiffness_n_m15: float = param(1.0e5, gt=0, doc="k_c of eq. 3, N/m^1.5")
+    damping_n_s_m: float = param(40.0, ge=0, doc="c_c of eq. 3")
+
+
+@dataclass(frozen=True)
+class GripSection:
+    capacity_n: float = param(40.0, gt=0, doc="f_load when no [surface] is given")
+    sigmoid_k_per_n: float = param(15.0, gt=0, doc="k of eq. 8")
+    anchor_stiffness_n_m: float = param(3000.0, gt=0, doc="stiffness of the engaged spines (tangential)")
+    anchor_damping_n_s_m: float = param(60.0, ge=0, doc="damping of the engaged spines")
+    actuation_time_s: float = param(0.1, ge=0, doc="time from grip command to spines engaged")
+    release_time_s: float = param(0.05, ge=0, doc="time from release command to spines free")
+    use_surface: bool = param(False, doc="draw each grip's capacity from the [surface] model")
+
+
+@dataclass(frozen=True)
+class SurfaceSection:
+    rms_um: float = param(100.0, gt=0, doc="RMS roughness of the rock")
+    correlation_length_um: float = param(500.0, gt=0, doc="correlation length of the roughness")
+    material: str = param("basalt", doc="rock type, sets E and effective strength")
+    tip_radius_um: float = param(25.0, gt=0, doc="r_s of the robot's spines")
+    spines: int = param(40, ge=1, doc="s, spines per robot")
+
+
+@dataclass(frozen=True)
+class HopSection:
+    step_m: float = param(0.3, gt=0, doc="payload advance per gait round")
+    duration_s: float = param(1.5, gt=0, doc="tau of eq. 9")
+    intervals: int = param(30, ge=4, le=400, doc="control intervals of the hop optimization")
+    clearance_m: float = param(0.1, ge=0, doc="least apex height over the plane")
+    settle_s: float = param(1.0, ge=0, doc="wait after a grip before the next robot releases")
+    max_attempts: int = param(4, ge=1, doc="grip attempts at one landing before SAFE")
+
+
+@dataclass(frozen=True)
+class SimulationSection:
+    physics_rate_hz: float = param(1000.0, ge=100, le=100000, doc="fixed integrator step rate")
+    fsw_rate_hz: float = param(100.0, gt=0, doc="flight software rate; must divide the physics rate")
+
+
+@dataclass(frozen=True)
+class Profile:
+    mission: MissionSection = param(factory=MissionSection)
+    environment: EnvironmentSection = param(factory=EnvironmentSection)
+    payload: PayloadSection = param(factory=PayloadSection)
+    robots: RobotsSection = param(factory=RobotsSection)
+    tether: TetherSection = param(factory=TetherSection)
+    contact: ContactSection = param(factory=ContactSection)
+    grip: GripSection = param(factory=GripSection)
+    surface: SurfaceSection = param(factory=SurfaceSection)
+    hop: HopSection = param(factory=HopSection)
+    simulation: SimulationSection = param(factory=SimulationSection)
+    source: str = param("<defaults>", doc="where the profile was read from")
+
+
+def _check_whole(profile: Profile) -> None:
+    """Checks that span sections."""
+    env, payload, robots = profile.environment, profile.payload, profile.robots
+    if len(robots.attach_angles_deg) != robots.count:
+        raise ProfileError(
+            f"robots.attach_angles_deg = {robots.attach_angles_deg!r}: has {len(robots.attach_angles_deg)} "
+            f"tether nodes but robots.count = {robots.count}")
+    for key in ("extent_x_m", "extent_y_m"):
+        low, high = getattr(env, key)
+        if not low < high:
+            raise ProfileError(f"environment.{key} = {[low, high]!r}: the first bound must be below the second")
+    for key in ("start", "goal"):
+        x, y, _ = getattr(payload, key)
+        (x0, x1), (y0, y1) = env.extent_x_m, env.extent_y_m
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            raise ProfileError(f"payload.{key} = {getattr(payload, key)!r}: outside the slope's extent "
+                               f"x in [{x0:g}, {x1:g}], y in [{y0:g}, {y1:g}]")
+    sim = profile.simulation
+    ratio = sim.physics_rate_hz / sim.fsw_rate_hz
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ProfileError(f"simulation.fsw_rate_hz = {sim.fsw_rate_hz!r}: must divide "
+                           f"simulation.physics_rate_hz = {sim.physics_rate_hz!r} into whole steps")
+
+
+def profile_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Profile:
+    """Validate a parsed TOML table into a `Profile`."""
+    raw = {k: v for k, v in raw.items() if k != "source"}
+    profile = build_section(Profile, raw, "")
+    profile = dataclasses.replace(profile, source=source)
+    _check_whole(profile)
+    return profile
+
+
+def load_profile(path: str | Path) -> Profile:
+    """Read and validate a mission profile; every problem is a `ProfileError` with one line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ProfileError(f"{path}: no such profile file") from None
+    except OSError as error:
+        raise ProfileError(f"{path}: cannot read ({error.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ProfileError(f"{path}: not valid TOML ({error})") from None
+    return profile_from_dict(raw, source=str(path))
+
+
+def profile_to_dict(profile: Profile) -> dict[str, Any]:
+    """The profile as plain tables, ready to write back as TOML or JSON."""
+    data = dataclasses.asdict(profile)
+    data.pop("source", None)
+    return data
+
+
+def dump_toml(data: dict[str, Any]) -> str:
+    """Write nested tables of numbers, strings, booleans and lists as TOML (enough for profiles)."""
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise TypeError(f"cannot write {v!r} as TOML")
+
+    lines: list[str] = []
+    scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    for k, v in scalars.items():
+        lines.append(f"{k} = {value(v)}")
+    for name, table in data.items():
+        if isinstance(table, dict):
+            lines.append(f"\n[{name}]")
+            lines.extend(f"{k} = {value(v)}" for k, v in table.items() if v is not None)
+    return "\n".join(lines).lstrip("\n") + "\n"
