@@ -206,6 +206,28 @@ class SimulationSection:
 
 
 @dataclass(frozen=True)
+class TerrainSection:
+    """Terrain for planning (and for the plant). Owned by the planning work (issue 6)."""
+    source: str = param("plane", doc="'plane', 'synthetic_crater', or a height-map/mesh file path")
+    seed: int = param(0, ge=0, doc="seed of the synthetic terrain (added to mission.seed)")
+
+
+@dataclass(frozen=True)
+class PlannerSection:
+    """OMPL planning of the team's hops. Owned by the planning work (issue 6)."""
+    algorithm: str = param("BKPIECE1", doc="an OMPL geometric planner by name")
+    time_limit_s: float = param(5.0, gt=0, doc="planning time limit")
+
+
+@dataclass(frozen=True)
+class OptimizerSection:
+    """NSGA-II configuration design (issue 7)."""
+    node_angle_deg: float = param(15.0, gt=0, le=180, doc="alpha: rim node spacing, m = 360 / alpha")
+    population: int = param(50, ge=4, doc="A, NSGA-II population")
+    generations: int = param(21, ge=1, doc="generations")
+
+
+@dataclass(frozen=True)
 class Profile:
     mission: MissionSection = param(factory=MissionSection)
     environment: EnvironmentSection = param(factory=EnvironmentSection)
@@ -217,6 +239,9 @@ class Profile:
     surface: SurfaceSection = param(factory=SurfaceSection)
     hop: HopSection = param(factory=HopSection)
     simulation: SimulationSection = param(factory=SimulationSection)
+    terrain: TerrainSection = param(factory=TerrainSection)
+    planner: PlannerSection = param(factory=PlannerSection)
+    optimizer: OptimizerSection = param(factory=OptimizerSection)
     source: str = param("<defaults>", doc="where the profile was read from")
 
 
