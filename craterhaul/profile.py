@@ -95,11 +95,12 @@ def build_section(cls: type, raw: Any, path: str) -> Any:
     if not isinstance(raw, dict):
         raise ProfileError(f"{path} = {raw!r}: must be a table")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
     for key in raw:
         if key not in fields:
             allowed = ", ".join(sorted(fields))
-            raise ProfileError(f"{path}.{key}: unknown key (allowed: {allowed})")
+            where = f"{path}.{key}" if path else f"[{key}]"
+            raise ProfileError(f"{where}: unknown key (allowed: {allowed})")
     values = {}
     for name, f in fields.items():
         key_path = f"{path}.{name}" if path else name
