@@ -188,6 +188,13 @@ class SurfaceSection:
     material: str = param("basalt", doc="rock type, sets E and effective strength")
     tip_radius_um: float = param(25.0, gt=0, doc="r_s of the robot's spines")
     spines: int = param(40, ge=1, doc="s, spines per robot")
+    friction: float = param(0.3, ge=0, doc="mu of eq. 5, spine-rock friction coefficient")
+    load_angle_deg: float = param(0.0, gt=-90, lt=90,
+                                  doc="psi_load of eq. 5: pull on a spine from the mean plane, + away")
+    drag_um: float = param(1000.0, ge=0, doc="how far a spine drags along the pull to find a grip point")
+    form: str = param("hertz", choices=("hertz", "paper"), doc="eq. 6 with the Hertz 9/2, or as printed")
+    hold_threshold_n: float = param(1.0, ge=0, doc="f_load below this counts as a failed grip")
+    seed: int = param(0, ge=0, doc="seed of the random surface (added to mission.seed)")
 
 
 @dataclass(frozen=True)
