@@ -120,13 +120,21 @@ class GripCapacityModel:
     def from_heights(cls, heights_um: np.ndarray, spacing_um: float, material: str | Material,
                      tip_radius_um: float, spines: int, *, friction: float = 0.3,
                      load_angle_deg: float = 0.0, drag_um: float = 1000.0, form: str = "hertz",
-                     hold_threshold_n: float = 1.0) -> GripCapacityModel:
-        """The model on a given height field (um, loading direction along +x, the last axis)."""
+                     hold_threshold_n: float = 1.0,
+                     engagement: TipEngagement | None = None) -> GripCapacityModel:
+        """The model on a given height field (um, loading direction along +x, the last axis).
+
+        `engagement`, if given, must be `engage(heights_um, ...)` with the same tip, friction and
+        load angle: it saves recomputing the traced surface.
+        """
         if spines < 1:
             raise ValueError(f"spines {spines!r}: must be >= 1")
         rock = material if isinstance(material, Material) else material_named(material)
-        engagement = engage(heights_um, spacing_um, tip_radius_um, friction=friction,
-                            load_angle_deg=load_angle_deg)
+        if engagement is None:
+            engagement = engage(heights_um, spacing_um, tip_radius_um, friction=friction,
+                                load_angle_deg=load_angle_deg)
+        elif engagement.tip_radius_um != tip_radius_um:
+            raise ValueError("engagement was computed for another tip radius")
         per_landing = landing_capacity_n(heights_um, spacing_um, engagement, rock, drag_um, form)
         per_landing = per_landing.ravel()
         per_landing.setflags(write=False)

@@ -1,0 +1,184 @@
+"""`craterhaul grip`: microspine grip on a rough surface — the paper's Fig. 3 and a capacity table.
+
+Takes a profile (its [surface] section) or options; options given with a profile override it.
+Writes DIR/fig3_grip.png and DIR/grip.json and prints, per tip radius r_s, the grippable
+fraction and the percentiles of one robot's grip capacity f_load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from craterhaul.errors import UserError
+from craterhaul.profile import SurfaceSection, load_profile
+
+FIGURE_TIPS_UM = (10.0, 50.0, 100.0)  # the tip radii of the paper's Fig. 3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("profile", nargs="?", help="mission profile whose [surface] to analyse")
+    parser.add_argument("--out", required=True, help="directory for fig3_grip.png and grip.json")
+    parser.add_argument("--rms-um", type=float, help="RMS roughness (default: the profile's, else 100)")
+    parser.add_argument("--correlation-um", type=float, help="correlation length of the roughness")
+    parser.add_argument("--material", help="rock (basalt, granite, anorthosite, sandstone, regolith_breccia)")
+    parser.add_argument("--tips-um", type=float, nargs="+", help="tip radii r_s to tabulate "
+                        "(default: 10 50 100 and the profile's tip radius)")
+    parser.add_argument("--spines", type=int, help="s, spines per robot")
+    parser.add_argument("--friction", type=float, help="mu of eq. 5")
+    parser.add_argument("--load-angle-deg", type=float, help="psi_load of eq. 5")
+    parser.add_argument("--drag-um", type=float, help="drag distance of a spine")
+    parser.add_argument("--form", choices=("hertz", "paper"), help="eq. 6 form")
+    parser.add_argument("--seed", type=int, help="seed of the surface (default: mission.seed + surface.seed)")
+    parser.add_argument("--grid", type=int, help="points per side of the analysed patch (64-2048)")
+    parser.add_argument("--landings", type=int, default=1000,
+                        help="grip attempts per tip for the percentiles")
+
+
+def _settings(args: argparse.Namespace) -> tuple[SurfaceSection, int]:
+    """The [surface] to analyse and its seed, from the profile and the options."""
+    if args.profile:
+        profile = load_profile(args.profile)
+        surface, seed = profile.surface, profile.mission.seed + profile.surface.seed
+    else:
+        surface, seed = SurfaceSection(), 1 + SurfaceSection().seed
+    overrides = {"rms_um": args.rms_um, "correlation_length_um": args.correlation_um,
+                 "material": args.material, "spines": args.spines, "friction": args.friction,
+                 "load_angle_deg": args.load_angle_deg, "drag_um": args.drag_um, "form": args.form}
+    surface = dataclasses.replace(surface, **{k: v for k, v in overrides.items() if v is not None})
+    if args.seed is not None:
+        seed = args.seed
+    return surface, seed
+
+
+def _check(surface: SurfaceSection, seed: int, tips: list[float], grid: int | None, landings: int) -> None:
+    from sim_hil.grip.materials import MATERIALS
+
+    positive = {"--rms-um": surface.rms_um, "--correlation-um": surface.correlation_length_um,
+                "--spines": surface.spines, "--landings": landings}
+    for flag, value in positive.items():
+        if not (np.isfinite(value) and value > 0):
+            raise UserError(f"{flag} {value!r}: must be > 0")
+    if surface.material not in MATERIALS:
+        raise UserError(f"--material {surface.material!r}: must be one of {', '.join(MATERIALS)}")
+    if not all(np.isfinite(t) and t > 0 for t in tips):
+        raise UserError(f"--tips-um {tips!r}: every tip radius must be > 0")
+    if not (np.isfinite(surface.friction) and surface.friction >= 0):
+        raise UserError(f"--friction {surface.friction!r}: must be >= 0")
+    if not -90 < surface.load_angle_deg < 90:
+        raise UserError(f"--load-angle-deg {surface.load_angle_deg!r}: must be > -90 and < 90")
+    if not surface.drag_um >= 0:
+        raise UserError(f"--drag-um {surface.drag_um!r}: must be >= 0")
+    if seed < 0:
+        raise UserError(f"--seed {seed!r}: must be >= 0")
+    if grid is not None and not 64 <= grid <= 2048:
+        raise UserError(f"--grid {grid!r}: must be between 64 and 2048")
+
+
+def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dict[float, Any],
+            surface: SurfaceSection) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ny, nx = heights.shape
+    extent_mm = [0, nx * spacing_um / 1000, 0, ny * spacing_um / 1000]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [1, 1.6]})
+    contour = left.contourf(heights, levels=16, cmap="terrain", extent=extent_mm, origin="lower")
+    fig.colorbar(contour, ax=left, label="height (um)")
+    # Show the section (a row, along the load) and window of about eight correlation lengths that
+    # hold the most grip points, so the dots of Fig. 3 are visible even when grip points are rare.
+    width = min(nx, max(64, int(8 * surface.correlation_length_um / spacing_um)))
+    hits = sum(e.grippable.astype(float) for e in engagements.values())
+    window_counts = np.stack([np.convolve(np.concatenate([r, r[:width - 1]]), np.ones(width), "valid")
+                              for r in hits])
+    row, start = np.unravel_index(int(np.argmax(window_counts)), window_counts.shape)
+    columns = (start + np.arange(width)) % nx
+    left.axhline(extent_mm[3] * row / ny, color="k", lw=0.8, ls="--")
+    left.plot([start * spacing_um / 1000, (start + width) * spacing_um / 1000],
+              [extent_mm[3] * row / ny] * 2, color="r", lw=2)
+    left.set(xlabel="x, loading direction (mm)", ylabel="y (mm)", aspect="equal",
+             title=f"RMS {surface.rms_um:g} um, correlation {surface.correlation_length_um:g} um")
+    x_um = (start + np.arange(width)) * spacing_um
+    right.plot(x_um, heights[row, columns], color="k", lw=1.2, label="surface")
+    for (radius, engagement), colour in zip(engagements.items(), ("tab:red", "tab:blue", "tab:green"),
+                                            strict=False):
+        traced = engagement.traced_um[row, columns]
+        grips = engagement.grippable[row, columns]
+        right.plot(x_um, traced, color=colour, lw=1,
+                   label=f"traced, r_s = {radius:g} um ({engagement.grippable_fraction:.2%} grippable)")
+        right.plot(x_um[grips], traced[grips], "o", color=colour, ms=4)
+    psi_min_deg = np.degrees(engagement.psi_min_rad)
+    right.set(xlabel="x along the section, loading direction (um)", ylabel="height (um)",
+              title=f"tip-centre profiles; dots: psi >= psi_min = {psi_min_deg:.0f} deg")
+    right.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim_hil.grip.capacity import GripCapacityModel, default_grid_points, default_spacing_um
+    from sim_hil.grip.engagement import engage
+    from sim_hil.grip.surface import height_field
+
+    surface, seed = _settings(args)
+    tips = list(args.tips_um) if args.tips_um else sorted({*FIGURE_TIPS_UM, surface.tip_radius_um})
+    _check(surface, seed, tips, args.grid, args.landings)
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"--out {args.out}: cannot create ({error.strerror})") from None
+
+    spacing = default_spacing_um(surface.correlation_length_um, tips)
+    # 512 points a side keep the 100 um tip (40 grid steps of radius at 2.5 um) to about a second.
+    grid = args.grid or default_grid_points(surface.correlation_length_um, spacing, surface.drag_um, 512)
+    heights = height_field(surface.rms_um, surface.correlation_length_um, (grid, grid), spacing, seed)
+    rows, engagements = [], {}
+    for radius in tips:
+        engagement = engage(heights, spacing, radius, friction=surface.friction,
+                            load_angle_deg=surface.load_angle_deg)
+        model = GripCapacityModel.from_heights(
+            heights, spacing, surface.material, radius, surface.spines, friction=surface.friction,
+            load_angle_deg=surface.load_angle_deg, drag_um=surface.drag_um, form=surface.form,
+            hold_threshold_n=surface.hold_threshold_n, engagement=engagement)
+        if radius in FIGURE_TIPS_UM:
+            engagements[radius] = engagement
+        caught = model.landing_capacity_n[model.landing_capacity_n > 0]
+        rows.append({"r_s_um": radius, "grippable_fraction": model.grippable_fraction,
+                     "catch_fraction": model.catch_fraction,
+                     "spine_capacity_median_n": float(np.median(caught)) if caught.size else 0.0,
+                     "failure_probability": model.failure_probability(args.landings, seed),
+                     "capacity_n": model.percentiles((5, 50, 95), args.landings, seed)})
+    if not engagements:
+        engagements = {r: engage(heights, spacing, r, friction=surface.friction,
+                                 load_angle_deg=surface.load_angle_deg) for r in FIGURE_TIPS_UM}
+    _figure(out / "fig3_grip.png", heights, spacing, engagements, surface)
+
+    result = {"rms_um": surface.rms_um, "correlation_length_um": surface.correlation_length_um,
+              "sample_rms_um": float(heights.std()), "material": surface.material,
+              "spines": surface.spines, "friction": surface.friction,
+              "load_angle_deg": surface.load_angle_deg, "drag_um": surface.drag_um, "form": surface.form,
+              "hold_threshold_n": surface.hold_threshold_n, "seed": seed, "grid": grid,
+              "spacing_um": spacing, "landings": args.landings, "tips": rows}
+    (out / "grip.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+
+    print(f"surface: RMS {surface.rms_um:g} um, correlation {surface.correlation_length_um:g} um, "
+          f"{surface.material}, {grid}x{grid} at {spacing:g} um, seed {seed}; "
+          f"{surface.spines} spines, mu {surface.friction:g}, psi_load {surface.load_angle_deg:g} deg")
+    print(f"{'r_s um':>7} {'grippable':>9} {'catch':>6} {'f_max N':>8} {'fail':>5} "
+          f"{'f_load p5':>9} {'p50':>7} {'p95':>7}")
+    for r in rows:
+        c = r["capacity_n"]
+        print(f"{r['r_s_um']:7g} {r['grippable_fraction']:9.4f} {r['catch_fraction']:6.3f} "
+              f"{r['spine_capacity_median_n']:8.3f} {r['failure_probability']:5.2f} "
+              f"{c['p5']:9.2f} {c['p50']:7.2f} {c['p95']:7.2f}")
+    print(f"wrote {out / 'fig3_grip.png'} and {out / 'grip.json'}")
+    return 0
