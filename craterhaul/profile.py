@@ -214,17 +214,75 @@ class SimulationSection:
 
 
 @dataclass(frozen=True)
+class SensorsSection:
+    """Sensor models of the plant; rates are in hertz, noises are one standard deviation."""
+    imu_noise_m_s2: float = param(0.02, ge=0, doc="accelerometer white noise per sample")
+    imu_bias_m_s2: float = param(0.005, ge=0, doc="accelerometer bias, drawn once per robot and axis")
+    beacon_rate_hz: float = param(10.0, gt=0, doc="ranging epochs to the rim beacons")
+    beacon_noise_m: float = param(0.01, ge=0, doc="range noise")
+    beacons: list[list[float]] = param(
+        factory=lambda: [[-4.0, -4.0, 3.0], [14.0, -4.0, 3.0], [-4.0, 16.0, 3.0], [14.0, 16.0, 3.0]],
+        doc="beacon positions [x, y, z] in the slope frame")
+    load_cell_noise_n: float = param(0.05, ge=0, doc="spine load cell noise")
+    tension_noise_n: float = param(0.05, ge=0, doc="tether load cell noise")
+    payload_fix_rate_hz: float = param(5.0, gt=0, doc="camera fixes of the payload pose")
+    payload_fix_noise_m: float = param(0.02, ge=0, doc="payload fix noise (and radians for phi)")
+
+
+@dataclass(frozen=True)
+class FaultsSection:
+    """Faults the plant injects, each drawn from the mission seed."""
+    grip_fail_probability: float = param(0.0, ge=0, le=1, doc="chance that an engage catches nothing")
+    thrust_efficiency: float = param(1.0, gt=0, le=1, doc="fraction of commanded thrust delivered")
+
+
+@dataclass(frozen=True)
 class TerrainSection:
     """Terrain for planning (and for the plant). Owned by the planning work (issue 6)."""
-    source: str = param("plane", doc="'plane', 'synthetic_crater', or a height-map/mesh file path")
+    source: str = param("plane", doc="'plane', 'synthetic_crater', or a height-map/mesh file path "
+                                     "(.npy, .npz, .tif, .obj, ascii .ply; relative to the profile)")
     seed: int = param(0, ge=0, doc="seed of the synthetic terrain (added to mission.seed)")
+    cell_size_m: float = param(0.05, gt=0, doc="grid cell: of the patch, of a .npy, of a mesh's raster")
+    patch_center_m: list[float] = param(factory=lambda: [0.0, -300.0], length=2,
+                                        doc="synthetic crater: patch centre in the crater frame; "
+                                            "the patch's y axis points up-slope")
+    patch_size_m: list[float] = param(factory=lambda: [16.0, 16.0], length=2,
+                                      doc="synthetic crater: patch size")
+    slope_limit_deg: float = param(35.0, gt=0, lt=90, doc="steeper cells are obstacles")
+    max_step_m: float = param(0.3, gt=0, doc="a larger height change within one hop is an obstacle")
+    step_span_m: float = param(0.5, gt=0, doc="the hop length over which the step is measured")
+    footprint_m: float = param(0.3, gt=0, doc="the slope is averaged over this window (robot contact)")
+    crater_diameter_m: float = param(750.0, gt=0, doc="rim-to-rim diameter (Victoria: about 750 m)")
+    crater_depth_m: float = param(70.0, gt=0, doc="floor below the surrounding plain")
+    rim_height_m: float = param(5.0, ge=0, doc="raised rim above the plain")
+    wall_slope_deg: float = param(24.0, gt=0, lt=80, doc="steepest slope of the smooth wall")
+    cliff_height_m: float = param(1.5, ge=0, doc="height of the terraced cliff bands")
+    cliff_slope_deg: float = param(60.0, gt=0, lt=90, doc="slope of a cliff face")
+    cliff_band_spacing_m: float = param(22.0, gt=0, doc="radial spacing of cliff bands")
+    cliff_gap_length_m: float = param(14.0, gt=0, doc="along-rim length scale of cliffs and their breaches")
+    ridge_amplitude_m: float = param(0.5, ge=0, doc="height of the radial ridges")
+    ridge_wavelength_m: float = param(7.0, gt=0, doc="along-rim spacing of the ridges")
+    boulder_density_per_m2: float = param(0.01, ge=0, doc="boulders per square metre of wall")
+    boulder_max_radius_m: float = param(0.8, gt=0.15, doc="largest boulder radius")
+    roughness_rms_m: float = param(0.01, ge=0, doc="RMS of the fine roughness (0.4-4 m wavelengths)")
 
 
 @dataclass(frozen=True)
 class PlannerSection:
     """OMPL planning of the team's hops. Owned by the planning work (issue 6)."""
-    algorithm: str = param("BKPIECE1", doc="an OMPL geometric planner by name")
-    time_limit_s: float = param(5.0, gt=0, doc="planning time limit")
+    algorithm: str = param("BKPIECE1", doc="an OMPL geometric planner by name (paper: LBKPIECE1)")
+    time_limit_s: float = param(5.0, gt=0, doc="planning time limit, over all payload re-plans")
+    range_m: float = param(1.0, gt=0, doc="the planner's longest motion in the 2N-D team space")
+    projection_cell_m: float = param(0.5, gt=0, doc="KPIECE cell size of the team-centroid projection")
+    max_separation_m: float = param(2.5, gt=0, doc="p/2: consecutive robots stay within this distance")
+    min_spacing_m: float = param(0.4, ge=0, doc="every pair of robots stays at least this far apart")
+    max_hop_m: float = param(0.5, gt=0, doc="largest distance between a robot's landing points")
+    payload_retries: int = param(3, ge=0, doc="re-plans with a payload-collision region blocked")
+    simplify: bool = param(True, doc="shortcut the solution path (within the time limit)")
+    start_m: list[list[float]] = param(factory=list, doc="each robot's [x, y] at the start; empty: "
+                                                         "the formation above payload.start")
+    goal_m: list[list[float]] = param(factory=list, doc="each robot's [x, y] at the goal; empty: "
+                                                        "the formation above payload.goal")
 
 
 @dataclass(frozen=True)
@@ -247,6 +305,8 @@ class Profile:
     surface: SurfaceSection = param(factory=SurfaceSection)
     hop: HopSection = param(factory=HopSection)
     simulation: SimulationSection = param(factory=SimulationSection)
+    sensors: SensorsSection = param(factory=SensorsSection)
+    faults: FaultsSection = param(factory=FaultsSection)
     terrain: TerrainSection = param(factory=TerrainSection)
     planner: PlannerSection = param(factory=PlannerSection)
     optimizer: OptimizerSection = param(factory=OptimizerSection)
@@ -270,6 +330,11 @@ def _check_whole(profile: Profile) -> None:
         if not (x0 <= x <= x1 and y0 <= y <= y1):
             raise ProfileError(f"payload.{key} = {getattr(payload, key)!r}: outside the slope's extent "
                                f"x in [{x0:g}, {x1:g}], y in [{y0:g}, {y1:g}]")
+    for i, beacon in enumerate(profile.sensors.beacons):
+        if len(beacon) != 3:
+            raise ProfileError(f"sensors.beacons[{i}] = {beacon!r}: must be [x, y, z]")
+    if len(profile.sensors.beacons) < 3:
+        raise ProfileError(f"sensors.beacons = {profile.sensors.beacons!r}: need at least 3 beacons for a fix")
     sim = profile.simulation
     ratio = sim.physics_rate_hz / sim.fsw_rate_hz
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:

@@ -1,0 +1,107 @@
+"""A whole mission in one process: the plant and every robot's flight software, in lockstep.
+
+The order of one frame is the SIL's: the plant publishes frame k's sensors; every robot steps
+on them with its peers' statuses from frame k-1 and answers; the plant advances with those
+answers. `run_mission` returns a `MissionResult` with the summary and the time histories.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from craterhaul.messages import RobotStatus
+from craterhaul.profile import Profile
+from fsw.flight_software import RobotFlightSoftware
+from fsw.hop import HopOptimizer
+from sim_hil.model import PhysicalConstants
+from sim_hil.plant import Plant
+
+
+@dataclass
+class MissionResult:
+    summary: dict
+    times: np.ndarray
+    robot_positions: np.ndarray     # (frames, N, 3)
+    payload_positions: np.ndarray   # (frames, 3)
+    payload_phi: np.ndarray
+    hold: np.ndarray                # (frames, N) bool
+    tensions: np.ndarray            # (frames, N)
+    modes: list[list[str]] = field(default_factory=list)
+    events: list[tuple[float, int, str, str]] = field(default_factory=list)
+
+
+def make_flight_software(profile: Profile, plant: Plant) -> list[RobotFlightSoftware]:
+    constants = PhysicalConstants.from_profile(profile)
+    robots = []
+    for i in range(profile.robots.count):
+        optimizer = HopOptimizer(constants, profile.robots.thrust_max_n, profile.hop.duration_s,
+                                 profile.hop.intervals, profile.hop.clearance_m)
+        initial = plant.dynamics.view("r")[0, i].copy()
+        robots.append(RobotFlightSoftware(profile, i, initial, optimizer))
+    return robots
+
+
+def summarise(profile: Profile, payload_final, hops: int, max_released: int, sim_time: float,
+              wall_time: float, finished: bool) -> dict:
+    goal = list(profile.payload.goal)
+    error = float(np.linalg.norm(np.asarray(payload_final[:2]) - np.asarray(goal[:2])))
+    return {"profile": profile.mission.name, "payload_final": [float(v) for v in payload_final], "goal": goal,
+            "goal_error_m": error, "hops": int(hops), "max_released_at_once": int(max_released),
+            "sim_time_s": float(sim_time), "wall_time_s": float(wall_time),
+            "success": bool(finished and error <= profile.mission.goal_tolerance_m and max_released <= 1)}
+
+
+def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], None] | None = None,
+                record_every: int = 10) -> MissionResult:
+    began = time.perf_counter()
+    plant = Plant(profile)
+    robots = make_flight_software(profile, plant)
+    n = profile.robots.count
+    frames = plant.sense_initial()
+    statuses: dict[int, RobotStatus] = {}
+    limit_frames = int(profile.mission.time_limit_s / plant.frame_period)
+    times, robot_positions, payload_positions, phis, holds, tensions, modes = [], [], [], [], [], [], []
+    events: list[tuple[float, int, str, str]] = []
+    max_released = 0
+    finished = False
+    for frame_index in range(limit_frames):
+        commands, new_statuses = [], {}
+        for robot, frame in zip(robots, frames, strict=True):
+            command, status = robot.step(frame, statuses)
+            commands.append(command)
+            new_statuses[robot.robot] = status
+            for severity, text in robot.take_events():
+                events.append((frame.time_s, robot.robot, severity, text))
+        statuses = new_statuses
+        frames, truth = plant.step(commands)
+        released = n - sum(truth.hold)
+        max_released = max(max_released, released)
+        if frame_index % record_every == 0:
+            times.append(truth.time_s)
+            robot_positions.append(truth.robot_positions)
+            payload_positions.append(truth.payload_position)
+            phis.append(truth.payload_phi)
+            holds.append(truth.hold)
+            tensions.append(truth.tensions_n)
+            modes.append([s.mode for s in statuses.values()])
+        if all(robot.mode == "DONE" for robot in robots):
+            finished = True
+            break
+        if any(robot.mode == "SAFE" for robot in robots):
+            break
+        if progress is not None and frame_index % 500 == 0:
+            progress(truth.time_s, sum(r.hops_done for r in robots), truth.payload_position)
+    truth = plant.truth()
+    summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), max_released,
+                        truth.time_s, time.perf_counter() - began, finished)
+    summary["failed_grips"] = int(sum(r.failed_grips for r in robots))
+    solve_times = [t for r in robots for t in r.hop_solve_times]
+    summary["hop_solve_ms_median"] = float(np.median(solve_times) * 1e3) if solve_times else None
+    summary["seed"] = profile.mission.seed
+    return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
+                         payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
+                         hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=events)

@@ -1,0 +1,79 @@
+"""The robot's state estimator: an EKF (filterpy) over position and velocity in the slope frame.
+
+Predict with the accelerometer (a = specific force + f_g, the attitude being known), update
+with ranges to the rim beacons (the nonlinear measurement the EKF linearises), and with a zero
+velocity pseudo-measurement while the spines are engaged (the robot cannot move then).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+
+class PositionEstimator:
+    """EKF on x = [r (3), v (3)]; `estimate` and `sigma` are what the executive may use."""
+
+    def __init__(self, initial_position, gravity_vector, dt: float, beacons, *, imu_noise: float,
+                 range_noise: float, initial_sigma: float = 0.05, bias_walk: float = 0.005):
+        self.dt = dt
+        self.gravity = np.asarray(gravity_vector, dtype=float)
+        self.beacons = np.asarray(beacons, dtype=float)
+        ekf = ExtendedKalmanFilter(dim_x=6, dim_z=len(self.beacons))
+        ekf.x = np.concatenate([np.asarray(initial_position, dtype=float), np.zeros(3)])
+        ekf.P = np.diag([initial_sigma**2] * 3 + [0.01**2] * 3)
+        ekf.F = np.eye(6)
+        ekf.F[:3, 3:] = dt * np.eye(3)
+        # The accelerometer noise (and a little for its unknown bias) drives the process noise.
+        accel_variance = imu_noise**2 + bias_walk**2
+        g = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
+        ekf.Q = g @ g.T * accel_variance
+        ekf.R = np.eye(len(self.beacons)) * range_noise**2
+        ekf.B = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
+        self._zero_velocity_h = np.hstack([np.zeros((3, 3)), np.eye(3)])
+        self.ekf = ekf
+
+    def predict(self, specific_force) -> None:
+        self.ekf.predict(u=np.asarray(specific_force, dtype=float) + self.gravity)
+
+    def _ranges(self, x: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(self.beacons - x[:3], axis=1)
+
+    def _range_jacobian(self, x: np.ndarray) -> np.ndarray:
+        offsets = x[:3] - self.beacons
+        distances = np.linalg.norm(offsets, axis=1, keepdims=True)
+        return np.hstack([offsets / distances, np.zeros((len(self.beacons), 3))])
+
+    def update_ranges(self, ranges) -> None:
+        self.ekf.update(np.asarray(ranges, dtype=float), self._range_jacobian, self._ranges)
+
+    def update_zero_velocity(self, sigma: float = 0.002) -> None:
+        """The spines are engaged: the robot is still (a pseudo-measurement v = 0)."""
+        ekf = self.ekf
+        h = self._zero_velocity_h
+        s = h @ ekf.P @ h.T + np.eye(3) * sigma**2
+        gain = ekf.P @ h.T @ np.linalg.inv(s)
+        ekf.x = ekf.x - gain @ (h @ ekf.x)
+        ekf.P = (np.eye(6) - gain @ h) @ ekf.P
+
+    def update_contact_height(self, height: float = 0.0, sigma: float = 0.003) -> None:
+        """The foot switch says the robot touches the plane: its height is known (a pseudo-measurement)."""
+        ekf = self.ekf
+        h = np.zeros((1, 6))
+        h[0, 2] = 1.0
+        s = h @ ekf.P @ h.T + sigma**2
+        gain = ekf.P @ h.T / s
+        ekf.x = ekf.x + (gain * (height - ekf.x[2])).ravel()
+        ekf.P = (np.eye(6) - gain @ h) @ ekf.P
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.ekf.x[:3].copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.ekf.x[3:].copy()
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.ekf.P))

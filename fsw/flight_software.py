@@ -1,0 +1,211 @@
+"""One robot's flight software: estimator, grip sensing, hop executive and interlocks.
+
+`RobotFlightSoftware.step(frame, peers, links_ok)` turns one `SensorFrame` into one
+`ActuatorCommand` and the robot's `RobotStatus`. It acts only on its own estimate and sensors
+and on what its peers report; it has no clock (time comes in the frame) and does no I/O, so the
+in-process simulator and the Zenoh robot node run exactly the same code.
+
+Executive modes:
+    GRIPPED       spines engaged, waiting for its turn
+    RELEASING     its turn: spines commanded free, waiting for the load cells to read zero
+    THRUSTING     flying the eq. 9 thrust profile, with feedback on the estimate
+    GRIP_ATTEMPT  at the landing point: holding thrust, spines engaging, thrust ramped off
+    HOLD          a peer or the ground is lost: stay gripped (land first if in the air)
+    SAFE          the grip failed too often, or no hop is feasible: stay gripped, ask for help
+    DONE          the mission's last round is complete
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
+from craterhaul.profile import Profile
+from fsw.estimator import PositionEstimator
+from fsw.gait import Gait
+from fsw.grip_sensing import ENGAGED, RELEASED, GripSensing
+from fsw.hop import HopInfeasible, HopOptimizer, HopPlan
+from sim_hil.model import PhysicalConstants
+from sim_hil.statics import node_positions_body
+
+# Feedback on the estimate around the eq. 9 trajectory (a 1 kg robot: about 4.5 rad/s, zeta 0.9).
+POSITION_GAIN_N_M = 20.0
+VELOCITY_GAIN_N_S_M = 8.0
+THRUST_RAMP_S = 0.3
+GRIP_CONFIRM_TIMEOUT_S = 0.6
+PRESS_FRACTION = 0.5
+
+
+class RobotFlightSoftware:
+    """The flight software of robot `robot` (see the module docstring)."""
+
+    def __init__(self, profile: Profile, robot: int, initial_position, hop_optimizer: HopOptimizer | None = None):
+        self.profile, self.robot = profile, robot
+        self.constants = PhysicalConstants.from_profile(profile)
+        sim, sensors = profile.simulation, profile.sensors
+        self.dt = 1.0 / sim.fsw_rate_hz
+        self.estimator = PositionEstimator(initial_position, self.constants.gravity_vector, self.dt,
+                                           sensors.beacons, imu_noise=sensors.imu_noise_m_s2,
+                                           range_noise=max(sensors.beacon_noise_m, 1e-3))
+        self.grip = GripSensing(self.constants.robot_mass, self.constants.gravity_vector)
+        self.nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
+        self.gait = Gait(profile.payload.start, profile.payload.goal, profile.hop.step_m, self.nodes, self.constants)
+        self.hop_optimizer = hop_optimizer or HopOptimizer(
+            self.constants, profile.robots.thrust_max_n, profile.hop.duration_s, profile.hop.intervals,
+            profile.hop.clearance_m)
+        self.mode = "GRIPPED"
+        self.hops_done = 0
+        self.failed_grips = 0
+        self.attempts = 0
+        self.hold_reason = ""
+        self.payload_fix = np.array(profile.payload.start[:2] + [0.0])
+        self.plan: HopPlan | None = None
+        self.plan_started_s = 0.0
+        self.mode_entered_s = 0.0
+        self.thrust = np.zeros(3)
+        self.engage_commanded = True
+        self.target = np.zeros(3)
+        self.settled_since_s: float | None = None
+        self.events: list[tuple[str, str]] = []  # (severity, text) since the last step
+        self.hop_solve_times: list[float] = []
+
+    # ------------------------------------------------------------------------------------------
+
+    def _enter(self, mode: str, now: float) -> None:
+        self.mode, self.mode_entered_s = mode, now
+
+    def _event(self, severity: str, text: str) -> None:
+        self.events.append((severity, text))
+
+    def _node_position(self) -> np.ndarray:
+        x, y, phi = self.payload_fix
+        px, py = self.nodes[self.robot]
+        return np.array([x + np.cos(phi) * px - np.sin(phi) * py, y + np.sin(phi) * px + np.cos(phi) * py, 0.0])
+
+    def _holding_thrust(self, frame: SensorFrame) -> np.ndarray:
+        """In-plane thrust that cancels the tether and the slope's pull, so the spines can catch."""
+        tether = frame.tether_tension_n * np.asarray(frame.tether_direction)
+        pull = tether + self.constants.robot_mass * self.constants.gravity_vector
+        # Press the spines into the rock (a fraction of the normal weight) so they can catch.
+        return np.array([-pull[0], -pull[1], PRESS_FRACTION * self.constants.robot_mass * self.constants.gravity_vector[2]])
+
+    def _plan_hop(self, now: float) -> bool:
+        start = self.estimator.position
+        landing = self.gait.landing(self.robot, self.hops_done + 1)
+        self.target = np.array([landing[0], landing[1], 0.0])
+        try:
+            self.plan = self.hop_optimizer.solve(start, self.target, self._node_position())
+        except HopInfeasible as error:
+            self._event("CRITICAL", f"robot {self.robot}: {error}")
+            self.plan = None
+            return False
+        self.hop_solve_times.append(self.plan.solve_time_s)
+        self.plan_started_s = now
+        return True
+
+    # ------------------------------------------------------------------------------------------
+
+    def step(self, frame: SensorFrame, peers: dict[int, RobotStatus], links_ok: bool = True,
+             alive: list[bool] | None = None) -> tuple[ActuatorCommand, RobotStatus]:
+        """One tick: sense, estimate, decide. `peers` holds the other robots' latest status."""
+        now = frame.time_s
+        estimator = self.estimator
+        estimator.predict(frame.imu_specific_force)
+        if frame.beacon_ranges is not None:
+            estimator.update_ranges(frame.beacon_ranges)
+        if frame.payload_fix is not None:
+            self.payload_fix = np.asarray(frame.payload_fix, dtype=float)
+        grip_state = self.grip.update(engage_commanded=self.engage_commanded, spine_load=frame.spine_load_n,
+                                      tension=frame.tether_tension_n, direction=frame.tether_direction,
+                                      thrust=self.thrust, speed=float(np.linalg.norm(estimator.velocity[:2])),
+                                      contact=frame.contact)
+        if frame.contact:
+            estimator.update_contact_height()
+        if grip_state == ENGAGED and self.mode in ("GRIPPED", "HOLD", "SAFE", "DONE"):
+            estimator.update_zero_velocity()
+
+        grip_action = "keep"
+        mode = self.mode
+        if mode in ("GRIPPED", "HOLD") and not links_ok:
+            if mode != "HOLD":
+                self._event("WARNING", f"robot {self.robot}: link lost, holding")
+            self._enter("HOLD", now)
+        elif mode == "HOLD" and links_ok:
+            self._event("INFO", f"robot {self.robot}: links back, resuming")
+            self._enter("GRIPPED", now)
+
+        if self.mode == "GRIPPED":
+            self.thrust = np.zeros(3)
+            hops = [peers[i].hops_done if i in peers else 0 for i in range(self.gait.robots)]
+            hops[self.robot] = self.hops_done
+            others_engaged = all(peers[i].grip_state == ENGAGED for i in peers
+                                 if i != self.robot and (alive is None or alive[i]))
+            if self.gait.finished(hops):
+                self._event("INFO", f"robot {self.robot}: mission complete")
+                self._enter("DONE", now)
+            elif self.gait.is_turn(self.robot, hops, alive) and others_engaged and grip_state == ENGAGED:
+                if self.settled_since_s is None:
+                    self.settled_since_s = now
+                if now - self.settled_since_s >= self.profile.hop.settle_s:
+                    grip_action, self.engage_commanded = "release", False
+                    self._enter("RELEASING", now)
+            else:
+                self.settled_since_s = None
+        elif self.mode == "RELEASING":
+            if grip_state == RELEASED or now - self.mode_entered_s > 0.5:
+                self.attempts = 0
+                if self._plan_hop(now):
+                    self._event("INFO", f"robot {self.robot}: hop {self.hops_done + 1} to "
+                                        f"[{self.target[0]:.2f}, {self.target[1]:.2f}]")
+                    self._enter("THRUSTING", now)
+                else:
+                    grip_action, self.engage_commanded = "engage", True
+                    self._enter("SAFE", now)
+        elif self.mode == "THRUSTING":
+            t = now - self.plan_started_s
+            position, velocity, feedforward = self.plan.sample(t)
+            feedback = POSITION_GAIN_N_M * (position - estimator.position) + \
+                VELOCITY_GAIN_N_S_M * (velocity - estimator.velocity)
+            self.thrust = feedforward + feedback
+            if t >= self.plan.duration:
+                grip_action, self.engage_commanded = "engage", True
+                self.thrust = self._holding_thrust(frame)
+                self._enter("GRIP_ATTEMPT", now)
+        elif self.mode == "GRIP_ATTEMPT":
+            elapsed = now - self.mode_entered_s
+            ramp_start = self.profile.grip.actuation_time_s + 0.05
+            fraction = float(np.clip((elapsed - ramp_start) / THRUST_RAMP_S, 0.0, 1.0))
+            self.thrust = (1.0 - fraction) * self._holding_thrust(frame)
+            if fraction >= 1.0 and grip_state == ENGAGED:
+                self.hops_done += 1
+                self.settled_since_s = None
+                self._enter("GRIPPED", now)
+            elif elapsed > ramp_start + THRUST_RAMP_S + GRIP_CONFIRM_TIMEOUT_S:
+                self.failed_grips += 1
+                self.attempts += 1
+                self._event("WARNING", f"robot {self.robot}: grip failed at hop {self.hops_done + 1} "
+                                       f"(attempt {self.attempts})")
+                if self.attempts >= self.profile.hop.max_attempts:
+                    self._event("CRITICAL", f"robot {self.robot}: {self.attempts} failed grips, SAFE")
+                    grip_action, self.engage_commanded = "engage", True
+                    self._enter("SAFE", now)
+                elif self._plan_hop(now):
+                    grip_action, self.engage_commanded = "release", False
+                    self._enter("THRUSTING", now)
+                else:
+                    self._enter("SAFE", now)
+        elif self.mode in ("SAFE", "DONE", "HOLD"):
+            self.thrust = np.zeros(3)
+            if grip_state != ENGAGED and self.mode != "HOLD":
+                grip_action, self.engage_commanded = "engage", True
+
+        command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=self.thrust.tolist(), grip=grip_action)
+        status = RobotStatus(robot=self.robot, time_s=now, mode=self.mode, grip_state=grip_state,
+                             hops_done=self.hops_done, position=estimator.position.tolist(),
+                             position_sigma=estimator.sigma[:3].tolist(), failed_grips=self.failed_grips,
+                             hold_reason=self.hold_reason)
+        return command, status
+
+    def take_events(self) -> list[tuple[str, str]]:
+        events, self.events = self.events, []
+        return events

@@ -1,0 +1,70 @@
+"""The climbing gait: whose turn it is to hop, and where each robot lands.
+
+One robot hops at a time, in id order, round after round. In round k the team draws the payload
+to the waypoint R_k, k steps of `step_m` along the line from R_0 to the goal (or along the
+planner's payload path when there is one); robot i lands at its formation slot for R_k (see
+`sim_hil.statics.formation_slots`), so that once every robot of round k has landed the payload
+rests at R_k. Everything here is a pure function of the mission and of the peers' hop counts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim_hil.model import PhysicalConstants
+from sim_hil.statics import equilibrium_stretches, formation_slots
+
+
+class Gait:
+    """Waypoints, slots and turns for a team of `robots` with tether nodes `nodes` (N x 2)."""
+
+    def __init__(self, start, goal, step: float, nodes: np.ndarray, constants: PhysicalConstants,
+                 path: list[list[float]] | None = None):
+        self.start = np.asarray(start, dtype=float)[:2]
+        self.goal = np.asarray(goal, dtype=float)[:2]
+        self.nodes = np.asarray(nodes, dtype=float)
+        self.robots = len(self.nodes)
+        self.constants = constants
+        self._stretches = equilibrium_stretches(self.nodes, constants)
+        self.waypoints = self._make_waypoints(step, path)
+
+    def _make_waypoints(self, step: float, path) -> np.ndarray:
+        points = np.vstack([self.start, *(np.asarray(path, dtype=float)[:, :2] if path else []), self.goal])
+        segments = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        total = float(segments.sum())
+        rounds = max(1, math.ceil(total / step - 1e-9))
+        distances = np.linspace(0, total, rounds + 1)
+        cumulative = np.concatenate([[0], np.cumsum(segments)])
+        return np.column_stack([np.interp(distances, cumulative, points[:, axis]) for axis in (0, 1)])
+
+    @property
+    def rounds(self) -> int:
+        """Number of rounds; round k (1-based) draws the payload to waypoints[k]."""
+        return len(self.waypoints) - 1
+
+    @property
+    def total_hops(self) -> int:
+        return self.rounds * self.robots
+
+    def landing(self, robot: int, round_index: int) -> np.ndarray:
+        """Where `robot` lands in round `round_index` (1-based), as [x, y]."""
+        waypoint = self.waypoints[min(round_index, self.rounds)]
+        return formation_slots(waypoint, self.nodes, self.constants, self._stretches)[robot]
+
+    def is_turn(self, robot: int, hops_done: list[int], alive: list[bool] | None = None) -> bool:
+        """Robot's turn: every earlier live robot has done one hop more, every later one as many."""
+        mine = hops_done[robot]
+        if mine >= self.rounds:
+            return False
+        for other, count in enumerate(hops_done):
+            if other == robot or (alive is not None and not alive[other]):
+                continue
+            expected = mine + 1 if other < robot else mine
+            if count != expected:
+                return False
+        return True
+
+    def finished(self, hops_done: list[int]) -> bool:
+        return all(count >= self.rounds for count in hops_done)

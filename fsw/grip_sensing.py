@@ -1,0 +1,55 @@
+"""Grip sensing: the robot infers its own grip state from its sensors, never from the plant.
+
+ENGAGED: the spines were commanded to engage and their load cells carry the load the robot
+feels (tether tension along the plane plus its own weight along the slope) while the estimate
+says it is still. SLIPPING: engaged, but the spines carry much less than that load or the robot
+moves. RELEASED: no engagement commanded, or a slip that lasted. Each change needs its evidence
+for several consecutive ticks (hysteresis), so one noisy sample never flips the state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ENGAGED, SLIPPING, RELEASED = "ENGAGED", "SLIPPING", "RELEASED"
+
+
+class GripSensing:
+    """Hysteretic grip-state classifier; `update` once per tick."""
+
+    def __init__(self, robot_mass: float, gravity_vector, *, confirm_ticks: int = 5, slip_speed: float = 0.05,
+                 bearing_ratio: float = 0.6):
+        self.robot_mass = robot_mass
+        self.gravity = np.asarray(gravity_vector, dtype=float)
+        self.confirm_ticks, self.slip_speed, self.bearing_ratio = confirm_ticks, slip_speed, bearing_ratio
+        self.state = ENGAGED
+        self._evidence = 0
+        self.expected_load = 0.0
+        self.margin = 0.0
+
+    def expected_spine_load(self, tension: float, direction, thrust) -> float:
+        """The tangential load the spines must bear if they hold: tether + weight + thrust, in-plane."""
+        total = tension * np.asarray(direction) + self.robot_mass * self.gravity + np.asarray(thrust)
+        return float(np.linalg.norm(total[:2]))
+
+    def update(self, *, engage_commanded: bool, spine_load: float, tension: float, direction, thrust,
+               speed: float, contact: bool) -> str:
+        self.expected_load = self.expected_spine_load(tension, direction, thrust)
+        bearing = spine_load >= self.bearing_ratio * self.expected_load - 0.1
+        still = speed < self.slip_speed
+        self.margin = spine_load - self.expected_load
+        if not engage_commanded:
+            wanted = RELEASED if spine_load < 0.2 else self.state
+        elif self.state == ENGAGED:
+            wanted = ENGAGED if (bearing and still) else SLIPPING
+        elif self.state == SLIPPING:
+            wanted = ENGAGED if (bearing and still) else RELEASED
+        else:  # RELEASED, engagement commanded: engaged once it bears the load in contact
+            wanted = ENGAGED if (bearing and still and contact and spine_load > 0.05) else RELEASED
+        if wanted == self.state:
+            self._evidence = 0
+        else:
+            self._evidence += 1
+            if self._evidence >= self.confirm_ticks:
+                self.state, self._evidence = wanted, 0
+        return self.state

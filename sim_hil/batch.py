@@ -1,0 +1,81 @@
+"""Step many systems together through the compiled model, with no per-call conversion.
+
+`BatchDynamics` owns column-major arrays (one column per system) bound once to a native CasADi
+function buffer, so one control interval of a whole population is a single C call.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from sim_hil.compiled import compile_function
+from sim_hil.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
+
+
+@lru_cache(maxsize=64)
+def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int) -> ca.Function:
+    single = build_step_function(robots, dt, substeps, scheme)
+    single = ca.Function(single.name(), single.sx_in(), single.call(single.sx_in()),
+                         single.name_in(), single.name_out(), {"cse": True})
+    if batch == 1:
+        return compile_function(single)
+    # The generated C loops over the systems calling one copy of the single-system code.
+    mapped = single.map(batch)
+    arguments = mapped.mx_in()
+    return compile_function(ca.Function(f"{single.name()}_b{batch}", arguments, mapped.call(arguments)))
+
+
+class BatchDynamics:
+    """`batch` systems of `robots` robots, advanced one control interval per `advance()` call.
+
+    Arrays (views you may read and write between calls; index [system, ...]):
+      state (B x state size), inputs (B x input size), constants (B x constants),
+      tensions (B x N), grip_loads (B x N), accelerations (B x N x 3).
+    """
+
+    def __init__(self, robots: int, batch: int, dt: float, substeps: int, scheme: str = "verlet"):
+        self.robots, self.batch, self.dt, self.substeps = robots, batch, dt, substeps
+        self.layout = StateLayout(robots)
+        self.input_layout = InputLayout(robots)
+        self._function = _step_function(robots, dt, substeps, scheme, batch)
+        # (B x n) C-order arrays are (n x B) column-major buffers: what CasADi expects.
+        self.state = np.zeros((batch, self.layout.size))
+        self._state_next = np.zeros_like(self.state)
+        self.inputs = np.zeros((batch, self.input_layout.size))
+        self.constants = np.zeros((batch, len(CONSTANT_NAMES)))
+        self.tensions = np.zeros((batch, robots))
+        self.grip_loads = np.zeros((batch, robots))
+        self._accelerations = np.zeros((batch, 3 * robots))
+        self._buffer, self._trigger = self._function.buffer()
+        for index, array in enumerate((self.state, self.inputs, self.constants)):
+            self._buffer.set_arg(index, memoryview(array.reshape(-1)))
+        for index, array in enumerate((self._state_next, self.tensions, self.grip_loads, self._accelerations)):
+            self._buffer.set_res(index, memoryview(array.reshape(-1)))
+        slices = self.layout.slices()
+        self.slices = slices
+        inputs = self.input_layout.slices()
+        self.thrust = self.inputs[:, inputs["thrust"]].reshape(batch, robots, 3)
+        self.anchor = self.inputs[:, inputs["anchor"]].reshape(batch, robots, 2)
+        self.capacity = self.inputs[:, inputs["capacity"]]
+        self.nodes = self.inputs[:, inputs["nodes"]].reshape(batch, robots, 2)
+        for view in (self.thrust, self.anchor, self.capacity, self.nodes):
+            assert np.shares_memory(view, self.inputs)  # writes must reach the bound buffer
+
+    @property
+    def accelerations(self) -> np.ndarray:
+        return self._accelerations.reshape(self.batch, self.robots, 3)
+
+    def view(self, name: str) -> np.ndarray:
+        """A view of one part of the state: r, v (B x N x 3), R, V (B x 3), phi, omega, hold (B x ...)."""
+        part = self.state[:, self.slices[name]]
+        if name in ("r", "v"):
+            return part.reshape(self.batch, self.robots, 3)
+        return part
+
+    def advance(self) -> None:
+        """One control interval (`substeps` steps of `dt`) for every system, inputs held."""
+        self._trigger()
+        self.state[...] = self._state_next

@@ -1,0 +1,350 @@
+"""The paper's dynamics (section IV, eq. 1-4 and 8), written once as CasADi expressions.
+
+Everything that needs the physics calls into this module: the plant simulator evaluates the
+compiled step function numerically (batched over a leading axis of systems), and the hop
+optimizer (eq. 9) uses the same `robot_forces` symbolically. Frames follow the paper: x across
+the slope, y up the slope, z along the plane's normal; a body's z is the height of its lowest
+point above the plane, so contact starts at z = 0.
+
+State of one system with N robots (`StateLayout`):
+    r (N x 3) robot positions r_i, v (N x 3) velocities v_i,
+    R (3) payload position, V (3) payload velocity, phi, omega (payload yaw and rate),
+    hold (N): 1 while robot i's spines are engaged, 0 when released or slipped.
+Inputs (`InputLayout`): thrust T_i (N x 3, newtons), grip anchor points (N x 2), capacity
+f_load_i (N). Constants (`PhysicalConstants`): masses, tether, contact, grip and payload terms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from craterhaul.profile import Profile
+
+# A tether shorter than this is treated as having no direction (avoids 0/0).
+_LENGTH_EPSILON = 1e-9
+
+
+@dataclass(frozen=True)
+class PhysicalConstants:
+    """The physical constants of one system; field names follow the paper's symbols."""
+
+    robot_mass: float            # m_r
+    payload_mass: float          # M
+    payload_inertia: float       # I
+    tether_stiffness: float      # k_t
+    tether_damping: float        # c_t
+    tether_rest_length: float    # l_0
+    contact_stiffness: float     # k_c (N/m^1.5)
+    contact_damping: float       # c_c
+    payload_friction: float      # mu_v
+    torsion_stiffness: float     # k_r
+    torsion_damping: float       # c_r
+    gravity: float               # g
+    slope: float                 # theta, radians
+    grip_sigmoid_k: float        # k of eq. 8
+    anchor_stiffness: float      # stiffness of engaged spines
+    anchor_damping: float        # damping of engaged spines
+
+    @classmethod
+    def from_profile(cls, profile: Profile) -> PhysicalConstants:
+        return cls(
+            robot_mass=profile.robots.mass_kg,
+            payload_mass=profile.payload.mass_kg,
+            payload_inertia=profile.payload.inertia_kg_m2,
+            tether_stiffness=profile.tether.stiffness_n_m,
+            tether_damping=profile.tether.damping_n_s_m,
+            tether_rest_length=profile.tether.rest_length_m,
+            contact_stiffness=profile.contact.stiffness_n_m15,
+            contact_damping=profile.contact.damping_n_s_m,
+            payload_friction=profile.payload.friction_n_s_m,
+            torsion_stiffness=profile.payload.torsion_stiffness_n_m_rad,
+            torsion_damping=profile.payload.torsion_damping_n_m_s_rad,
+            gravity=profile.environment.gravity_m_s2,
+            slope=float(np.radians(profile.environment.slope_deg)),
+            grip_sigmoid_k=profile.grip.sigmoid_k_per_n,
+            anchor_stiffness=profile.grip.anchor_stiffness_n_m,
+            anchor_damping=profile.grip.anchor_damping_n_s_m,
+        )
+
+    def as_vector(self) -> np.ndarray:
+        return np.array(dataclasses.astuple(self), dtype=float)
+
+    def without_dissipation(self) -> PhysicalConstants:
+        """The same system with every damper and friction term off (for energy checks)."""
+        return dataclasses.replace(self, tether_damping=0.0, contact_damping=0.0, payload_friction=0.0,
+                                   torsion_damping=0.0, anchor_damping=0.0)
+
+    @property
+    def gravity_vector(self) -> np.ndarray:
+        """f_g = [0, -g sin(theta), -g cos(theta)]."""
+        return np.array([0.0, -self.gravity * np.sin(self.slope), -self.gravity * np.cos(self.slope)])
+
+
+CONSTANT_NAMES = tuple(f.name for f in dataclasses.fields(PhysicalConstants))
+
+
+def _unpack_constants(c: ca.SX) -> dict[str, ca.SX]:
+    return {name: c[i] for i, name in enumerate(CONSTANT_NAMES)}
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where each quantity sits in the flat state vector of a system with `robots` robots."""
+
+    robots: int
+
+    @property
+    def size(self) -> int:
+        return 6 * self.robots + 8 + self.robots
+
+    def slices(self) -> dict[str, slice]:
+        n = self.robots
+        return {"r": slice(0, 3 * n), "v": slice(3 * n, 6 * n), "R": slice(6 * n, 6 * n + 3),
+                "V": slice(6 * n + 3, 6 * n + 6), "phi": slice(6 * n + 6, 6 * n + 7),
+                "omega": slice(6 * n + 7, 6 * n + 8), "hold": slice(6 * n + 8, 7 * n + 8)}
+
+    def pack(self, r, v, R, V, phi, omega, hold) -> np.ndarray:
+        return np.concatenate([np.ravel(r), np.ravel(v), np.ravel(R), np.ravel(V), [phi], [omega],
+                               np.ravel(hold)]).astype(float)
+
+
+@dataclass(frozen=True)
+class InputLayout:
+    """Where each input sits: thrust (N x 3), anchors (N x 2), capacity f_load (N), nodes p_i (N x 2)."""
+
+    robots: int
+
+    @property
+    def size(self) -> int:
+        return 8 * self.robots
+
+    def slices(self) -> dict[str, slice]:
+        n = self.robots
+        return {"thrust": slice(0, 3 * n), "anchor": slice(3 * n, 5 * n),
+                "capacity": slice(5 * n, 6 * n), "nodes": slice(6 * n, 8 * n)}
+
+
+# ---------------------------------------------------------------------------------------------
+# The force laws, each once.
+
+
+def gravity_vector(c: dict[str, ca.SX]) -> ca.SX:
+    """f_g = [0, -g sin(theta), -g cos(theta)] (an acceleration)."""
+    return ca.vertcat(0, -c["gravity"] * ca.sin(c["slope"]), -c["gravity"] * ca.cos(c["slope"]))
+
+
+def _smooth_max0(value, width):
+    """max(0, value), rounded over `width` so a gradient-based solver sees a smooth function."""
+    return 0.5 * (value + ca.sqrt(value**2 + width**2))
+
+
+def tether_tension(robot_position, robot_velocity, node_position, node_velocity, c, smoothing: float = 0.0):
+    """Eq. 2: Kelvin-Voigt tether, tension only. Returns (force on the robot, tension magnitude).
+
+    l_i = node - r_i points from the robot to its node on the payload rim; the tether pulls the
+    robot along u_i = l_i / |l_i| and the payload the opposite way. A slack tether (|l_i| <= l_0)
+    carries nothing whatever its rate, and the damping term may lower the tension but never make
+    it push: the magnitude is clamped at zero. `smoothing` (metres) rounds both switches for the
+    hop optimizer, whose solver needs derivatives; the plant uses the exact law (smoothing 0).
+    """
+    l = node_position - robot_position
+    l_dot = node_velocity - robot_velocity
+    length = ca.sqrt(ca.sumsqr(l) + _LENGTH_EPSILON**2)
+    stretch = length - c["tether_rest_length"]
+    stretch_rate = ca.dot(l, l_dot) / length
+    if smoothing > 0:
+        taut = 0.5 * (1 + ca.tanh(stretch / smoothing))
+        elastic = c["tether_stiffness"] * _smooth_max0(stretch, smoothing)
+        magnitude = _smooth_max0(elastic + c["tether_damping"] * stretch_rate * taut,
+                                 c["tether_stiffness"] * smoothing)
+    else:
+        magnitude = ca.if_else(
+            stretch > 0, ca.fmax(0, c["tether_stiffness"] * stretch + c["tether_damping"] * stretch_rate), 0)
+    return magnitude * l / length, magnitude
+
+
+def contact_force(height, normal_velocity, c):
+    """Eq. 3: Hertz contact with n = 3/2 plus damping, along +z; it never pulls.
+
+    The penetration delta = -height; delta_dot = -normal_velocity.
+    """
+    delta = ca.fmax(0, -height)
+    force = c["contact_stiffness"] * delta * ca.sqrt(delta) - c["contact_damping"] * normal_velocity
+    return ca.if_else(delta > 0, ca.fmax(0, force), 0)
+
+
+def grip_force(robot_position, robot_velocity, anchor, capacity, hold, c):
+    """Eq. 8, read physically: engaged spines hold the robot up to their capacity f_load.
+
+    The engaged spines act as a stiff tangential spring-damper to the point where they caught.
+    The force they can bear is gated by the sigmoid of eq. 8 with steepness k: full while the
+    load is well below f_load, half at f_load, nothing past it. Returns (force, load magnitude);
+    the caller latches `hold` to 0 once the load passes f_load (the spines slip).
+    """
+    offset = robot_position[0:2] - anchor
+    tangential = -c["anchor_stiffness"] * offset - c["anchor_damping"] * robot_velocity[0:2]
+    load = ca.sqrt(ca.sumsqr(tangential) + _LENGTH_EPSILON**2)
+    gate = 1 / (1 + ca.exp(-c["grip_sigmoid_k"] * (capacity - load)))
+    force = hold * gate * tangential
+    return ca.vertcat(force, 0), hold * load
+
+
+def rotate(phi, node):
+    """A^T p_i: a node on the payload rim (body frame, 2-D) in the slope frame, as a 3-vector."""
+    return ca.vertcat(ca.cos(phi) * node[0] - ca.sin(phi) * node[1],
+                      ca.sin(phi) * node[0] + ca.cos(phi) * node[1], 0)
+
+
+def robot_forces(robot_position, robot_velocity, thrust, node_position, node_velocity,
+                 anchor, capacity, hold, c):
+    """Every force on robot i of eq. 1 except gravity: tether, contact, grip and thrust T.
+
+    Eq. 1 writes u = T / m_r added to forces; we read T as the thrust force, so the robot's
+    acceleration is (f_t + m_r f_g + f_c + f_grip + T) / m_r.
+    Returns (total force, tether force on the robot, tension, grip load).
+    """
+    tether, tension = tether_tension(robot_position, robot_velocity, node_position, node_velocity, c)
+    contact = contact_force(robot_position[2], robot_velocity[2], c)
+    grip, load = grip_force(robot_position, robot_velocity, anchor, capacity, hold, c)
+    total = tether + ca.vertcat(0, 0, contact) + grip + thrust
+    return total, tether, tension, load
+
+
+def system_derivative(state, inputs, constants, robots: int):
+    """Eq. 1 for the whole system: the time derivative of the state, plus diagnostics.
+
+    Returns (state_dot, tensions (N), grip loads (N)). The hold flags have zero derivative; they
+    change only through the slip latch in the step function.
+    """
+    c = _unpack_constants(constants)
+    s, u = StateLayout(robots).slices(), InputLayout(robots).slices()
+    r = ca.reshape(state[s["r"]], 3, robots)
+    v = ca.reshape(state[s["v"]], 3, robots)
+    R, V = state[s["R"]], state[s["V"]]
+    phi, omega = state[s["phi"]], state[s["omega"]]
+    hold = state[s["hold"]]
+    thrust = ca.reshape(inputs[u["thrust"]], 3, robots)
+    anchor = ca.reshape(inputs[u["anchor"]], 2, robots)
+    capacity = inputs[u["capacity"]]
+    nodes = ca.reshape(inputs[u["nodes"]], 2, robots)
+    g = gravity_vector(c)
+
+    robot_acc, tensions, loads = [], [], []
+    payload_force = c["payload_mass"] * g
+    payload_torque = -c["torsion_stiffness"] * phi - c["torsion_damping"] * omega
+    for i in range(robots):
+        arm = rotate(phi, nodes[:, i])
+        node_position = R + arm
+        node_velocity = V + ca.vertcat(-omega * arm[1], omega * arm[0], 0)
+        force, tether_on_robot, tension, load = robot_forces(
+            r[:, i], v[:, i], thrust[:, i], node_position, node_velocity, anchor[:, i], capacity[i], hold[i], c)
+        robot_acc.append(force / c["robot_mass"] + g)
+        # The tether pulls the payload's node towards the robot: -f_t on the payload (eq. 1),
+        # and its torque about the centre is arm x (-f_t), the z component of the planar cross.
+        payload_force = payload_force - tether_on_robot
+        payload_torque = payload_torque + arm[0] * (-tether_on_robot[1]) - arm[1] * (-tether_on_robot[0])
+        tensions.append(tension)
+        loads.append(load)
+    payload_contact = contact_force(R[2], V[2], c)
+    # Eq. 4 as printed (f_f = mu_v V) lacks the sign: viscous friction opposes the sliding motion.
+    friction = -c["payload_friction"] * ca.vertcat(V[0], V[1], 0)
+    payload_force = payload_force + ca.vertcat(0, 0, payload_contact) + friction
+    state_dot = ca.vertcat(ca.vec(v), ca.vec(ca.horzcat(*robot_acc)), V, payload_force / c["payload_mass"],
+                           omega, payload_torque / c["payload_inertia"], ca.DM.zeros(robots))
+    return state_dot, ca.vertcat(*tensions), ca.vertcat(*loads)
+
+
+def mechanical_energy(state, inputs, constants, robots: int):
+    """Kinetic plus potential energy (gravity, tethers, contacts, torsion, engaged spines)."""
+    c = _unpack_constants(constants)
+    s, u = StateLayout(robots).slices(), InputLayout(robots).slices()
+    r = ca.reshape(state[s["r"]], 3, robots)
+    v = ca.reshape(state[s["v"]], 3, robots)
+    R, V = state[s["R"]], state[s["V"]]
+    phi, omega, hold = state[s["phi"]], state[s["omega"]], state[s["hold"]]
+    anchor = ca.reshape(inputs[u["anchor"]], 2, robots)
+    nodes = ca.reshape(inputs[u["nodes"]], 2, robots)
+    g = gravity_vector(c)
+
+    def contact_potential(height):
+        delta = ca.fmax(0, -height)
+        return 0.4 * c["contact_stiffness"] * delta**2 * ca.sqrt(delta)
+
+    energy = 0.5 * c["payload_mass"] * ca.sumsqr(V) + 0.5 * c["payload_inertia"] * omega**2
+    energy += -c["payload_mass"] * ca.dot(g, R) + contact_potential(R[2]) + 0.5 * c["torsion_stiffness"] * phi**2
+    for i in range(robots):
+        energy += 0.5 * c["robot_mass"] * ca.sumsqr(v[:, i]) - c["robot_mass"] * ca.dot(g, r[:, i])
+        energy += contact_potential(r[2, i])
+        length = ca.norm_2(R + rotate(phi, nodes[:, i]) - r[:, i])
+        stretch = ca.fmax(0, length - c["tether_rest_length"])
+        energy += 0.5 * c["tether_stiffness"] * stretch**2
+        energy += hold[i] * 0.5 * c["anchor_stiffness"] * ca.sumsqr(r[0:2, i] - anchor[:, i])
+    return energy
+
+
+# ---------------------------------------------------------------------------------------------
+# Time stepping.
+
+SCHEMES = ("verlet", "symplectic_euler")
+
+
+def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "verlet") -> ca.Function:
+    """One control interval: `substeps` fixed steps of `dt` with the inputs held, as one Function.
+
+    `verlet` is velocity Verlet (kick-drift-kick, second order and symplectic for the conservative
+    forces; velocity-dependent forces use the half-step velocity). `symplectic_euler` is first
+    order and half the cost. After each substep a robot whose grip load passed its capacity
+    f_load loses its hold (the spines slip) and keeps it lost until the executive grips again.
+
+    Signature: (state, inputs, constants) -> (state_next, tensions, grip_loads, accelerations),
+    where accelerations (N x 3, flattened) are the robots' accelerations at the end, for the IMU.
+    """
+    if scheme not in SCHEMES:
+        raise ValueError(f"integrator scheme {scheme!r}: must be one of {SCHEMES}")
+    layout = StateLayout(robots)
+    s = layout.slices()
+    x = ca.SX.sym("state", layout.size)
+    u = ca.SX.sym("inputs", InputLayout(robots).size)
+    c = ca.SX.sym("constants", len(CONSTANT_NAMES))
+    capacity = u[InputLayout(robots).slices()["capacity"]]
+    n3 = 3 * robots
+    positions = ca.vertcat(x[s["r"]], x[s["R"]], x[s["phi"]])
+    velocities = ca.vertcat(x[s["v"]], x[s["V"]], x[s["omega"]])
+    hold = x[s["hold"]]
+
+    def assemble(q, qd, h):
+        return ca.vertcat(q[0:n3], qd[0:n3], q[n3:n3 + 3], qd[n3:n3 + 3], q[n3 + 3], qd[n3 + 3], h)
+
+    def acceleration(q, qd, h):
+        xdot, tensions, loads = system_derivative(assemble(q, qd, h), u, c, robots)
+        acc = ca.vertcat(xdot[s["v"]], xdot[s["V"]], xdot[s["omega"]])
+        return acc, tensions, loads
+
+    acc, tensions, loads = acceleration(positions, velocities, hold)
+    for _ in range(substeps):
+        if scheme == "verlet":
+            half = velocities + 0.5 * dt * acc
+            positions = positions + dt * half
+            acc, tensions, loads = acceleration(positions, half, hold)
+            velocities = half + 0.5 * dt * acc
+        else:
+            velocities = velocities + dt * acc
+            positions = positions + dt * velocities
+            acc, tensions, loads = acceleration(positions, velocities, hold)
+        hold = hold * (loads < capacity)
+    state_next = assemble(positions, velocities, hold)
+    return ca.Function(f"step_n{robots}_k{substeps}_{scheme}", [x, u, c],
+                       [state_next, tensions, loads, acc[0:n3]],
+                       ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads", "accelerations"])
+
+
+def build_energy_function(robots: int) -> ca.Function:
+    """(state, inputs, constants) -> mechanical energy, for invariant checks."""
+    x = ca.SX.sym("state", StateLayout(robots).size)
+    u = ca.SX.sym("inputs", InputLayout(robots).size)
+    c = ca.SX.sym("constants", len(CONSTANT_NAMES))
+    return ca.Function(f"energy_n{robots}", [x, u, c], [mechanical_energy(x, u, c, robots)])

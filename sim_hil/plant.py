@@ -1,0 +1,194 @@
+"""The plant: the world one robot team lives in, stepped one flight-software frame at a time.
+
+`Plant.step(commands)` takes every robot's `ActuatorCommand` for the current frame, applies the
+actuator models (thrust limit and efficiency, grip actuation and release times), advances the
+dynamics by one frame, and returns each robot's `SensorFrame` and the `PlantTruth`. It owns no
+clock and does no I/O: the in-process simulator and the Zenoh plant node both drive it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame
+from craterhaul.profile import Profile
+from sim_hil.batch import BatchDynamics
+from sim_hil.model import PhysicalConstants
+from sim_hil.statics import formation_slots, node_positions_body, rest_penetration
+
+# Spines can catch only when the robot is touching the plane (z is the lowest point's height).
+CONTACT_HEIGHT_M = 0.005
+# How long deployed spines wait for a touchdown before the attempt counts as failed.
+ENGAGE_WINDOW_S = 0.5
+
+
+def capacity_source(profile: Profile) -> Callable[[np.random.Generator], float]:
+    """How each grip attempt's capacity f_load is drawn: the surface model, or the profile's constant."""
+    if profile.grip.use_surface:
+        from sim_hil.grip.capacity import GripCapacityModel
+
+        return GripCapacityModel.from_profile(profile.surface, seed=profile.mission.seed).draw
+    constant = profile.grip.capacity_n
+    return lambda rng: constant
+
+
+@dataclass
+class _Spines:
+    """Actuator state of one robot's spines."""
+
+    phase: str = "engaged"      # free, engaging, engaged, releasing
+    timer_s: float = 0.0
+
+
+class Plant:
+    """One system: N robots, one payload, their sensors and actuators (see module docstring)."""
+
+    def __init__(self, profile: Profile, scheme: str = "verlet"):
+        self.profile = profile
+        self.constants = PhysicalConstants.from_profile(profile)
+        self.robots = profile.robots.count
+        sim = profile.simulation
+        self.dt = 1.0 / sim.physics_rate_hz
+        self.substeps = int(round(sim.physics_rate_hz / sim.fsw_rate_hz))
+        self.frame_period = self.dt * self.substeps
+        self.dynamics = BatchDynamics(self.robots, 1, self.dt, self.substeps, scheme)
+        self.nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
+        seeds = np.random.SeedSequence(profile.mission.seed).spawn(self.robots + 2)
+        self._sensor_rng = [np.random.default_rng(s) for s in seeds[: self.robots]]
+        self._grip_rng = np.random.default_rng(seeds[self.robots])
+        self._draw_capacity = capacity_source(profile)
+        sensors = profile.sensors
+        self._imu_bias = np.array([rng.normal(0, sensors.imu_bias_m_s2, 3) for rng in self._sensor_rng])
+        self._beacons = np.asarray(sensors.beacons, dtype=float)
+        self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
+        self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
+        self.frame = 0
+        self.time_s = 0.0
+        self.spines = [_Spines() for _ in range(self.robots)]
+        self.failed_engagements = 0
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        d = self.dynamics
+        start = np.asarray(self.profile.payload.start, dtype=float)
+        slots = formation_slots(start[:2], self.nodes, self.constants)
+        robot_height = -rest_penetration(self.constants.robot_mass, self.constants)
+        d.view("r")[0] = np.column_stack([slots, np.full(self.robots, robot_height)])
+        d.view("R")[0] = [start[0], start[1], -rest_penetration(self.constants.payload_mass, self.constants)]
+        d.view("hold")[0] = 1.0
+        d.anchor[0] = slots
+        d.nodes[0] = self.nodes
+        d.constants[0] = self.constants.as_vector()
+        for i in range(self.robots):
+            d.capacity[0, i] = self._draw_capacity(self._grip_rng)
+
+    # ------------------------------------------------------------------------------------------
+
+    def _apply_grip(self, robot: int, action: str) -> None:
+        spines, d = self.spines[robot], self.dynamics
+        if action == "engage" and spines.phase in ("free", "releasing"):
+            spines.phase, spines.timer_s = "engaging", 0.0
+        elif action == "release" and spines.phase in ("engaged", "engaging"):
+            spines.phase, spines.timer_s = "releasing", 0.0
+        grip = self.profile.grip
+        if spines.phase == "engaging" and spines.timer_s >= grip.actuation_time_s:
+            # Deployed spines catch at the first touch of the rock, or the attempt times out.
+            position = d.view("r")[0, robot]
+            if position[2] <= CONTACT_HEIGHT_M:
+                capacity = self._draw_capacity(self._grip_rng)
+                if self._grip_rng.random() < self.profile.faults.grip_fail_probability:
+                    capacity = 0.0
+                if capacity > 0:
+                    spines.phase = "engaged"
+                    d.anchor[0, robot] = position[:2]
+                    d.capacity[0, robot] = capacity
+                    d.view("hold")[0, robot] = 1.0
+                else:
+                    self._fail_engagement(robot)
+            elif spines.timer_s >= grip.actuation_time_s + ENGAGE_WINDOW_S:
+                self._fail_engagement(robot)
+        elif spines.phase == "releasing" and spines.timer_s >= grip.release_time_s:
+            spines.phase = "free"
+            d.view("hold")[0, robot] = 0.0
+        elif spines.phase == "engaged" and d.view("hold")[0, robot] < 0.5:
+            spines.phase = "free"  # the spines slipped off: the robot must grip again
+
+    def _fail_engagement(self, robot: int) -> None:
+        self.failed_engagements += 1
+        self.spines[robot].phase = "free"
+        self.dynamics.view("hold")[0, robot] = 0.0
+
+    def step(self, commands: list[ActuatorCommand]) -> tuple[list[SensorFrame], PlantTruth]:
+        """Advance one frame with these commands (one per robot, any order)."""
+        d = self.dynamics
+        limit = self.profile.robots.thrust_max_n
+        efficiency = self.profile.faults.thrust_efficiency
+        for command in commands:
+            thrust = np.asarray(command.thrust, dtype=float)
+            magnitude = float(np.linalg.norm(thrust))
+            if magnitude > limit:
+                thrust = thrust * (limit / magnitude)
+            d.thrust[0, command.robot] = thrust * efficiency
+            self._apply_grip(command.robot, command.grip)
+        d.advance()
+        for spines in self.spines:
+            spines.timer_s += self.frame_period
+        for robot in range(self.robots):
+            if self.spines[robot].phase == "engaged" and d.view("hold")[0, robot] < 0.5:
+                self.spines[robot].phase = "free"
+        self.frame += 1
+        self.time_s = self.frame * self.frame_period
+        return self._sense(), self.truth()
+
+    # ------------------------------------------------------------------------------------------
+
+    def _sense(self) -> list[SensorFrame]:
+        d, s = self.dynamics, self.profile.sensors
+        r, R = d.view("r")[0], d.view("R")[0]
+        phi = float(d.view("phi")[0, 0])
+        g = self.constants.gravity_vector
+        ranging = self.frame % self._beacon_every == 0
+        fixing = self.frame % self._fix_every == 0
+        frames = []
+        for i in range(self.robots):
+            rng = self._sensor_rng[i]
+            specific_force = d.accelerations[0, i] - g + self._imu_bias[i] + rng.normal(0, s.imu_noise_m_s2, 3)
+            node = R[:2] + np.array([np.cos(phi) * self.nodes[i, 0] - np.sin(phi) * self.nodes[i, 1],
+                                     np.sin(phi) * self.nodes[i, 0] + np.cos(phi) * self.nodes[i, 1]])
+            towards = np.append(node, R[2]) - r[i]
+            direction = towards / max(np.linalg.norm(towards), 1e-9)
+            frame = SensorFrame(
+                robot=i, frame=self.frame, time_s=self.time_s,
+                imu_specific_force=specific_force.tolist(),
+                spine_load_n=max(0.0, float(d.grip_loads[0, i] + rng.normal(0, s.load_cell_noise_n))),
+                tether_tension_n=max(0.0, float(d.tensions[0, i] + rng.normal(0, s.tension_noise_n))),
+                tether_direction=direction.tolist(),
+                contact=bool(r[i, 2] <= CONTACT_HEIGHT_M),
+            )
+            if ranging:
+                distances = np.linalg.norm(self._beacons - r[i], axis=1)
+                frame.beacon_ranges = (distances + rng.normal(0, s.beacon_noise_m, len(distances))).tolist()
+            if fixing:
+                noise = rng.normal(0, s.payload_fix_noise_m, 3)
+                frame.payload_fix = [float(R[0] + noise[0]), float(R[1] + noise[1]), phi + float(noise[2])]
+            frames.append(frame)
+        return frames
+
+    def truth(self) -> PlantTruth:
+        d = self.dynamics
+        return PlantTruth(
+            frame=self.frame, time_s=self.time_s,
+            robot_positions=d.view("r")[0].tolist(), robot_velocities=d.view("v")[0].tolist(),
+            payload_position=d.view("R")[0].tolist(), payload_velocity=d.view("V")[0].tolist(),
+            payload_phi=float(d.view("phi")[0, 0]),
+            hold=[bool(h > 0.5) for h in d.view("hold")[0]],
+            tensions_n=d.tensions[0].tolist(), grip_loads_n=d.grip_loads[0].tolist(),
+            capacities_n=d.capacity[0].tolist(),
+        )
+
+    def sense_initial(self) -> list[SensorFrame]:
+        """Frame 0: what the robots sense before any command (the plant at rest)."""
+        return self._sense()
