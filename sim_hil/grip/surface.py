@@ -51,7 +51,8 @@ def random_surface(rms_um: float, correlation_length_um: float, shape: int | Seq
     scale = rms_um / np.sqrt(full_psd.mean())
     filt = np.sqrt(np.exp(-k_squared(half_k) * quarter_l2)) * scale
     filt.flat[0] = 0.0
-    return np.fft.irfftn(np.fft.rfftn(noise) * filt, s=shape)
+    axes = tuple(range(len(shape)))
+    return np.fft.irfftn(np.fft.rfftn(noise, axes=axes) * filt, s=shape, axes=axes)
 
 
 def height_field(rms_um: float, correlation_length_um: float, shape: tuple[int, int],
@@ -74,8 +75,9 @@ def sample_autocorrelation(heights: np.ndarray, lag_px: int) -> float:
     Averaged over every axis of the array (x and y for a height field); `lag_px` in samples.
     """
     z = heights - heights.mean()
-    power = np.abs(np.fft.rfftn(z)) ** 2
-    acf = np.fft.irfftn(power, s=z.shape)
+    axes = tuple(range(z.ndim))
+    power = np.abs(np.fft.rfftn(z, axes=axes)) ** 2
+    acf = np.fft.irfftn(power, s=z.shape, axes=axes)
     acf /= acf.flat[0]
     values = []
     for axis in range(z.ndim):

@@ -1,0 +1,234 @@
+"""The microspine grip model (issue 3): surfaces, traced surface, eq. 5, eq. 6/7, f_load, CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from craterhaul.cli import main
+from craterhaul.profile import ProfileError, SurfaceSection
+from sim_hil.grip.capacity import (
+    GripCapacityModel,
+    asperity_radius_um,
+    effective_radius_um,
+    spine_capacity_n,
+)
+from sim_hil.grip.engagement import TipEngagement, engage, minimum_grip_angle
+from sim_hil.grip.materials import (
+    CALIBRATION_RADIUS_M,
+    MATERIALS,
+    STRENGTH_CALIBRATION_FACTOR,
+    Material,
+)
+from sim_hil.grip.surface import (
+    height_field,
+    normal_angle,
+    sample_autocorrelation,
+    surface_profile,
+    traced_surface,
+)
+
+# --- surfaces ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_height_field_has_the_requested_rms_and_gaussian_autocorrelation(seed: int) -> None:
+    # 512 samples a side, correlation length 7 samples: L / correlation length = 73.
+    z = height_field(80.0, 7.0, (512, 512), 1.0, seed)
+    assert abs(z.std() / 80.0 - 1.0) < 0.05
+    assert abs(sample_autocorrelation(z, 7) - math.exp(-1.0)) < 0.05
+    assert abs(z.mean()) < 1e-9  # heights are from the mean plane
+
+
+def test_profile_has_the_requested_rms_and_autocorrelation() -> None:
+    z = surface_profile(50.0, 8.0, 2 ** 16, 1.0, seed=4)
+    assert abs(z.std() / 50.0 - 1.0) < 0.05
+    assert abs(sample_autocorrelation(z, 8) - math.exp(-1.0)) < 0.05
+
+
+def test_surfaces_come_from_their_seed() -> None:
+    a = height_field(10.0, 5.0, (32, 32), 1.0, seed=7)
+    assert np.array_equal(a, height_field(10.0, 5.0, (32, 32), 1.0, seed=7))
+    assert not np.allclose(a, height_field(10.0, 5.0, (32, 32), 1.0, seed=8))
+
+
+# --- traced surface and psi ------------------------------------------------------------------
+
+
+def _brute_force_traced(z: np.ndarray, spacing: float, radius: float) -> np.ndarray:
+    """max over grid offsets |u| <= r of z(x + u) + sqrt(r^2 - |u|^2), wrapping, point by point."""
+    out = np.empty_like(z)
+    for index in np.ndindex(z.shape):
+        best = -np.inf
+        for other in np.ndindex(z.shape):
+            offset = [(o - i + n // 2) % n - n // 2 for o, i, n in zip(other, index, z.shape, strict=True)]
+            distance2 = sum((d * spacing) ** 2 for d in offset)
+            if distance2 <= radius ** 2:
+                best = max(best, z[other] + math.sqrt(radius ** 2 - distance2))
+        out[index] = best
+    return out
+
+
+def test_traced_profile_agrees_with_brute_force() -> None:
+    z = surface_profile(20.0, 6.0, 64, 2.0, seed=3)
+    assert np.allclose(traced_surface(z, 2.0, 11.0), _brute_force_traced(z, 2.0, 11.0), atol=1e-9)
+
+
+def test_traced_height_field_agrees_with_brute_force() -> None:
+    z = height_field(20.0, 6.0, (20, 24), 2.0, seed=5)
+    assert np.allclose(traced_surface(z, 2.0, 9.0), _brute_force_traced(z, 2.0, 9.0), atol=1e-3)
+
+
+def test_traced_surface_of_a_spike_is_a_sphere_and_psi_follows_the_rise() -> None:
+    # A needle under a tip: the tip centre rides a circle of radius r_s around the needle top.
+    spacing, radius = 1.0, 30.0
+    z = np.full(201, -1000.0)
+    z[100] = 0.0
+    traced = traced_surface(z, spacing, radius)
+    x = (np.arange(201) - 100) * spacing
+    inside = np.abs(x) <= 20
+    assert np.allclose(traced[inside], np.sqrt(radius ** 2 - x[inside] ** 2))
+    psi = normal_angle(traced, spacing)
+    # Before the needle the traced surface rises along +x (psi > 0): the face the spine is pulled into.
+    assert psi[85] > 0 > psi[115]
+    assert psi[85] == pytest.approx(math.asin(15 / radius), abs=0.01)
+
+
+# --- eq. 5 -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("load_deg", [-20.0, 0.0, 15.0])
+def test_psi_min_limits(load_deg: float) -> None:
+    load = math.radians(load_deg)
+    assert math.degrees(minimum_grip_angle(load, 1e-9)) == pytest.approx(load_deg + 90.0, abs=1e-6)
+    assert math.degrees(minimum_grip_angle(load, 1.0)) == pytest.approx(load_deg + 45.0)
+    # More friction, shallower faces hold.
+    assert minimum_grip_angle(load, 0.6) < minimum_grip_angle(load, 0.3)
+
+
+def test_smaller_tip_finds_at_least_as_many_grip_points() -> None:
+    # A surface rough at the scale of the tips (correlation length 50 um): small tips reach into
+    # pits that large tips bridge.
+    for seed in (1, 2):
+        z = height_field(100.0, 50.0, (192, 192), 2.5, seed)
+        fractions = [engage(z, 2.5, r, friction=0.3, load_angle_deg=0.0).grippable_fraction
+                     for r in (10.0, 50.0, 100.0)]
+        assert fractions[0] > 0
+        assert fractions[0] >= fractions[1] >= fractions[2]
+
+
+# --- eq. 6 and 7 -----------------------------------------------------------------------------
+
+
+def test_f_max_scales_as_r_squared_strength_cubed_and_inverse_modulus_squared() -> None:
+    rock = MATERIALS["granite"]
+    f = spine_capacity_n(10.0, rock)
+    assert spine_capacity_n(30.0, rock) / f == pytest.approx(9.0)
+    stronger = Material("test", rock.youngs_modulus_pa, rock.poisson_ratio, 2 * rock.tensile_strength_pa)
+    assert spine_capacity_n(10.0, stronger) / f == pytest.approx(8.0)
+    softer = Material("soft", rock.youngs_modulus_pa / 3, rock.poisson_ratio, rock.tensile_strength_pa)
+    ratio = (rock.contact_modulus_pa / softer.contact_modulus_pa) ** 2
+    assert spine_capacity_n(10.0, softer) / f == pytest.approx(ratio)
+    assert ratio > 4  # the rock dominates E*: a third of E gives several times the force
+    assert spine_capacity_n(10.0, rock, "hertz") / spine_capacity_n(10.0, rock, "paper") == pytest.approx(9.0)
+
+
+def test_eq7_and_the_calibration() -> None:
+    assert effective_radius_um(25.0, 100.0) == pytest.approx(20.0)
+    assert effective_radius_um(25.0, 1e12) == pytest.approx(25.0)
+    # The calibration point: basalt, R = 20 um, Hertz form, 1 N; real strength times K ~ 100.
+    assert spine_capacity_n(CALIBRATION_RADIUS_M * 1e6, MATERIALS["basalt"]) == pytest.approx(1.0)
+    assert 30 < STRENGTH_CALIBRATION_FACTOR < 1000
+    # Weaker, softer lunar breccia holds less than basalt.
+    assert spine_capacity_n(20.0, MATERIALS["regolith_breccia"]) < 0.5
+
+
+def test_asperity_radius_is_the_curvature_radius_at_a_peak() -> None:
+    spacing, amplitude, wavelength = 1.0, 40.0, 400.0
+    x = np.arange(400) * spacing
+    z = amplitude * np.cos(2 * np.pi * x / wavelength)
+    engagement = TipEngagement(5.0, z + 5.0, np.zeros_like(z), 1.0, np.zeros(z.shape, bool))
+    r_a = asperity_radius_um(z, spacing, engagement)
+    assert r_a[0] == pytest.approx(1.0 / (amplitude * (2 * np.pi / wavelength) ** 2), rel=1e-3)
+
+
+# --- f_load ----------------------------------------------------------------------------------
+
+
+def test_typical_spine_bears_about_one_newton() -> None:
+    model = GripCapacityModel.from_surface(100.0, 100.0, "basalt", 25.0, 40, seed=3)
+    caught = model.landing_capacity_n[model.landing_capacity_n > 0]
+    assert 0.5 < np.median(caught) < 2.5
+
+
+def test_rougher_surface_holds_more_and_fails_less() -> None:
+    smooth = GripCapacityModel.from_surface(50.0, 100.0, "basalt", 25.0, 20, seed=2, grid_points=256)
+    rough = GripCapacityModel.from_surface(150.0, 100.0, "basalt", 25.0, 20, seed=2, grid_points=256)
+    assert rough.percentiles()["p50"] > smooth.percentiles()["p50"]
+    assert smooth.failure_probability() > rough.failure_probability()
+
+
+def test_drag_lets_spines_reach_grip_points() -> None:
+    kwargs = {"grid_points": 256, "seed": 5}
+    stuck = GripCapacityModel.from_surface(100.0, 100.0, "basalt", 25.0, 10, drag_um=0.0, **kwargs)
+    dragging = GripCapacityModel.from_surface(100.0, 100.0, "basalt", 25.0, 10, drag_um=500.0, **kwargs)
+    # Without drag a spine holds only where it lands.
+    assert stuck.catch_fraction == pytest.approx(stuck.grippable_fraction)
+    assert dragging.catch_fraction > 3 * stuck.catch_fraction
+
+
+def test_draw_is_seeded_cheap_and_honours_the_hold_threshold() -> None:
+    model = GripCapacityModel.from_surface(100.0, 100.0, "basalt", 25.0, 40, seed=1, grid_points=256)
+    a = [model.draw(np.random.default_rng(9)) for _ in range(3)]
+    assert a[0] == a[1] == a[2] > 0
+    rng = np.random.default_rng(1)
+    draws = np.array([model.draw(rng) for _ in range(2000)])
+    assert draws.std() > 0  # a distribution, not one number
+    strict = GripCapacityModel(model.spines, model.landing_capacity_n, 1e6, model.grippable_fraction)
+    assert strict.draw(np.random.default_rng(1)) == 0.0
+
+
+def test_model_from_the_profile_surface_section() -> None:
+    section = SurfaceSection(correlation_length_um=100.0, spines=12)
+    model = GripCapacityModel.from_section(section, seed=1)
+    assert model.spines == 12 and model.parameters["tip_radius_um"] == section.tip_radius_um
+    with pytest.raises(ProfileError, match="surface.material"):
+        GripCapacityModel.from_section(SurfaceSection(material="cheese"), seed=1)
+
+
+# --- CLI -------------------------------------------------------------------------------------
+
+
+def test_cli_writes_the_figure_and_json(tmp_path, capsys) -> None:
+    out = tmp_path / "grip"
+    code = main(["grip", "--rms-um", "100", "--correlation-um", "60", "--seed", "3", "--grid", "128",
+                 "--landings", "200", "--out", str(out)])
+    assert code == 0
+    assert (out / "fig3_grip.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads((out / "grip.json").read_text())
+    assert data["rms_um"] == 100.0 and data["correlation_length_um"] == 60.0
+    radii = [tip["r_s_um"] for tip in data["tips"]]
+    assert {10.0, 50.0, 100.0} <= set(radii)
+    for tip in data["tips"]:
+        c = tip["capacity_n"]
+        assert 0 <= tip["grippable_fraction"] <= 1 and c["p5"] <= c["p50"] <= c["p95"]
+    assert "grippable" in capsys.readouterr().out
+
+
+def test_cli_reads_a_profile(tmp_path) -> None:
+    profile = tmp_path / "p.toml"
+    profile.write_text("[surface]\nrms_um = 90.0\ncorrelation_length_um = 70.0\nmaterial = 'granite'\n")
+    assert main(["grip", str(profile), "--grid", "64", "--landings", "50", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "grip.json").read_text())
+    assert data["material"] == "granite" and data["correlation_length_um"] == 70.0
+
+
+@pytest.mark.parametrize("bad", [["--rms-um", "-1"], ["--material", "cheese"], ["--grid", "5"],
+                                 ["/nonexistent/profile.toml"]])
+def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys, bad: list[str]) -> None:
+    assert main(["grip", *bad, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("craterhaul grip:")
