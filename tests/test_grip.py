@@ -227,7 +227,7 @@ def test_cli_reads_a_profile(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("bad", [["--rms-um", "-1"], ["--material", "cheese"], ["--grid", "5"],
-                                 ["/nonexistent/profile.toml"]])
+                                 ["--tips-um", "1", "100"], ["/nonexistent/profile.toml"]])
 def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys, bad: list[str]) -> None:
     assert main(["grip", *bad, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -138,6 +138,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--out {args.out}: cannot create ({error.strerror})") from None
 
     spacing = default_spacing_um(surface.correlation_length_um, tips)
+    # The dilation costs (r_s / step)^2 per point: one grid cannot serve tips 50x apart.
+    if max(tips) / spacing > 48:
+        raise UserError(f"--tips-um {tips!r}: the largest tip is over 48 grid steps of {spacing:g} um "
+                        "(set by the smallest tip and the correlation length); analyse them separately")
     # 512 points a side keep the 100 um tip (40 grid steps of radius at 2.5 um) to about a second.
     grid = args.grid or default_grid_points(surface.correlation_length_um, spacing, surface.drag_um, 512)
     heights = height_field(surface.rms_um, surface.correlation_length_um, (grid, grid), spacing, seed)
