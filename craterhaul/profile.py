@@ -239,8 +239,11 @@ class FaultsSection:
 @dataclass(frozen=True)
 class TerrainSection:
     """Terrain for planning (and for the plant). Owned by the planning work (issue 6)."""
-    source: str = param("plane", doc="'plane', 'synthetic_crater', or a height-map/mesh file path "
-                                     "(.npy, .npz, .tif, .obj, ascii .ply; relative to the profile)")
+    # Not named `source`: build_section reserves that name (Profile.source) and skips it.
+    model: str = param("plane", choices=("plane", "synthetic_crater", "file"),
+                       doc="'plane' (from [environment]), 'synthetic_crater', or 'file'")
+    file: str = param("", doc="height map or mesh (.npy, .npz, .tif, .obj, ascii .ply), relative to "
+                              "the profile; model = 'file'")
     seed: int = param(0, ge=0, doc="seed of the synthetic terrain (added to mission.seed)")
     cell_size_m: float = param(0.05, gt=0, doc="grid cell: of the patch, of a .npy, of a mesh's raster")
     patch_center_m: list[float] = param(factory=lambda: [0.0, -300.0], length=2,
@@ -256,11 +259,11 @@ class TerrainSection:
     crater_depth_m: float = param(70.0, gt=0, doc="floor below the surrounding plain")
     rim_height_m: float = param(5.0, ge=0, doc="raised rim above the plain")
     wall_slope_deg: float = param(24.0, gt=0, lt=80, doc="steepest slope of the smooth wall")
-    cliff_height_m: float = param(1.5, ge=0, doc="height of the terraced cliff bands")
+    cliff_height_m: float = param(2.0, ge=0, doc="height of the terraced cliff bands")
     cliff_slope_deg: float = param(60.0, gt=0, lt=90, doc="slope of a cliff face")
     cliff_band_spacing_m: float = param(22.0, gt=0, doc="radial spacing of cliff bands")
     cliff_gap_length_m: float = param(14.0, gt=0, doc="along-rim length scale of cliffs and their breaches")
-    ridge_amplitude_m: float = param(0.5, ge=0, doc="height of the radial ridges")
+    ridge_amplitude_m: float = param(0.8, ge=0, doc="height of the radial ridges")
     ridge_wavelength_m: float = param(7.0, gt=0, doc="along-rim spacing of the ridges")
     boulder_density_per_m2: float = param(0.01, ge=0, doc="boulders per square metre of wall")
     boulder_max_radius_m: float = param(0.8, gt=0.15, doc="largest boulder radius")
@@ -279,6 +282,8 @@ class PlannerSection:
     max_hop_m: float = param(0.5, gt=0, doc="largest distance between a robot's landing points")
     payload_retries: int = param(3, ge=0, doc="re-plans with a payload-collision region blocked")
     simplify: bool = param(True, doc="shortcut the solution path (within the time limit)")
+    payload_proxy: bool = param(True, doc="also keep the payload's down-slope rest point clear while "
+                                          "planning (the lazy towed-payload check runs regardless)")
     start_m: list[list[float]] = param(factory=list, doc="each robot's [x, y] at the start; empty: "
                                                          "the formation above payload.start")
     goal_m: list[list[float]] = param(factory=list, doc="each robot's [x, y] at the goal; empty: "

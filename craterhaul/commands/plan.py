@@ -1,0 +1,138 @@
+"""`craterhaul plan PROFILE --out DIR`: plan the team's hops over terrain (paper section VIII, Fig. 9).
+
+Writes DIR/plan.json (robots' landings, hop order, payload path, timings, terrain) and DIR/plan.png
+(shaded terrain, obstacles, each robot's path in its colour with its landing dots, the payload's
+path), and prints a short table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from craterhaul.errors import UserError
+from craterhaul.profile import load_profile
+
+ROBOT_COLOURS = ("tab:red", "tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown",
+                 "tab:pink", "tab:olive", "tab:cyan")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("profile", help="mission profile (TOML) with [terrain] and [planner]")
+    parser.add_argument("--out", required=True, help="directory for plan.json and plan.png")
+    parser.add_argument("--algorithm", help="override planner.algorithm (an OMPL geometric planner)")
+    parser.add_argument("--seed", type=int, help="override mission.seed")
+    parser.add_argument("--no-picture", action="store_true", help="skip plan.png")
+
+
+def plan_document(plan: Any, terrain: Any, profile: Any) -> dict[str, Any]:
+    """plan.json's content."""
+    return {
+        "profile": profile.source,
+        "planner": plan.planner,
+        "planning_time_s": round(plan.planning_time_s, 6),
+        "attempts": plan.attempts,
+        "max_hop_m": plan.max_hop_m,
+        "max_separation_m": profile.planner.max_separation_m,
+        "min_spacing_m": profile.planner.min_spacing_m,
+        "seed": profile.mission.seed,
+        "robots": [{"id": r, "landings": np.round(points, 4).tolist()}
+                   for r, points in enumerate(plan.landings)],
+        "hop_order": [[int(r), int(k)] for r, k in plan.hop_order],
+        "payload_path": np.round(plan.payload_path, 4).tolist(),
+        "payload_radius_m": profile.payload.radius_m,
+        "blocked_regions": [list(region) for region in plan.blocked_regions],
+        "terrain": {
+            "source": terrain.source,
+            "cell_size_m": terrain.cell_size_m,
+            "extent_m": list(terrain.extent),
+            "shape": list(terrain.shape),
+            "slope_limit_deg": terrain.slope_limit_deg,
+            "max_step_m": terrain.max_step_m,
+            "obstacle_fraction": round(terrain.obstacle_fraction(), 4),
+        },
+    }
+
+
+def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "") -> None:
+    """A picture like the paper's Fig. 9: shaded terrain, obstacles, robot paths and landings."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LightSource
+    from matplotlib.patches import Circle
+
+    x0, x1, y0, y1 = terrain.extent
+    extent = (x0, x1, y0, y1)
+    heights = np.where(np.isnan(terrain.heights), np.nanmin(terrain.heights), terrain.heights)
+    shade = LightSource(azdeg=315, altdeg=40).shade(heights, cmap=plt.get_cmap("gist_earth"),
+                                                    vert_exag=1.0, dx=terrain.cell_size_m,
+                                                    dy=terrain.cell_size_m, blend_mode="soft")
+    fig, ax = plt.subplots(figsize=(8, 8))
+    ax.imshow(shade, origin="lower", extent=extent)
+    obstacles = np.ma.masked_where(~terrain.obstacle_map, terrain.obstacle_map)
+    ax.imshow(obstacles, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.2, alpha=0.6)
+    levels = np.linspace(np.nanmin(heights), np.nanmax(heights), 16)
+    ax.contour(*terrain.node_coordinates(), heights, levels=levels, colors="k", linewidths=0.3, alpha=0.5)
+    for bx, by, br in plan.blocked_regions:
+        ax.add_patch(Circle((bx, by), br, fill=False, ls=":", color="k", lw=1.0))
+    payload = plan.payload_path
+    ax.plot(payload[:, 0], payload[:, 1], color="white", lw=2.0, ls="--", label="payload")
+    for r in range(plan.robot_count):
+        colour = ROBOT_COLOURS[r % len(ROBOT_COLOURS)]
+        ax.plot(plan.team_path[:, r, 0], plan.team_path[:, r, 1], color=colour, lw=1.2, label=f"robot {r}")
+        ax.plot(plan.landings[r][:, 0], plan.landings[r][:, 1], "o", color=colour, ms=3.0)
+    start, goal = plan.team_path[0], plan.team_path[-1]
+    ax.plot(start[:, 0], start[:, 1], "s", mfc="none", mec="white", ms=8, label="start")
+    ax.plot(goal[:, 0], goal[:, 1], "*", color="yellow", mec="k", ms=12, label="goal")
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x across slope (m)")
+    ax.set_ylabel("y up-slope (m)")
+    ax.set_title(title or f"{plan.planner}: {plan.planning_time_s:.2f} s, hops <= {plan.max_hop_m:g} m "
+                 f"(grey: slope > {terrain.slope_limit_deg:g} deg or step > {terrain.max_step_m:g} m)",
+                 fontsize=9)
+    ax.legend(loc="lower right", fontsize=8, framealpha=0.7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ground.planner import plan_from_profile
+
+    profile = load_profile(args.profile)
+    if args.algorithm:
+        profile = dataclasses.replace(profile, planner=dataclasses.replace(profile.planner,
+                                                                           algorithm=args.algorithm))
+    if args.seed is not None:
+        if args.seed < 0:
+            raise UserError(f"--seed {args.seed}: must be >= 0")
+        profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"--out {out}: cannot create directory ({error.strerror})") from None
+    terrain, plan = plan_from_profile(profile)
+    document = plan_document(plan, terrain, profile)
+    (out / "plan.json").write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")
+    if not args.no_picture:
+        draw_plan(terrain, plan, out / "plan.png")
+    print(f"planner {plan.planner}: {plan.planning_time_s:.3f} s, {plan.attempts} plan(s), "
+          f"terrain {terrain.source} ({terrain.obstacle_fraction():.0%} obstacles)")
+    print(f"{'robot':>5} {'landings':>8} {'path m':>8} {'longest hop m':>13}")
+    for r, points in enumerate(plan.landings):
+        hops = np.linalg.norm(np.diff(points, axis=0), axis=1) if len(points) > 1 else np.zeros(1)
+        length = float(np.sum(np.linalg.norm(np.diff(plan.team_path[:, r], axis=0), axis=1)))
+        print(f"{r:>5} {len(points):>8} {length:>8.2f} {hops.max():>13.3f}")
+    print(f"payload path {len(plan.payload_path)} points; hops {len(plan.hop_order)}; "
+          f"wrote {out / 'plan.json'}")
+    return 0

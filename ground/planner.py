@@ -1,0 +1,586 @@
+"""Path planning for the tethered team over terrain with OMPL (paper section VIII).
+
+The state is every robot's (x, y) in the slope frame: a 2N-D real vector space (the paper's 6-D for
+three robots). The payload is not in the state: once a team path is found, a quasi-static towed
+payload is run behind the team centroid and checked against the obstacle map (the paper's lazy
+check); where it collides, the team centroid is kept out of that region and the team re-planned.
+Separation bounds (the paper's ||p0 - p1|| < p/2, ||p1 - p2|| < p/2, generalised to consecutive
+robots within max_separation_m and every pair at least min_spacing_m apart) are inequalities, so
+they live in the validity checker: OMPL's constrained spaces model equalities only (see
+docs/planning.md). KPIECE-family planners get the team centroid as their projection. A solved path is
+cut into hops no longer than max_hop_m, one robot moving at a time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import ndimage
+
+from craterhaul.errors import UserError
+from sim_hil.terrain import Terrain
+
+if TYPE_CHECKING:
+    from craterhaul.profile import Profile
+
+# Chosen by bench/bench_planner.py (docs/benchmarks.md): fastest median with every query solved.
+DEFAULT_ALGORITHM = "BKPIECE1"
+PAPER_ALGORITHM = "LBKPIECE1"
+
+
+class PlanningFailed(UserError):
+    """No acceptable plan within the limits; the message says why in one line."""
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """How to plan; mirrors the profile's [planner] section (robot_radius_m from [robots])."""
+
+    algorithm: str = DEFAULT_ALGORITHM
+    time_limit_s: float = 5.0
+    range_m: float = 1.0
+    projection_cell_m: float = 0.5
+    max_separation_m: float = 2.5
+    min_spacing_m: float = 0.4
+    max_hop_m: float = 0.5
+    payload_retries: int = 3
+    simplify: bool = True
+    robot_radius_m: float = 0.15
+    seed: int = 1
+    payload_proxy: bool = True
+
+
+@dataclass(frozen=True)
+class PayloadModel:
+    """A disk payload towed behind the team centroid (quasi-static, sliding with Coulomb friction).
+
+    offset_m is the tether reach from the robots' centroid to the payload centre (the formation's
+    centroid offset). friction_coefficient is the payload's sliding friction on regolith: a slack
+    payload stays put where the slope's tangent is below it, and a taut one lies where tether pull,
+    gravity down-slope and friction against its motion balance.
+    """
+
+    radius_m: float = 1.0
+    offset_m: float = 1.8
+    friction_coefficient: float = 0.6
+
+
+@dataclass
+class TeamPlan:
+    """A plan: dense team path (every state checked), landings, hop order and the payload path."""
+
+    team_path: np.ndarray  # (K, N, 2): robot positions along the path
+    landings: list[np.ndarray]  # per robot (L_i, 2); landing 0 is the start
+    hop_order: list[tuple[int, int]]  # (robot_id, landing_index), one robot moving at a time
+    payload_path: np.ndarray  # (K, 2)
+    planner: str
+    planning_time_s: float
+    attempts: int
+    max_hop_m: float
+    blocked_regions: list[tuple[float, float, float]] = field(default_factory=list)  # centroid (x, y, r)
+    timings: dict[str, float] = field(default_factory=dict)  # solve_s, simplify_s over all attempts
+
+    @property
+    def robot_count(self) -> int:
+        return self.team_path.shape[1]
+
+
+# --------------------------------------------------------------------------------------------
+# Formation, maps and validity (numpy; the same rules the OMPL checker applies per state)
+
+
+def formation(center_m: tuple[float, float], reach_m: float, attach_angles_deg: list[float]) -> np.ndarray:
+    """Robots at reach_m from the payload centre along their tethers' rim angles (paper Fig. 2)."""
+    a = np.radians(np.asarray(attach_angles_deg, dtype=float))
+    return np.stack([center_m[0] + reach_m * np.cos(a), center_m[1] + reach_m * np.sin(a)], axis=1)
+
+
+def payload_offset(reach_m: float, attach_angles_deg: list[float]) -> float:
+    """Distance from the robots' centroid to the payload centre in the formation."""
+    return float(np.linalg.norm(formation((0.0, 0.0), reach_m, attach_angles_deg).mean(axis=0)))
+
+
+class TeamSpace:
+    """The free space of the team on one terrain: robots on the obstacle map inflated by their radius,
+    separation bounds, and blocked centroid disks from payload re-plans."""
+
+    def __init__(self, terrain: Terrain, robots: int, settings: PlannerSettings,
+                 payload: PayloadModel | None = None) -> None:
+        self.terrain = terrain
+        self.robots = robots
+        self.settings = settings
+        cell = terrain.cell_size_m
+        radius_cells = settings.robot_radius_m / cell
+        if radius_cells >= 0.5:
+            r = int(math.ceil(radius_cells))
+            yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+            disk = (xx * xx + yy * yy) <= radius_cells * radius_cells
+            self.robot_blocked = ndimage.binary_dilation(terrain.obstacle_map, structure=disk)
+        else:
+            self.robot_blocked = terrain.obstacle_map.copy()
+        # Payload clearance: metres from each node to the nearest obstacle node (uninflated).
+        self.clearance_m = ndimage.distance_transform_edt(~terrain.obstacle_map) * cell
+        self.blocked_regions: list[tuple[float, float, float]] = []
+        # Payload proxy: centroid nodes whose hanging-payload rest point (offset_m straight down-slope)
+        # is within the payload radius of an obstacle or off the map. One lookup per state, and it
+        # spares most lazy re-plans; the full towed-payload check still runs on every solution.
+        self.payload_blocked = None
+        if payload is not None and settings.payload_proxy:
+            xs, ys = terrain.node_coordinates()
+            gx, gy = np.meshgrid(xs, ys)
+            down = terrain.downslope(gx, gy)
+            norm = np.hypot(down[..., 0], down[..., 1])
+            unit = np.where(norm[..., None] > 1e-9, down / np.maximum(norm, 1e-12)[..., None], [0.0, -1.0])
+            rx, ry = gx + payload.offset_m * unit[..., 0], gy + payload.offset_m * unit[..., 1]
+            j, i = terrain.nearest_index(rx, ry)
+            self.payload_blocked = (self.clearance_m[j, i] < payload.radius_m) | ~terrain.contains(rx, ry)
+
+    def robots_free(self, positions: np.ndarray) -> np.ndarray:
+        """(..., N, 2) -> (...,): every robot inside the map on a free cell."""
+        x, y = positions[..., 0], positions[..., 1]
+        j, i = self.terrain.nearest_index(x, y)
+        free = ~self.robot_blocked[j, i] & self.terrain.contains(x, y)
+        return free.all(axis=-1)
+
+    def separation_ok(self, positions: np.ndarray, slack_m: float = 0.0) -> np.ndarray:
+        """Consecutive robots within max_separation_m (+ slack), every pair at least min_spacing_m."""
+        s = self.settings
+        consecutive = np.linalg.norm(np.diff(positions, axis=-2), axis=-1)
+        ok = (consecutive <= s.max_separation_m + slack_m).all(axis=-1)
+        if s.min_spacing_m > 0 and self.robots > 1:
+            a, b = np.triu_indices(self.robots, 1)
+            pair = np.linalg.norm(positions[..., a, :] - positions[..., b, :], axis=-1)
+            ok &= (pair >= s.min_spacing_m - slack_m).all(axis=-1)
+        return ok
+
+    def centroid_free(self, positions: np.ndarray) -> np.ndarray:
+        c = positions.mean(axis=-2)
+        ok = np.ones(c.shape[:-1], dtype=bool)
+        if self.payload_blocked is not None:
+            j, i = self.terrain.nearest_index(c[..., 0], c[..., 1])
+            ok &= ~self.payload_blocked[j, i]
+        for bx, by, br in self.blocked_regions:
+            ok &= np.hypot(c[..., 0] - bx, c[..., 1] - by) > br
+        return ok
+
+    def valid(self, positions: np.ndarray) -> np.ndarray:
+        """The planner's validity rule, vectorised: (..., N, 2) -> (...,)."""
+        return self.robots_free(positions) & self.separation_ok(positions) & self.centroid_free(positions)
+
+    def explain_invalid(self, positions: np.ndarray, what: str) -> str:
+        """A one-line reason why a team configuration is not allowed."""
+        t, s = self.terrain, self.settings
+        for r, (x, y) in enumerate(positions):
+            if not bool(t.contains(x, y)):
+                x0, x1, y0, y1 = t.extent
+                return (f"{what}: robot {r} at ({x:.2f}, {y:.2f}) is outside the map "
+                        f"x in [{x0:g}, {x1:g}], y in [{y0:g}, {y1:g}]")
+            j, i = t.nearest_index(x, y)
+            if t.obstacle_map[j, i]:
+                return (f"{what}: robot {r} at ({x:.2f}, {y:.2f}) is on an obstacle (slope "
+                        f"{float(t.slope_map[j, i]):.0f} deg, limit {t.slope_limit_deg:g}; step "
+                        f"{float(t.step_map[j, i]):.2f} m, limit {t.max_step_m:g})")
+            if self.robot_blocked[j, i]:
+                return (f"{what}: robot {r} at ({x:.2f}, {y:.2f}) is within {s.robot_radius_m:g} m "
+                        "of an obstacle")
+        for r in range(self.robots - 1):
+            d = float(np.linalg.norm(positions[r + 1] - positions[r]))
+            if d > s.max_separation_m:
+                return (f"{what}: robots {r} and {r + 1} are {d:.2f} m apart, over max_separation_m "
+                        f"{s.max_separation_m:g}")
+        for a in range(self.robots):
+            for b in range(a + 1, self.robots):
+                d = float(np.linalg.norm(positions[a] - positions[b]))
+                if d < s.min_spacing_m:
+                    return (f"{what}: robots {a} and {b} are {d:.2f} m apart, under min_spacing_m "
+                            f"{s.min_spacing_m:g}")
+        return (f"{what}: the payload hanging below the team centroid would overlap an obstacle or leave "
+                "the map")
+
+    def make_checker(self, margin_m: float):
+        """A fast per-state Python checker for OMPL (plain lists and bytes: ~microseconds a call)."""
+        t, s, n = self.terrain, self.settings, self.robots
+        ny, nx = t.shape
+        blocked = np.ascontiguousarray(self.robot_blocked, dtype=np.uint8).tobytes()
+        x0, y0 = t.origin_m
+        inv = 1.0 / t.cell_size_m
+        # Tightened by margin_m so any configuration within a validity-checking step of a path state,
+        # such as the mixed ones of a hop round, still meets the profile's bounds.
+        max2 = max(s.max_separation_m - margin_m, 0.0) ** 2
+        min2 = (s.min_spacing_m + margin_m) ** 2 if s.min_spacing_m > 0 else -1.0
+        regions = list(self.blocked_regions)
+        indices = range(2 * n)
+        proxy = (np.ascontiguousarray(self.payload_blocked, dtype=np.uint8).tobytes()
+                 if self.payload_blocked is not None else None)
+
+        def is_valid(state) -> bool:
+            v = [state[k] for k in indices]
+            for r in range(n):
+                i = int((v[2 * r] - x0) * inv + 0.5)
+                j = int((v[2 * r + 1] - y0) * inv + 0.5)
+                if i < 0 or j < 0 or i >= nx or j >= ny or blocked[j * nx + i]:
+                    return False
+            for r in range(n - 1):
+                dx, dy = v[2 * r + 2] - v[2 * r], v[2 * r + 3] - v[2 * r + 1]
+                if dx * dx + dy * dy > max2:
+                    return False
+            if min2 > 0:
+                for a in range(n):
+                    for b in range(a + 1, n):
+                        dx, dy = v[2 * b] - v[2 * a], v[2 * b + 1] - v[2 * a + 1]
+                        if dx * dx + dy * dy < min2:
+                            return False
+            if proxy is not None or regions:
+                cx, cy = sum(v[0::2]) / n, sum(v[1::2]) / n
+                if proxy is not None:
+                    i = min(max(int((cx - x0) * inv + 0.5), 0), nx - 1)
+                    j = min(max(int((cy - y0) * inv + 0.5), 0), ny - 1)
+                    if proxy[j * nx + i]:
+                        return False
+                for bx, by, br in regions:
+                    if (cx - bx) ** 2 + (cy - by) ** 2 <= br * br:
+                        return False
+            return True
+
+        return is_valid
+
+    def connected(self, start: np.ndarray, goal: np.ndarray) -> int | None:
+        """The first robot whose goal cell is not connected to its start cell in the free map, if any.
+
+        Necessary, not sufficient: it turns an obviously unreachable goal into an instant failure
+        instead of a search that runs out its time limit.
+        """
+        labels, _ = ndimage.label(~self.robot_blocked)
+        for r in range(self.robots):
+            js, is_ = self.terrain.nearest_index(start[r, 0], start[r, 1])
+            jg, ig = self.terrain.nearest_index(goal[r, 0], goal[r, 1])
+            if labels[js, is_] == 0 or labels[js, is_] != labels[jg, ig]:
+                return r
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# OMPL
+
+
+def available_algorithms() -> list[str]:
+    """OMPL geometric planners that can be named in planner.algorithm."""
+    from ompl import base as ob
+    from ompl import geometric as og
+
+    return sorted(name for name in dir(og) if isinstance(getattr(og, name), type)
+                  and issubclass(getattr(og, name), ob.Planner) and name[0].isupper())
+
+
+def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings: PlannerSettings,
+                time_limit_s: float, seed: int, timings: dict[str, float]) -> tuple[np.ndarray | None, str]:
+    """Plan in the 2N-D team space; returns the dense path (K, N, 2) of checked states, or None.
+
+    Every OMPL object lives and dies inside this function (module globals leak at exit).
+    """
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)  # OMPL's own chatter (and a harmless re-seed notice) off
+    ou.RNG.setSeed(seed + 1)  # 0 is ignored by OMPL; every later RNG derives from this seed
+    t, n = space.terrain, space.robots
+    dim = 2 * n
+    x_min, x_max, y_min, y_max = t.extent
+    state_space = ob.RealVectorStateSpace(dim)
+    bounds = ob.RealVectorBounds(dim)
+    for r in range(n):
+        bounds.setLow(2 * r, x_min)
+        bounds.setHigh(2 * r, x_max)
+        bounds.setLow(2 * r + 1, y_min)
+        bounds.setHigh(2 * r + 1, y_max)
+    state_space.setBounds(bounds)
+    # The team centroid: a 2-D projection that means something for KPIECE's cells (paper's grid of
+    # the patch), instead of a random linear one.
+    matrix = np.zeros((2, dim), order="F")
+    matrix[0, 0::2] = 1.0 / n
+    matrix[1, 1::2] = 1.0 / n
+    projection = ob.RealVectorLinearProjectionEvaluator(
+        state_space, [settings.projection_cell_m, settings.projection_cell_m], matrix)
+    state_space.registerDefaultProjection(projection)
+
+    si = ob.SpaceInformation(state_space)
+    # Check motions every `step` in team space (no robot moves farther between checks). Robots are
+    # checked against obstacles inflated by their radius r, so between two checked positions the
+    # robot's centre keeps at least sqrt(r^2 - step^2 / 4) (0.87 r at step = r) from any obstacle:
+    # nothing is stepped over. A step of a robot radius needs 6 times fewer checks than half a cell.
+    step = min(max(settings.robot_radius_m, 0.5 * t.cell_size_m), 0.5 * settings.max_hop_m)
+    margin = step
+    si.setStateValidityChecker(space.make_checker(margin))
+    si.setStateValidityCheckingResolution(step / state_space.getMaximumExtent())
+    si.setup()
+
+    try:
+        planner_class = getattr(og, settings.algorithm)
+        if not (isinstance(planner_class, type) and issubclass(planner_class, ob.Planner)):
+            raise AttributeError
+    except AttributeError:
+        raise UserError(f"planner.algorithm = {settings.algorithm!r}: not an OMPL geometric planner "
+                        f"(e.g. {', '.join(available_algorithms()[:12])}, ...)") from None
+    planner = planner_class(si)
+    if hasattr(planner, "setRange"):
+        planner.setRange(settings.range_m)
+    if hasattr(planner, "setProjectionEvaluator"):
+        planner.setProjectionEvaluator(projection)
+
+    ss = og.SimpleSetup(si)
+    ss.setPlanner(planner)
+    s, g = state_space.allocState(), state_space.allocState()
+    for k, value in enumerate(start.ravel()):
+        s[k] = float(value)
+    for k, value in enumerate(goal.ravel()):
+        g[k] = float(value)
+    ss.setStartAndGoalStates(s, g, 1e-9)
+    began = time.perf_counter()
+    ss.solve(time_limit_s)
+    if not ss.haveExactSolutionPath():
+        return None, planner.getName()
+    path = ss.getSolutionPath()
+    solved = time.perf_counter()
+    left = time_limit_s - (solved - began)
+    if settings.simplify and left > 0:
+        simplifier = og.PathSimplifier(si)
+        simplifier.simplify(path, min(left, 0.25 * time_limit_s))
+    timings["solve_s"] = timings.get("solve_s", 0.0) + solved - began
+    timings["simplify_s"] = timings.get("simplify_s", 0.0) + time.perf_counter() - solved
+    path.interpolate()  # to the checking resolution: exactly the states the checker has seen
+    states = np.array([[state[k] for k in range(dim)] for state in path.getStates()])
+    return states.reshape(-1, n, 2), planner.getName()
+
+
+# --------------------------------------------------------------------------------------------
+# Payload (lazy check) and hops
+
+
+def follow_payload(terrain: Terrain, team_path: np.ndarray, payload: PayloadModel,
+                   start_m: tuple[float, float] | None = None) -> np.ndarray:
+    """Run the towed payload behind the team centroid; returns its centre at every path state.
+
+    Quasi-static: a taut tether holds the payload at offset_m from the centroid, in the direction
+    where gravity down-slope (-grad z, magnitude tan slope) and friction against its motion
+    (friction_coefficient along the trail) balance the pull; a slack payload stays where the slope
+    is below the friction angle and slides taut otherwise.
+    """
+    centroid = team_path.mean(axis=1)
+    mu, reach = payload.friction_coefficient, payload.offset_m
+
+    def taut(c: np.ndarray, trail: np.ndarray) -> np.ndarray:
+        down = terrain.downslope(c[0], c[1])
+        norm = float(np.hypot(*trail))
+        direction = down + (mu * trail / norm if norm > 1e-12 else 0.0)
+        if float(np.hypot(*direction)) < 1e-12:
+            direction = np.array([0.0, -1.0])
+        return c + reach * direction / float(np.hypot(*direction))
+
+    p = np.asarray(start_m, dtype=float) if start_m is not None else taut(centroid[0], np.zeros(2))
+    out = np.empty_like(centroid)
+    for k, c in enumerate(centroid):
+        trail = p - c
+        distance = float(np.hypot(*trail))
+        tan_slope = float(np.hypot(*terrain.downslope(p[0], p[1])))
+        if distance > reach or tan_slope > mu:
+            p = taut(c, trail)
+        out[k] = p
+    return out
+
+
+def payload_collision(space: TeamSpace, payload_path: np.ndarray, payload: PayloadModel) -> int | None:
+    """Index of the first payload position that overlaps an obstacle or leaves the map, else None."""
+    t = space.terrain
+    j, i = t.nearest_index(payload_path[:, 0], payload_path[:, 1])
+    bad = (space.clearance_m[j, i] < payload.radius_m) | ~t.contains(payload_path[:, 0], payload_path[:, 1])
+    hits = np.flatnonzero(bad)
+    return int(hits[0]) if hits.size else None
+
+
+def discretise_hops(space: TeamSpace, team_path: np.ndarray,
+                    max_hop_m: float) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+    """Cut the team path into rounds where each robot hops at most max_hop_m, one robot at a time.
+
+    A round takes the team from path state c to the farthest state e that keeps every robot's hop
+    within max_hop_m and every intermediate configuration (some robots at e, the rest at c) on free
+    ground and within the separation bounds; the robots go leader-first or trailer-first, whichever
+    keeps the team together.
+    """
+    n = team_path.shape[1]
+    landings: list[list[np.ndarray]] = [[team_path[0, r]] for r in range(n)]
+    order: list[tuple[int, int]] = []
+    c, last = 0, len(team_path) - 1
+    while c < last:
+        travel = np.linalg.norm(team_path[c + 1:] - team_path[c], axis=2)  # (K - c - 1, N)
+        too_far = np.flatnonzero((travel > max_hop_m).any(axis=1))
+        e = c + (int(too_far[0]) if too_far.size else last - c)
+        e = max(e, c + 1)
+        while True:
+            sequence = _round_order(space, team_path[c], team_path[e])
+            if sequence is not None or e == c + 1:
+                break
+            e = c + max(1, (e - c) // 2)
+        if sequence is None:
+            sequence = list(range(n))  # one checking step apart: within the planner's margin
+        for r in sequence:
+            if np.linalg.norm(team_path[e, r] - landings[r][-1]) > 1e-9:
+                landings[r].append(team_path[e, r])
+                order.append((r, len(landings[r]) - 1))
+        c = e
+    return [np.array(points) for points in landings], order
+
+
+def _round_order(space: TeamSpace, here: np.ndarray, there: np.ndarray) -> list[int] | None:
+    n = len(here)
+    direction = (there - here).mean(axis=0)
+    progress = here @ direction
+    for sequence in (list(np.argsort(-progress)), list(np.argsort(progress))):
+        config = here.copy()
+        ok = True
+        for r in sequence[:-1]:
+            config[r] = there[r]
+            if not (space.robots_free(config) and space.separation_ok(config)):
+                ok = False
+                break
+        if ok:
+            return [int(r) for r in sequence]
+    return None if n > 1 else [0]
+
+
+# --------------------------------------------------------------------------------------------
+# The planning loop
+
+
+def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: PlannerSettings,
+              payload: PayloadModel | None = None,
+              payload_start_m: tuple[float, float] | None = None) -> TeamPlan:
+    """Plan the team from start to goal ((N, 2) robot positions) and the payload behind it.
+
+    Raises UserError for a start or goal that is off the map, on an obstacle or breaks the
+    separation bounds, and PlanningFailed when no path is found within the time limit or the
+    payload still collides after payload_retries re-plans.
+    """
+    payload = payload or PayloadModel()
+    start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+    if start.ndim != 2 or start.shape[1] != 2 or goal.shape != start.shape:
+        raise UserError(f"start {start.shape} and goal {goal.shape}: both must be N x 2 robot positions")
+    n = len(start)
+    space = TeamSpace(terrain, n, settings, payload)
+    for what, config in (("start", start), ("goal", goal)):
+        if not bool(space.valid(config)):
+            raise UserError(space.explain_invalid(config, what))
+    cut = space.connected(start, goal)
+    if cut is not None:
+        raise PlanningFailed(f"goal unreachable: robot {cut}'s goal ({goal[cut, 0]:.2f}, {goal[cut, 1]:.2f}) "
+                             "is cut off from its start by obstacles")
+    began = time.perf_counter()
+    deadline = began + settings.time_limit_s
+    attempts = 0
+    timings: dict[str, float] = {}
+    while True:
+        attempts += 1
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            raise PlanningFailed(f"payload still collides after {attempts - 1} plans within "
+                                 f"{settings.time_limit_s:g} s")
+        team_path, name = _solve_ompl(space, start, goal, settings, left, settings.seed + attempts - 1,
+                                      timings)
+        if team_path is None:
+            blocked = (f" with {len(space.blocked_regions)} payload regions blocked"
+                       if space.blocked_regions else "")
+            raise PlanningFailed(f"no path for the team within {settings.time_limit_s:g} s "
+                                 f"({settings.algorithm}{blocked}): goal unreachable or too tight")
+        team_path[0], team_path[-1] = start, goal
+        payload_path = follow_payload(terrain, team_path, payload, payload_start_m)
+        hit = payload_collision(space, payload_path, payload)
+        if hit is None:
+            break
+        if attempts > settings.payload_retries:
+            px, py = payload_path[hit]
+            raise PlanningFailed(f"payload collides at ({px:.2f}, {py:.2f}) after {attempts} plans "
+                                 f"(planner.payload_retries = {settings.payload_retries})")
+        if hit == 0:
+            raise PlanningFailed(f"payload at the start ({payload_path[0, 0]:.2f}, {payload_path[0, 1]:.2f}) "
+                                 "overlaps an obstacle or the map's edge")
+        _block(space.blocked_regions, team_path[hit].mean(axis=0), payload.radius_m,
+               [start.mean(axis=0), goal.mean(axis=0)])
+    landings, order = discretise_hops(space, team_path, settings.max_hop_m)
+    return TeamPlan(team_path=team_path, landings=landings, hop_order=order, payload_path=payload_path,
+                    planner=name, planning_time_s=time.perf_counter() - began, attempts=attempts,
+                    max_hop_m=settings.max_hop_m, blocked_regions=list(space.blocked_regions),
+                    timings=timings)
+
+
+def _block(regions: list[tuple[float, float, float]], centroid: np.ndarray, radius_m: float,
+           keep_free: list[np.ndarray]) -> None:
+    """Keep the team centroid out of a disk around where it dragged the payload into an obstacle.
+
+    A hit next to an earlier region grows that region (by half) instead of adding a neighbour, so
+    re-plans do not creep along the same obstacle a payload radius at a time.
+    """
+    cx, cy = float(centroid[0]), float(centroid[1])
+    region = (cx, cy, radius_m)
+    for k, (bx, by, br) in enumerate(regions):
+        if math.hypot(cx - bx, cy - by) <= br + radius_m:
+            region = ((bx + cx) / 2, (by + cy) / 2, 1.5 * br + 0.5 * math.hypot(cx - bx, cy - by))
+            del regions[k]
+            break
+    # Never block the start's or the goal's centroid: that would make the query unsolvable.
+    x, y, r = region
+    r = min([r] + [0.9 * math.hypot(x - p[0], y - p[1]) for p in keep_free])
+    regions.append((x, y, r))
+
+
+# --------------------------------------------------------------------------------------------
+# From a profile
+
+
+def settings_from_profile(profile: Profile) -> PlannerSettings:
+    p = profile.planner
+    return PlannerSettings(algorithm=p.algorithm, time_limit_s=p.time_limit_s, range_m=p.range_m,
+                           projection_cell_m=p.projection_cell_m, max_separation_m=p.max_separation_m,
+                           min_spacing_m=p.min_spacing_m, max_hop_m=p.max_hop_m,
+                           payload_retries=p.payload_retries, simplify=p.simplify,
+                           robot_radius_m=profile.robots.radius_m, seed=profile.mission.seed,
+                           payload_proxy=p.payload_proxy)
+
+
+def team_endpoints(profile: Profile) -> tuple[np.ndarray, np.ndarray]:
+    """Start and goal robot positions: planner.start_m / goal_m, or the formation above the payload."""
+    reach = profile.payload.radius_m + profile.tether.rest_length_m
+    angles = profile.robots.attach_angles_deg
+    out = []
+    for key, payload_key in (("start_m", "start"), ("goal_m", "goal")):
+        given = getattr(profile.planner, key)
+        if given:
+            if len(given) != profile.robots.count or any(len(p) != 2 for p in given):
+                raise UserError(f"planner.{key} = {given!r}: needs {profile.robots.count} [x, y] pairs "
+                                "(robots.count)")
+            out.append(np.array(given, dtype=float))
+        else:
+            x, y, _ = getattr(profile.payload, payload_key)
+            out.append(formation((x, y), reach, angles))
+    return out[0], out[1]
+
+
+def payload_from_profile(profile: Profile) -> PayloadModel:
+    reach = profile.payload.radius_m + profile.tether.rest_length_m
+    return PayloadModel(radius_m=profile.payload.radius_m,
+                        offset_m=payload_offset(reach, profile.robots.attach_angles_deg))
+
+
+def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:
+    """Build the terrain and plan the profile's traverse."""
+    from sim_hil.terrain import terrain_from_profile
+
+    terrain = terrain_from_profile(profile)
+    start, goal = team_endpoints(profile)
+    payload_start = None if profile.planner.start_m else tuple(profile.payload.start[:2])
+    plan = plan_team(terrain, start, goal, settings_from_profile(profile), payload_from_profile(profile),
+                     payload_start)
+    return terrain, plan
