@@ -1,0 +1,173 @@
+"""Team planning: validity of every path state, payload, hops, seeds, failures, and the CLI."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from craterhaul.cli import main
+from craterhaul.errors import UserError
+from ground.planner import (
+    PAPER_ALGORITHM,
+    PayloadModel,
+    PlannerSettings,
+    PlanningFailed,
+    TeamSpace,
+    formation,
+    payload_offset,
+    plan_team,
+)
+from sim_hil.terrain import Terrain, tilted_plane
+
+PROFILE = "mission_profiles/crater_wall_traverse.toml"
+REACH, ANGLES = 2.0, [60.0, 90.0, 120.0]
+PAYLOAD = PayloadModel(radius_m=1.0, offset_m=payload_offset(REACH, ANGLES))
+
+
+def walled_slope(gap: tuple[float, float] = (7.0, 11.0)) -> Terrain:
+    """A 20 deg slope, 12 m x 12 m at 5 cm, with a 1 m high wall across y = 6 broken by a gap."""
+    plane = tilted_plane((12.0, 12.0), 0.05, 20.0)
+    x, y = np.meshgrid(*plane.node_coordinates())
+    wall = (np.abs(y - 6.0) < 0.4) & ~((x > gap[0]) & (x < gap[1]))
+    return Terrain(plane.heights + 1.0 * wall, 0.05, source="walled slope")
+
+
+START = formation((4.0, 1.5), REACH, ANGLES)
+GOAL = formation((4.0, 8.5), REACH, ANGLES)  # the straight line crosses the wall
+
+
+@pytest.fixture(scope="module")
+def terrain() -> Terrain:
+    return walled_slope()
+
+
+@pytest.fixture(scope="module", params=["default", PAPER_ALGORITHM])
+def planned(request, terrain):
+    settings = PlannerSettings(seed=3) if request.param == "default" else \
+        PlannerSettings(algorithm=PAPER_ALGORITHM, seed=3, range_m=0.5)
+    return settings, plan_team(terrain, START, GOAL, settings, PAYLOAD, (4.0, 1.5))
+
+
+def test_every_path_state_is_valid_and_meets_the_separation_bounds(terrain, planned) -> None:
+    settings, plan = planned
+    path = plan.team_path
+    assert np.allclose(path[0], START) and np.allclose(path[-1], GOAL)
+    # Independently of the planner's checker: robots off (inflated) obstacles, inside the map.
+    space = TeamSpace(terrain, 3, settings)
+    assert space.robots_free(path).all()
+    j, i = terrain.nearest_index(path[..., 0], path[..., 1])
+    assert not terrain.obstacle_map[j, i].any()
+    consecutive = np.linalg.norm(np.diff(path, axis=1), axis=2)
+    assert consecutive.max() <= settings.max_separation_m
+    for a in range(3):
+        for b in range(a + 1, 3):
+            assert np.linalg.norm(path[:, a] - path[:, b], axis=1).min() >= settings.min_spacing_m
+    # Dense: no robot moves farther than a robot radius between checked states.
+    assert np.linalg.norm(np.diff(path, axis=0), axis=2).max() <= settings.robot_radius_m + 1e-9
+    # The straight line was blocked: the team went through the gap.
+    crossing = np.argmin(np.abs(path[:, :, 1].mean(axis=1) - 6.0))
+    assert 7.0 < path[crossing, :, 0].mean() < 11.0
+
+
+def test_payload_path_is_collision_free(terrain, planned) -> None:
+    _, plan = planned
+    space = TeamSpace(terrain, 3, PlannerSettings())
+    p = plan.payload_path
+    j, i = terrain.nearest_index(p[:, 0], p[:, 1])
+    assert terrain.contains(p[:, 0], p[:, 1]).all()
+    assert space.clearance_m[j, i].min() >= PAYLOAD.radius_m
+    assert np.allclose(p[0], (4.0, 1.5))
+
+
+def test_hops_respect_max_hop_and_move_one_robot_at_a_time(planned) -> None:
+    settings, plan = planned
+    for r, points in enumerate(plan.landings):
+        assert np.allclose(points[0], START[r]) and np.allclose(points[-1], GOAL[r])
+        assert np.linalg.norm(np.diff(points, axis=0), axis=1).max() <= settings.max_hop_m + 1e-9
+    # Replay the hop order: each landing once, in order, and the team stays together throughout.
+    at = [0, 0, 0]
+    positions = START.copy()
+    for robot, landing in plan.hop_order:
+        assert landing == at[robot] + 1
+        at[robot] = landing
+        positions[robot] = plan.landings[robot][landing]
+        consecutive = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+        assert consecutive.max() <= settings.max_separation_m + 1e-9
+    assert at == [len(points) - 1 for points in plan.landings]
+
+
+def test_same_seed_same_plan(terrain) -> None:
+    settings = PlannerSettings(seed=11)
+    a = plan_team(terrain, START, GOAL, settings, PAYLOAD, (4.0, 1.5))
+    b = plan_team(terrain, START, GOAL, settings, PAYLOAD, (4.0, 1.5))
+    assert np.array_equal(a.team_path, b.team_path)
+    assert a.hop_order == b.hop_order
+
+
+def test_other_planner_by_name(terrain) -> None:
+    plan = plan_team(terrain, START, GOAL, PlannerSettings(algorithm="RRTConnect"), PAYLOAD, (4.0, 1.5))
+    assert plan.planner == "RRTConnect" and len(plan.hop_order) > 0
+    with pytest.raises(UserError, match="not an OMPL geometric planner"):
+        plan_team(terrain, START, GOAL, PlannerSettings(algorithm="NoSuchPlanner"), PAYLOAD)
+
+
+def test_cut_off_goal_fails_at_once() -> None:
+    closed = walled_slope(gap=(20.0, 20.0))
+    began = time.perf_counter()
+    with pytest.raises(PlanningFailed, match="unreachable"):
+        plan_team(closed, START, GOAL, PlannerSettings(time_limit_s=5.0), PAYLOAD)
+    assert time.perf_counter() - began < 1.0
+
+
+def test_gap_too_narrow_for_the_team_fails_within_the_time_limit() -> None:
+    # Single robots fit through a 0.6 m gap, so the map is connected, but the hanging payload does not.
+    narrow = walled_slope(gap=(8.7, 9.3))
+    began = time.perf_counter()
+    with pytest.raises(PlanningFailed) as caught:
+        plan_team(narrow, START, GOAL, PlannerSettings(time_limit_s=1.0), PAYLOAD, (4.0, 1.5))
+    assert time.perf_counter() - began < 2.0
+    assert "\n" not in str(caught.value)
+
+
+def test_goal_on_an_obstacle_or_off_the_map_is_a_user_error(terrain) -> None:
+    on_wall = formation((4.0, 4.2), REACH, ANGLES)  # robots on the wall at y = 6
+    with pytest.raises(UserError, match="goal: robot .* on an obstacle"):
+        plan_team(terrain, START, on_wall, PlannerSettings(), PAYLOAD)
+    with pytest.raises(UserError, match="goal: robot .* outside the map"):
+        plan_team(terrain, START, GOAL + [0.0, 5.0], PlannerSettings(), PAYLOAD)
+    spread = GOAL.copy()
+    spread[2] = [0.5, 10.0]
+    with pytest.raises(UserError, match="max_separation_m"):
+        plan_team(terrain, START, spread, PlannerSettings(), PAYLOAD)
+
+
+def test_cli_writes_plan_json_and_picture(tmp_path, capsys) -> None:
+    assert main(["plan", PROFILE, "--out", str(tmp_path)]) == 0
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert [robot["id"] for robot in plan["robots"]] == [0, 1, 2]
+    assert all(len(robot["landings"]) > 2 for robot in plan["robots"])
+    assert {tuple(entry) for entry in plan["hop_order"]} == {
+        (robot["id"], k) for robot in plan["robots"] for k in range(1, len(robot["landings"]))}
+    assert len(plan["payload_path"]) > 2 and plan["max_hop_m"] == 0.5
+    assert plan["planning_time_s"] < 5.0 and plan["planner"]
+    assert plan["terrain"]["cell_size_m"] == 0.05 and "synthetic crater" in plan["terrain"]["source"]
+    assert (tmp_path / "plan.png").stat().st_size > 10_000
+    assert "robot" in capsys.readouterr().out
+
+
+def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys) -> None:
+    assert main(["plan", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2
+    assert "no such profile" in capsys.readouterr().err
+    text = open(PROFILE).read().replace('algorithm = "', 'algorithm = "Nope')
+    (tmp_path / "bad.toml").write_text(text)
+    assert main(["plan", str(tmp_path / "bad.toml"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "planner.algorithm" in err and err.count("\n") == 1
+    np.save(tmp_path / "dem.npy", np.zeros(3))
+    text = open(PROFILE).read().replace('model = "synthetic_crater"', 'model = "file"\nfile = "dem.npy"')
+    (tmp_path / "file.toml").write_text(text)
+    assert main(["plan", str(tmp_path / "file.toml"), "--out", str(tmp_path)]) == 2
+    assert "dem.npy" in capsys.readouterr().err
