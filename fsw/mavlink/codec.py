@@ -299,9 +299,10 @@ class MavlinkCodec:
             msg_id = data[start + 7] | (data[start + 8] << 8) | (data[start + 9] << 16)
             decoder = self._decoders.get(msg_id) or self._decoder(msg_id)
             if decoder is None:
-                # No CRC_EXTRA, so the frame cannot be checked: trust its length and skip it whole.
+                # Without its CRC_EXTRA the frame cannot be checked, so its length cannot be trusted either
+                # (it may be a stray 0xFD): rescan from the next byte, as after a bad CRC.
                 dropped[UNKNOWN_MESSAGE_ID] += 1
-                position = end
+                position = start + 1
                 continue
             crc = mcrf4xx(decoder.crc_extra, mcrf4xx(data[start + 1 : crc_end], 0xFFFF))
             if crc != data[crc_end] | (data[crc_end + 1] << 8):
@@ -314,6 +315,10 @@ class MavlinkCodec:
                     reason = self._check_signature(data, start, end)
                     if reason is not None:
                         dropped[reason] += 1
+                        if reason == BAD_SIGNATURE:
+                            # A cut signed frame glued to the next one passes the CRC (which precedes the
+                            # signature) but not the signature: rescan so the next frame is not lost.
+                            position = start + 1
                         continue
                 elif not self._unsigned_allowed(msg_id):
                     dropped[UNSIGNED] += 1
