@@ -170,6 +170,16 @@ def test_concurrent_generation_in_fresh_cache(tmp_path):
     ]
 
 
+def test_damaged_cache_file_is_regenerated(tmp_path):
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
+    code = "from fsw.mavlink.dialect import load_dialect; print(load_dialect().MAVLINK_MSG_ID_GRIP_STATE)"
+    first = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True)
+    (cached,) = tmp_path.glob("craterhaul/mavlink/*/craterhaul_dialect.py")
+    cached.write_text("this is not python (\n")
+    again = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True)
+    assert first.stdout.strip() == again.stdout.strip() == "42100", again.stderr
+
+
 # ---------------------------------------------------------------------------------------------------------
 # key files
 

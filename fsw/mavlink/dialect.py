@@ -108,16 +108,26 @@ def load_dialect() -> ModuleType:
         target = directory / MODULE_FILE
         if not target.exists():
             _generate(target)
-        name = f"craterhaul_mavlink_{key}"
-        spec = importlib.util.spec_from_file_location(name, target)
-        if spec is None or spec.loader is None:
-            raise DialectError(f"cannot import the generated dialect {target}")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
         try:
-            spec.loader.exec_module(module)
-        except Exception as error:
-            del sys.modules[name]
-            raise DialectError(f"cannot import the generated dialect {target}: {error}") from error
+            module = _import(key, target)
+        except DialectError:
+            # A cache file damaged by hand or by a full disk: generate it again, once.
+            _generate(target)
+            module = _import(key, target)
         _loaded[key] = module
         return module
+
+
+def _import(key: str, target: Path) -> ModuleType:
+    name = f"craterhaul_mavlink_{key}"
+    spec = importlib.util.spec_from_file_location(name, target)
+    if spec is None or spec.loader is None:
+        raise DialectError(f"cannot import the generated dialect {target}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except Exception as error:
+        del sys.modules[name]
+        raise DialectError(f"cannot import the generated dialect {target}: {error}") from error
+    return module
