@@ -30,7 +30,6 @@ class PositionEstimator:
         ekf.Q = g @ g.T * accel_variance
         ekf.R = np.eye(len(self.beacons)) * range_noise**2
         ekf.B = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
-        self._zero_velocity_h = np.hstack([np.zeros((3, 3)), np.eye(3)])
         self.ekf = ekf
 
     def predict(self, specific_force) -> None:
@@ -47,14 +46,21 @@ class PositionEstimator:
     def update_ranges(self, ranges) -> None:
         self.ekf.update(np.asarray(ranges, dtype=float), self._range_jacobian, self._ranges)
 
-    def update_zero_velocity(self, sigma: float = 0.002) -> None:
-        """The spines are engaged: the robot is still (a pseudo-measurement v = 0)."""
+    def hold_still(self, position_walk: float = 1e-5) -> None:
+        """The spines are engaged, so the robot cannot move: switch to a stationary model.
+
+        Instead of integrating the accelerometer, the velocity is pinned to zero (its covariance
+        and cross terms dropped) and the position only random-walks by `position_walk` metres per
+        tick; range updates still refine it. This is the zero-velocity update taken to its limit.
+        """
         ekf = self.ekf
-        h = self._zero_velocity_h
-        s = h @ ekf.P @ h.T + np.eye(3) * sigma**2
-        gain = ekf.P @ h.T @ np.linalg.inv(s)
-        ekf.x = ekf.x - gain @ (h @ ekf.x)
-        ekf.P = (np.eye(6) - gain @ h) @ ekf.P
+        ekf.x[3:] = 0.0
+        ekf.P[3:, :] = 0.0
+        ekf.P[:, 3:] = 0.0
+        ekf.P[3, 3] = ekf.P[4, 4] = ekf.P[5, 5] = 1e-6
+        ekf.P[0, 0] += position_walk**2
+        ekf.P[1, 1] += position_walk**2
+        ekf.P[2, 2] += position_walk**2
 
     def update_contact_height(self, height: float = 0.0, sigma: float = 0.003) -> None:
         """The foot switch says the robot touches the plane: its height is known (a pseudo-measurement)."""

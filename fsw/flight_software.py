@@ -110,7 +110,13 @@ class RobotFlightSoftware:
         """One tick: sense, estimate, decide. `peers` holds the other robots' latest status."""
         now = frame.time_s
         estimator = self.estimator
-        estimator.predict(frame.imu_specific_force)
+        anchored = self.grip.state == ENGAGED and self.mode in ("GRIPPED", "HOLD", "SAFE", "DONE")
+        if anchored:
+            estimator.hold_still()
+        else:
+            estimator.predict(frame.imu_specific_force)
+            if frame.contact:
+                estimator.update_contact_height()
         if frame.beacon_ranges is not None:
             estimator.update_ranges(frame.beacon_ranges)
         if frame.payload_fix is not None:
@@ -119,10 +125,6 @@ class RobotFlightSoftware:
                                       tension=frame.tether_tension_n, direction=frame.tether_direction,
                                       thrust=self.thrust, speed=float(np.linalg.norm(estimator.velocity[:2])),
                                       contact=frame.contact)
-        if frame.contact:
-            estimator.update_contact_height()
-        if grip_state == ENGAGED and self.mode in ("GRIPPED", "HOLD", "SAFE", "DONE"):
-            estimator.update_zero_velocity()
 
         grip_action = "keep"
         mode = self.mode

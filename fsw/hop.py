@@ -54,17 +54,24 @@ class HopPlan:
         return state[:3], state[3:], self.thrust[k]
 
 
+_SOLVERS: dict[tuple, tuple] = {}
+
+
 class HopOptimizer:
     """Eq. 9 for one robot; build once, call `solve` for every hop."""
 
     def __init__(self, constants: PhysicalConstants, thrust_max: float, duration: float, intervals: int = 30,
-                 clearance: float = 0.1, tether: bool = True, substeps: int = 2):
+                 clearance: float = 0.1, tether: bool = True, substeps: int = 1):
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
         self.intervals, self.clearance, self.tether = intervals, clearance, tether
         self._previous: dict[str, np.ndarray] | None = None
-        self._build(substeps)
+        # Robots of one team share the same problem structure: build its solvers once per process.
+        key = (thrust_max, duration, intervals, clearance, tether, substeps)
+        if key not in _SOLVERS:
+            _SOLVERS[key] = self._build(substeps)
+        (self._solver, self._warm_solver, self._lbg, self._ubg, self._times) = _SOLVERS[key]
 
-    def _build(self, substeps: int) -> None:
+    def _build(self, substeps: int) -> tuple:
         c_sym = ca.SX.sym("c", len(CONSTANT_NAMES))
         c = {name: c_sym[i] for i, name in enumerate(CONSTANT_NAMES)}
         x = ca.SX.sym("x", 6)
@@ -103,23 +110,19 @@ class HopOptimizer:
         floor = self.clearance * 4 * times * (self.duration - times) / self.duration**2
         height = states[2, 1:K].T - floor[1:K] - ca.fmin(start[2], target[2])
         constraints += [bound, height]
-        self._n_equalities = 6 * K + 12
-        self._n_bound = K
-        self._n_height = K - 1
         objective = ca.sumsqr(thrusts) * dt
         decision = ca.vertcat(ca.vec(states), ca.vec(thrusts))
         nlp = {"x": decision, "p": params, "f": objective, "g": ca.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
                    "ipopt.max_iter": 300, "ipopt.mu_strategy": "adaptive"}
-        self._solver = ca.nlpsol("hop", "ipopt", nlp, options)
-        self._warm_solver = ca.nlpsol("hop_warm", "ipopt", nlp, {
+        solver = ca.nlpsol("hop", "ipopt", nlp, options)
+        warm_solver = ca.nlpsol("hop_warm", "ipopt", nlp, {
             **options, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
             "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5})
-        self._lbg = np.concatenate([np.zeros(self._n_equalities), np.full(self._n_bound, -np.inf),
-                                    np.zeros(self._n_height)])
-        self._ubg = np.concatenate([np.zeros(self._n_equalities), np.ones(self._n_bound),
-                                    np.full(self._n_height, np.inf)])
-        self._times = times
+        n_equalities, n_bound, n_height = 6 * K + 12, K, K - 1
+        lbg = np.concatenate([np.zeros(n_equalities), np.full(n_bound, -np.inf), np.zeros(n_height)])
+        ubg = np.concatenate([np.zeros(n_equalities), np.ones(n_bound), np.full(n_height, np.inf)])
+        return solver, warm_solver, lbg, ubg, times
 
     def _initial_guess(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         fractions = self._times / self.duration

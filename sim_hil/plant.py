@@ -149,32 +149,35 @@ class Plant:
         d, s = self.dynamics, self.profile.sensors
         r, R = d.view("r")[0], d.view("R")[0]
         phi = float(d.view("phi")[0, 0])
-        g = self.constants.gravity_vector
         ranging = self.frame % self._beacon_every == 0
         fixing = self.frame % self._fix_every == 0
+        # All of a frame's noise in one draw per robot stream: [imu 3, load 1, tension 1, ranges B, fix 3].
+        beacons = len(self._beacons)
+        noise = np.array([rng.standard_normal(8 + beacons) for rng in self._sensor_rng])
+        specific_force = (d.accelerations[0] - self.constants.gravity_vector + self._imu_bias
+                          + s.imu_noise_m_s2 * noise[:, 0:3])
+        rotation = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
+        nodes = np.column_stack([R[:2] + self.nodes @ rotation.T, np.full(self.robots, R[2])])
+        towards = nodes - r
+        directions = towards / np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-9)
+        loads = np.maximum(0.0, d.grip_loads[0] + s.load_cell_noise_n * noise[:, 3])
+        tensions = np.maximum(0.0, d.tensions[0] + s.tension_noise_n * noise[:, 4])
+        if ranging:
+            ranges = (np.linalg.norm(self._beacons[None, :, :] - r[:, None, :], axis=2)
+                      + s.beacon_noise_m * noise[:, 5:5 + beacons])
+        if fixing:
+            fixes = np.column_stack([R[0] + s.payload_fix_noise_m * noise[:, 5 + beacons],
+                                     R[1] + s.payload_fix_noise_m * noise[:, 6 + beacons],
+                                     phi + s.payload_fix_noise_m * noise[:, 7 + beacons]])
         frames = []
         for i in range(self.robots):
-            rng = self._sensor_rng[i]
-            specific_force = d.accelerations[0, i] - g + self._imu_bias[i] + rng.normal(0, s.imu_noise_m_s2, 3)
-            node = R[:2] + np.array([np.cos(phi) * self.nodes[i, 0] - np.sin(phi) * self.nodes[i, 1],
-                                     np.sin(phi) * self.nodes[i, 0] + np.cos(phi) * self.nodes[i, 1]])
-            towards = np.append(node, R[2]) - r[i]
-            direction = towards / max(np.linalg.norm(towards), 1e-9)
-            frame = SensorFrame(
+            frames.append(SensorFrame(
                 robot=i, frame=self.frame, time_s=self.time_s,
-                imu_specific_force=specific_force.tolist(),
-                spine_load_n=max(0.0, float(d.grip_loads[0, i] + rng.normal(0, s.load_cell_noise_n))),
-                tether_tension_n=max(0.0, float(d.tensions[0, i] + rng.normal(0, s.tension_noise_n))),
-                tether_direction=direction.tolist(),
+                imu_specific_force=specific_force[i].tolist(), spine_load_n=float(loads[i]),
+                tether_tension_n=float(tensions[i]), tether_direction=directions[i].tolist(),
                 contact=bool(r[i, 2] <= CONTACT_HEIGHT_M),
-            )
-            if ranging:
-                distances = np.linalg.norm(self._beacons - r[i], axis=1)
-                frame.beacon_ranges = (distances + rng.normal(0, s.beacon_noise_m, len(distances))).tolist()
-            if fixing:
-                noise = rng.normal(0, s.payload_fix_noise_m, 3)
-                frame.payload_fix = [float(R[0] + noise[0]), float(R[1] + noise[1]), phi + float(noise[2])]
-            frames.append(frame)
+                beacon_ranges=ranges[i].tolist() if ranging else None,
+                payload_fix=fixes[i].tolist() if fixing else None))
         return frames
 
     def truth(self) -> PlantTruth:
