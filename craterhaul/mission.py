@@ -60,7 +60,6 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
     began = time.perf_counter()
     plant = Plant(profile)
     robots = make_flight_software(profile, plant)
-    n = profile.robots.count
     frames = plant.sense_initial()
     statuses: dict[int, RobotStatus] = {}
     limit_frames = int(profile.mission.time_limit_s / plant.frame_period)
@@ -77,10 +76,10 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
             for severity, text in robot.take_events():
                 events.append((frame.time_s, robot.robot, severity, text))
         statuses = new_statuses
-        frames, truth = plant.step(commands)
-        released = n - sum(truth.hold)
-        max_released = max(max_released, released)
+        frames = plant.step(commands)
+        max_released = max(max_released, plant.released_count)
         if frame_index % record_every == 0:
+            truth = plant.truth()
             times.append(truth.time_s)
             robot_positions.append(truth.robot_positions)
             payload_positions.append(truth.payload_position)
@@ -94,7 +93,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
         if any(robot.mode == "SAFE" for robot in robots):
             break
         if progress is not None and frame_index % 500 == 0:
-            progress(truth.time_s, sum(r.hops_done for r in robots), truth.payload_position)
+            progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position)
     truth = plant.truth()
     summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), max_released,
                         truth.time_s, time.perf_counter() - began, finished)

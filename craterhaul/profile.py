@@ -152,7 +152,7 @@ class RobotsSection:
     count: int = param(3, ge=1, le=64, doc="N")
     mass_kg: float = param(1.0, gt=0, doc="m_r")
     radius_m: float = param(0.15, gt=0, doc="sphere radius (collision only; dynamics are point masses)")
-    thrust_max_n: float = param(12.0, gt=0, doc="||T||_max of eq. 9")
+    thrust_max_n: float = param(15.0, gt=0, doc="||T||_max of eq. 9")
     attach_angles_deg: list[float] = param(factory=lambda: [60.0, 90.0, 120.0],
                                            doc="rim node of each tether, angle from the payload's x axis")
 
@@ -184,7 +184,7 @@ class GripSection:
 @dataclass(frozen=True)
 class SurfaceSection:
     rms_um: float = param(100.0, gt=0, doc="RMS roughness of the rock")
-    correlation_length_um: float = param(500.0, gt=0, doc="correlation length of the roughness")
+    correlation_length_um: float = param(100.0, gt=0, doc="correlation length; near rms_um, or no face is steep enough")
     material: str = param("basalt", doc="rock type, sets E and effective strength")
     tip_radius_um: float = param(25.0, gt=0, doc="r_s of the robot's spines")
     spines: int = param(40, ge=1, doc="s, spines per robot")
@@ -210,7 +210,7 @@ class HopSection:
 @dataclass(frozen=True)
 class SimulationSection:
     physics_rate_hz: float = param(1000.0, ge=100, le=100000, doc="fixed integrator step rate")
-    fsw_rate_hz: float = param(100.0, gt=0, doc="flight software rate; must divide the physics rate")
+    fsw_rate_hz: float = param(50.0, gt=0, doc="flight software rate; must divide the physics rate")
 
 
 @dataclass(frozen=True)

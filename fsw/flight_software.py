@@ -17,6 +17,8 @@ Executive modes:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
@@ -87,7 +89,8 @@ class RobotFlightSoftware:
         tether = frame.tether_tension_n * np.asarray(frame.tether_direction)
         pull = tether + self.constants.robot_mass * self.constants.gravity_vector
         # Press the spines into the rock (a fraction of the normal weight) so they can catch.
-        return np.array([-pull[0], -pull[1], PRESS_FRACTION * self.constants.robot_mass * self.constants.gravity_vector[2]])
+        press = PRESS_FRACTION * self.constants.robot_mass * self.constants.gravity_vector[2]
+        return np.array([-pull[0], -pull[1], press])
 
     def _plan_hop(self, now: float) -> bool:
         start = self.estimator.position
@@ -123,7 +126,7 @@ class RobotFlightSoftware:
             self.payload_fix = np.asarray(frame.payload_fix, dtype=float)
         grip_state = self.grip.update(engage_commanded=self.engage_commanded, spine_load=frame.spine_load_n,
                                       tension=frame.tether_tension_n, direction=frame.tether_direction,
-                                      thrust=self.thrust, speed=float(np.linalg.norm(estimator.velocity[:2])),
+                                      thrust=self.thrust, speed=math.hypot(estimator.ekf.x[3], estimator.ekf.x[4]),
                                       contact=frame.contact)
 
         grip_action = "keep"
@@ -203,8 +206,9 @@ class RobotFlightSoftware:
 
         command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=self.thrust.tolist(), grip=grip_action)
         status = RobotStatus(robot=self.robot, time_s=now, mode=self.mode, grip_state=grip_state,
-                             hops_done=self.hops_done, position=estimator.position.tolist(),
-                             position_sigma=estimator.sigma[:3].tolist(), failed_grips=self.failed_grips,
+                             hops_done=self.hops_done, position=estimator.ekf.x[:3].tolist(),
+                             position_sigma=np.sqrt(estimator.ekf.P.diagonal()[:3]).tolist(),
+                             failed_grips=self.failed_grips,
                              hold_reason=self.hold_reason)
         return command, status
 

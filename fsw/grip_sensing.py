@@ -9,6 +9,8 @@ for several consecutive ticks (hysteresis), so one noisy sample never flips the 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 ENGAGED, SLIPPING, RELEASED = "ENGAGED", "SLIPPING", "RELEASED"
@@ -29,8 +31,9 @@ class GripSensing:
 
     def expected_spine_load(self, tension: float, direction, thrust) -> float:
         """The tangential load the spines must bear if they hold: tether + weight + thrust, in-plane."""
-        total = tension * np.asarray(direction) + self.robot_mass * self.gravity + np.asarray(thrust)
-        return float(np.linalg.norm(total[:2]))
+        weight_x, weight_y = self.robot_mass * self.gravity[0], self.robot_mass * self.gravity[1]
+        # Plain floats: this runs every tick for every robot.
+        return math.hypot(tension * direction[0] + weight_x + thrust[0], tension * direction[1] + weight_y + thrust[1])
 
     def update(self, *, engage_commanded: bool, spine_load: float, tension: float, direction, thrust,
                speed: float, contact: bool) -> str:

@@ -20,7 +20,6 @@ import numpy as np
 
 from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
 
-
 # Rounding of the tether's slack/taut switch for IPOPT (metres of stretch); the plant is exact.
 TETHER_SMOOTHING_M = 0.005
 
@@ -66,13 +65,14 @@ class HopOptimizer:
         self.intervals, self.clearance, self.tether = intervals, clearance, tether
         self._previous: dict[str, np.ndarray] | None = None
         # Robots of one team share the same problem structure: build its solvers once per process.
-        key = (thrust_max, duration, intervals, clearance, tether, substeps)
+        key = (constants, thrust_max, duration, intervals, clearance, tether, substeps)
         if key not in _SOLVERS:
             _SOLVERS[key] = self._build(substeps)
         (self._solver, self._warm_solver, self._lbg, self._ubg, self._times) = _SOLVERS[key]
 
     def _build(self, substeps: int) -> tuple:
-        c_sym = ca.SX.sym("c", len(CONSTANT_NAMES))
+        # The constants are folded in as numbers: the Hessian IPOPT evaluates is several times smaller.
+        c_sym = ca.DM(self.constants.as_vector())
         c = {name: c_sym[i] for i, name in enumerate(CONSTANT_NAMES)}
         x = ca.SX.sym("x", 6)
         thrust = ca.SX.sym("T", 3)
@@ -82,25 +82,25 @@ class HopOptimizer:
             tether_force, _ = tether_tension(x[:3], x[3:], node, ca.DM.zeros(3), c, smoothing=TETHER_SMOOTHING_M)
             force = force + tether_force
         acceleration = force / c["robot_mass"] + gravity_vector(c)
-        ode = ca.Function("ode", [x, thrust, node, c_sym], [ca.vertcat(x[3:], acceleration)])
+        ode = ca.Function("ode", [x, thrust, node], [ca.vertcat(x[3:], acceleration)])
         h = self.duration / self.intervals / substeps
         xk = x
         for _ in range(substeps):
-            k1 = ode(xk, thrust, node, c_sym)
-            k2 = ode(xk + h / 2 * k1, thrust, node, c_sym)
-            k3 = ode(xk + h / 2 * k2, thrust, node, c_sym)
-            k4 = ode(xk + h * k3, thrust, node, c_sym)
+            k1 = ode(xk, thrust, node)
+            k2 = ode(xk + h / 2 * k1, thrust, node)
+            k3 = ode(xk + h / 2 * k2, thrust, node)
+            k4 = ode(xk + h * k3, thrust, node)
             xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        interval = ca.Function("interval", [x, thrust, node, c_sym], [xk])
+        interval = ca.Function("interval", [x, thrust, node], [xk])
 
         K = self.intervals
         states = ca.SX.sym("X", 6, K + 1)
         thrusts = ca.SX.sym("U", 3, K)
         start, target = ca.SX.sym("start", 3), ca.SX.sym("target", 3)
-        params = ca.vertcat(start, target, node, c_sym)
+        params = ca.vertcat(start, target, node)
         dt = self.duration / K
         mapped = interval.map(K)
-        shoot = mapped(states[:, :K], thrusts, ca.repmat(node, 1, K), ca.repmat(c_sym, 1, K))
+        shoot = mapped(states[:, :K], thrusts, ca.repmat(node, 1, K))
         constraints = [ca.vec(shoot - states[:, 1:]),
                        states[:, 0] - ca.vertcat(start, 0, 0, 0),
                        states[:, K] - ca.vertcat(target, 0, 0, 0)]
@@ -113,7 +113,7 @@ class HopOptimizer:
         objective = ca.sumsqr(thrusts) * dt
         decision = ca.vertcat(ca.vec(states), ca.vec(thrusts))
         nlp = {"x": decision, "p": params, "f": objective, "g": ca.vertcat(*constraints)}
-        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
+        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
                    "ipopt.max_iter": 300, "ipopt.mu_strategy": "adaptive"}
         solver = ca.nlpsol("hop", "ipopt", nlp, options)
         warm_solver = ca.nlpsol("hop_warm", "ipopt", nlp, {
@@ -139,7 +139,7 @@ class HopOptimizer:
         import time
 
         start, target, node = (np.asarray(a, dtype=float) for a in (start, target, node))
-        params = np.concatenate([start, target, node, self.constants.as_vector()])
+        params = np.concatenate([start, target, node])
         K = self.intervals
         use_warm = warm and self._previous is not None
         if use_warm:

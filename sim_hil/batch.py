@@ -33,7 +33,7 @@ class BatchDynamics:
 
     Arrays (views you may read and write between calls; index [system, ...]):
       state (B x state size), inputs (B x input size), constants (B x constants),
-      tensions (B x N), grip_loads (B x N), accelerations (B x N x 3).
+      tensions (B x N), grip_loads (B x N).
     """
 
     def __init__(self, robots: int, batch: int, dt: float, substeps: int, scheme: str = "verlet"):
@@ -48,11 +48,10 @@ class BatchDynamics:
         self.constants = np.zeros((batch, len(CONSTANT_NAMES)))
         self.tensions = np.zeros((batch, robots))
         self.grip_loads = np.zeros((batch, robots))
-        self._accelerations = np.zeros((batch, 3 * robots))
         self._buffer, self._trigger = self._function.buffer()
         for index, array in enumerate((self.state, self.inputs, self.constants)):
             self._buffer.set_arg(index, memoryview(array.reshape(-1)))
-        for index, array in enumerate((self._state_next, self.tensions, self.grip_loads, self._accelerations)):
+        for index, array in enumerate((self._state_next, self.tensions, self.grip_loads)):
             self._buffer.set_res(index, memoryview(array.reshape(-1)))
         slices = self.layout.slices()
         self.slices = slices
@@ -63,10 +62,6 @@ class BatchDynamics:
         self.nodes = self.inputs[:, inputs["nodes"]].reshape(batch, robots, 2)
         for view in (self.thrust, self.anchor, self.capacity, self.nodes):
             assert np.shares_memory(view, self.inputs)  # writes must reach the bound buffer
-
-    @property
-    def accelerations(self) -> np.ndarray:
-        return self._accelerations.reshape(self.batch, self.robots, 3)
 
     def view(self, name: str) -> np.ndarray:
         """A view of one part of the state: r, v (B x N x 3), R, V (B x 3), phi, omega, hold (B x ...)."""

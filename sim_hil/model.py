@@ -300,8 +300,7 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
     order and half the cost. After each substep a robot whose grip load passed its capacity
     f_load loses its hold (the spines slip) and keeps it lost until the executive grips again.
 
-    Signature: (state, inputs, constants) -> (state_next, tensions, grip_loads, accelerations),
-    where accelerations (N x 3, flattened) are the robots' accelerations at the end, for the IMU.
+    Signature: (state, inputs, constants) -> (state_next, tensions, grip_loads), the last two at the end.
     """
     if scheme not in SCHEMES:
         raise ValueError(f"integrator scheme {scheme!r}: must be one of {SCHEMES}")
@@ -338,8 +337,8 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
         hold = hold * (loads < capacity)
     state_next = assemble(positions, velocities, hold)
     return ca.Function(f"step_n{robots}_k{substeps}_{scheme}", [x, u, c],
-                       [state_next, tensions, loads, acc[0:n3]],
-                       ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads", "accelerations"])
+                       [state_next, tensions, loads],
+                       ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads"])
 
 
 def build_energy_function(robots: int) -> ca.Function:

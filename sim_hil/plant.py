@@ -8,6 +8,7 @@ clock and does no I/O: the in-process simulator and the Zenoh plant node both dr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,7 +31,7 @@ def capacity_source(profile: Profile) -> Callable[[np.random.Generator], float]:
     if profile.grip.use_surface:
         from sim_hil.grip.capacity import GripCapacityModel
 
-        return GripCapacityModel.from_profile(profile.surface, seed=profile.mission.seed).draw
+        return GripCapacityModel.from_section(profile.surface, seed=profile.mission.seed).draw
     constant = profile.grip.capacity_n
     return lambda rng: constant
 
@@ -56,15 +57,17 @@ class Plant:
         self.frame_period = self.dt * self.substeps
         self.dynamics = BatchDynamics(self.robots, 1, self.dt, self.substeps, scheme)
         self.nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
-        seeds = np.random.SeedSequence(profile.mission.seed).spawn(self.robots + 2)
-        self._sensor_rng = [np.random.default_rng(s) for s in seeds[: self.robots]]
-        self._grip_rng = np.random.default_rng(seeds[self.robots])
+        sensor_seed, grip_seed = np.random.SeedSequence(profile.mission.seed).spawn(2)
+        self._sensor_rng = np.random.default_rng(sensor_seed)
+        self._grip_rng = np.random.default_rng(grip_seed)
         self._draw_capacity = capacity_source(profile)
         sensors = profile.sensors
-        self._imu_bias = np.array([rng.normal(0, sensors.imu_bias_m_s2, 3) for rng in self._sensor_rng])
+        self._imu_bias = self._sensor_rng.normal(0, sensors.imu_bias_m_s2, (self.robots, 3))
         self._beacons = np.asarray(sensors.beacons, dtype=float)
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
+        self._hold_slice = self.dynamics.slices["hold"]
+        self._mean_acceleration = np.zeros((self.robots, 3))
         self.frame = 0
         self.time_s = 0.0
         self.spines = [_Spines() for _ in range(self.robots)]
@@ -113,35 +116,41 @@ class Plant:
         elif spines.phase == "releasing" and spines.timer_s >= grip.release_time_s:
             spines.phase = "free"
             d.view("hold")[0, robot] = 0.0
-        elif spines.phase == "engaged" and d.view("hold")[0, robot] < 0.5:
-            spines.phase = "free"  # the spines slipped off: the robot must grip again
 
     def _fail_engagement(self, robot: int) -> None:
         self.failed_engagements += 1
         self.spines[robot].phase = "free"
         self.dynamics.view("hold")[0, robot] = 0.0
 
-    def step(self, commands: list[ActuatorCommand]) -> tuple[list[SensorFrame], PlantTruth]:
-        """Advance one frame with these commands (one per robot, any order)."""
+    def step(self, commands: list[ActuatorCommand]) -> list[SensorFrame]:
+        """Advance one frame with these commands (one per robot, any order); `truth()` on demand."""
         d = self.dynamics
         limit = self.profile.robots.thrust_max_n
         efficiency = self.profile.faults.thrust_efficiency
         for command in commands:
-            thrust = np.asarray(command.thrust, dtype=float)
-            magnitude = float(np.linalg.norm(thrust))
-            if magnitude > limit:
-                thrust = thrust * (limit / magnitude)
-            d.thrust[0, command.robot] = thrust * efficiency
-            self._apply_grip(command.robot, command.grip)
+            tx, ty, tz = command.thrust
+            magnitude = math.sqrt(tx * tx + ty * ty + tz * tz)
+            scale = efficiency * (limit / magnitude if magnitude > limit else 1.0)
+            d.thrust[0, command.robot] = (tx * scale, ty * scale, tz * scale)
+            if command.grip != "keep" or self.spines[command.robot].phase in ("engaging", "releasing"):
+                self._apply_grip(command.robot, command.grip)
+        velocity_before = d.view("v")[0].copy()
         d.advance()
-        for spines in self.spines:
+        # A strapdown IMU reports the frame's delta-velocity: the mean acceleration over the frame.
+        self._mean_acceleration = (d.view("v")[0] - velocity_before) / self.frame_period
+        hold = d.state[0, self._hold_slice]
+        for robot, spines in enumerate(self.spines):
             spines.timer_s += self.frame_period
-        for robot in range(self.robots):
-            if self.spines[robot].phase == "engaged" and d.view("hold")[0, robot] < 0.5:
-                self.spines[robot].phase = "free"
+            if spines.phase == "engaged" and hold[robot] < 0.5:
+                spines.phase = "free"  # the spines slipped off: the robot must grip again
         self.frame += 1
         self.time_s = self.frame * self.frame_period
-        return self._sense(), self.truth()
+        return self._sense()
+
+    @property
+    def released_count(self) -> int:
+        """How many robots are not held by their spines right now (truth)."""
+        return int(np.sum(self.dynamics.state[0, self._hold_slice] < 0.5))
 
     # ------------------------------------------------------------------------------------------
 
@@ -151,10 +160,10 @@ class Plant:
         phi = float(d.view("phi")[0, 0])
         ranging = self.frame % self._beacon_every == 0
         fixing = self.frame % self._fix_every == 0
-        # All of a frame's noise in one draw per robot stream: [imu 3, load 1, tension 1, ranges B, fix 3].
+        # All of a frame's noise in one draw: per robot [imu 3, load 1, tension 1, ranges B, fix 3].
         beacons = len(self._beacons)
-        noise = np.array([rng.standard_normal(8 + beacons) for rng in self._sensor_rng])
-        specific_force = (d.accelerations[0] - self.constants.gravity_vector + self._imu_bias
+        noise = self._sensor_rng.standard_normal((self.robots, 8 + beacons))
+        specific_force = (self._mean_acceleration - self.constants.gravity_vector + self._imu_bias
                           + s.imu_noise_m_s2 * noise[:, 0:3])
         rotation = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
         nodes = np.column_stack([R[:2] + self.nodes @ rotation.T, np.full(self.robots, R[2])])
