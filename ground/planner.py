@@ -52,21 +52,25 @@ class PlannerSettings:
     robot_radius_m: float = 0.15
     seed: int = 1
     payload_proxy: bool = True
+    payload_swing_m: float = 0.2
 
 
 @dataclass(frozen=True)
 class PayloadModel:
-    """A disk payload towed behind the team centroid (quasi-static, sliding with Coulomb friction).
+    """A disk payload towed behind the team centroid: quasi-static, with the paper's viscous
+    friction (eq. 4, f_f = mu_v V), so it always slides taut and hangs down-slope, lagging a little
+    against the team's motion.
 
     offset_m is the tether reach from the robots' centroid to the payload centre (the formation's
-    centroid offset). friction_coefficient is the payload's sliding friction on regolith: a slack
-    payload stays put where the slope's tangent is below it, and a taut one lies where tether pull,
-    gravity down-slope and friction against its motion balance.
+    centroid offset); team_speed_m_s the team's mean advance (hop length over a gait round).
     """
 
     radius_m: float = 1.0
     offset_m: float = 1.8
-    friction_coefficient: float = 0.6
+    mass_kg: float = 10.0
+    gravity_m_s2: float = 3.71
+    friction_n_s_m: float = 20.0
+    team_speed_m_s: float = 0.07
 
 
 @dataclass
@@ -81,7 +85,7 @@ class TeamPlan:
     planning_time_s: float
     attempts: int
     max_hop_m: float
-    blocked_regions: list[tuple[float, float, float]] = field(default_factory=list)  # centroid (x, y, r)
+    blocked_regions: list[tuple[float, float, float]] = field(default_factory=list)  # payload (x, y, r)
     timings: dict[str, float] = field(default_factory=dict)  # solve_s, simplify_s over all attempts
 
     @property
@@ -125,19 +129,59 @@ class TeamSpace:
         # Payload clearance: metres from each node to the nearest obstacle node (uninflated).
         self.clearance_m = ndimage.distance_transform_edt(~terrain.obstacle_map) * cell
         self.blocked_regions: list[tuple[float, float, float]] = []
-        # Payload proxy: centroid nodes whose hanging-payload rest point (offset_m straight down-slope)
-        # is within the payload radius of an obstacle or off the map. One lookup per state, and it
-        # spares most lazy re-plans; the full towed-payload check still runs on every solution.
-        self.payload_blocked = None
-        if payload is not None and settings.payload_proxy:
+        # Payload proxy: where would the payload hang if the team centroid stood at each node? Its
+        # rest point lies offset_m straight down-slope. A centroid node is blocked when that point is
+        # within the payload radius (plus a swing allowance, plus any extra clearance that re-plans
+        # demanded near a collision) of an obstacle, or off the map. One lookup per state; the full
+        # towed-payload check still runs on every solution.
+        self.payload_blocked: np.ndarray | None = None
+        self.payload_radius_m = payload.radius_m if payload is not None else 0.0
+        self._undo: list[np.ndarray] = []
+        if payload is not None:
             xs, ys = terrain.node_coordinates()
             gx, gy = np.meshgrid(xs, ys)
             down = terrain.downslope(gx, gy)
             norm = np.hypot(down[..., 0], down[..., 1])
             unit = np.where(norm[..., None] > 1e-9, down / np.maximum(norm, 1e-12)[..., None], [0.0, -1.0])
-            rx, ry = gx + payload.offset_m * unit[..., 0], gy + payload.offset_m * unit[..., 1]
-            j, i = terrain.nearest_index(rx, ry)
-            self.payload_blocked = (self.clearance_m[j, i] < payload.radius_m) | ~terrain.contains(rx, ry)
+            self._rest_x = gx + payload.offset_m * unit[..., 0]
+            self._rest_y = gy + payload.offset_m * unit[..., 1]
+            j, i = terrain.nearest_index(self._rest_x, self._rest_y)
+            self._rest_clearance = np.where(terrain.contains(self._rest_x, self._rest_y),
+                                            self.clearance_m[j, i], -1.0)
+            self._extra_clearance = np.zeros(terrain.shape)
+            self._update_payload_map()
+
+    def _update_payload_map(self) -> None:
+        s = self.settings
+        allowance = np.maximum(self._extra_clearance, s.payload_swing_m if s.payload_proxy else 0.0)
+        blocked = self._rest_clearance < self.payload_radius_m + allowance
+        if not s.payload_proxy:
+            blocked &= self._extra_clearance > 0  # only where a lazy re-plan asked for it
+        self.payload_blocked = blocked
+
+    def block_payload_region(self, hit_m: np.ndarray, keep_free: list[np.ndarray]) -> None:
+        """Plan again with the region around a payload collision blocked: centroid nodes whose payload
+        would rest within two payload radii of the hit need its clearance plus an allowance that
+        grows by 0.15 m with every hit there, so the team swings wider. Nodes near the start's and
+        goal's centroids stay free."""
+        radius = 2.0 * self.payload_radius_m
+        mask = np.hypot(self._rest_x - hit_m[0], self._rest_y - hit_m[1]) < radius
+        xs, ys = self.terrain.node_coordinates()
+        gx, gy = np.meshgrid(xs, ys)
+        for c in keep_free:
+            mask &= np.hypot(gx - c[0], gy - c[1]) > 0.5
+        before = self._extra_clearance.copy()
+        floor = self.settings.payload_swing_m if self.settings.payload_proxy else 0.0
+        self._extra_clearance[mask] = np.maximum(self._extra_clearance[mask], floor) + 0.15
+        self._undo.append(before)
+        self.blocked_regions.append((float(hit_m[0]), float(hit_m[1]), radius))
+        self._update_payload_map()
+
+    def unblock_last(self) -> None:
+        """Undo the last blocked region (it cut the way off)."""
+        self._extra_clearance = self._undo.pop()
+        self.blocked_regions.pop()
+        self._update_payload_map()
 
     def robots_free(self, positions: np.ndarray) -> np.ndarray:
         """(..., N, 2) -> (...,): every robot inside the map on a free cell."""
@@ -163,8 +207,6 @@ class TeamSpace:
         if self.payload_blocked is not None:
             j, i = self.terrain.nearest_index(c[..., 0], c[..., 1])
             ok &= ~self.payload_blocked[j, i]
-        for bx, by, br in self.blocked_regions:
-            ok &= np.hypot(c[..., 0] - bx, c[..., 1] - by) > br
         return ok
 
     def valid(self, positions: np.ndarray) -> np.ndarray:
@@ -212,7 +254,6 @@ class TeamSpace:
         # such as the mixed ones of a hop round, still meets the profile's bounds.
         max2 = max(s.max_separation_m - margin_m, 0.0) ** 2
         min2 = (s.min_spacing_m + margin_m) ** 2 if s.min_spacing_m > 0 else -1.0
-        regions = list(self.blocked_regions)
         indices = range(2 * n)
         proxy = (np.ascontiguousarray(self.payload_blocked, dtype=np.uint8).tobytes()
                  if self.payload_blocked is not None else None)
@@ -234,32 +275,39 @@ class TeamSpace:
                         dx, dy = v[2 * b] - v[2 * a], v[2 * b + 1] - v[2 * a + 1]
                         if dx * dx + dy * dy < min2:
                             return False
-            if proxy is not None or regions:
+            if proxy is not None:
                 cx, cy = sum(v[0::2]) / n, sum(v[1::2]) / n
-                if proxy is not None:
-                    i = min(max(int((cx - x0) * inv + 0.5), 0), nx - 1)
-                    j = min(max(int((cy - y0) * inv + 0.5), 0), ny - 1)
-                    if proxy[j * nx + i]:
-                        return False
-                for bx, by, br in regions:
-                    if (cx - bx) ** 2 + (cy - by) ** 2 <= br * br:
-                        return False
+                i = min(max(int((cx - x0) * inv + 0.5), 0), nx - 1)
+                j = min(max(int((cy - y0) * inv + 0.5), 0), ny - 1)
+                if proxy[j * nx + i]:
+                    return False
             return True
 
         return is_valid
 
-    def connected(self, start: np.ndarray, goal: np.ndarray) -> int | None:
-        """The first robot whose goal cell is not connected to its start cell in the free map, if any.
+    def disconnection(self, start: np.ndarray, goal: np.ndarray) -> str | None:
+        """Why the goal is cut off from the start in the free map (per robot, then the payload's
+        centroid map), or None.
 
         Necessary, not sufficient: it turns an obviously unreachable goal into an instant failure
         instead of a search that runs out its time limit.
         """
+        t = self.terrain
         labels, _ = ndimage.label(~self.robot_blocked)
         for r in range(self.robots):
-            js, is_ = self.terrain.nearest_index(start[r, 0], start[r, 1])
-            jg, ig = self.terrain.nearest_index(goal[r, 0], goal[r, 1])
+            js, is_ = t.nearest_index(start[r, 0], start[r, 1])
+            jg, ig = t.nearest_index(goal[r, 0], goal[r, 1])
             if labels[js, is_] == 0 or labels[js, is_] != labels[jg, ig]:
-                return r
+                return (f"goal unreachable: robot {r}'s goal ({goal[r, 0]:.2f}, {goal[r, 1]:.2f}) is cut off "
+                        "from its start by obstacles")
+        if self.payload_blocked is not None:
+            labels, _ = ndimage.label(~self.payload_blocked)
+            (cs, cg) = start.mean(axis=0), goal.mean(axis=0)
+            js, is_ = t.nearest_index(cs[0], cs[1])
+            jg, ig = t.nearest_index(cg[0], cg[1])
+            if labels[js, is_] != labels[jg, ig]:
+                return ("goal unreachable for the payload: no passage wide enough for it "
+                        f"({self.payload_radius_m:g} m radius) joins start and goal")
         return None
 
 
@@ -365,30 +413,28 @@ def follow_payload(terrain: Terrain, team_path: np.ndarray, payload: PayloadMode
                    start_m: tuple[float, float] | None = None) -> np.ndarray:
     """Run the towed payload behind the team centroid; returns its centre at every path state.
 
-    Quasi-static: a taut tether holds the payload at offset_m from the centroid, in the direction
-    where gravity down-slope (-grad z, magnitude tan slope) and friction against its motion
-    (friction_coefficient along the trail) balance the pull; a slack payload stays where the slope
-    is below the friction angle and slides taut otherwise.
+    Quasi-static balance at the payload: the tether pull (towards the centroid, at offset_m) holds
+    gravity along the slope, M g sin(theta) down the local gradient, and viscous drag mu_v v against
+    the motion (along the trail from the centroid back to the payload). Viscous friction has no
+    static part, so the tether is always taut.
     """
     centroid = team_path.mean(axis=1)
-    mu, reach = payload.friction_coefficient, payload.offset_m
-
-    def taut(c: np.ndarray, trail: np.ndarray) -> np.ndarray:
-        down = terrain.downslope(c[0], c[1])
-        norm = float(np.hypot(*trail))
-        direction = down + (mu * trail / norm if norm > 1e-12 else 0.0)
-        if float(np.hypot(*direction)) < 1e-12:
-            direction = np.array([0.0, -1.0])
-        return c + reach * direction / float(np.hypot(*direction))
-
-    p = np.asarray(start_m, dtype=float) if start_m is not None else taut(centroid[0], np.zeros(2))
+    drag = payload.friction_n_s_m * payload.team_speed_m_s
+    weight = payload.mass_kg * payload.gravity_m_s2
+    p = np.asarray(start_m, dtype=float) if start_m is not None else None
     out = np.empty_like(centroid)
     for k, c in enumerate(centroid):
-        trail = p - c
+        where = c if p is None else p
+        down = terrain.downslope(where[0], where[1])  # -grad z: magnitude tan(theta)
+        tan_slope = float(np.hypot(*down))
+        gravity = (weight * tan_slope / math.sqrt(1 + tan_slope ** 2) / tan_slope * down
+                   if tan_slope > 1e-12 else np.zeros(2))
+        trail = np.zeros(2) if p is None else p - c
         distance = float(np.hypot(*trail))
-        tan_slope = float(np.hypot(*terrain.downslope(p[0], p[1])))
-        if distance > reach or tan_slope > mu:
-            p = taut(c, trail)
+        force = gravity + (drag * trail / distance if distance > 1e-12 else 0.0)
+        norm = float(np.hypot(*force))
+        direction = force / norm if norm > 1e-12 else np.array([0.0, -1.0])
+        p = c + payload.offset_m * direction
         out[k] = p
     return out
 
@@ -474,22 +520,28 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
     for what, config in (("start", start), ("goal", goal)):
         if not bool(space.valid(config)):
             raise UserError(space.explain_invalid(config, what))
-    cut = space.connected(start, goal)
+    cut = space.disconnection(start, goal)
     if cut is not None:
-        raise PlanningFailed(f"goal unreachable: robot {cut}'s goal ({goal[cut, 0]:.2f}, {goal[cut, 1]:.2f}) "
-                             "is cut off from its start by obstacles")
+        raise PlanningFailed(cut)
     began = time.perf_counter()
     deadline = began + settings.time_limit_s
     attempts = 0
     timings: dict[str, float] = {}
+    collisions = 0
     while True:
         attempts += 1
         left = deadline - time.perf_counter()
         if left <= 0:
             raise PlanningFailed(f"payload still collides after {attempts - 1} plans within "
                                  f"{settings.time_limit_s:g} s")
-        team_path, name = _solve_ompl(space, start, goal, settings, left, settings.seed + attempts - 1,
+        # A re-plan around blocked regions gets a share of the time: if the last region cut the way
+        # off, it is dropped and the rest of the time goes to a fresh seed without it.
+        budget = min(left, 0.2 * settings.time_limit_s) if space.blocked_regions else left
+        team_path, name = _solve_ompl(space, start, goal, settings, budget, settings.seed + attempts - 1,
                                       timings)
+        if team_path is None and space.blocked_regions and deadline - time.perf_counter() > 0:
+            space.unblock_last()
+            continue
         if team_path is None:
             blocked = (f" with {len(space.blocked_regions)} payload regions blocked"
                        if space.blocked_regions else "")
@@ -500,40 +552,20 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
         hit = payload_collision(space, payload_path, payload)
         if hit is None:
             break
-        if attempts > settings.payload_retries:
+        collisions += 1
+        if collisions > settings.payload_retries:
             px, py = payload_path[hit]
             raise PlanningFailed(f"payload collides at ({px:.2f}, {py:.2f}) after {attempts} plans "
                                  f"(planner.payload_retries = {settings.payload_retries})")
         if hit == 0:
             raise PlanningFailed(f"payload at the start ({payload_path[0, 0]:.2f}, {payload_path[0, 1]:.2f}) "
                                  "overlaps an obstacle or the map's edge")
-        _block(space.blocked_regions, team_path[hit].mean(axis=0), payload.radius_m,
-               [start.mean(axis=0), goal.mean(axis=0)])
+        space.block_payload_region(payload_path[hit], [start.mean(axis=0), goal.mean(axis=0)])
     landings, order = discretise_hops(space, team_path, settings.max_hop_m)
     return TeamPlan(team_path=team_path, landings=landings, hop_order=order, payload_path=payload_path,
                     planner=name, planning_time_s=time.perf_counter() - began, attempts=attempts,
                     max_hop_m=settings.max_hop_m, blocked_regions=list(space.blocked_regions),
                     timings=timings)
-
-
-def _block(regions: list[tuple[float, float, float]], centroid: np.ndarray, radius_m: float,
-           keep_free: list[np.ndarray]) -> None:
-    """Keep the team centroid out of a disk around where it dragged the payload into an obstacle.
-
-    A hit next to an earlier region grows that region (by half) instead of adding a neighbour, so
-    re-plans do not creep along the same obstacle a payload radius at a time.
-    """
-    cx, cy = float(centroid[0]), float(centroid[1])
-    region = (cx, cy, radius_m)
-    for k, (bx, by, br) in enumerate(regions):
-        if math.hypot(cx - bx, cy - by) <= br + radius_m:
-            region = ((bx + cx) / 2, (by + cy) / 2, 1.5 * br + 0.5 * math.hypot(cx - bx, cy - by))
-            del regions[k]
-            break
-    # Never block the start's or the goal's centroid: that would make the query unsolvable.
-    x, y, r = region
-    r = min([r] + [0.9 * math.hypot(x - p[0], y - p[1]) for p in keep_free])
-    regions.append((x, y, r))
 
 
 # --------------------------------------------------------------------------------------------
@@ -570,8 +602,12 @@ def team_endpoints(profile: Profile) -> tuple[np.ndarray, np.ndarray]:
 
 def payload_from_profile(profile: Profile) -> PayloadModel:
     reach = profile.payload.radius_m + profile.tether.rest_length_m
+    # Mean advance of the team: one hop of each robot per gait round (hop, then settle).
+    speed = profile.planner.max_hop_m / (profile.robots.count * (profile.hop.duration_s + profile.hop.settle_s))
     return PayloadModel(radius_m=profile.payload.radius_m,
-                        offset_m=payload_offset(reach, profile.robots.attach_angles_deg))
+                        offset_m=payload_offset(reach, profile.robots.attach_angles_deg),
+                        mass_kg=profile.payload.mass_kg, gravity_m_s2=profile.environment.gravity_m_s2,
+                        friction_n_s_m=profile.payload.friction_n_s_m, team_speed_m_s=speed)
 
 
 def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:

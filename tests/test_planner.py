@@ -122,13 +122,37 @@ def test_cut_off_goal_fails_at_once() -> None:
     assert time.perf_counter() - began < 1.0
 
 
-def test_gap_too_narrow_for_the_team_fails_within_the_time_limit() -> None:
-    # Single robots fit through a 0.6 m gap, so the map is connected, but the hanging payload does not.
-    narrow = walled_slope(gap=(8.7, 9.3))
+def test_passage_too_narrow_for_the_payload_fails_at_once() -> None:
+    # Single robots fit through the gap (1.6 m less 0.5 m of step hazard on each side), so every
+    # robot's map is connected, but the hanging payload's is not.
+    narrow = walled_slope(gap=(8.2, 9.8))
+    began = time.perf_counter()
+    with pytest.raises(PlanningFailed, match="unreachable for the payload") as caught:
+        plan_team(narrow, START, GOAL, PlannerSettings(time_limit_s=5.0), PAYLOAD, (4.0, 1.5))
+    assert time.perf_counter() - began < 1.0
+    assert "\n" not in str(caught.value)
+
+
+def test_lazy_payload_check_replans_until_the_payload_is_clear(terrain) -> None:
+    # Without the proxy the payload is only checked once a team path exists (the paper's lazy check).
+    settings = PlannerSettings(seed=5, payload_proxy=False, payload_retries=8)
+    plan = plan_team(terrain, START, GOAL, settings, PAYLOAD, (4.0, 1.5))
+    space = TeamSpace(terrain, 3, settings)
+    j, i = terrain.nearest_index(plan.payload_path[:, 0], plan.payload_path[:, 1])
+    assert space.clearance_m[j, i].min() >= PAYLOAD.radius_m
+    assert plan.attempts >= len(plan.blocked_regions) + 1
+
+
+def test_payload_that_cannot_follow_is_reported_plainly() -> None:
+    # Robots fit through the gap one by one; the 2 m payload does not. Lazily, that shows only
+    # after a team path exists; the bounded re-plans then give up with one line.
+    narrow = walled_slope(gap=(8.2, 9.8))
+    settings = PlannerSettings(payload_proxy=False, payload_retries=2, time_limit_s=3.0, max_separation_m=3.0)
     began = time.perf_counter()
     with pytest.raises(PlanningFailed) as caught:
-        plan_team(narrow, START, GOAL, PlannerSettings(time_limit_s=1.0), PAYLOAD, (4.0, 1.5))
-    assert time.perf_counter() - began < 2.0
+        plan_team(narrow, START, GOAL, settings, PAYLOAD, (4.0, 1.5))
+    assert time.perf_counter() - began < 4.0
+    assert "payload" in str(caught.value) or "no path" in str(caught.value)
     assert "\n" not in str(caught.value)
 
 
