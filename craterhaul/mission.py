@@ -20,6 +20,10 @@ from fsw.hop import HopOptimizer
 from sim_hil.model import PhysicalConstants
 from sim_hil.plant import Plant
 
+# After the last hop the payload is watched until it rests (or this long) before it is measured.
+SETTLE_LIMIT_S = 30.0
+REST_SPEED_M_S = 0.005
+
 
 @dataclass
 class MissionResult:
@@ -67,6 +71,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
     events: list[tuple[float, int, str, str]] = []
     max_released = 0
     finished = False
+    still_frames, settle_until = 0, limit_frames
     for frame_index in range(limit_frames):
         commands, new_statuses = [], {}
         for robot, frame in zip(robots, frames, strict=True):
@@ -87,9 +92,15 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
             holds.append(truth.hold)
             tensions.append(truth.tensions_n)
             modes.append([s.mode for s in statuses.values()])
-        if all(robot.mode == "DONE" for robot in robots):
+        if all(robot.mode == "DONE" for robot in robots) and not finished:
             finished = True
-            break
+            settle_until = frame_index + int(SETTLE_LIMIT_S / plant.frame_period)
+        if finished:
+            # Measure the payload where it comes to rest, not while it still swings.
+            speed = float(np.linalg.norm(plant.dynamics.view("V")[0, :2]))
+            still_frames = still_frames + 1 if speed < REST_SPEED_M_S else 0
+            if still_frames * plant.frame_period >= 1.0 or frame_index >= settle_until:
+                break
         if any(robot.mode == "SAFE" for robot in robots):
             break
         if progress is not None and frame_index % 500 == 0:

@@ -7,7 +7,7 @@
 
 The tether force is `sim_hil.model.tether_tension`, the same expression the plant integrates;
 the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
-multiple shooting with RK4 and piecewise-constant thrust. The solver is built once per
+collocation (Hermite-Simpson) with piecewise-constant thrust. The solver is built once per
 (intervals, tau) and reused for every hop, warm-started from the previous solution.
 """
 
@@ -60,17 +60,17 @@ class HopOptimizer:
     """Eq. 9 for one robot; build once, call `solve` for every hop."""
 
     def __init__(self, constants: PhysicalConstants, thrust_max: float, duration: float, intervals: int = 30,
-                 clearance: float = 0.1, tether: bool = True, substeps: int = 1):
+                 clearance: float = 0.1, tether: bool = True):
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
         self.intervals, self.clearance, self.tether = intervals, clearance, tether
         self._previous: dict[str, np.ndarray] | None = None
         # Robots of one team share the same problem structure: build its solvers once per process.
-        key = (constants, thrust_max, duration, intervals, clearance, tether, substeps)
+        key = (constants, thrust_max, duration, intervals, clearance, tether)
         if key not in _SOLVERS:
-            _SOLVERS[key] = self._build(substeps)
+            _SOLVERS[key] = self._build()
         (self._solver, self._warm_solver, self._lbg, self._ubg, self._times) = _SOLVERS[key]
 
-    def _build(self, substeps: int) -> tuple:
+    def _build(self) -> tuple:
         # The constants are folded in as numbers: the Hessian IPOPT evaluates is several times smaller.
         c_sym = ca.DM(self.constants.as_vector())
         c = {name: c_sym[i] for i, name in enumerate(CONSTANT_NAMES)}
@@ -83,15 +83,14 @@ class HopOptimizer:
             force = force + tether_force
         acceleration = force / c["robot_mass"] + gravity_vector(c)
         ode = ca.Function("ode", [x, thrust, node], [ca.vertcat(x[3:], acceleration)])
-        h = self.duration / self.intervals / substeps
-        xk = x
-        for _ in range(substeps):
-            k1 = ode(xk, thrust, node)
-            k2 = ode(xk + h / 2 * k1, thrust, node)
-            k3 = ode(xk + h / 2 * k2, thrust, node)
-            k4 = ode(xk + h * k3, thrust, node)
-            xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        interval = ca.Function("interval", [x, thrust, node], [xk])
+        # Hermite-Simpson collocation with the thrust held over each interval: fourth order like RK4,
+        # but no chain of nested stages, so IPOPT's Hessian stays a few thousand operations.
+        h = self.duration / self.intervals
+        left, right = ca.SX.sym("left", 6), ca.SX.sym("right", 6)
+        f_left, f_right = ode(left, thrust, node), ode(right, thrust, node)
+        middle = 0.5 * (left + right) + h / 8 * (f_left - f_right)
+        defect = right - left - h / 6 * (f_left + 4 * ode(middle, thrust, node) + f_right)
+        collocation = ca.Function("collocation", [left, right, thrust, node], [defect])
 
         K = self.intervals
         states = ca.SX.sym("X", 6, K + 1)
@@ -99,9 +98,8 @@ class HopOptimizer:
         start, target = ca.SX.sym("start", 3), ca.SX.sym("target", 3)
         params = ca.vertcat(start, target, node)
         dt = self.duration / K
-        mapped = interval.map(K)
-        shoot = mapped(states[:, :K], thrusts, ca.repmat(node, 1, K))
-        constraints = [ca.vec(shoot - states[:, 1:]),
+        defects = collocation.map(K)(states[:, :K], states[:, 1:], thrusts, ca.repmat(node, 1, K))
+        constraints = [ca.vec(defects),
                        states[:, 0] - ca.vertcat(start, 0, 0, 0),
                        states[:, K] - ca.vertcat(target, 0, 0, 0)]
         # Scaled thrust bound (|T/T_max|^2 <= 1): IPOPT converges in tens of iterations, not hundreds.

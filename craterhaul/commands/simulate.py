@@ -1,0 +1,57 @@
+"""`craterhaul simulate PROFILE --out DIR`: the whole mission in one process."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from craterhaul.output import prepare_output_directory, table, write_json
+from craterhaul.profile import load_profile
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("profile", help="mission profile (TOML)")
+    parser.add_argument("--out", required=True, help="directory for summary.json and the figures")
+    parser.add_argument("--seed", type=int, default=None, help="override the profile's mission.seed")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    profile = load_profile(args.profile)  # every check happens before anything is written
+    if args.seed is not None:
+        if args.seed < 0:
+            from craterhaul.errors import UserError
+
+            raise UserError(f"--seed {args.seed}: must be >= 0")
+        profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
+    out = prepare_output_directory(args.out)
+
+    from craterhaul.mission import run_mission
+    from craterhaul.plots import plot_robot_heights, plot_snapshots
+    from sim_hil.statics import node_positions_body
+
+    def progress(sim_time: float, hops: int, payload) -> None:
+        if not args.quiet:
+            print(f"  t = {sim_time:7.1f} s   hops {hops:3d}   payload [{payload[0]:.2f}, {payload[1]:.2f}]",
+                  file=sys.stderr, flush=True)
+
+    result = run_mission(profile, progress=progress)
+    summary = result.summary
+    write_json(out / "summary.json", summary)
+    nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
+    name = profile.mission.name
+    plot_snapshots(result.times, result.robot_positions, result.payload_positions, result.payload_phi, nodes,
+                   profile.payload.radius_m, profile.payload.goal, f"{name}: snapshots", out / "snapshots.png")
+    plot_robot_heights(result.times, result.robot_positions, result.payload_positions,
+                       f"{name}: robot y positions", out / "robot_y.png")
+    rows = [("payload final", f"[{summary['payload_final'][0]:.3f}, {summary['payload_final'][1]:.3f}]"),
+            ("goal", f"[{summary['goal'][0]:.3f}, {summary['goal'][1]:.3f}]"),
+            ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
+            ("failed grips", summary["failed_grips"]), ("most released at once", summary["max_released_at_once"]),
+            ("sim time (s)", f"{summary['sim_time_s']:.1f}"), ("wall time (s)", f"{summary['wall_time_s']:.2f}"),
+            ("result", "SUCCESS" if summary["success"] else "FAILURE")]
+    print(table(["", name], rows))
+    print(f"wrote {out / 'summary.json'}, {out / 'snapshots.png'}, {out / 'robot_y.png'}")
+    return 0 if summary["success"] else 1

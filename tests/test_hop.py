@@ -1,0 +1,58 @@
+"""The eq. 9 hop optimizer: boundary conditions, thrust bound, the analytic minimum effort."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from craterhaul.profile import profile_from_dict
+from fsw.hop import HopInfeasible, HopOptimizer, analytic_minimum_effort
+from sim_hil.model import PhysicalConstants
+
+CONSTANTS = PhysicalConstants.from_profile(profile_from_dict({}))
+
+
+@pytest.mark.parametrize("distance, duration", [(1.0, 1.5), (0.3, 1.0), (2.0, 3.0)])
+def test_free_point_mass_matches_the_analytic_minimum_effort(distance, duration):
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=100.0, duration=duration, intervals=40, clearance=0.0,
+                             tether=False)
+    plan = optimizer.solve([0.0, 0.0, 0.0], [0.3 * distance, 0.954 * distance, 0.0], [0, 0, 0], warm=False)
+    expected = analytic_minimum_effort(distance * np.hypot(0.3, 0.954), duration, CONSTANTS.gravity,
+                                       CONSTANTS.robot_mass)
+    # Piecewise-constant thrust over 40 intervals costs a little more than the continuous optimum.
+    assert plan.effort == pytest.approx(expected, rel=2e-3)
+    assert plan.effort >= expected * (1 - 1e-6)
+
+
+def test_tethered_hop_meets_its_boundary_conditions_and_thrust_bound():
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1)
+    start, target, node = np.array([4.04, 3.80, 0.0]), np.array([4.05, 4.09, 0.0]), np.array([3.5, 2.87, 0.0])
+    plan = optimizer.solve(start, target, node, warm=False)
+    np.testing.assert_allclose(plan.states[0, :3], start, atol=1e-6)
+    np.testing.assert_allclose(plan.states[-1, :3], target, atol=1e-6)
+    np.testing.assert_allclose(plan.states[[0, -1], 3:], 0.0, atol=1e-6)
+    assert np.max(np.linalg.norm(plan.thrust, axis=1)) <= 15.0 * (1 + 1e-6)
+    # The hop leaves the ground at mid-flight by at least the clearance.
+    assert plan.states[len(plan.states) // 2, 2] >= 0.1 - 1e-6
+    # The tether (taut at landing) costs effort beyond the free hop.
+    free = analytic_minimum_effort(np.linalg.norm(target - start), 1.5, CONSTANTS.gravity, CONSTANTS.robot_mass)
+    assert plan.effort > free
+
+
+def test_warm_start_gives_a_valid_hop_as_good_as_cold():
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1)
+    node = np.array([3.5, 2.87, 0.0])
+    optimizer.solve([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], node, warm=False)
+    warm = optimizer.solve([4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=True)
+    cold = HopOptimizer(CONSTANTS, 15.0, 1.5, 20, 0.1).solve([4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=False)
+    # With the tether and the clearance floor the problem is not convex: a warm start may settle in a
+    # neighbouring local minimum. It must still meet every constraint and cost about the same.
+    np.testing.assert_allclose(warm.states[-1, :3], [4.05, 4.10, 0.0], atol=1e-6)
+    assert np.max(np.linalg.norm(warm.thrust, axis=1)) <= 15.0 * (1 + 1e-6)
+    assert warm.effort == pytest.approx(cold.effort, rel=0.02)
+
+
+def test_infeasible_hop_is_reported_not_returned():
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=0.5, duration=1.0, intervals=20, clearance=0.1)
+    with pytest.raises(HopInfeasible, match=r"\|T\| <= 0.5 N"):
+        optimizer.solve([0.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, -0.5, 0.0], warm=False)

@@ -1,0 +1,73 @@
+"""The paper's two climbs end to end through the CLI, and bad profiles rejected before any output."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _craterhaul(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "craterhaul.cli", *args], capture_output=True, text=True,
+                          cwd=cwd or ROOT, timeout=300)
+
+
+@pytest.mark.parametrize("name", ["climb_up_15deg", "climb_down_15deg"])
+def test_paper_climb_reaches_goal_one_robot_released_at_a_time(name, tmp_path):
+    result = _craterhaul("simulate", str(ROOT / "mission_profiles" / f"{name}.toml"), "--out", str(tmp_path),
+                         "--quiet")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("payload_final", "goal", "goal_error_m", "hops", "max_released_at_once", "sim_time_s",
+                "wall_time_s", "success"):
+        assert key in summary
+    assert summary["success"] is True
+    assert summary["goal_error_m"] < 0.25
+    assert summary["max_released_at_once"] == 1
+    assert summary["hops"] >= 3 * 10  # each robot hops many times, one at a time
+    for figure in ("snapshots.png", "robot_y.png"):
+        assert (tmp_path / figure).stat().st_size > 10_000
+
+
+def test_same_seed_same_mission(tmp_path):
+    from craterhaul.mission import run_mission
+    from craterhaul.profile import profile_from_dict
+
+    profile = profile_from_dict({"mission": {"seed": 5, "time_limit_s": 20.0}})
+    first, second = run_mission(profile).summary, run_mission(profile).summary
+    for key in ("payload_final", "hops", "sim_time_s", "failed_grips"):
+        assert first[key] == second[key]
+
+
+BAD_PROFILES = [
+    ("[robots]\nmass_kg = -1.0\n", "robots.mass_kg = -1.0: must be > 0"),
+    ("[environment]\nslope_deg = 90\n", "environment.slope_deg = 90.0: must be >= 0 and < 90"),
+    ("[payload]\ngoal = [3.0, 40.0, 0.0]\n", "payload.goal = [3.0, 40.0, 0.0]: outside the slope's extent"),
+    ("[robots]\ncount = 2\n", "robots.attach_angles_deg = [60.0, 90.0, 120.0]: has 3 tether nodes but robots.count = 2"),
+    ("[robots]\nmass = 1.0\n", "robots.mass: unknown key"),
+    ("[robots]\ncount = \"three\"\n", "robots.count = 'three': must be an integer"),
+    ("[robots\n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text, message", BAD_PROFILES)
+def test_bad_profile_stops_with_one_line_naming_key_and_value(text, message, tmp_path):
+    profile = tmp_path / "bad.toml"
+    profile.write_text(text)
+    out = tmp_path / "out"
+    result = _craterhaul("simulate", str(profile), "--out", str(out))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert not out.exists()  # nothing written
+
+
+def test_missing_profile_file_is_one_line(tmp_path):
+    result = _craterhaul("simulate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "no such profile file" in result.stderr
