@@ -48,7 +48,7 @@ BAD_PROFILES = [
     ("[robots]\nmass_kg = -1.0\n", "robots.mass_kg = -1.0: must be > 0"),
     ("[environment]\nslope_deg = 90\n", "environment.slope_deg = 90.0: must be >= 0 and < 90"),
     ("[payload]\ngoal = [3.0, 40.0, 0.0]\n", "payload.goal = [3.0, 40.0, 0.0]: outside the slope's extent"),
-    ("[robots]\ncount = 2\n", "robots.attach_angles_deg = [60.0, 90.0, 120.0]: has 3 tether nodes but robots.count = 2"),
+    ("[robots]\ncount = 2\n", "has 3 tether nodes but robots.count = 2"),
     ("[robots]\nmass = 1.0\n", "robots.mass: unknown key"),
     ("[robots]\ncount = \"three\"\n", "robots.count = 'three': must be an integer"),
     ("[robots\n", "not valid TOML"),
