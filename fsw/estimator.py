@@ -29,6 +29,7 @@ class PositionEstimator:
         g = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
         ekf.Q = g @ g.T * accel_variance
         ekf.R = np.eye(len(self.beacons)) * range_noise**2
+        self._jacobian = np.zeros((len(self.beacons), 6))
         ekf.B = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
         self.ekf = ekf
 
@@ -40,8 +41,9 @@ class PositionEstimator:
 
     def _range_jacobian(self, x: np.ndarray) -> np.ndarray:
         offsets = x[:3] - self.beacons
-        distances = np.linalg.norm(offsets, axis=1, keepdims=True)
-        return np.hstack([offsets / distances, np.zeros((len(self.beacons), 3))])
+        jacobian = self._jacobian  # the velocity columns stay zero
+        jacobian[:, :3] = offsets / np.sqrt(np.einsum("ij,ij->i", offsets, offsets))[:, None]
+        return jacobian
 
     def update_ranges(self, ranges) -> None:
         self.ekf.update(np.asarray(ranges, dtype=float), self._range_jacobian, self._ranges)

@@ -36,6 +36,7 @@ VELOCITY_GAIN_N_S_M = 8.0
 THRUST_RAMP_S = 0.3
 GRIP_CONFIRM_TIMEOUT_S = 0.6
 PRESS_FRACTION = 0.5
+PAYLOAD_FIX_GAIN = 0.2
 
 
 class RobotFlightSoftware:
@@ -123,7 +124,9 @@ class RobotFlightSoftware:
         if frame.beacon_ranges is not None:
             estimator.update_ranges(frame.beacon_ranges)
         if frame.payload_fix is not None:
-            self.payload_fix = np.asarray(frame.payload_fix, dtype=float)
+            # The payload moves slowly: average the camera fixes (time constant ~1 s) to beat their noise.
+            fix = np.asarray(frame.payload_fix, dtype=float)
+            self.payload_fix += PAYLOAD_FIX_GAIN * (fix - self.payload_fix)
         grip_state = self.grip.update(engage_commanded=self.engage_commanded, spine_load=frame.spine_load_n,
                                       tension=frame.tether_tension_n, direction=frame.tether_direction,
                                       thrust=self.thrust, speed=math.hypot(estimator.ekf.x[3], estimator.ekf.x[4]),

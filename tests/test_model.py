@@ -117,7 +117,7 @@ def test_energy_is_conserved_with_every_damper_and_friction_off():
     # Relative to the whole mechanical energy (potential measured from the slope's origin)...
     assert drift / abs(start) < 1e-4
     # ...and, more strictly, to the kinetic energy that sloshed around.
-    assert drift / kinetic_scale < 1e-3
+    assert drift / kinetic_scale < 1e-4
 
 
 def test_gripped_team_holds_payload_tensions_sum_to_weight_along_slope():
