@@ -292,10 +292,32 @@ class PlannerSection:
 
 @dataclass(frozen=True)
 class OptimizerSection:
-    """NSGA-II configuration design (issue 7)."""
-    node_angle_deg: float = param(15.0, gt=0, le=180, doc="alpha: rim node spacing, m = 360 / alpha")
+    """NSGA-II configuration design (issue 7); see docs/optimizer.md."""
+    node_angle_deg: float = param(15.0, ge=5, le=180,
+                                  doc="alpha: rim node spacing, m = 360 / alpha bits (must divide 360)")
     population: int = param(50, ge=4, doc="A, NSGA-II population")
     generations: int = param(21, ge=1, doc="generations")
+    crossover_probability: float = param(0.8, ge=0, le=1, doc="[paper] chance a mating pair is crossed")
+    mutation_probability: float = param(0.2, ge=0, le=1,
+                                        doc="[paper] chance an offspring is mutated (pymoo prob)")
+    mutation_bit_probability: float = param(0.0, ge=0, le=1,
+                                            doc="chance each bit of a mutated offspring flips (pymoo "
+                                                "prob_var); 0: 1/m, one flip on average")
+    sampling: str = param("uniform_count", choices=("uniform_count", "uniform_bits"),
+                          doc="initial population: robot count uniform in 1..max_robots, or every bit 50%")
+    max_robots: int = param(64, ge=1, le=64, doc="more robots than this is infeasible (not simulated)")
+    weights: list[float] = param(factory=lambda: [0.6, 0.2, 0.2], length=3,
+                                 doc="alpha_1..3 of eq. 11 for distance, theta_max, theta_mean")
+    angle_scale_deg: float = param(90.0, gt=0, le=180,
+                                   doc="theta at which a normalised angle objective reaches 0")
+    fuel_budget_n_s: float = param(150.0, gt=0,
+                                   doc="impulse integral |T| dt (N s) a team may spend; f1 is the "
+                                       "distance it buys")
+    time_limit_s: float = param(120.0, gt=0, doc="sim time after which a fitness climb stops")
+    physics_substeps: int = param(4, ge=1, le=100,
+                                  doc="physics steps per native call (fewer compile faster)")
+    workers: int = param(2, ge=1, le=64, doc="processes sharing the fitness simulations")
+    seed_offset: int = param(0, ge=0, doc="NSGA-II seed = mission.seed + seed_offset")
 
 
 @dataclass(frozen=True)
