@@ -1,0 +1,524 @@
+"""The Zenoh bus every SIL process talks through: endpoints, key expressions, QoS, presence, shutdown.
+
+One `Bus` (one Zenoh session) per OS process. The plant listens on a known port; every other process
+listens on an OS-chosen loopback port and connects to the plant, and Zenoh's gossip then links every
+pair directly (a connect-only peer is reachable through nobody: peers do not route for each other).
+
+Message contents live in `craterhaul.messages`; this module moves bytes.
+See docs/bus.md for the choices and the measurements behind them.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import signal
+import threading
+import time
+import weakref
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 7447
+ROOT = "craterhaul"
+
+# A local-only sample with this attachment wakes a blocked receive; real traffic never carries it.
+_WAKE = b"\x00craterhaul-wake"
+# How often the watchdog looks at receive deadlines: the timeout granularity of `recv(timeout_s)`.
+_WATCHDOG_PERIOD_S = 0.002
+_FIFO_CAPACITY = 4096
+_FORBIDDEN_IN_NAMES = set("/*$?#")
+
+
+def _check_name(what: str, value: str, allow_slash: bool = False) -> str:
+    bad = _FORBIDDEN_IN_NAMES - ({"/"} if allow_slash else set())
+    if not value or any(ch in bad for ch in value) or value.startswith("/") or value.endswith("/"):
+        raise ValueError(f"{what} {value!r} is not a plain key-expression chunk")
+    return value
+
+
+class Topics:
+    """Every key expression of one mission, defined once. `robot="*"` gives the wildcard over robots."""
+
+    def __init__(self, mission: str) -> None:
+        self.mission = _check_name("mission", mission)
+        self.root = f"{ROOT}/{mission}"
+
+    def sensor(self, robot: int | str) -> str:
+        """Plant -> robot: the robot's SensorFrame for a frame (lockstep)."""
+        return f"{self.root}/sensor/{robot}"
+
+    def command(self, robot: int | str) -> str:
+        """Robot -> plant: the robot's ActuatorCommand answering a frame (lockstep)."""
+        return f"{self.root}/command/{robot}"
+
+    def status(self, robot: int | str) -> str:
+        """Robot -> peers and ground: RobotStatus each tick."""
+        return f"{self.root}/status/{robot}"
+
+    def truth(self) -> str:
+        """Plant -> recorder: PlantTruth, never read by robots."""
+        return f"{self.root}/truth"
+
+    def mavlink_up(self, robot: int | str) -> str:
+        """Ground -> robot: MAVLink frames."""
+        return f"{self.root}/mavlink/up/{robot}"
+
+    def mavlink_down(self, robot: int | str) -> str:
+        """Robot -> ground: MAVLink frames."""
+        return f"{self.root}/mavlink/down/{robot}"
+
+    def goal(self) -> str:
+        return f"{self.root}/goal"
+
+    def control(self) -> str:
+        """Mission start/stop."""
+        return f"{self.root}/control"
+
+    def event(self) -> str:
+        return f"{self.root}/event"
+
+    def alive(self, role: str) -> str:
+        """Liveliness token of one process (role like 'plant', 'robot/0', 'ground')."""
+        return f"{self.root}/alive/{_check_name('role', role, allow_slash=True)}"
+
+    def alive_all(self) -> str:
+        return f"{self.root}/alive/**"
+
+    def everything(self) -> str:
+        """The recorder's wildcard: every data key of the mission."""
+        return f"{self.root}/**"
+
+    def role_of(self, alive_key: str) -> str | None:
+        """The role named by a liveliness key, or None if the key is not one of this mission's."""
+        prefix = f"{self.root}/alive/"
+        return alive_key[len(prefix) :] if alive_key.startswith(prefix) else None
+
+
+def robot_role(robot: int) -> str:
+    return f"robot/{robot}"
+
+
+@dataclass
+class BusConfig:
+    """How one process joins the bus.
+
+    listen/connect: Zenoh endpoints. lowlatency: Zenoh's low-latency unicast transport (no batching,
+    no priorities; every peer must agree) - it raised the lockstep floor, see docs/benchmarks.md.
+    lease_ms: how long a silent peer is trusted; 1000 drops a hung peer in about 1 s (default 10 s).
+    connect_retry_ms: first retry period when the plant is not listening yet.
+    extra: further Zenoh settings, key path -> JSON-able value, applied last.
+    """
+
+    role: str = ""
+    mission: str = "sil"
+    listen: list[str] = field(default_factory=lambda: [f"tcp/{DEFAULT_HOST}:{DEFAULT_PORT}"])
+    connect: list[str] = field(default_factory=list)
+    lowlatency: bool = True
+    lease_ms: int = 1000
+    connect_retry_ms: int = 100
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def for_process(
+        cls, role: str, port: int = DEFAULT_PORT, mission: str = "sil", host: str = DEFAULT_HOST, **options: Any
+    ) -> BusConfig:
+        """The plant listens on `port`; every other role listens on an OS-chosen port and connects to it.
+
+        Each non-plant process listening too is what lets gossip link robots and ground directly;
+        port 0 means no two processes ever fight over a port. Start order does not matter: a connect
+        with no listener retries in the background.
+        """
+        plant = f"tcp/{host}:{port}"
+        if role == "plant":
+            return cls(role=role, mission=mission, listen=[plant], connect=[], **options)
+        return cls(role=role, mission=mission, listen=[f"tcp/{host}:0"], connect=[plant], **options)
+
+    def to_zenoh(self) -> zenoh.Config:
+        settings: dict[str, Any] = {
+            "mode": "peer",
+            "scouting/multicast/enabled": False,  # the default scouts every interface by multicast
+            "listen/endpoints": list(self.listen),
+            "connect/endpoints": list(self.connect),
+            "connect/retry": {
+                "period_init_ms": self.connect_retry_ms,
+                "period_max_ms": max(self.connect_retry_ms, 1000),
+                "period_increase_factor": 2,
+            },
+            "transport/link/tx/lease": self.lease_ms,
+            "transport/link/tx/keep_alive": 4,
+            "transport/unicast/lowlatency": self.lowlatency,
+            # lowlatency refuses to start with QoS on; QoS (priorities) only exists without it.
+            "transport/unicast/qos/enabled": not self.lowlatency,
+        }
+        settings.update(self.extra)
+        config = zenoh.Config()
+        for key, value in settings.items():
+            config.insert_json5(key, json.dumps(value))
+        return config
+
+
+def is_wake(sample: zenoh.Sample) -> bool:
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == _WAKE
+
+
+def payload_of(sample: zenoh.Sample) -> bytes:
+    return bytes(sample.payload.to_bytes())
+
+
+class Subscription:
+    """A FIFO-channel subscriber with `recv(timeout_s)`.
+
+    The receive blocks in Zenoh's own channel (the fastest receive measured); a deadline is kept by
+    the bus's watchdog thread, which wakes a receive whose deadline passed by injecting a session-local
+    sample that `recv` swallows. So timeouts cost nothing on the hot path and fire within a few ms.
+    """
+
+    def __init__(self, bus: Bus, key: str, capacity: int) -> None:
+        self.key = key
+        self._bus = bus
+        self._subscriber = bus.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self.deadline: float | None = None  # read by the watchdog; plain attribute writes are atomic
+        self.closed = False
+
+    def try_recv(self) -> zenoh.Sample | None:
+        """The next sample if one is queued, else None; never blocks."""
+        while True:
+            sample = self._subscriber.try_recv()
+            if sample is None or not is_wake(sample):
+                return sample
+
+    def recv(self, timeout_s: float | None = None) -> zenoh.Sample | None:
+        """The next sample, or None once `timeout_s` passed or a stop was requested on the bus.
+
+        timeout_s None blocks until a sample or a stop; Ctrl-C raises KeyboardInterrupt unless the
+        stop handlers are installed. Timeouts fire up to a few milliseconds late, never early.
+        """
+        sample = self.try_recv()
+        if sample is not None:
+            return sample
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        watchdog = self._bus._watchdog()
+        try:
+            while True:
+                if self._bus.stop_requested or self.closed:
+                    return None
+                if deadline is not None and time.monotonic() >= deadline:
+                    return self.try_recv()
+                self.deadline = deadline if deadline is not None else float("inf")
+                watchdog.watch(self)
+                try:
+                    sample = self._subscriber.recv()
+                except zenoh.ZError:
+                    return None  # the channel closed under us: the bus is closing
+                finally:
+                    self.deadline = None
+                if not is_wake(sample):
+                    return sample
+        finally:
+            watchdog.unwatch(self)
+
+    def recv_bytes(self, timeout_s: float | None = None) -> bytes | None:
+        sample = self.recv(timeout_s)
+        return None if sample is None else payload_of(sample)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self._subscriber.undeclare()
+            except zenoh.ZError:
+                pass  # the session is already closed
+
+
+class _Watchdog(threading.Thread):
+    """Wakes receives whose deadline passed. One daemon thread per bus, started on first use."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__(name="craterhaul-bus-watchdog", daemon=True)
+        self._bus = weakref.ref(bus)
+        self._watched: set[Subscription] = set()
+        self._lock = threading.Lock()
+        self._stop_event = threading.Event()
+
+    def watch(self, subscription: Subscription) -> None:
+        if subscription not in self._watched:
+            with self._lock:
+                self._watched.add(subscription)
+
+    def unwatch(self, subscription: Subscription) -> None:
+        with self._lock:
+            self._watched.discard(subscription)
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def run(self) -> None:
+        while not self._stop_event.wait(_WATCHDOG_PERIOD_S):
+            bus = self._bus()
+            if bus is None or bus.closed:
+                return
+            now = time.monotonic()
+            with self._lock:
+                due = [s for s in self._watched if s.deadline is not None and (now >= s.deadline or bus.stop_requested)]
+            for subscription in due:
+                subscription.deadline = None  # one wake per wait
+                bus._wake(subscription)
+            del bus
+
+
+class CallbackSubscription:
+    """A callback subscriber (the ground recorder's). The callback runs on a Zenoh thread: keep it short,
+    since with BLOCK congestion control a slow callback backs up the publishers. Exceptions are caught
+    and counted (Zenoh would only print them)."""
+
+    def __init__(self, bus: Bus, key: str, callback: Callable[[zenoh.Sample], Any]) -> None:
+        self.key = key
+        self.errors = 0
+        self.last_error: BaseException | None = None
+        self.received = 0
+        self._callback = callback
+        self._subscriber = bus.session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if is_wake(sample):
+            return
+        self.received += 1
+        try:
+            self._callback(sample)
+        except Exception as error:  # noqa: BLE001 - a callback must never take the Zenoh thread down
+            self.errors += 1
+            self.last_error = error
+
+    def close(self) -> None:
+        try:
+            self._subscriber.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+class Presence:
+    """Which roles are alive, from liveliness tokens (history included, so roles already up count).
+
+    A SIGKILLed peer's token disappears in milliseconds (its TCP link closes); a hung one when its
+    lease runs out (about 1 s with BusConfig's lease). `on_change(role, alive)` runs on a Zenoh thread;
+    its exceptions are counted in `errors`.
+    """
+
+    def __init__(self, bus: Bus, on_change: Callable[[str, bool], Any] | None = None) -> None:
+        self._topics = bus.topics
+        self._alive: set[str] = set()
+        self._changed = threading.Condition()
+        self._on_change = on_change
+        self.errors = 0
+        self.last_error: BaseException | None = None
+        self._subscriber = bus.session.liveliness().declare_subscriber(
+            bus.topics.alive_all(), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        role = self._topics.role_of(str(sample.key_expr))
+        if role is None:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._changed:
+            was = role in self._alive
+            if alive:
+                self._alive.add(role)
+            else:
+                self._alive.discard(role)
+            self._changed.notify_all()
+        if self._on_change is not None and was != alive:
+            try:
+                self._on_change(role, alive)
+            except Exception as error:  # noqa: BLE001 - never let it reach the Zenoh thread
+                self.errors += 1
+                self.last_error = error
+
+    def alive(self, role: str) -> bool:
+        with self._changed:
+            return role in self._alive
+
+    def roles(self) -> set[str]:
+        with self._changed:
+            return set(self._alive)
+
+    def wait_for(self, roles: Iterable[str], timeout_s: float, alive: bool = True) -> bool:
+        """Wait until every role in `roles` is alive (or, with alive=False, gone). False on timeout."""
+        wanted = set(roles)
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while True:
+                done = wanted <= self._alive if alive else not (wanted & self._alive)
+                remaining = deadline - time.monotonic()
+                if done or remaining <= 0:
+                    return done
+                self._changed.wait(min(remaining, 0.1))
+
+    def close(self) -> None:
+        try:
+            self._subscriber.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+class Bus:
+    """One process's Zenoh session. Use as a context manager: closing is what lets a process exit."""
+
+    def __init__(self, config: BusConfig, announce: bool = True) -> None:
+        self.config = config
+        self.topics = Topics(config.mission)
+        self.closed = False
+        self.stop_requested = False
+        self.session = zenoh.open(config.to_zenoh())
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscriptions: list[Subscription] = []
+        self._others: list[CallbackSubscription | Presence] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self._watchdog_thread: _Watchdog | None = None
+        self._lock = threading.Lock()
+        # Safety net for a caller that forgot `with`: an unclosed session keeps the process alive.
+        atexit.register(_close_if_alive, weakref.ref(self))
+        if announce:
+            self.announce()
+
+    # -- presence -------------------------------------------------------------------------------
+    def announce(self) -> None:
+        """Declare this role's liveliness token. Declare subscribers first if peers take the token
+        as "ready": declarations travel in order on a link, so theirs arrive before the token."""
+        if self._token is None and self.config.role:
+            self._token = self.session.liveliness().declare_token(self.topics.alive(self.config.role))
+
+    def presence(self, on_change: Callable[[str, bool], Any] | None = None) -> Presence:
+        presence = Presence(self, on_change)
+        self._others.append(presence)
+        return presence
+
+    # -- publishing -----------------------------------------------------------------------------
+    def publisher(self, key: str, lossless: bool = True, express: bool = True) -> zenoh.Publisher:
+        """The declared publisher for `key`, cached. lossless=True is BLOCK congestion control: a full
+        queue waits instead of dropping (lockstep must not lose a frame). express skips batching."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            congestion = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
+            publisher = self.session.declare_publisher(key, congestion_control=congestion, express=express)
+            self._publishers[key] = publisher
+        return publisher
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.publisher(key).put(payload)
+
+    def has_subscribers(self, key: str) -> bool:
+        return self.publisher(key).matching_status.matching
+
+    def wait_for_subscribers(self, keys: Iterable[str], timeout_s: float) -> bool:
+        """Wait until every key has at least one remote or local subscriber (so a put is not lost).
+        False on timeout."""
+        publishers = [self.publisher(key) for key in keys]
+        deadline = time.monotonic() + timeout_s
+        while not all(p.matching_status.matching for p in publishers):
+            if time.monotonic() >= deadline or self.stop_requested:
+                return False
+            time.sleep(0.005)
+        return True
+
+    # -- receiving ------------------------------------------------------------------------------
+    def subscribe(self, key: str, capacity: int = _FIFO_CAPACITY) -> Subscription:
+        """A FIFO subscriber. A full FIFO blocks Zenoh's receive thread (and, through BLOCK, the
+        sender): lossless back-pressure, so drain it."""
+        subscription = Subscription(self, key, capacity)
+        self._subscriptions.append(subscription)
+        return subscription
+
+    def subscribe_callback(self, key: str, callback: Callable[[zenoh.Sample], Any]) -> CallbackSubscription:
+        subscription = CallbackSubscription(self, key, callback)
+        self._others.append(subscription)
+        return subscription
+
+    # -- shutdown -------------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Make every blocked and future `recv` return None soon; loops see `stop_requested`."""
+        # Only a flag: the watchdog wakes blocked receives. A put from here (often a signal handler
+        # on the consuming thread) could block forever on a full FIFO.
+        self.stop_requested = True
+
+    def close(self) -> None:
+        """Undeclare everything and close the session. Safe to call twice or from atexit."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+        self.stop_requested = True
+        if self._watchdog_thread is not None:
+            self._watchdog_thread.stop()
+        for subscription in self._subscriptions:
+            subscription.close()
+        for other in self._others:
+            other.close()
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            self.session.close()
+        except zenoh.ZError:
+            pass
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # -- internals ------------------------------------------------------------------------------
+    def _watchdog(self) -> _Watchdog:
+        if self._watchdog_thread is None:
+            with self._lock:
+                if self._watchdog_thread is None:
+                    self._watchdog_thread = _Watchdog(self)
+                    self._watchdog_thread.start()
+        return self._watchdog_thread
+
+    def _wake(self, subscription: Subscription) -> None:
+        if self.session.is_closed():
+            return
+        try:
+            self.session.put(
+                subscription.key, b"", attachment=_WAKE, allowed_destination=zenoh.Locality.SESSION_LOCAL
+            )
+        except zenoh.ZError:
+            pass  # closing concurrently
+
+
+def _close_if_alive(reference: weakref.ref[Bus]) -> None:
+    bus = reference()
+    if bus is not None:
+        bus.close()
+
+
+def open_bus(config: BusConfig, announce: bool = True) -> Bus:
+    """Open this process's session (use `with open_bus(...) as bus:`). With announce, the role's
+    liveliness token `craterhaul/<mission>/alive/<role>` is declared at once; pass announce=False and
+    call `bus.announce()` after declaring subscribers when peers treat the token as "ready"."""
+    return Bus(config, announce=announce)
+
+
+def install_stop_handlers(bus: Bus | None = None) -> threading.Event:
+    """SIGINT and SIGTERM set the returned event (and stop `bus`, waking its receives) so node loops
+    end cleanly within milliseconds; a second SIGINT raises KeyboardInterrupt for a stuck loop.
+    Call from the main thread."""
+    stop = threading.Event()
+
+    def handle(signum: int, _frame: object) -> None:
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+        if bus is not None:
+            bus.request_stop()
+
+    signal.signal(signal.SIGINT, handle)
+    signal.signal(signal.SIGTERM, handle)
+    return stop
