@@ -187,11 +187,15 @@ class Subscription:
         self.closed = False
 
     def try_recv(self) -> zenoh.Sample | None:
-        """The next sample if one is queued, else None; never blocks."""
-        while True:
-            sample = self._subscriber.try_recv()
+        """The next sample if one is queued, else None (also once closed); never blocks."""
+        while not self.closed:
+            try:
+                sample = self._subscriber.try_recv()
+            except zenoh.ZError:
+                return None  # undeclared: the bus closed
             if sample is None or not is_wake(sample):
                 return sample
+        return None
 
     def recv(self, timeout_s: float | None = None) -> zenoh.Sample | None:
         """The next sample, or None once `timeout_s` passed or a stop was requested on the bus.

@@ -1,0 +1,309 @@
+"""The Zenoh bus over real processes on loopback: exchange, presence on SIGKILL and SIGSTOP, receive
+timeouts, callback errors, and processes that exit promptly on close and on SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from craterhaul.bus import BusConfig, Topics, open_bus, payload_of, robot_role
+from craterhaul.messages import ActuatorCommand, SensorFrame, decode, encode
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def mission() -> str:
+    return f"t{uuid.uuid4().hex[:8]}"
+
+
+def spawn(code: str, *args: object) -> subprocess.Popen:
+    """A child Python process running `code` with argv[1:] = args (stdout piped, for 'ready' lines)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code), *map(str, args)],
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+
+
+def reap(child: subprocess.Popen) -> None:
+    if child.poll() is None:
+        child.kill()
+    child.wait(timeout=10)
+    if child.stdout:
+        child.stdout.close()
+
+
+def wait_line(child: subprocess.Popen, expected: str, timeout_s: float = 15.0) -> None:
+    """Read the child's stdout until `expected` (bounded by a deadline via select)."""
+    import select
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([child.stdout], [], [], 0.1)
+        if ready:
+            line = child.stdout.readline()
+            if line.strip() == expected:
+                return
+            if line == "" and child.poll() is not None:
+                break
+    raise AssertionError(f"child did not print {expected!r} (rc {child.poll()})")
+
+
+ECHO_ROBOT = """
+    import sys
+    from craterhaul.bus import BusConfig, open_bus, robot_role
+    from craterhaul.messages import ActuatorCommand, SensorFrame, decode, encode
+    port, mission = int(sys.argv[1]), sys.argv[2]
+    with open_bus(BusConfig.for_process(robot_role(0), port, mission), announce=False) as bus:
+        sensor = bus.subscribe(bus.topics.sensor(0))
+        bus.announce()
+        while True:
+            data = sensor.recv_bytes(10.0)
+            if data is None or data == b"stop":
+                break
+            frame = decode(SensorFrame, data)
+            reply = ActuatorCommand(robot=0, frame=frame.frame, thrust=[frame.time_s, 0.0])
+            bus.put(bus.topics.command(0), encode(reply))
+"""
+
+IDLE_ROBOT = """
+    import sys, time
+    from craterhaul.bus import BusConfig, open_bus, robot_role
+    port, mission = int(sys.argv[1]), sys.argv[2]
+    with open_bus(BusConfig.for_process(robot_role(0), port, mission)) as bus:
+        print("ready", flush=True)
+        time.sleep(30)
+"""
+
+
+def test_topics_are_the_documented_keys() -> None:
+    topics = Topics("m1")
+    assert topics.sensor(2) == "craterhaul/m1/sensor/2"
+    assert topics.command("*") == "craterhaul/m1/command/*"
+    assert topics.status(0) == "craterhaul/m1/status/0"
+    assert topics.truth() == "craterhaul/m1/truth"
+    assert topics.mavlink_up(1) == "craterhaul/m1/mavlink/up/1"
+    assert topics.mavlink_down(1) == "craterhaul/m1/mavlink/down/1"
+    assert (topics.goal(), topics.control(), topics.event()) == (
+        "craterhaul/m1/goal",
+        "craterhaul/m1/control",
+        "craterhaul/m1/event",
+    )
+    assert topics.alive(robot_role(3)) == "craterhaul/m1/alive/robot/3"
+    assert topics.role_of("craterhaul/m1/alive/robot/3") == "robot/3"
+    assert topics.role_of("craterhaul/other/alive/plant") is None
+    with pytest.raises(ValueError):
+        Topics("a/b")
+    with pytest.raises(ValueError):
+        topics.alive("robot/*")
+
+
+def test_config_roles_plant_listens_others_connect() -> None:
+    plant = BusConfig.for_process("plant", 7500, "m")
+    robot = BusConfig.for_process("robot/1", 7500, "m")
+    assert plant.listen == ["tcp/127.0.0.1:7500"] and plant.connect == []
+    assert robot.listen == ["tcp/127.0.0.1:0"] and robot.connect == ["tcp/127.0.0.1:7500"]
+    text = str(robot.to_zenoh())
+    assert '"lease":1000' in text.replace(" ", "")
+
+
+def test_recv_times_out_with_none_and_still_receives_afterwards() -> None:
+    with open_bus(BusConfig.for_process("plant", free_port(), mission())) as bus:
+        subscription = bus.subscribe(bus.topics.event())
+        assert subscription.recv(0) is None
+        for timeout_s in (0.02, 0.2):
+            started = time.monotonic()
+            assert subscription.recv(timeout_s) is None
+            elapsed = time.monotonic() - started
+            assert timeout_s <= elapsed < timeout_s + 0.1, elapsed
+        assert subscription.try_recv() is None  # the wake sample never leaks out
+        bus.put(bus.topics.event(), b"hello")  # local delivery reaches the session's own subscriber
+        sample = subscription.recv(2.0)
+        assert sample is not None and payload_of(sample) == b"hello"
+        bus.request_stop()
+        started = time.monotonic()
+        assert subscription.recv(None) is None  # a stop ends even an unbounded wait
+        assert time.monotonic() - started < 0.5
+
+
+def test_callback_exceptions_are_caught_and_counted() -> None:
+    with open_bus(BusConfig.for_process("ground", free_port(), mission())) as bus:
+        seen: list[bytes] = []
+
+        def record(sample) -> None:
+            seen.append(payload_of(sample))
+            if len(seen) % 2 == 0:
+                raise ValueError("bad sample")
+
+        recorder = bus.subscribe_callback(bus.topics.everything(), record)
+        for index in range(6):
+            bus.put(bus.topics.event(), str(index).encode())
+        deadline = time.monotonic() + 2
+        while recorder.received < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert seen == [str(index).encode() for index in range(6)]
+        assert recorder.errors == 3 and isinstance(recorder.last_error, ValueError)
+
+
+def test_two_processes_exchange_messages_in_order_robot_started_first() -> None:
+    port, name = free_port(), mission()
+    child = spawn(ECHO_ROBOT, port, name)  # before the plant listens: its connect must retry
+    try:
+        time.sleep(0.3)
+        with open_bus(BusConfig.for_process("plant", port, name)) as bus:
+            replies = bus.subscribe(bus.topics.command(0))
+            presence = bus.presence()
+            assert presence.wait_for([robot_role(0)], 15.0), presence.roles()
+            assert bus.wait_for_subscribers([bus.topics.sensor(0)], 5.0)
+            for frame in range(200):
+                message = SensorFrame(0, frame, frame * 0.01, [0.0, 0.0, 9.8], 1.0, 2.0, [1.0, 0.0], True)
+                bus.put(bus.topics.sensor(0), encode(message))
+                data = replies.recv_bytes(5.0)
+                assert data is not None, f"no reply to frame {frame}"
+                command = decode(ActuatorCommand, data)
+                assert (command.robot, command.frame, command.thrust) == (0, frame, [frame * 0.01, 0.0])
+            bus.put(bus.topics.sensor(0), b"stop")
+            assert child.wait(timeout=5) == 0
+            assert presence.wait_for([robot_role(0)], 2.0, alive=False)
+    finally:
+        reap(child)
+
+
+def test_robot_and_ground_talk_directly_through_the_plants_gossip() -> None:
+    """Peers do not route for each other: robot <-> ground works only because both listen too."""
+    port, name = free_port(), mission()
+    plant = spawn(IDLE_ROBOT.replace("robot_role(0)", '"plant"'), port, name)
+    robot = spawn(ECHO_ROBOT, port, name)
+    try:
+        wait_line(plant, "ready")
+        with open_bus(BusConfig.for_process("ground", port, name)) as bus:
+            replies = bus.subscribe(bus.topics.command(0))
+            assert bus.presence().wait_for(["plant", robot_role(0)], 15.0)
+            assert bus.wait_for_subscribers([bus.topics.sensor(0)], 5.0)
+            bus.put(bus.topics.sensor(0), encode(SensorFrame(0, 7, 0.5, [0, 0, 0], 0, 0, [1, 0], False)))
+            data = replies.recv_bytes(5.0)
+            assert data is not None and decode(ActuatorCommand, data).frame == 7
+            bus.put(bus.topics.sensor(0), b"stop")
+            assert robot.wait(timeout=5) == 0
+    finally:
+        reap(robot)
+        reap(plant)
+
+
+def test_presence_sees_a_sigkilled_peer_leave_within_one_second() -> None:
+    port, name = free_port(), mission()
+    with open_bus(BusConfig.for_process("plant", port, name)) as bus:
+        changes: list[tuple[str, bool]] = []
+        presence = bus.presence(lambda role, alive: changes.append((role, alive)))
+        child = spawn(IDLE_ROBOT, port, name)
+        try:
+            wait_line(child, "ready")
+            assert presence.wait_for([robot_role(0)], 10.0)
+            assert presence.alive(robot_role(0)) and presence.roles() == {"plant", robot_role(0)}
+            child.send_signal(signal.SIGKILL)
+            started = time.monotonic()
+            assert presence.wait_for([robot_role(0)], 1.0, alive=False)
+            assert time.monotonic() - started < 1.0
+            assert (robot_role(0), False) in changes and presence.alive("plant")
+        finally:
+            reap(child)
+
+
+def test_presence_drops_a_hung_peer_after_the_lease() -> None:
+    port, name = free_port(), mission()
+    with open_bus(BusConfig.for_process("plant", port, name)) as bus:
+        presence = bus.presence()
+        child = spawn(IDLE_ROBOT, port, name)
+        try:
+            wait_line(child, "ready")
+            assert presence.wait_for([robot_role(0)], 10.0)
+            child.send_signal(signal.SIGSTOP)
+            started = time.monotonic()
+            assert presence.wait_for([robot_role(0)], 3.0, alive=False), "hung peer still alive after 3 s"
+            assert time.monotonic() - started > 0.3  # it was the lease, not the link closing
+        finally:
+            child.send_signal(signal.SIGCONT)
+            reap(child)
+
+
+STOPPABLE = """
+    import sys, time
+    from craterhaul.bus import BusConfig, install_stop_handlers, open_bus
+    port, mission = int(sys.argv[1]), sys.argv[2]
+    with open_bus(BusConfig.for_process("ground", port, mission)) as bus:
+        stop = install_stop_handlers(bus)
+        bus.subscribe_callback(bus.topics.everything(), lambda sample: None)
+        bus.presence()
+        commands = bus.subscribe(bus.topics.control())
+        print("ready", flush=True)
+        deadline = time.monotonic() + 30
+        while not stop.is_set() and time.monotonic() < deadline:
+            commands.recv(None if sys.argv[3] == "forever" else 1.0)
+    sys.exit(0 if stop.is_set() else 3)
+"""
+
+CRASHING = """
+    import sys
+    from craterhaul.bus import BusConfig, open_bus
+    port, mission = int(sys.argv[1]), sys.argv[2]
+    with open_bus(BusConfig.for_process("ground", port, mission)) as bus:
+        bus.subscribe_callback(bus.topics.everything(), lambda sample: None)
+        bus.presence()
+        print("ready", flush=True)
+        raise RuntimeError("node crashed")
+"""
+
+
+@pytest.mark.parametrize("wait", ["forever", "bounded"])
+def test_a_subscribing_process_exits_promptly_on_sigterm(wait: str) -> None:
+    port, name = free_port(), mission()
+    with open_bus(BusConfig.for_process("plant", port, name)) as bus:
+        presence = bus.presence()
+        child = spawn(STOPPABLE, port, name, wait)
+        try:
+            wait_line(child, "ready")
+            assert presence.wait_for(["ground"], 10.0)
+            started = time.monotonic()
+            child.send_signal(signal.SIGTERM)
+            assert child.wait(timeout=3) == 0
+            assert time.monotonic() - started < 3
+            assert presence.wait_for(["ground"], 2.0, alive=False)  # it closed its session, no orphan token
+        finally:
+            reap(child)
+
+
+def test_a_crashing_process_with_a_callback_subscriber_still_exits() -> None:
+    port, name = free_port(), mission()
+    child = spawn(CRASHING, port, name)
+    try:
+        wait_line(child, "ready")
+        assert child.wait(timeout=5) == 1  # the exception propagated and the process ended
+    finally:
+        reap(child)
+
+
+def test_close_is_idempotent() -> None:
+    bus = open_bus(BusConfig.for_process("plant", free_port(), mission()))
+    subscription = bus.subscribe(bus.topics.truth())
+    bus.close()
+    bus.close()
+    assert bus.session.is_closed()
+    assert subscription.recv(0.05) is None
