@@ -85,6 +85,36 @@ class PlantTruth:
 
 
 @dataclass
+class RobotInput:
+    """Plant -> robot, once per lockstep frame: the robot's sensors and its peers' status.
+
+    In SIL the plant also stands in for the team's radio: each robot's status from frame k-1 reaches
+    its peers with frame k, exactly as in the in-process run, so both give the same results.
+    """
+
+    sensors: SensorFrame
+    peers: list[RobotStatus]
+
+
+@dataclass
+class RobotOutput:
+    """Robot -> plant (and recorder), answering one frame: the command and the robot's status."""
+
+    command: ActuatorCommand
+    status: RobotStatus
+    events: list[list[str]] = field(default_factory=list)  # [severity, text] since the last frame
+
+
+@dataclass
+class Control:
+    """Ground -> everyone: `start` the mission, or `stop` it (with the reason and the result)."""
+
+    action: str
+    reason: str = ""
+    success: bool = False
+
+
+@dataclass
 class TeamGoal:
     """The ground station's goal for the team: the payload's goal and the hop plan, if any."""
 
@@ -100,11 +130,31 @@ def encode(message: Any) -> bytes:
     return json.dumps(dataclasses.asdict(message), separators=(",", ":")).encode()
 
 
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Rebuild a message dataclass (nested ones included) from plain data."""
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        kind, value = hints[f.name], data[f.name]
+        if dataclasses.is_dataclass(kind) and isinstance(value, dict):
+            value = from_dict(kind, value)
+        elif typing.get_origin(kind) is list:
+            (item,) = typing.get_args(kind)
+            if dataclasses.is_dataclass(item):
+                value = [from_dict(item, v) for v in value]
+        values[f.name] = value
+    return cls(**values)
+
+
 def decode(cls: type, payload: bytes | str) -> Any:
-    return cls(**json.loads(payload))
+    return from_dict(cls, json.loads(payload))
 
 
 def _schema_of(kind: Any) -> dict[str, Any]:
+    if dataclasses.is_dataclass(kind):
+        return json_schema(kind)
     origin = typing.get_origin(kind)
     if origin in (types.UnionType, typing.Union):
         options = [k for k in typing.get_args(kind) if k is not type(None)]

@@ -71,6 +71,30 @@ class RobotFlightSoftware:
         self.settled_since_s: float | None = None
         self.events: list[tuple[str, str]] = []  # (severity, text) since the last step
         self.hop_solve_times: list[float] = []
+        self.impulse_used_n_s = 0.0           # integral of |T| dt: the fuel spent
+        self.operator_holding = False
+        self.aborted = False
+        self.settle_s = profile.hop.settle_s
+        self.max_attempts = profile.hop.max_attempts
+
+    # ------------------------------------------------------------------------------------------
+    # Operator requests (from MAVLink commands); they take effect at the next safe point.
+
+    def operator_hold(self, holding: bool) -> None:
+        """HOLD: stay gripped once the current hop (if any) has landed. RESUME clears it."""
+        self.operator_holding = holding
+        self._event("INFO", f"robot {self.robot}: operator {'hold' if holding else 'resume'}")
+
+    def abort(self) -> None:
+        """ABORT: land and grip, then stay gripped for good (SAFE)."""
+        self.aborted = True
+        self._event("WARNING", f"robot {self.robot}: abort commanded")
+
+    def set_tunable(self, name: str, value: float) -> None:
+        if name == "HOP_SETTLE_S":
+            self.settle_s = float(value)
+        elif name == "HOP_ATTEMPTS":
+            self.max_attempts = int(value)
 
     # ------------------------------------------------------------------------------------------
 
@@ -134,19 +158,26 @@ class RobotFlightSoftware:
 
         grip_action = "keep"
         mode = self.mode
-        if mode in ("GRIPPED", "HOLD") and not links_ok:
-            if mode != "HOLD":
-                self._event("WARNING", f"robot {self.robot}: link lost, holding")
+        if mode in ("GRIPPED", "HOLD") and self.aborted:
+            self._event("CRITICAL", f"robot {self.robot}: aborted, gripped and staying")
+            self._enter("SAFE", now)
+        elif mode in ("GRIPPED", "HOLD") and (not links_ok or self.operator_holding):
+            reason = "operator hold" if self.operator_holding else "link lost"
+            if mode != "HOLD" or reason != self.hold_reason:
+                self._event("WARNING", f"robot {self.robot}: {reason}, holding")
+            self.hold_reason = reason
             self._enter("HOLD", now)
-        elif mode == "HOLD" and links_ok:
-            self._event("INFO", f"robot {self.robot}: links back, resuming")
+        elif mode == "HOLD" and links_ok and not self.operator_holding:
+            self._event("INFO", f"robot {self.robot}: {self.hold_reason} cleared, resuming")
+            self.hold_reason = ""
             self._enter("GRIPPED", now)
 
         if self.mode == "GRIPPED":
             self.thrust = np.zeros(3)
             hops = [peers[i].hops_done if i in peers else 0 for i in range(self.gait.robots)]
             hops[self.robot] = self.hops_done
-            others_engaged = all(peers[i].grip_state == ENGAGED for i in peers
+            # Interlock: release only when every other live robot reports ENGAGED (no report: not engaged).
+            others_engaged = all(i in peers and peers[i].grip_state == ENGAGED for i in range(self.gait.robots)
                                  if i != self.robot and (alive is None or alive[i]))
             if self.gait.finished(hops):
                 self._event("INFO", f"robot {self.robot}: mission complete")
@@ -154,7 +185,7 @@ class RobotFlightSoftware:
             elif self.gait.is_turn(self.robot, hops, alive) and others_engaged and grip_state == ENGAGED:
                 if self.settled_since_s is None:
                     self.settled_since_s = now
-                if now - self.settled_since_s >= self.profile.hop.settle_s:
+                if now - self.settled_since_s >= self.settle_s:
                     grip_action, self.engage_commanded = "release", False
                     self._enter("RELEASING", now)
             else:
@@ -193,7 +224,7 @@ class RobotFlightSoftware:
                 self.attempts += 1
                 self._event("WARNING", f"robot {self.robot}: grip failed at hop {self.hops_done + 1} "
                                        f"(attempt {self.attempts})")
-                if self.attempts >= self.profile.hop.max_attempts:
+                if self.attempts >= self.max_attempts:
                     self._event("CRITICAL", f"robot {self.robot}: {self.attempts} failed grips, SAFE")
                     grip_action, self.engage_commanded = "engage", True
                     self._enter("SAFE", now)
@@ -202,11 +233,13 @@ class RobotFlightSoftware:
                     self._enter("THRUSTING", now)
                 else:
                     self._enter("SAFE", now)
-        elif self.mode in ("SAFE", "DONE", "HOLD"):
+        if self.mode in ("GRIPPED", "SAFE", "DONE", "HOLD"):
             self.thrust = np.zeros(3)
-            if grip_state != ENGAGED and self.mode != "HOLD":
+            if grip_state == RELEASED and grip_action == "keep":
+                # The spines slipped off (or never caught): keep trying to grip where it stands.
                 grip_action, self.engage_commanded = "engage", True
 
+        self.impulse_used_n_s += math.sqrt(float(self.thrust @ self.thrust)) * self.dt
         command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=self.thrust.tolist(), grip=grip_action)
         status = RobotStatus(robot=self.robot, time_s=now, mode=self.mode, grip_state=grip_state,
                              hops_done=self.hops_done, position=estimator.ekf.x[:3].tolist(),
