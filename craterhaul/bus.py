@@ -28,8 +28,8 @@ ROOT = "craterhaul"
 
 # A local-only sample with this attachment wakes a blocked receive; real traffic never carries it.
 _WAKE = b"\x00craterhaul-wake"
-# How often the watchdog looks at receive deadlines: the timeout granularity of `recv(timeout_s)`.
-_WATCHDOG_PERIOD_S = 0.002
+# The longest the watchdog sleeps: how late a stop request may wake a blocked receive.
+_WATCHDOG_MAX_SLEEP_S = 0.05
 _FIFO_CAPACITY = 4096
 _FORBIDDEN_IN_NAMES = set("/*$?#")
 
@@ -241,39 +241,63 @@ class Subscription:
 
 
 class _Watchdog(threading.Thread):
-    """Wakes receives whose deadline passed. One daemon thread per bus, started on first use."""
+    """Wakes receives whose deadline passed. One daemon thread per bus, started on first use.
+
+    It sleeps until the earliest deadline (at most `_WATCHDOG_MAX_SLEEP_S`, so a stop flag is seen),
+    and is woken early only when a receive brings a deadline earlier than the one it sleeps for. In
+    lockstep every new deadline is later than the last, so it wakes about once per timeout, not per
+    sample: a fixed 2 ms tick cost the floor about 10% (GIL hand-offs in four processes on two cores).
+    """
 
     def __init__(self, bus: Bus) -> None:
         super().__init__(name="craterhaul-bus-watchdog", daemon=True)
         self._bus = weakref.ref(bus)
         self._watched: set[Subscription] = set()
         self._lock = threading.Lock()
-        self._stop_event = threading.Event()
+        self._wakeup = threading.Event()
+        self._stopping = False
+        self._sleeping_until = float("inf")
 
     def watch(self, subscription: Subscription) -> None:
         if subscription not in self._watched:
             with self._lock:
                 self._watched.add(subscription)
+        deadline = subscription.deadline
+        if deadline is not None and deadline < self._sleeping_until:
+            self._wakeup.set()  # never called from a signal handler: Event.set takes a lock
 
     def unwatch(self, subscription: Subscription) -> None:
         with self._lock:
             self._watched.discard(subscription)
 
     def stop(self) -> None:
-        self._stop_event.set()
+        self._stopping = True
+        self._wakeup.set()
 
     def run(self) -> None:
-        while not self._stop_event.wait(_WATCHDOG_PERIOD_S):
+        while not self._stopping:
+            # While scanning, any new deadline wakes the next wait at once (it may not be in the scan).
+            self._sleeping_until = float("inf")
             bus = self._bus()
             if bus is None or bus.closed:
                 return
             now = time.monotonic()
             with self._lock:
-                due = [s for s in self._watched if s.deadline is not None and (now >= s.deadline or bus.stop_requested)]
-            for subscription in due:
-                subscription.deadline = None  # one wake per wait
-                bus._wake(subscription)
+                waiting = [s for s in self._watched if s.deadline is not None]
+            earliest = now + _WATCHDOG_MAX_SLEEP_S
+            for subscription in waiting:
+                deadline = subscription.deadline
+                if deadline is None:
+                    continue
+                if now >= deadline or bus.stop_requested:
+                    subscription.deadline = None  # one wake per wait
+                    bus._wake(subscription)
+                else:
+                    earliest = min(earliest, deadline)
             del bus
+            self._sleeping_until = earliest
+            self._wakeup.wait(max(0.0, earliest - time.monotonic()))
+            self._wakeup.clear()  # a set() racing this is covered: the next scan sees its deadline
 
 
 class CallbackSubscription:
