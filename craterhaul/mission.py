@@ -16,9 +16,8 @@ import numpy as np
 from craterhaul.messages import RobotStatus
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
-from fsw.hop import HopOptimizer
-from sim_hil.model import PhysicalConstants
 from sim_hil.plant import Plant
+from sim_hil.statics import initial_robot_positions
 
 # After the last hop the payload is watched until it rests (or this long) before it is measured.
 SETTLE_LIMIT_S = 30.0
@@ -38,19 +37,54 @@ class MissionResult:
     events: list[tuple[float, int, str, str]] = field(default_factory=list)
 
 
-def make_flight_software(profile: Profile, plant: Plant) -> list[RobotFlightSoftware]:
-    constants = PhysicalConstants.from_profile(profile)
-    robots = []
-    for i in range(profile.robots.count):
-        optimizer = HopOptimizer(constants, profile.robots.thrust_max_n, profile.hop.duration_s,
-                                 profile.hop.intervals, profile.hop.clearance_m)
-        initial = plant.dynamics.view("r")[0, i].copy()
-        robots.append(RobotFlightSoftware(profile, i, initial, optimizer))
-    return robots
+def make_flight_software(profile: Profile) -> list[RobotFlightSoftware]:
+    starts = initial_robot_positions(profile)
+    return [RobotFlightSoftware(profile, i, starts[i]) for i in range(profile.robots.count)]
+
+
+class MissionJudge:
+    """Decides, frame by frame, when a mission is over and whether it succeeded.
+
+    Fed the same facts in one process and in the SIL ground station: the sim time, the payload's
+    in-plane speed, how many robots the plant says are released, and the robots' statuses. The
+    mission is complete when every robot is DONE and the payload has then come to rest (or
+    `SETTLE_LIMIT_S` passed); it fails when a robot is SAFE, a robot is lost, or time runs out.
+    """
+
+    def __init__(self, profile: Profile, frame_period: float):
+        self.profile = profile
+        self.frame_period = frame_period
+        self.max_released = 0
+        self.finished = False
+        self.over = False
+        self.reason = ""
+        self._still_frames = 0
+        self._settle_until_s = float("inf")
+
+    def observe(self, time_s: float, payload_speed: float, released: int, modes: list[str],
+                robots_lost: int = 0) -> bool:
+        """Take one frame's facts; True once the mission is over (then see `finished`, `reason`)."""
+        self.max_released = max(self.max_released, released)
+        if not self.finished and modes and all(mode == "DONE" for mode in modes):
+            self.finished = True
+            self._settle_until_s = time_s + SETTLE_LIMIT_S
+        if self.finished:
+            # Measure the payload where it comes to rest, not while it still swings.
+            self._still_frames = self._still_frames + 1 if payload_speed < REST_SPEED_M_S else 0
+            if self._still_frames * self.frame_period >= 1.0 or time_s >= self._settle_until_s:
+                self.over, self.reason = True, "complete"
+        elif "SAFE" in modes:
+            self.over, self.reason = True, "a robot is SAFE"
+        elif robots_lost:
+            self.over, self.reason = True, f"{robots_lost} robot(s) lost"
+        elif time_s >= self.profile.mission.time_limit_s:
+            self.over, self.reason = True, "time limit"
+        return self.over
 
 
 def summarise(profile: Profile, payload_final, hops: int, max_released: int, sim_time: float,
               wall_time: float, finished: bool) -> dict:
+    """The summary both `simulate` and `sil` write (summary.json)."""
     goal = list(profile.payload.goal)
     error = float(np.linalg.norm(np.asarray(payload_final[:2]) - np.asarray(goal[:2])))
     return {"profile": profile.mission.name, "payload_final": [float(v) for v in payload_final], "goal": goal,
@@ -63,16 +97,14 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
                 record_every: int = 10) -> MissionResult:
     began = time.perf_counter()
     plant = Plant(profile)
-    robots = make_flight_software(profile, plant)
+    robots = make_flight_software(profile)
     frames = plant.sense_initial()
     statuses: dict[int, RobotStatus] = {}
-    limit_frames = int(profile.mission.time_limit_s / plant.frame_period)
+    judge = MissionJudge(profile, plant.frame_period)
     times, robot_positions, payload_positions, phis, holds, tensions, modes = [], [], [], [], [], [], []
     events: list[tuple[float, int, str, str]] = []
-    max_released = 0
-    finished = False
-    still_frames, settle_until = 0, limit_frames
-    for frame_index in range(limit_frames):
+    frame_index = 0
+    while True:
         commands, new_statuses = [], {}
         for robot, frame in zip(robots, frames, strict=True):
             command, status = robot.step(frame, statuses)
@@ -82,7 +114,6 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
                 events.append((frame.time_s, robot.robot, severity, text))
         statuses = new_statuses
         frames = plant.step(commands)
-        max_released = max(max_released, plant.released_count)
         if frame_index % record_every == 0:
             truth = plant.truth()
             times.append(truth.time_s)
@@ -92,22 +123,16 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
             holds.append(truth.hold)
             tensions.append(truth.tensions_n)
             modes.append([s.mode for s in statuses.values()])
-        if all(robot.mode == "DONE" for robot in robots) and not finished:
-            finished = True
-            settle_until = frame_index + int(SETTLE_LIMIT_S / plant.frame_period)
-        if finished:
-            # Measure the payload where it comes to rest, not while it still swings.
-            speed = float(np.linalg.norm(plant.dynamics.view("V")[0, :2]))
-            still_frames = still_frames + 1 if speed < REST_SPEED_M_S else 0
-            if still_frames * plant.frame_period >= 1.0 or frame_index >= settle_until:
-                break
-        if any(robot.mode == "SAFE" for robot in robots):
-            break
         if progress is not None and frame_index % 500 == 0:
             progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position)
+        frame_index += 1
+        speed = float(np.linalg.norm(plant.dynamics.view("V")[0, :2]))
+        if judge.observe(plant.time_s, speed, plant.released_count, [r.mode for r in robots]):
+            break
     truth = plant.truth()
-    summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), max_released,
-                        truth.time_s, time.perf_counter() - began, finished)
+    summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), judge.max_released,
+                        truth.time_s, time.perf_counter() - began, judge.finished)
+    summary["end"] = judge.reason
     summary["failed_grips"] = int(sum(r.failed_grips for r in robots))
     solve_times = [t for r in robots for t in r.hop_solve_times]
     summary["hop_solve_ms_median"] = float(np.median(solve_times) * 1e3) if solve_times else None

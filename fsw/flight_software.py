@@ -73,6 +73,7 @@ class RobotFlightSoftware:
         self.hop_solve_times: list[float] = []
         self.impulse_used_n_s = 0.0           # integral of |T| dt: the fuel spent
         self.operator_holding = False
+        self.last_time_s = 0.0
         self.aborted = False
         self.settle_s = profile.hop.settle_s
         self.max_attempts = profile.hop.max_attempts
@@ -136,7 +137,7 @@ class RobotFlightSoftware:
     def step(self, frame: SensorFrame, peers: dict[int, RobotStatus], links_ok: bool = True,
              alive: list[bool] | None = None) -> tuple[ActuatorCommand, RobotStatus]:
         """One tick: sense, estimate, decide. `peers` holds the other robots' latest status."""
-        now = frame.time_s
+        now = self.last_time_s = frame.time_s
         estimator = self.estimator
         anchored = self.grip.state == ENGAGED and self.mode in ("GRIPPED", "HOLD", "SAFE", "DONE")
         if anchored:

@@ -18,7 +18,7 @@ from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame
 from craterhaul.profile import Profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.model import PhysicalConstants
-from sim_hil.statics import formation_slots, node_positions_body, rest_penetration
+from sim_hil.statics import initial_robot_positions, node_positions_body, rest_penetration
 
 # Spines can catch only when the robot is touching the plane (z is the lowest point's height).
 CONTACT_HEIGHT_M = 0.005
@@ -77,12 +77,11 @@ class Plant:
     def _reset_state(self) -> None:
         d = self.dynamics
         start = np.asarray(self.profile.payload.start, dtype=float)
-        slots = formation_slots(start[:2], self.nodes, self.constants)
-        robot_height = -rest_penetration(self.constants.robot_mass, self.constants)
-        d.view("r")[0] = np.column_stack([slots, np.full(self.robots, robot_height)])
+        robots = initial_robot_positions(self.profile)
+        d.view("r")[0] = robots
         d.view("R")[0] = [start[0], start[1], -rest_penetration(self.constants.payload_mass, self.constants)]
         d.view("hold")[0] = 1.0
-        d.anchor[0] = slots
+        d.anchor[0] = robots[:, :2]
         d.nodes[0] = self.nodes
         d.constants[0] = self.constants.as_vector()
         for i in range(self.robots):

@@ -47,3 +47,15 @@ def formation_slots(payload_xy: np.ndarray, nodes: np.ndarray, constants: Physic
     directions = nodes / np.linalg.norm(nodes, axis=1, keepdims=True)
     reach = constants.tether_rest_length + stretches
     return np.asarray(payload_xy, dtype=float)[:2] + nodes + reach[:, None] * directions
+
+
+def initial_robot_positions(profile) -> np.ndarray:
+    """Where every robot starts (N x 3): gripped at its slot around the payload's start, resting on the plane.
+
+    The plant places the robots here and each robot's flight software starts its estimate here.
+    """
+    constants = PhysicalConstants.from_profile(profile)
+    nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
+    slots = formation_slots(np.asarray(profile.payload.start)[:2], nodes, constants)
+    height = -rest_penetration(constants.robot_mass, constants)
+    return np.column_stack([slots, np.full(len(nodes), height)])

@@ -1,0 +1,37 @@
+"""Bus options shared by the SIL process commands (plant, fsw, ground, gcs)."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+from craterhaul.bus import DEFAULT_PORT, BusConfig
+from craterhaul.errors import UserError
+
+_ENDPOINT = re.compile(r"^(tcp|udp)/[^:/\s]+:\d{1,5}$")
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="the plant's listening port on 127.0.0.1")
+    parser.add_argument("--mission-key", default="sil", help="key-expression prefix shared by one mission's processes")
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable)")
+
+
+def bus_config(args: argparse.Namespace, role: str) -> BusConfig:
+    if not 0 < args.port < 65536:
+        raise UserError(f"--port {args.port}: must be 1-65535")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", args.mission_key):
+        raise UserError(f"--mission-key {args.mission_key!r}: letters, digits, '.', '_' and '-' only")
+    for flag in ("listen", "connect"):
+        for endpoint in getattr(args, flag) or []:
+            if not _ENDPOINT.match(endpoint):
+                raise UserError(f"--{flag} {endpoint!r}: must look like tcp/HOST:PORT")
+    config = BusConfig.for_process(role, port=args.port, mission=args.mission_key)
+    if args.listen is not None:
+        config.listen = list(args.listen)
+    if args.connect is not None:
+        config.connect = list(args.connect)
+    return config

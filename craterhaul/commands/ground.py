@@ -1,0 +1,25 @@
+"""`craterhaul ground PROFILE --out DIR`: the ground station process (supervision and recording)."""
+
+from __future__ import annotations
+
+import argparse
+
+from craterhaul.commands._bus_args import add_bus_arguments, bus_config
+from craterhaul.output import prepare_output_directory
+from craterhaul.profile import load_profile
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("profile", help="mission profile (TOML)")
+    parser.add_argument("--out", required=True, help="directory for run.mcap and summary.json")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    profile = load_profile(args.profile)
+    config = bus_config(args, "ground")
+    out = prepare_output_directory(args.out)
+    from ground.node import run_ground_node
+
+    return run_ground_node(profile, config, out, progress=not args.quiet)

@@ -1,0 +1,105 @@
+"""`craterhaul sil PROFILE --out DIR`: a whole mission as separate OS processes over Zenoh.
+
+Starts the plant, one flight-software process per robot and the ground station, waits for the
+ground station to judge the mission, then stops the rest. Exit 0 on mission success, 1 on failure,
+2 on bad input. Ctrl-C or SIGTERM stops every process within seconds; the ground station still
+finishes run.mcap. Each process's stderr goes to DIR/logs/ROLE.log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from craterhaul.output import prepare_output_directory
+from craterhaul.profile import load_profile
+
+STOP_GRACE_S = 4.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("profile", help="mission profile (TOML)")
+    parser.add_argument("--out", required=True, help="directory for run.mcap, summary.json and logs/")
+    parser.add_argument("--realtime", action="store_true", help="pace the plant to the wall clock")
+    parser.add_argument("--port", type=int, default=0, help="the plant's port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    """Linux: a child gets SIGTERM if `craterhaul sil` itself dies, so no process is orphaned."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def run(args: argparse.Namespace) -> int:
+    profile_path = Path(args.profile)
+    profile = load_profile(profile_path)  # bad input stops here, before anything starts
+    out = prepare_output_directory(args.out)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    port = args.port or free_port()
+    mission_key = f"m{os.getpid()}"
+    common = ["--port", str(port), "--mission-key", mission_key]
+    python = [sys.executable, "-m", "craterhaul.cli"]
+    children: dict[str, subprocess.Popen] = {}
+    log_files = []
+
+    def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
+        log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
+        log_files.append(log)
+        children[role] = subprocess.Popen([*python, *arguments, *common], stdin=subprocess.DEVNULL,
+                                          stdout=None if to_terminal else log,
+                                          stderr=None if to_terminal else log, preexec_fn=_die_with_parent)
+
+    stopping = {"signal": None}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stopping["signal"] = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
+        for robot in range(profile.robots.count):
+            start(f"robot/{robot}", ["fsw", str(profile_path), "--robot", str(robot)])
+        start("ground", ["ground", str(profile_path), "--out", str(out), *(["--quiet"] if args.quiet else [])],
+              to_terminal=True)
+        ground = children["ground"]
+        # The ground station judges the mission (it sees any other process go through liveliness).
+        while ground.poll() is None and stopping["signal"] is None:
+            time.sleep(0.05)
+        if stopping["signal"] is not None:
+            print("craterhaul sil: stopping every process", file=sys.stderr, flush=True)
+    finally:
+        for child in children.values():
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for child in children.values():
+            try:
+                child.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        for log in log_files:
+            log.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if stopping["signal"] is not None:
+        return 130 if stopping["signal"] == signal.SIGINT else 143
+    code = children["ground"].returncode
+    return code if code in (0, 1) else 1

@@ -1,0 +1,82 @@
+"""One robot's flight-software process: the pure `RobotFlightSoftware` wrapped in a Zenoh node.
+
+Per lockstep frame: receive `RobotInput` (sensors and peers' status) from the plant, step the flight
+software, answer with `RobotOutput`, and send MAVLink telemetry down to the ground. A frame it has
+already answered (a resend) gets the same answer again and is never stepped twice. Liveliness tells
+it when the ground or a peer is gone: then the executive holds.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
+from craterhaul.messages import RobotInput, RobotOutput, decode, encode
+from craterhaul.profile import Profile
+from fsw.flight_software import RobotFlightSoftware
+from fsw.grip_sensing import ENGAGED
+from fsw.link import RobotLink
+from sim_hil.statics import initial_robot_positions
+
+# A robot that hears nothing from the plant for this long decides the plant is gone.
+PLANT_SILENCE_S = 10.0
+
+
+def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
+    stop = install_stop_handlers()
+    fsw = RobotFlightSoftware(profile, robot, initial_robot_positions(profile)[robot])
+    link = RobotLink(fsw, signing_key, start_timestamp=int((time.time() - 1420070400) * 1e5))
+    team = profile.robots.count
+    with Bus(config, announce=False) as bus:
+        install_stop_handlers(bus)
+        topics = bus.topics
+        presence = bus.presence()
+        inputs = bus.subscribe(topics.sensor(robot))
+        uplink = bus.subscribe(topics.mavlink_up(robot))
+        reply_key, down_key = topics.command(robot), topics.mavlink_down(robot)
+        bus.announce()  # subscribers first: the plant takes our token as "ready"
+        last_frame, last_reply = -1, b""
+        seen_peers: set[int] = set()
+        heard_at = time.monotonic()
+        while not stop.is_set() and not bus.stop_requested:
+            sample = inputs.recv(timeout_s=0.2)
+            while True:  # operator commands, whenever they come
+                up = uplink.try_recv()
+                if up is None:
+                    break
+                for reply in link.handle(payload_of(up), fsw_time(fsw)):
+                    bus.put(down_key, reply)
+            if sample is None:
+                if time.monotonic() - heard_at > PLANT_SILENCE_S and not presence.alive("plant"):
+                    print(f"robot {robot}: plant gone, exiting", file=sys.stderr)
+                    return 1
+                continue
+            heard_at = time.monotonic()
+            message = decode(RobotInput, payload_of(sample))
+            frame = message.sensors
+            if frame.frame <= last_frame:
+                bus.put(reply_key, last_reply)  # a resend: answer again, never step twice
+                continue
+            peers = {status.robot: status for status in message.peers}
+            seen_peers.update(peers)
+            alive = [presence.alive(robot_role(i)) for i in range(team)]
+            alive[robot] = True
+            # A peer that was part of the team and is gone, or a lost ground station: hold.
+            links_ok = presence.alive("ground") and all(alive[i] for i in seen_peers)
+            command, status = fsw.step(frame, peers, links_ok=links_ok, alive=alive)
+            events = fsw.take_events()
+            last_frame = frame.frame
+            last_reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
+            bus.put(reply_key, last_reply)
+            not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != ENGAGED]
+            reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
+            snapshot = link.snapshot(not not_engaged, reason, frame, events)
+            for telemetry in link.telemetry(frame.time_s, snapshot):
+                bus.put(down_key, telemetry)
+    return 0
+
+
+def fsw_time(fsw: RobotFlightSoftware) -> float:
+    """The robot's notion of now: the sim time of its last frame (commands are stamped with it)."""
+    return fsw.last_time_s

@@ -1,0 +1,107 @@
+"""The plant process: the pure `Plant` wrapped in a Zenoh node that steps the world in lockstep.
+
+Per frame k the plant sends every live robot its `RobotInput` (sensors of frame k and the peers'
+status from frame k-1) and the `PlantTruth`, then waits until every live robot has answered frame k.
+An answer for an older frame is a repeat and is counted and dropped; a robot that stays silent gets
+its frame again (counted as lost), and one whose liveliness token is gone leaves the team: its
+thrusters stop and its spines stay as they are. `--realtime` paces frames to the wall clock.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
+from craterhaul.messages import ActuatorCommand, Control, RobotInput, RobotOutput, decode, encode
+from craterhaul.profile import Profile
+from sim_hil.plant import Plant
+
+# How long the plant waits for a robot's answer before sending its frame again.
+RESEND_AFTER_S = 0.5
+START_TIMEOUT_S = 60.0
+
+
+@dataclass
+class LockstepCounters:
+    frames: int = 0
+    repeated_replies: int = 0
+    lost_frames: int = 0
+    robots_lost: int = 0
+
+
+def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) -> int:
+    stop = install_stop_handlers()
+    plant = Plant(profile)
+    team = profile.robots.count
+    counters = LockstepCounters()
+    with Bus(config, announce=False) as bus:
+        install_stop_handlers(bus)
+        topics = bus.topics
+        presence = bus.presence()
+        replies = bus.subscribe(topics.command("*"))
+        control = bus.subscribe(topics.control())
+        bus.announce()
+        # Wait for the ground's start (it sends it once every robot and the recorder are up).
+        began = time.monotonic()
+        while not stop.is_set():
+            sample = control.recv(timeout_s=0.2)
+            if sample is not None and decode(Control, payload_of(sample)).action == "start":
+                break
+            if time.monotonic() - began > START_TIMEOUT_S:
+                print("plant: no start from the ground station", file=sys.stderr)
+                return 1
+        members = [i for i in range(team) if presence.alive(robot_role(i))]
+        statuses = {}
+        frames = plant.sense_initial()
+        sensor_keys = [topics.sensor(i) for i in range(team)]
+        truth_key = topics.truth()
+        wall_start = time.monotonic()
+        idle = [ActuatorCommand(robot=i, frame=0, thrust=[0.0, 0.0, 0.0]) for i in range(team)]
+        while not stop.is_set() and not bus.stop_requested:
+            frame = plant.frame
+            members = [i for i in members if presence.alive(robot_role(i))]
+            counters.robots_lost = team - len(members)
+            bus.put(truth_key, encode(plant.truth()))
+            for i in members:
+                peers = [statuses[j] for j in members if j != i and j in statuses]
+                bus.put(sensor_keys[i], encode(RobotInput(sensors=frames[i], peers=peers)))
+            answers: dict[int, RobotOutput] = {}
+            sent_at = time.monotonic()
+            while not stop.is_set() and set(members) - set(answers):
+                sample = replies.recv(timeout_s=0.05)
+                if sample is None:
+                    members = [i for i in members if presence.alive(robot_role(i))]
+                    if time.monotonic() - sent_at > RESEND_AFTER_S:
+                        for i in set(members) - set(answers):
+                            peers = [statuses[j] for j in members if j != i and j in statuses]
+                            bus.put(sensor_keys[i], encode(RobotInput(sensors=frames[i], peers=peers)))
+                            counters.lost_frames += 1
+                        sent_at = time.monotonic()
+                    continue
+                output = decode(RobotOutput, payload_of(sample))
+                if output.command.frame != frame or output.command.robot in answers:
+                    counters.repeated_replies += 1
+                    continue
+                answers[output.command.robot] = output
+            if stop.is_set():
+                break
+            for i, output in answers.items():
+                statuses[i] = output.status
+            for i in set(statuses) - set(members):
+                del statuses[i]
+            commands = [answers[i].command if i in answers else idle[i] for i in range(team)]
+            frames = plant.step(commands)
+            counters.frames += 1
+            while (sample := control.try_recv()) is not None:
+                if decode(Control, payload_of(sample)).action == "stop":
+                    stop.set()
+            if realtime:
+                ahead = wall_start + plant.time_s - time.monotonic()
+                if ahead > 0:
+                    time.sleep(ahead)
+        bus.put(truth_key, encode(plant.truth()))
+        print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
+              f"repeated replies dropped, {counters.robots_lost} robots lost", file=sys.stderr)
+    return 0
