@@ -27,6 +27,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import zenoh  # noqa: E402
+
 from craterhaul.bus import BusConfig, Subscription, open_bus, payload_of, robot_role  # noqa: E402
 
 FRAME_BYTES = 300
@@ -76,9 +78,9 @@ def machine() -> dict:
     }
 
 
-def run_robot(robot: int, port: int, mission: str, mode: str, lowlatency: bool) -> None:
+def run_robot(robot: int, port: int, mission: str, mode: str, lowlatency: bool, lease_ms: int) -> None:
     """A robot that answers each frame with a reply carrying the frame's number; b'stop' ends it."""
-    config = BusConfig.for_process(robot_role(robot), port, mission, lowlatency=lowlatency)
+    config = BusConfig.for_process(robot_role(robot), port, mission, lowlatency=lowlatency, lease_ms=lease_ms)
     with open_bus(config, announce=False) as bus:
         sensor = bus.subscribe(bus.topics.sensor(robot))
         reply_key = bus.topics.command(robot)
@@ -107,6 +109,7 @@ def measure_floor(
     receive_mode: str = "timed",
     lowlatency: bool = True,
     warmup_steps: int = 200,
+    lease_ms: int = 1000,
 ) -> dict:
     """Run the floor in fresh processes and return its figures (steps/s per repeat and median, round
     trip median and p99 in microseconds, the machine)."""
@@ -114,19 +117,21 @@ def measure_floor(
         raise ValueError(f"receive_mode must be one of {RECEIVE_MODES}")
     port = free_port()
     mission = f"floor{uuid.uuid4().hex[:8]}"
-    config = BusConfig.for_process("plant", port, mission, lowlatency=lowlatency)
+    config = BusConfig.for_process("plant", port, mission, lowlatency=lowlatency, lease_ms=lease_ms)
     children: list[subprocess.Popen] = []
     with open_bus(config) as bus:
         topics = bus.topics
         replies = bus.subscribe(topics.command("*"))
         sensor_keys = [topics.sensor(robot) for robot in range(robots)]
-        presence = bus.presence()
+        left: list[str] = []  # roles that dropped out: a lease lost under CPU starvation shows here
+        presence = bus.presence(lambda role, alive: None if alive else left.append(role))
         try:
             for robot in range(robots):
                 children.append(
                     subprocess.Popen(
                         [sys.executable, __file__, "--as-robot", str(robot), "--port", str(port), "--mission", mission,
-                         "--receive", receive_mode, "--transport", "lowlatency" if lowlatency else "default"]
+                         "--receive", receive_mode, "--transport", "lowlatency" if lowlatency else "default",
+                         "--lease-ms", str(lease_ms)]
                     )
                 )
             roles = [robot_role(robot) for robot in range(robots)]
@@ -146,7 +151,9 @@ def measure_floor(
                 for _ in range(robots):
                     sample = receive(replies, receive_mode)
                     if sample is None:
-                        raise RuntimeError(f"no reply to frame {frame_number} within {STEP_TIMEOUT_S} s")
+                        raise RuntimeError(
+                            f"no reply to frame {frame_number} within {STEP_TIMEOUT_S} s; roles that left: {left}"
+                        )
                     if int(payload_of(sample)[:12]) != frame_number:
                         raise RuntimeError(f"reply to another frame during frame {frame_number}")
 
@@ -192,19 +199,24 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--receive", nargs="+", default=["timed"], choices=RECEIVE_MODES)
     parser.add_argument("--transport", nargs="+", default=["lowlatency"], choices=("lowlatency", "default"))
+    parser.add_argument("--lease-ms", type=int, default=1000, help="Zenoh link lease (the SIL uses 1000)")
     parser.add_argument("--json", action="store_true", help="print one JSON object per run")
     parser.add_argument("--as-robot", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--mission", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    zenoh.try_init_log_from_env()  # RUST_LOG=info shows links closing (a lease lost under load)
     if args.as_robot is not None:
-        run_robot(args.as_robot, args.port, args.mission, args.receive[0], args.transport[0] == "lowlatency")
+        lowlatency = args.transport[0] == "lowlatency"
+        run_robot(args.as_robot, args.port, args.mission, args.receive[0], lowlatency, args.lease_ms)
         return
     printed_machine = False
     for transport in args.transport:
         for mode in args.receive:
             for robots in args.robots:
-                result = measure_floor(robots, args.steps, args.repeats, mode, transport == "lowlatency")
+                result = measure_floor(
+                    robots, args.steps, args.repeats, mode, transport == "lowlatency", lease_ms=args.lease_ms
+                )
                 if args.json:
                     print(json.dumps(result), flush=True)
                     continue

@@ -149,6 +149,9 @@ class BusConfig:
                 "period_max_ms": max(self.connect_retry_ms, 1000),
                 "period_increase_factor": 2,
             },
+            # Only the greater ZID of a pair opens the gossip link: without it both sides open at once
+            # and the loser's transport is torn down during mesh formation (logged as OpenSyn closes).
+            "scouting/gossip/autoconnect_strategy": {"peer": {"to_peer": "greater-zid", "to_router": "always"}},
             "transport/link/tx/lease": self.lease_ms,
             "transport/link/tx/keep_alive": 4,
             "transport/unicast/lowlatency": self.lowlatency,
