@@ -50,6 +50,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     view = TeamView(team)
     recorder = Recorder(out / "run.mcap", f"craterhaul/{config.mission}", MavlinkCodec(255, 190))
     lost: dict[int, float] = {}
+    lost_unix: dict[int, float] = {}
     began = time.monotonic()
     loss_reports: list[str] = []
 
@@ -73,6 +74,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         if not alive and role.startswith("robot/"):
             robot = int(role.split("/")[1])
             lost[robot] = time.monotonic()
+            lost_unix[robot] = time.time()
             message = f"ground: LOST robot {robot} (liveliness gone) at wall {time.monotonic() - began:.2f} s"
             loss_reports.append(message)
             print(message, file=sys.stderr, flush=True)
@@ -146,7 +148,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                             time.monotonic() - began, judge.finished and not lost)
         summary["end"] = judge.reason
         summary["robots_lost"] = sorted(lost)
+        summary["final_modes"] = {str(i): statuses[i].mode for i in sorted(statuses)}
         summary["loss_reports"] = loss_reports
+        summary["loss_detected_unix_s"] = {str(robot): t for robot, t in lost_unix.items()}
         summary["failed_grips"] = int(sum(getattr(s, "failed_grips", 0) for s in statuses.values()))
         summary["seed"] = profile.mission.seed
         summary["events_by_severity"] = {level: sum(1 for e in events if e[2] == level)

@@ -52,7 +52,11 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             if time.monotonic() - began > START_TIMEOUT_S:
                 print("plant: no start from the ground station", file=sys.stderr)
                 return 1
+        # The ground starts us once it sees the whole team; our own view may lag by a few ms.
+        presence.wait_for([robot_role(i) for i in range(team)], timeout_s=10.0)
         members = [i for i in range(team) if presence.alive(robot_role(i))]
+        if len(members) < team:
+            print(f"plant: starting without robots {sorted(set(range(team)) - set(members))}", file=sys.stderr)
         statuses = {}
         frames = plant.sense_initial()
         sensor_keys = [topics.sensor(i) for i in range(team)]

@@ -1,0 +1,223 @@
+"""The multi-process SIL, for real: separate processes over Zenoh on loopback (and across namespaces)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from craterhaul.commands.sil import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+PROFILES = ROOT / "mission_profiles"
+PYTHON = [sys.executable, "-m", "craterhaul.cli"]
+
+pytestmark = pytest.mark.slow
+
+
+def _short_profile(tmp_path: Path, name: str = "short", **overrides: str) -> Path:
+    """The climb-up profile with some lines replaced (key = value within its section)."""
+    text = (PROFILES / "climb_up_15deg.toml").read_text()
+    for key, value in overrides.items():
+        lines = text.splitlines()
+        lines = [f"{key} = {value}" if line.split("=")[0].strip() == key else line for line in lines]
+        text = "\n".join(lines) + "\n"
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def _ours_running(mission_key: str) -> list[str]:
+    result = subprocess.run(["pgrep", "-af", f"mission-key {mission_key}"], capture_output=True, text=True)
+    return [line for line in result.stdout.splitlines() if "pgrep" not in line]
+
+
+def _channel_payloads(path: Path, prefixes: tuple[str, ...]) -> dict[str, list[bytes]]:
+    payloads: dict[str, list[bytes]] = {}
+    with open(path, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            if channel.topic.startswith(prefixes):
+                payloads.setdefault(channel.topic, []).append(message.data)
+    return payloads
+
+
+def test_sil_climb_matches_the_in_process_run(tmp_path):
+    profile = PROFILES / "climb_down_15deg.toml"
+    simulated = subprocess.run([*PYTHON, "simulate", str(profile), "--out", str(tmp_path / "sim"), "--quiet"],
+                               capture_output=True, text=True, timeout=300)
+    assert simulated.returncode == 0, simulated.stderr
+    sil = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / "sil"), "--quiet"],
+                         capture_output=True, text=True, timeout=600)
+    assert sil.returncode == 0, sil.stdout + sil.stderr
+    in_process = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    multi = json.loads((tmp_path / "sil" / "summary.json").read_text())
+    assert multi["success"] and in_process["success"]
+    assert multi["hops"] == in_process["hops"]
+    distance = sum((a - b) ** 2 for a, b in zip(multi["payload_final"], in_process["payload_final"], strict=True))
+    assert distance**0.5 < 0.05
+    with open(tmp_path / "sil" / "run.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    topics = {channel.topic for channel in summary.channels.values()}
+    assert {"truth", "sensor/0", "command/2", "mavlink/down/0/HEARTBEAT", "mavlink/down/1/LOCAL_POSITION_NED"} <= topics
+    assert all(summary.schemas[c.schema_id].encoding == "jsonschema" for c in summary.channels.values())
+
+
+def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path):
+    profile = _short_profile(tmp_path, time_limit_s="12.0")
+    runs = []
+    for name in ("a", "b"):
+        result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / name), "--quiet"],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 1, result.stdout + result.stderr  # the time limit ends it: a failure
+        runs.append(_channel_payloads(tmp_path / name / "run.mcap", ("sensor/", "command/", "truth")))
+    first, second = runs
+    assert set(first) == set(second) and len(first) == 7
+    for topic in first:
+        # The ground stops the plant at the time limit; the last few frames may or may not be in.
+        common = min(len(first[topic]), len(second[topic]))
+        assert common > 400
+        assert first[topic][:common] == second[topic][:common], topic
+
+
+def _start(arguments: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([*PYTHON, *arguments], stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL)
+
+
+def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp_path):
+    profile = PROFILES / "climb_up_15deg.toml"
+    port, key = free_port(), f"kill{os.getpid()}"
+    common = ["--port", str(port), "--mission-key", key]
+    processes = {"plant": _start(["plant", str(profile), *common], tmp_path / "plant.log")}
+    for robot in range(3):
+        processes[f"robot{robot}"] = _start(["fsw", str(profile), "--robot", str(robot), *common],
+                                            tmp_path / f"robot{robot}.log")
+    processes["ground"] = _start(["ground", str(profile), "--out", str(tmp_path / "out"), *common],
+                                 tmp_path / "ground.log")
+    try:
+        # Wait for the climb to be under way (hops reported on the ground's progress line).
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            log = (tmp_path / "ground.log").read_text(errors="replace")
+            if "hops   4" in log or "hops   5" in log:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("the climb did not start: " + (tmp_path / "ground.log").read_text())
+        killed_at = time.time()
+        processes["robot1"].send_signal(signal.SIGKILL)
+        assert processes["ground"].wait(timeout=120) == 1
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.terminate()
+        for process in processes.values():
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["success"] is False and summary["robots_lost"] == [1]
+    assert summary["loss_detected_unix_s"]["1"] - killed_at < 1.0
+    assert summary["payload_y_at_loss"] - summary["payload_lowest_y_after_loss"] < 0.5
+    # The survivors went to HOLD: gripped, no hop.
+    assert summary["final_modes"]["0"] == "HOLD" and summary["final_modes"]["2"] == "HOLD"
+
+
+def test_sigterm_stops_every_process_and_leaves_a_finished_log(tmp_path):
+    profile = PROFILES / "climb_up_15deg.toml"
+    sil = subprocess.Popen([*PYTHON, "sil", str(profile), "--out", str(tmp_path), "--quiet"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    key = f"m{sil.pid}"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
+        time.sleep(0.2)
+    time.sleep(8.0)  # let the mission run a while
+    assert len(_ours_running(key)) == 5  # plant, 3 robots, ground
+    stopped_at = time.monotonic()
+    sil.send_signal(signal.SIGTERM)
+    sil.wait(timeout=10)
+    assert time.monotonic() - stopped_at < 5.0
+    assert sil.returncode == 143
+    assert _ours_running(key) == []
+    with open(tmp_path / "run.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()  # the seeking reader: needs a finished file
+    assert summary is not None and summary.statistics.message_count > 100
+
+
+def _netns_available() -> str | None:
+    if shutil.which("ip") is None:
+        return "no ip command"
+    if os.geteuid() != 0:
+        return "not root"
+    probe = subprocess.run(["ip", "netns", "add", "chprobe"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        return f"the machine refuses network namespaces ({probe.stderr.strip()})"
+    subprocess.run(["ip", "netns", "del", "chprobe"], capture_output=True)
+    return None
+
+
+@pytest.mark.skipif(_netns_available() is not None, reason=str(_netns_available()))
+def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
+    """Each robot in its own namespace behind a veth pair: the team really crosses a network."""
+    tag = f"{os.getpid() % 10000}"
+    namespaces, links = [], []
+
+    def ip(*args: str) -> None:
+        subprocess.run(["ip", *args], check=True, capture_output=True)
+
+    processes: list[subprocess.Popen] = []
+    try:
+        subprocess.run(["sysctl", "-qw", "net.ipv4.ip_forward=1"], check=True, capture_output=True)
+        for robot in range(3):
+            ns, host_end, robot_end = f"ch{tag}r{robot}", f"ch{tag}h{robot}", f"ch{tag}n{robot}"
+            ip("netns", "add", ns)
+            namespaces.append(ns)
+            ip("link", "add", host_end, "type", "veth", "peer", "name", robot_end)
+            links.append(host_end)
+            ip("link", "set", robot_end, "netns", ns)
+            ip("addr", "add", f"10.231.{robot}.1/24", "dev", host_end)
+            ip("link", "set", host_end, "up")
+            ip("netns", "exec", ns, "ip", "addr", "add", f"10.231.{robot}.2/24", "dev", robot_end)
+            ip("netns", "exec", ns, "ip", "link", "set", robot_end, "up")
+            ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+            ip("netns", "exec", ns, "ip", "route", "add", "default", "via", f"10.231.{robot}.1")
+        profile = PROFILES / "climb_down_15deg.toml"
+        port, key = free_port(), f"netns{tag}"
+        plant_listen = [a for robot in range(3) for a in ("--listen", f"tcp/10.231.{robot}.1:{port}")]
+        processes.append(_start(["plant", str(profile), "--port", str(port), "--mission-key", key, *plant_listen],
+                                tmp_path / "plant.log"))
+        for robot in range(3):
+            command = ["ip", "netns", "exec", namespaces[robot], *PYTHON, "fsw", str(profile), "--robot", str(robot),
+                       "--mission-key", key, "--listen", f"tcp/10.231.{robot}.2:0",
+                       "--connect", f"tcp/10.231.{robot}.1:{port}"]
+            processes.append(subprocess.Popen(command, stdout=open(tmp_path / f"robot{robot}.log", "wb"),
+                                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
+        ground = _start(["ground", str(profile), "--out", str(tmp_path / "out"), "--mission-key", key,
+                         "--listen", "tcp/10.231.0.1:0", "--connect", f"tcp/10.231.0.1:{port}"],
+                        tmp_path / "ground.log")
+        processes.append(ground)
+        assert ground.wait(timeout=600) == 0, (tmp_path / "ground.log").read_text()[-2000:]
+        summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+        assert summary["success"] and summary["max_released_at_once"] == 1
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.terminate()
+        for process in processes:
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        for ns in namespaces:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        for link in links:
+            subprocess.run(["ip", "link", "del", link], capture_output=True)
