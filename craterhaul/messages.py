@@ -9,11 +9,13 @@ channel's JSON schema from the dataclass (`json_schema`).
 from __future__ import annotations
 
 import dataclasses
-import json
+import functools
 import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any
+
+import orjson
 
 GRIP_COMMANDS = ("keep", "engage", "release")
 
@@ -122,34 +124,50 @@ class TeamGoal:
     plan: list[list[float]] | None = field(default=None)
 
 
-def to_dict(message: Any) -> dict[str, Any]:
-    return dataclasses.asdict(message)
+def to_dict(message: Any) -> Any:
+    """Plain data of a message (nested messages too); faster than dataclasses.asdict's deep copy."""
+    if dataclasses.is_dataclass(message):
+        return {name: to_dict(value) for name, value in vars(message).items()}
+    if isinstance(message, list):
+        return [to_dict(value) for value in message]
+    return message
 
 
 def encode(message: Any) -> bytes:
-    return json.dumps(dataclasses.asdict(message), separators=(",", ":")).encode()
+    """A message as compact JSON (orjson serialises dataclasses natively; floats round-trip exactly)."""
+    return orjson.dumps(message)
+
+
+@functools.cache
+def _nested_fields(cls: type) -> tuple[dict[str, type], dict[str, type]]:
+    """For each field of `cls` holding a message or a list of messages: its message class."""
+    hints = typing.get_type_hints(cls)
+    single, listed = {}, {}
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            single[f.name] = kind
+        elif typing.get_origin(kind) is list and dataclasses.is_dataclass(typing.get_args(kind)[0]):
+            listed[f.name] = typing.get_args(kind)[0]
+    return single, listed
 
 
 def from_dict(cls: type, data: dict[str, Any]) -> Any:
     """Rebuild a message dataclass (nested ones included) from plain data."""
-    hints = typing.get_type_hints(cls)
-    values = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        kind, value = hints[f.name], data[f.name]
-        if dataclasses.is_dataclass(kind) and isinstance(value, dict):
-            value = from_dict(kind, value)
-        elif typing.get_origin(kind) is list:
-            (item,) = typing.get_args(kind)
-            if dataclasses.is_dataclass(item):
-                value = [from_dict(item, v) for v in value]
-        values[f.name] = value
-    return cls(**values)
+    single, listed = _nested_fields(cls)
+    if single or listed:
+        data = dict(data)
+        for name, kind in single.items():
+            if isinstance(data.get(name), dict):
+                data[name] = from_dict(kind, data[name])
+        for name, kind in listed.items():
+            if name in data:
+                data[name] = [from_dict(kind, v) for v in data[name]]
+    return cls(**data)
 
 
 def decode(cls: type, payload: bytes | str) -> Any:
-    return from_dict(cls, json.loads(payload))
+    return from_dict(cls, orjson.loads(payload))
 
 
 def _schema_of(kind: Any) -> dict[str, Any]:
@@ -165,6 +183,7 @@ def _schema_of(kind: Any) -> dict[str, Any]:
             str: {"type": "string"}}.get(kind, {})
 
 
+@functools.cache
 def json_schema(cls: type) -> dict[str, Any]:
     """The JSON schema of a message dataclass, for MCAP channels."""
     hints = typing.get_type_hints(cls)
