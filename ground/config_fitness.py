@@ -49,8 +49,11 @@ from sim_hil.model import PhysicalConstants
 from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 
 # Robot counts and batch sizes systems are padded up to: every pair is one compiled shape.
-ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 56, 64)
-BATCH_SIZES = (1, 4, 16)
+ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 8, 12, 16, 24, 32, 48, 64)
+BATCH_SIZES = (4, 16)
+# Native code size (and compile time, about 0.06 s per robot-substep) grows with robots x substeps:
+# bigger teams take fewer physics steps per call.
+ROBOT_SUBSTEPS_PER_CALL = 16
 # Grip capacity of padding robots: they must never slip.
 PADDING_CAPACITY_N = 1.0e9
 
@@ -73,7 +76,7 @@ class FitnessSettings:
     capacity_n: float
     physics_dt_s: float
     control_period_s: float
-    substeps: int
+    substeps: int                   # the most physics steps per native call
     fuel_budget_n_s: float
     time_limit_s: float
 
@@ -93,8 +96,16 @@ class FitnessSettings:
                    time_limit_s=optimizer.time_limit_s)
 
     @property
-    def calls_per_frame(self) -> int:
-        return int(round(self.control_period_s / self.physics_dt_s)) // self.substeps
+    def steps_per_frame(self) -> int:
+        return int(round(self.control_period_s / self.physics_dt_s))
+
+    def substeps_for(self, robots: int) -> int:
+        """Physics steps per native call for a team of `robots`: a divisor of the frame's steps."""
+        top = max(1, min(self.substeps, ROBOT_SUBSTEPS_PER_CALL // robots))
+        return max(k for k in range(1, top + 1) if self.steps_per_frame % k == 0)
+
+    def dynamics(self, robots: int, batch: int) -> BatchDynamics:
+        return BatchDynamics(robots, batch, self.physics_dt_s, self.substeps_for(robots))
 
     @property
     def climb_length_m(self) -> float:
@@ -141,14 +152,14 @@ def padded_robots(count: int) -> int:
 
 
 def batch_chunks(count: int) -> list[int]:
-    """Split `count` systems into batches of the fixed sizes (the last one padded)."""
-    chunks = [BATCH_SIZES[-1]] * (count // BATCH_SIZES[-1])
-    rest = count % BATCH_SIZES[-1]
-    if rest > BATCH_SIZES[-1] // 2:
-        chunks.append(BATCH_SIZES[-1])  # one padded large call beats several small ones
+    """Split `count` systems into batches of the fixed sizes (the last ones padded)."""
+    small, large = BATCH_SIZES
+    chunks = [large] * (count // large)
+    rest = count % large
+    if rest > 2 * small:
+        chunks.append(large)  # one padded large call beats several small ones (Python cost per call)
     elif rest:
-        middle = BATCH_SIZES[1]
-        chunks += [middle] * (rest // middle) + ([middle if rest % middle > 1 else 1] if rest % middle else [])
+        chunks += [small] * math.ceil(rest / small)
     return chunks
 
 
@@ -206,7 +217,8 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
     start = np.asarray(settings.start)
     heading = (np.asarray(settings.goal) - start) / max(settings.climb_length_m, 1e-12)
 
-    d = BatchDynamics(robots, batch, settings.physics_dt_s, settings.substeps)
+    d = settings.dynamics(robots, batch)
+    calls_per_frame = settings.steps_per_frame // d.substeps
     robot_z, payload_z = -rest_penetration(c.robot_mass, c), -rest_penetration(c.payload_mass, c)
     r, v, R = d.view("r"), d.view("v"), d.view("R")
     phi, hold = d.view("phi"), d.view("hold")
@@ -317,7 +329,7 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
             if len(spent):
                 stop(spent, now + dt)
 
-        for _ in range(settings.calls_per_frame):
+        for _ in range(calls_per_frame):
             d.advance()
 
         running = phase != DONE
@@ -398,6 +410,10 @@ class ConfigurationFitness:
         jobs = self.jobs(genotypes)
         # Largest jobs first so the workers finish together.
         jobs.sort(key=lambda job: -job[1][2] * job[1][3])
+        # Compile (or load) every shape here first: workers then only load the cached native code,
+        # and never build the same one twice at once.
+        for robots, batch in sorted({(job[2], job[3]) for _, job in jobs}):
+            self.settings.dynamics(robots, batch)
         if self.workers > 1 and len(jobs) > 1:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(self.workers)

@@ -1,0 +1,166 @@
+"""`craterhaul optimize PROFILE --out DIR`: NSGA-II configuration design (paper section VII, Fig. 8).
+
+Writes DIR/pareto.json and DIR/pareto.csv (the final feasible front), DIR/best.toml (the profile
+with the fittest team, ready for `craterhaul simulate`) and DIR/fitness.png (Fig. 8).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from craterhaul.errors import UserError
+from craterhaul.output import prepare_output_directory, save_figure, table, write_atomically, write_json
+from craterhaul.profile import Profile, dump_toml, load_profile
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("profile", help="mission profile (TOML); its [optimizer] table configures the run")
+    parser.add_argument("--out", required=True, help="directory for pareto.json/.csv, best.toml, fitness.png")
+    parser.add_argument("--generations", type=int, default=None, help="override optimizer.generations")
+    parser.add_argument("--population", type=int, default=None, help="override optimizer.population")
+    parser.add_argument("--seed", type=int, default=None, help="override mission.seed (NSGA-II's seed base)")
+    parser.add_argument("--workers", type=int, default=None, help="override optimizer.workers")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _overridden(profile: Profile, args: argparse.Namespace) -> Profile:
+    optimizer, mission = profile.optimizer, profile.mission
+    for flag, least in (("generations", 1), ("population", 4), ("workers", 1)):
+        value = getattr(args, flag)
+        if value is not None:
+            if value < least:
+                raise UserError(f"--{flag} {value}: must be >= {least}")
+            optimizer = dataclasses.replace(optimizer, **{flag: value})
+    if args.seed is not None:
+        if args.seed < 0:
+            raise UserError(f"--seed {args.seed}: must be >= 0")
+        mission = dataclasses.replace(mission, seed=args.seed)
+    return dataclasses.replace(profile, optimizer=optimizer, mission=mission)
+
+
+def _bits(genotype: np.ndarray) -> str:
+    return "".join("1" if b else "0" for b in genotype)
+
+
+def run(args: argparse.Namespace) -> int:
+    profile = _overridden(load_profile(args.profile), args)  # every check before anything runs
+    from ground.optimizer import check_node_angle
+
+    check_node_angle(profile)
+    out = prepare_output_directory(args.out)
+
+    from ground.config_fitness import genotype_angles
+    from ground.optimizer import configuration_profile, optimize_configuration, score_fields
+
+    if not args.quiet:
+        print(f"{'gen':>4} {'evals':>6} {'best':>7} {'mean':>7} {'front':>6} {'elapsed':>9}", file=sys.stderr)
+
+    def report(record) -> None:
+        if not args.quiet:
+            print(f"{record.generation:4d} {record.evaluations:6d} {record.fitness.max():7.3f} "
+                  f"{record.fitness.mean():7.3f} {record.front_size:6d} {record.elapsed_s:8.1f}s",
+                  file=sys.stderr, flush=True)
+
+    result = optimize_configuration(profile, report=report)
+    alpha = profile.optimizer.node_angle_deg
+    fields = score_fields()
+    entries = []
+    for k, genotype in enumerate(result.genotypes):
+        scores = dict(zip(fields, (float(v) for v in result.scores[k]), strict=True))
+        scores["reached_goal"] = bool(scores["reached_goal"])
+        entries.append({"genotype": _bits(genotype), "robots": int(genotype.sum()),
+                        "attach_angles_deg": genotype_angles(genotype, alpha),
+                        "objectives": {"f1_distance_m": float(result.objectives[k, 0]),
+                                       "f2_theta_max_deg": float(result.objectives[k, 1]),
+                                       "f3_theta_mean_deg": float(result.objectives[k, 2])},
+                        "normalised": [float(v) for v in result.normalised[k]],
+                        "fitness": float(result.fitness[k]), "scores": scores, "best": k == result.best})
+    opt = profile.optimizer
+    write_json(out / "pareto.json", {
+        "profile": profile.mission.name, "source": profile.source, "seed": result.seed,
+        "node_angle_deg": alpha, "population": opt.population, "generations": opt.generations,
+        "crossover_probability": opt.crossover_probability, "mutation_probability": opt.mutation_probability,
+        "mutation_bit_probability": opt.mutation_bit_probability or 1.0 / len(result.best_genotype),
+        "weights": opt.weights, "fuel_budget_n_s": opt.fuel_budget_n_s, "time_limit_s": opt.time_limit_s,
+        "evaluations": result.evaluations, "simulated": result.simulated, "elapsed_s": result.elapsed_s,
+        "history": [{"generation": r.generation, "evaluations": r.evaluations, "best": float(r.fitness.max()),
+                     "mean": float(r.fitness.mean()), "front_size": r.front_size, "elapsed_s": r.elapsed_s}
+                    for r in result.history],
+        "front": entries})
+    header = "genotype,robots,attach_angles_deg,f1_distance_m,f2_theta_max_deg,f3_theta_mean_deg," \
+             "fitness,fuel_n_s,crossing_pair_s,best"
+    lines = [header] + [
+        f"{e['genotype']},{e['robots']},{' '.join(f'{a:g}' for a in e['attach_angles_deg'])},"
+        f"{e['objectives']['f1_distance_m']:.6f},{e['objectives']['f2_theta_max_deg']:.6f},"
+        f"{e['objectives']['f3_theta_mean_deg']:.6f},{e['fitness']:.6f},{e['scores']['fuel_n_s']:.6f},"
+        f"{e['scores']['crossing_pair_s']:.6f},{int(e['best'])}" for e in entries]
+    write_atomically(out / "pareto.csv", "\n".join(lines) + "\n")
+    best = result.best_genotype
+    comment = (f"# {profile.mission.name} with the fittest team of `craterhaul optimize` (seed {result.seed}, "
+               f"{opt.generations} generations of {opt.population}): "
+               f"eq. 11 fitness {result.fitness[result.best]:.4f}\n")
+    write_atomically(out / "best.toml", comment + dump_toml(configuration_profile(profile, best)))
+    plot_fitness(result, profile, out / "fitness.png")
+
+    rows = [(e["genotype"], e["robots"], " ".join(f"{a:g}" for a in e["attach_angles_deg"]),
+             e["objectives"]["f1_distance_m"], e["objectives"]["f2_theta_max_deg"],
+             e["objectives"]["f3_theta_mean_deg"], e["fitness"], "*" if e["best"] else "") for e in entries]
+    print(table(["genotype", "N", "nodes (deg)", "f1 (m)", "f2 (deg)", "f3 (deg)", "fitness", "best"], rows))
+    print(f"{result.evaluations} evaluations ({result.simulated} climbs simulated) in {result.elapsed_s:.1f} s")
+    print(f"wrote {out / 'pareto.json'}, {out / 'pareto.csv'}, {out / 'best.toml'}, {out / 'fitness.png'}")
+    return 0
+
+
+def plot_fitness(result, profile: Profile, path: Path) -> None:
+    """The paper's Fig. 8: every individual's eq. 11 fitness per generation, the mean, the fittest team."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sim_hil.statics import node_positions_body
+
+    figure, axes = plt.subplots(figsize=(8, 5))
+    for record in result.history:
+        x = np.full(len(record.fitness), record.generation)
+        axes.scatter(x[record.feasible], record.fitness[record.feasible], s=10, color="tab:blue", alpha=0.5,
+                     label="individual" if record.generation == 1 else None)
+        if (~record.feasible).any():
+            axes.scatter(x[~record.feasible], record.fitness[~record.feasible], s=14, marker="x",
+                         color="tab:gray", label="infeasible" if record.generation == 1 else None)
+    generations = [r.generation for r in result.history]
+    axes.plot(generations, [r.fitness.mean() for r in result.history], color="tab:red", lw=2, label="mean")
+    direction = "up" if profile.payload.goal[1] >= profile.payload.start[1] else "down"
+    axes.set_title(f"{profile.mission.name}: NSGA-II fitness (eq. 11), climbing {direction}")
+    axes.set_xlabel("generation")
+    axes.set_ylabel("fitness")
+    axes.set_xticks(generations[:: max(1, len(generations) // 10)])
+    axes.grid(alpha=0.3)
+    axes.legend(loc="upper left", fontsize=8)
+    # The fittest configuration, drawn in its formation, in the bottom-right corner (as in Fig. 8).
+    inset = axes.inset_axes([0.68, 0.04, 0.3, 0.42])
+    radius = profile.payload.radius_m
+    angles = np.flatnonzero(result.best_genotype) * profile.optimizer.node_angle_deg
+    nodes = node_positions_body(angles, radius)
+    reach = radius + profile.tether.rest_length_m
+    circle = np.linspace(0, 2 * np.pi, 100)
+    inset.fill(radius * np.cos(circle), radius * np.sin(circle), color="0.85", ec="0.3")
+    every = node_positions_body(np.arange(0, 360, profile.optimizer.node_angle_deg), radius)
+    inset.scatter(every[:, 0], every[:, 1], s=4, color="0.5")
+    for node in nodes:
+        robot = node / radius * reach
+        inset.plot([node[0], robot[0]], [node[1], robot[1]], color="k", lw=1)
+        inset.scatter(*robot, s=40, color="tab:orange", ec="k", zorder=3)
+    inset.set_aspect("equal")
+    inset.set_xlim(-reach - 0.3, reach + 0.3)
+    inset.set_ylim(-reach - 0.3, reach + 0.3)
+    inset.set_xticks([])
+    inset.set_yticks([])
+    inset.set_title(f"fittest: {len(angles)} robots, {result.fitness[result.best]:.3f}", fontsize=8)
+    save_figure(figure, path)
+    plt.close(figure)
