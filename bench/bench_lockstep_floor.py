@@ -124,7 +124,13 @@ def measure_floor(
         replies = bus.subscribe(topics.command("*"))
         sensor_keys = [topics.sensor(robot) for robot in range(robots)]
         left: list[str] = []  # roles that dropped out: a lease lost under CPU starvation shows here
-        presence = bus.presence(lambda role, alive: None if alive else left.append(role))
+
+        def on_change(role: str, alive: bool) -> None:
+            if not alive:
+                left.append(role)
+                bus.request_stop()  # ends even an unbounded 'block' receive: the step then fails
+
+        presence = bus.presence(on_change)
         try:
             for robot in range(robots):
                 children.append(
