@@ -12,7 +12,7 @@ import sys
 import time
 
 from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
-from craterhaul.messages import RobotInput, RobotOutput, decode, encode
+from craterhaul.messages import Control, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
@@ -34,6 +34,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
         presence = bus.presence()
         inputs = bus.subscribe(topics.sensor(robot))
         uplink = bus.subscribe(topics.mavlink_up(robot))
+        control = bus.subscribe(topics.control())
         reply_key, down_key = topics.command(robot), topics.mavlink_down(robot)
         bus.announce()  # subscribers first: the plant takes our token as "ready"
         last_frame, last_reply = -1, b""
@@ -48,6 +49,8 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                 for reply in link.handle(payload_of(up), fsw_time(fsw)):
                     bus.put(down_key, reply)
             if sample is None:
+                if _stop_received(control):
+                    break
                 if time.monotonic() - heard_at > PLANT_SILENCE_S and not presence.alive("plant"):
                     print(f"robot {robot}: plant gone, exiting", file=sys.stderr)
                     return 1
@@ -69,12 +72,21 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             last_frame = frame.frame
             last_reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
             bus.put(reply_key, last_reply)
-            not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != ENGAGED]
-            reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
-            snapshot = link.snapshot(not not_engaged, reason, frame, events)
-            for telemetry in link.telemetry(frame.time_s, snapshot):
-                bus.put(down_key, telemetry)
+            if events or link.endpoint.telemetry_due(frame.time_s):
+                not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != ENGAGED]
+                reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
+                snapshot = link.snapshot(not not_engaged, reason, frame, events)
+                telemetry = link.telemetry(frame.time_s, snapshot)
+                if telemetry:
+                    bus.put(down_key, b"".join(telemetry))  # one sample may carry several frames
     return 0
+
+
+def _stop_received(control) -> bool:
+    while (sample := control.try_recv()) is not None:
+        if decode(Control, payload_of(sample)).action == "stop":
+            return True
+    return False
 
 
 def fsw_time(fsw: RobotFlightSoftware) -> float:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,10 +34,9 @@ LOSS_WATCH_S = 5.0
 
 @dataclass
 class TeamView:
-    """What the ground knows, updated from bus callbacks (Zenoh threads) under a lock."""
+    """What the ground knows, updated by the main loop from the queued samples."""
 
     robots: int
-    lock: threading.Lock = field(default_factory=threading.Lock)
     statuses: dict[int, object] = field(default_factory=dict)
     truth: PlantTruth | None = None
     truths: list[PlantTruth] = field(default_factory=list)
@@ -48,6 +48,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     stop = install_stop_handlers()
     team = profile.robots.count
     view = TeamView(team)
+    inbox: deque[tuple[str, bytes, int]] = deque()
     recorder = Recorder(out / "run.mcap", f"craterhaul/{config.mission}", MavlinkCodec(255, 190))
     lost: dict[int, float] = {}
     lost_unix: dict[int, float] = {}
@@ -55,20 +56,26 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     loss_reports: list[str] = []
 
     def on_sample(sample) -> None:
-        key, payload = str(sample.key_expr), payload_of(sample)
-        recorder.record(key, payload)
-        if "/command/" in key:
-            output = decode(RobotOutput, payload)
-            with view.lock:
+        # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
+        # lockstep publishers); the main loop records and decodes.
+        key = str(sample.key_expr)
+        inbox.append((key, payload_of(sample), time.time_ns()))
+        if key.endswith("/truth"):
+            view.new_truth.set()
+
+    def drain() -> None:
+        while inbox:
+            key, payload, received_ns = inbox.popleft()
+            recorder.record(key, payload, received_ns)
+            if "/command/" in key:
+                output = decode(RobotOutput, payload)
                 view.statuses[output.status.robot] = output.status
                 for severity, text in output.events:
                     view.events.append((output.status.time_s, output.status.robot, severity, text))
-        elif key.endswith("/truth"):
-            truth = decode(PlantTruth, payload)
-            with view.lock:
+            elif key.endswith("/truth"):
+                truth = decode(PlantTruth, payload)
                 view.truth = truth
                 view.truths.append(truth)
-            view.new_truth.set()
 
     def on_presence(role: str, alive: bool) -> None:
         if not alive and role.startswith("robot/"):
@@ -109,9 +116,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                     break
                 continue
             view.new_truth.clear()
-            with view.lock:
-                truths, view.truths = view.truths, []
-                statuses = dict(view.statuses)
+            drain()
+            truths, view.truths = view.truths, []
+            statuses = view.statuses
             for truth in truths:
                 modes = [statuses[i].mode for i in sorted(statuses) if i not in lost]
                 speed = float(np.hypot(*truth.payload_velocity[:2]))
@@ -138,9 +145,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
             final = view.truth
             judge.reason = judge.reason or "stopped"
         bus.put(topics.control(), encode(Control(action="stop", reason=judge.reason, success=False)))
-        with view.lock:
-            statuses = dict(view.statuses)
-            events = list(view.events)
+        time.sleep(0.2)  # let the last samples arrive before the file is finished
+        drain()
+        statuses, events = view.statuses, view.events
         hops = sum(s.hops_done for s in statuses.values())
         if final is None:
             final = PlantTruth(0, 0.0, [], [], list(profile.payload.start), [0, 0, 0], [0, 0, 0], 0.0, [], [], [], [])
@@ -158,7 +165,6 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         summary["payload_y_at_loss"] = payload_at_loss
         summary["payload_lowest_y_after_loss"] = lowest_after_loss
         recorder.record_json("ground/summary", "summary", {"type": "object"}, summary)
-        time.sleep(0.2)  # let the last samples arrive before the file is finished
         recorder.close()
         write_json(out / "summary.json", summary)
         result = 0 if summary["success"] else 1

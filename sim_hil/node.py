@@ -9,9 +9,12 @@ thrusters stop and its spines stay as they are. `--realtime` paces frames to the
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import dataclass
+
+import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
 from craterhaul.messages import ActuatorCommand, Control, RobotInput, RobotOutput, decode, encode
@@ -62,15 +65,19 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         sensor_keys = [topics.sensor(i) for i in range(team)]
         truth_key = topics.truth()
         wall_start = time.monotonic()
+        loop_began = time.perf_counter()
+        round_trips: list[float] = []
         idle = [ActuatorCommand(robot=i, frame=0, thrust=[0.0, 0.0, 0.0]) for i in range(team)]
         while not stop.is_set() and not bus.stop_requested:
             frame = plant.frame
+            frame_began = time.perf_counter()
             members = [i for i in members if presence.alive(robot_role(i))]
             counters.robots_lost = team - len(members)
-            bus.put(truth_key, encode(plant.truth()))
             for i in members:
                 peers = [statuses[j] for j in members if j != i and j in statuses]
                 bus.put(sensor_keys[i], encode(RobotInput(sensors=frames[i], peers=peers)))
+            # The truth goes out while the robots think: it is off the lockstep's critical path.
+            bus.put(truth_key, encode(plant.truth()))
             answers: dict[int, RobotOutput] = {}
             sent_at = time.monotonic()
             while not stop.is_set() and set(members) - set(answers):
@@ -91,6 +98,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 answers[output.command.robot] = output
             if stop.is_set():
                 break
+            round_trips.append(time.perf_counter() - frame_began)
             for i, output in answers.items():
                 statuses[i] = output.status
             for i in set(statuses) - set(members):
@@ -106,6 +114,14 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 if ahead > 0:
                     time.sleep(ahead)
         bus.put(truth_key, encode(plant.truth()))
+        elapsed = time.perf_counter() - loop_began
+        stats = {"frames": counters.frames, "wall_s": elapsed, "sim_s": plant.time_s,
+                 "frames_per_s": counters.frames / elapsed if elapsed > 0 else 0.0,
+                 "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
+                 "round_trip_p99_us": 1e6 * float(np.percentile(round_trips, 99)) if round_trips else None,
+                 "lost_frames": counters.lost_frames, "repeated_replies": counters.repeated_replies,
+                 "robots_lost": counters.robots_lost}
+        print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
               f"repeated replies dropped, {counters.robots_lost} robots lost", file=sys.stderr)
     return 0

@@ -595,6 +595,16 @@ class RobotMavlinkEndpoint:
         self._mission_timers(now_s, out)
         return out
 
+    def telemetry_due(self, now_s: float) -> bool:
+        """Whether `telemetry(now_s, ...)` would stream anything (events and mission retries aside):
+        lets a fast loop skip building a snapshot on most ticks."""
+        if self._upload is not None:
+            return True
+        for msg_id, interval in self._interval_s.items():
+            if interval is not None and now_s >= self._next_due_s.get(msg_id, -1.0):
+                return True
+        return False
+
     def interval_s(self, msg_id: int) -> float | None:
         """The current streaming interval of a message, None when disabled."""
         return self._interval_s.get(msg_id)
