@@ -73,6 +73,8 @@ class RobotFlightSoftware:
         self.hop_solve_times: list[float] = []
         self.impulse_used_n_s = 0.0           # integral of |T| dt: the fuel spent
         self.operator_holding = False
+        self.manual_target: np.ndarray | None = None
+        self.manual_hop = False
         self.last_time_s = 0.0
         self.aborted = False
         self.settle_s = profile.hop.settle_s
@@ -90,6 +92,20 @@ class RobotFlightSoftware:
         """ABORT: land and grip, then stay gripped for good (SAFE)."""
         self.aborted = True
         self._event("WARNING", f"robot {self.robot}: abort commanded")
+
+    def request_hop(self, x: float, y: float) -> str:
+        """HOP_TO: one operator hop to (x, y) when the interlocks allow, then HOLD. '' or why not."""
+        if self.mode not in ("GRIPPED", "HOLD"):
+            return f"robot is {self.mode}, not gripped"
+        self.manual_target = np.array([x, y, 0.0])
+        self.operator_holding = False
+        self._event("INFO", f"robot {self.robot}: operator hop to [{x:.2f}, {y:.2f}] queued")
+        return ""
+
+    def load_route(self, route) -> None:
+        """Fly the ground's plan (a `PlannedRoute`) instead of the straight-line gait, from now on."""
+        self.gait = route
+        self._event("INFO", f"robot {self.robot}: plan loaded ({route.total_hops} team hops)")
 
     def set_tunable(self, name: str, value: float) -> None:
         if name == "HOP_SETTLE_S":
@@ -120,8 +136,11 @@ class RobotFlightSoftware:
 
     def _plan_hop(self, now: float) -> bool:
         start = self.estimator.position
-        landing = self.gait.landing(self.robot, self.hops_done + 1)
-        self.target = np.array([landing[0], landing[1], 0.0])
+        if self.manual_hop:
+            self.target = self.manual_target.copy()
+        else:
+            landing = self.gait.landing(self.robot, self.hops_done + 1)
+            self.target = np.array([landing[0], landing[1], 0.0])
         try:
             self.plan = self.hop_optimizer.solve(start, self.target, self._node_position())
         except HopInfeasible as error:
@@ -180,10 +199,12 @@ class RobotFlightSoftware:
             # Interlock: release only when every other live robot reports ENGAGED (no report: not engaged).
             others_engaged = all(i in peers and peers[i].grip_state == ENGAGED for i in range(self.gait.robots)
                                  if i != self.robot and (alive is None or alive[i]))
-            if self.gait.finished(hops):
+            manual = self.manual_target is not None
+            if self.gait.finished(hops) and not manual:
                 self._event("INFO", f"robot {self.robot}: mission complete")
                 self._enter("DONE", now)
-            elif self.gait.is_turn(self.robot, hops, alive) and others_engaged and grip_state == ENGAGED:
+            elif (manual or self.gait.is_turn(self.robot, hops, alive)) and others_engaged and grip_state == ENGAGED:
+                self.manual_hop = manual
                 if self.settled_since_s is None:
                     self.settled_since_s = now
                 if now - self.settled_since_s >= self.settle_s:
@@ -217,8 +238,13 @@ class RobotFlightSoftware:
             fraction = float(np.clip((elapsed - ramp_start) / THRUST_RAMP_S, 0.0, 1.0))
             self.thrust = (1.0 - fraction) * self._holding_thrust(frame)
             if fraction >= 1.0 and grip_state == ENGAGED:
-                self.hops_done += 1
                 self.settled_since_s = None
+                if self.manual_hop:
+                    # An operator hop is not part of the gait: hold where it landed until RESUME.
+                    self.manual_target, self.manual_hop, self.operator_holding = None, False, True
+                    self._event("INFO", f"robot {self.robot}: operator hop done, holding")
+                else:
+                    self.hops_done += 1
                 self._enter("GRIPPED", now)
             elif elapsed > ramp_start + THRUST_RAMP_S + GRIP_CONFIRM_TIMEOUT_S:
                 self.failed_grips += 1

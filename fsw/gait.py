@@ -68,3 +68,31 @@ class Gait:
 
     def finished(self, hops_done: list[int]) -> bool:
         return all(count >= self.rounds for count in hops_done)
+
+
+class PlannedRoute:
+    """A hop plan from the ground's planner: each robot's landings and the team's hop order.
+
+    `landings[i]` is robot i's list of [x, y] (entry 0 its start); `hop_order` lists (robot,
+    landing index) pairs, one robot moving at a time. Same interface as `Gait` for the executive.
+    """
+
+    def __init__(self, landings: list[list[list[float]]], hop_order: list[list[int]]):
+        self.landings = [np.asarray(points, dtype=float) for points in landings]
+        self.hop_order = [(int(robot), int(index)) for robot, index in hop_order]
+        self.robots = len(self.landings)
+
+    @property
+    def total_hops(self) -> int:
+        return len(self.hop_order)
+
+    def landing(self, robot: int, hop_index: int) -> np.ndarray:
+        points = self.landings[robot]
+        return points[min(hop_index, len(points) - 1)]
+
+    def is_turn(self, robot: int, hops_done: list[int], alive: list[bool] | None = None) -> bool:
+        step = sum(hops_done)
+        return step < len(self.hop_order) and self.hop_order[step] == (robot, hops_done[robot] + 1)
+
+    def finished(self, hops_done: list[int]) -> bool:
+        return all(hops_done[i] >= len(self.landings[i]) - 1 for i in range(self.robots))
