@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 PROFILE ?= mission_profiles/climb_up_15deg.toml
 OUT ?= out/run
 
-.PHONY: run test lint bench
+.PHONY: run simulate test bench
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -14,7 +14,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/craterhaul simulate $(PROFILE) --out $(OUT)
+	$(VENV)/bin/craterhaul sil $(PROFILE) --out $(OUT)
+
+simulate: $(STAMP)
+	$(VENV)/bin/craterhaul simulate $(PROFILE) --out out/simulate
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
