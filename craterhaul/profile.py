@@ -321,6 +321,23 @@ class OptimizerSection:
 
 
 @dataclass(frozen=True)
+class MavlinkSection:
+    """Commanding over MAVLink 2 in the SIL (issue 5); see docs/mavlink.md."""
+    key_file: str = param("", doc="32-byte signing key file (craterhaul gcs keygen), relative to the profile; "
+                                  "empty: unsigned, with a warning")
+    ground_system_id: int = param(255, ge=1, le=255, doc="MAVLink system id of the ground station")
+    upload_plan: bool = param(False, doc="the ground plans ([planner]) before the start, uploads each robot's "
+                                         "landings as a mission and sends RUN_PLAN")
+    heartbeat_hz: float = param(1.0, gt=0, le=1000, doc="HEARTBEAT rate (sim time)")
+    sys_status_hz: float = param(1.0, ge=0, le=1000, doc="SYS_STATUS rate; 0 off")
+    local_position_hz: float = param(10.0, ge=0, le=1000, doc="LOCAL_POSITION_NED rate; 0 off")
+    grip_state_hz: float = param(5.0, ge=0, le=1000, doc="GRIP_STATE rate; 0 off")
+    tether_state_hz: float = param(5.0, ge=0, le=1000, doc="TETHER_STATE rate; 0 off")
+    hop_progress_hz: float = param(2.0, ge=0, le=1000, doc="HOP_PROGRESS rate; 0 off")
+    payload_estimate_hz: float = param(5.0, ge=0, le=1000, doc="PAYLOAD_ESTIMATE rate; 0 off")
+
+
+@dataclass(frozen=True)
 class Profile:
     mission: MissionSection = param(factory=MissionSection)
     environment: EnvironmentSection = param(factory=EnvironmentSection)
@@ -337,6 +354,7 @@ class Profile:
     terrain: TerrainSection = param(factory=TerrainSection)
     planner: PlannerSection = param(factory=PlannerSection)
     optimizer: OptimizerSection = param(factory=OptimizerSection)
+    mavlink: MavlinkSection = param(factory=MavlinkSection)
     source: str = param("<defaults>", doc="where the profile was read from")
 
 
