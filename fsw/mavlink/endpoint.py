@@ -19,7 +19,7 @@ import math
 import struct
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from fsw.mavlink.codec import MavlinkCodec
@@ -98,6 +98,7 @@ class _Upload:
     items: list[HopPoint]
     last_activity_s: float
     retries: int = 0
+    item_params: list[tuple[float, float]] = field(default_factory=list)
 
 
 class RobotMavlinkEndpoint:
@@ -140,6 +141,8 @@ class RobotMavlinkEndpoint:
         self.vehicle_type = self.dialect.MAV_TYPE_GROUND_ROVER if vehicle_type is None else vehicle_type
 
         self.mission: tuple[HopPoint, ...] = ()
+        # Each item's (param1, param2) as uploaded: the SIL puts the hop-order index and team total there.
+        self.mission_params: tuple[tuple[float, float], ...] = ()
         self.mission_generation = 0
         self.commands_accepted = 0
         self.commands_rejected = 0
@@ -505,17 +508,19 @@ class RobotMavlinkEndpoint:
             self._mission_ack(out, source, d.MAV_MISSION_UNSUPPORTED_FRAME)
             return
         upload.items.append(hop_from_wire(message.x, message.y))
+        upload.item_params.append((float(message.param1), float(message.param2)))
         upload.last_activity_s = now_s
         upload.retries = 0
         if len(upload.items) < upload.count:
             self._request_item(out, upload)
             return
         self._upload = None
-        self._set_mission(tuple(upload.items))
+        self._set_mission(tuple(upload.items), tuple(upload.item_params))
         self._mission_ack(out, source, d.MAV_MISSION_ACCEPTED)
 
-    def _set_mission(self, points: tuple[HopPoint, ...]) -> None:
+    def _set_mission(self, points: tuple[HopPoint, ...], item_params: tuple[tuple[float, float], ...] = ()) -> None:
         self.mission = points
+        self.mission_params = item_params or ((0.0, 0.0),) * len(points)
         self.mission_generation += 1
 
     def _on_mission_request_list(self, message: Any, now_s: float, out: list[bytes]) -> None:
@@ -529,9 +534,10 @@ class RobotMavlinkEndpoint:
             self._mission_ack(out, source, self.dialect.MAV_MISSION_INVALID_SEQUENCE, message.mission_type)
             return
         x, y = hop_to_wire(self.mission[message.seq])
+        param1, param2 = self.mission_params[message.seq]
         item = self.mav.mission_item_int_encode(
             source[0], source[1], message.seq, MISSION_FRAME_LOCAL_NED, int(Command.HOP_TO), 0, 1,
-            0.0, 0.0, 0.0, 0.0, x, y, 0.0, MISSION_TYPE_MISSION,
+            param1, param2, 0.0, 0.0, x, y, 0.0, MISSION_TYPE_MISSION,
         )  # fmt: skip
         self._send(out, item)
 

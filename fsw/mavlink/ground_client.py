@@ -59,6 +59,7 @@ class MissionUpload:
     result: int | None = None  # MAV_MISSION_RESULT of the robot's ACK (or OPERATION_CANCELLED on timeout)
     items_sent: int = 0
     requested: set[int] = field(default_factory=set)
+    item_params: tuple[tuple[float, float], ...] = ()  # per item (param1, param2); empty: zeros
 
 
 class GroundClient:
@@ -170,13 +171,24 @@ class GroundClient:
 
     # -- missions ------------------------------------------------------------------------------------------
 
-    def upload_mission(self, points: Sequence[HopPoint], now_s: float) -> bytes:
-        """Start uploading a hop plan: the MISSION_COUNT to send. Progress through handle() and poll()."""
+    def upload_mission(
+        self,
+        points: Sequence[HopPoint],
+        now_s: float,
+        item_params: Sequence[tuple[float, float]] = (),
+    ) -> bytes:
+        """Start uploading a hop plan: the MISSION_COUNT to send. Progress through handle() and poll().
+
+        `item_params` gives each item's MISSION_ITEM_INT (param1, param2) (the SIL: hop-order index, team
+        total); empty sends zeros."""
+        if item_params and len(item_params) != len(points):
+            raise ValueError(f"{len(item_params)} item params for {len(points)} hop points")
         for point in points:
             if not (math.isfinite(point.x) and math.isfinite(point.y)):
                 raise ValueError(f"hop point {point} is not finite")
             hop_to_wire(point)  # raises if out of range, before anything is sent
-        self.upload = MissionUpload(tuple(points), now_s)
+        self.upload = MissionUpload(tuple(points), now_s, item_params=tuple(
+            (float(a), float(b)) for a, b in item_params))
         return self._count_frame(self.upload)
 
     def _count_frame(self, upload: MissionUpload) -> bytes:
@@ -195,9 +207,10 @@ class GroundClient:
 
     def _item_frame(self, upload: MissionUpload, seq: int) -> bytes:
         x, y = hop_to_wire(upload.points[seq])
+        param1, param2 = upload.item_params[seq] if upload.item_params else (0.0, 0.0)
         item = self.mav.mission_item_int_encode(
             self.target_system, self.target_component, seq, MISSION_FRAME_LOCAL_NED, int(Command.HOP_TO),
-            1 if seq == 0 else 0, 1, 0.0, 0.0, 0.0, 0.0, x, y, 0.0, 0,
+            1 if seq == 0 else 0, 1, param1, param2, 0.0, 0.0, x, y, 0.0, 0,
         )  # fmt: skip
         return self.codec.encode(item)
 
@@ -240,6 +253,9 @@ class GroundClient:
                 continue
             messages.append(message)
             if getattr(message, "target_system", 0) not in (0, self.codec.system_id):
+                continue
+            # Another console of the same system (the SIL ground and `craterhaul gcs` share 255): not ours.
+            if getattr(message, "target_component", 0) not in (0, self.codec.component_id):
                 continue
             msg_id = message.get_msgId()
             if msg_id == d.MAVLINK_MSG_ID_COMMAND_ACK:
