@@ -1,0 +1,476 @@
+"""Review of a telemetry log (the ground's `run.mcap`): summary figures and safety invariants.
+
+One pass over the file (`review_reader.read_messages`, which also survives a cut or damaged file)
+feeds each message to a handler chosen once per channel by its topic. Only the channels the review
+needs are parsed (orjson); telemetry streams like LOCAL_POSITION_NED are only counted.
+
+Invariants (each held or broken, with the first break's sim time and message):
+  single_release      never two robots released at once (truth.hold)
+  release_interlock   a robot commands `release` only while every other live robot's latest status
+                      (from an earlier tick than the release) reports ENGAGED
+  command_acks        every command got exactly one final COMMAND_ACK (result != IN_PROGRESS), matched
+                      per target system and command id in order; a resend (confirmation > 0) may be
+                      answered once more
+  frame_counters      truth.frame and each robot's sensor frame count up by one, never skip or repeat
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+
+from ground.review_reader import ChannelInfo, ReadState, read_messages
+
+IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS: not a final answer
+MAV_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+               5: "IN_PROGRESS", 6: "CANCELLED", 7: "COMMAND_LONG_ONLY", 8: "COMMAND_INT_ONLY",
+               9: "COMMAND_UNSUPPORTED_MAV_FRAME"}
+STATUSTEXT_SEVERITIES = ["EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG"]
+ENGAGED = "ENGAGED"
+_LOST = re.compile(r"robot (\d+) lost")
+
+INVARIANTS = {
+    "single_release": "never two robots released at once (truth.hold)",
+    "release_interlock": "a robot releases only when all others are engaged",
+    "command_acks": "every command got exactly one final ACK",
+    "frame_counters": "frame counters never skip in lockstep (truth, sensor per robot)",
+}
+
+
+@dataclass
+class Invariant:
+    name: str
+    description: str
+    held: bool = True
+    first_break_time_s: float | None = None
+    detail: str = ""
+    breaks: int = 0
+
+    def broken(self, time_s: float | None, detail: str) -> None:
+        if self.held:
+            self.held, self.first_break_time_s, self.detail = False, time_s, detail
+        self.breaks += 1
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"held": self.held, "first_break_time_s": self.first_break_time_s, "detail": self.detail,
+                "breaks": self.breaks, "description": self.description}
+
+
+@dataclass
+class _Command:
+    """One COMMAND_LONG (confirmation 0) or COMMAND_INT waiting for its final ACK."""
+
+    time_s: float | None
+    wall_ns: int
+    channel: str
+
+
+@dataclass
+class _AckBook:
+    """Per (target system, command id): the open commands in order and the resends still owed an answer."""
+
+    open: list[_Command] = field(default_factory=list)
+    resends: int = 0
+
+
+@dataclass
+class RobotTrack:
+    """What one robot said about itself, tick by tick (from command/<i>)."""
+
+    times: list[float] = field(default_factory=list)
+    positions: list[list[float]] = field(default_factory=list)
+    sigmas: list[list[float]] = field(default_factory=list)
+    grip_changes: list[tuple[float, str]] = field(default_factory=list)  # (time, new grip_state)
+    grip_state: str | None = None
+    grip_state_time: float | None = None
+    previous_grip_state: str | None = None
+    previous_grip_state_time: float | None = None
+    hops: int = 0
+    failed_grips: int = 0
+    slips: int = 0
+    releases: int = 0
+    mode: str = ""
+    last_sensor_frame: int | None = None
+
+    def grip_state_before(self, time_s: float) -> str | None:
+        """The latest grip state this robot reported strictly before `time_s` (what a peer could know)."""
+        if self.grip_state_time is not None and self.grip_state_time < time_s:
+            return self.grip_state
+        if self.previous_grip_state_time is not None and self.previous_grip_state_time < time_s:
+            return self.previous_grip_state
+        return None
+
+
+class LogReview:
+    """Accumulates one pass over a log; `finish()` computes the figures."""
+
+    def __init__(self, keep_series: bool = True):
+        self.keep_series = keep_series
+        self.state: ReadState | None = None
+        self.invariants = {name: Invariant(name, text) for name, text in INVARIANTS.items()}
+        self.counts: Counter[int] = Counter()
+        self.first_ns: dict[int, int] = {}
+        self.last_ns: dict[int, int] = {}
+        self._handlers: dict[int, Callable[[int, bytes], None] | None] = {}
+        self.messages = 0
+        self.parse_errors = 0
+        self.first_parse_error = ""
+        self.sim_now: float | None = None
+        # truth
+        self.truth_times: list[float] = []
+        self.truth_positions: list[list[list[float]]] = []
+        self.truth_payload: list[list[float]] = []
+        self.truth_hold: list[list[bool]] = []
+        self.truth_tensions: list[list[float]] = []
+        self.truth_margins: list[list[float]] = []
+        self.last_truth_frame: int | None = None
+        self.robot_count = 0
+        # robots
+        self.robots: dict[int, RobotTrack] = defaultdict(RobotTrack)
+        self.lost: set[int] = set()
+        self.events: Counter[str] = Counter()
+        self.event_log: list[tuple[float | None, str, str, str]] = []  # (time, source, severity, text)
+        self.statustext: Counter[str] = Counter()
+        # commands
+        self.acks: dict[tuple[int, int], _AckBook] = defaultdict(_AckBook)
+        self.commands = 0
+        self.final_acks: Counter[str] = Counter()
+        self.in_progress_acks = 0
+        self.ack_latencies_s: list[float] = []
+        self.mission_summary: dict[str, Any] | None = None
+        self.control: list[tuple[int, str]] = []
+
+    # -- dispatch ----------------------------------------------------------------------------------
+
+    def sink(self, channel: int, log_time_ns: int, data: bytes) -> None:
+        self.messages += 1
+        self.counts[channel] += 1
+        self.last_ns[channel] = log_time_ns
+        try:
+            handler = self._handlers[channel]
+        except KeyError:
+            handler = self._handlers[channel] = self._handler_for(channel)
+            self.first_ns[channel] = log_time_ns
+        if handler is not None:
+            try:
+                handler(log_time_ns, data)
+            except (orjson.JSONDecodeError, KeyError, TypeError, IndexError, ValueError) as error:
+                # A malformed message is counted and skipped; it must not stop the review.
+                self.parse_errors += 1
+                if not self.first_parse_error:
+                    topic = self.state.channels[channel].topic if self.state else channel
+                    self.first_parse_error = f"{topic}: {type(error).__name__}: {error}"
+
+    def _handler_for(self, channel: int) -> Callable[[int, bytes], None] | None:
+        info: ChannelInfo = self.state.channels[channel]
+        parts = info.topic.split("/")
+        head = parts[0]
+        if info.topic == "truth":
+            return self._truth
+        if head == "sensor" and len(parts) == 2 and parts[1].isdigit():
+            return lambda t, d, robot=int(parts[1]): self._sensor(robot, t, d)
+        if head == "command" and len(parts) == 2 and parts[1].isdigit():
+            return lambda t, d, robot=int(parts[1]): self._command(robot, t, d)
+        if head == "mavlink" and len(parts) == 4:
+            kind = parts[3]
+            if parts[1] == "up" and kind in ("COMMAND_LONG", "COMMAND_INT"):
+                return lambda t, d, topic=info.topic: self._mavlink_command(topic, t, d)
+            if parts[1] == "down" and kind == "COMMAND_ACK":
+                return self._mavlink_ack
+            if parts[1] == "down" and kind == "STATUSTEXT":
+                return self._statustext
+            return None
+        if info.topic == "ground/summary":
+            return self._summary
+        if info.topic == "ground/event":
+            return self._ground_event
+        if info.topic == "control":
+            return self._control
+        return None
+
+    # -- handlers ------------------------------------------------------------------------------------
+
+    def _truth(self, log_time_ns: int, data: bytes) -> None:
+        truth = orjson.loads(data)
+        frame, time_s, hold = truth["frame"], truth["time_s"], truth["hold"]
+        self.sim_now = time_s
+        last = self.last_truth_frame
+        if last is not None and frame != last + 1:
+            self.invariants["frame_counters"].broken(
+                time_s, f"truth frame {frame} followed frame {last} at t = {time_s:.3f} s"
+                        f" ({_gap(last, frame)})")
+        self.last_truth_frame = frame
+        if hold.count(False) > 1:
+            released = [i for i, held in enumerate(hold) if not held]
+            self.invariants["single_release"].broken(
+                time_s, f"robots {', '.join(map(str, released))} released at once at t = {time_s:.3f} s "
+                        f"(truth frame {frame})")
+        self.robot_count = max(self.robot_count, len(hold))
+        self.truth_times.append(time_s)
+        self.truth_hold.append(hold)
+        self.truth_tensions.append(truth["tensions_n"])
+        loads, capacities = truth["grip_loads_n"], truth["capacities_n"]
+        self.truth_margins.append([c - f for c, f in zip(capacities, loads, strict=False)])
+        self.truth_positions.append(truth["robot_positions"])
+        self.truth_payload.append(truth["payload_position"])
+
+    def _sensor(self, robot: int, log_time_ns: int, data: bytes) -> None:
+        sensors = orjson.loads(data)["sensors"]
+        frame = sensors["frame"]
+        track = self.robots[robot]
+        last = track.last_sensor_frame
+        if last is not None and frame != last + 1:
+            time_s = sensors["time_s"]
+            self.invariants["frame_counters"].broken(
+                time_s, f"robot {robot} sensor frame {frame} followed frame {last} at t = {time_s:.3f} s"
+                        f" ({_gap(last, frame)})")
+        track.last_sensor_frame = frame
+
+    def _command(self, robot: int, log_time_ns: int, data: bytes) -> None:
+        output = orjson.loads(data)
+        status, command = output["status"], output["command"]
+        time_s = status["time_s"]
+        if self.sim_now is None or time_s > self.sim_now:
+            self.sim_now = time_s
+        track = self.robots[robot]
+        grip_state = status["grip_state"]
+        if grip_state != track.grip_state:
+            track.grip_changes.append((time_s, grip_state))
+            if grip_state == "SLIPPING":
+                track.slips += 1
+        if command["grip"] == "release":
+            track.releases += 1
+            self._check_interlock(robot, time_s, command.get("frame"))
+        if track.grip_state_time != time_s:
+            track.previous_grip_state, track.previous_grip_state_time = track.grip_state, track.grip_state_time
+        track.grip_state, track.grip_state_time = grip_state, time_s
+        track.hops, track.failed_grips, track.mode = status["hops_done"], status["failed_grips"], status["mode"]
+        if self.keep_series:
+            track.times.append(time_s)
+            track.positions.append(status["position"])
+            track.sigmas.append(status["position_sigma"])
+        for severity, text in output["events"]:
+            self.events[severity] += 1
+            self.event_log.append((time_s, f"robot {robot}", severity, text))
+
+    def _check_interlock(self, robot: int, time_s: float, frame: int | None) -> None:
+        team = max(self.robot_count, max(self.robots) + 1 if self.robots else 0)
+        not_engaged = []
+        for other in range(team):
+            if other == robot or other in self.lost:
+                continue
+            state = self.robots[other].grip_state_before(time_s) if other in self.robots else None
+            if state != ENGAGED:
+                not_engaged.append(f"robot {other} {state or 'never reported'}")
+        if not_engaged:
+            self.invariants["release_interlock"].broken(
+                time_s, f"robot {robot} commanded release at t = {time_s:.3f} s (frame {frame}) while "
+                        + ", ".join(not_engaged))
+
+    def _mavlink_command(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        message = orjson.loads(data)
+        book = self.acks[(message["target_system"], message["command"])]
+        if message.get("confirmation", 0):
+            book.resends += 1  # a resend may draw a repeated answer; it is not a new command
+            return
+        self.commands += 1
+        book.resends = 0
+        book.open.append(_Command(self.sim_now, log_time_ns, topic))
+
+    def _mavlink_ack(self, log_time_ns: int, data: bytes) -> None:
+        message = orjson.loads(data)
+        result = message["result"]
+        if result == IN_PROGRESS:
+            self.in_progress_acks += 1
+            return
+        system, command_id = message["sysid"], message["command"]
+        self.final_acks[MAV_RESULTS.get(result, str(result))] += 1
+        book = self.acks.get((system, command_id))
+        if book is not None and book.open:
+            command = book.open.pop(0)
+            self.ack_latencies_s.append((log_time_ns - command.wall_ns) / 1e9)
+        elif book is not None and book.resends:
+            book.resends -= 1
+        else:
+            when = f"t = {self.sim_now:.3f} s" if self.sim_now is not None else "before any sim time"
+            self.invariants["command_acks"].broken(
+                self.sim_now, f"extra final COMMAND_ACK (command {command_id}, "
+                              f"{MAV_RESULTS.get(result, result)}) from system {system} at {when}: no command open")
+
+    def _statustext(self, log_time_ns: int, data: bytes) -> None:
+        message = orjson.loads(data)
+        severity = message.get("severity", 6)
+        self.statustext[STATUSTEXT_SEVERITIES[severity] if 0 <= severity < 8 else str(severity)] += 1
+
+    def _summary(self, log_time_ns: int, data: bytes) -> None:
+        self.mission_summary = orjson.loads(data)
+
+    def _ground_event(self, log_time_ns: int, data: bytes) -> None:
+        event = orjson.loads(data)
+        severity, text = str(event.get("severity", "INFO")), str(event.get("text", ""))
+        self.events[severity] += 1
+        self.event_log.append((self.sim_now, "ground", severity, text))
+        lost = _LOST.search(text)
+        if lost:
+            self.lost.add(int(lost.group(1)))
+
+    def _control(self, log_time_ns: int, data: bytes) -> None:
+        self.control.append((log_time_ns, str(orjson.loads(data).get("action", ""))))
+
+    # -- results -------------------------------------------------------------------------------------
+
+    def finish(self) -> None:
+        for (system, command_id), book in sorted(self.acks.items()):
+            for command in book.open:
+                when = f"t = {command.time_s:.3f} s" if command.time_s is not None else "before any sim time"
+                self.invariants["command_acks"].broken(
+                    command.time_s, f"command {command_id} to system {system} ({command.channel}) sent at {when} "
+                                    "never got a final COMMAND_ACK")
+
+    def summary(self) -> dict[str, Any]:
+        state = self.state
+        assert state is not None
+        wall_s = (max(self.last_ns.values()) - min(self.first_ns.values())) / 1e9 if self.first_ns else 0.0
+        times = self.truth_times or [t for r in self.robots.values() for t in r.times[:1] + r.times[-1:]]
+        sim_s = (max(times) - min(times)) if times else 0.0
+        margins = _matrix(self.truth_margins)
+        tensions = _matrix(self.truth_tensions)
+        lowest_margin = highest_tension = None
+        if margins.size:
+            k, i = np.unravel_index(np.nanargmin(margins), margins.shape)
+            lowest_margin = {"n": float(margins[k, i]), "robot": int(i), "time_s": self.truth_times[k]}
+        if tensions.size:
+            k, i = np.unravel_index(np.nanargmax(tensions), tensions.shape)
+            highest_tension = {"n": float(tensions[k, i]), "robot": int(i), "time_s": self.truth_times[k]}
+        theta = self.vartheta_deg()
+        robots = sorted(set(self.robots) | set(range(self.robot_count)))
+        latencies = sorted(self.ack_latencies_s)
+        result = None
+        if self.mission_summary is not None:
+            result = {"success": bool(self.mission_summary.get("success")),
+                      "end": self.mission_summary.get("end"),
+                      "goal_error_m": self.mission_summary.get("goal_error_m")}
+        return {
+            "duration": {"sim_s": sim_s, "wall_s": wall_s},
+            "robots": len(robots),
+            "hops": {str(i): self.robots[i].hops for i in robots if i in self.robots},
+            "failed_grips": {str(i): self.robots[i].failed_grips for i in robots if i in self.robots},
+            "slips": {str(i): self.robots[i].slips for i in robots if i in self.robots},
+            "releases_commanded": {str(i): self.robots[i].releases for i in robots if i in self.robots},
+            "commands": {"sent": self.commands, "final_acks": dict(self.final_acks),
+                         "in_progress_acks": self.in_progress_acks,
+                         "unanswered": sum(len(b.open) for b in self.acks.values()),
+                         "median_ack_latency_s": latencies[len(latencies) // 2] if latencies else None},
+            "events_by_severity": dict(sorted(self.events.items())),
+            "statustext_by_severity": dict(sorted(self.statustext.items())),
+            "lowest_grip_margin": lowest_margin,
+            "highest_tether_tension": highest_tension,
+            "payload_theta_deg": ({"max": float(theta.max()), "mean": float(theta.mean())} if theta.size else None),
+            "robots_lost": sorted(self.lost),
+            "mission_result": result,
+            "parse_errors": self.parse_errors,
+            "first_parse_error": self.first_parse_error,
+        }
+
+    def file_report(self) -> dict[str, Any]:
+        state = self.state
+        assert state is not None
+        first = min(self.first_ns.values()) if self.first_ns else None
+        last = max(self.last_ns.values()) if self.last_ns else None
+        lost: list[str] = []
+        if not state.complete:
+            lost.append(state.stop_reason)
+            unread = state.size_bytes - state.good_until_byte
+            if unread:
+                lost.append(f"{unread} bytes after byte {state.good_until_byte} could not be read")
+            if self.mission_summary is None:
+                lost.append("no ground/summary: the mission's result is not in the file")
+        return {"complete": state.complete,
+                "readable_until_s": self.sim_now,
+                "readable_until_wall_s": (last - first) / 1e9 if first is not None else None,
+                "messages_read": self.messages,
+                "size_bytes": state.size_bytes,
+                "good_until_byte": state.good_until_byte,
+                "salvaged_from_cut_chunk": state.partial_chunk_messages,
+                "lost": lost}
+
+    def invariant_report(self) -> dict[str, dict[str, Any]]:
+        return {name: invariant.as_dict() for name, invariant in self.invariants.items()}
+
+    def channels(self) -> list[dict[str, Any]]:
+        rows = []
+        assert self.state is not None
+        for channel, info in sorted(self.state.channels.items(), key=lambda item: item[1].topic):
+            count = self.counts.get(channel, 0)
+            span = (self.last_ns[channel] - self.first_ns[channel]) / 1e9 if count > 1 else 0.0
+            rows.append({"topic": info.topic, "schema": info.schema_name, "messages": count,
+                         "rate_hz": (count - 1) / span if span > 0 else None})
+        return rows
+
+    # -- series for plots --------------------------------------------------------------------------------
+
+    def vartheta_deg(self) -> np.ndarray:
+        """vartheta per truth sample: the angle between -y and the line from the robots' CM to the payload."""
+        positions, payload = _matrix(self.truth_positions), _matrix(self.truth_payload)
+        if positions.ndim != 3 or payload.ndim != 2 or not len(positions):
+            return np.zeros(0)
+        line = payload[:, :2] - positions[:, :, :2].mean(axis=1)
+        return np.degrees(np.arctan2(np.abs(line[:, 0]), -line[:, 1]))
+
+    def estimator_errors(self, robot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(times, estimate - truth (n x 3), sigma (n x 3)) for one robot, each status matched to the
+        truth sample nearest in sim time."""
+        track = self.robots.get(robot)
+        truth_times, positions = np.asarray(self.truth_times), _matrix(self.truth_positions)
+        if track is None or not track.times or positions.ndim != 3 or robot >= positions.shape[1]:
+            return None
+        times = np.asarray(track.times)
+        order = np.argsort(truth_times, kind="stable")
+        sorted_times = truth_times[order]
+        right = np.clip(np.searchsorted(sorted_times, times), 1, len(sorted_times) - 1) if len(sorted_times) > 1 \
+            else np.zeros(len(times), dtype=int)
+        left = np.maximum(right - 1, 0)
+        nearer = np.where(np.abs(sorted_times[left] - times) <= np.abs(sorted_times[right] - times), left, right)
+        truth = positions[order[nearer], robot, :]
+        estimate, sigma = _matrix(track.positions), _matrix(track.sigmas)
+        if estimate.shape != truth.shape or sigma.shape != truth.shape:
+            return None
+        return times, estimate - truth, sigma
+
+
+def _gap(last: int, frame: int) -> str:
+    if frame == last:
+        return "repeated"
+    if frame < last:
+        return "went backwards"
+    return f"{frame - last - 1} frame{'s' if frame - last - 1 != 1 else ''} missing"
+
+
+def _matrix(rows: list) -> np.ndarray:
+    """Rows of equal length as a float array (ragged rows, e.g. a robot count change: padded with NaN)."""
+    if not rows:
+        return np.zeros((0, 0))
+    try:
+        return np.asarray(rows, dtype=float)
+    except ValueError:
+        width = max(len(r) for r in rows)
+        if all(isinstance(r, list) and r and isinstance(r[0], list) for r in rows):
+            return np.full((len(rows), width, 3), math.nan)  # nested ragged: not worth plotting
+        return np.array([list(r) + [math.nan] * (width - len(r)) for r in rows], dtype=float)
+
+
+def review_log(path: str | Path, keep_series: bool = True) -> LogReview:
+    """Read the whole (readable part of the) log once and compute everything."""
+    review = LogReview(keep_series=keep_series)
+    review.state = ReadState(size_bytes=0)
+    read_messages(path, review.sink, review.state)
+    review.finish()
+    return review
