@@ -1,0 +1,123 @@
+"""The review's figures (PNG): heights (Fig. 6), tensions, grip timeline, payload path, estimator error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from craterhaul.output import save_figure  # noqa: E402
+from craterhaul.plots import plot_robot_heights, robot_colour  # noqa: E402
+from ground.review import LogReview, _matrix  # noqa: E402
+
+GRIP_COLOURS = {"ENGAGED": "tab:green", "SLIPPING": "tab:red", "RELEASED": "0.85"}
+MAX_POINTS = 20_000  # plotted samples per series: enough for any screen, keeps a long log quick
+
+
+def _stride(count: int) -> int:
+    return max(1, count // MAX_POINTS)
+
+
+def plot_review(review: LogReview, out: Path, title: str) -> list[str]:
+    """Write every figure the log has data for; returns the file names written."""
+    written: list[str] = []
+    times = np.asarray(review.truth_times)
+    positions, payload = _matrix(review.truth_positions), _matrix(review.truth_payload)
+    step = _stride(len(times))
+    if len(times) and positions.ndim == 3:
+        plot_robot_heights(times[::step], positions[::step], payload[::step], f"{title}: y over time",
+                           out / "robot_heights.png")
+        written.append("robot_heights.png")
+        _payload_path(positions[::step], payload[::step], title, out / "payload_path.png")
+        written.append("payload_path.png")
+    tensions = _matrix(review.truth_tensions)
+    if len(times) and tensions.ndim == 2 and tensions.size:
+        figure, axis = plt.subplots(figsize=(8, 3.5))
+        for i in range(tensions.shape[1]):
+            axis.plot(times[::step], tensions[::step, i], color=robot_colour(i), lw=0.8, label=f"tether {i}")
+        axis.set_xlabel("time (s)")
+        axis.set_ylabel("tension (N)")
+        axis.set_title(f"{title}: tether tensions")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+        save_figure(figure, out / "tether_tensions.png")
+        plt.close(figure)
+        written.append("tether_tensions.png")
+    if any(track.grip_changes for track in review.robots.values()):
+        _grip_timeline(review, times, title, out / "grip_timeline.png")
+        written.append("grip_timeline.png")
+    if _estimator_error(review, title, out / "estimator_error.png"):
+        written.append("estimator_error.png")
+    return written
+
+
+def _payload_path(positions: np.ndarray, payload: np.ndarray, title: str, path: Path) -> None:
+    figure, axis = plt.subplots(figsize=(5, 6))
+    for i in range(positions.shape[1]):
+        axis.plot(positions[:, i, 0], positions[:, i, 1], color=robot_colour(i), lw=0.6, alpha=0.5,
+                  label=f"robot {i}")
+    axis.plot(payload[:, 0], payload[:, 1], color="k", lw=1.5, label="payload")
+    axis.plot(payload[0, 0], payload[0, 1], "ko", ms=6, mfc="w", label="start")
+    axis.plot(payload[-1, 0], payload[-1, 1], "k^", ms=7, label="end")
+    axis.set_aspect("equal")
+    axis.set_xlabel("x (m)")
+    axis.set_ylabel("y up the slope (m)")
+    axis.set_title(f"{title}: payload path")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7, loc="best")
+    save_figure(figure, path)
+    plt.close(figure)
+
+
+def _grip_timeline(review: LogReview, truth_times: np.ndarray, title: str, path: Path) -> None:
+    robots = sorted(review.robots)
+    ends = [float(truth_times[-1])] if len(truth_times) else []
+    ends += [track.times[-1] for track in review.robots.values() if track.times]
+    end = max(ends, default=0.0)
+    figure, axis = plt.subplots(figsize=(8, 0.6 * len(robots) + 1.2))
+    for row, robot in enumerate(robots):
+        changes = review.robots[robot].grip_changes
+        for k, (start, state) in enumerate(changes):
+            stop = changes[k + 1][0] if k + 1 < len(changes) else end
+            axis.broken_barh([(start, max(stop - start, 1e-3))], (row - 0.4, 0.8),
+                             color=GRIP_COLOURS.get(state, "tab:purple"))
+    axis.set_yticks(range(len(robots)), [f"robot {i}" for i in robots])
+    axis.set_xlabel("time (s)")
+    axis.set_title(f"{title}: grip state")
+    handles = [matplotlib.patches.Patch(color=c, label=s) for s, c in GRIP_COLOURS.items()]
+    axis.legend(handles=handles, fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncols=3, frameon=False)
+    save_figure(figure, path)
+    plt.close(figure)
+
+
+def _estimator_error(review: LogReview, title: str, path: Path) -> bool:
+    matched = {robot: review.estimator_errors(robot) for robot in sorted(review.robots)}
+    matched = {robot: m for robot, m in matched.items() if m is not None}
+    if not matched:
+        return False
+    figure, axes = plt.subplots(len(matched), 2, figsize=(10, 2.2 * len(matched) + 0.6), sharex=True,
+                                squeeze=False, layout="constrained")
+    for row, (robot, (times, error, sigma)) in enumerate(matched.items()):
+        step = _stride(len(times))
+        for column, (axis_name, k) in enumerate((("x", 0), ("y", 1))):
+            axis = axes[row, column]
+            band = 3 * sigma[::step, k]
+            axis.fill_between(times[::step], -band, band, color=robot_colour(robot), alpha=0.2, lw=0,
+                              label="3 sigma")
+            axis.plot(times[::step], error[::step, k], color=robot_colour(robot), lw=0.7, label="estimate - truth")
+            axis.axhline(0, color="k", lw=0.5)
+            outside = float(np.mean(np.abs(error[:, k]) > 3 * sigma[:, k])) * 100
+            axis.set_title(f"robot {robot} {axis_name}: {outside:.1f}% outside 3 sigma", fontsize=8)
+            axis.set_ylabel(f"{axis_name} error (m)")
+            axis.grid(alpha=0.3)
+    for axis in axes[-1]:
+        axis.set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    figure.suptitle(f"{title}: estimator error against the plant's truth")
+    save_figure(figure, path)
+    plt.close(figure)
+    return True
