@@ -4,16 +4,25 @@ Channels are named by the bus key below the mission (`sensor/0`, `command/1`, `t
 frames are decoded and recorded per message type (`mavlink/down/0/HEARTBEAT`), each with the schema
 of its fields. Chunks are small and the file is flushed every second, so a killed run leaves a file
 readable (by the non-seeking reader) up to its last second or so; a clean stop writes the index.
+
+The plant's truth is also drawn for Foxglove (~10 Hz of sim time, to keep files small): a
+`foxglove.SceneUpdate` on `foxglove/scene` (slope, payload, robots, tethers, in frame `slope`) and
+`foxglove.FrameTransform`s on `foxglove/tf` (`world` -> `slope` tilted by the slope angle, `slope` ->
+`payload`). Their JSON schemas are written here from Foxglove's published definitions (nothing is
+fetched at run time); Foxglove recognises the channels by the schema names.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from craterhaul.messages import Control, PlantTruth, RobotInput, RobotOutput, json_schema
@@ -36,11 +45,203 @@ def mavlink_schema(message: Any) -> dict:
     return {"title": f"mavlink.{message.get_type()}", "type": "object", "properties": properties}
 
 
+# -- Foxglove well-known schemas (JSON encoding) ------------------------------------------------------
+
+
+def _object(title: str, properties: dict[str, Any], required: list[str] | None = None) -> dict[str, Any]:
+    return {"title": title, "type": "object", "properties": properties,
+            "required": list(properties) if required is None else required}
+
+
+def _numbers(title: str, names: str) -> dict[str, Any]:
+    return _object(title, {name: {"type": "number"} for name in names})
+
+
+def _array(items: dict[str, Any]) -> dict[str, Any]:
+    return {"type": "array", "items": items}
+
+
+def _enum(title: str, values: list[str]) -> dict[str, Any]:
+    return {"title": title, "oneOf": [{"title": name, "const": value} for value, name in enumerate(values)]}
+
+
+_TIME = {"type": "object", "title": "time",
+         "properties": {"sec": {"type": "integer", "minimum": 0},
+                        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_DURATION = {"type": "object", "title": "duration",
+             "properties": {"sec": {"type": "integer"},
+                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_VECTOR3 = _numbers("foxglove.Vector3", "xyz")
+_POINT3 = _numbers("foxglove.Point3", "xyz")
+_QUATERNION = _numbers("foxglove.Quaternion", "xyzw")
+_COLOR = _numbers("foxglove.Color", "rgba")
+_POSE = _object("foxglove.Pose", {"position": _VECTOR3, "orientation": _QUATERNION})
+_STRING, _BOOLEAN, _NUMBER = {"type": "string"}, {"type": "boolean"}, {"type": "number"}
+_INDICES = _array({"type": "integer", "minimum": 0})
+_PRIMITIVES = {
+    "arrows": _object("foxglove.ArrowPrimitive", {"pose": _POSE, "shaft_length": _NUMBER, "shaft_diameter": _NUMBER,
+                                                  "head_length": _NUMBER, "head_diameter": _NUMBER, "color": _COLOR}),
+    "cubes": _object("foxglove.CubePrimitive", {"pose": _POSE, "size": _VECTOR3, "color": _COLOR}),
+    "spheres": _object("foxglove.SpherePrimitive", {"pose": _POSE, "size": _VECTOR3, "color": _COLOR}),
+    "cylinders": _object("foxglove.CylinderPrimitive", {"pose": _POSE, "size": _VECTOR3, "bottom_scale": _NUMBER,
+                                                        "top_scale": _NUMBER, "color": _COLOR}),
+    "lines": _object("foxglove.LinePrimitive", {
+        "type": _enum("foxglove.LineType", ["LINE_STRIP", "LINE_LOOP", "LINE_LIST"]), "pose": _POSE,
+        "thickness": _NUMBER, "scale_invariant": _BOOLEAN, "points": _array(_POINT3), "color": _COLOR,
+        "colors": _array(_COLOR), "indices": _INDICES}),
+    "triangles": _object("foxglove.TriangleListPrimitive", {"pose": _POSE, "points": _array(_POINT3), "color": _COLOR,
+                                                            "colors": _array(_COLOR), "indices": _INDICES}),
+    "texts": _object("foxglove.TextPrimitive", {"pose": _POSE, "billboard": _BOOLEAN, "font_size": _NUMBER,
+                                                "scale_invariant": _BOOLEAN, "color": _COLOR, "text": _STRING}),
+    "models": _object("foxglove.ModelPrimitive", {"pose": _POSE, "scale": _VECTOR3, "color": _COLOR,
+                                                  "override_color": _BOOLEAN, "url": _STRING, "media_type": _STRING,
+                                                  "data": {"type": "string", "contentEncoding": "base64"}}),
+}
+_SCENE_ENTITY = _object("foxglove.SceneEntity", {
+    "timestamp": _TIME, "frame_id": _STRING, "id": _STRING, "lifetime": _DURATION, "frame_locked": _BOOLEAN,
+    "metadata": _array(_object("foxglove.KeyValuePair", {"key": _STRING, "value": _STRING})),
+    **{name: _array(item) for name, item in _PRIMITIVES.items()}})
+SCENE_UPDATE_SCHEMA = _object("foxglove.SceneUpdate", {
+    "deletions": _array(_object("foxglove.SceneEntityDeletion", {
+        "timestamp": _TIME, "type": _enum("foxglove.SceneEntityDeletionType", ["MATCHING_ID", "ALL"]),
+        "id": _STRING})),
+    "entities": _array(_SCENE_ENTITY)})
+FRAME_TRANSFORM_SCHEMA = _object("foxglove.FrameTransform", {
+    "timestamp": _TIME, "parent_frame_id": _STRING, "child_frame_id": _STRING, "translation": _VECTOR3,
+    "rotation": _QUATERNION})
+SCENE_TOPIC, TRANSFORM_TOPIC = "foxglove/scene", "foxglove/tf"
+SCENE_RATE_HZ = 10.0
+# Robot colours as in the plots (matplotlib's tab10: red, green, blue, orange, purple, brown, ...).
+_ROBOT_RGB = [(0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.58, 0.4, 0.74),
+              (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81), (0.5, 0.5, 0.5)]
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """What the truth does not carry but a picture needs: sizes, the slope, the tethers' rim nodes."""
+
+    nodes: tuple[tuple[float, float], ...] | None = None  # p_i in the payload frame; None: rim point facing the robot
+    payload_radius_m: float = 1.0
+    robot_radius_m: float = 0.15
+    slope_deg: float = 15.0
+    extent_x_m: tuple[float, float] = (0.0, 10.0)
+    extent_y_m: tuple[float, float] = (0.0, 12.0)
+
+    @classmethod
+    def from_profile(cls, profile: Any) -> SceneGeometry:
+        radius = profile.payload.radius_m
+        nodes = tuple((radius * math.cos(math.radians(a)), radius * math.sin(math.radians(a)))
+                      for a in profile.robots.attach_angles_deg)
+        return cls(nodes, radius, profile.robots.radius_m, profile.environment.slope_deg,
+                   tuple(profile.environment.extent_x_m), tuple(profile.environment.extent_y_m))
+
+
+def _stamp(time_ns: int) -> dict[str, int]:
+    return {"sec": time_ns // 1_000_000_000, "nsec": time_ns % 1_000_000_000}
+
+
+def _pose(x: float, y: float, z: float, yaw: float = 0.0) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": z},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
+
+
+def _colour(rgb: tuple[float, float, float], alpha: float = 1.0) -> dict[str, float]:
+    return {"r": rgb[0], "g": rgb[1], "b": rgb[2], "a": alpha}
+
+
+def _entity(entity_id: str, time_ns: int, **primitives: list) -> dict[str, Any]:
+    entity: dict[str, Any] = {"timestamp": _stamp(time_ns), "frame_id": "slope", "id": entity_id,
+                              "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": []}
+    for name in _PRIMITIVES:
+        entity[name] = primitives.get(name, [])
+    return entity
+
+
+def tether_nodes(truth: dict[str, Any], geometry: SceneGeometry) -> list[tuple[float, float, float]]:
+    """Where each tether leaves the payload's rim, in the slope frame."""
+    x, y, z = truth["payload_position"]
+    phi = truth["payload_phi"]
+    c, s = math.cos(phi), math.sin(phi)
+    points = []
+    for i, robot in enumerate(truth["robot_positions"]):
+        if geometry.nodes is not None and i < len(geometry.nodes):
+            px, py = geometry.nodes[i]
+            points.append((x + c * px - s * py, y + s * px + c * py, z))
+        else:
+            dx, dy = robot[0] - x, robot[1] - y
+            length = math.hypot(dx, dy) or 1.0
+            points.append((x + geometry.payload_radius_m * dx / length, y + geometry.payload_radius_m * dy / length, z))
+    return points
+
+
+def foxglove_scene(truth: dict[str, Any], nodes: SceneGeometry, time_ns: int) -> dict[str, Any]:
+    """A foxglove.SceneUpdate of one truth sample: slope, payload, robots (faded when released), tethers."""
+    geometry = nodes
+    x0, x1 = geometry.extent_x_m
+    y0, y1 = geometry.extent_y_m
+    slope = _entity("slope", time_ns, cubes=[{
+        "pose": _pose((x0 + x1) / 2, (y0 + y1) / 2, -0.01), "size": {"x": x1 - x0, "y": y1 - y0, "z": 0.02},
+        "color": _colour((0.55, 0.52, 0.48), 0.8)}])
+    px, py, pz = truth["payload_position"]
+    phi = truth["payload_phi"]
+    radius = geometry.payload_radius_m
+    payload = _entity("payload", time_ns, cylinders=[{
+        "pose": _pose(px, py, pz + 0.05, phi), "size": {"x": 2 * radius, "y": 2 * radius, "z": 0.1},
+        "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour((0.75, 0.75, 0.75))}], lines=[{
+            # The body x axis, so the payload's rotation phi shows.
+            "type": 2, "pose": _pose(0.0, 0.0, 0.0), "thickness": 0.03, "scale_invariant": False,
+            "points": [{"x": px, "y": py, "z": pz + 0.11},
+                       {"x": px + radius * math.cos(phi), "y": py + radius * math.sin(phi), "z": pz + 0.11}],
+            "color": _colour((0.2, 0.2, 0.2)), "colors": [], "indices": []}])
+    entities = [slope, payload]
+    hold, tensions = truth["hold"], truth["tensions_n"]
+    loads, capacities = truth["grip_loads_n"], truth["capacities_n"]
+    size = 2 * geometry.robot_radius_m
+    points = []
+    for i, (robot, node) in enumerate(zip(truth["robot_positions"], tether_nodes(truth, geometry), strict=False)):
+        held = bool(hold[i]) if i < len(hold) else True
+        robot_entity = _entity(f"robot/{i}", time_ns, spheres=[{
+            "pose": _pose(robot[0], robot[1], robot[2] + geometry.robot_radius_m),
+            "size": {"x": size, "y": size, "z": size},
+            "color": _colour(_ROBOT_RGB[i % len(_ROBOT_RGB)], 1.0 if held else 0.35)}])
+        robot_entity["metadata"] = [
+            {"key": "hold", "value": str(held)},
+            {"key": "tension_n", "value": f"{tensions[i]:.2f}" if i < len(tensions) else ""},
+            {"key": "grip_margin_n", "value": f"{capacities[i] - loads[i]:.2f}" if i < len(loads) else ""}]
+        entities.append(robot_entity)
+        points += [{"x": node[0], "y": node[1], "z": node[2] + 0.11},
+                   {"x": robot[0], "y": robot[1], "z": robot[2] + geometry.robot_radius_m}]
+    entities.append(_entity("tethers", time_ns, lines=[{
+        "type": 2, "pose": _pose(0.0, 0.0, 0.0), "thickness": 0.02, "scale_invariant": False, "points": points,
+        "color": _colour((0.1, 0.1, 0.1)), "colors": [], "indices": []}]))
+    return {"deletions": [], "entities": entities}
+
+
+def foxglove_transforms(truth: dict[str, Any], geometry: SceneGeometry, time_ns: int) -> list[dict[str, Any]]:
+    """world -> slope (tilted about x by the slope angle, z up in world) and slope -> payload."""
+    tilt = math.radians(geometry.slope_deg)
+    px, py, pz = truth["payload_position"]
+    phi = truth["payload_phi"]
+    return [
+        {"timestamp": _stamp(time_ns), "parent_frame_id": "world", "child_frame_id": "slope",
+         "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
+         "rotation": {"x": math.sin(tilt / 2), "y": 0.0, "z": 0.0, "w": math.cos(tilt / 2)}},
+        {"timestamp": _stamp(time_ns), "parent_frame_id": "slope", "child_frame_id": "payload",
+         "translation": {"x": px, "y": py, "z": pz},
+         "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(phi / 2), "w": math.cos(phi / 2)}},
+    ]
+
+
 class Recorder:
     """Thread-safe MCAP writer: `record(key, payload)` from any Zenoh callback thread."""
 
-    def __init__(self, path: str | Path, mission_root: str, mavlink_codec=None):
+    def __init__(self, path: str | Path, mission_root: str, mavlink_codec=None, *,
+                 scene: SceneGeometry | None = None, scene_rate_hz: float = SCENE_RATE_HZ):
         self.path = Path(path)
+        self.scene = scene if scene is not None else SceneGeometry()
+        self._scene_period_s = 1.0 / scene_rate_hz if scene_rate_hz > 0 else math.inf
+        self._last_scene_s: float | None = None
+        self.scene_errors = 0
         self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="craterhaul")
@@ -86,6 +287,8 @@ class Recorder:
             elif head in KEY_CLASSES:
                 cls = KEY_CLASSES[head]
                 self._write(topic, cls.__name__, json_schema(cls), payload, log_time_ns)
+                if head == "truth":
+                    self._record_scene(payload, log_time_ns)
             else:
                 self._write(topic, "raw", {"type": "object"}, payload if payload[:1] in b"{[" else
                             json.dumps({"hex": payload.hex()}).encode(), log_time_ns)
@@ -106,6 +309,25 @@ class Recorder:
             data["sysid"] = message.get_srcSystem()
             self._write(f"{topic}/{name}", f"mavlink.{name}", mavlink_schema(message),
                         json.dumps(data, default=_jsonable).encode(), log_time_ns)
+
+    def _record_scene(self, payload: bytes, log_time_ns: int) -> None:
+        """The truth for Foxglove, at most every `scene_period` of sim time (and on a clock reset)."""
+        try:
+            truth = orjson.loads(payload)
+            time_s = float(truth["time_s"])
+            last = self._last_scene_s
+            # (The 1e-6 absorbs float steps: 0.1 s of 0.02 s frames must count as 0.1 s.)
+            if last is not None and last <= time_s < last + self._scene_period_s - 1e-6:
+                return
+            self._last_scene_s = time_s
+            scene = orjson.dumps(foxglove_scene(truth, self.scene, log_time_ns))
+            transforms = [orjson.dumps(t) for t in foxglove_transforms(truth, self.scene, log_time_ns)]
+        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, IndexError):
+            self.scene_errors += 1  # a picture is not worth losing the recording over
+            return
+        self._write(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene, log_time_ns)
+        for transform in transforms:
+            self._write(TRANSFORM_TOPIC, "foxglove.FrameTransform", FRAME_TRANSFORM_SCHEMA, transform, log_time_ns)
 
     def _maybe_flush(self) -> None:
         now = time.monotonic()

@@ -7,7 +7,7 @@ needs are parsed (orjson); telemetry streams like LOCAL_POSITION_NED are only co
 Invariants (each held or broken, with the first break's sim time and message):
   single_release      never two robots released at once (truth.hold)
   release_interlock   a robot commands `release` only while every other live robot's latest status
-                      (from an earlier tick than the release) reports ENGAGED
+                      from an earlier frame than the release reports ENGAGED (what the robot could know)
   command_acks        every command got exactly one final COMMAND_ACK (result != IN_PROGRESS), matched
                       per target system and command id in order; a resend (confirmation > 0) may be
                       answered once more
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,9 +90,9 @@ class RobotTrack:
     sigmas: list[list[float]] = field(default_factory=list)
     grip_changes: list[tuple[float, str]] = field(default_factory=list)  # (time, new grip_state)
     grip_state: str | None = None
-    grip_state_time: float | None = None
-    previous_grip_state: str | None = None
-    previous_grip_state_time: float | None = None
+    # The last few (frame, grip_state): samples from different robots may reach the recorder out of
+    # order (robot 1's frame k+1 before robot 0's frame k), so a peer's state is looked up by frame.
+    recent: deque[tuple[int, str]] = field(default_factory=lambda: deque(maxlen=16))
     hops: int = 0
     failed_grips: int = 0
     slips: int = 0
@@ -100,12 +100,11 @@ class RobotTrack:
     mode: str = ""
     last_sensor_frame: int | None = None
 
-    def grip_state_before(self, time_s: float) -> str | None:
-        """The latest grip state this robot reported strictly before `time_s` (what a peer could know)."""
-        if self.grip_state_time is not None and self.grip_state_time < time_s:
-            return self.grip_state
-        if self.previous_grip_state_time is not None and self.previous_grip_state_time < time_s:
-            return self.previous_grip_state
+    def grip_state_before(self, frame: int) -> str | None:
+        """The latest grip state this robot reported for a frame before `frame` (what a peer could know)."""
+        for reported, state in reversed(self.recent):
+            if reported < frame:
+                return state
         return None
 
 
@@ -246,12 +245,12 @@ class LogReview:
             track.grip_changes.append((time_s, grip_state))
             if grip_state == "SLIPPING":
                 track.slips += 1
+        frame = command["frame"]
         if command["grip"] == "release":
             track.releases += 1
-            self._check_interlock(robot, time_s, command.get("frame"))
-        if track.grip_state_time != time_s:
-            track.previous_grip_state, track.previous_grip_state_time = track.grip_state, track.grip_state_time
-        track.grip_state, track.grip_state_time = grip_state, time_s
+            self._check_interlock(robot, time_s, frame)
+        track.grip_state = grip_state
+        track.recent.append((frame, grip_state))
         track.hops, track.failed_grips, track.mode = status["hops_done"], status["failed_grips"], status["mode"]
         if self.keep_series:
             track.times.append(time_s)
@@ -261,13 +260,13 @@ class LogReview:
             self.events[severity] += 1
             self.event_log.append((time_s, f"robot {robot}", severity, text))
 
-    def _check_interlock(self, robot: int, time_s: float, frame: int | None) -> None:
+    def _check_interlock(self, robot: int, time_s: float, frame: int) -> None:
         team = max(self.robot_count, max(self.robots) + 1 if self.robots else 0)
         not_engaged = []
         for other in range(team):
             if other == robot or other in self.lost:
                 continue
-            state = self.robots[other].grip_state_before(time_s) if other in self.robots else None
+            state = self.robots[other].grip_state_before(frame) if other in self.robots else None
             if state != ENGAGED:
                 not_engaged.append(f"robot {other} {state or 'never reported'}")
         if not_engaged:
