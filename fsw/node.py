@@ -16,17 +16,31 @@ from craterhaul.messages import Control, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
-from fsw.link import RobotLink
+from fsw.link import RobotLink, signing_key_for, telemetry_rates
+from fsw.mavlink.codec import SigningKeyError, signing_timestamp
 from sim_hil.statics import initial_robot_positions
 
 # A robot that hears nothing from the plant for this long decides the plant is gone.
 PLANT_SILENCE_S = 10.0
+# How long to wait for a frame before looking at the uplink again: before the start (no frames) this
+# is the latency of each mission-protocol round trip.
+IDLE_POLL_S = 0.02
 
 
 def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
     stop = install_stop_handlers()
+    if signing_key is None:
+        try:
+            signing_key = signing_key_for(profile, warn=lambda text: print(f"robot {robot}: {text}",
+                                                                            file=sys.stderr, flush=True))
+        except SigningKeyError as error:
+            print(f"robot {robot}: {error}", file=sys.stderr)
+            return 2
+    if signing_key is not None:  # the fingerprint only: the key itself is never logged
+        print(f"robot {robot}: commands must be signed (key {signing_key.fingerprint()})", file=sys.stderr)
     fsw = RobotFlightSoftware(profile, robot, initial_robot_positions(profile)[robot])
-    link = RobotLink(fsw, signing_key, start_timestamp=int((time.time() - 1420070400) * 1e5))
+    link = RobotLink(fsw, signing_key, start_timestamp=signing_timestamp(time.time()),
+                     rates=telemetry_rates(profile))
     team = profile.robots.count
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
@@ -41,7 +55,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
         seen_peers: set[int] = set()
         heard_at = time.monotonic()
         while not stop.is_set() and not bus.stop_requested:
-            sample = inputs.recv(timeout_s=0.2)
+            sample = inputs.recv(timeout_s=IDLE_POLL_S)
             while True:  # operator commands, whenever they come
                 up = uplink.try_recv()
                 if up is None:
@@ -72,6 +86,8 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             last_frame = frame.frame
             last_reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
             bus.put(reply_key, last_reply)
+            for ack in link.after_step(frame):  # an operator hop's progress or final ACK
+                bus.put(down_key, ack)
             if events or link.endpoint.telemetry_due(frame.time_s):
                 not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != ENGAGED]
                 reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
