@@ -6,10 +6,17 @@ sends `start`, and judges the mission from the plant's truth and the robots' sta
 (with the wall-clock delay) and the mission ends in failure after the team has had time to hold.
 At the end it sends `stop`, writes `summary.json` (the same fields as `simulate`) and exits 0 on
 success, 1 on failure.
+
+MAVLink (issue 5): it decodes every robot's telemetry through a `TeamConsole` (with the mission's
+key when [mavlink] key_file names one). With [mavlink] upload_plan it plans the traverse before the
+start, uploads each robot's landings as a mission and sends RUN_PLAN to every robot (plan.json
+records the plan). With a bridge connection string (`craterhaul sil --mavlink-out`, passed in
+CRATERHAUL_MAVLINK_OUT) it forwards telemetry to a standard ground station and its commands in.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -24,12 +31,19 @@ from craterhaul.messages import Control, PlantTruth, RobotOutput, decode, encode
 from craterhaul.mission import MissionJudge, summarise
 from craterhaul.output import table, write_json
 from craterhaul.profile import Profile
-from fsw.mavlink.codec import MavlinkCodec
+from fsw.link import signing_key_for
+from fsw.mavlink.codec import MavlinkCodec, SigningKeyError
+from fsw.mavlink.ground_client import UploadState
+from fsw.mavlink.interfaces import Command, Result
+from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name
 from ground.recorder import Recorder
 
 STARTUP_TIMEOUT_S = 60.0
 # After a robot is lost, how long (sim seconds) the rest of the team is watched holding before the end.
 LOSS_WATCH_S = 5.0
+PLAN_UPLOAD_TIMEOUT_S = 60.0
+# The bridge's connection string, from `craterhaul sil --mavlink-out` (the ground command has no flag).
+MAVLINK_OUT_ENV = "CRATERHAUL_MAVLINK_OUT"
 
 
 @dataclass
@@ -44,8 +58,44 @@ class TeamView:
     new_truth: threading.Event = field(default_factory=threading.Event)
 
 
-def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bool = True) -> int:
+def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
+    """Plan the traverse, upload each robot's landings, send RUN_PLAN to all; what happened, as JSON."""
+    from ground.planner import plan_from_profile
+
+    began = time.monotonic()
+    try:
+        _, plan = plan_from_profile(profile)
+    except Exception as error:  # noqa: BLE001 - any planning failure ends the mission with its reason
+        return {"ok": False, "error": f"planning failed: {error}"}
+    landings = [[list(map(float, point)) for point in points] for points in plan.landings]
+    hop_order = [[int(robot), int(index)] for robot, index in plan.hop_order]
+    write_json(out / "plan.json", {"landings": landings, "hop_order": hop_order, "planner": plan.planner})
+    missions = plan_items(landings, hop_order)
+    uploads = console.upload(missions, PLAN_UPLOAD_TIMEOUT_S)
+    report = {"ok": False, "hops": len(hop_order), "planning_s": round(time.monotonic() - began, 3),
+              "uploads": {str(robot): (state.value if state else "none") for robot, state in uploads.items()}}
+    if not all(state is UploadState.ACCEPTED for state in uploads.values()):
+        report["error"] = "mission upload failed"
+        return report
+    report["upload_s"] = round(time.monotonic() - began - report["planning_s"], 3)
+    results = console.command(sorted(missions), Command.RUN_PLAN, (0.0,), timeout_s=10.0)
+    report["run_plan"] = {str(robot): result_name(result) for robot, result in results.items()}
+    report["ok"] = all(result == Result.ACCEPTED for result in results.values())
+    if not report["ok"]:
+        report["error"] = "RUN_PLAN refused: " + "; ".join(console.console.views[0].statustexts[-3:])
+    return report
+
+
+def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bool = True,
+                    mavlink_out: str | None = None) -> int:
     stop = install_stop_handlers()
+    mavlink_out = mavlink_out or os.environ.get(MAVLINK_OUT_ENV) or None
+    try:
+        signing_key = signing_key_for(profile, warn=lambda text: print(f"ground: {text}", file=sys.stderr,
+                                                                       flush=True))
+    except SigningKeyError as error:
+        print(f"ground: {error}", file=sys.stderr)
+        return 2
     team = profile.robots.count
     view = TeamView(team)
     inbox: deque[tuple[str, bytes, int]] = deque()
@@ -59,7 +109,10 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
         # lockstep publishers); the main loop records and decodes.
         key = str(sample.key_expr)
-        inbox.append((key, payload_of(sample), time.time_ns()))
+        payload = payload_of(sample)
+        inbox.append((key, payload, time.time_ns()))
+        if console is not None:
+            console.feed(key, payload)
         if key.endswith("/truth"):
             view.new_truth.set()
 
@@ -77,8 +130,11 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                 view.truth = truth
                 view.truths.append(truth)
 
+    stop_sent = threading.Event()
+
     def on_presence(role: str, alive: bool) -> None:
-        if not alive and role.startswith("robot/"):
+        # After our stop the robots leave as told: that is no loss (they now exit within a tick).
+        if not alive and role.startswith("robot/") and not stop_sent.is_set():
             robot = int(role.split("/")[1])
             lost[robot] = time.monotonic()
             lost_unix[robot] = time.time()
@@ -89,10 +145,25 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                                  {"severity": "CRITICAL", "text": f"robot {robot} lost", "wall_s": time.time()})
 
     result = 1
+    console: BusConsole | None = None
+    bridge = None
+    mavlink_report: dict = {"signed": signing_key is not None}
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
         topics = bus.topics
+        console = BusConsole(bus, TeamConsole(team, signing_key, system_id=profile.mavlink.ground_system_id,
+                                              component_id=GROUND_COMPONENT), subscribe=False)
         bus.subscribe_callback(topics.everything(), on_sample)
+        if mavlink_out:
+            from ground.bridge import MavlinkBridge
+
+            try:
+                bridge = MavlinkBridge(bus, mavlink_out, team, signing_key, profile.mavlink.ground_system_id)
+            except Exception as error:  # noqa: BLE001 - a bad connection string: one line, no mission
+                print(f"ground: --mavlink-out {mavlink_out}: {error}", file=sys.stderr)
+                recorder.close()
+                return 2
+            print(f"ground: MAVLink bridge on {mavlink_out}", file=sys.stderr, flush=True)
         presence = bus.presence(on_presence)
         bus.announce()
         roles = ["plant", *[robot_role(i) for i in range(team)]]
@@ -102,6 +173,19 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
             recorder.close()
             return 1
         bus.wait_for_subscribers([topics.control()], timeout_s=5.0)
+        if profile.mavlink.upload_plan:
+            bus.wait_for_subscribers([topics.mavlink_up(i) for i in range(team)], timeout_s=5.0)
+            report = upload_plan(profile, console, out)
+            mavlink_report["plan_upload"] = report
+            if not report["ok"]:
+                print(f"ground: {report.get('error')}", file=sys.stderr, flush=True)
+                bus.put(topics.control(), encode(Control(action="stop", reason="plan upload failed",
+                                                         success=False)))
+                recorder.close()
+                write_json(out / "summary.json", {"success": False, "end": "plan upload failed",
+                                                  "mavlink": mavlink_report})
+                return 1
+            print(f"ground: plan of {report['hops']} hops uploaded and running", file=sys.stderr, flush=True)
         bus.put(topics.control(), encode(Control(action="start")))
         judge = MissionJudge(profile, 1.0 / profile.simulation.fsw_rate_hz)
         last_print = 0.0
@@ -117,6 +201,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                 continue
             view.new_truth.clear()
             drain()
+            console.pump()  # the robots' telemetry and anything the console owes them
             truths, view.truths = view.truths, []
             statuses = view.statuses
             for truth in truths:
@@ -144,6 +229,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         if not judge.over:
             final = view.truth
             judge.reason = judge.reason or "stopped"
+        stop_sent.set()
         bus.put(topics.control(), encode(Control(action="stop", reason=judge.reason, success=False)))
         time.sleep(0.2)  # let the last samples arrive before the file is finished
         drain()
@@ -164,6 +250,15 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                                          for level in sorted({e[2] for e in events})}
         summary["payload_y_at_loss"] = payload_at_loss
         summary["payload_lowest_y_after_loss"] = lowest_after_loss
+        console.pump()
+        mavlink_report["robots"] = {str(v.robot): {"mode": v.mode, "counters": v.counters,
+                                                   "frames": sum(v.received.values())}
+                                    for v in console.console.views}
+        mavlink_report["frames_dropped_at_ground"] = dict(console.console.codec.dropped)
+        if bridge is not None:
+            bridge.close()
+            mavlink_report["bridge"] = dict(bridge.counts)
+        summary["mavlink"] = mavlink_report
         recorder.record_json("ground/summary", "summary", {"type": "object"}, summary)
         recorder.close()
         write_json(out / "summary.json", summary)

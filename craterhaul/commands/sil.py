@@ -4,6 +4,11 @@ Starts the plant, one flight-software process per robot and the ground station, 
 ground station to judge the mission, then stops the rest. Exit 0 on mission success, 1 on failure,
 2 on bad input. Ctrl-C or SIGTERM stops every process within seconds; the ground station still
 finishes run.mcap. Each process's stderr goes to DIR/logs/ROLE.log.
+
+DIR/bus.json names the bus (port, mission key, robots, profile, key file) so that
+`craterhaul gcs --from DIR ...` can join the running mission. `--mavlink-out CONNECTION` (a
+pymavlink connection string, e.g. udpout:127.0.0.1:14550) bridges the robots' MAVLink to a standard
+ground station (see ground/bridge.py).
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ import sys
 import time
 from pathlib import Path
 
-from craterhaul.output import prepare_output_directory
+from craterhaul.errors import UserError
+from craterhaul.output import prepare_output_directory, write_json
 from craterhaul.profile import load_profile
 
 STOP_GRACE_S = 4.0
@@ -30,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true", help="pace the plant to the wall clock")
     parser.add_argument("--port", type=int, default=0, help="the plant's port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--mavlink-out", default="", metavar="CONNECTION",
+                        help="bridge MAVLink to a ground station: a pymavlink connection string, "
+                             "e.g. udpout:127.0.0.1:14550")
 
 
 def free_port() -> int:
@@ -52,8 +61,21 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_output_directory(args.out)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
+    if args.mavlink_out and not args.mavlink_out.startswith(("udp", "tcp", "/dev/", "COM")):
+        raise UserError(f"--mavlink-out {args.mavlink_out!r}: a pymavlink connection string like "
+                        "udpout:127.0.0.1:14550, udpin:0.0.0.0:14550 or tcp:HOST:PORT")
     port = args.port or free_port()
     mission_key = f"m{os.getpid()}"
+    from fsw.link import key_path  # the key's path only; nothing here reads the key
+
+    bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count,
+                "profile": str(profile_path.resolve()),
+                "key_file": str(key_path(profile)) if profile.mavlink.key_file else "",
+                "ground_system_id": profile.mavlink.ground_system_id, "mavlink_out": args.mavlink_out,
+                "pid": os.getpid()}
+    write_json(out / "bus.json", bus_info)
+    print(f"craterhaul sil: bus tcp/127.0.0.1:{port}, mission key {mission_key} ({out / 'bus.json'}; "
+          f"join with: craterhaul gcs --from {out} status)", file=sys.stderr, flush=True)
     common = ["--port", str(port), "--mission-key", mission_key]
     python = [sys.executable, "-m", "craterhaul.cli"]
     children: dict[str, subprocess.Popen] = {}
@@ -62,10 +84,13 @@ def run(args: argparse.Namespace) -> int:
     def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
         log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
         log_files.append(log)
-        children[role] = subprocess.Popen([*python, *arguments, *common], stdin=subprocess.DEVNULL,
+        children[role] = subprocess.Popen([*python, *arguments, *common], stdin=subprocess.DEVNULL, env=env,
                                           stdout=None if to_terminal else log,
                                           stderr=None if to_terminal else log, preexec_fn=_die_with_parent)
 
+    env = dict(os.environ)
+    if args.mavlink_out:
+        env["CRATERHAUL_MAVLINK_OUT"] = args.mavlink_out  # read by the ground station (ground/node.py)
     stopping = {"signal": None}
 
     def on_signal(signum: int, _frame: object) -> None:
