@@ -55,7 +55,9 @@ class Invariant:
     breaks: int = 0
 
     def broken(self, time_s: float | None, detail: str) -> None:
-        if self.held:
+        # Keep the earliest break: an unanswered command is found at the end but dated when it was sent.
+        earlier = time_s is not None and (self.first_break_time_s is None or time_s < self.first_break_time_s)
+        if self.held or earlier:
             self.held, self.first_break_time_s, self.detail = False, time_s, detail
         self.breaks += 1
 
@@ -102,10 +104,8 @@ class RobotTrack:
 
     def grip_state_before(self, frame: int) -> str | None:
         """The latest grip state this robot reported for a frame before `frame` (what a peer could know)."""
-        for reported, state in reversed(self.recent):
-            if reported < frame:
-                return state
-        return None
+        earlier = [entry for entry in self.recent if entry[0] < frame]
+        return max(earlier)[1] if earlier else None
 
 
 class LogReview:

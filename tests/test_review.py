@@ -1,0 +1,321 @@
+"""`craterhaul review`: a real SIL log, crafted logs that break each invariant, cut files, export, bad input."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import orjson
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+
+from craterhaul.cli import main
+from craterhaul.messages import PlantTruth, encode
+from ground.recorder import FRAME_TRANSFORM_SCHEMA, SCENE_UPDATE_SCHEMA, Recorder, SceneGeometry
+from ground.review import review_log
+from ground.review_export import flatten
+from ground.review_synthetic import DT_S, write_log
+
+ROOT = Path(__file__).resolve().parents[1]
+PYTHON = [sys.executable, "-m", "craterhaul.cli"]
+
+
+@pytest.fixture(scope="module")
+def sil_log(tmp_path_factory) -> Path:
+    """One short real SIL run (the climb down, stopped by a 25 s time limit) shared by the tests."""
+    directory = tmp_path_factory.mktemp("sil")
+    text = (ROOT / "mission_profiles" / "climb_down_15deg.toml").read_text()
+    text = text.replace("time_limit_s = 900.0", "time_limit_s = 25.0")
+    assert "time_limit_s = 25.0" in text
+    profile = directory / "short.toml"
+    profile.write_text(text)
+    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(directory), "--quiet"],
+                            capture_output=True, text=True, timeout=240)
+    assert result.returncode in (0, 1), result.stdout + result.stderr  # 1: the time limit ends it
+    return directory / "run.mcap"
+
+
+def _review(args: list[str], capsys) -> tuple[int, str, str]:
+    code = main(["review", *args])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+# -- a real log -------------------------------------------------------------------------------------------
+
+
+def test_review_of_a_real_sil_log(sil_log, tmp_path, capsys):
+    code, out, _ = _review([str(sil_log), "--out", str(tmp_path)], capsys)
+    report = json.loads((tmp_path / "review.json").read_text())
+    assert code == 0, out
+    assert all(i["held"] for i in report["invariants"].values()), report["invariants"]
+    with open(sil_log, "rb") as stream:
+        statistics = make_reader(stream).get_summary().statistics
+    file = report["file"]
+    assert file["complete"] and file["messages_read"] == statistics.message_count
+    summary = report["summary"]
+    assert summary["robots"] == 3 and sum(summary["hops"].values()) >= 2
+    assert 20.0 < summary["duration"]["sim_s"] <= 25.5 and summary["duration"]["wall_s"] > 0
+    assert 0 < summary["lowest_grip_margin"]["n"] < 40.0  # capacity 40 N, and the spines carry load
+    assert 0 < summary["highest_tether_tension"]["n"] < 30.0
+    assert 0 <= summary["payload_theta_deg"]["mean"] <= summary["payload_theta_deg"]["max"] < 45
+    assert summary["mission_result"] is not None and summary["mission_result"]["success"] is False
+    for name in ("robot_heights", "tether_tensions", "grip_timeline", "payload_path", "estimator_error"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 5000, name
+    assert "release_interlock" in out and "BROKEN" not in out
+
+
+def test_the_recorder_writes_foxglove_scenes_of_the_truth(sil_log):
+    with open(sil_log, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        by_topic = {c.topic: c for c in summary.channels.values()}
+        assert summary.schemas[by_topic["foxglove/scene"].schema_id].name == "foxglove.SceneUpdate"
+        assert summary.schemas[by_topic["foxglove/tf"].schema_id].name == "foxglove.FrameTransform"
+        assert {summary.schemas[by_topic[t].schema_id].encoding for t in ("foxglove/scene", "foxglove/tf")} \
+            == {"jsonschema"}
+        counts = summary.statistics.channel_message_counts
+        truth, scenes = counts[by_topic["truth"].id], counts[by_topic["foxglove/scene"].id]
+        assert abs(scenes - truth / 5) <= 3  # 50 Hz truth, 10 Hz of sim time
+        assert counts[by_topic["foxglove/tf"].id] == 2 * scenes
+        _, _, message = next(reader.iter_messages(topics=["foxglove/scene"]))
+    scene = orjson.loads(message.data)
+    ids = {entity["id"] for entity in scene["entities"]}
+    assert ids == {"slope", "payload", "robot/0", "robot/1", "robot/2", "tethers"}
+    tethers = next(e for e in scene["entities"] if e["id"] == "tethers")
+    assert len(tethers["lines"][0]["points"]) == 6
+
+
+def _truth(frame: int) -> bytes:
+    return encode(PlantTruth(frame, frame * DT_S, [[3.5, 9.8, 0.0], [2.5, 9.8, 0.0]], [[0, 0, 0]] * 2,
+                             [3.0, 8.0, 0.0], [0, 0, 0], 0.2, [True, frame % 50 > 10], [2.0, 2.5], [3.0, 0.0],
+                             [40.0, 40.0]))
+
+
+def _required_fields_present(value, schema) -> bool:
+    """Every field the JSON schema requires is there, recursively."""
+    if schema.get("type") == "object" and isinstance(value, dict):
+        return all(k in value for k in schema.get("required", [])) and all(
+            _required_fields_present(value[k], s) for k, s in schema["properties"].items() if k in value)
+    if schema.get("type") == "array" and isinstance(value, list):
+        return all(_required_fields_present(v, schema["items"]) for v in value)
+    return True
+
+
+def test_recorder_scene_rate_nodes_and_schema_conformance(tmp_path):
+    geometry = SceneGeometry(nodes=((0.5, 0.866), (-0.5, 0.866)), slope_deg=20.0)
+    recorder = Recorder(tmp_path / "r.mcap", "craterhaul/m", None, scene=geometry)
+    for frame in range(100):  # 2 s of sim time at 50 Hz
+        recorder.record("craterhaul/m/truth", _truth(frame), log_time_ns=10**18 + frame * 10**6)
+    recorder.close()
+    assert recorder.messages == 100 + 20 + 40 and recorder.scene_errors == 0
+    with open(tmp_path / "r.mcap", "rb") as stream:
+        messages = list(make_reader(stream).iter_messages())
+    scenes = [orjson.loads(m.data) for _, c, m in messages if c.topic == "foxglove/scene"]
+    transforms = [orjson.loads(m.data) for _, c, m in messages if c.topic == "foxglove/tf"]
+    assert len(scenes) == 20 and len(transforms) == 40
+    assert all(_required_fields_present(s, SCENE_UPDATE_SCHEMA) for s in scenes)
+    assert all(_required_fields_present(t, FRAME_TRANSFORM_SCHEMA) for t in transforms)
+    tethers = next(e for e in scenes[0]["entities"] if e["id"] == "tethers")["lines"][0]["points"]
+    # Node 0 = (0.5, 0.866) turned by phi = 0.2 about the payload centre (3, 8).
+    import math
+
+    assert tethers[0]["x"] == pytest.approx(3 + 0.5 * math.cos(0.2) - 0.866 * math.sin(0.2))
+    assert tethers[0]["y"] == pytest.approx(8 + 0.5 * math.sin(0.2) + 0.866 * math.cos(0.2))
+    tilt = next(t for t in transforms if t["child_frame_id"] == "slope")["rotation"]
+    assert tilt["x"] == pytest.approx(math.sin(math.radians(10.0)))
+    robot = next(e for e in scenes[0]["entities"] if e["id"] == "robot/1")
+    assert robot["spheres"][0]["color"]["a"] < 1.0  # frame 0: robot 1 released, drawn faded
+
+
+# -- crafted logs ---------------------------------------------------------------------------------------
+
+BREAKS = {
+    # name: (write_log keywords, broken invariant, first break time (s), words the detail must hold)
+    "two robots released": ({"double_release": [300, 301]}, "single_release", 300 * DT_S, "robots 0, 1"),
+    "release while a peer slips": ({"overrides": {(299, 0): {"grip_state": "SLIPPING"}, (300, 1): {"grip": "release"}}},
+                                   "release_interlock", 300 * DT_S, "robot 0 SLIPPING"),
+    "command never answered": ({"commands": [(200, 1, 400, 0)]}, "command_acks", 200 * DT_S, "never got"),
+    "ACK without a command": ({"acks": [(250, 2, 400, 0)]}, "command_acks", 250 * DT_S, "extra"),
+    "two final ACKs for one command": ({"commands": [(200, 1, 400, 0)], "acks": [(202, 1, 400, 0), (203, 1, 400, 4)]},
+                                       "command_acks", 203 * DT_S, "extra"),
+    # Both an extra ACK (from system 3, at 202) and an unanswered command (to system 2, sent at 200).
+    "ACK from the wrong robot": ({"commands": [(200, 1, 400, 0)], "acks": [(202, 2, 400, 0)]},
+                                 "command_acks", 200 * DT_S, "to system 2"),
+    "truth frame skipped": ({"skip_truth": [400]}, "frame_counters", 401 * DT_S, "truth frame 401 followed frame 399"),
+    "sensor frame skipped": ({"skip_sensor": [(500, 2)]}, "frame_counters", 501 * DT_S, "robot 2 sensor frame 501"),
+}
+
+
+@pytest.mark.parametrize("case", list(BREAKS))
+def test_a_crafted_log_breaks_exactly_the_invariant_it_was_made_to(case, tmp_path):
+    keywords, broken, time_s, words = BREAKS[case]
+    write_log(tmp_path / "log.mcap", 700, command_every=150, **keywords)
+    report = review_log(tmp_path / "log.mcap").invariant_report()
+    assert not report[broken]["held"]
+    assert report[broken]["first_break_time_s"] == pytest.approx(time_s)
+    assert words in report[broken]["detail"], report[broken]["detail"]
+    assert all(i["held"] for name, i in report.items() if name != broken), report
+
+
+HELD = {
+    "nominal": {},
+    "a resend answered again": {"commands": [(200, 1, 400, 0), (201, 1, 400, 1)],
+                                "acks": [(202, 1, 400, 0), (203, 1, 400, 0)]},
+    "in progress, then final": {"commands": [(200, 1, 400, 0)], "acks": [(202, 1, 400, 5), (260, 1, 400, 0)]},
+    # The recorder hears robot 0's release (frame 305) after robot 1's next frame, which shows robot 1
+    # released: robot 0 could only know frame 304, where robot 1 was engaged.
+    "samples out of order": {"late": [(305, 0)], "overrides": {(306, 1): {"grip_state": "RELEASED"}}},
+}
+
+
+@pytest.mark.parametrize("case", list(HELD))
+def test_lawful_logs_hold_every_invariant(case, tmp_path):
+    write_log(tmp_path / "log.mcap", 700, command_every=150, **HELD[case])
+    review = review_log(tmp_path / "log.mcap")
+    assert all(i["held"] for i in review.invariant_report().values()), review.invariant_report()
+    commands = review.summary()["commands"]
+    assert commands["unanswered"] == 0 and commands["sent"] >= 4
+
+
+def test_summary_figures_of_a_crafted_log(tmp_path):
+    write_log(tmp_path / "log.mcap", 700, command_every=150,
+              overrides={(420, 2): {"grip_state": "SLIPPING"}, (421, 2): {"grip_state": "SLIPPING"}})
+    summary = review_log(tmp_path / "log.mcap").summary()
+    assert summary["slips"] == {"0": 0, "1": 0, "2": 1}  # one slip, two ticks long
+    assert summary["hops"] == {"0": 5, "1": 5, "2": 4}
+    assert summary["lowest_grip_margin"]["n"] == pytest.approx(37.0)
+    assert summary["highest_tether_tension"]["n"] == pytest.approx(2.4)
+    assert summary["commands"]["final_acks"] == {"ACCEPTED": 5}
+    assert summary["duration"]["sim_s"] == pytest.approx(699 * DT_S)
+    assert summary["mission_result"] == {"success": True, "end": "complete", "goal_error_m": 0.01}
+
+
+# -- cut and damaged files --------------------------------------------------------------------------------
+
+
+def _non_seeking_count(path: Path) -> int:
+    count = 0
+    with open(path, "rb") as stream:
+        try:
+            for _ in NonSeekingReader(stream).iter_messages(log_time_order=False):
+                count += 1
+        except (EndOfFile, struct.error):  # a cut in the summary section ends mcap's reader with struct.error
+            pass
+    return count
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.5, 0.9, 0.999])
+def test_a_cut_log_is_reviewed_up_to_where_it_ends(sil_log, tmp_path, fraction):
+    data = sil_log.read_bytes()
+    full = review_log(sil_log).file_report()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:int(len(data) * fraction)])
+    review = review_log(cut)
+    file = review.file_report()
+    assert not file["complete"] and file["lost"]
+    assert 0 < file["messages_read"] < full["messages_read"] or fraction > 0.99
+    assert file["messages_read"] >= _non_seeking_count(cut)  # at least what mcap's own reader gets
+    assert 0 < file["readable_until_s"] <= full["readable_until_s"]
+    # Messages are spread evenly in sim time: a cut at a fraction keeps about that fraction of the run.
+    assert abs(file["readable_until_s"] / full["readable_until_s"] - fraction) < 0.15
+    assert all(i["held"] for name, i in review.invariant_report().items() if name != "command_acks")
+
+
+def test_the_cli_reports_a_cut_log_instead_of_failing(sil_log, tmp_path, capsys):
+    data = sil_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) // 2])
+    code, out, _ = _review([str(cut), "--out", str(tmp_path / "out")], capsys)
+    assert code in (0, 1) and "INCOMPLETE" in out and "lost:" in out
+    file = json.loads((tmp_path / "out" / "review.json").read_text())["file"]
+    assert file["complete"] is False and file["readable_until_s"] > 0
+
+
+def _chunk_offsets(data: bytes) -> list[int]:
+    """Byte offsets of the top-level chunk records (opcode 0x06)."""
+    offsets, offset = [], 8
+    while offset + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, offset)
+        if opcode == 0x06:
+            offsets.append(offset)
+        if opcode == 0x02:
+            break
+        offset += 9 + length
+    return offsets
+
+
+def test_a_damaged_chunk_stops_the_reading_there(sil_log, tmp_path):
+    data = bytearray(sil_log.read_bytes())
+    chunks = _chunk_offsets(bytes(data))
+    middle = chunks[len(chunks) // 2]
+    data[middle + 200:middle + 264] = bytes(64)  # zeros inside the chunk's compressed records
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    file = review_log(damaged).file_report()
+    full = review_log(sil_log).file_report()
+    assert not file["complete"] and f"damaged record at byte {middle}" in file["lost"][0]
+    assert 0.4 < file["messages_read"] / full["messages_read"] < 0.6
+
+
+# -- export, channels, bad input ---------------------------------------------------------------------------
+
+
+def test_export_flattens_nested_fields(sil_log, tmp_path, capsys):
+    code, _, _ = _review([str(sil_log), "--export", "command/1", "--out", str(tmp_path)], capsys)
+    assert code == 0
+    rows = list(csv.DictReader((tmp_path / "command_1.csv").open()))
+    with open(sil_log, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    channel = next(c for c in summary.channels.values() if c.topic == "command/1")
+    assert len(rows) == summary.statistics.channel_message_counts[channel.id]
+    assert {"status.position.0", "status.position_sigma.2", "command.grip", "status.grip_state"} <= set(rows[0])
+    assert rows[0]["status.robot"] == "1"
+
+
+def test_export_of_a_mavlink_type_spans_every_link(sil_log, capsys):
+    code, out, _ = _review([str(sil_log), "--export", "HEARTBEAT"], capsys)
+    rows = list(csv.DictReader(io.StringIO(out)))
+    assert code == 0 and {r["topic"] for r in rows} == {f"mavlink/down/{i}/HEARTBEAT" for i in range(3)}
+    assert {r["sysid"] for r in rows} == {"1", "2", "3"}
+
+
+def test_channels_lists_counts_and_rates(sil_log, capsys):
+    code, out, _ = _review([str(sil_log), "--channels"], capsys)
+    assert code == 0
+    lines = {line.split()[0]: line.split() for line in out.splitlines()[2:] if line.strip()}
+    assert {"truth", "sensor/0", "command/2", "foxglove/scene", "mavlink/down/1/HEARTBEAT"} <= set(lines)
+    assert int(lines["truth"][2]) > 1000 and float(lines["truth"][3]) > 50
+
+
+def test_flatten():
+    assert flatten({"a": {"b": [1, [2, 3]]}, "c": None, "d": []}) == {"a.b.0": 1, "a.b.1.0": 2, "a.b.1.1": 3,
+                                                                   "c": None, "d": ""}
+
+
+@pytest.mark.parametrize("kind", ["missing", "text", "directory", "empty"])
+def test_a_bad_file_is_one_line_and_exit_2(kind, tmp_path, capsys):
+    path = {"missing": tmp_path / "nope.mcap", "text": ROOT / "pyproject.toml", "directory": tmp_path,
+            "empty": tmp_path / "empty.mcap"}[kind]
+    if kind == "empty":
+        path.write_bytes(b"")
+    code, out, err = _review([str(path)], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_an_unknown_export_topic_is_a_user_error(tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 60)
+    code, _, err = _review([str(tmp_path / "log.mcap"), "--export", "NOPE"], capsys)
+    assert code == 2 and "NOPE" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_broken_invariant_exits_1(tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 400, double_release=[320])
+    code, out, _ = _review([str(tmp_path / "log.mcap")], capsys)
+    assert code == 1 and "BROKEN" in out and "6.400" in out
