@@ -88,6 +88,7 @@ class RobotView:
     received: Counter[str] = field(default_factory=Counter)  # message type -> count
     final_acks: Counter[int] = field(default_factory=Counter)  # command id -> final COMMAND_ACKs seen
     statustexts: list[str] = field(default_factory=list)
+    partial_texts: dict[int, dict[int, str]] = field(default_factory=dict)  # chunked STATUSTEXT by id
 
     def row(self, now_s: float) -> list[str]:
         position = "-" if self.position is None else f"[{self.position[0]:.2f}, {self.position[1]:.2f}]"
@@ -155,7 +156,16 @@ class TeamConsole:
                 message.target_system == self.codec.system_id and message.target_component == self.codec.component_id:
             view.final_acks[message.command] += 1
         elif kind == "STATUSTEXT":
-            view.statustexts.append(message.text)
+            text = message.text if isinstance(message.text, str) else message.text.decode("ascii", "replace")
+            if not message.id:
+                view.statustexts.append(text)
+                return
+            # A long text comes in 50-character chunks sharing an id; the last one is shorter.
+            parts = view.partial_texts.setdefault(message.id, {})
+            parts[message.chunk_seq] = text
+            if len(text) < 50:
+                view.statustexts.append("".join(parts[i] for i in sorted(parts)))
+                del view.partial_texts[message.id]
 
     def poll(self, now_s: float) -> list[tuple[int, bytes]]:
         """Resends and timeouts due now, as (robot, frame)."""
