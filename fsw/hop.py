@@ -13,11 +13,14 @@ collocation (Hermite-Simpson) with piecewise-constant thrust. The solver is buil
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from sim_hil.compiled import shared_library
 from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
 
 # Rounding of the tether's slack/taut switch for IPOPT (metres of stretch); the plant is exact.
@@ -113,10 +116,15 @@ class HopOptimizer:
         nlp = {"x": decision, "p": params, "f": objective, "g": ca.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
                    "ipopt.max_iter": 300, "ipopt.mu_strategy": "adaptive"}
+        warm_options = {**options, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
+                        "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5}
         solver = ca.nlpsol("hop", "ipopt", nlp, options)
-        warm_solver = ca.nlpsol("hop_warm", "ipopt", nlp, {
-            **options, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
-            "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5})
+        # IPOPT spends most of a hop evaluating the Hessian: run the NLP's functions as native code
+        # (built once per machine and cached; about 8 s the first time), interpreted without a compiler.
+        library = shared_library("hop_nlp", lambda path: _write_nlp_source(solver, path), optimisation="-O1")
+        source = str(library) if library is not None else nlp
+        solver = ca.nlpsol("hop", "ipopt", source, options)
+        warm_solver = ca.nlpsol("hop_warm", "ipopt", source, warm_options)
         n_equalities, n_bound, n_height = 6 * K + 12, K, K - 1
         lbg = np.concatenate([np.zeros(n_equalities), np.full(n_bound, -np.inf), np.zeros(n_height)])
         ubg = np.concatenate([np.zeros(n_equalities), np.ones(n_bound), np.full(n_height, np.inf)])
@@ -173,6 +181,16 @@ class HopOptimizer:
             raise HopInfeasible(f"hop solution needs {peak:.3f} N, above |T|max = {self.thrust_max:g} N")
         return HopPlan(times=self._times.copy(), states=states, thrust=thrust, effort=float(result["f"]),
                        iterations=int(stats["iter_count"]), solve_time_s=elapsed)
+
+
+def _write_nlp_source(solver: ca.Function, path: Path) -> None:
+    """C source of the solver's NLP functions (objective, constraints and their derivatives)."""
+    here = os.getcwd()
+    os.chdir(path.parent)  # generate_dependencies writes into the working directory
+    try:
+        solver.generate_dependencies(path.name, {"with_header": False})
+    finally:
+        os.chdir(here)
 
 
 def analytic_minimum_effort(distance: float, duration: float, gravity: float, mass: float = 1.0) -> float:

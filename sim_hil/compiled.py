@@ -7,6 +7,7 @@ compiler the function runs in CasADi's own virtual machine: the same results, on
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
@@ -28,30 +29,57 @@ def cache_directory() -> Path:
     return path
 
 
-def compile_function(function: ca.Function) -> ca.Function:
-    """A native build of `function` (same signature), or `function` itself where no compiler is."""
+def _compiler() -> str | None:
     global _warned
     compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if compiler is None or os.environ.get("CRATERHAUL_NO_COMPILE"):
         if not _warned and compiler is None:
-            print("craterhaul: no C compiler found; the plant runs interpreted (slower)", file=sys.stderr)
+            print("craterhaul: no C compiler found; the model runs interpreted (slower)", file=sys.stderr)
             _warned = True
-        return function
-    name = function.name()
+        return None
+    return compiler
+
+
+def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path | None:
+    """The cached shared object built from the C that `write_source(path)` writes, or None (no compiler).
+
+    The library is keyed by the hash of its source; a file lock makes concurrent processes (a SIL
+    mission's robots starting together) build it once while the others wait for it.
+    """
+    compiler = _compiler()
+    if compiler is None:
+        return None
     with tempfile.TemporaryDirectory() as scratch:
-        generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        generator.add(function)
-        generator.generate(scratch + os.sep)
-        source = Path(scratch, f"{name}.c").read_bytes()
-        digest = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:16]
-        if digest in _loaded:
-            return _loaded[digest]
+        source_path = Path(scratch, f"{name}.c")
+        write_source(source_path)
+        source = source_path.read_bytes()
+        digest = hashlib.sha256(source + ca.__version__.encode() + optimisation.encode()).hexdigest()[:16]
         library = cache_directory() / f"{name}_{digest}.so"
-        if not library.exists():
-            partial = library.with_suffix(f".{os.getpid()}.tmp")
-            subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(partial), str(Path(scratch, f"{name}.c"))],
-                           check=True, capture_output=True)
-            os.replace(partial, library)  # atomic: concurrent builders never load a half-written file
-    loaded = ca.external(name, str(library))
-    _loaded[digest] = loaded
-    return loaded
+        if library.exists():
+            return library
+        with open(cache_directory() / f"{name}_{digest}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            if not library.exists():
+                partial = library.with_suffix(f".{os.getpid()}.tmp")
+                subprocess.run([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial), str(source_path)],
+                               check=True, capture_output=True)
+                os.replace(partial, library)  # atomic: a reader never loads a half-written file
+    return library
+
+
+def compile_function(function: ca.Function) -> ca.Function:
+    """A native build of `function` (same signature), or `function` itself where no compiler is."""
+    name = function.name()
+
+    def write(path: Path) -> None:
+        generator = ca.CodeGenerator(path.name, {"with_header": False})
+        generator.add(function)
+        generator.generate(str(path.parent) + os.sep)
+
+    library = shared_library(name, write)
+    if library is None:
+        return function
+    key = str(library)
+    if key not in _loaded:
+        _loaded[key] = ca.external(name, key)
+    return _loaded[key]

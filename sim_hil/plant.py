@@ -164,29 +164,28 @@ class Plant:
         noise = self._sensor_rng.standard_normal((self.robots, 8 + beacons))
         specific_force = (self._mean_acceleration - self.constants.gravity_vector + self._imu_bias
                           + s.imu_noise_m_s2 * noise[:, 0:3])
-        rotation = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
-        nodes = np.column_stack([R[:2] + self.nodes @ rotation.T, np.full(self.robots, R[2])])
-        towards = nodes - r
-        directions = towards / np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-9)
-        loads = np.maximum(0.0, d.grip_loads[0] + s.load_cell_noise_n * noise[:, 3])
-        tensions = np.maximum(0.0, d.tensions[0] + s.tension_noise_n * noise[:, 4])
+        cos_phi, sin_phi = math.cos(phi), math.sin(phi)
+        rotation = np.array([[cos_phi, -sin_phi], [sin_phi, cos_phi]])
+        towards = np.empty((self.robots, 3))
+        towards[:, :2] = R[:2] + self.nodes @ rotation.T - r[:, :2]
+        towards[:, 2] = R[2] - r[:, 2]
+        directions = towards / np.maximum(np.sqrt(np.einsum("ij,ij->i", towards, towards)), 1e-9)[:, None]
+        loads = np.maximum(0.0, d.grip_loads[0] + s.load_cell_noise_n * noise[:, 3]).tolist()
+        tensions = np.maximum(0.0, d.tensions[0] + s.tension_noise_n * noise[:, 4]).tolist()
+        ranges = fixes = [None] * self.robots
         if ranging:
-            ranges = (np.linalg.norm(self._beacons[None, :, :] - r[:, None, :], axis=2)
-                      + s.beacon_noise_m * noise[:, 5:5 + beacons])
+            offsets = self._beacons[None, :, :] - r[:, None, :]
+            ranges = (np.sqrt(np.einsum("ijk,ijk->ij", offsets, offsets))
+                      + s.beacon_noise_m * noise[:, 5:5 + beacons]).tolist()
         if fixing:
-            fixes = np.column_stack([R[0] + s.payload_fix_noise_m * noise[:, 5 + beacons],
-                                     R[1] + s.payload_fix_noise_m * noise[:, 6 + beacons],
-                                     phi + s.payload_fix_noise_m * noise[:, 7 + beacons]])
-        frames = []
-        for i in range(self.robots):
-            frames.append(SensorFrame(
-                robot=i, frame=self.frame, time_s=self.time_s,
-                imu_specific_force=specific_force[i].tolist(), spine_load_n=float(loads[i]),
-                tether_tension_n=float(tensions[i]), tether_direction=directions[i].tolist(),
-                contact=bool(r[i, 2] <= CONTACT_HEIGHT_M),
-                beacon_ranges=ranges[i].tolist() if ranging else None,
-                payload_fix=fixes[i].tolist() if fixing else None))
-        return frames
+            fixes = (np.array([R[0], R[1], phi]) + s.payload_fix_noise_m * noise[:, 5 + beacons:8 + beacons]).tolist()
+        forces, directions = specific_force.tolist(), directions.tolist()
+        contact = (r[:, 2] <= CONTACT_HEIGHT_M).tolist()
+        frame, time_s = self.frame, self.time_s
+        return [SensorFrame(robot=i, frame=frame, time_s=time_s, imu_specific_force=forces[i], spine_load_n=loads[i],
+                            tether_tension_n=tensions[i], tether_direction=directions[i], contact=contact[i],
+                            beacon_ranges=ranges[i], payload_fix=fixes[i])
+                for i in range(self.robots)]
 
     def truth(self) -> PlantTruth:
         d = self.dynamics
