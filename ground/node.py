@@ -67,17 +67,18 @@ def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
         _, plan = plan_from_profile(profile)
     except Exception as error:  # noqa: BLE001 - any planning failure ends the mission with its reason
         return {"ok": False, "error": f"planning failed: {error}"}
+    planning_s = time.monotonic() - began
     landings = [[list(map(float, point)) for point in points] for points in plan.landings]
     hop_order = [[int(robot), int(index)] for robot, index in plan.hop_order]
     write_json(out / "plan.json", {"landings": landings, "hop_order": hop_order, "planner": plan.planner})
     missions = plan_items(landings, hop_order)
     uploads = console.upload(missions, PLAN_UPLOAD_TIMEOUT_S)
-    report = {"ok": False, "hops": len(hop_order), "planning_s": round(time.monotonic() - began, 3),
+    report = {"ok": False, "hops": len(hop_order), "planning_s": round(planning_s, 3),
+              "upload_s": round(time.monotonic() - began - planning_s, 3),
               "uploads": {str(robot): (state.value if state else "none") for robot, state in uploads.items()}}
     if not all(state is UploadState.ACCEPTED for state in uploads.values()):
         report["error"] = "mission upload failed"
         return report
-    report["upload_s"] = round(time.monotonic() - began - report["planning_s"], 3)
     results = console.command(sorted(missions), Command.RUN_PLAN, (0.0,), timeout_s=10.0)
     report["run_plan"] = {str(robot): result_name(result) for robot, result in results.items()}
     report["ok"] = all(result == Result.ACCEPTED for result in results.values())
