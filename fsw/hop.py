@@ -14,6 +14,7 @@ collocation (Hermite-Simpson) with piecewise-constant thrust. The solver is buil
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,24 +57,49 @@ class HopPlan:
         return state[:3], state[3:], self.thrust[k]
 
 
-_SOLVERS: dict[tuple, tuple] = {}
+@dataclass
+class _Solvers:
+    """One problem structure's solvers, shared by every robot of a team in this process.
+
+    The interpreted solvers are ready at once; native ones replace them when a background build
+    finishes (IPOPT spends most of a hop evaluating the Hessian, which native code does faster).
+    """
+
+    cold: ca.Function
+    warm: ca.Function
+    lbg: np.ndarray
+    ubg: np.ndarray
+    times: np.ndarray
+    cold_options: dict
+    warm_options: dict
+    native: bool = False
+
+
+_SOLVERS: dict[tuple, _Solvers] = {}
+_SOLVERS_LOCK = threading.Lock()
 
 
 class HopOptimizer:
     """Eq. 9 for one robot; build once, call `solve` for every hop."""
 
     def __init__(self, constants: PhysicalConstants, thrust_max: float, duration: float, intervals: int = 30,
-                 clearance: float = 0.1, tether: bool = True):
+                 clearance: float = 0.1, tether: bool = True, native: bool = True):
+        """`native`: build the NLP as native code in the background (cached per machine) and switch to it."""
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
         self.intervals, self.clearance, self.tether = intervals, clearance, tether
         self._previous: dict[str, np.ndarray] | None = None
         # Robots of one team share the same problem structure: build its solvers once per process.
         key = (constants, thrust_max, duration, intervals, clearance, tether)
-        if key not in _SOLVERS:
-            _SOLVERS[key] = self._build()
-        (self._solver, self._warm_solver, self._lbg, self._ubg, self._times) = _SOLVERS[key]
+        with _SOLVERS_LOCK:
+            if key not in _SOLVERS:
+                _SOLVERS[key] = self._build()
+                if native:
+                    threading.Thread(target=_go_native, args=(_SOLVERS[key],), daemon=True,
+                                     name="hop-nlp-build").start()
+        self._solvers = _SOLVERS[key]
+        self._lbg, self._ubg, self._times = self._solvers.lbg, self._solvers.ubg, self._solvers.times
 
-    def _build(self) -> tuple:
+    def _build(self) -> _Solvers:
         # The constants are folded in as numbers: the Hessian IPOPT evaluates is several times smaller.
         c_sym = ca.DM(self.constants.as_vector())
         c = {name: c_sym[i] for i, name in enumerate(CONSTANT_NAMES)}
@@ -119,16 +145,11 @@ class HopOptimizer:
         warm_options = {**options, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
                         "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5}
         solver = ca.nlpsol("hop", "ipopt", nlp, options)
-        # IPOPT spends most of a hop evaluating the Hessian: run the NLP's functions as native code
-        # (built once per machine and cached; about 8 s the first time), interpreted without a compiler.
-        library = shared_library("hop_nlp", lambda path: _write_nlp_source(solver, path), optimisation="-O1")
-        source = str(library) if library is not None else nlp
-        solver = ca.nlpsol("hop", "ipopt", source, options)
-        warm_solver = ca.nlpsol("hop_warm", "ipopt", source, warm_options)
+        warm_solver = ca.nlpsol("hop_warm", "ipopt", nlp, warm_options)
         n_equalities, n_bound, n_height = 6 * K + 12, K, K - 1
         lbg = np.concatenate([np.zeros(n_equalities), np.full(n_bound, -np.inf), np.zeros(n_height)])
         ubg = np.concatenate([np.zeros(n_equalities), np.ones(n_bound), np.full(n_height, np.inf)])
-        return solver, warm_solver, lbg, ubg, times
+        return _Solvers(solver, warm_solver, lbg, ubg, times, options, warm_options)
 
     def _initial_guess(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         fractions = self._times / self.duration
@@ -156,10 +177,10 @@ class HopOptimizer:
             fractions = (self._times / self.duration)[:, None]
             shape[:, :3] += (1 - fractions) * (start - old_start) + fractions * (target - old_target)
             arguments = {"x0": guess, "lam_g0": self._previous["lam_g"], "lam_x0": self._previous["lam_x"]}
-            solver = self._warm_solver
+            solver = self._solvers.warm
         else:
             arguments = {"x0": self._initial_guess(start, target)}
-            solver = self._solver
+            solver = self._solvers.cold
         began = time.perf_counter()
         result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
         elapsed = time.perf_counter() - began
@@ -181,6 +202,19 @@ class HopOptimizer:
             raise HopInfeasible(f"hop solution needs {peak:.3f} N, above |T|max = {self.thrust_max:g} N")
         return HopPlan(times=self._times.copy(), states=states, thrust=thrust, effort=float(result["f"]),
                        iterations=int(stats["iter_count"]), solve_time_s=elapsed)
+
+
+def _go_native(solvers: _Solvers) -> None:
+    """Build (or load from the cache) the native NLP and swap it in; on any failure stay interpreted."""
+    try:
+        library = shared_library("hop_nlp", lambda path: _write_nlp_source(solvers.cold, path), optimisation="-O1")
+        if library is None:
+            return
+        cold = ca.nlpsol("hop", "ipopt", str(library), solvers.cold_options)
+        warm = ca.nlpsol("hop_warm", "ipopt", str(library), solvers.warm_options)
+        solvers.cold, solvers.warm, solvers.native = cold, warm, True  # plain attribute swaps
+    except Exception:  # noqa: BLE001 - a failed build only costs speed
+        return
 
 
 def _write_nlp_source(solver: ca.Function, path: Path) -> None:

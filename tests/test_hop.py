@@ -15,7 +15,7 @@ CONSTANTS = PhysicalConstants.from_profile(profile_from_dict({}))
 @pytest.mark.parametrize("distance, duration", [(1.0, 1.5), (0.3, 1.0), (2.0, 3.0)])
 def test_free_point_mass_matches_the_analytic_minimum_effort(distance, duration):
     optimizer = HopOptimizer(CONSTANTS, thrust_max=100.0, duration=duration, intervals=40, clearance=0.0,
-                             tether=False)
+                             tether=False, native=False)
     plan = optimizer.solve([0.0, 0.0, 0.0], [0.3 * distance, 0.954 * distance, 0.0], [0, 0, 0], warm=False)
     expected = analytic_minimum_effort(distance * np.hypot(0.3, 0.954), duration, CONSTANTS.gravity,
                                        CONSTANTS.robot_mass)
@@ -25,7 +25,7 @@ def test_free_point_mass_matches_the_analytic_minimum_effort(distance, duration)
 
 
 def test_tethered_hop_meets_its_boundary_conditions_and_thrust_bound():
-    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1)
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1, native=False)
     start, target, node = np.array([4.04, 3.80, 0.0]), np.array([4.05, 4.09, 0.0]), np.array([3.5, 2.87, 0.0])
     plan = optimizer.solve(start, target, node, warm=False)
     np.testing.assert_allclose(plan.states[0, :3], start, atol=1e-6)
@@ -40,11 +40,12 @@ def test_tethered_hop_meets_its_boundary_conditions_and_thrust_bound():
 
 
 def test_warm_start_gives_a_valid_hop_as_good_as_cold():
-    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1)
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1, native=False)
     node = np.array([3.5, 2.87, 0.0])
     optimizer.solve([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], node, warm=False)
     warm = optimizer.solve([4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=True)
-    cold = HopOptimizer(CONSTANTS, 15.0, 1.5, 20, 0.1).solve([4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=False)
+    cold = HopOptimizer(CONSTANTS, 15.0, 1.5, 20, 0.1, native=False).solve(
+        [4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=False)
     # With the tether and the clearance floor the problem is not convex: a warm start may settle in a
     # neighbouring local minimum. It must still meet every constraint and cost about the same.
     np.testing.assert_allclose(warm.states[-1, :3], [4.05, 4.10, 0.0], atol=1e-6)
@@ -53,6 +54,26 @@ def test_warm_start_gives_a_valid_hop_as_good_as_cold():
 
 
 def test_infeasible_hop_is_reported_not_returned():
-    optimizer = HopOptimizer(CONSTANTS, thrust_max=0.5, duration=1.0, intervals=20, clearance=0.1)
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=0.5, duration=1.0, intervals=20, clearance=0.1, native=False)
     with pytest.raises(HopInfeasible, match=r"\|T\| <= 0.5 N"):
         optimizer.solve([0.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, -0.5, 0.0], warm=False)
+
+
+def test_native_nlp_gives_the_same_hop_as_the_interpreted_one():
+    import time
+
+    from fsw import hop
+
+    native = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=10, clearance=0.1, native=True)
+    deadline = time.monotonic() + 120
+    while not native._solvers.native and time.monotonic() < deadline:
+        time.sleep(0.2)  # the native build runs in the background
+    if not native._solvers.native and hop.shared_library("probe", lambda p: p.write_text("int x;")) is None:
+        pytest.skip("no C compiler on this machine")
+    assert native._solvers.native
+    args = ([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], [3.5, 2.87, 0.0])
+    twin = native._build()  # an interpreted build of the same problem
+    expected = twin.cold(x0=native._initial_guess(np.array(args[0]), np.array(args[1])),
+                         p=np.concatenate(args), lbg=twin.lbg, ubg=twin.ubg)
+    plan = native.solve(*args, warm=False)
+    assert plan.effort == pytest.approx(float(expected["f"]), rel=1e-9)
