@@ -26,8 +26,9 @@ from importlib import metadata
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import zenoh  # noqa: E402
+from machine import cpu_model  # noqa: E402
 
 from craterhaul.bus import BusConfig, Subscription, open_bus, payload_of, robot_role  # noqa: E402
 
@@ -61,14 +62,7 @@ def receive(subscription: Subscription, mode: str, timeout_s: float = STEP_TIMEO
 
 
 def machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {
         "cpu": cpu,
         "cores": os.cpu_count(),

@@ -18,8 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pymavlink  # noqa: E402
+from machine import cpu_model  # noqa: E402
 
 from fsw.mavlink.codec import MavlinkCodec, signing_timestamp  # noqa: E402
 from fsw.mavlink.endpoint import RobotMavlinkEndpoint  # noqa: E402
@@ -38,14 +39,7 @@ T0 = signing_timestamp(1_800_000_000.0)
 
 
 def machine() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = cpu_model()
     try:
         import fastcrc  # noqa: F401
 

@@ -9,16 +9,20 @@ import time
 from collections.abc import Callable
 
 
-def machine_description() -> str:
-    model = platform.processor() or "unknown cpu"
+def cpu_model() -> str:
+    """The processor's model name (from /proc/cpuinfo where there is one)."""
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
             for line in cpuinfo:
                 if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return platform.processor() or "unknown cpu"
+
+
+def machine_description() -> str:
+    model = cpu_model()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return (f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}, "
             f"load average {load:.2f} at start")
