@@ -16,6 +16,7 @@ Invariants (each held or broken, with the first break's sim time and message):
 
 from __future__ import annotations
 
+import gc
 import math
 import re
 from collections import Counter, defaultdict, deque
@@ -115,10 +116,13 @@ class LogReview:
         self.keep_series = keep_series
         self.state: ReadState | None = None
         self.invariants = {name: Invariant(name, text) for name, text in INVARIANTS.items()}
-        self.counts: Counter[int] = Counter()
+        self.counts: Counter[int] = Counter()  # filled from the per-id list in finish()
         self.first_ns: dict[int, int] = {}
         self.last_ns: dict[int, int] = {}
-        self._handlers: dict[int, Callable[[int, bytes], None] | None] = {}
+        # Indexed by channel id (a u16): list indexing is the cheapest per-message bookkeeping.
+        self._count = [0] * 65536
+        self._last = [0] * 65536
+        self._handlers: dict[int, tuple[Callable[[Any, int, bytes], None], Any] | None] = {}
         self.messages = 0
         self.parse_errors = 0
         self.first_parse_error = ""
@@ -129,7 +133,8 @@ class LogReview:
         self.truth_payload: list[list[float]] = []
         self.truth_hold: list[list[bool]] = []
         self.truth_tensions: list[list[float]] = []
-        self.truth_margins: list[list[float]] = []
+        self.truth_loads: list[list[float]] = []
+        self.truth_capacities: list[list[float]] = []
         self.last_truth_frame: int | None = None
         self.robot_count = 0
         # robots
@@ -150,9 +155,8 @@ class LogReview:
     # -- dispatch ----------------------------------------------------------------------------------
 
     def sink(self, channel: int, log_time_ns: int, data: bytes) -> None:
-        self.messages += 1
-        self.counts[channel] += 1
-        self.last_ns[channel] = log_time_ns
+        self._count[channel] += 1
+        self._last[channel] = log_time_ns
         try:
             handler = self._handlers[channel]
         except KeyError:
@@ -160,7 +164,7 @@ class LogReview:
             self.first_ns[channel] = log_time_ns
         if handler is not None:
             try:
-                handler(log_time_ns, data)
+                handler[0](handler[1], log_time_ns, data)
             except (orjson.JSONDecodeError, KeyError, TypeError, IndexError, ValueError) as error:
                 # A malformed message is counted and skipped; it must not stop the review.
                 self.parse_errors += 1
@@ -168,36 +172,32 @@ class LogReview:
                     topic = self.state.channels[channel].topic if self.state else channel
                     self.first_parse_error = f"{topic}: {type(error).__name__}: {error}"
 
-    def _handler_for(self, channel: int) -> Callable[[int, bytes], None] | None:
+    def _handler_for(self, channel: int) -> tuple[Callable[[Any, int, bytes], None], Any] | None:
+        """(handler, its first argument: a robot index or a topic) for a channel, or None: only counted."""
         info: ChannelInfo = self.state.channels[channel]
         parts = info.topic.split("/")
         head = parts[0]
         if info.topic == "truth":
-            return self._truth
+            return self._truth, None
         if head == "sensor" and len(parts) == 2 and parts[1].isdigit():
-            return lambda t, d, robot=int(parts[1]): self._sensor(robot, t, d)
+            return self._sensor, int(parts[1])
         if head == "command" and len(parts) == 2 and parts[1].isdigit():
-            return lambda t, d, robot=int(parts[1]): self._command(robot, t, d)
+            return self._command, int(parts[1])
         if head == "mavlink" and len(parts) == 4:
             kind = parts[3]
             if parts[1] == "up" and kind in ("COMMAND_LONG", "COMMAND_INT"):
-                return lambda t, d, topic=info.topic: self._mavlink_command(topic, t, d)
+                return self._mavlink_command, info.topic
             if parts[1] == "down" and kind == "COMMAND_ACK":
-                return self._mavlink_ack
+                return self._mavlink_ack, None
             if parts[1] == "down" and kind == "STATUSTEXT":
-                return self._statustext
+                return self._statustext, None
             return None
-        if info.topic == "ground/summary":
-            return self._summary
-        if info.topic == "ground/event":
-            return self._ground_event
-        if info.topic == "control":
-            return self._control
-        return None
+        handlers = {"ground/summary": self._summary, "ground/event": self._ground_event, "control": self._control}
+        return (handlers[info.topic], None) if info.topic in handlers else None
 
     # -- handlers ------------------------------------------------------------------------------------
 
-    def _truth(self, log_time_ns: int, data: bytes) -> None:
+    def _truth(self, _: None, log_time_ns: int, data: bytes) -> None:
         truth = orjson.loads(data)
         frame, time_s, hold = truth["frame"], truth["time_s"], truth["hold"]
         self.sim_now = time_s
@@ -216,18 +216,24 @@ class LogReview:
         self.truth_times.append(time_s)
         self.truth_hold.append(hold)
         self.truth_tensions.append(truth["tensions_n"])
-        loads, capacities = truth["grip_loads_n"], truth["capacities_n"]
-        self.truth_margins.append([c - f for c, f in zip(capacities, loads, strict=False)])
+        self.truth_loads.append(truth["grip_loads_n"])
+        self.truth_capacities.append(truth["capacities_n"])
         self.truth_positions.append(truth["robot_positions"])
         self.truth_payload.append(truth["payload_position"])
 
     def _sensor(self, robot: int, log_time_ns: int, data: bytes) -> None:
-        sensors = orjson.loads(data)["sensors"]
-        frame = sensors["frame"]
+        # Only the frame counter is needed: read it from the head of the JSON (orjson writes the
+        # dataclass fields in order: {"sensors":{"robot":0,"frame":...); anything else is parsed in full.
+        at = data.find(b'"frame":', 0, 48)
+        end = data.find(b",", at + 8, at + 32) if at > 0 else -1
+        if end > 0 and data.startswith(b'{"sensors":{'):
+            frame = int(data[at + 8:end])
+        else:
+            frame = orjson.loads(data)["sensors"]["frame"]
         track = self.robots[robot]
         last = track.last_sensor_frame
         if last is not None and frame != last + 1:
-            time_s = sensors["time_s"]
+            time_s = orjson.loads(data)["sensors"]["time_s"]
             self.invariants["frame_counters"].broken(
                 time_s, f"robot {robot} sensor frame {frame} followed frame {last} at t = {time_s:.3f} s"
                         f" ({_gap(last, frame)})")
@@ -284,7 +290,7 @@ class LogReview:
         book.resends = 0
         book.open.append(_Command(self.sim_now, log_time_ns, topic))
 
-    def _mavlink_ack(self, log_time_ns: int, data: bytes) -> None:
+    def _mavlink_ack(self, _: None, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
         result = message["result"]
         if result == IN_PROGRESS:
@@ -304,15 +310,15 @@ class LogReview:
                 self.sim_now, f"extra final COMMAND_ACK (command {command_id}, "
                               f"{MAV_RESULTS.get(result, result)}) from system {system} at {when}: no command open")
 
-    def _statustext(self, log_time_ns: int, data: bytes) -> None:
+    def _statustext(self, _: None, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
         severity = message.get("severity", 6)
         self.statustext[STATUSTEXT_SEVERITIES[severity] if 0 <= severity < 8 else str(severity)] += 1
 
-    def _summary(self, log_time_ns: int, data: bytes) -> None:
+    def _summary(self, _: None, log_time_ns: int, data: bytes) -> None:
         self.mission_summary = orjson.loads(data)
 
-    def _ground_event(self, log_time_ns: int, data: bytes) -> None:
+    def _ground_event(self, _: None, log_time_ns: int, data: bytes) -> None:
         event = orjson.loads(data)
         severity, text = str(event.get("severity", "INFO")), str(event.get("text", ""))
         self.events[severity] += 1
@@ -321,12 +327,16 @@ class LogReview:
         if lost:
             self.lost.add(int(lost.group(1)))
 
-    def _control(self, log_time_ns: int, data: bytes) -> None:
+    def _control(self, _: None, log_time_ns: int, data: bytes) -> None:
         self.control.append((log_time_ns, str(orjson.loads(data).get("action", ""))))
 
     # -- results -------------------------------------------------------------------------------------
 
     def finish(self) -> None:
+        for channel in self.first_ns:
+            self.counts[channel] = self._count[channel]
+            self.last_ns[channel] = self._last[channel]
+        self.messages = sum(self.counts.values())
         for (system, command_id), book in sorted(self.acks.items()):
             for command in book.open:
                 when = f"t = {command.time_s:.3f} s" if command.time_s is not None else "before any sim time"
@@ -340,7 +350,8 @@ class LogReview:
         wall_s = (max(self.last_ns.values()) - min(self.first_ns.values())) / 1e9 if self.first_ns else 0.0
         times = self.truth_times or [t for r in self.robots.values() for t in r.times[:1] + r.times[-1:]]
         sim_s = (max(times) - min(times)) if times else 0.0
-        margins = _matrix(self.truth_margins)
+        loads, capacities = _matrix(self.truth_loads), _matrix(self.truth_capacities)
+        margins = capacities - loads if loads.shape == capacities.shape else np.zeros((0, 0))
         tensions = _matrix(self.truth_tensions)
         lowest_margin = highest_tension = None
         if margins.size:
@@ -470,6 +481,14 @@ def review_log(path: str | Path, keep_series: bool = True) -> LogReview:
     """Read the whole (readable part of the) log once and compute everything."""
     review = LogReview(keep_series=keep_series)
     review.state = ReadState(size_bytes=0)
-    read_messages(path, review.sink, review.state)
+    # The review keeps hundreds of thousands of small lists (acyclic); the cyclic collector would
+    # rescan them again and again as they pile up (a third of the time). Off while reading.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        read_messages(path, review.sink, review.state)
+    finally:
+        if collecting:
+            gc.enable()
     review.finish()
     return review
