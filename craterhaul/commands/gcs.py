@@ -217,8 +217,15 @@ def _command(link, targets: list[int], count: int, command_id: int, params, args
 
     timeout = args.timeout or (180.0 if command_id == Command.HOP_TO else 10.0)
     results = link.command(targets, command_id, params, timeout, on_progress=progress)
+
+    def reasons_of(robot: int) -> list[str]:
+        return [t for t in views[robot].statustexts[seen[robot]:] if t.startswith(f"cmd {command_id}")]
+
+    # A refusal's STATUSTEXT follows its ACK in a sample of its own: give it a moment to arrive.
+    refused = [robot for robot in targets if results[robot] not in (None, Result.ACCEPTED)]
+    link.run_until(lambda: all(reasons_of(robot) for robot in refused), 0.5)
     for robot in targets:
-        reasons = [t for t in views[robot].statustexts[seen[robot]:] if t.startswith(f"cmd {command_id}")]
+        reasons = reasons_of(robot)
         why = f" ({reasons[-1].split(': ', 1)[-1]})" if reasons else ""
         print(f"robot {robot}: {name} {result_name(results[robot])}{why}", flush=True)
     return 0 if all(result == Result.ACCEPTED for result in results.values()) else 1
