@@ -48,21 +48,23 @@ class PositionEstimator:
     def update_ranges(self, ranges) -> None:
         self.ekf.update(np.asarray(ranges, dtype=float), self._range_jacobian, self._ranges)
 
-    def hold_still(self, position_walk: float = 1e-5) -> None:
+    def hold_still(self, position_walk: float = 1e-5, compliance: float = 0.003) -> None:
         """The spines are engaged, so the robot cannot move: switch to a stationary model.
 
         Instead of integrating the accelerometer, the velocity is pinned to zero (its covariance
         and cross terms dropped) and the position only random-walks by `position_walk` metres per
         tick; range updates still refine it. This is the zero-velocity update taken to its limit.
+        The engaged spines are compliant (millimetres as the tether's pull changes), so the position
+        variance never drops below `compliance` squared.
         """
         ekf = self.ekf
         ekf.x[3:] = 0.0
         ekf.P[3:, :] = 0.0
         ekf.P[:, 3:] = 0.0
         ekf.P[3, 3] = ekf.P[4, 4] = ekf.P[5, 5] = 1e-6
-        ekf.P[0, 0] += position_walk**2
-        ekf.P[1, 1] += position_walk**2
-        ekf.P[2, 2] += position_walk**2
+        floor = compliance**2
+        for axis in range(3):
+            ekf.P[axis, axis] = max(ekf.P[axis, axis] + position_walk**2, floor)
 
     def update_contact_height(self, height: float = 0.0, sigma: float = 0.003) -> None:
         """The foot switch says the robot touches the plane: its height is known (a pseudo-measurement)."""

@@ -49,7 +49,8 @@ class RobotFlightSoftware:
         self.dt = 1.0 / sim.fsw_rate_hz
         self.estimator = PositionEstimator(initial_position, self.constants.gravity_vector, self.dt,
                                            sensors.beacons, imu_noise=sensors.imu_noise_m_s2,
-                                           range_noise=max(sensors.beacon_noise_m, 1e-3))
+                                           range_noise=max(sensors.beacon_noise_m, 1e-3),
+                                           bias_walk=max(sensors.imu_bias_m_s2, 1e-3))
         self.grip = GripSensing(self.constants.robot_mass, self.constants.gravity_vector)
         self.nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
         self.gait = Gait(profile.payload.start, profile.payload.goal, profile.hop.step_m, self.nodes, self.constants)

@@ -1,0 +1,80 @@
+"""Flight software components: estimator consistency, grip sensing hysteresis, release interlock."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from craterhaul.messages import RobotStatus
+from craterhaul.mission import make_flight_software
+from craterhaul.profile import profile_from_dict
+from fsw.grip_sensing import ENGAGED, RELEASED, SLIPPING, GripSensing
+from sim_hil.plant import Plant
+
+PROFILE = profile_from_dict({"mission": {"time_limit_s": 40.0}})
+
+
+def test_estimator_tracks_the_truth_within_its_own_three_sigma():
+    plant = Plant(PROFILE)
+    robots = make_flight_software(PROFILE)
+    frames, statuses = plant.sense_initial(), {}
+    inside, total, worst = 0, 0, 0.0
+    for _ in range(int(30.0 / plant.frame_period)):
+        commands, new = [], {}
+        for robot, frame in zip(robots, frames, strict=True):
+            command, status = robot.step(frame, statuses)
+            commands.append(command)
+            new[robot.robot] = status
+        statuses = new
+        # The estimates are of the time of the frame just sensed: compare before the plant moves on.
+        truth = np.asarray(plant.truth().robot_positions)
+        frames = plant.step(commands)
+        for robot in robots:
+            error = np.abs(robot.estimator.position[:2] - truth[robot.robot, :2])
+            sigma = robot.estimator.sigma[:2]
+            inside += int(np.all(error <= 3 * sigma))
+            total += 1
+            worst = max(worst, float(error.max()))
+    assert sum(r.hops_done for r in robots) >= 4  # the estimate was exercised in flight too
+    assert inside / total >= 0.95
+    assert worst < 0.08
+
+
+def _sensing() -> GripSensing:
+    return GripSensing(1.0, [0.0, -0.42, -1.56], confirm_ticks=5)
+
+
+def test_grip_sensing_needs_evidence_for_several_ticks_to_change():
+    grip = _sensing()
+    held = dict(engage_commanded=True, tension=3.0, direction=[0.0, -1.0, 0.0], thrust=[0, 0, 0], contact=True)
+    for _ in range(10):
+        assert grip.update(spine_load=3.4, speed=0.0, **held) == ENGAGED
+    # One noisy sample of a slack load cell does not flip the state.
+    assert grip.update(spine_load=0.0, speed=0.0, **held) == ENGAGED
+    assert grip.update(spine_load=3.4, speed=0.0, **held) == ENGAGED
+    # A lasting loss of load while still commanded engaged: SLIPPING, then RELEASED.
+    states = [grip.update(spine_load=0.1, speed=0.2, **held) for _ in range(12)]
+    assert SLIPPING in states and states[-1] == RELEASED
+    assert states.index(SLIPPING) >= 4
+
+
+def test_release_is_held_back_while_a_peer_is_not_engaged():
+    plant = Plant(PROFILE)
+    robots = make_flight_software(PROFILE)
+    frames = plant.sense_initial()
+    robot = robots[0]
+
+    def peers(grip_state: str) -> dict[int, RobotStatus]:
+        return {i: RobotStatus(i, 0.0, "GRIPPED", grip_state if i == 2 else ENGAGED, 0, [0, 0, 0], [0, 0, 0])
+                for i in (1, 2)}
+
+    actions = []
+    for _ in range(200):  # 4 s: well past the settle time
+        command, _ = robot.step(frames[0], peers(SLIPPING))
+        actions.append(command.grip)
+        frames = plant.step([command] + [type(command)(robot=i, frame=0, thrust=[0, 0, 0]) for i in (1, 2)])
+    assert "release" not in actions and robot.mode == "GRIPPED"
+    for _ in range(100):
+        command, _ = robot.step(frames[0], peers(ENGAGED))
+        actions.append(command.grip)
+        frames = plant.step([command] + [type(command)(robot=i, frame=0, thrust=[0, 0, 0]) for i in (1, 2)])
+    assert "release" in actions  # its turn, and every other robot engaged
