@@ -137,6 +137,7 @@ class LogReview:
         self.truth_capacities: list[list[float]] = []
         self.last_truth_frame: int | None = None
         self.robot_count = 0
+        self._matrices: dict[str, np.ndarray] = {}
         # robots
         self.robots: dict[int, RobotTrack] = defaultdict(RobotTrack)
         self.lost: set[int] = set()
@@ -350,9 +351,9 @@ class LogReview:
         wall_s = (max(self.last_ns.values()) - min(self.first_ns.values())) / 1e9 if self.first_ns else 0.0
         times = self.truth_times or [t for r in self.robots.values() for t in r.times[:1] + r.times[-1:]]
         sim_s = (max(times) - min(times)) if times else 0.0
-        loads, capacities = _matrix(self.truth_loads), _matrix(self.truth_capacities)
+        loads, capacities = self.matrix("truth_loads"), self.matrix("truth_capacities")
         margins = capacities - loads if loads.shape == capacities.shape else np.zeros((0, 0))
-        tensions = _matrix(self.truth_tensions)
+        tensions = self.matrix("truth_tensions")
         lowest_margin = highest_tension = None
         if margins.size:
             k, i = np.unravel_index(np.nanargmin(margins), margins.shape)
@@ -427,9 +428,15 @@ class LogReview:
 
     # -- series for plots --------------------------------------------------------------------------------
 
+    def matrix(self, name: str) -> np.ndarray:
+        """A truth series (`truth_positions`, ...) as an array, converted once (summary and plots share it)."""
+        if name not in self._matrices:
+            self._matrices[name] = _matrix(getattr(self, name))
+        return self._matrices[name]
+
     def vartheta_deg(self) -> np.ndarray:
         """vartheta per truth sample: the angle between -y and the line from the robots' CM to the payload."""
-        positions, payload = _matrix(self.truth_positions), _matrix(self.truth_payload)
+        positions, payload = self.matrix("truth_positions"), self.matrix("truth_payload")
         if positions.ndim != 3 or payload.ndim != 2 or not len(positions):
             return np.zeros(0)
         line = payload[:, :2] - positions[:, :, :2].mean(axis=1)
@@ -439,7 +446,7 @@ class LogReview:
         """(times, estimate - truth (n x 3), sigma (n x 3)) for one robot, each status matched to the
         truth sample nearest in sim time."""
         track = self.robots.get(robot)
-        truth_times, positions = np.asarray(self.truth_times), _matrix(self.truth_positions)
+        truth_times, positions = np.asarray(self.truth_times), self.matrix("truth_positions")
         if track is None or not track.times or positions.ndim != 3 or robot >= positions.shape[1]:
             return None
         times = np.asarray(track.times)

@@ -12,33 +12,50 @@ import numpy as np  # noqa: E402
 
 from craterhaul.output import save_figure  # noqa: E402
 from craterhaul.plots import plot_robot_heights, robot_colour  # noqa: E402
-from ground.review import LogReview, _matrix  # noqa: E402
+from ground.review import LogReview  # noqa: E402
 
 GRIP_COLOURS = {"ENGAGED": "tab:green", "SLIPPING": "tab:red", "RELEASED": "0.85"}
-MAX_POINTS = 20_000  # plotted samples per series: enough for any screen, keeps a long log quick
+MAX_POINTS = 4000  # plotted samples per series: a 1000-pixel-wide PNG shows no more; keeps long logs quick
 
 
 def _stride(count: int) -> int:
     return max(1, count // MAX_POINTS)
 
 
+def envelope(times: np.ndarray, values: np.ndarray, points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """At most about `points` samples of a series, keeping each bucket's minimum and maximum (so a
+    one-sample tension spike still shows, which plain striding would drop)."""
+    count = len(values)
+    buckets = points // 2
+    if count <= points:
+        return times, values
+    size = count // buckets
+    used = size * buckets
+    grid = values[:used].reshape(buckets, size)
+    base = np.arange(buckets) * size
+    keep = np.unique(np.concatenate([base + np.nanargmin(grid, axis=1), base + np.nanargmax(grid, axis=1),
+                                     np.arange(used, count)]))
+    return times[keep], values[keep]
+
+
 def plot_review(review: LogReview, out: Path, title: str) -> list[str]:
     """Write every figure the log has data for; returns the file names written."""
     written: list[str] = []
     times = np.asarray(review.truth_times)
-    positions, payload = _matrix(review.truth_positions), _matrix(review.truth_payload)
+    positions, payload = review.matrix("truth_positions"), review.matrix("truth_payload")
     step = _stride(len(times))
     if len(times) and positions.ndim == 3:
+        # Fig. 6 shares one time axis for every robot: stride (hops last many samples, nothing is lost).
         plot_robot_heights(times[::step], positions[::step], payload[::step], f"{title}: y over time",
                            out / "robot_heights.png")
         written.append("robot_heights.png")
         _payload_path(positions[::step], payload[::step], title, out / "payload_path.png")
         written.append("payload_path.png")
-    tensions = _matrix(review.truth_tensions)
+    tensions = review.matrix("truth_tensions")
     if len(times) and tensions.ndim == 2 and tensions.size:
         figure, axis = plt.subplots(figsize=(8, 3.5))
         for i in range(tensions.shape[1]):
-            axis.plot(times[::step], tensions[::step, i], color=robot_colour(i), lw=0.8, label=f"tether {i}")
+            axis.plot(*envelope(times, tensions[:, i]), color=robot_colour(i), lw=0.8, label=f"tether {i}")
         axis.set_xlabel("time (s)")
         axis.set_ylabel("tension (N)")
         axis.set_title(f"{title}: tether tensions")
@@ -81,10 +98,12 @@ def _grip_timeline(review: LogReview, truth_times: np.ndarray, title: str, path:
     figure, axis = plt.subplots(figsize=(8, 0.6 * len(robots) + 1.2))
     for row, robot in enumerate(robots):
         changes = review.robots[robot].grip_changes
+        spans: dict[str, list[tuple[float, float]]] = {}
         for k, (start, state) in enumerate(changes):
             stop = changes[k + 1][0] if k + 1 < len(changes) else end
-            axis.broken_barh([(start, max(stop - start, 1e-3))], (row - 0.4, 0.8),
-                             color=GRIP_COLOURS.get(state, "tab:purple"))
+            spans.setdefault(state, []).append((start, max(stop - start, 1e-3)))
+        for state, bars in spans.items():  # one collection per state: thousands of hops stay quick
+            axis.broken_barh(bars, (row - 0.4, 0.8), color=GRIP_COLOURS.get(state, "tab:purple"))
     axis.set_yticks(range(len(robots)), [f"robot {i}" for i in robots])
     axis.set_xlabel("time (s)")
     axis.set_title(f"{title}: grip state")
@@ -108,7 +127,7 @@ def _estimator_error(review: LogReview, title: str, path: Path) -> bool:
             band = 3 * sigma[::step, k]
             axis.fill_between(times[::step], -band, band, color=robot_colour(robot), alpha=0.2, lw=0,
                               label="3 sigma")
-            axis.plot(times[::step], error[::step, k], color=robot_colour(robot), lw=0.7, label="estimate - truth")
+            axis.plot(*envelope(times, error[:, k]), color=robot_colour(robot), lw=0.7, label="estimate - truth")
             axis.axhline(0, color="k", lw=0.5)
             outside = float(np.mean(np.abs(error[:, k]) > 3 * sigma[:, k])) * 100
             axis.set_title(f"robot {robot} {axis_name}: {outside:.1f}% outside 3 sigma", fontsize=8)
