@@ -319,3 +319,16 @@ def test_a_broken_invariant_exits_1(tmp_path, capsys):
     write_log(tmp_path / "log.mcap", 400, double_release=[320])
     code, out, _ = _review([str(tmp_path / "log.mcap")], capsys)
     assert code == 1 and "BROKEN" in out and "6.400" in out
+
+
+def test_plot_decimation_keeps_a_one_sample_spike():
+    import numpy as np
+
+    from ground.review_plots import envelope
+
+    times = np.arange(100_001, dtype=float)
+    values = np.zeros_like(times)
+    values[54_321] = 7.0
+    kept_times, kept = envelope(times, values)
+    assert len(kept) <= 4100 and kept.max() == 7.0 and kept_times[kept.argmax()] == 54_321
+    assert kept_times[-1] == 100_000  # the tail is kept too
