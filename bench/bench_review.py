@@ -36,6 +36,9 @@ def frames_for(messages: int, workdir: Path) -> int:
     return int(messages / per_frame) + 1
 
 
+CPU_SECONDS: list[float] = []
+
+
 def review_once(path: Path) -> float:
     def work() -> None:
         review = review_log(path)
@@ -43,7 +46,10 @@ def review_once(path: Path) -> float:
         review.invariant_report()
         review.file_report()
 
-    return timed(work)
+    cpu = time.process_time()
+    wall = timed(work)
+    CPU_SECONDS.append(time.process_time() - cpu)  # on a shared machine, CPU time says what wall time hides
+    return wall
 
 
 def mcap_reader_once(path: Path) -> float:
@@ -73,14 +79,15 @@ def main() -> int:
         rate = written / median
         verdict = "PASS" if median < TARGET_S else "FAIL"
         print(f"review (summary + invariants): median {median:.2f} s of {', '.join(f'{v:.2f}' for v in values)} "
-              f"-> {rate:,.0f} messages/s  [{verdict}: target < {TARGET_S:g} s]")
+              f"-> {rate:,.0f} messages/s  [{verdict}: target < {TARGET_S:g} s]; "
+              f"CPU {', '.join(f'{v:.2f}' for v in CPU_SECONDS)} s")
         review = review_log(path)
         held = all(i["held"] for i in review.invariant_report().values())
         print(f"  every invariant held: {held}; messages read {review.file_report()['messages_read']:,}")
         from ground.review_plots import plot_review
 
         plots_s = timed(lambda: plot_review(review, workdir, "bench"))
-        print(f"figures (5 PNGs, decimated to 20k points a series): {plots_s:.2f} s")
+        print(f"figures (5 PNGs, about 4k points a series): {plots_s:.2f} s")
         baseline = mcap_reader_once(path)
         print(f"for comparison, mcap NonSeekingReader + orjson.loads of every message: {baseline:.2f} s "
               f"({written / baseline:,.0f} messages/s)")
