@@ -83,7 +83,8 @@ def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
     report["run_plan"] = {str(robot): result_name(result) for robot, result in results.items()}
     report["ok"] = all(result == Result.ACCEPTED for result in results.values())
     if not report["ok"]:
-        report["error"] = "RUN_PLAN refused: " + "; ".join(console.console.views[0].statustexts[-3:])
+        report["error"] = "RUN_PLAN refused: " + "; ".join(
+            f"robot {view.robot}: {view.statustexts[-1]}" for view in console.console.views if view.statustexts)
     return report
 
 

@@ -9,8 +9,8 @@
 
 `--from DIR` reads DIR/bus.json as `craterhaul sil --out DIR` writes it (port, mission key, robot
 count, key file); `--port/--mission-key/--robots/--key` say the same by hand. ROBOT is an id or
-`all`; ABORT always goes to every robot. Exit 0 when every robot accepted, 1 when one refused or did
-not answer, 2 on bad input (one line).
+`all`; ABORT always goes to every robot. Exit 0 when every robot accepted (status: was heard), 1 when
+one refused or did not answer, 2 on bad input (one line).
 """
 
 from __future__ import annotations
