@@ -114,6 +114,38 @@ def test_hop_to_refused_in_flight_and_unsigned_commands_never_run():
     assert link.endpoint.counters()["frames_rejected_signing"] == 2
 
 
+def test_hop_to_reports_progress_then_exactly_one_final_ack():
+    fsw, link, ground = _robot_and_ground()
+    acks = []
+
+    def deliver(frames):
+        for frame in frames:
+            ground.handle(frame, 0.0)
+            acks.extend(m.result for m in ground.codec.decode(frame) if m.get_type() == "COMMAND_ACK")
+
+    deliver(link.handle(ground.hop_to(HopPoint(3.0, 4.5), 0.0), 0.0))
+    assert ground.command_state(Command.HOP_TO).state is CommandState.IN_PROGRESS
+    for mode, progress in (("GRIPPED", None), ("RELEASING", 5), ("RELEASING", None), ("GRIP_ATTEMPT", 90)):
+        fsw.mode = mode
+        before = len(acks)
+        deliver(link.after_step(None))
+        assert (acks[before:] == [Result.IN_PROGRESS]) == (progress is not None)
+        if progress is not None:
+            assert ground.command_state(Command.HOP_TO).progress == progress
+    fsw.mode = "SAFE"  # the grip attempts ran out
+    deliver(link.after_step(None))
+    deliver(link.after_step(None))
+    assert ground.command_state(Command.HOP_TO).result == Result.FAILED
+    assert acks.count(Result.FAILED) == 1 and acks[-1] == Result.FAILED
+    # Landed and gripped: the final ACK is ACCEPTED.
+    fsw.mode, fsw.aborted = "GRIPPED", False
+    deliver(link.handle(ground.hop_to(HopPoint(3.0, 4.5), 1.0), 1.0))
+    fsw.manual_target = None
+    fsw.grip.state = "ENGAGED"
+    deliver(link.after_step(None))
+    assert ground.command_state(Command.HOP_TO).result == Result.ACCEPTED
+
+
 def test_console_parses_commands_and_refuses_bad_ones():
     assert parse_command("hop_to", ["1.5", "2"]) == (Command.HOP_TO, (1.5, 2.0))
     assert parse_command("HOLD", []) == (Command.HOLD, ())
