@@ -38,14 +38,16 @@ import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 
 from craterhaul.profile import Profile
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from fsw.gait import Gait
-from sim_hil.batch import BatchDynamics
-from sim_hil.model import PhysicalConstants
+from sim_hil.compiled import compile_function
+from sim_hil.model import CONSTANT_NAMES, InputLayout, PhysicalConstants, StateLayout, build_step_function
 from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 
 # Robot counts and batch sizes systems are padded up to: every pair is one compiled shape.
@@ -104,8 +106,27 @@ class FitnessSettings:
         top = max(1, min(self.substeps, ROBOT_SUBSTEPS_PER_CALL // robots))
         return max(k for k in range(1, top + 1) if self.steps_per_frame % k == 0)
 
-    def dynamics(self, robots: int, batch: int) -> BatchDynamics:
-        return BatchDynamics(robots, batch, self.physics_dt_s, self.substeps_for(robots))
+    @property
+    def event_frames(self) -> tuple[int, int]:
+        """Control frames from a release to the landing, and from a landing to the next release."""
+        def frames_until(duration: float) -> int:
+            count = 0
+            while count * self.control_period_s < duration - 1e-9:
+                count += 1
+            return count
+
+        return frames_until(self.hop_duration_s), frames_until(self.settle_s)
+
+    @property
+    def frames_per_call(self) -> int:
+        """Control frames per native call: a divisor of both event spacings, so events fall between calls."""
+        spacing = math.gcd(*self.event_frames) or 1
+        return max(k for k in range(1, min(spacing, MAX_FRAMES_PER_CALL) + 1) if spacing % k == 0)
+
+    def climb(self, robots: int, batch: int) -> NativeClimb:
+        substeps = self.substeps_for(robots)
+        return NativeClimb(climb_function(robots, batch, self.physics_dt_s, substeps,
+                                          self.steps_per_frame // substeps, self.frames_per_call), robots, batch)
 
     @property
     def climb_length_m(self) -> float:
@@ -196,12 +217,214 @@ def vartheta_deg(robot_xy: np.ndarray, payload_xy: np.ndarray, active: np.ndarra
     return np.degrees(np.arctan2(np.abs(line[:, 0]), -line[:, 1]))
 
 
+# ---------------------------------------------------------------------------------------------
+# The climb between gait events as native code.
+#
+# Every system of a batch hops on the same clock (settle, fly, settle, ...), so the gait's events
+# (a landing, a release, the last round settling) fall on the same control frames for all of them.
+# Between two events nothing in the gait changes but the hopper's thrust, which is a closed-form
+# function of time and of the plant's true state. So the frames between events run in one native
+# call: per frame the hop controller, the physics steps, and the vartheta and tether-crossing
+# samples, exactly as the per-frame loop did in Python. A system that has stopped is skipped.
+
+# Layout of the per-system accumulators carried from frame to frame.
+ACCUMULATORS = ("fuel", "theta_sum", "theta_max", "samples", "crossing", "running", "final_x", "final_y",
+                "stop_time", "frame")
+_A = {name: index for index, name in enumerate(ACCUMULATORS)}
+# Settings the native code reads at run time (so one compiled shape serves every profile).
+SETTING_NAMES = ("hop_duration", "clearance", "thrust_max", "position_gain", "velocity_gain", "fuel_budget",
+                 "frame_dt", "frame_limit", "time_limit")
+_S = {name: index for index, name in enumerate(SETTING_NAMES)}
+# Most control frames per native call (the gait's event spacing is cut into chunks of this or less).
+MAX_FRAMES_PER_CALL = 25
+
+
+@dataclass(frozen=True)
+class CarryLayout:
+    """One system's column of the native climb: state, inputs, accumulators, gait parameters, constants."""
+
+    robots: int
+
+    def sizes(self) -> dict[str, int]:
+        n = self.robots
+        return {"x": StateLayout(n).size, "u": InputLayout(n).size, "acc": len(ACCUMULATORS),
+                "hopper": n, "pad": n, "active": n, "flying": 1, "hop_from": 3, "hop_to": 3, "hop_start": 1,
+                "settings": len(SETTING_NAMES), "c": len(CONSTANT_NAMES)}
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, size in self.sizes().items():
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes().values())
+
+
+def _frame_functions(robots: int) -> tuple[ca.Function, ca.Function]:
+    """(before, after) the physics of one control frame, for one system, as SX functions of the carry."""
+    n = robots
+    layout = CarryLayout(n)
+    sl = layout.slices()
+    xs, us = StateLayout(n).slices(), InputLayout(n).slices()
+    carry = ca.SX.sym("carry", layout.size)
+    x, u, acc = carry[sl["x"]], carry[sl["u"]], carry[sl["acc"]]
+    hopper, pad, active = carry[sl["hopper"]], carry[sl["pad"]], carry[sl["active"]]
+    flying, hop_from, hop_to, hop_start = carry[sl["flying"]], carry[sl["hop_from"]], carry[sl["hop_to"]], \
+        carry[sl["hop_start"]]
+    st, cv = carry[sl["settings"]], carry[sl["c"]]
+    c = dict(zip(CONSTANT_NAMES, ca.vertsplit(cv), strict=True))
+    gravity = ca.vertcat(0, -c["gravity"] * ca.sin(c["slope"]), -c["gravity"] * ca.cos(c["slope"]))
+    tau, dt = st[_S["hop_duration"]], st[_S["frame_dt"]]
+    r = ca.reshape(x[xs["r"]], 3, n)
+    v = ca.reshape(x[xs["v"]], 3, n)
+    R, phi = x[xs["R"]], x[xs["phi"]]
+    nodes = ca.reshape(u[us["nodes"]], 2, n)
+    frame, running = acc[_A["frame"]], acc[_A["running"]]
+    now = frame * dt
+    stop_time, final_x, final_y, fuel = (acc[_A[k]] for k in ("stop_time", "final_x", "final_y", "fuel"))
+
+    # The time limit: the per-frame loop ran frames 0 .. frame_limit - 1.
+    limit = running * (frame >= st[_S["frame_limit"]])
+    stop_time = ca.if_else(limit, st[_S["time_limit"]], stop_time)
+    final_x, final_y = ca.if_else(limit, R[0], final_x), ca.if_else(limit, R[1], final_y)
+    running = running - limit
+
+    # Padding robots ride on the payload's centre so their slack tethers never pull.
+    keep = 1 - pad
+    r_new = ca.vertcat(keep.T * r[0, :] + pad.T * R[0], keep.T * r[1, :] + pad.T * R[1], r[2, :])
+    v_new = v * ca.repmat(keep.T, 3, 1)
+    anchor = ca.reshape(u[us["anchor"]], 2, n)
+    anchor_new = ca.vertcat(keep.T * anchor[0, :] + pad.T * R[0], keep.T * anchor[1, :] + pad.T * R[1])
+
+    # The hopper's thrust (see `_simulate_chunk`'s docstring for the law).
+    own_r, own_v = ca.mtimes(r_new, hopper), ca.mtimes(v_new, hopper)
+    s = ca.fmin(ca.fmax((now - hop_start * dt) / tau, 0.0), 1.0)
+    delta = hop_to - hop_from
+    plan_r = hop_from + delta * (3 * s**2 - 2 * s**3)
+    plan_v = delta * (6 * s - 6 * s**2) / tau
+    plan_a = delta * (6 - 12 * s) / tau**2
+    lift = st[_S["clearance"]] * 16
+    plan_r[2] += lift * s**2 * (1 - s) ** 2
+    plan_v[2] += lift * (2 * s - 6 * s**2 + 4 * s**3) / tau
+    plan_a[2] += lift * (2 - 12 * s + 12 * s**2) / tau**2
+    node = ca.mtimes(nodes, hopper)
+    cos, sin = ca.cos(phi), ca.sin(phi)
+    node_r = ca.vertcat(R[0] + cos * node[0] - sin * node[1], R[1] + sin * node[0] + cos * node[1], R[2])
+    line = node_r - plan_r
+    length = ca.fmax(ca.norm_2(line), 1e-9)
+    rate = -ca.dot(line, plan_v) / length
+    stretch = length - c["tether_rest_length"]
+    tension = ca.if_else(stretch > 0, ca.fmax(0.0, c["tether_stiffness"] * stretch + c["tether_damping"] * rate),
+                         0.0)
+    tether = tension * line / length
+    thrust = (c["robot_mass"] * (plan_a - gravity) - tether + st[_S["position_gain"]] * (plan_r - own_r)
+              + st[_S["velocity_gain"]] * (plan_v - own_v))
+    magnitude = ca.norm_2(thrust)
+    scale = ca.fmin(1.0, st[_S["thrust_max"]] / ca.fmax(magnitude, 1e-12))
+    on = flying * running
+    fuel = fuel + on * magnitude * scale * dt
+    spent = on * (fuel >= st[_S["fuel_budget"]])
+    stop_time = ca.if_else(spent, now + dt, stop_time)
+    final_x, final_y = ca.if_else(spent, R[0], final_x), ca.if_else(spent, R[1], final_y)
+    running = running - spent
+    thrust_all = ca.mtimes(thrust * scale * (on - spent), hopper.T)
+
+    x_out = ca.vertcat(ca.vec(r_new), ca.vec(v_new), x[6 * n:])
+    u_out = ca.vertcat(ca.vec(thrust_all), ca.vec(anchor_new), u[5 * n:])
+    acc_out = ca.vertcat(*[{"fuel": fuel, "running": running, "final_x": final_x, "final_y": final_y,
+                             "stop_time": stop_time}.get(name, acc[_A[name]]) for name in ACCUMULATORS])
+    before = ca.Function(f"fit_before_n{n}", [carry], [ca.vertcat(x_out, u_out, acc_out, carry[sl["hopper"].start:])],
+                         {"cse": True})
+
+    # After the physics: sample vartheta and the crossing tethers of a running system.
+    weights = active
+    centre_x = ca.dot(weights, r[0, :].T) / ca.fmax(ca.sum1(weights), 1.0)
+    centre_y = ca.dot(weights, r[1, :].T) / ca.fmax(ca.sum1(weights), 1.0)
+    theta = ca.atan2(ca.fabs(R[0] - centre_x), -(R[1] - centre_y)) * (180.0 / np.pi)
+    node_x = R[0] + cos * nodes[0, :] - sin * nodes[1, :]
+    node_y = R[1] + sin * nodes[0, :] + cos * nodes[1, :]
+    count = 0
+    for i, j in zip(*tether_pairs(n), strict=True):
+        a0, a1 = (node_x[i], node_y[i]), (r[0, i], r[1, i])
+        b0, b1 = (node_x[j], node_y[j]), (r[0, j], r[1, j])
+
+        def orientation(p, q, w):
+            return (q[0] - p[0]) * (w[1] - p[1]) - (q[1] - p[1]) * (w[0] - p[0])
+
+        d1, d2 = orientation(b0, b1, a0), orientation(b0, b1, a1)
+        d3, d4 = orientation(a0, a1, b0), orientation(a0, a1, b1)
+        count += active[i] * active[j] * ((d1 * d2) < 0) * ((d3 * d4) < 0)
+    running = acc[_A["running"]]
+    theta_max = acc[_A["theta_max"]]
+    updates = {"theta_sum": acc[_A["theta_sum"]] + running * theta, "samples": acc[_A["samples"]] + running,
+               "theta_max": ca.if_else(running, ca.fmax(theta_max, theta), theta_max),
+               "crossing": acc[_A["crossing"]] + running * count * dt, "frame": frame + 1}
+    acc_after = ca.vertcat(*[updates.get(name, acc[_A[name]]) for name in ACCUMULATORS])
+    after = ca.Function(f"fit_after_n{n}", [carry],
+                        [ca.vertcat(carry[:sl["acc"].start], acc_after, carry[sl["hopper"].start:])], {"cse": True})
+    return before, after
+
+
+@lru_cache(maxsize=64)
+def climb_function(robots: int, batch: int, dt: float, substeps: int, calls_per_frame: int, frames: int
+                   ) -> ca.Function:
+    """Native code advancing `batch` carries (CarryLayout columns) by `frames` control frames."""
+    layout = CarryLayout(robots)
+    sl = layout.slices()
+    before, after = _frame_functions(robots)
+    single = build_step_function(robots, dt, substeps, "verlet")
+    step = ca.Function(f"fit_step_n{robots}_k{substeps}", single.sx_in(), single.call(single.sx_in())[:1],
+                       {"cse": True})
+    carry = ca.MX.sym("carry", layout.size)
+    state = before(carry)
+    x, u, c = state[sl["x"]], state[sl["u"]], state[sl["c"]]
+    for _ in range(calls_per_frame):
+        x = step(x, u, c)
+    frame = ca.Function("fit_frame", [carry], [after(ca.vertcat(x, state[sl["x"].stop:]))])
+    chunk = frame.fold(frames)
+    skip = ca.Function("fit_skip", [carry], [carry])
+    # A stopped system is not stepped: the switch evaluates only the branch it takes.
+    switch = ca.Function.conditional("fit_switch", [skip], chunk)
+    inner = ca.MX.sym("carry", layout.size)
+    one = ca.Function("fit_one", [inner], [switch(inner[sl["acc"].start + _A["running"]], inner)])
+    mapped = one.map(batch)
+    arguments = mapped.mx_in()
+    name = f"fit_n{robots}_k{substeps}x{calls_per_frame}_f{frames}_b{batch}"
+    return compile_function(ca.Function(name, arguments, mapped.call(arguments)))
+
+class NativeClimb:
+    """`climb_function` bound to a (batch x CarryLayout) array: `carry` is read and written in place."""
+
+    def __init__(self, function: ca.Function, robots: int, batch: int):
+        self.carry = np.zeros((batch, CarryLayout(robots).size))
+        self._next = np.zeros_like(self.carry)
+        self._buffer, self._trigger = function.buffer()
+        # (B x n) C-order arrays are (n x B) column-major buffers: what CasADi expects.
+        self._buffer.set_arg(0, memoryview(self.carry.reshape(-1)))
+        self._buffer.set_res(0, memoryview(self._next.reshape(-1)))
+
+    def advance(self) -> None:
+        self._trigger()
+        self.carry[...] = self._next
+
+
 def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]], robots: int, batch: int
                     ) -> ClimbScores:
-    """Climb `configurations` (rim angles, each at most `robots` long) together in one batch of `batch`."""
+    """Climb `configurations` (rim angles, each at most `robots` long) together in one batch of `batch`.
+
+    Per control frame, in this order: padding robots are put back on the payload's centre; a gait
+    event (landing, release, last round settled) is applied to the systems it concerns; a flying
+    robot gets its thrust (the closed-form plan, feed-forward and PD on the true state, clipped),
+    its fuel is added, and a system whose fuel reached the budget stops; the physics advances the
+    frame; then every running system samples vartheta and its crossing tether pairs. The gait's
+    events are applied here, everything between two events runs in `climb_function`'s native code.
+    """
     c = settings.constants
     real = len(configurations)
-    # Unused systems of a padded batch repeat the first configuration; their results are dropped.
+    # Unused systems of a padded batch repeat the first configuration; they never run.
     configurations = configurations + [configurations[0]] * (batch - real)
     counts = np.array([len(a) for a in configurations])
     active = np.arange(robots)[None, :] < counts[:, None]
@@ -217,141 +440,104 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
     start = np.asarray(settings.start)
     heading = (np.asarray(settings.goal) - start) / max(settings.climb_length_m, 1e-12)
 
-    d = settings.dynamics(robots, batch)
-    calls_per_frame = settings.steps_per_frame // d.substeps
+    layout = CarryLayout(robots)
+    sl = layout.slices()
+    xs, us = StateLayout(robots).slices(), InputLayout(robots).slices()
+    climb = settings.climb(robots, batch)
+    carry = climb.carry
+    x, u, acc = carry[:, sl["x"]], carry[:, sl["u"]], carry[:, sl["acc"]]
+    r = x[:, xs["r"]].reshape(batch, robots, 3)
+    R = x[:, xs["R"]]
+    hold = x[:, xs["hold"]]
+    anchor = u[:, us["anchor"]].reshape(batch, robots, 2)
     robot_z, payload_z = -rest_penetration(c.robot_mass, c), -rest_penetration(c.payload_mass, c)
-    r, v, R = d.view("r"), d.view("v"), d.view("R")
-    phi, hold = d.view("phi"), d.view("hold")
     slots = start[None, None, :] + offsets
     slots[~active] = start
     r[:, :, :2], r[:, :, 2] = slots, robot_z
     R[:] = [start[0], start[1], payload_z]
     hold[:] = 1.0
-    d.anchor[:] = slots
-    d.nodes[:] = nodes
-    d.capacity[:] = np.where(active, settings.capacity_n, PADDING_CAPACITY_N)
-    d.constants[:] = c.as_vector()
-    pad_b, pad_i = np.nonzero(~active)
-    pairs = tether_pairs(robots)
+    anchor[:] = slots
+    u[:, us["nodes"]] = nodes.reshape(batch, -1)
+    u[:, us["capacity"]] = np.where(active, settings.capacity_n, PADDING_CAPACITY_N)
+    carry[:, sl["pad"]] = ~active
+    carry[:, sl["active"]] = active
+    carry[:, sl["c"]] = c.as_vector()
+    frame_limit = int(math.ceil(settings.time_limit_s / settings.control_period_s))
+    carry[:, sl["settings"]] = [{"hop_duration": settings.hop_duration_s, "clearance": settings.clearance_m,
+                                 "thrust_max": settings.thrust_max_n, "position_gain": POSITION_GAIN_N_M,
+                                 "velocity_gain": VELOCITY_GAIN_N_S_M, "fuel_budget": settings.fuel_budget_n_s,
+                                 "frame_dt": settings.control_period_s, "frame_limit": frame_limit,
+                                 "time_limit": settings.time_limit_s}[name] for name in SETTING_NAMES]
+    acc[:, _A["stop_time"]] = settings.time_limit_s
+    acc[:real, _A["running"]] = 1.0
 
-    phase = np.full(batch, SETTLE)
-    phase_start = np.zeros(batch)
+    dt = settings.control_period_s
+    fly_frames, settle_frames = settings.event_frames
+    chunk = settings.frames_per_call
+
     hopper = np.zeros(batch, dtype=int)
     round_index = np.ones(batch, dtype=int)
     final_settle = np.zeros(batch, dtype=bool)
-    hop_from, hop_to = np.zeros((batch, 3)), np.zeros((batch, 3))
-    fuel = np.zeros(batch)
-    theta_sum, theta_max, samples = np.zeros(batch), np.zeros(batch), np.zeros(batch)
-    crossing = np.zeros(batch)
-    stop_time = np.full(batch, settings.time_limit_s)
     hops = np.zeros(batch, dtype=int)
-    final_xy = np.zeros((batch, 2))
     reached = np.zeros(batch, dtype=bool)
-    gravity = c.gravity_vector
-    tau, dt = settings.hop_duration_s, settings.control_period_s
-    frames = int(math.ceil(settings.time_limit_s / dt))
+    systems = np.arange(batch)
+    phase, phase_start, frame = SETTLE, 0, 0
 
     def stop(which: np.ndarray, now: float) -> None:
-        phase[which] = DONE
-        stop_time[which] = now
-        final_xy[which] = R[which, :2]
-        d.thrust[which] = 0.0
+        acc[which, _A["running"]] = 0.0
+        acc[which, _A["stop_time"]] = now
+        acc[which, _A["final_x"]], acc[which, _A["final_y"]] = R[which, 0], R[which, 1]
 
-    for frame in range(frames):
+    while True:
+        running = np.flatnonzero(acc[:, _A["running"]] > 0)
+        if frame >= frame_limit:
+            stop(running, settings.time_limit_s)
+            break
+        if not len(running):
+            break
         now = frame * dt
-        if len(pad_b):
-            # Padding robots ride on the payload's centre so their slack tethers never pull.
-            r[pad_b, pad_i, :2] = R[pad_b, :2]
-            v[pad_b, pad_i] = 0.0
-            d.anchor[pad_b, pad_i] = R[pad_b, :2]
-        # Gait transitions, each for the systems whose moment it is.
-        landed = np.flatnonzero((phase == FLY) & (now - phase_start >= tau - 1e-9))
-        if len(landed):
-            who = hopper[landed]
-            d.thrust[landed, who] = 0.0
-            hold[landed, who] = 1.0
-            d.anchor[landed, who] = r[landed, who, :2]
-            hops[landed] += 1
-            hopper[landed] += 1
-            wrapped = landed[hopper[landed] >= counts[landed]]
+        if phase == FLY and frame - phase_start >= fly_frames:
+            who = hopper[running]
+            hold[running, who] = 1.0
+            anchor[running, who] = r[running, who, :2]
+            hops[running] += 1
+            hopper[running] += 1
+            wrapped = running[hopper[running] >= counts[running]]
             hopper[wrapped] = 0
             round_index[wrapped] += 1
             final_settle[wrapped[round_index[wrapped] > gait.rounds]] = True
-            phase[landed], phase_start[landed] = SETTLE, now
-        settled = np.flatnonzero((phase == SETTLE) & (now - phase_start >= settings.settle_s - 1e-9))
-        if len(settled):
-            finished = settled[final_settle[settled]]
+            phase, phase_start = SETTLE, frame
+            carry[:, sl["flying"]] = 0.0
+        if phase == SETTLE and frame - phase_start >= settle_frames:
+            finished = running[final_settle[running]]
             reached[finished] = True
             stop(finished, now)
-            go = settled[~final_settle[settled]]
+            go = running[~final_settle[running]]
             who = hopper[go]
             hold[go, who] = 0.0
-            hop_from[go] = r[go, who]
-            hop_to[go, :2] = waypoints[round_index[go]] + offsets[go, who]
-            hop_to[go, 2] = robot_z
-            phase[go], phase_start[go] = FLY, now
+            carry[go, sl["hop_from"]] = r[go, who]
+            carry[go, sl["hop_to"].start:sl["hop_to"].start + 2] = waypoints[round_index[go]] + offsets[go, who]
+            carry[go, sl["hop_to"].start + 2] = robot_z
+            carry[:, sl["hop_start"]] = frame
+            carry[:, sl["hopper"]] = 0.0
+            carry[systems, sl["hopper"].start + hopper] = 1.0
+            carry[:, sl["flying"]] = 1.0
+            phase, phase_start = FLY, frame
+            if not len(go):
+                continue
+        upto = phase_start + (fly_frames if phase == FLY else settle_frames)
+        while frame < upto and frame < frame_limit:
+            climb.advance()
+            frame += chunk
+            if not np.any(acc[:, _A["running"]] > 0):
+                break
 
-        flying = np.flatnonzero(phase == FLY)
-        if len(flying):
-            who = hopper[flying]
-            s = np.clip((now - phase_start[flying]) / tau, 0.0, 1.0)[:, None]
-            delta = hop_to[flying] - hop_from[flying]
-            # Rest-to-rest minimum effort: cubic blend, acceleration linear in time.
-            plan_r = hop_from[flying] + delta * (3 * s**2 - 2 * s**3)
-            plan_v = delta * (6 * s - 6 * s**2) / tau
-            plan_a = delta * (6 - 12 * s) / tau**2
-            # Lift to the clearance and back: a quartic bump with zero rate at both ends.
-            lift = settings.clearance_m * 16
-            plan_r[:, 2:] += lift * s**2 * (1 - s) ** 2
-            plan_v[:, 2:] += lift * (2 * s - 6 * s**2 + 4 * s**3) / tau
-            plan_a[:, 2:] += lift * (2 - 12 * s + 12 * s**2) / tau**2
-            # The tether force along the planned path, towards the true node (payload held still).
-            angle = phi[flying, 0]
-            cos, sin = np.cos(angle), np.sin(angle)
-            node = nodes[flying, who]
-            arm = np.column_stack([cos * node[:, 0] - sin * node[:, 1], sin * node[:, 0] + cos * node[:, 1]])
-            node_r = np.column_stack([R[flying, :2] + arm, R[flying, 2]])
-            line = node_r - plan_r
-            length = np.maximum(np.linalg.norm(line, axis=1), 1e-9)
-            rate = -np.einsum("bk,bk->b", line, plan_v) / length
-            stretch = length - c.tether_rest_length
-            tension = np.where(stretch > 0,
-                               np.maximum(0.0, c.tether_stiffness * stretch + c.tether_damping * rate), 0.0)
-            tether = tension[:, None] * line / length[:, None]
-            thrust = (c.robot_mass * (plan_a - gravity) - tether
-                      + POSITION_GAIN_N_M * (plan_r - r[flying, who])
-                      + VELOCITY_GAIN_N_S_M * (plan_v - v[flying, who]))
-            magnitude = np.linalg.norm(thrust, axis=1)
-            scale = np.minimum(1.0, settings.thrust_max_n / np.maximum(magnitude, 1e-12))
-            d.thrust[flying, who] = thrust * scale[:, None]
-            fuel[flying] += magnitude * scale * dt
-            spent = flying[fuel[flying] >= settings.fuel_budget_n_s]
-            if len(spent):
-                stop(spent, now + dt)
-
-        for _ in range(calls_per_frame):
-            d.advance()
-
-        running = phase != DONE
-        if not running.any():
-            break
-        robot_xy = r[:, :, :2]
-        theta = vartheta_deg(robot_xy, R[:, :2], active)
-        theta_sum += np.where(running, theta, 0.0)
-        samples += running
-        theta_max = np.where(running, np.maximum(theta_max, theta), theta_max)
-        cos, sin = np.cos(phi[:, 0])[:, None], np.sin(phi[:, 0])[:, None]
-        node_xy = np.stack([R[:, None, 0] + cos * nodes[..., 0] - sin * nodes[..., 1],
-                            R[:, None, 1] + sin * nodes[..., 0] + cos * nodes[..., 1]], axis=-1)
-        crossing += np.where(running, crossing_counts(node_xy, robot_xy, active, pairs), 0) * dt
-    else:
-        still = np.flatnonzero(phase != DONE)
-        stop(still, settings.time_limit_s)
-
+    final_xy = acc[:, [_A["final_x"], _A["final_y"]]]
     distance = (final_xy - start) @ heading
-    scores = ClimbScores(distance_m=distance, theta_max_deg=theta_max,
-                         theta_mean_deg=theta_sum / np.maximum(samples, 1), crossing_pair_s=crossing,
-                         fuel_n_s=fuel, sim_time_s=stop_time, hops=hops.astype(float), reached_goal=reached)
+    scores = ClimbScores(distance_m=distance, theta_max_deg=acc[:, _A["theta_max"]].copy(),
+                         theta_mean_deg=acc[:, _A["theta_sum"]] / np.maximum(acc[:, _A["samples"]], 1),
+                         crossing_pair_s=acc[:, _A["crossing"]].copy(), fuel_n_s=acc[:, _A["fuel"]].copy(),
+                         sim_time_s=acc[:, _A["stop_time"]].copy(), hops=hops.astype(float), reached_goal=reached)
     keep = np.arange(real)
     result = ClimbScores.empty(real)
     result.take(keep, scores, keep)
@@ -413,7 +599,7 @@ class ConfigurationFitness:
         # Compile (or load) every shape here first: workers then only load the cached native code,
         # and never build the same one twice at once.
         for robots, batch in sorted({(job[2], job[3]) for _, job in jobs}):
-            self.settings.dynamics(robots, batch)
+            self.settings.climb(robots, batch)
         if self.workers > 1 and len(jobs) > 1:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(self.workers)
