@@ -332,3 +332,29 @@ def test_plot_decimation_keeps_a_one_sample_spike():
     kept_times, kept = envelope(times, values)
     assert len(kept) <= 4100 and kept.max() == 7.0 and kept_times[kept.argmax()] == 54_321
     assert kept_times[-1] == 100_000  # the tail is kept too
+
+
+@pytest.fixture(scope="module")
+def plan_log(tmp_path_factory) -> Path:
+    """A short SIL run on the crater profile with plan upload: real COMMAND_LONGs (RUN_PLAN) and ACKs."""
+    from fsw.mavlink.codec import write_signing_key
+
+    directory = tmp_path_factory.mktemp("plan")
+    write_signing_key(directory / "mission.key")
+    lines = (ROOT / "mission_profiles" / "crater_wall_traverse.toml").read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if line.split("=")[0].strip() == "time_limit_s")
+    lines[first] = "time_limit_s = 20.0"
+    profile = directory / "crater.toml"
+    profile.write_text("\n".join(lines) + '\n\n[mavlink]\nkey_file = "mission.key"\nupload_plan = true\n')
+    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(directory), "--quiet"],
+                            capture_output=True, text=True, timeout=240)
+    assert result.returncode in (0, 1), result.stdout + result.stderr
+    return directory / "run.mcap"
+
+
+def test_real_commands_are_matched_to_their_acks(plan_log):
+    review = review_log(plan_log)
+    commands = review.summary()["commands"]
+    assert commands["sent"] >= 3 and commands["final_acks"].get("ACCEPTED", 0) >= 3, commands
+    assert commands["unanswered"] == 0
+    assert all(i["held"] for i in review.invariant_report().values()), review.invariant_report()
