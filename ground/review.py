@@ -148,6 +148,7 @@ class LogReview:
         self.acks: dict[tuple[int, int], _AckBook] = defaultdict(_AckBook)
         self.commands = 0
         self.final_acks: Counter[str] = Counter()
+        self.per_command: dict[int, Counter[str]] = defaultdict(Counter)  # command id -> sent, results
         self.in_progress_acks = 0
         self.ack_latencies_s: list[float] = []
         self.mission_summary: dict[str, Any] | None = None
@@ -288,6 +289,7 @@ class LogReview:
             book.resends += 1  # a resend may draw a repeated answer; it is not a new command
             return
         self.commands += 1
+        self.per_command[message["command"]]["sent"] += 1
         book.resends = 0
         book.open.append(_Command(self.sim_now, log_time_ns, topic))
 
@@ -299,6 +301,7 @@ class LogReview:
             return
         system, command_id = message["sysid"], message["command"]
         self.final_acks[MAV_RESULTS.get(result, str(result))] += 1
+        self.per_command[command_id][MAV_RESULTS.get(result, str(result))] += 1
         book = self.acks.get((system, command_id))
         if book is not None and book.open:
             command = book.open.pop(0)
@@ -379,6 +382,7 @@ class LogReview:
             "commands": {"sent": self.commands, "final_acks": dict(self.final_acks),
                          "in_progress_acks": self.in_progress_acks,
                          "unanswered": sum(len(b.open) for b in self.acks.values()),
+                         "by_command_id": {str(c): dict(n) for c, n in sorted(self.per_command.items())},
                          "median_ack_latency_s": latencies[len(latencies) // 2] if latencies else None},
             "events_by_severity": dict(sorted(self.events.items())),
             "statustext_by_severity": dict(sorted(self.statustext.items())),

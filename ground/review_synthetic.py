@@ -54,7 +54,7 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
               skip_sensor: Iterable[tuple[int, int]] = (), late: Iterable[tuple[int, int]] = (),
               commands: Iterable[tuple[int, int, int, int]] = (), acks: Iterable[tuple[int, int, int, int]] = (),
               command_every: int = 0, telemetry: bool = True, summary: bool = True,
-              chunk_size: int = 64 * 1024) -> int:
+              chunk_size: int = 64 * 1024, compression: CompressionType = CompressionType.ZSTD) -> int:
     """Write a mission of `frames` lockstep frames; returns the number of messages.
 
     overrides: {(frame, robot): {"grip_state": ..., "grip": ..., ...}} changes that robot's status or
@@ -76,7 +76,7 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
     for frame, robot, command_id, result in acks:
         ack_at.setdefault(frame, []).append((robot, command_id, result))
     stream = open(path, "wb")  # noqa: SIM115 - closed at the end
-    writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+    writer = Writer(stream, chunk_size=chunk_size, compression=compression)
     writer.start(profile="", library="craterhaul-synthetic")
     channels = _Channels(writer)
     truth_schema, input_schema, output_schema = json_schema(PlantTruth), json_schema(RobotInput), \

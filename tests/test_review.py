@@ -358,3 +358,26 @@ def test_real_commands_are_matched_to_their_acks(plan_log):
     assert commands["sent"] >= 3 and commands["final_acks"].get("ACCEPTED", 0) >= 3, commands
     assert commands["unanswered"] == 0
     assert all(i["held"] for i in review.invariant_report().values()), review.invariant_report()
+
+
+def test_uncompressed_logs_are_read_and_a_cut_chunk_is_salvaged(tmp_path):
+    from mcap.writer import CompressionType
+
+    path = tmp_path / "plain.mcap"
+    total = write_log(path, 600, compression=CompressionType.NONE, chunk_size=256 * 1024)
+    data = path.read_bytes()
+    assert review_log(path).file_report()["messages_read"] == total
+    chunks = _chunk_offsets(data)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:chunks[1] + 100_000])  # well inside the second chunk
+    file = review_log(cut).file_report()
+    assert file["salvaged_from_cut_chunk"] > 100  # whole records of the cut chunk, not thrown away
+    assert file["messages_read"] > _non_seeking_count(cut) + 100
+
+
+def test_commands_are_counted_per_command_id(tmp_path):
+    write_log(tmp_path / "log.mcap", 400, commands=[(100, 0, 400, 0), (200, 1, 400, 0)],
+              acks=[(102, 0, 400, 0), (203, 1, 400, 2)], command_every=150)
+    commands = review_log(tmp_path / "log.mcap").summary()["commands"]
+    assert commands["by_command_id"] == {"400": {"sent": 2, "ACCEPTED": 1, "DENIED": 1},
+                                         "511": {"sent": 3, "ACCEPTED": 3}}
