@@ -21,8 +21,10 @@ from craterhaul.messages import ActuatorCommand, Control, RobotInput, RobotOutpu
 from craterhaul.profile import Profile
 from sim_hil.plant import Plant
 
-# How long the plant waits for a robot's answer before sending its frame again.
-RESEND_AFTER_S = 0.5
+# How long the plant waits for a robot's answer before sending its frame again. The bus is lossless
+# (BLOCK congestion control), so this only fires for a frame lost with a link; keep it long enough that
+# a robot starved of CPU on a loaded machine is not mistaken for a lost frame.
+RESEND_AFTER_S = 2.0
 START_TIMEOUT_S = 60.0
 
 

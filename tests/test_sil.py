@@ -45,7 +45,10 @@ def _channel_payloads(path: Path, prefixes: tuple[str, ...]) -> dict[str, list[b
     with open(path, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
             if channel.topic.startswith(prefixes):
-                payloads.setdefault(channel.topic, []).append(message.data)
+                sequence = payloads.setdefault(channel.topic, [])
+                # A resent frame and its repeated answer are the lockstep protocol at work, not a difference.
+                if not sequence or sequence[-1] != message.data:
+                    sequence.append(message.data)
     return payloads
 
 
