@@ -25,6 +25,7 @@ PLANT_SILENCE_S = 10.0
 # How long to wait for a frame before looking at the uplink again: before the start (no frames) this
 # is the latency of each mission-protocol round trip.
 IDLE_POLL_S = 0.02
+GROUND_TOKEN_WAIT_S = 2.0
 
 
 def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
@@ -70,6 +71,10 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                     return 1
                 continue
             heard_at = time.monotonic()
+            if last_frame < 0 and not presence.alive("ground"):
+                # The start came from the ground, so it is up: its token has just not reached us yet.
+                # Without this wait frame 0 would see "link lost" on a loaded machine (runs differ).
+                presence.wait_for(["ground"], GROUND_TOKEN_WAIT_S)
             message = decode(RobotInput, payload_of(sample))
             frame = message.sensors
             if frame.frame <= last_frame:
