@@ -46,13 +46,13 @@ import numpy as np
 from craterhaul.profile import Profile
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from fsw.gait import Gait
-from sim_hil.compiled import compile_function
+from sim_hil.compiled import shared_library
 from sim_hil.model import CONSTANT_NAMES, InputLayout, PhysicalConstants, StateLayout, build_step_function
 from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 
 # Robot counts and batch sizes systems are padded up to: every pair is one compiled shape.
 ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 8, 12, 16, 24, 32, 48, 64)
-BATCH_SIZES = (4, 16)
+BATCH_SIZE = 4
 # Native code size (and compile time, about 0.06 s per robot-substep) grows with robots x substeps:
 # bigger teams take fewer physics steps per call.
 ROBOT_SUBSTEPS_PER_CALL = 16
@@ -123,10 +123,16 @@ class FitnessSettings:
         spacing = math.gcd(*self.event_frames) or 1
         return max(k for k in range(1, min(spacing, MAX_FRAMES_PER_CALL) + 1) if spacing % k == 0)
 
-    def climb(self, robots: int, batch: int) -> NativeClimb:
+    def climb_shape(self, robots: int, batch: int) -> tuple[int, int, float, int, int, int]:
         substeps = self.substeps_for(robots)
-        return NativeClimb(climb_function(robots, batch, self.physics_dt_s, substeps,
-                                          self.steps_per_frame // substeps, self.frames_per_call), robots, batch)
+        return robots, batch, self.physics_dt_s, substeps, self.steps_per_frame // substeps, self.frames_per_call
+
+    def library(self, robots: int, batch: int) -> str | None:
+        """Build (or find) the native climb for this shape; its path, for workers to load."""
+        return climb_library(*self.climb_shape(robots, batch))
+
+    def climb(self, robots: int, batch: int, library: str | None = None) -> NativeClimb:
+        return NativeClimb(climb_function(*self.climb_shape(robots, batch), library=library), robots, batch)
 
     @property
     def climb_length_m(self) -> float:
@@ -173,15 +179,8 @@ def padded_robots(count: int) -> int:
 
 
 def batch_chunks(count: int) -> list[int]:
-    """Split `count` systems into batches of the fixed sizes (the last ones padded)."""
-    small, large = BATCH_SIZES
-    chunks = [large] * (count // large)
-    rest = count % large
-    if rest > 2 * small:
-        chunks.append(large)  # one padded large call beats several small ones (Python cost per call)
-    elif rest:
-        chunks += [small] * math.ceil(rest / small)
-    return chunks
+    """Split `count` systems into batches of BATCH_SIZE (the last one padded; padding systems never run)."""
+    return [BATCH_SIZE] * math.ceil(count / BATCH_SIZE)
 
 
 def segments_cross(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
@@ -369,9 +368,9 @@ def _frame_functions(robots: int) -> tuple[ca.Function, ca.Function]:
 
 
 @lru_cache(maxsize=64)
-def climb_function(robots: int, batch: int, dt: float, substeps: int, calls_per_frame: int, frames: int
-                   ) -> ca.Function:
-    """Native code advancing `batch` carries (CarryLayout columns) by `frames` control frames."""
+def climb_expression(robots: int, batch: int, dt: float, substeps: int, calls_per_frame: int, frames: int
+                     ) -> ca.Function:
+    """The function (before compilation) advancing `batch` carries (CarryLayout columns) by `frames` control frames."""
     layout = CarryLayout(robots)
     sl = layout.slices()
     before, after = _frame_functions(robots)
@@ -392,8 +391,42 @@ def climb_function(robots: int, batch: int, dt: float, substeps: int, calls_per_
     one = ca.Function("fit_one", [inner], [switch(inner[sl["acc"].start + _A["running"]], inner)])
     mapped = one.map(batch)
     arguments = mapped.mx_in()
-    name = f"fit_n{robots}_k{substeps}x{calls_per_frame}_f{frames}_b{batch}"
-    return compile_function(ca.Function(name, arguments, mapped.call(arguments)))
+    return ca.Function(_climb_name(robots, batch, substeps, calls_per_frame, frames), arguments,
+                       mapped.call(arguments))
+
+
+def _climb_name(robots: int, batch: int, substeps: int, calls_per_frame: int, frames: int) -> str:
+    return f"fit_n{robots}_k{substeps}x{calls_per_frame}_f{frames}_b{batch}"
+
+
+@lru_cache(maxsize=64)
+def climb_library(robots: int, batch: int, dt: float, substeps: int, calls_per_frame: int, frames: int
+                  ) -> str | None:
+    """The shared object of `climb_expression` (built once per machine, see `sim_hil.compiled`), or None."""
+    function = climb_expression(robots, batch, dt, substeps, calls_per_frame, frames)
+
+    def write(path) -> None:
+        generator = ca.CodeGenerator(path.name, {"with_header": False})
+        generator.add(function)
+        generator.generate(str(path.parent) + os.sep)
+
+    library = shared_library(function.name(), write)
+    return None if library is None else str(library)
+
+
+_loaded: dict[str, ca.Function] = {}
+
+
+def climb_function(robots: int, batch: int, dt: float, substeps: int, calls_per_frame: int, frames: int,
+                   library: str | None = None) -> ca.Function:
+    """The native climb; `library` (from `climb_library` in the parent) spares a worker the code generation."""
+    if library is None:
+        library = climb_library(robots, batch, dt, substeps, calls_per_frame, frames)
+    if library is None:  # no C compiler: CasADi's virtual machine, same results
+        return climb_expression(robots, batch, dt, substeps, calls_per_frame, frames)
+    if library not in _loaded:
+        _loaded[library] = ca.external(_climb_name(robots, batch, substeps, calls_per_frame, frames), library)
+    return _loaded[library]
 
 class NativeClimb:
     """`climb_function` bound to a (batch x CarryLayout) array: `carry` is read and written in place."""
@@ -411,8 +444,8 @@ class NativeClimb:
         self.carry[...] = self._next
 
 
-def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]], robots: int, batch: int
-                    ) -> ClimbScores:
+def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]], robots: int, batch: int,
+                    library: str | None = None) -> ClimbScores:
     """Climb `configurations` (rim angles, each at most `robots` long) together in one batch of `batch`.
 
     Per control frame, in this order: padding robots are put back on the payload's centre; a gait
@@ -443,7 +476,7 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
     layout = CarryLayout(robots)
     sl = layout.slices()
     xs, us = StateLayout(robots).slices(), InputLayout(robots).slices()
-    climb = settings.climb(robots, batch)
+    climb = settings.climb(robots, batch, library)
     carry = climb.carry
     x, u, acc = carry[:, sl["x"]], carry[:, sl["u"]], carry[:, sl["acc"]]
     r = x[:, xs["r"]].reshape(batch, robots, 3)
@@ -544,7 +577,7 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
     return result
 
 
-def _run_job(job: tuple[FitnessSettings, list[list[float]], int, int]) -> ClimbScores:
+def _run_job(job: tuple[FitnessSettings, list[list[float]], int, int, str | None]) -> ClimbScores:
     return _simulate_chunk(*job)
 
 
@@ -593,13 +626,12 @@ class ConfigurationFitness:
         scores = ClimbScores.empty(len(genotypes))
         scores.theta_max_deg[:] = 180.0
         scores.theta_mean_deg[:] = 180.0
-        jobs = self.jobs(genotypes)
-        # Largest jobs first so the workers finish together.
-        jobs.sort(key=lambda job: -job[1][2] * job[1][3])
-        # Compile (or load) every shape here first: workers then only load the cached native code,
-        # and never build the same one twice at once.
-        for robots, batch in sorted({(job[2], job[3]) for _, job in jobs}):
-            self.settings.climb(robots, batch)
+        # Largest jobs first (robots x systems) so the workers finish together.
+        jobs = sorted(self.jobs(genotypes), key=lambda job: -job[1][2] * len(job[1][1]))
+        # Compile (or find) every shape here first: workers then only load the cached native code,
+        # never generate it, and never build the same one twice at once.
+        libraries = {shape: self.settings.library(*shape) for shape in sorted({job[2:4] for _, job in jobs})}
+        jobs = [(index, (*job, libraries[job[2:4]])) for index, job in jobs]
         if self.workers > 1 and len(jobs) > 1:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(self.workers)
