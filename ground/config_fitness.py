@@ -50,8 +50,8 @@ from sim_hil.compiled import shared_library
 from sim_hil.model import CONSTANT_NAMES, InputLayout, PhysicalConstants, StateLayout, build_step_function
 from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 
-# Robot counts and batch sizes systems are padded up to: every pair is one compiled shape.
-ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 8, 12, 16, 24, 32, 48, 64)
+# Robot counts teams are padded up to, and the systems per batch: every count is one compiled shape.
+ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 20, 24, 32, 48, 64)
 BATCH_SIZE = 4
 # Native code size (and compile time, about 0.06 s per robot-substep) grows with robots x substeps:
 # bigger teams take fewer physics steps per call.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import tomllib
 
 import numpy as np
@@ -13,16 +14,30 @@ from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 
 from craterhaul.cli import main
 from craterhaul.profile import load_profile, profile_from_dict
+from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
+from fsw.gait import Gait
 from ground.config_fitness import (
+    ACCUMULATORS,
+    DONE,
+    FLY,
+    PADDING_CAPACITY_N,
+    SETTING_NAMES,
+    SETTLE,
+    CarryLayout,
     ClimbScores,
     ConfigurationFitness,
     FitnessSettings,
+    _frame_functions,
     _simulate_chunk,
     crossing_counts,
     genotype_angles,
+    tether_pairs,
     vartheta_deg,
 )
 from ground.optimizer import optimize_configuration
+from sim_hil.batch import BatchDynamics
+from sim_hil.model import InputLayout, StateLayout
+from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 
 
 def short_profile(**optimizer) -> dict:
@@ -59,6 +74,37 @@ def test_crossing_counts_match_brute_force_geometry():
                 for b in range(batch)]
     assert counts.tolist() == expected
     assert sum(expected) > 50  # the draw exercises crossings, not only disjoint tethers
+
+
+def test_native_samples_match_crossing_counts_and_vartheta():
+    rng = np.random.default_rng(3)
+    robots = 6
+    _, after = _frame_functions(robots)
+    layout = CarryLayout(robots)
+    sl, xs, us = layout.slices(), StateLayout(robots).slices(), InputLayout(robots).slices()
+    total = 0
+    for _ in range(100):
+        carry = np.zeros(layout.size)
+        nodes = rng.uniform(-1, 1, (robots, 2))
+        r = np.column_stack([rng.uniform(-2, 2, (robots, 2)), np.zeros(robots)])
+        R, phi = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0]), rng.uniform(-np.pi, np.pi)
+        active = rng.random(robots) < 0.8
+        carry[sl["x"].start + xs["r"].start:sl["x"].start + xs["r"].stop] = r.ravel()
+        carry[sl["x"].start + xs["R"].start:sl["x"].start + xs["R"].stop] = R
+        carry[sl["x"].start + xs["phi"].start] = phi
+        carry[sl["u"].start + us["nodes"].start:sl["u"].start + us["nodes"].stop] = nodes.ravel()
+        carry[sl["active"]] = active
+        carry[sl["acc"].start + ACCUMULATORS.index("running")] = 1.0
+        carry[sl["settings"].start + SETTING_NAMES.index("frame_dt")] = 1.0
+        sampled = np.asarray(after(carry)).ravel()[sl["acc"]]
+        rotation = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
+        node_xy = (R[:2] + nodes @ rotation.T)[None]
+        expected = crossing_counts(node_xy, r[None, :, :2], active[None])[0]
+        assert sampled[ACCUMULATORS.index("crossing")] == expected
+        assert sampled[ACCUMULATORS.index("theta_sum")] == pytest.approx(
+            vartheta_deg(r[None, :, :2], R[None, :2], active[None])[0], abs=1e-9)
+        total += expected
+    assert total > 20
 
 
 def test_radial_formation_never_crosses_and_vartheta_is_the_angle_from_minus_y():
@@ -138,6 +184,185 @@ def test_batched_fitness_equals_running_alone():
     padded = _simulate_chunk(settings, [target], 4, 1)
     assert padded.distance_m[0] == pytest.approx(alone.distance_m[0], abs=1e-9)
     assert padded.fuel_n_s[0] == pytest.approx(alone.fuel_n_s[0], abs=1e-9)
+
+
+# The per-frame loop the native climb replaced (kept here as its specification).
+
+
+def per_frame_reference(settings: FitnessSettings, configurations: list[list[float]], robots: int, batch: int
+                        ) -> ClimbScores:
+    """The fitness climb as it was written first: the gait in numpy, one control frame per Python step,
+    on `sim_hil.batch.BatchDynamics`. The native climb must reproduce it."""
+    c = settings.constants
+    real = len(configurations)
+    # Unused systems of a padded batch repeat the first configuration; their results are dropped.
+    configurations = configurations + [configurations[0]] * (batch - real)
+    counts = np.array([len(a) for a in configurations])
+    active = np.arange(robots)[None, :] < counts[:, None]
+    nodes = np.zeros((batch, robots, 2))
+    offsets = np.zeros((batch, robots, 2))
+    for b, angles in enumerate(configurations):
+        body = node_positions_body(angles, settings.payload_radius_m)
+        nodes[b, :len(angles)] = body
+        stretches = equilibrium_stretches(body, c)
+        offsets[b, :len(angles)] = formation_slots(np.zeros(2), body, c, stretches)
+    gait = Gait(settings.start, settings.goal, settings.step_m, node_positions_body([90.0], 1.0), c)
+    waypoints = gait.waypoints
+    start = np.asarray(settings.start)
+    heading = (np.asarray(settings.goal) - start) / max(settings.climb_length_m, 1e-12)
+
+    d = BatchDynamics(robots, batch, settings.physics_dt_s, settings.substeps_for(robots))
+    calls_per_frame = settings.steps_per_frame // d.substeps
+    robot_z, payload_z = -rest_penetration(c.robot_mass, c), -rest_penetration(c.payload_mass, c)
+    r, v, R = d.view("r"), d.view("v"), d.view("R")
+    phi, hold = d.view("phi"), d.view("hold")
+    slots = start[None, None, :] + offsets
+    slots[~active] = start
+    r[:, :, :2], r[:, :, 2] = slots, robot_z
+    R[:] = [start[0], start[1], payload_z]
+    hold[:] = 1.0
+    d.anchor[:] = slots
+    d.nodes[:] = nodes
+    d.capacity[:] = np.where(active, settings.capacity_n, PADDING_CAPACITY_N)
+    d.constants[:] = c.as_vector()
+    pad_b, pad_i = np.nonzero(~active)
+    pairs = tether_pairs(robots)
+
+    phase = np.full(batch, SETTLE)
+    phase_start = np.zeros(batch)
+    hopper = np.zeros(batch, dtype=int)
+    round_index = np.ones(batch, dtype=int)
+    final_settle = np.zeros(batch, dtype=bool)
+    hop_from, hop_to = np.zeros((batch, 3)), np.zeros((batch, 3))
+    fuel = np.zeros(batch)
+    theta_sum, theta_max, samples = np.zeros(batch), np.zeros(batch), np.zeros(batch)
+    crossing = np.zeros(batch)
+    stop_time = np.full(batch, settings.time_limit_s)
+    hops = np.zeros(batch, dtype=int)
+    final_xy = np.zeros((batch, 2))
+    reached = np.zeros(batch, dtype=bool)
+    gravity = c.gravity_vector
+    tau, dt = settings.hop_duration_s, settings.control_period_s
+    frames = int(math.ceil(settings.time_limit_s / dt))
+
+    def stop(which: np.ndarray, now: float) -> None:
+        phase[which] = DONE
+        stop_time[which] = now
+        final_xy[which] = R[which, :2]
+        d.thrust[which] = 0.0
+
+    for frame in range(frames):
+        now = frame * dt
+        if len(pad_b):
+            # Padding robots ride on the payload's centre so their slack tethers never pull.
+            r[pad_b, pad_i, :2] = R[pad_b, :2]
+            v[pad_b, pad_i] = 0.0
+            d.anchor[pad_b, pad_i] = R[pad_b, :2]
+        # Gait transitions, each for the systems whose moment it is.
+        landed = np.flatnonzero((phase == FLY) & (now - phase_start >= tau - 1e-9))
+        if len(landed):
+            who = hopper[landed]
+            d.thrust[landed, who] = 0.0
+            hold[landed, who] = 1.0
+            d.anchor[landed, who] = r[landed, who, :2]
+            hops[landed] += 1
+            hopper[landed] += 1
+            wrapped = landed[hopper[landed] >= counts[landed]]
+            hopper[wrapped] = 0
+            round_index[wrapped] += 1
+            final_settle[wrapped[round_index[wrapped] > gait.rounds]] = True
+            phase[landed], phase_start[landed] = SETTLE, now
+        settled = np.flatnonzero((phase == SETTLE) & (now - phase_start >= settings.settle_s - 1e-9))
+        if len(settled):
+            finished = settled[final_settle[settled]]
+            reached[finished] = True
+            stop(finished, now)
+            go = settled[~final_settle[settled]]
+            who = hopper[go]
+            hold[go, who] = 0.0
+            hop_from[go] = r[go, who]
+            hop_to[go, :2] = waypoints[round_index[go]] + offsets[go, who]
+            hop_to[go, 2] = robot_z
+            phase[go], phase_start[go] = FLY, now
+
+        flying = np.flatnonzero(phase == FLY)
+        if len(flying):
+            who = hopper[flying]
+            s = np.clip((now - phase_start[flying]) / tau, 0.0, 1.0)[:, None]
+            delta = hop_to[flying] - hop_from[flying]
+            # Rest-to-rest minimum effort: cubic blend, acceleration linear in time.
+            plan_r = hop_from[flying] + delta * (3 * s**2 - 2 * s**3)
+            plan_v = delta * (6 * s - 6 * s**2) / tau
+            plan_a = delta * (6 - 12 * s) / tau**2
+            # Lift to the clearance and back: a quartic bump with zero rate at both ends.
+            lift = settings.clearance_m * 16
+            plan_r[:, 2:] += lift * s**2 * (1 - s) ** 2
+            plan_v[:, 2:] += lift * (2 * s - 6 * s**2 + 4 * s**3) / tau
+            plan_a[:, 2:] += lift * (2 - 12 * s + 12 * s**2) / tau**2
+            # The tether force along the planned path, towards the true node (payload held still).
+            angle = phi[flying, 0]
+            cos, sin = np.cos(angle), np.sin(angle)
+            node = nodes[flying, who]
+            arm = np.column_stack([cos * node[:, 0] - sin * node[:, 1], sin * node[:, 0] + cos * node[:, 1]])
+            node_r = np.column_stack([R[flying, :2] + arm, R[flying, 2]])
+            line = node_r - plan_r
+            length = np.maximum(np.linalg.norm(line, axis=1), 1e-9)
+            rate = -np.einsum("bk,bk->b", line, plan_v) / length
+            stretch = length - c.tether_rest_length
+            tension = np.where(stretch > 0,
+                               np.maximum(0.0, c.tether_stiffness * stretch + c.tether_damping * rate), 0.0)
+            tether = tension[:, None] * line / length[:, None]
+            thrust = (c.robot_mass * (plan_a - gravity) - tether
+                      + POSITION_GAIN_N_M * (plan_r - r[flying, who])
+                      + VELOCITY_GAIN_N_S_M * (plan_v - v[flying, who]))
+            magnitude = np.linalg.norm(thrust, axis=1)
+            scale = np.minimum(1.0, settings.thrust_max_n / np.maximum(magnitude, 1e-12))
+            d.thrust[flying, who] = thrust * scale[:, None]
+            fuel[flying] += magnitude * scale * dt
+            spent = flying[fuel[flying] >= settings.fuel_budget_n_s]
+            if len(spent):
+                stop(spent, now + dt)
+
+        for _ in range(calls_per_frame):
+            d.advance()
+
+        running = phase != DONE
+        if not running.any():
+            break
+        robot_xy = r[:, :, :2]
+        theta = vartheta_deg(robot_xy, R[:, :2], active)
+        theta_sum += np.where(running, theta, 0.0)
+        samples += running
+        theta_max = np.where(running, np.maximum(theta_max, theta), theta_max)
+        cos, sin = np.cos(phi[:, 0])[:, None], np.sin(phi[:, 0])[:, None]
+        node_xy = np.stack([R[:, None, 0] + cos * nodes[..., 0] - sin * nodes[..., 1],
+                            R[:, None, 1] + sin * nodes[..., 0] + cos * nodes[..., 1]], axis=-1)
+        crossing += np.where(running, crossing_counts(node_xy, robot_xy, active, pairs), 0) * dt
+    else:
+        still = np.flatnonzero(phase != DONE)
+        stop(still, settings.time_limit_s)
+
+    distance = (final_xy - start) @ heading
+    scores = ClimbScores(distance_m=distance, theta_max_deg=theta_max,
+                         theta_mean_deg=theta_sum / np.maximum(samples, 1), crossing_pair_s=crossing,
+                         fuel_n_s=fuel, sim_time_s=stop_time, hops=hops.astype(float), reached_goal=reached)
+    keep = np.arange(real)
+    result = ClimbScores.empty(real)
+    result.take(keep, scores, keep)
+    return result
+
+
+def test_native_climb_reproduces_the_per_frame_python_gait():
+    # Two holding teams, a lone robot below the payload and a team padded from two to three robots.
+    profile = profile_from_dict(short_profile(fuel_budget_n_s=50.0, time_limit_s=22.0))
+    settings = FitnessSettings.from_profile(profile)
+    teams = [[60.0, 90.0, 120.0], [0.0, 90.0, 180.0], [270.0], [90.0, 150.0]]
+    native = _simulate_chunk(settings, teams, 3, 4)
+    reference = per_frame_reference(settings, teams, 3, 4)
+    for name in ClimbScores.__dataclass_fields__:
+        assert getattr(native, name) == pytest.approx(getattr(reference, name), rel=1e-9, abs=1e-9), name
+    # All three stops occur: the goal, the fuel budget and the time limit.
+    assert native.reached_goal[2] and native.fuel_n_s[3] >= 50.0 and native.sim_time_s[0] == 22.0
 
 
 def test_simulated_climb_scores_a_holding_team_and_a_team_that_cannot_hold():
