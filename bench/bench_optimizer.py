@@ -1,8 +1,12 @@
 """Benchmark of configuration design (issue 7): the paper's NSGA-II run with real climb simulations.
 
 alpha 15 deg (24 bits), population 50, 21 generations, every fitness a simulated climb of the
-profile's team on the batched plant. Prints the machine, then one line per repeat and the median.
-Budget: 60 s on a 2-core machine. Usage: bench_optimizer.py [PROFILE] [--repeat N] [--workers N]
+profile's team on the batched plant. Prints the machine, then one line per repeat (wall time, CPU
+of the parent and of the workers, the load average after it) and the median. Every repeat starts
+with empty in-process caches, so it pays what a fresh `craterhaul optimize` pays with a warm disk
+cache (C generation for the cache key, loading the shared objects); a cold disk cache adds the
+compiles (about 0.4-6 s per robot bucket). Budget: 60 s on a 2-core machine.
+Usage: bench_optimizer.py [PROFILE] [--repeat N] [--workers N]
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -23,13 +28,28 @@ import numpy as np  # noqa: E402
 from machine import cpu_model  # noqa: E402
 
 from craterhaul.profile import load_profile  # noqa: E402
+from ground import config_fitness  # noqa: E402
 from ground.optimizer import optimize_configuration  # noqa: E402
 
 
+def load_average() -> str:
+    return ", ".join(f"{v:.1f}" for v in os.getloadavg())
+
+
 def machine() -> str:
-    model = cpu_model()
-    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}, load average {load}"
+    return f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}, load average {load_average()}"
+
+
+def clear_caches() -> None:
+    """Forget the native climbs this process built or loaded (the disk cache stays)."""
+    config_fitness.climb_expression.cache_clear()
+    config_fitness.climb_library.cache_clear()
+    config_fitness._loaded.clear()
+
+
+def children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def main() -> int:
@@ -46,17 +66,22 @@ def main() -> int:
     print(f"profile: {args.profile}, alpha 15 deg, population 50, 21 generations, "
           f"{optimizer.workers} workers, fuel budget {optimizer.fuel_budget_n_s:g} N s")
     times = []
+    cpus = []
     for repeat in range(args.repeat):
-        began, cpu = time.perf_counter(), time.process_time()
-        result = optimize_configuration(profile)
+        clear_caches()
+        began, cpu, workers_cpu = time.perf_counter(), time.process_time(), children_cpu()
+        result = optimize_configuration(profile)  # the worker pool is shut down (and reaped) at its end
         elapsed = time.perf_counter() - began
+        parent, children = time.process_time() - cpu, children_cpu() - workers_cpu
         times.append(elapsed)
+        cpus.append(parent + children)
         best = result.best_genotype
-        print(f"run {repeat + 1}: {elapsed:.1f} s wall ({time.process_time() - cpu:.1f} s parent CPU), "
-              f"{result.evaluations} evaluations, {result.simulated} climbs simulated "
-              f"({elapsed / max(result.simulated, 1) * 1e3:.0f} ms each), front {len(result.genotypes)}, "
-              f"best {np.flatnonzero(best) * 15} fitness {result.fitness[result.best]:.3f}", flush=True)
-    print(f"median: {statistics.median(times):.1f} s (budget 60 s)")
+        print(f"run {repeat + 1}: {elapsed:.1f} s wall, CPU {parent:.1f} s parent + {children:.1f} s workers, "
+              f"{result.evaluations} evaluations, {result.simulated} climbs simulated, "
+              f"front {len(result.genotypes)}, best {np.flatnonzero(best) * 15} "
+              f"fitness {result.fitness[result.best]:.3f}; load average after: {load_average()}", flush=True)
+    print(f"median: {statistics.median(times):.1f} s wall, {statistics.median(cpus):.1f} s CPU "
+          f"(budget 60 s wall) over {len(times)} run(s)")
     return 0
 
 
