@@ -315,7 +315,8 @@ class OptimizerSection:
                                        "distance it buys")
     time_limit_s: float = param(120.0, gt=0, doc="sim time after which a fitness climb stops")
     physics_substeps: int = param(4, ge=1, le=100,
-                                  doc="physics steps per native call (fewer compile faster)")
+                                  doc="physics steps unrolled in the fitness climb's native step (fewer "
+                                      "compile faster; a frame repeats it)")
     workers: int = param(2, ge=1, le=64, doc="processes sharing the fitness simulations")
     seed_offset: int = param(0, ge=0, doc="NSGA-II seed = mission.seed + seed_offset")
 

@@ -2,8 +2,8 @@
 
 A configuration is a genotype of m = 360 / alpha bits, bit j set when a robot is tethered to rim
 node j (at angle j * alpha from the payload's x axis; robot order = node order). Its climb runs on
-the plant's own dynamics (`sim_hil.batch.BatchDynamics`, eq. 1-4 and 8) beside every other
-configuration of the population, with a vectorised version of the flight software's gait:
+the plant's own step function (`sim_hil.model.build_step_function`, eq. 1-4 and 8, compiled) beside
+other configurations of the population, with a simplified version of the flight software's gait:
 
 * one robot hops at a time, in node order, round after round; in round k every robot lands at its
   formation slot for waypoint R_k (`fsw.gait.Gait` waypoints, `sim_hil.statics.formation_slots`);
@@ -27,9 +27,11 @@ constraint: tether-crossing time, the integral over the run of the number of cro
 (each tether the straight segment from its rim node to its robot, projected on the plane), pair
 seconds; a configuration is feasible when it is 0.
 
-Systems are grouped by robot count, padded up to a few fixed counts and batch sizes so that only a
-handful of native shapes is ever compiled. Padding robots have their node at the payload's centre
-and are kept on it (gripped at its position, tether slack), so they exert nothing.
+Systems are grouped by robot count, padded up to a few fixed counts and cut into batches of a fixed
+size, so that only a handful of native shapes is ever compiled. Padding robots have their node at
+the payload's centre and are kept on it (gripped at its position, tether slack), so they exert
+nothing. The gait's events are applied in Python; the frames between two events (controller,
+physics, samples) run in one native call per batch (`climb_function`), which skips stopped systems.
 """
 
 from __future__ import annotations
@@ -53,8 +55,8 @@ from sim_hil.statics import equilibrium_stretches, formation_slots, node_positio
 # Robot counts teams are padded up to, and the systems per batch: every count is one compiled shape.
 ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 20, 24, 32, 48, 64)
 BATCH_SIZE = 4
-# Native code size (and compile time, about 0.06 s per robot-substep) grows with robots x substeps:
-# bigger teams take fewer physics steps per call.
+# Native code size (and compile time) grows with robots x substeps: bigger teams unroll fewer physics
+# steps in the step function that a control frame repeats.
 ROBOT_SUBSTEPS_PER_CALL = 16
 # Grip capacity of padding robots: they must never slip.
 PADDING_CAPACITY_N = 1.0e9
@@ -78,7 +80,7 @@ class FitnessSettings:
     capacity_n: float
     physics_dt_s: float
     control_period_s: float
-    substeps: int                   # the most physics steps per native call
+    substeps: int                   # the most physics steps unrolled in the native step
     fuel_budget_n_s: float
     time_limit_s: float
 
@@ -86,7 +88,7 @@ class FitnessSettings:
     def from_profile(cls, profile: Profile) -> FitnessSettings:
         sim, optimizer = profile.simulation, profile.optimizer
         ratio = int(round(sim.physics_rate_hz / sim.fsw_rate_hz))
-        # The largest divisor of the frame's physics steps that fits in one native call.
+        # The largest divisor of the frame's physics steps that fits in one unrolled step.
         substeps = max(k for k in range(1, min(ratio, optimizer.physics_substeps) + 1) if ratio % k == 0)
         return cls(start=tuple(profile.payload.start[:2]), goal=tuple(profile.payload.goal[:2]),
                    step_m=profile.hop.step_m, payload_radius_m=profile.payload.radius_m,
@@ -102,7 +104,7 @@ class FitnessSettings:
         return int(round(self.control_period_s / self.physics_dt_s))
 
     def substeps_for(self, robots: int) -> int:
-        """Physics steps per native call for a team of `robots`: a divisor of the frame's steps."""
+        """Physics steps unrolled per native step for a team of `robots`: a divisor of the frame's steps."""
         top = max(1, min(self.substeps, ROBOT_SUBSTEPS_PER_CALL // robots))
         return max(k for k in range(1, top + 1) if self.steps_per_frame % k == 0)
 
