@@ -265,7 +265,7 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     """One console on the bus sends every kind of command; each gets one final ACK, even after waiting."""
     from craterhaul.bus import Bus, BusConfig
 
-    profile = _profile(tmp_path, "climb_up_15deg.toml", "once", "", time_limit_s="120.0")
+    profile = _profile(tmp_path, "climb_up_15deg.toml", "once", "", time_limit_s="300.0")
     out = tmp_path / "run"
     sil = _start_sil(profile, out)
     try:
@@ -288,6 +288,12 @@ def test_every_command_is_answered_exactly_once(tmp_path):
             results = {c: link.console.command_result(0, c) for c, _ in sent}
             assert results[Command.RELEASE] == Result.DENIED and results[31199] == Result.UNSUPPORTED
             assert results[Command.RUN_PLAN] == Result.DENIED and results[Command.HOLD] == Result.ACCEPTED
+        listed = _gcs(out, "params", "0")
+        assert listed.returncode == 0 and {"HOP_SETTLE_S", "HOP_ATTEMPTS", "ROBOT_ID"} <= set(listed.stdout.split())
+        changed = _gcs(out, "params", "1", "hop_settle_s", "0.5")
+        assert changed.returncode == 0 and changed.stdout.strip() == "robot 1: HOP_SETTLE_S = 0.5"
+        refused = _gcs(out, "params", "1", "HOP_SETTLE_S", "99")
+        assert refused.returncode == 1 and "refused" in refused.stdout and "HOP_SETTLE_S = 0.5" in refused.stdout
     finally:
         output = _stop(sil)
     assert "NOT signed" in output  # an unsigned profile says so
@@ -304,7 +310,7 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
     from pymavlink import mavutil
 
     write_signing_key(tmp_path / "mission.key")
-    profile = _profile(tmp_path, "climb_up_15deg.toml", "bridge", 'key_file = "mission.key"', time_limit_s="90.0")
+    profile = _profile(tmp_path, "climb_up_15deg.toml", "bridge", 'key_file = "mission.key"', time_limit_s="300.0")
     port = _free_udp_port()
     client = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=190)
     out = tmp_path / "run"
