@@ -274,8 +274,9 @@ def test_every_command_is_answered_exactly_once(tmp_path):
         with Bus(BusConfig.for_process("gcs", port=info["port"], mission=info["mission_key"]), announce=False) as bus:
             link = BusConsole(bus, TeamConsole(3))
             bus.wait_for_subscribers([bus.topics.mavlink_up(i) for i in range(3)], 5.0)
+            # HOLD last: the team then stays put, so the climb cannot finish before the checks below.
             sent = [(Command.GRIP, ()), (Command.RELEASE, ()), (Command.RUN_PLAN, (0,)), (31199, ()),
-                    (Command.HOLD, ()), (Command.RESUME, ())]
+                    (Command.RESUME, ()), (Command.HOLD, ())]
             for command_id, params in sent:
                 results = link.command(range(3), command_id, params, timeout_s=10.0)
                 assert all(result is not None for result in results.values()), (command_id, results)
