@@ -57,7 +57,7 @@ ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 20, 24, 32, 48, 64)
 BATCH_SIZE = 4
 # Native code size (and compile time) grows with robots x substeps: bigger teams unroll fewer physics
 # steps in the step function that a control frame repeats.
-ROBOT_SUBSTEPS_PER_CALL = 16
+ROBOT_SUBSTEPS_PER_CALL = 96
 # Grip capacity of padding robots: they must never slip.
 PADDING_CAPACITY_N = 1.0e9
 
