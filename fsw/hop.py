@@ -218,13 +218,16 @@ def _go_native(solvers: _Solvers) -> None:
 
 
 def _write_nlp_source(solver: ca.Function, path: Path) -> None:
-    """C source of the solver's NLP functions (objective, constraints and their derivatives)."""
-    here = os.getcwd()
-    os.chdir(path.parent)  # generate_dependencies writes into the working directory
-    try:
-        solver.generate_dependencies(path.name, {"with_header": False})
-    finally:
-        os.chdir(here)
+    """C source of the solver's NLP functions (objective, constraints and their derivatives).
+
+    Written with a CodeGenerator into `path`'s folder: `generate_dependencies` would write into the
+    process's working directory, and changing that from a background thread is not safe.
+    """
+    generator = ca.CodeGenerator(path.name, {"with_header": False})
+    generator.add(solver.oracle())
+    for name in ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l"):
+        generator.add(solver.get_function(name))
+    generator.generate(str(path.parent) + os.sep)
 
 
 def analytic_minimum_effort(distance: float, duration: float, gravity: float, mass: float = 1.0) -> float:
