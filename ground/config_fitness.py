@@ -579,6 +579,11 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
     return result
 
 
+def _prepare(job: tuple[FitnessSettings, int, int]) -> str | None:
+    settings, robots, batch = job
+    return settings.library(robots, batch)
+
+
 def _run_job(job: tuple[FitnessSettings, list[list[float]], int, int, str | None]) -> ClimbScores:
     return _simulate_chunk(*job)
 
@@ -594,6 +599,7 @@ class ConfigurationFitness:
         self.workers = max(1, min(workers if workers is not None else profile.optimizer.workers,
                                   os.cpu_count() or 1))
         self._pool: ProcessPoolExecutor | None = None
+        self._libraries: dict[tuple[int, int], str | None] = {}
 
     def close(self) -> None:
         if self._pool is not None:
@@ -630,13 +636,18 @@ class ConfigurationFitness:
         scores.theta_mean_deg[:] = 180.0
         # Largest jobs first (robots x systems) so the workers finish together.
         jobs = sorted(self.jobs(genotypes), key=lambda job: -job[1][2] * len(job[1][1]))
-        # Compile (or find) every shape here first: workers then only load the cached native code,
-        # never generate it, and never build the same one twice at once.
-        libraries = {shape: self.settings.library(*shape) for shape in sorted({job[2:4] for _, job in jobs})}
-        jobs = [(index, (*job, libraries[job[2:4]])) for index, job in jobs]
-        if self.workers > 1 and len(jobs) > 1:
-            if self._pool is None:
-                self._pool = ProcessPoolExecutor(self.workers)
+        if self.workers > 1 and self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers)
+        # Build (or find in the disk cache) every new shape first, each once, largest first and shared
+        # over the workers; the climbs then only load the shared objects.
+        shapes = sorted({job[2:4] for _, job in jobs} - set(self._libraries), key=lambda shape: -shape[0])
+        if shapes:
+            arguments = [(self.settings, *shape) for shape in shapes]
+            paths = (self._pool.map(_prepare, arguments) if self._pool is not None and len(shapes) > 1
+                     else map(_prepare, arguments))
+            self._libraries.update(zip(shapes, paths, strict=True))
+        jobs = [(index, (*job, self._libraries[job[2:4]])) for index, job in jobs]
+        if self._pool is not None and len(jobs) > 1:
             results = list(self._pool.map(_run_job, [job for _, job in jobs]))
         else:
             results = [_run_job(job) for _, job in jobs]
