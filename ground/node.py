@@ -10,13 +10,12 @@ success, 1 on failure.
 MAVLink (issue 5): it decodes every robot's telemetry through a `TeamConsole` (with the mission's
 key when [mavlink] key_file names one). With [mavlink] upload_plan it plans the traverse before the
 start, uploads each robot's landings as a mission and sends RUN_PLAN to every robot (plan.json
-records the plan). With a bridge connection string (`craterhaul sil --mavlink-out`, passed in
-CRATERHAUL_MAVLINK_OUT) it forwards telemetry to a standard ground station and its commands in.
+records the plan). With a bridge connection string (`--mavlink-out`, which `craterhaul sil`
+passes on) it forwards telemetry to a standard ground station and its commands in.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
@@ -36,14 +35,13 @@ from fsw.mavlink.codec import MavlinkCodec, SigningKeyError
 from fsw.mavlink.ground_client import UploadState
 from fsw.mavlink.interfaces import Command, Result
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name
-from ground.recorder import Recorder
+from ground.recorder import Recorder, SceneGeometry
 
 STARTUP_TIMEOUT_S = 60.0
 # After a robot is lost, how long (sim seconds) the rest of the team is watched holding before the end.
 LOSS_WATCH_S = 5.0
 PLAN_UPLOAD_TIMEOUT_S = 60.0
 # The bridge's connection string, from `craterhaul sil --mavlink-out` (the ground command has no flag).
-MAVLINK_OUT_ENV = "CRATERHAUL_MAVLINK_OUT"
 
 
 @dataclass
@@ -91,7 +89,6 @@ def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
 def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bool = True,
                     mavlink_out: str | None = None) -> int:
     stop = install_stop_handlers()
-    mavlink_out = mavlink_out or os.environ.get(MAVLINK_OUT_ENV) or None
     try:
         signing_key = signing_key_for(profile, warn=lambda text: print(f"ground: {text}", file=sys.stderr,
                                                                        flush=True))
@@ -101,7 +98,8 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     team = profile.robots.count
     view = TeamView(team)
     inbox: deque[tuple[str, bytes, int]] = deque()
-    recorder = Recorder(out / "run.mcap", f"craterhaul/{config.mission}", MavlinkCodec(255, 190))
+    recorder = Recorder(out / "run.mcap", f"craterhaul/{config.mission}", MavlinkCodec(255, 190),
+                        scene=SceneGeometry.from_profile(profile))
     lost: dict[int, float] = {}
     lost_unix: dict[int, float] = {}
     began = time.monotonic()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -110,7 +111,7 @@ def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             log = (tmp_path / "ground.log").read_text(errors="replace")
-            if "hops   4" in log or "hops   5" in log:
+            if any(int(hops) >= 4 for hops in re.findall(r"hops +(\d+)", log)):
                 break
             time.sleep(0.2)
         else:

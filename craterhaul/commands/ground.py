@@ -13,6 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("profile", help="mission profile (TOML)")
     parser.add_argument("--out", required=True, help="directory for run.mcap and summary.json")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--mavlink-out", default=None, metavar="CONNECTION",
+                        help="bridge to a standard ground station, a pymavlink connection string "
+                             "(e.g. udpout:127.0.0.1:14550)")
     add_bus_arguments(parser)
 
 
@@ -22,4 +25,4 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_output_directory(args.out)
     from ground.node import run_ground_node
 
-    return run_ground_node(profile, config, out, progress=not args.quiet)
+    return run_ground_node(profile, config, out, progress=not args.quiet, mavlink_out=args.mavlink_out)

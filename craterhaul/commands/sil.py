@@ -84,13 +84,10 @@ def run(args: argparse.Namespace) -> int:
     def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
         log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
         log_files.append(log)
-        children[role] = subprocess.Popen([*python, *arguments, *common], stdin=subprocess.DEVNULL, env=env,
+        children[role] = subprocess.Popen([*python, *arguments, *common], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
                                           stderr=None if to_terminal else log, preexec_fn=_die_with_parent)
 
-    env = dict(os.environ)
-    if args.mavlink_out:
-        env["CRATERHAUL_MAVLINK_OUT"] = args.mavlink_out  # read by the ground station (ground/node.py)
     stopping = {"signal": None}
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -101,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
         start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
         for robot in range(profile.robots.count):
             start(f"robot/{robot}", ["fsw", str(profile_path), "--robot", str(robot)])
-        start("ground", ["ground", str(profile_path), "--out", str(out), *(["--quiet"] if args.quiet else [])],
+        start("ground", ["ground", str(profile_path), "--out", str(out), *(["--quiet"] if args.quiet else []),
+                         *(["--mavlink-out", args.mavlink_out] if args.mavlink_out else [])],
               to_terminal=True)
         ground = children["ground"]
         # The ground station judges the mission (it sees any other process go through liveliness).
