@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from craterhaul.errors import UserError
@@ -51,6 +52,12 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "handler", None) is None:
         parser.print_help()
         return 2
+    profile_dir = os.environ.get("CRATERHAUL_PROFILE_DIR")
+    if profile_dir:  # developers: a cProfile of this process's main thread, one file per process
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         return int(args.handler(args) or 0)
     except (ProfileError, UserError) as error:
@@ -59,6 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"craterhaul {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if profile_dir:
+            profiler.disable()
+            role = f"{args.command}-{getattr(args, 'robot', None)}" if hasattr(args, "robot") else args.command
+            profiler.dump_stats(os.path.join(profile_dir, f"{role}-{os.getpid()}.prof"))
 
 
 if __name__ == "__main__":
