@@ -7,6 +7,7 @@ answers. `run_mission` returns a `MissionResult` with the summary and the time h
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -126,8 +127,9 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
         if progress is not None and frame_index % 500 == 0:
             progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position)
         frame_index += 1
-        speed = float(np.linalg.norm(plant.dynamics.view("V")[0, :2]))
-        if judge.observe(plant.time_s, speed, plant.released_count, [r.mode for r in robots]):
+        payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
+        if judge.observe(plant.time_s, math.hypot(payload_vx, payload_vy), plant.released_count,
+                         [r.mode for r in robots]):
             break
     truth = plant.truth()
     summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), judge.max_released,

@@ -46,7 +46,26 @@ class PositionEstimator:
         return jacobian
 
     def update_ranges(self, ranges) -> None:
-        self.ekf.update(np.asarray(ranges, dtype=float), self._range_jacobian, self._ranges)
+        """filterpy's `ExtendedKalmanFilter.update` (Joseph form), written out for this measurement.
+
+        The same equations in the same order, but the beacon offsets are computed once for both h(x)
+        and its Jacobian H, S is solved instead of inverted, and z is not deep-copied: about a third
+        of the cost, which matters at 10 Hz in every robot (tests hold it equal to filterpy's update).
+        """
+        ekf = self.ekf
+        z = np.asarray(ranges, dtype=float)
+        offsets = ekf.x[:3] - self.beacons
+        predicted = np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
+        H = self._jacobian  # the velocity columns stay zero
+        H[:, :3] = offsets / predicted[:, None]
+        PHT = ekf.P @ H.T
+        ekf.S = H @ PHT + ekf.R
+        ekf.K = np.linalg.solve(ekf.S, PHT.T).T  # S is symmetric: (S^-1 PHT^T)^T = PHT S^-1
+        ekf.y = z - predicted
+        ekf.x = ekf.x + ekf.K @ ekf.y
+        I_KH = ekf._I - ekf.K @ H
+        ekf.P = I_KH @ ekf.P @ I_KH.T + ekf.K @ ekf.R @ ekf.K.T
+        ekf.z = z.copy()
 
     def hold_still(self, position_walk: float = 1e-5, compliance: float = 0.003) -> None:
         """The spines are engaged, so the robot cannot move: switch to a stationary model.

@@ -67,6 +67,12 @@ class Plant:
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
+        # Constant per run, so computed once: what the IMU adds to the true acceleration (bias - f_g),
+        # and each noise column's standard deviation ([imu 3, load 1, tension 1, ranges B, fix 3]).
+        self._imu_offset = self._imu_bias - self.constants.gravity_vector
+        beacon_count = len(self._beacons)
+        self._noise_sigma = np.array([sensors.imu_noise_m_s2] * 3 + [sensors.load_cell_noise_n, sensors.tension_noise_n]
+                                     + [sensors.beacon_noise_m] * beacon_count + [sensors.payload_fix_noise_m] * 3)
         self._mean_acceleration = np.zeros((self.robots, 3))
         self.frame = 0
         self.time_s = 0.0
@@ -149,37 +155,35 @@ class Plant:
     @property
     def released_count(self) -> int:
         """How many robots are not held by their spines right now (truth)."""
-        return int(np.sum(self.dynamics.state[0, self._hold_slice] < 0.5))
+        return sum(1 for hold in self.dynamics.state[0, self._hold_slice].tolist() if hold < 0.5)
 
     # ------------------------------------------------------------------------------------------
 
     def _sense(self) -> list[SensorFrame]:
-        d, s = self.dynamics, self.profile.sensors
+        d = self.dynamics
         r, R = d.view("r")[0], d.view("R")[0]
         phi = float(d.view("phi")[0, 0])
         ranging = self.frame % self._beacon_every == 0
         fixing = self.frame % self._fix_every == 0
-        # All of a frame's noise in one draw: per robot [imu 3, load 1, tension 1, ranges B, fix 3].
+        # All of a frame's noise in one draw, scaled per column: [imu 3, load 1, tension 1, ranges B, fix 3].
         beacons = len(self._beacons)
-        noise = self._sensor_rng.standard_normal((self.robots, 8 + beacons))
-        specific_force = (self._mean_acceleration - self.constants.gravity_vector + self._imu_bias
-                          + s.imu_noise_m_s2 * noise[:, 0:3])
+        noise = self._sensor_rng.standard_normal((self.robots, 8 + beacons)) * self._noise_sigma
+        specific_force = self._mean_acceleration + self._imu_offset + noise[:, 0:3]
         cos_phi, sin_phi = math.cos(phi), math.sin(phi)
-        rotation = np.array([[cos_phi, -sin_phi], [sin_phi, cos_phi]])
-        towards = np.empty((self.robots, 3))
-        towards[:, :2] = R[:2] + self.nodes @ rotation.T - r[:, :2]
-        towards[:, 2] = R[2] - r[:, 2]
-        directions = towards / np.maximum(np.sqrt(np.einsum("ij,ij->i", towards, towards)), 1e-9)[:, None]
-        loads = np.maximum(0.0, d.grip_loads[0] + s.load_cell_noise_n * noise[:, 3]).tolist()
-        tensions = np.maximum(0.0, d.tensions[0] + s.tension_noise_n * noise[:, 4]).tolist()
+        # Robot -> its attachment point p_i on the rim (rotated by phi, at the payload's height).
+        towards = R - r
+        towards[:, :2] += self.nodes @ np.array(((cos_phi, sin_phi), (-sin_phi, cos_phi)))
+        lengths = np.sqrt(np.einsum("ij,ij->i", towards, towards))
+        directions = (towards / np.maximum(lengths, 1e-9)[:, None]).tolist()
+        loads = np.maximum(0.0, d.grip_loads[0] + noise[:, 3]).tolist()
+        tensions = np.maximum(0.0, d.tensions[0] + noise[:, 4]).tolist()
         ranges = fixes = [None] * self.robots
         if ranging:
             offsets = self._beacons[None, :, :] - r[:, None, :]
-            ranges = (np.sqrt(np.einsum("ijk,ijk->ij", offsets, offsets))
-                      + s.beacon_noise_m * noise[:, 5:5 + beacons]).tolist()
+            ranges = (np.sqrt(np.einsum("ijk,ijk->ij", offsets, offsets)) + noise[:, 5:5 + beacons]).tolist()
         if fixing:
-            fixes = (np.array([R[0], R[1], phi]) + s.payload_fix_noise_m * noise[:, 5 + beacons:8 + beacons]).tolist()
-        forces, directions = specific_force.tolist(), directions.tolist()
+            fixes = (noise[:, 5 + beacons:8 + beacons] + (R[0], R[1], phi)).tolist()
+        forces = specific_force.tolist()
         contact = (r[:, 2] <= CONTACT_HEIGHT_M).tolist()
         frame, time_s = self.frame, self.time_s
         return [SensorFrame(robot=i, frame=frame, time_s=time_s, imu_specific_force=forces[i], spine_load_n=loads[i],

@@ -78,3 +78,22 @@ def test_release_is_held_back_while_a_peer_is_not_engaged():
         actions.append(command.grip)
         frames = plant.step([command] + [type(command)(robot=i, frame=0, thrust=[0, 0, 0]) for i in (1, 2)])
     assert "release" in actions  # its turn, and every other robot engaged
+
+
+def test_range_update_equals_filterpys_own_extended_kalman_update():
+    import copy
+
+    from fsw.estimator import PositionEstimator
+
+    beacons = [[0.0, 12.0, 1.0], [6.0, 12.0, 1.5], [-6.0, 12.0, 0.5], [0.0, -4.0, 1.0]]
+    ours = PositionEstimator([1.0, 2.0, 0.0], [0.0, -2.5, -9.5], 0.02, beacons, imu_noise=0.05, range_noise=0.05)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        ours.predict(rng.normal(0.0, 1.0, 3) + [0.0, 2.5, 9.5])
+        reference = copy.deepcopy(ours.ekf)
+        ranges = ours._ranges(reference.x) + rng.normal(0.0, 0.05, 4)
+        reference.update(ranges, ours._range_jacobian, ours._ranges)
+        ours.update_ranges(ranges)
+        np.testing.assert_allclose(ours.ekf.x, reference.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ours.ekf.P, reference.P, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(ours.ekf.K, reference.K, rtol=0, atol=1e-12)
