@@ -40,6 +40,9 @@ from ground.recorder import Recorder, SceneGeometry
 STARTUP_TIMEOUT_S = 60.0
 # After a robot is lost, how long (sim seconds) the rest of the team is watched holding before the end.
 LOSS_WATCH_S = 5.0
+# Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
+# Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
+PLANT_SILENCE_S = 15.0
 PLAN_UPLOAD_TIMEOUT_S = 60.0
 # The bridge's connection string, from `craterhaul sil --mavlink-out` (the ground command has no flag).
 
@@ -193,13 +196,20 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         final: PlantTruth | None = None
         payload_at_loss: float | None = None
         lowest_after_loss: float | None = None
+        last_truth_at = time.monotonic()
         while not stop.is_set():
             if not view.new_truth.wait(timeout=0.2):
                 if not presence.alive("plant"):
                     judge.reason = "plant lost"
                     break
+                if time.monotonic() - last_truth_at > PLANT_SILENCE_S:
+                    judge.reason = f"no frames from the plant for {PLANT_SILENCE_S:g} s"
+                    print(f"ground: {judge.reason} (it is alive: the bus links are broken)", file=sys.stderr,
+                          flush=True)
+                    break
                 continue
             view.new_truth.clear()
+            last_truth_at = time.monotonic()
             drain()
             console.pump()  # the robots' telemetry and anything the console owes them
             truths, view.truths = view.truths, []
