@@ -73,7 +73,8 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         while not stop.is_set() and not bus.stop_requested:
             frame = plant.frame
             frame_began = time.perf_counter()
-            members = [i for i in members if presence.alive(robot_role(i))]
+            # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
+            members = [i for i in range(team) if presence.alive(robot_role(i))]
             counters.robots_lost = team - len(members)
             for i in members:
                 peers = [statuses[j] for j in members if j != i and j in statuses]
@@ -85,7 +86,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             while not stop.is_set() and set(members) - set(answers):
                 sample = replies.recv(timeout_s=0.05)
                 if sample is None:
-                    members = [i for i in members if presence.alive(robot_role(i))]
+                    members = [i for i in members if presence.alive(robot_role(i))]  # only drops mid-frame
                     if time.monotonic() - sent_at > RESEND_AFTER_S:
                         for i in set(members) - set(answers):
                             peers = [statuses[j] for j in members if j != i and j in statuses]
