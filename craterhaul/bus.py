@@ -111,6 +111,9 @@ class BusConfig:
     no priorities; every peer must agree) - it raised the lockstep floor, see docs/benchmarks.md.
     lease_ms: how long a silent peer is trusted; 1000 drops a hung peer in about 1 s (default 10 s).
     connect_retry_ms: first retry period when the plant is not listening yet.
+    gossip: find the other processes through the plant (gossip). False: an explicit mesh, every link
+    from `connect` and retried until it stands (what `craterhaul sil` uses: a gossip connection that
+    fails under load is not retried, and a missing link in the mesh loses every message across it).
     extra: further Zenoh settings, key path -> JSON-able value, applied last.
     """
 
@@ -121,6 +124,7 @@ class BusConfig:
     lowlatency: bool = True
     lease_ms: int = 1000
     connect_retry_ms: int = 100
+    gossip: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -138,6 +142,15 @@ class BusConfig:
             return cls(role=role, mission=mission, listen=[plant], connect=[], **options)
         return cls(role=role, mission=mission, listen=[f"tcp/{host}:0"], connect=[plant], **options)
 
+    @classmethod
+    def joining(cls, bus_info: dict, role: str, **options: Any) -> BusConfig:
+        """A process joining a running `craterhaul sil` from its bus.json: linked to every process of its
+        explicit mesh (`endpoints`), or through the plant's port if the file names no endpoints."""
+        config = cls.for_process(role, int(bus_info["port"]), str(bus_info["mission_key"]), **options)
+        if bus_info.get("endpoints"):
+            config.connect, config.gossip = list(bus_info["endpoints"].values()), False
+        return config
+
     def to_zenoh(self) -> zenoh.Config:
         settings: dict[str, Any] = {
             "mode": "peer",
@@ -152,6 +165,7 @@ class BusConfig:
             # Only the greater ZID of a pair opens the gossip link: without it both sides open at once
             # and the loser's transport is torn down during mesh formation (logged as OpenSyn closes).
             "scouting/gossip/autoconnect_strategy": {"peer": {"to_peer": "greater-zid", "to_router": "always"}},
+            "scouting/gossip/enabled": self.gossip,
             "transport/link/tx/lease": self.lease_ms,
             "transport/link/tx/keep_alive": 4,
             "transport/unicast/lowlatency": self.lowlatency,
@@ -172,6 +186,17 @@ def is_wake(sample: zenoh.Sample) -> bool:
 
 def payload_of(sample: zenoh.Sample) -> bytes:
     return bytes(sample.payload.to_bytes())
+
+
+_LOG_STARTED = False
+
+
+def _init_zenoh_log() -> None:
+    """Zenoh's own warnings and errors go to stderr (the process's log); RUST_LOG=... asks for more."""
+    global _LOG_STARTED
+    if not _LOG_STARTED:
+        _LOG_STARTED = True
+        zenoh.init_log_from_env_or("error")
 
 
 class Subscription:
@@ -406,6 +431,7 @@ class Bus:
         self.topics = Topics(config.mission)
         self.closed = False
         self.stop_requested = False
+        _init_zenoh_log()
         self.session = zenoh.open(config.to_zenoh())
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscriptions: list[Subscription] = []

@@ -271,7 +271,7 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     try:
         _wait_for_team(out, sil)
         info = json.loads((out / "bus.json").read_text())
-        with Bus(BusConfig.for_process("gcs", port=info["port"], mission=info["mission_key"]), announce=False) as bus:
+        with Bus(BusConfig.joining(info, "gcs"), announce=False) as bus:
             link = BusConsole(bus, TeamConsole(3))
             bus.wait_for_subscribers([bus.topics.mavlink_up(i) for i in range(3)], 5.0)
             # HOLD last: the team then stays put, so the climb cannot finish before the checks below.

@@ -18,6 +18,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to listen on, e.g. tcp/10.0.0.2:7447 (repeatable)")
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    parser.add_argument("--no-gossip", action="store_true",
+                        help="no discovery through the plant: link only to the --connect endpoints (an explicit "
+                             "mesh, each link retried until it stands)")
 
 
 def bus_config(args: argparse.Namespace, role: str) -> BusConfig:
@@ -34,4 +37,5 @@ def bus_config(args: argparse.Namespace, role: str) -> BusConfig:
         config.listen = list(args.listen)
     if args.connect is not None:
         config.connect = list(args.connect)
+    config.gossip = not args.no_gossip
     return config

@@ -75,6 +75,10 @@ def _bus_info(args: argparse.Namespace) -> dict:
     except (OSError, ValueError) as error:
         raise UserError(f"--from {args.from_dir}: cannot read bus.json ({error})") from None
     args.port, args.mission_key = int(info["port"]), str(info["mission_key"])
+    endpoints = info.get("endpoints")
+    if endpoints and args.connect is None:
+        # The SIL is an explicit mesh (no gossip): link to every process of it.
+        args.connect, args.no_gossip = list(endpoints.values()), True
     return info
 
 

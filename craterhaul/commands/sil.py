@@ -68,7 +68,11 @@ def run(args: argparse.Namespace) -> int:
     mission_key = f"m{os.getpid()}"
     from fsw.link import key_path  # the key's path only; nothing here reads the key
 
-    bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count,
+    # An explicit mesh: every process listens on a port of its own and links to every process started
+    # before it (retried until the link stands), so no link depends on gossip succeeding under load.
+    roles = ["plant", "ground", *[f"robot/{robot}" for robot in range(profile.robots.count)]]
+    endpoints = {role: f"tcp/127.0.0.1:{port if role == 'plant' else free_port()}" for role in roles}
+    bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count, "endpoints": endpoints,
                 "profile": str(profile_path.resolve()),
                 "key_file": str(key_path(profile)) if profile.mavlink.key_file else "",
                 "ground_system_id": profile.mavlink.ground_system_id, "mavlink_out": args.mavlink_out,
@@ -84,7 +88,10 @@ def run(args: argparse.Namespace) -> int:
     def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
         log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
         log_files.append(log)
-        children[role] = subprocess.Popen([*python, *arguments, *common], stdin=subprocess.DEVNULL,
+        earlier = roles[: roles.index(role)]
+        mesh = ["--no-gossip", "--listen", endpoints[role],
+                *[a for other in earlier for a in ("--connect", endpoints[other])]]
+        children[role] = subprocess.Popen([*python, *arguments, *common, *mesh], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
                                           stderr=None if to_terminal else log, preexec_fn=_die_with_parent)
 
