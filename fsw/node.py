@@ -71,10 +71,12 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                     return 1
                 continue
             heard_at = time.monotonic()
-            if last_frame < 0 and not presence.alive("ground"):
-                # The start came from the ground, so it is up: its token has just not reached us yet.
+            if last_frame < 0:
+                # The start came from the ground once it saw the whole team, so the ground and every peer
+                # are up: their tokens may just not have reached us yet (each link forms on its own).
                 # Without this wait frame 0 would see "link lost" on a loaded machine (runs differ).
-                presence.wait_for(["ground"], GROUND_TOKEN_WAIT_S)
+                presence.wait_for(["ground", *[robot_role(i) for i in range(team) if i != robot]],
+                                  GROUND_TOKEN_WAIT_S)
             message = decode(RobotInput, payload_of(sample))
             frame = message.sensors
             if frame.frame <= last_frame:
