@@ -446,6 +446,45 @@ class NativeClimb:
         self.carry[...] = self._next
 
 
+@dataclass
+class TeamSetup:
+    """A batch of configurations laid out for one climb: per system its robot count, which robot slots
+    are real (`active`), the rim nodes p_i, each robot's formation offset from the payload, and the
+    gait's waypoints with the climb's start and heading. Unused systems of a padded batch repeat the
+    first configuration; they never run."""
+
+    counts: np.ndarray
+    active: np.ndarray
+    nodes: np.ndarray
+    offsets: np.ndarray
+    waypoints: np.ndarray
+    start: np.ndarray
+    heading: np.ndarray
+
+    @property
+    def rounds(self) -> int:
+        """The gait's rounds: round k draws the payload to waypoints[k]."""
+        return len(self.waypoints) - 1
+
+    @classmethod
+    def of(cls, settings: FitnessSettings, configurations: list[list[float]], robots: int, batch: int
+           ) -> TeamSetup:
+        c = settings.constants
+        configurations = configurations + [configurations[0]] * (batch - len(configurations))
+        counts = np.array([len(a) for a in configurations])
+        nodes = np.zeros((batch, robots, 2))
+        offsets = np.zeros((batch, robots, 2))
+        for b, angles in enumerate(configurations):
+            body = node_positions_body(angles, settings.payload_radius_m)
+            nodes[b, :len(angles)] = body
+            offsets[b, :len(angles)] = formation_slots(np.zeros(2), body, c, equilibrium_stretches(body, c))
+        gait = Gait(settings.start, settings.goal, settings.step_m, node_positions_body([90.0], 1.0), c)
+        start = np.asarray(settings.start)
+        heading = (np.asarray(settings.goal) - start) / max(settings.climb_length_m, 1e-12)
+        return cls(counts, np.arange(robots)[None, :] < counts[:, None], nodes, offsets, gait.waypoints, start,
+                   heading)
+
+
 def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]], robots: int, batch: int,
                     library: str | None = None) -> ClimbScores:
     """Climb `configurations` (rim angles, each at most `robots` long) together in one batch of `batch`.
@@ -459,21 +498,9 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
     """
     c = settings.constants
     real = len(configurations)
-    # Unused systems of a padded batch repeat the first configuration; they never run.
-    configurations = configurations + [configurations[0]] * (batch - real)
-    counts = np.array([len(a) for a in configurations])
-    active = np.arange(robots)[None, :] < counts[:, None]
-    nodes = np.zeros((batch, robots, 2))
-    offsets = np.zeros((batch, robots, 2))
-    for b, angles in enumerate(configurations):
-        body = node_positions_body(angles, settings.payload_radius_m)
-        nodes[b, :len(angles)] = body
-        stretches = equilibrium_stretches(body, c)
-        offsets[b, :len(angles)] = formation_slots(np.zeros(2), body, c, stretches)
-    gait = Gait(settings.start, settings.goal, settings.step_m, node_positions_body([90.0], 1.0), c)
-    waypoints = gait.waypoints
-    start = np.asarray(settings.start)
-    heading = (np.asarray(settings.goal) - start) / max(settings.climb_length_m, 1e-12)
+    team = TeamSetup.of(settings, configurations, robots, batch)
+    counts, active, nodes, offsets = team.counts, team.active, team.nodes, team.offsets
+    waypoints, start, heading = team.waypoints, team.start, team.heading
 
     layout = CarryLayout(robots)
     sl = layout.slices()
@@ -540,7 +567,7 @@ def _simulate_chunk(settings: FitnessSettings, configurations: list[list[float]]
             wrapped = running[hopper[running] >= counts[running]]
             hopper[wrapped] = 0
             round_index[wrapped] += 1
-            final_settle[wrapped[round_index[wrapped] > gait.rounds]] = True
+            final_settle[wrapped[round_index[wrapped] > team.rounds]] = True
             phase, phase_start = SETTLE, frame
             carry[:, sl["flying"]] = 0.0
         if phase == SETTLE and frame - phase_start >= settle_frames:

@@ -15,7 +15,6 @@ from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 from craterhaul.cli import main
 from craterhaul.profile import load_profile, profile_from_dict
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
-from fsw.gait import Gait
 from ground.config_fitness import (
     ACCUMULATORS,
     DONE,
@@ -27,6 +26,7 @@ from ground.config_fitness import (
     ClimbScores,
     ConfigurationFitness,
     FitnessSettings,
+    TeamSetup,
     _frame_functions,
     _simulate_chunk,
     crossing_counts,
@@ -37,7 +37,7 @@ from ground.config_fitness import (
 from ground.optimizer import optimize_configuration
 from sim_hil.batch import BatchDynamics
 from sim_hil.model import InputLayout, StateLayout
-from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
+from sim_hil.statics import rest_penetration
 
 
 def short_profile(**optimizer) -> dict:
@@ -195,21 +195,9 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
     on `sim_hil.batch.BatchDynamics`. The native climb must reproduce it."""
     c = settings.constants
     real = len(configurations)
-    # Unused systems of a padded batch repeat the first configuration; their results are dropped.
-    configurations = configurations + [configurations[0]] * (batch - real)
-    counts = np.array([len(a) for a in configurations])
-    active = np.arange(robots)[None, :] < counts[:, None]
-    nodes = np.zeros((batch, robots, 2))
-    offsets = np.zeros((batch, robots, 2))
-    for b, angles in enumerate(configurations):
-        body = node_positions_body(angles, settings.payload_radius_m)
-        nodes[b, :len(angles)] = body
-        stretches = equilibrium_stretches(body, c)
-        offsets[b, :len(angles)] = formation_slots(np.zeros(2), body, c, stretches)
-    gait = Gait(settings.start, settings.goal, settings.step_m, node_positions_body([90.0], 1.0), c)
-    waypoints = gait.waypoints
-    start = np.asarray(settings.start)
-    heading = (np.asarray(settings.goal) - start) / max(settings.climb_length_m, 1e-12)
+    team = TeamSetup.of(settings, configurations, robots, batch)  # their results are dropped for padding
+    counts, active, nodes, offsets = team.counts, team.active, team.nodes, team.offsets
+    waypoints, start, heading = team.waypoints, team.start, team.heading
 
     d = BatchDynamics(robots, batch, settings.physics_dt_s, settings.substeps_for(robots))
     calls_per_frame = settings.steps_per_frame // d.substeps
@@ -270,7 +258,7 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
             wrapped = landed[hopper[landed] >= counts[landed]]
             hopper[wrapped] = 0
             round_index[wrapped] += 1
-            final_settle[wrapped[round_index[wrapped] > gait.rounds]] = True
+            final_settle[wrapped[round_index[wrapped] > team.rounds]] = True
             phase[landed], phase_start[landed] = SETTLE, now
         settled = np.flatnonzero((phase == SETTLE) & (now - phase_start >= settings.settle_s - 1e-9))
         if len(settled):
