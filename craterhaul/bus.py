@@ -11,6 +11,7 @@ See docs/bus.md for the choices and the measurements behind them.
 from __future__ import annotations
 
 import atexit
+import gc
 import json
 import signal
 import threading
@@ -189,6 +190,14 @@ def payload_of(sample: zenoh.Sample) -> bytes:
 
 
 _LOG_STARTED = False
+
+
+def freeze_startup_objects() -> None:
+    """Before a node's loop: move everything built so far (modules, solvers, tables: hundreds of
+    thousands of objects) out of the cyclic collector's reach, so its collections scan only what the
+    loop allocates. A perf profile of the SIL had the collector at about a fifth of the interpreter's time."""
+    gc.collect()
+    gc.freeze()
 
 
 def _init_zenoh_log() -> None:

@@ -11,7 +11,14 @@ from __future__ import annotations
 import sys
 import time
 
-from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
+from craterhaul.bus import (
+    Bus,
+    BusConfig,
+    freeze_startup_objects,
+    install_stop_handlers,
+    payload_of,
+    robot_role,
+)
 from craterhaul.messages import Control, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
@@ -55,6 +62,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
         last_frame, last_reply = -1, b""
         seen_peers: set[int] = set()
         heard_at = time.monotonic()
+        freeze_startup_objects()
         while not stop.is_set() and not bus.stop_requested:
             sample = inputs.recv(timeout_s=IDLE_POLL_S)
             while True:  # operator commands, whenever they come

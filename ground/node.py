@@ -25,7 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
+from craterhaul.bus import (
+    Bus,
+    BusConfig,
+    freeze_startup_objects,
+    install_stop_handlers,
+    payload_of,
+    robot_role,
+)
 from craterhaul.messages import Control, PlantTruth, RobotOutput, decode, encode
 from craterhaul.mission import MissionJudge, summarise
 from craterhaul.output import table, write_json
@@ -196,6 +203,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         final: PlantTruth | None = None
         payload_at_loss: float | None = None
         lowest_after_loss: float | None = None
+        freeze_startup_objects()
         last_truth_at = time.monotonic()
         while not stop.is_set():
             if not view.new_truth.wait(timeout=0.2):

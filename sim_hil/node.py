@@ -16,7 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from craterhaul.bus import Bus, BusConfig, install_stop_handlers, payload_of, robot_role
+from craterhaul.bus import (
+    Bus,
+    BusConfig,
+    freeze_startup_objects,
+    install_stop_handlers,
+    payload_of,
+    robot_role,
+)
 from craterhaul.messages import ActuatorCommand, Control, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from sim_hil.plant import Plant
@@ -70,6 +77,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         loop_began = time.perf_counter()
         round_trips: list[float] = []
         idle = [ActuatorCommand(robot=i, frame=0, thrust=[0.0, 0.0, 0.0]) for i in range(team)]
+        freeze_startup_objects()
         while not stop.is_set() and not bus.stop_requested:
             frame = plant.frame
             frame_began = time.perf_counter()
