@@ -78,7 +78,16 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         round_trips: list[float] = []
         idle = [ActuatorCommand(robot=i, frame=0, thrust=[0.0, 0.0, 0.0]) for i in range(team)]
         freeze_startup_objects()
+        time_limit_s = profile.mission.time_limit_s
+        last_step_at = loop_began
         while not stop.is_set() and not bus.stop_requested:
+            if plant.time_s >= time_limit_s + plant.frame_period:
+                # The ground ends the mission at its time limit; a ground behind on a loaded machine
+                # must not let the world run on past it: hold here until its stop comes.
+                sample = control.recv(timeout_s=0.1)
+                if sample is not None and decode(Control, payload_of(sample)).action == "stop":
+                    stop.set()
+                continue
             frame = plant.frame
             frame_began = time.perf_counter()
             # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
@@ -117,6 +126,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             commands = [answers[i].command if i in answers else idle[i] for i in range(team)]
             frames = plant.step(commands)
             counters.frames += 1
+            last_step_at = time.perf_counter()
             while (sample := control.try_recv()) is not None:
                 if decode(Control, payload_of(sample)).action == "stop":
                     stop.set()
@@ -125,7 +135,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 if ahead > 0:
                     time.sleep(ahead)
         bus.put(truth_key, encode(plant.truth()))
-        elapsed = time.perf_counter() - loop_began
+        elapsed = last_step_at - loop_began  # the stepping only, not a hold at the time limit
         stats = {"frames": counters.frames, "wall_s": elapsed, "sim_s": plant.time_s,
                  "frames_per_s": counters.frames / elapsed if elapsed > 0 else 0.0,
                  "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
