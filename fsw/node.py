@@ -11,14 +11,7 @@ from __future__ import annotations
 import sys
 import time
 
-from craterhaul.bus import (
-    Bus,
-    BusConfig,
-    freeze_startup_objects,
-    install_stop_handlers,
-    payload_of,
-    robot_role,
-)
+from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
 from craterhaul.messages import Control, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware

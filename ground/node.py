@@ -25,14 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from craterhaul.bus import (
-    Bus,
-    BusConfig,
-    freeze_startup_objects,
-    install_stop_handlers,
-    payload_of,
-    robot_role,
-)
+from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
 from craterhaul.messages import Control, PlantTruth, RobotOutput, decode, encode
 from craterhaul.mission import MissionJudge, summarise
 from craterhaul.output import table, write_json

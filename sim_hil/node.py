@@ -16,14 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from craterhaul.bus import (
-    Bus,
-    BusConfig,
-    freeze_startup_objects,
-    install_stop_handlers,
-    payload_of,
-    robot_role,
-)
+from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
 from craterhaul.messages import ActuatorCommand, Control, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from sim_hil.plant import Plant
