@@ -39,6 +39,10 @@ PRESS_FRACTION = 0.5
 PAYLOAD_FIX_GAIN = 0.2
 
 
+# The thrust of every tick without a burn: one read-only array, never rebuilt; `step` checks for it by identity.
+NO_THRUST = np.zeros(3)
+NO_THRUST.flags.writeable = False
+
 class RobotFlightSoftware:
     """The flight software of robot `robot` (see the module docstring)."""
 
@@ -66,7 +70,7 @@ class RobotFlightSoftware:
         self.plan: HopPlan | None = None
         self.plan_started_s = 0.0
         self.mode_entered_s = 0.0
-        self.thrust = np.zeros(3)
+        self.thrust = NO_THRUST
         self.engage_commanded = True
         self.target = np.zeros(3)
         self.settled_since_s: float | None = None
@@ -194,7 +198,7 @@ class RobotFlightSoftware:
             self._enter("GRIPPED", now)
 
         if self.mode == "GRIPPED":
-            self.thrust = np.zeros(3)
+            self.thrust = NO_THRUST
             hops = [peers[i].hops_done if i in peers else 0 for i in range(self.gait.robots)]
             hops[self.robot] = self.hops_done
             # Interlock: release only when every other live robot reports ENGAGED (no report: not engaged).
@@ -262,13 +266,17 @@ class RobotFlightSoftware:
                 else:
                     self._enter("SAFE", now)
         if self.mode in ("GRIPPED", "SAFE", "DONE", "HOLD"):
-            self.thrust = np.zeros(3)
+            self.thrust = NO_THRUST
             if grip_state == RELEASED and grip_action == "keep":
                 # The spines slipped off (or never caught): keep trying to grip where it stands.
                 grip_action, self.engage_commanded = "engage", True
 
-        self.impulse_used_n_s += math.sqrt(float(self.thrust @ self.thrust)) * self.dt
-        command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=self.thrust.tolist(), grip=grip_action)
+        if self.thrust is NO_THRUST:  # most ticks: gripped, nothing to burn
+            thrust = [0.0, 0.0, 0.0]
+        else:
+            thrust = self.thrust.tolist()
+            self.impulse_used_n_s += math.sqrt(thrust[0] ** 2 + thrust[1] ** 2 + thrust[2] ** 2) * self.dt
+        command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=thrust, grip=grip_action)
         status = RobotStatus(robot=self.robot, time_s=now, mode=self.mode, grip_state=grip_state,
                              hops_done=self.hops_done, position=estimator.ekf.x[:3].tolist(),
                              position_sigma=np.sqrt(estimator.ekf.P.diagonal()[:3]).tolist(),
