@@ -149,8 +149,12 @@ class BusConfig:
         explicit mesh (`endpoints`), or through the plant's port if the file names no endpoints."""
         config = cls.for_process(role, int(bus_info["port"]), str(bus_info["mission_key"]), **options)
         if bus_info.get("endpoints"):
-            config.connect, config.gossip = list(bus_info["endpoints"].values()), False
+            config.join_mesh(bus_info["endpoints"].values())
         return config
+
+    def join_mesh(self, endpoints: Iterable[str]) -> None:
+        """Link to each of these endpoints, and find no one else (an explicit mesh, no gossip)."""
+        self.connect, self.gossip = list(endpoints), False
 
     def to_zenoh(self) -> zenoh.Config:
         settings: dict[str, Any] = {
@@ -189,15 +193,15 @@ def payload_of(sample: zenoh.Sample) -> bytes:
     return bytes(sample.payload.to_bytes())
 
 
-_LOG_STARTED = False
-
-
 def freeze_startup_objects() -> None:
     """Before a node's loop: move everything built so far (modules, solvers, tables: hundreds of
     thousands of objects) out of the cyclic collector's reach, so its collections scan only what the
     loop allocates. A perf profile of the SIL had the collector at about a fifth of the interpreter's time."""
     gc.collect()
     gc.freeze()
+
+
+_LOG_STARTED = False
 
 
 def _init_zenoh_log() -> None:

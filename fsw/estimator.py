@@ -36,28 +36,30 @@ class PositionEstimator:
     def predict(self, specific_force) -> None:
         self.ekf.predict(u=np.asarray(specific_force, dtype=float) + self.gravity)
 
+    def _range_model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """h(x), the ranges to the beacons, and its Jacobian H (velocity columns zero), from one set of offsets."""
+        offsets = x[:3] - self.beacons
+        ranges = np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
+        jacobian = self._jacobian
+        jacobian[:, :3] = offsets / ranges[:, None]
+        return ranges, jacobian
+
     def _ranges(self, x: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(self.beacons - x[:3], axis=1)
+        return self._range_model(x)[0]
 
     def _range_jacobian(self, x: np.ndarray) -> np.ndarray:
-        offsets = x[:3] - self.beacons
-        jacobian = self._jacobian  # the velocity columns stay zero
-        jacobian[:, :3] = offsets / np.sqrt(np.einsum("ij,ij->i", offsets, offsets))[:, None]
-        return jacobian
+        return self._range_model(x)[1]
 
     def update_ranges(self, ranges) -> None:
         """filterpy's `ExtendedKalmanFilter.update` (Joseph form), written out for this measurement.
 
-        The same equations in the same order, but the beacon offsets are computed once for both h(x)
-        and its Jacobian H, S is solved instead of inverted, and z is not deep-copied: about a third
-        of the cost, which matters at 10 Hz in every robot (tests hold it equal to filterpy's update).
+        The same equations in the same order, but h(x) and H come from one `_range_model` call, S is
+        solved instead of inverted, and z is not deep-copied: about a third of the cost, which matters
+        at 10 Hz in every robot (tests hold it equal to filterpy's update with `_ranges`/`_range_jacobian`).
         """
         ekf = self.ekf
         z = np.asarray(ranges, dtype=float)
-        offsets = ekf.x[:3] - self.beacons
-        predicted = np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
-        H = self._jacobian  # the velocity columns stay zero
-        H[:, :3] = offsets / predicted[:, None]
+        predicted, H = self._range_model(ekf.x)
         PHT = ekf.P @ H.T
         ekf.S = H @ PHT + ekf.R
         ekf.K = np.linalg.solve(ekf.S, PHT.T).T  # S is symmetric: (S^-1 PHT^T)^T = PHT S^-1

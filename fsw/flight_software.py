@@ -43,6 +43,7 @@ PAYLOAD_FIX_GAIN = 0.2
 NO_THRUST = np.zeros(3)
 NO_THRUST.flags.writeable = False
 
+
 class RobotFlightSoftware:
     """The flight software of robot `robot` (see the module docstring)."""
 

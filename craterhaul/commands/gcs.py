@@ -75,10 +75,6 @@ def _bus_info(args: argparse.Namespace) -> dict:
     except (OSError, ValueError) as error:
         raise UserError(f"--from {args.from_dir}: cannot read bus.json ({error})") from None
     args.port, args.mission_key = int(info["port"]), str(info["mission_key"])
-    endpoints = info.get("endpoints")
-    if endpoints and args.connect is None:
-        # The SIL is an explicit mesh (no gossip): link to every process of it.
-        args.connect, args.no_gossip = list(endpoints.values()), True
     return info
 
 
@@ -155,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
     elif args.action in ("params", "mission"):
         targets = robots_of(args.robot, count)
     config = bus_config(args, "gcs")
+    if info.get("endpoints") and args.connect is None:
+        config.join_mesh(info["endpoints"].values())  # the SIL is an explicit mesh: link to each process
 
     from craterhaul.bus import Bus
     from ground.gcs import STATUS_HEADERS, BusConsole, TeamConsole

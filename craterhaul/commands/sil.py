@@ -76,11 +76,12 @@ def run(args: argparse.Namespace) -> int:
                         "udpout:127.0.0.1:14550, udpin:0.0.0.0:14550 or tcp:HOST:PORT")
     port = args.port or free_port()
     mission_key = f"m{os.getpid()}"
+    from craterhaul.bus import robot_role  # the role names the nodes announce themselves by
     from fsw.link import key_path  # the key's path only; nothing here reads the key
 
     # An explicit mesh: every process listens on a port of its own and links to every process started
     # before it (retried until the link stands), so no link depends on gossip succeeding under load.
-    roles = ["plant", "ground", *[f"robot/{robot}" for robot in range(profile.robots.count)]]
+    roles = ["plant", "ground", *[robot_role(robot) for robot in range(profile.robots.count)]]
     endpoints = {role: f"tcp/127.0.0.1:{port if role == 'plant' else free_port()}" for role in roles}
     bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count, "endpoints": endpoints,
                 "profile": str(profile_path.resolve()),
