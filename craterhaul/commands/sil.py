@@ -55,16 +55,6 @@ def _die_with_parent() -> None:
         pass
 
 
-# The ground records and watches; it is not in the lockstep loop. Below the plant and the robots in
-# CPU priority, it takes the cores when they wait instead of when a frame is on its way.
-GROUND_NICENESS = 10
-
-
-def _ground_child() -> None:
-    _die_with_parent()
-    os.nice(GROUND_NICENESS)
-
-
 def run(args: argparse.Namespace) -> int:
     profile_path = Path(args.profile)
     profile = load_profile(profile_path)  # bad input stops here, before anything starts
@@ -104,8 +94,7 @@ def run(args: argparse.Namespace) -> int:
                 *[a for other in earlier for a in ("--connect", endpoints[other])]]
         children[role] = subprocess.Popen([*python, *arguments, *common, *mesh], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
-                                          stderr=None if to_terminal else log,
-                                          preexec_fn=_ground_child if role == "ground" else _die_with_parent)
+                                          stderr=None if to_terminal else log, preexec_fn=_die_with_parent)
 
     stopping = {"signal": None}
 
