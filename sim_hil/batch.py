@@ -1,7 +1,8 @@
 """Step many systems together through the compiled model, with no per-call conversion.
 
 `BatchDynamics` owns column-major arrays (one column per system) bound once to a native CasADi
-function buffer, so one control interval of a whole population is a single C call.
+function buffer, so one control interval of a whole population is a single C call. With
+`beacons` given, the sensor models (`sim_hil.sensors`) run in that same call.
 """
 
 from __future__ import annotations
@@ -13,13 +14,26 @@ import numpy as np
 
 from sim_hil.compiled import compile_function
 from sim_hil.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
+from sim_hil.sensors import SensorLayout, build_sensor_function
 
 
 @lru_cache(maxsize=64)
-def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int) -> ca.Function:
+def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int,
+                   beacons: int | None = None) -> ca.Function:
     single = build_step_function(robots, dt, substeps, scheme)
-    single = ca.Function(single.name(), single.sx_in(), single.call(single.sx_in()),
-                         single.name_in(), single.name_out(), {"cse": True})
+    arguments = single.sx_in()
+    outputs = single.call(arguments)
+    names_in, names_out = single.name_in(), single.name_out()
+    name = single.name()
+    if beacons is not None:
+        sense = build_sensor_function(robots, beacons, dt * substeps)
+        parameters, noise = sense.sx_in("parameters"), sense.sx_in("noise")
+        state_next, tensions, loads = outputs
+        readings = sense(arguments[0], state_next, arguments[1], tensions, loads, parameters, noise)
+        arguments, outputs = [*arguments, parameters, noise], [*outputs, readings]
+        names_in, names_out = [*names_in, "parameters", "noise"], [*names_out, "readings"]
+        name = f"{name}_{sense.name()}"
+    single = ca.Function(name, arguments, outputs, names_in, names_out, {"cse": True})
     if batch == 1:
         return compile_function(single)
     # The generated C loops over the systems calling one copy of the single-system code.
@@ -36,11 +50,14 @@ class BatchDynamics:
       tensions (B x N), grip_loads (B x N).
     """
 
-    def __init__(self, robots: int, batch: int, dt: float, substeps: int, scheme: str = "verlet"):
+    def __init__(self, robots: int, batch: int, dt: float, substeps: int, scheme: str = "verlet",
+                 beacons: int | None = None):
+        """`beacons`: sense too, with this many beacons; adds sensor_parameters (B x P), noise and
+        readings (B x N x columns, see `SensorLayout`): fill noise before `advance`, read readings after."""
         self.robots, self.batch, self.dt, self.substeps = robots, batch, dt, substeps
         self.layout = StateLayout(robots)
         self.input_layout = InputLayout(robots)
-        self._function = _step_function(robots, dt, substeps, scheme, batch)
+        self._function = _step_function(robots, dt, substeps, scheme, batch, beacons)
         # (B x n) C-order arrays are (n x B) column-major buffers: what CasADi expects.
         self.state = np.zeros((batch, self.layout.size))
         self._state_next = np.zeros_like(self.state)
@@ -49,9 +66,18 @@ class BatchDynamics:
         self.tensions = np.zeros((batch, robots))
         self.grip_loads = np.zeros((batch, robots))
         self._buffer, self._trigger = self._function.buffer()
-        for index, array in enumerate((self.state, self.inputs, self.constants)):
+        arguments = [self.state, self.inputs, self.constants]
+        results = [self._state_next, self.tensions, self.grip_loads]
+        if beacons is not None:
+            sensing = self.sensor_layout = SensorLayout(robots, beacons)
+            self.sensor_parameters = np.zeros((batch, sensing.parameter_size))
+            self.noise = np.zeros((batch, robots, sensing.noise_columns))
+            self.readings = np.zeros((batch, robots, sensing.reading_columns))
+            arguments += [self.sensor_parameters, self.noise]
+            results.append(self.readings)
+        for index, array in enumerate(arguments):
             self._buffer.set_arg(index, memoryview(array.reshape(-1)))
-        for index, array in enumerate((self._state_next, self.tensions, self.grip_loads)):
+        for index, array in enumerate(results):
             self._buffer.set_res(index, memoryview(array.reshape(-1)))
         slices = self.layout.slices()
         self.slices = slices

@@ -18,10 +18,9 @@ from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame
 from craterhaul.profile import Profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.model import PhysicalConstants
+from sim_hil.sensors import CONTACT_HEIGHT_M, build_sensor_function
 from sim_hil.statics import initial_robot_positions, node_positions_body, rest_penetration
 
-# Spines can catch only when the robot is touching the plane (z is the lowest point's height).
-CONTACT_HEIGHT_M = 0.005
 # How long deployed spines wait for a touchdown before the attempt counts as failed.
 ENGAGE_WINDOW_S = 0.5
 
@@ -55,25 +54,26 @@ class Plant:
         self.dt = 1.0 / sim.physics_rate_hz
         self.substeps = int(round(sim.physics_rate_hz / sim.fsw_rate_hz))
         self.frame_period = self.dt * self.substeps
-        self.dynamics = BatchDynamics(self.robots, 1, self.dt, self.substeps, scheme)
+        sensors = profile.sensors
+        self._beacons = np.asarray(sensors.beacons, dtype=float)
+        # The sensor models run inside the dynamics' native call (sim_hil.sensors).
+        self.dynamics = BatchDynamics(self.robots, 1, self.dt, self.substeps, scheme, beacons=len(self._beacons))
         self.nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
         sensor_seed, grip_seed = np.random.SeedSequence(profile.mission.seed).spawn(2)
         self._sensor_rng = np.random.default_rng(sensor_seed)
         self._grip_rng = np.random.default_rng(grip_seed)
         self._draw_capacity = capacity_source(profile)
-        sensors = profile.sensors
         self._imu_bias = self._sensor_rng.normal(0, sensors.imu_bias_m_s2, (self.robots, 3))
-        self._beacons = np.asarray(sensors.beacons, dtype=float)
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
-        # Constant per run, so computed once: what the IMU adds to the true acceleration (bias - f_g),
-        # and each noise column's standard deviation ([imu 3, load 1, tension 1, ranges B, fix 3]).
-        self._imu_offset = self._imu_bias - self.constants.gravity_vector
-        beacon_count = len(self._beacons)
-        self._noise_sigma = np.array([sensors.imu_noise_m_s2] * 3 + [sensors.load_cell_noise_n, sensors.tension_noise_n]
-                                     + [sensors.beacon_noise_m] * beacon_count + [sensors.payload_fix_noise_m] * 3)
-        self._mean_acceleration = np.zeros((self.robots, 3))
+        # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, and
+        # each noise column's standard deviation ([imu 3, load 1, tension 1, ranges B, fix 3]).
+        imu_offset = self._imu_bias - self.constants.gravity_vector
+        noise_sigma = [sensors.imu_noise_m_s2] * 3 + [sensors.load_cell_noise_n, sensors.tension_noise_n] + \
+            [sensors.beacon_noise_m] * len(self._beacons) + [sensors.payload_fix_noise_m] * 3
+        self.dynamics.sensor_parameters[0] = np.concatenate([imu_offset.ravel(), self._beacons.ravel(), noise_sigma])
+        self._columns = self.dynamics.sensor_layout.reading_slices()
         self.frame = 0
         self.time_s = 0.0
         self.spines = [_Spines() for _ in range(self.robots)]
@@ -139,10 +139,9 @@ class Plant:
             d.thrust[0, command.robot] = (tx * scale, ty * scale, tz * scale)
             if command.grip != "keep" or self.spines[command.robot].phase in ("engaging", "releasing"):
                 self._apply_grip(command.robot, command.grip)
-        velocity_before = d.view("v")[0].copy()
+        # All of a frame's sensor noise in one draw; the native step scales it per column.
+        self._sensor_rng.standard_normal(out=d.noise[0])
         d.advance()
-        # A strapdown IMU reports the frame's delta-velocity: the mean acceleration over the frame.
-        self._mean_acceleration = (d.view("v")[0] - velocity_before) / self.frame_period
         hold = d.state[0, self._hold_slice]
         for robot, spines in enumerate(self.spines):
             spines.timer_s += self.frame_period
@@ -150,7 +149,7 @@ class Plant:
                 spines.phase = "free"  # the spines slipped off: the robot must grip again
         self.frame += 1
         self.time_s = self.frame * self.frame_period
-        return self._sense()
+        return self._frames(d.readings[0])
 
     @property
     def released_count(self) -> int:
@@ -159,37 +158,19 @@ class Plant:
 
     # ------------------------------------------------------------------------------------------
 
-    def _sense(self) -> list[SensorFrame]:
-        d = self.dynamics
-        r, R = d.view("r")[0], d.view("R")[0]
-        phi = float(d.view("phi")[0, 0])
+    def _frames(self, readings: np.ndarray) -> list[SensorFrame]:
+        """Each robot's SensorFrame from the readings rows; ranges and fixes only on their epochs."""
         ranging = self.frame % self._beacon_every == 0
         fixing = self.frame % self._fix_every == 0
-        # All of a frame's noise in one draw, scaled per column: [imu 3, load 1, tension 1, ranges B, fix 3].
-        beacons = len(self._beacons)
-        noise = self._sensor_rng.standard_normal((self.robots, 8 + beacons)) * self._noise_sigma
-        specific_force = self._mean_acceleration + self._imu_offset + noise[:, 0:3]
-        cos_phi, sin_phi = math.cos(phi), math.sin(phi)
-        # Robot -> its attachment point p_i on the rim (rotated by phi, at the payload's height).
-        towards = R - r
-        towards[:, :2] += self.nodes @ np.array(((cos_phi, sin_phi), (-sin_phi, cos_phi)))
-        lengths = np.sqrt(np.einsum("ij,ij->i", towards, towards))
-        directions = (towards / np.maximum(lengths, 1e-9)[:, None]).tolist()
-        loads = np.maximum(0.0, d.grip_loads[0] + noise[:, 3]).tolist()
-        tensions = np.maximum(0.0, d.tensions[0] + noise[:, 4]).tolist()
-        ranges = fixes = [None] * self.robots
-        if ranging:
-            offsets = self._beacons[None, :, :] - r[:, None, :]
-            ranges = (np.sqrt(np.einsum("ijk,ijk->ij", offsets, offsets)) + noise[:, 5:5 + beacons]).tolist()
-        if fixing:
-            fixes = (noise[:, 5 + beacons:8 + beacons] + (R[0], R[1], phi)).tolist()
-        forces = specific_force.tolist()
-        contact = (r[:, 2] <= CONTACT_HEIGHT_M).tolist()
+        columns = self._columns
+        force, direction = columns["specific_force"], columns["direction"]
+        ranges, fix = columns["ranges"], columns["fix"]
+        load, tension, contact = columns["spine_load"].start, columns["tension"].start, columns["contact"].start
         frame, time_s = self.frame, self.time_s
-        return [SensorFrame(robot=i, frame=frame, time_s=time_s, imu_specific_force=forces[i], spine_load_n=loads[i],
-                            tether_tension_n=tensions[i], tether_direction=directions[i], contact=contact[i],
-                            beacon_ranges=ranges[i], payload_fix=fixes[i])
-                for i in range(self.robots)]
+        return [SensorFrame(robot=i, frame=frame, time_s=time_s, imu_specific_force=row[force], spine_load_n=row[load],
+                            tether_tension_n=row[tension], tether_direction=row[direction], contact=row[contact] > 0.5,
+                            beacon_ranges=row[ranges] if ranging else None, payload_fix=row[fix] if fixing else None)
+                for i, row in enumerate(readings.tolist())]
 
     def truth(self) -> PlantTruth:
         d = self.dynamics
@@ -204,5 +185,11 @@ class Plant:
         )
 
     def sense_initial(self) -> list[SensorFrame]:
-        """Frame 0: what the robots sense before any command (the plant at rest)."""
-        return self._sense()
+        """Frame 0: what the robots sense before any command (the plant at rest, no acceleration yet)."""
+        d = self.dynamics
+        self._sensor_rng.standard_normal(out=d.noise[0])
+        sense = build_sensor_function(self.robots, len(self._beacons), self.frame_period)
+        state = d.state[0]
+        readings = sense(state, state, d.inputs[0], d.tensions[0], d.grip_loads[0], d.sensor_parameters[0],
+                         d.noise[0].T)
+        return self._frames(np.asarray(readings).T)
