@@ -7,7 +7,9 @@ needs are parsed (orjson); telemetry streams like LOCAL_POSITION_NED are only co
 Invariants (each held or broken, with the first break's sim time and message):
   single_release      never two robots released at once (truth.hold)
   release_interlock   a robot commands `release` only while every other live robot's latest status
-                      from an earlier frame than the release reports ENGAGED (what the robot could know)
+                      from an earlier frame than the release reports ENGAGED (what the robot could know);
+                      checked by frame after the pass, so however late one robot's samples reached the
+                      recorder against another's, the log's order does not matter
   command_acks        every command got exactly one final COMMAND_ACK (result != IN_PROGRESS), matched
                       per target system and command id in order; a resend (confirmation > 0) may be
                       answered once more
@@ -16,10 +18,11 @@ Invariants (each held or broken, with the first break's sim time and message):
 
 from __future__ import annotations
 
+import bisect
 import gc
 import math
 import re
-from collections import Counter, defaultdict, deque
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,9 +96,11 @@ class RobotTrack:
     sigmas: list[list[float]] = field(default_factory=list)
     grip_changes: list[tuple[float, str]] = field(default_factory=list)  # (time, new grip_state)
     grip_state: str | None = None
-    # The last few (frame, grip_state): samples from different robots may reach the recorder out of
-    # order (robot 1's frame k+1 before robot 0's frame k), so a peer's state is looked up by frame.
-    recent: deque[tuple[int, str]] = field(default_factory=lambda: deque(maxlen=16))
+    # Every (frame, grip_state) it reported: samples from different robots reach the recorder on
+    # different links, one robot's up to seconds after another's on a loaded machine, so a peer's
+    # state is looked up by frame once the whole log is read.
+    frames: list[int] = field(default_factory=list)
+    states: list[str] = field(default_factory=list)
     hops: int = 0
     failed_grips: int = 0
     slips: int = 0
@@ -104,9 +109,17 @@ class RobotTrack:
     last_sensor_frame: int | None = None
 
     def grip_state_before(self, frame: int) -> str | None:
-        """The latest grip state this robot reported for a frame before `frame` (what a peer could know)."""
-        earlier = [entry for entry in self.recent if entry[0] < frame]
-        return max(earlier)[1] if earlier else None
+        """The latest grip state this robot reported for a frame before `frame` (what a peer could know).
+
+        Call once the log is read: the reports must be in frame order (`sort_reports`)."""
+        index = bisect.bisect_left(self.frames, frame) - 1
+        return self.states[index] if index >= 0 else None
+
+    def sort_reports(self) -> None:
+        """Frame order (one robot's samples arrive in order on its link; a repeated frame keeps its last)."""
+        if any(later < earlier for earlier, later in zip(self.frames, self.frames[1:], strict=False)):
+            ordered = sorted(zip(self.frames, self.states, strict=True), key=lambda report: report[0])
+            self.frames, self.states = [f for f, _ in ordered], [state for _, state in ordered]
 
 
 class LogReview:
@@ -141,6 +154,8 @@ class LogReview:
         # robots
         self.robots: dict[int, RobotTrack] = defaultdict(RobotTrack)
         self.lost: set[int] = set()
+        self.lost_at: dict[int, float] = {}  # sim time the ground reported each loss (it lags, never leads)
+        self.release_commands: list[tuple[int, float, int]] = []  # (robot, time_s, frame)
         self.events: Counter[str] = Counter()
         self.event_log: list[tuple[float | None, str, str, str]] = []  # (time, source, severity, text)
         self.statustext: Counter[str] = Counter()
@@ -256,9 +271,10 @@ class LogReview:
         frame = command["frame"]
         if command["grip"] == "release":
             track.releases += 1
-            self._check_interlock(robot, time_s, frame)
+            self.release_commands.append((robot, time_s, frame))
         track.grip_state = grip_state
-        track.recent.append((frame, grip_state))
+        track.frames.append(frame)
+        track.states.append(grip_state)
         track.hops, track.failed_grips, track.mode = status["hops_done"], status["failed_grips"], status["mode"]
         if self.keep_series:
             track.times.append(time_s)
@@ -272,7 +288,7 @@ class LogReview:
         team = max(self.robot_count, max(self.robots) + 1 if self.robots else 0)
         not_engaged = []
         for other in range(team):
-            if other == robot or other in self.lost:
+            if other == robot or self.lost_at.get(other, math.inf) <= time_s:
                 continue
             state = self.robots[other].grip_state_before(frame) if other in self.robots else None
             if state != ENGAGED:
@@ -329,7 +345,9 @@ class LogReview:
         self.event_log.append((self.sim_now, "ground", severity, text))
         lost = _LOST.search(text)
         if lost:
-            self.lost.add(int(lost.group(1)))
+            robot = int(lost.group(1))
+            self.lost.add(robot)
+            self.lost_at.setdefault(robot, self.sim_now if self.sim_now is not None else -math.inf)
 
     def _control(self, _: None, log_time_ns: int, data: bytes) -> None:
         self.control.append((log_time_ns, str(orjson.loads(data).get("action", ""))))
@@ -337,6 +355,10 @@ class LogReview:
     # -- results -------------------------------------------------------------------------------------
 
     def finish(self) -> None:
+        for track in self.robots.values():
+            track.sort_reports()
+        for robot, time_s, frame in self.release_commands:
+            self._check_interlock(robot, time_s, frame)
         for channel in self.first_ns:
             self.counts[channel] = self._count[channel]
             self.last_ns[channel] = self._last[channel]

@@ -8,6 +8,7 @@ nominal log holds every invariant; the keyword arguments break them on purpose.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,7 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
               overrides: dict[tuple[int, int], dict[str, Any]] | None = None,
               double_release: Iterable[int] = (), skip_truth: Iterable[int] = (),
               skip_sensor: Iterable[tuple[int, int]] = (), late: Iterable[tuple[int, int]] = (),
+              lag: tuple[int, int] | None = None,
               commands: Iterable[tuple[int, int, int, int]] = (), acks: Iterable[tuple[int, int, int, int]] = (),
               command_every: int = 0, telemetry: bool = True, summary: bool = True,
               chunk_size: int = 64 * 1024, compression: CompressionType = CompressionType.ZSTD) -> int:
@@ -63,12 +65,15 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
     skip_truth / skip_sensor: frames (or (frame, robot)) left out, as a lost sample would be.
     late: (frame, robot) whose command/<robot> sample is recorded after the next frame's (the recorder
       hears the robots on different links, so this happens in real logs).
+    lag: (robot, frames): every command/<robot> sample is recorded that many frames late (a starved
+      recorder reads one link long after another); the rest are flushed at the end.
     commands: (frame, robot, command id, confirmation) COMMAND_LONGs up; acks: (frame, robot, command id,
       result) COMMAND_ACKs down. command_every > 0 adds a command with its ACK two frames later every so often.
     """
     overrides = overrides or {}
     double, no_truth, no_sensor, delayed = set(double_release), set(skip_truth), set(skip_sensor), set(late)
     held_back: list[tuple[str, dict, int]] = []
+    lagging: deque[tuple[int, tuple[str, dict, int]]] = deque()  # (frame to write it in, record)
     command_at: dict[int, list[tuple[int, int, int]]] = {}
     for frame, robot, command_id, confirmation in commands:
         command_at.setdefault(frame, []).append((robot, command_id, confirmation))
@@ -132,12 +137,17 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
                       log_ns + 2000 + robot)
             if (frame, robot) in delayed:
                 held_back.append(record)
+            elif lag is not None and robot == lag[0]:
+                lagging.append((frame + lag[1], record))
             else:
                 channels.write(record[0], "RobotOutput", output_schema, record[1], record[2])
         if frame - 1 >= 0 and held_back and held_back[0][1]["command"]["frame"] < frame:
             for topic, value, _ in held_back:
                 channels.write(topic, "RobotOutput", output_schema, value, log_ns + 2500)
             held_back.clear()
+        while lagging and lagging[0][0] <= frame:
+            topic, value, _ = lagging.popleft()[1]
+            channels.write(topic, "RobotOutput", output_schema, value, log_ns + 2600)
         if telemetry:
             for robot in range(robots):
                 if frame % 5 == robot % 5:
@@ -166,6 +176,8 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
                      {"command": command_id, "result": result, "progress": 0, "result_param2": 0,
                       "target_system": 255, "target_component": 190, "sysid": robot + 1}, log_ns + 5000)
     end_ns = START_NS + int(frames * DT_S * WALL_PER_SIM * 1e9)
+    for _, (topic, value, _) in lagging:
+        channels.write(topic, "RobotOutput", output_schema, value, end_ns - 1)
     if summary:
         channels.write("ground/summary", "summary", {"type": "object"},
                        {"profile": "synthetic", "success": True, "end": "complete", "goal_error_m": 0.01,

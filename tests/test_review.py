@@ -141,6 +141,9 @@ BREAKS = {
     "two robots released": ({"double_release": [300, 301]}, "single_release", 300 * DT_S, "robots 0, 1"),
     "release while a peer slips": ({"overrides": {(299, 0): {"grip_state": "SLIPPING"}, (300, 1): {"grip": "release"}}},
                                    "release_interlock", 300 * DT_S, "robot 0 SLIPPING"),
+    "a lagging robot's slip still counts": (
+        {"lag": (0, 200), "overrides": {(299, 0): {"grip_state": "SLIPPING"}, (300, 1): {"grip": "release"}}},
+        "release_interlock", 300 * DT_S, "robot 0 SLIPPING"),
     "command never answered": ({"commands": [(200, 1, 400, 0)]}, "command_acks", 200 * DT_S, "never got"),
     "ACK without a command": ({"acks": [(250, 2, 400, 0)]}, "command_acks", 250 * DT_S, "extra"),
     "two final ACKs for one command": ({"commands": [(200, 1, 400, 0)], "acks": [(202, 1, 400, 0), (203, 1, 400, 4)]},
@@ -172,6 +175,8 @@ HELD = {
     # The recorder hears robot 0's release (frame 305) after robot 1's next frame, which shows robot 1
     # released: robot 0 could only know frame 304, where robot 1 was engaged.
     "samples out of order": {"late": [(305, 0)], "overrides": {(306, 1): {"grip_state": "RELEASED"}}},
+    # A starved recorder read robot 0's link two seconds behind the others': the order is the frames'.
+    "one robot's samples 200 frames late": {"lag": (0, 200)},
 }
 
 
