@@ -55,6 +55,22 @@ def _die_with_parent() -> None:
         pass
 
 
+def _robot_or_ground_child() -> None:
+    """A robot or the ground: die with the parent, and never preempt the plant when woken.
+
+    SCHED_BATCH (Linux, no privilege needed) only turns off wakeup preemption; the CPU share stays
+    fair, so the ground is not starved (unlike a higher nice value, see docs/architecture.md). Without
+    it each of the plant's puts woke a robot that took the plant's core, and the plant sent the last
+    robot its frame only after the first ones had answered.
+    """
+    _die_with_parent()
+    if hasattr(os, "SCHED_BATCH"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        except OSError:
+            pass
+
+
 def run(args: argparse.Namespace) -> int:
     profile_path = Path(args.profile)
     profile = load_profile(profile_path)  # bad input stops here, before anything starts
@@ -94,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
                 *[a for other in earlier for a in ("--connect", endpoints[other])]]
         children[role] = subprocess.Popen([*python, *arguments, *common, *mesh], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
-                                          stderr=None if to_terminal else log, preexec_fn=_die_with_parent)
+                                          stderr=None if to_terminal else log,
+                                          preexec_fn=_die_with_parent if role == "plant" else _robot_or_ground_child)
 
     stopping = {"signal": None}
 
