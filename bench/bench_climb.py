@@ -19,7 +19,7 @@ from machine import machine_description, median_of  # noqa: E402
 
 from craterhaul.mission import run_mission  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
-from fsw.hop import HopOptimizer  # noqa: E402
+from fsw.hop import HopOptimizer, wait_for_native  # noqa: E402
 from sim_hil.batch import BatchDynamics  # noqa: E402
 from sim_hil.model import PhysicalConstants  # noqa: E402
 from sim_hil.statics import formation_slots, node_positions_body  # noqa: E402
@@ -29,7 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def climb(profile_name: str, repeats: int) -> None:
     profile = load_profile(ROOT / "mission_profiles" / f"{profile_name}.toml")
-    run_mission(profile)  # warm the native-code cache and the solver build out of the timing
+    run_mission(profile)  # build the solvers out of the timing
+    # Time the warm-cache case: a cold cache compiles the hop NLP (about 15 s, in the background).
+    if not wait_for_native():
+        print("  (no native hop NLP: hops solved interpreted)")
     ratios, walls, hop_ms = [], [], []
     for _ in range(repeats):
         summary = run_mission(profile).summary
@@ -78,20 +81,27 @@ def hops(repeats: int) -> None:
     profile = load_profile(ROOT / "mission_profiles" / "climb_up_15deg.toml")
     constants = PhysicalConstants.from_profile(profile)
     hop = profile.hop
-    rng = np.random.default_rng(1)
-    cold, warm = [], []
     node = np.array([3.5, 2.87, 0.0])
-    for _ in range(repeats * 10):
-        optimizer = HopOptimizer(constants, profile.robots.thrust_max_n, hop.duration_s, hop.intervals, hop.clearance_m)
-        start = np.array([4.04, 3.80, 0.0]) + np.append(rng.normal(0, 0.01, 2), 0)
-        target = np.array([4.05, 4.09, 0.0])
-        cold.append(optimizer.solve(start, target, node, warm=False).solve_time_s)
-        # The next hop of the same robot: one gait step further, the payload followed.
-        shift = np.array([0.0, 0.29, 0.0]) + np.append(rng.normal(0, 0.01, 2), 0)
-        warm.append(optimizer.solve(start + shift, target + shift, node + shift, warm=True).solve_time_s)
-    print(f"hop optimization ({hop.intervals} intervals): cold median {np.median(cold) * 1e3:.1f} ms, "
-          f"warm-started median {np.median(warm) * 1e3:.1f} ms (p90 {np.percentile(warm, 90) * 1e3:.1f} ms) "
-          f"over {len(warm)} hops")
+    for solver in ("fatrop", "ipopt"):
+        rng = np.random.default_rng(1)
+        arguments = (constants, profile.robots.thrust_max_n, hop.duration_s, hop.intervals, hop.clearance_m)
+        HopOptimizer(*arguments, solver=solver)
+        wait_for_native()
+        first, next_hop = [], []
+        for _ in range(repeats * 10):
+            optimizer = HopOptimizer(*arguments, solver=solver)
+            start = np.array([4.04, 3.80, 0.0]) + np.append(rng.normal(0, 0.01, 2), 0)
+            target = np.array([4.05, 4.09, 0.0])
+            first.append(optimizer.solve(start, target, node, warm=False).solve_time_s)
+            # The next hop of the same robot: one gait step further, the payload followed (IPOPT starts it
+            # from the first hop's solution; fatrop starts every hop from the straight-line guess).
+            shift = np.array([0.0, 0.29, 0.0]) + np.append(rng.normal(0, 0.01, 2), 0)
+            next_hop.append(optimizer.solve(start + shift, target + shift, node + shift, warm=True).solve_time_s)
+        kind = "warm-started" if solver == "ipopt" else "from the guess"
+        print(f"hop optimization, {solver} ({hop.intervals} intervals): "
+              f"first hop median {np.median(first) * 1e3:.1f} ms, "
+              f"next hop ({kind}) median {np.median(next_hop) * 1e3:.1f} ms "
+              f"(p90 {np.percentile(next_hop, 90) * 1e3:.1f} ms) over {len(next_hop)} hops")
 
 
 def main() -> None:

@@ -203,6 +203,8 @@ class HopSection:
     duration_s: float = param(1.5, gt=0, doc="tau of eq. 9")
     intervals: int = param(15, ge=4, le=400, doc="control intervals of the hop optimization")
     clearance_m: float = param(0.1, ge=0, doc="least apex height over the plane")
+    solver: str = param("fatrop", choices=("fatrop", "ipopt"),
+                        doc="eq. 9's NLP solver: fatrop (IPOPT as its fallback) or IPOPT alone")
     settle_s: float = param(1.0, ge=0, doc="wait after a grip before the next robot releases")
     max_attempts: int = param(4, ge=1, doc="grip attempts at one landing before SAFE")
 

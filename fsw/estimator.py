@@ -7,8 +7,54 @@ velocity pseudo-measurement while the spines are engaged (the robot cannot move 
 
 from __future__ import annotations
 
+from functools import lru_cache
+
+import casadi as ca
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+
+from sim_hil.compiled import compile_function
+
+
+def _range_measurement(x: ca.SX, positions: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """h(x), the ranges from r = x[:3] to the beacons (rows of `positions`), and its Jacobian H
+    (the velocity columns zero)."""
+    beacons = positions.shape[0]
+    offsets = ca.repmat(x[:3].T, beacons, 1) - positions
+    predicted = ca.sqrt(ca.sum2(offsets * offsets))
+    return predicted, ca.horzcat(offsets / ca.repmat(predicted, 1, 3), ca.SX.zeros(beacons, 3))
+
+
+@lru_cache(maxsize=8)
+def _range_model_function(beacons: int) -> ca.Function:
+    x, positions = ca.SX.sym("x", 6), ca.SX.sym("beacons", beacons, 3)
+    return ca.Function("range_model", [x, positions], list(_range_measurement(x, positions)))
+
+
+@lru_cache(maxsize=8)
+def _range_update_function(beacons: int) -> ca.Function:
+    """filterpy's `ExtendedKalmanFilter.update` (Joseph form) for the beacon ranges, as one native call.
+
+    (x, P^T, z, beacons (B x 3, column-major), R) -> (x+, P+^T, K^T, y): matrices cross the buffer
+    transposed, since CasADi is column-major and numpy row-major.
+    """
+    x = ca.SX.sym("x", 6)
+    p_transposed = ca.SX.sym("P_T", 6, 6)
+    z = ca.SX.sym("z", beacons)
+    positions = ca.SX.sym("beacons", beacons, 3)
+    r = ca.SX.sym("R", beacons, beacons)
+    P = p_transposed.T
+    predicted, H = _range_measurement(x, positions)
+    PHT = P @ H.T
+    S = H @ PHT + r
+    K = ca.solve(S, PHT.T).T  # S is symmetric: (S^-1 PHT^T)^T = PHT S^-1
+    innovation = z - predicted
+    x_new = x + K @ innovation
+    I_KH = ca.SX.eye(6) - K @ H
+    P_new = I_KH @ P @ I_KH.T + K @ r @ K.T
+    function = ca.Function(f"ekf_range_update_b{beacons}", [x, p_transposed, z, positions, r],
+                           [x_new, P_new.T, K.T, innovation], {"cse": True})
+    return compile_function(function)
 
 
 class PositionEstimator:
@@ -29,20 +75,28 @@ class PositionEstimator:
         g = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
         ekf.Q = g @ g.T * accel_variance
         ekf.R = np.eye(len(self.beacons)) * range_noise**2
-        self._jacobian = np.zeros((len(self.beacons), 6))
         ekf.B = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
         self.ekf = ekf
+        # The range update's buffers, bound once to its native function (see update_ranges).
+        count = len(self.beacons)
+        self._x_in, self._p_in, self._z_in = np.zeros(6), np.zeros((6, 6)), np.zeros(count)
+        self._beacons_in = self.beacons.T.copy()  # B x 3 in CasADi's column-major order
+        self._r_in = np.array(ekf.R, dtype=float)
+        self._x_out, self._p_out, self._k_out = np.zeros(6), np.zeros((6, 6)), np.zeros((6, count))
+        self._y_out = np.zeros(count)
+        self._update_buffer, self._update = _range_update_function(count).buffer()
+        for index, array in enumerate((self._x_in, self._p_in, self._z_in, self._beacons_in, self._r_in)):
+            self._update_buffer.set_arg(index, memoryview(array.reshape(-1)))
+        for index, array in enumerate((self._x_out, self._p_out, self._k_out, self._y_out)):
+            self._update_buffer.set_res(index, memoryview(array.reshape(-1)))
 
     def predict(self, specific_force) -> None:
         self.ekf.predict(u=np.asarray(specific_force, dtype=float) + self.gravity)
 
     def _range_model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """h(x), the ranges to the beacons, and its Jacobian H (velocity columns zero), from one set of offsets."""
-        offsets = x[:3] - self.beacons
-        ranges = np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
-        jacobian = self._jacobian
-        jacobian[:, :3] = offsets / ranges[:, None]
-        return ranges, jacobian
+        """h(x) and H evaluated (for checks against filterpy's update; the filter itself runs them native)."""
+        predicted, jacobian = _range_model_function(len(self.beacons))(x, self.beacons)
+        return np.asarray(predicted).ravel(), np.asarray(jacobian)
 
     def _ranges(self, x: np.ndarray) -> np.ndarray:
         return self._range_model(x)[0]
@@ -51,23 +105,22 @@ class PositionEstimator:
         return self._range_model(x)[1]
 
     def update_ranges(self, ranges) -> None:
-        """filterpy's `ExtendedKalmanFilter.update` (Joseph form), written out for this measurement.
+        """filterpy's `ExtendedKalmanFilter.update` (Joseph form) for the ranges, as one native call.
 
-        The same equations in the same order, but h(x) and H come from one `_range_model` call, S is
-        solved instead of inverted, and z is not deep-copied: about a third of the cost, which matters
-        at 10 Hz in every robot (tests hold it equal to filterpy's update with `_ranges`/`_range_jacobian`).
+        The same equations in the same order (`_range_update_function`), about a tenth of the cost of
+        filterpy's own update, which matters at 10 Hz in every robot; tests hold it equal to filterpy's
+        update with `_ranges`/`_range_jacobian`. Sets x, P, K, y and z as filterpy's update does.
         """
         ekf = self.ekf
-        z = np.asarray(ranges, dtype=float)
-        predicted, H = self._range_model(ekf.x)
-        PHT = ekf.P @ H.T
-        ekf.S = H @ PHT + ekf.R
-        ekf.K = np.linalg.solve(ekf.S, PHT.T).T  # S is symmetric: (S^-1 PHT^T)^T = PHT S^-1
-        ekf.y = z - predicted
-        ekf.x = ekf.x + ekf.K @ ekf.y
-        I_KH = ekf._I - ekf.K @ H
-        ekf.P = I_KH @ ekf.P @ I_KH.T + ekf.K @ ekf.R @ ekf.K.T
-        ekf.z = z.copy()
+        self._x_in[:] = ekf.x
+        self._p_in[...] = ekf.P
+        self._z_in[:] = ranges
+        self._update()
+        ekf.y = self._y_out.copy()
+        ekf.x = self._x_out.copy()
+        ekf.P = self._p_out.copy()
+        ekf.K = self._k_out.copy()
+        ekf.z = self._z_in.copy()
 
     def hold_still(self, position_walk: float = 1e-5, compliance: float = 0.003) -> None:
         """The spines are engaged, so the robot cannot move: switch to a stationary model.

@@ -61,7 +61,7 @@ class RobotFlightSoftware:
         self.gait = Gait(profile.payload.start, profile.payload.goal, profile.hop.step_m, self.nodes, self.constants)
         self.hop_optimizer = hop_optimizer or HopOptimizer(
             self.constants, profile.robots.thrust_max_n, profile.hop.duration_s, profile.hop.intervals,
-            profile.hop.clearance_m)
+            profile.hop.clearance_m, solver=profile.hop.solver)
         self.mode = "GRIPPED"
         self.hops_done = 0
         self.failed_grips = 0

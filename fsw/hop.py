@@ -1,4 +1,4 @@
-"""Hop trajectory optimization, the paper's eq. 9, with CasADi and IPOPT.
+"""Hop trajectory optimization, the paper's eq. 9, with CasADi (fatrop by default, or IPOPT).
 
     min  integral of |T|^2 dt
     s.t. m_r r'' = f_t(r, r') + m_r f_g + T     (the robot released, its tether to a fixed node)
@@ -7,15 +7,21 @@
 
 The tether force is `sim_hil.model.tether_tension`, the same expression the plant integrates;
 the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
-collocation (Hermite-Simpson) with piecewise-constant thrust. The solver is built once per
-(intervals, tau) and reused for every hop, warm-started from the previous solution.
+collocation (Hermite-Simpson) with piecewise-constant thrust, written stage by stage (x_k, T_k,
+and the interval's end state v_k, with x_{k+1} = v_k) so that an optimal-control solver sees its
+structure. One NLP, two interior-point solvers: fatrop (IPOPT's filter line-search method on a
+Riccati recursion over the stages) solves it in about half IPOPT's time, whose sparse linear
+algebra (MUMPS) is most of a hop's cost at this size; IPOPT is the fallback when fatrop fails, and
+its verdict is what an infeasible hop reports. The solvers are built once per problem structure
+and reused for every hop, warm-started from the previous solution.
 """
 
 from __future__ import annotations
 
 import os
 import threading
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import casadi as ca
@@ -24,8 +30,11 @@ import numpy as np
 from sim_hil.compiled import shared_library
 from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
 
-# Rounding of the tether's slack/taut switch for IPOPT (metres of stretch); the plant is exact.
+# Rounding of the tether's slack/taut switch for the solvers (metres of stretch); the plant is exact.
 TETHER_SMOOTHING_M = 0.005
+SOLVERS = ("fatrop", "ipopt")
+# Per stage k < K: x_k (6), T_k (3), v_k (6, the state at the interval's end); then x_K.
+STAGE_SIZE = 15
 
 
 class HopInfeasible(RuntimeError):
@@ -42,6 +51,7 @@ class HopPlan:
     effort: float            # integral of |T|^2 dt, N^2 s
     iterations: int
     solve_time_s: float
+    solver: str = "fatrop"
 
     @property
     def duration(self) -> float:
@@ -57,22 +67,39 @@ class HopPlan:
         return state[:3], state[3:], self.thrust[k]
 
 
+IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
+                 "ipopt.max_iter": 300, "ipopt.mu_strategy": "adaptive"}
+IPOPT_WARM_OPTIONS = {**IPOPT_OPTIONS, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
+                      "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5}
+
+
 @dataclass
 class _Solvers:
     """One problem structure's solvers, shared by every robot of a team in this process.
 
-    The interpreted solvers are ready at once; native ones replace them when a background build
-    finishes (IPOPT spends most of a hop evaluating the Hessian, which native code does faster).
+    Interpreted solvers are ready at once; the chosen solver's native build replaces them when a
+    background build finishes (outside the linear algebra a solve is mostly Hessian evaluations,
+    which native code does several times faster). IPOPT, when only the fallback, is built on first use.
     """
 
-    cold: ca.Function
-    warm: ca.Function
+    nlp: dict
     lbg: np.ndarray
     ubg: np.ndarray
     times: np.ndarray
-    cold_options: dict
-    warm_options: dict
+    fatrop_options: dict         # fatrop's stage dimensions included, for a build from compiled functions
+    fatrop: ca.Function | None = None
+    ipopt_cold: ca.Function | None = None
+    ipopt_warm: ca.Function | None = None
     native: bool = False
+    builder: threading.Thread | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def ipopt(self, warm: bool) -> ca.Function:
+        with self.lock:
+            if self.ipopt_cold is None:
+                self.ipopt_cold = ca.nlpsol("hop_ipopt", "ipopt", self.nlp, IPOPT_OPTIONS)
+                self.ipopt_warm = ca.nlpsol("hop_ipopt_warm", "ipopt", self.nlp, IPOPT_WARM_OPTIONS)
+            return self.ipopt_warm if warm else self.ipopt_cold
 
 
 _SOLVERS: dict[tuple, _Solvers] = {}
@@ -83,24 +110,29 @@ class HopOptimizer:
     """Eq. 9 for one robot; build once, call `solve` for every hop."""
 
     def __init__(self, constants: PhysicalConstants, thrust_max: float, duration: float, intervals: int = 30,
-                 clearance: float = 0.1, tether: bool = True, native: bool = True):
-        """`native`: build the NLP as native code in the background (cached per machine) and switch to it."""
+                 clearance: float = 0.1, tether: bool = True, native: bool = True, solver: str = "fatrop"):
+        """`native`: build the NLP as native code in the background (cached per machine) and switch to it.
+        `solver`: "fatrop" (IPOPT as its fallback) or "ipopt" alone."""
+        if solver not in SOLVERS:
+            raise ValueError(f"hop solver {solver!r}: must be one of {SOLVERS}")
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
-        self.intervals, self.clearance, self.tether = intervals, clearance, tether
+        self.intervals, self.clearance, self.tether, self.solver = intervals, clearance, tether, solver
         self._previous: dict[str, np.ndarray] | None = None
         # Robots of one team share the same problem structure: build its solvers once per process.
-        key = (constants, thrust_max, duration, intervals, clearance, tether)
+        key = (constants, thrust_max, duration, intervals, clearance, tether, solver)
         with _SOLVERS_LOCK:
             if key not in _SOLVERS:
                 _SOLVERS[key] = self._build()
                 if native:
-                    threading.Thread(target=_go_native, args=(_SOLVERS[key],), daemon=True,
-                                     name="hop-nlp-build").start()
+                    builder = threading.Thread(target=_go_native, args=(_SOLVERS[key], solver), daemon=True,
+                                               name="hop-nlp-build")
+                    _SOLVERS[key].builder = builder
+                    builder.start()
         self._solvers = _SOLVERS[key]
         self._lbg, self._ubg, self._times = self._solvers.lbg, self._solvers.ubg, self._solvers.times
 
     def _build(self) -> _Solvers:
-        # The constants are folded in as numbers: the Hessian IPOPT evaluates is several times smaller.
+        # The constants are folded in as numbers: the Hessian the solver evaluates is several times smaller.
         c_sym = ca.DM(self.constants.as_vector())
         c = {name: c_sym[i] for i, name in enumerate(CONSTANT_NAMES)}
         x = ca.SX.sym("x", 6)
@@ -113,43 +145,52 @@ class HopOptimizer:
         acceleration = force / c["robot_mass"] + gravity_vector(c)
         ode = ca.Function("ode", [x, thrust, node], [ca.vertcat(x[3:], acceleration)])
         # Hermite-Simpson collocation with the thrust held over each interval: fourth order like RK4,
-        # but no chain of nested stages, so IPOPT's Hessian stays a few thousand operations.
-        h = self.duration / self.intervals
-        left, right = ca.SX.sym("left", 6), ca.SX.sym("right", 6)
-        f_left, f_right = ode(left, thrust, node), ode(right, thrust, node)
-        middle = 0.5 * (left + right) + h / 8 * (f_left - f_right)
-        defect = right - left - h / 6 * (f_left + 4 * ode(middle, thrust, node) + f_right)
-        collocation = ca.Function("collocation", [left, right, thrust, node], [defect])
-
+        # but no chain of nested stages, so the Hessian stays a few thousand operations.
         K = self.intervals
-        states = ca.SX.sym("X", 6, K + 1)
-        thrusts = ca.SX.sym("U", 3, K)
+        h = self.duration / K
         start, target = ca.SX.sym("start", 3), ca.SX.sym("target", 3)
         params = ca.vertcat(start, target, node)
-        dt = self.duration / K
-        defects = collocation.map(K)(states[:, :K], states[:, 1:], thrusts, ca.repmat(node, 1, K))
-        constraints = [ca.vec(defects),
-                       states[:, 0] - ca.vertcat(start, 0, 0, 0),
-                       states[:, K] - ca.vertcat(target, 0, 0, 0)]
-        # Scaled thrust bound (|T/T_max|^2 <= 1): IPOPT converges in tens of iterations, not hundreds.
-        bound = ca.sum1((thrusts / self.thrust_max) ** 2).T
         times = np.linspace(0, self.duration, K + 1)
         floor = self.clearance * 4 * times * (self.duration - times) / self.duration**2
-        height = states[2, 1:K].T - floor[1:K] - ca.fmin(start[2], target[2])
-        constraints += [bound, height]
-        objective = ca.sumsqr(thrusts) * dt
-        decision = ca.vertcat(ca.vec(states), ca.vec(thrusts))
-        nlp = {"x": decision, "p": params, "f": objective, "g": ca.vertcat(*constraints)}
-        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
-                   "ipopt.max_iter": 300, "ipopt.mu_strategy": "adaptive"}
-        warm_options = {**options, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
-                        "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5}
-        solver = ca.nlpsol("hop", "ipopt", nlp, options)
-        warm_solver = ca.nlpsol("hop_warm", "ipopt", nlp, warm_options)
-        n_equalities, n_bound, n_height = 6 * K + 12, K, K - 1
-        lbg = np.concatenate([np.zeros(n_equalities), np.full(n_bound, -np.inf), np.zeros(n_height)])
-        ubg = np.concatenate([np.zeros(n_equalities), np.ones(n_bound), np.full(n_height, np.inf)])
-        return _Solvers(solver, warm_solver, lbg, ubg, times, options, warm_options)
+        lowest = ca.fmin(start[2], target[2])
+        states = [ca.SX.sym(f"x{k}", 6) for k in range(K + 1)]
+        thrusts = [ca.SX.sym(f"T{k}", 3) for k in range(K)]
+        ends = [ca.SX.sym(f"v{k}", 6) for k in range(K)]
+        decision, constraints, lower, upper, path_counts = [], [], [], [], []
+
+        def add(expression: ca.SX, low: float, high: float) -> int:
+            constraints.append(expression)
+            lower.extend([low] * expression.shape[0])
+            upper.extend([high] * expression.shape[0])
+            return expression.shape[0]
+
+        for k in range(K):
+            decision += [states[k], thrusts[k], ends[k]]
+            add(states[k + 1] - ends[k], 0, 0)  # the stage's dynamics, first (what fatrop expects)
+            left, right = states[k], ends[k]
+            f_left, f_right = ode(left, thrusts[k], node), ode(right, thrusts[k], node)
+            middle = 0.5 * (left + right) + h / 8 * (f_left - f_right)
+            count = add(right - left - h / 6 * (f_left + 4 * ode(middle, thrusts[k], node) + f_right), 0, 0)
+            if k == 0:
+                count += add(states[0] - ca.vertcat(start, 0, 0, 0), 0, 0)
+            else:
+                count += add(states[k][2] - floor[k] - lowest, 0, np.inf)
+            # Scaled thrust bound (|T/T_max|^2 <= 1): tens of iterations when active, not hundreds.
+            count += add(ca.sumsqr(thrusts[k] / self.thrust_max), -np.inf, 1)
+            path_counts.append(count)
+        decision.append(states[K])
+        path_counts.append(add(states[K] - ca.vertcat(target, 0, 0, 0), 0, 0))
+        objective = sum(ca.sumsqr(t) for t in thrusts) * h
+        nlp = {"x": ca.vertcat(*decision), "p": params, "f": objective, "g": ca.vertcat(*constraints)}
+        lbg, ubg = np.array(lower, dtype=float), np.array(upper, dtype=float)
+        equality = [bool(low == high) for low, high in zip(lower, upper, strict=True)]
+        options = {"print_time": False, "equality": equality,
+                   "fatrop": {"print_level": 0, "tol": 1e-7, "max_iter": 300}, "structure_detection": "manual",
+                   "N": K, "nx": [6] * (K + 1), "nu": [9] * K + [0], "ng": path_counts}
+        solvers = _Solvers(nlp, lbg, ubg, times, options)
+        if self.solver == "fatrop":
+            solvers.fatrop = ca.nlpsol("hop", "fatrop", nlp, options)
+        return solvers
 
     def _initial_guess(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         fractions = self._times / self.duration
@@ -158,35 +199,49 @@ class HopOptimizer:
         velocity = np.gradient(path, self._times, axis=0)
         states = np.hstack([path, velocity])
         hover = -self.constants.robot_mass * self.constants.gravity_vector
-        thrust = np.tile(hover, (self.intervals, 1))
-        return np.concatenate([states.reshape(-1), thrust.reshape(-1)])
+        stages = np.hstack([states[:-1], np.tile(hover, (self.intervals, 1)), states[1:]])
+        return np.concatenate([stages.reshape(-1), states[-1]])
+
+    def _shifted_previous(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The previous hop moved so it starts and ends where this one must (a warm start)."""
+        K = self.intervals
+        guess = self._previous["x"].copy()
+        stages = guess[: STAGE_SIZE * K].reshape(K, STAGE_SIZE)
+        old_start, old_target = stages[0, :3].copy(), guess[STAGE_SIZE * K:STAGE_SIZE * K + 3].copy()
+        fractions = (self._times / self.duration)[:, None]
+        shift = (1 - fractions) * (start - old_start) + fractions * (target - old_target)
+        stages[:, 0:3] += shift[:-1]
+        stages[:, 9:12] += shift[1:]
+        guess[STAGE_SIZE * K:STAGE_SIZE * K + 3] += shift[-1]
+        return guess
 
     def solve(self, start, target, node, warm: bool = True) -> HopPlan:
-        """The minimum-effort hop from `start` to `target` with the tether to `node` (all 3-vectors)."""
-        import time
+        """The minimum-effort hop from `start` to `target` with the tether to `node` (all 3-vectors).
 
+        fatrop always starts from the straight-line guess: from it, it was faster over a whole climb
+        than warm-started (whose worst cases took 40 iterations) and found hops of less effort (warm
+        starts settle in the local minimum next to the previous hop). `warm` applies to IPOPT only.
+        """
         start, target, node = (np.asarray(a, dtype=float) for a in (start, target, node))
         params = np.concatenate([start, target, node])
-        K = self.intervals
-        use_warm = warm and self._previous is not None
-        if use_warm:
-            guess = self._previous["x"].copy()
-            # Shift the previous hop so it starts and ends where this one must.
-            shape = guess[: 6 * (K + 1)].reshape(K + 1, 6)
-            old_start, old_target = shape[0, :3].copy(), shape[-1, :3].copy()
-            fractions = (self._times / self.duration)[:, None]
-            shape[:, :3] += (1 - fractions) * (start - old_start) + fractions * (target - old_target)
-            arguments = {"x0": guess, "lam_g0": self._previous["lam_g"], "lam_x0": self._previous["lam_x"]}
-            solver = self._solvers.warm
+        solvers = self._solvers
+        guess = {"x0": self._initial_guess(start, target)}
+        if self.solver == "fatrop":
+            attempts = [("fatrop", lambda: solvers.fatrop, guess), ("ipopt", lambda: solvers.ipopt(False), guess)]
         else:
-            arguments = {"x0": self._initial_guess(start, target)}
-            solver = self._solvers.cold
+            attempts = [("ipopt", lambda: solvers.ipopt(False), guess)]
+            if warm and self._previous is not None:
+                attempts.insert(0, ("ipopt", lambda: solvers.ipopt(True), {
+                    "x0": self._shifted_previous(start, target), "lam_g0": self._previous["lam_g"],
+                    "lam_x0": self._previous["lam_x"]}))
         began = time.perf_counter()
-        result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
+        for name, solver_of, arguments in attempts:
+            solver = solver_of()
+            result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
+            stats, used = solver.stats(), name
+            if stats["success"]:
+                break
         elapsed = time.perf_counter() - began
-        stats = solver.stats()
-        if not stats["success"] and use_warm:
-            return self.solve(start, target, node, warm=False)
         if not stats["success"]:
             self._previous = None
             raise HopInfeasible(
@@ -195,24 +250,46 @@ class HopOptimizer:
         solution = np.asarray(result["x"]).ravel()
         self._previous = {"x": solution, "lam_g": np.asarray(result["lam_g"]).ravel(),
                           "lam_x": np.asarray(result["lam_x"]).ravel()}
-        states = solution[: 6 * (K + 1)].reshape(K + 1, 6)
-        thrust = solution[6 * (K + 1):].reshape(K, 3)
+        K = self.intervals
+        stages = solution[: STAGE_SIZE * K].reshape(K, STAGE_SIZE)
+        states = np.vstack([stages[:, 0:6], solution[STAGE_SIZE * K:]])
+        thrust = stages[:, 6:9].copy()
         peak = float(np.max(np.linalg.norm(thrust, axis=1)))
         if peak > self.thrust_max * (1 + 1e-6):
             raise HopInfeasible(f"hop solution needs {peak:.3f} N, above |T|max = {self.thrust_max:g} N")
         return HopPlan(times=self._times.copy(), states=states, thrust=thrust, effort=float(result["f"]),
-                       iterations=int(stats["iter_count"]), solve_time_s=elapsed)
+                       iterations=int(stats["iter_count"]), solve_time_s=elapsed, solver=used)
 
 
-def _go_native(solvers: _Solvers) -> None:
-    """Build (or load from the cache) the native NLP and swap it in; on any failure stay interpreted."""
+def wait_for_native(timeout_s: float = 120.0) -> bool:
+    """Wait until every background build of this process has ended; True if all went native.
+
+    For benchmarks (time the warm-cache case) and for tests: a cold cache costs about 15 s of
+    compilation per problem structure, during which hops are solved interpreted."""
+    deadline = time.monotonic() + timeout_s
+    for solvers in list(_SOLVERS.values()):
+        if solvers.builder is not None:
+            solvers.builder.join(max(0.0, deadline - time.monotonic()))
+    return all(solvers.native for solvers in _SOLVERS.values() if solvers.builder is not None)
+
+
+def _go_native(solvers: _Solvers, solver: str) -> None:
+    """Build (or load from the cache) the chosen solver's native NLP and swap it in; on any failure stay
+    interpreted. fatrop cannot detect the stages of compiled functions: its options give the dimensions."""
     try:
-        library = shared_library("hop_nlp", lambda path: _write_nlp_source(solvers.cold, path), optimisation="-O1")
+        interpreted = solvers.fatrop if solver == "fatrop" else solvers.ipopt(False)
+        library = shared_library(f"hop_nlp_{solver}", lambda path: _write_nlp_source(interpreted, path),
+                                 optimisation="-O1")
         if library is None:
             return
-        cold = ca.nlpsol("hop", "ipopt", str(library), solvers.cold_options)
-        warm = ca.nlpsol("hop_warm", "ipopt", str(library), solvers.warm_options)
-        solvers.cold, solvers.warm, solvers.native = cold, warm, True  # plain attribute swaps
+        if solver == "fatrop":
+            solvers.fatrop = ca.nlpsol("hop", "fatrop", str(library), solvers.fatrop_options)
+        else:
+            cold = ca.nlpsol("hop_ipopt", "ipopt", str(library), IPOPT_OPTIONS)
+            warm = ca.nlpsol("hop_ipopt_warm", "ipopt", str(library), IPOPT_WARM_OPTIONS)
+            with solvers.lock:
+                solvers.ipopt_cold, solvers.ipopt_warm = cold, warm
+        solvers.native = True
     except Exception:  # noqa: BLE001 - a failed build only costs speed
         return
 

@@ -7,19 +7,42 @@ compiler the function runs in CasADi's own virtual machine: the same results, on
 
 from __future__ import annotations
 
+import atexit
 import fcntl
 import hashlib
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import casadi as ca
 
 _loaded: dict[str, ca.Function] = {}
 _warned = False
+# Compilers running for this process (background builds): stopped, their partial output removed, when
+# the process exits, so a short run leaves neither an orphaned compiler nor a half-written file.
+_running: dict[subprocess.Popen, tuple[Path, Path]] = {}  # compiler -> (partial library, scratch folder)
+_running_lock = threading.Lock()
+
+
+def _stop_running_compilers() -> None:
+    with _running_lock:
+        for process, (partial, scratch) in list(_running.items()):
+            try:
+                os.killpg(process.pid, signal.SIGKILL)  # the driver and its cc1/as: they share a group
+            except ProcessLookupError:
+                pass
+            process.wait()
+            partial.unlink(missing_ok=True)
+            shutil.rmtree(scratch, ignore_errors=True)
+        _running.clear()
+
+
+atexit.register(_stop_running_compilers)
 
 
 def cache_directory() -> Path:
@@ -61,8 +84,17 @@ def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path |
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
             if not library.exists():
                 partial = library.with_suffix(f".{os.getpid()}.tmp")
-                subprocess.run([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial), str(source_path)],
-                               check=True, capture_output=True)
+                with _running_lock:
+                    process = subprocess.Popen([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial),
+                                                str(source_path)], stdout=subprocess.DEVNULL,
+                                               stderr=subprocess.PIPE, start_new_session=True)
+                    _running[process] = (partial, Path(scratch))
+                _, errors = process.communicate()
+                with _running_lock:
+                    _running.pop(process, None)
+                if process.returncode != 0:
+                    partial.unlink(missing_ok=True)
+                    raise subprocess.CalledProcessError(process.returncode, compiler, stderr=errors)
                 os.replace(partial, library)  # atomic: a reader never loads a half-written file
     return library
 

@@ -97,3 +97,4 @@ def test_range_update_equals_filterpys_own_extended_kalman_update():
         np.testing.assert_allclose(ours.ekf.x, reference.x, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ours.ekf.P, reference.P, rtol=0, atol=1e-14)
         np.testing.assert_allclose(ours.ekf.K, reference.K, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ours.ekf.y, reference.y, rtol=0, atol=1e-12)

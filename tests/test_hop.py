@@ -39,12 +39,28 @@ def test_tethered_hop_meets_its_boundary_conditions_and_thrust_bound():
     assert plan.effort > free
 
 
-def test_warm_start_gives_a_valid_hop_as_good_as_cold():
-    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1, native=False)
+def test_ipopt_confirms_fatrops_hop_is_an_optimum_of_the_same_nlp():
+    # The NLP is not convex (tether, clearance floor): from one guess the two solvers may settle in
+    # different local minima. What must hold: IPOPT started at fatrop's answer stays there.
+    args = ([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], [3.5, 2.87, 0.0])
+    fatrop = HopOptimizer(CONSTANTS, 15.0, 1.5, 20, 0.1, native=False)
+    plan = fatrop.solve(*args)
+    assert plan.solver == "fatrop"
+    ipopt = fatrop._solvers.ipopt(warm=True)
+    answer = ipopt(x0=fatrop._previous["x"], lam_g0=fatrop._previous["lam_g"], lam_x0=fatrop._previous["lam_x"],
+                   p=np.concatenate(args), lbg=fatrop._lbg, ubg=fatrop._ubg)
+    assert ipopt.stats()["success"] and ipopt.stats()["iter_count"] <= 6  # the barrier re-converging
+    assert float(answer["f"]) == pytest.approx(plan.effort, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(answer["x"]).ravel(), fatrop._previous["x"], atol=1e-4)
+
+
+def test_ipopt_warm_start_gives_a_valid_hop_as_good_as_cold():
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1, native=False,
+                             solver="ipopt")
     node = np.array([3.5, 2.87, 0.0])
     optimizer.solve([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], node, warm=False)
     warm = optimizer.solve([4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=True)
-    cold = HopOptimizer(CONSTANTS, 15.0, 1.5, 20, 0.1, native=False).solve(
+    cold = HopOptimizer(CONSTANTS, 15.0, 1.5, 20, 0.1, native=False, solver="ipopt").solve(
         [4.05, 3.82, 0.0], [4.05, 4.10, 0.0], node, warm=False)
     # With the tether and the clearance floor the problem is not convex: a warm start may settle in a
     # neighbouring local minimum. It must still meet every constraint and cost about the same.
@@ -54,17 +70,20 @@ def test_warm_start_gives_a_valid_hop_as_good_as_cold():
 
 
 def test_infeasible_hop_is_reported_not_returned():
+    # fatrop fails, then IPOPT (the fallback) says why.
     optimizer = HopOptimizer(CONSTANTS, thrust_max=0.5, duration=1.0, intervals=20, clearance=0.1, native=False)
-    with pytest.raises(HopInfeasible, match=r"\|T\| <= 0.5 N"):
+    with pytest.raises(HopInfeasible, match=r"\|T\| <= 0.5 N: IPOPT says"):
         optimizer.solve([0.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, -0.5, 0.0], warm=False)
 
 
-def test_native_nlp_gives_the_same_hop_as_the_interpreted_one():
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_native_nlp_gives_the_same_hop_as_the_interpreted_one(solver):
     import time
 
     from fsw import hop
 
-    native = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=10, clearance=0.1, native=True)
+    native = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=10, clearance=0.1, native=True,
+                          solver=solver)
     deadline = time.monotonic() + 120
     while not native._solvers.native and time.monotonic() < deadline:
         time.sleep(0.2)  # the native build runs in the background
@@ -73,7 +92,9 @@ def test_native_nlp_gives_the_same_hop_as_the_interpreted_one():
     assert native._solvers.native
     args = ([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], [3.5, 2.87, 0.0])
     twin = native._build()  # an interpreted build of the same problem
-    expected = twin.cold(x0=native._initial_guess(np.array(args[0]), np.array(args[1])),
+    interpreted = twin.fatrop if solver == "fatrop" else twin.ipopt(warm=False)
+    expected = interpreted(x0=native._initial_guess(np.array(args[0]), np.array(args[1])),
                          p=np.concatenate(args), lbg=twin.lbg, ubg=twin.ubg)
     plan = native.solve(*args, warm=False)
+    assert plan.solver == solver
     assert plan.effort == pytest.approx(float(expected["f"]), rel=1e-9)
