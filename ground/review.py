@@ -41,6 +41,10 @@ STATUSTEXT_SEVERITIES = ["EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "
 ENGAGED = "ENGAGED"
 _LOST = re.compile(r"robot (\d+) lost")
 
+# The ground records its own commands from its subscription to the bus, and a robot's answer comes in
+# on another link: an ACK may be logged up to a few milliseconds before the command it answers.
+EARLY_ACK_WINDOW_NS = 100_000_000
+
 INVARIANTS = {
     "single_release": "never two robots released at once (truth.hold)",
     "release_interlock": "a robot releases only when all others are engaged",
@@ -81,10 +85,12 @@ class _Command:
 
 @dataclass
 class _AckBook:
-    """Per (target system, command id): the open commands in order and the resends still owed an answer."""
+    """Per (target system, command id): the open commands in order, the resends still owed an answer,
+    and final ACKs logged before any command (log time, sim time, what to report if none follows)."""
 
     open: list[_Command] = field(default_factory=list)
     resends: int = 0
+    early: list[tuple[int, float | None, str]] = field(default_factory=list)
 
 
 @dataclass
@@ -307,6 +313,13 @@ class LogReview:
         self.commands += 1
         self.per_command[message["command"]]["sent"] += 1
         book.resends = 0
+        while book.early and log_time_ns - book.early[0][0] > EARLY_ACK_WINDOW_NS:
+            _, time_s, detail = book.early.pop(0)
+            self.invariants["command_acks"].broken(time_s, detail)
+        if book.early:
+            acked_ns = book.early.pop(0)[0]
+            self.ack_latencies_s.append(max(0.0, (acked_ns - log_time_ns) / 1e9))
+            return
         book.open.append(_Command(self.sim_now, log_time_ns, topic))
 
     def _mavlink_ack(self, _: None, log_time_ns: int, data: bytes) -> None:
@@ -318,17 +331,16 @@ class LogReview:
         system, command_id = message["sysid"], message["command"]
         self.final_acks[MAV_RESULTS.get(result, str(result))] += 1
         self.per_command[command_id][MAV_RESULTS.get(result, str(result))] += 1
-        book = self.acks.get((system, command_id))
-        if book is not None and book.open:
+        book = self.acks[(system, command_id)]
+        if book.open:
             command = book.open.pop(0)
             self.ack_latencies_s.append((log_time_ns - command.wall_ns) / 1e9)
-        elif book is not None and book.resends:
+        elif book.resends:
             book.resends -= 1
-        else:
+        else:  # extra, unless its command is logged just after it (see EARLY_ACK_WINDOW_NS)
             when = f"t = {self.sim_now:.3f} s" if self.sim_now is not None else "before any sim time"
-            self.invariants["command_acks"].broken(
-                self.sim_now, f"extra final COMMAND_ACK (command {command_id}, "
-                              f"{MAV_RESULTS.get(result, result)}) from system {system} at {when}: no command open")
+            book.early.append((log_time_ns, self.sim_now, f"extra final COMMAND_ACK (command {command_id}, "
+                               f"{MAV_RESULTS.get(result, result)}) from system {system} at {when}: no command open"))
 
     def _statustext(self, _: None, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
@@ -364,6 +376,8 @@ class LogReview:
             self.last_ns[channel] = self._last[channel]
         self.messages = sum(self.counts.values())
         for (system, command_id), book in sorted(self.acks.items()):
+            for _, time_s, detail in book.early:
+                self.invariants["command_acks"].broken(time_s, detail)
             for command in book.open:
                 when = f"t = {command.time_s:.3f} s" if command.time_s is not None else "before any sim time"
                 self.invariants["command_acks"].broken(

@@ -146,6 +146,9 @@ BREAKS = {
         "release_interlock", 300 * DT_S, "robot 0 SLIPPING"),
     "command never answered": ({"commands": [(200, 1, 400, 0)]}, "command_acks", 200 * DT_S, "never got"),
     "ACK without a command": ({"acks": [(250, 2, 400, 0)]}, "command_acks", 250 * DT_S, "extra"),
+    # An ACK far before a command (here 300 frames) answers nothing: both are reported.
+    "ACK long before its command": ({"commands": [(500, 1, 400, 0)], "acks": [(200, 1, 400, 0)]},
+                                    "command_acks", 200 * DT_S, "extra"),
     "two final ACKs for one command": ({"commands": [(200, 1, 400, 0)], "acks": [(202, 1, 400, 0), (203, 1, 400, 4)]},
                                        "command_acks", 203 * DT_S, "extra"),
     # Both an extra ACK (from system 3, at 202) and an unanswered command (to system 2, sent at 200).
@@ -175,6 +178,8 @@ HELD = {
     # The recorder hears robot 0's release (frame 305) after robot 1's next frame, which shows robot 1
     # released: robot 0 could only know frame 304, where robot 1 was engaged.
     "samples out of order": {"late": [(305, 0)], "overrides": {(306, 1): {"grip_state": "RELEASED"}}},
+    # The ground logs its own command from the bus after the robot's ACK, which came in on another link.
+    "an ACK logged just before its command": {"commands": [(201, 1, 400, 0)], "acks": [(200, 1, 400, 0)]},
     # A starved recorder read robot 0's link two seconds behind the others': the order is the frames'.
     "one robot's samples 200 frames late": {"lag": (0, 200)},
 }
