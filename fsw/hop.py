@@ -9,11 +9,12 @@ The tether force is `sim_hil.model.tether_tension`, the same expression the plan
 the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
 collocation (Hermite-Simpson) with piecewise-constant thrust, written stage by stage (x_k, T_k,
 and the interval's end state v_k, with x_{k+1} = v_k) so that an optimal-control solver sees its
-structure. One NLP, two interior-point solvers: fatrop (IPOPT's filter line-search method on a
-Riccati recursion over the stages) solves it in about half IPOPT's time, whose sparse linear
-algebra (MUMPS) is most of a hop's cost at this size; IPOPT is the fallback when fatrop fails, and
-its verdict is what an infeasible hop reports. The solvers are built once per problem structure
-and reused for every hop, warm-started from the previous solution.
+structure. Two interior-point solvers: fatrop (IPOPT's filter line-search method on a Riccati
+recursion over the stages) solves it faster than IPOPT, whose sparse linear algebra (MUMPS) is most
+of a hop's cost at this size; IPOPT is the fallback when fatrop fails (on the same NLP), and its
+verdict is what an infeasible hop reports. IPOPT chosen alone solves the compact form of the same
+collocation (no end-state variables: 6K variables and equalities fewer). The solvers are built
+once per problem structure and reused for every hop.
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tet
 # Rounding of the tether's slack/taut switch for the solvers (metres of stretch); the plant is exact.
 TETHER_SMOOTHING_M = 0.005
 SOLVERS = ("fatrop", "ipopt")
-# Per stage k < K: x_k (6), T_k (3), v_k (6, the state at the interval's end); then x_K.
-STAGE_SIZE = 15
+# Per stage k < K: x_k (6), T_k (3), and for fatrop v_k (6, the state at the interval's end); then x_K.
+STAGE_SIZE = {"fatrop": 15, "ipopt": 9}
 
 
 class HopInfeasible(RuntimeError):
@@ -164,10 +165,14 @@ class HopOptimizer:
             upper.extend([high] * expression.shape[0])
             return expression.shape[0]
 
+        # fatrop needs each stage's dynamics explicit (x_{k+1} = v_k, the implicit Hermite-Simpson step on
+        # v_k a path constraint); IPOPT alone gets the compact form, 6K variables and equalities fewer.
+        stagewise = self.solver == "fatrop"
         for k in range(K):
-            decision += [states[k], thrusts[k], ends[k]]
-            add(states[k + 1] - ends[k], 0, 0)  # the stage's dynamics, first (what fatrop expects)
-            left, right = states[k], ends[k]
+            decision += [states[k], thrusts[k], ends[k]] if stagewise else [states[k], thrusts[k]]
+            if stagewise:
+                add(states[k + 1] - ends[k], 0, 0)  # the stage's dynamics, first (what fatrop expects)
+            left, right = states[k], ends[k] if stagewise else states[k + 1]
             f_left, f_right = ode(left, thrusts[k], node), ode(right, thrusts[k], node)
             middle = 0.5 * (left + right) + h / 8 * (f_left - f_right)
             count = add(right - left - h / 6 * (f_left + 4 * ode(middle, thrusts[k], node) + f_right), 0, 0)
@@ -199,20 +204,21 @@ class HopOptimizer:
         velocity = np.gradient(path, self._times, axis=0)
         states = np.hstack([path, velocity])
         hover = -self.constants.robot_mass * self.constants.gravity_vector
-        stages = np.hstack([states[:-1], np.tile(hover, (self.intervals, 1)), states[1:]])
-        return np.concatenate([stages.reshape(-1), states[-1]])
+        parts = [states[:-1], np.tile(hover, (self.intervals, 1))] + ([states[1:]] if self.solver == "fatrop" else [])
+        return np.concatenate([np.hstack(parts).reshape(-1), states[-1]])
 
     def _shifted_previous(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The previous hop moved so it starts and ends where this one must (a warm start)."""
-        K = self.intervals
+        K, size = self.intervals, STAGE_SIZE[self.solver]
         guess = self._previous["x"].copy()
-        stages = guess[: STAGE_SIZE * K].reshape(K, STAGE_SIZE)
-        old_start, old_target = stages[0, :3].copy(), guess[STAGE_SIZE * K:STAGE_SIZE * K + 3].copy()
+        stages = guess[: size * K].reshape(K, size)
+        old_start, old_target = stages[0, :3].copy(), guess[size * K:size * K + 3].copy()
         fractions = (self._times / self.duration)[:, None]
         shift = (1 - fractions) * (start - old_start) + fractions * (target - old_target)
         stages[:, 0:3] += shift[:-1]
-        stages[:, 9:12] += shift[1:]
-        guess[STAGE_SIZE * K:STAGE_SIZE * K + 3] += shift[-1]
+        if size == STAGE_SIZE["fatrop"]:
+            stages[:, 9:12] += shift[1:]
+        guess[size * K:size * K + 3] += shift[-1]
         return guess
 
     def solve(self, start, target, node, warm: bool = True) -> HopPlan:
@@ -250,9 +256,9 @@ class HopOptimizer:
         solution = np.asarray(result["x"]).ravel()
         self._previous = {"x": solution, "lam_g": np.asarray(result["lam_g"]).ravel(),
                           "lam_x": np.asarray(result["lam_x"]).ravel()}
-        K = self.intervals
-        stages = solution[: STAGE_SIZE * K].reshape(K, STAGE_SIZE)
-        states = np.vstack([stages[:, 0:6], solution[STAGE_SIZE * K:]])
+        K, size = self.intervals, STAGE_SIZE[self.solver]
+        stages = solution[: size * K].reshape(K, size)
+        states = np.vstack([stages[:, 0:6], solution[size * K:]])
         thrust = stages[:, 6:9].copy()
         peak = float(np.max(np.linalg.norm(thrust, axis=1)))
         if peak > self.thrust_max * (1 + 1e-6):

@@ -12,11 +12,13 @@ from sim_hil.model import PhysicalConstants
 CONSTANTS = PhysicalConstants.from_profile(profile_from_dict({}))
 
 
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
 @pytest.mark.parametrize("distance, duration", [(1.0, 1.5), (0.3, 1.0), (2.0, 3.0)])
-def test_free_point_mass_matches_the_analytic_minimum_effort(distance, duration):
+def test_free_point_mass_matches_the_analytic_minimum_effort(distance, duration, solver):
     optimizer = HopOptimizer(CONSTANTS, thrust_max=100.0, duration=duration, intervals=40, clearance=0.0,
-                             tether=False, native=False)
+                             tether=False, native=False, solver=solver)
     plan = optimizer.solve([0.0, 0.0, 0.0], [0.3 * distance, 0.954 * distance, 0.0], [0, 0, 0], warm=False)
+    assert plan.solver == solver
     expected = analytic_minimum_effort(distance * np.hypot(0.3, 0.954), duration, CONSTANTS.gravity,
                                        CONSTANTS.robot_mass)
     # Piecewise-constant thrust over 40 intervals costs a little more than the continuous optimum.
