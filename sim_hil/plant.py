@@ -67,13 +67,13 @@ class Plant:
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
-        # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, and
-        # each noise column's standard deviation ([imu 3, load 1, tension 1, ranges B, fix 3]).
-        imu_offset = self._imu_bias - self.constants.gravity_vector
-        noise_sigma = [sensors.imu_noise_m_s2] * 3 + [sensors.load_cell_noise_n, sensors.tension_noise_n] + \
-            [sensors.beacon_noise_m] * len(self._beacons) + [sensors.payload_fix_noise_m] * 3
-        self.dynamics.sensor_parameters[0] = np.concatenate([imu_offset.ravel(), self._beacons.ravel(), noise_sigma])
-        self._columns = self.dynamics.sensor_layout.reading_slices()
+        # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, the sigmas.
+        layout = self.dynamics.sensor_layout
+        self.dynamics.sensor_parameters[0] = layout.parameters(
+            self._imu_bias - self.constants.gravity_vector, self._beacons, imu_noise=sensors.imu_noise_m_s2,
+            load_noise=sensors.load_cell_noise_n, tension_noise=sensors.tension_noise_n,
+            beacon_noise=sensors.beacon_noise_m, fix_noise=sensors.payload_fix_noise_m)
+        self._columns = layout.reading_slices()
         self.frame = 0
         self.time_s = 0.0
         self.spines = [_Spines() for _ in range(self.robots)]

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
 from sim_hil.model import InputLayout, StateLayout
 
@@ -42,6 +43,12 @@ class SensorLayout:
     @property
     def parameter_size(self) -> int:
         return 3 * self.robots + 3 * self.beacons + self.noise_columns
+
+    def parameters(self, imu_offset: np.ndarray, beacons: np.ndarray, *, imu_noise: float, load_noise: float,
+                   tension_noise: float, beacon_noise: float, fix_noise: float) -> np.ndarray:
+        """The parameter vector: imu_offset (N x 3: bias - f_g), beacons (B x 3), one sigma per noise column."""
+        sigma = [imu_noise] * 3 + [load_noise, tension_noise] + [beacon_noise] * self.beacons + [fix_noise] * 3
+        return np.concatenate([np.ravel(imu_offset), np.ravel(beacons), sigma])
 
     def reading_slices(self) -> dict[str, slice]:
         b = self.beacons
