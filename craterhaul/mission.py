@@ -1,8 +1,10 @@
 """A whole mission in one process: the plant and every robot's flight software, in lockstep.
 
 The order of one frame is the SIL's: the plant publishes frame k's sensors; every robot steps
-on them with its peers' statuses from frame k-1 and answers; the plant advances with those
-answers. `run_mission` returns a `MissionResult` with the summary and the time histories.
+on them with its peers' statuses and answers; the plant advances with the answers that are due
+(those to frame k, or with a command delay of L frames those to frame k-L: `sim_hil.lockstep`), and
+their statuses travel with the next frame. `run_mission` returns a `MissionResult` with the summary
+and the time histories.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 from craterhaul.messages import RobotStatus
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
+from sim_hil.lockstep import CommandDelayLine
 from sim_hil.plant import Plant
 from sim_hil.statics import initial_robot_positions
 
@@ -102,6 +105,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
     frames = plant.sense_initial()
     statuses: dict[int, RobotStatus] = {}
     judge = MissionJudge(profile, plant.frame_period)
+    delay_line = CommandDelayLine(len(robots), profile.simulation.command_delay_frames)
     times, robot_positions, payload_positions, phis, holds, tensions, modes = [], [], [], [], [], [], []
     events: list[tuple[float, int, str, str]] = []
     frame_index = 0
@@ -113,8 +117,8 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
             new_statuses[robot.robot] = status
             for severity, text in robot.take_events():
                 events.append((frame.time_s, robot.robot, severity, text))
-        statuses = new_statuses
-        frames = plant.step(commands)
+        due_commands, statuses = delay_line.push(commands, new_statuses)
+        frames = plant.step(due_commands)
         if frame_index % record_every == 0:
             truth = plant.truth()
             times.append(truth.time_s)
@@ -123,7 +127,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
             phis.append(truth.payload_phi)
             holds.append(truth.hold)
             tensions.append(truth.tensions_n)
-            modes.append([s.mode for s in statuses.values()])
+            modes.append([s.mode for s in new_statuses.values()])
         if progress is not None and frame_index % 500 == 0:
             progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position)
         frame_index += 1

@@ -213,6 +213,10 @@ class HopSection:
 class SimulationSection:
     physics_rate_hz: float = param(1000.0, ge=100, le=100000, doc="fixed integrator step rate")
     fsw_rate_hz: float = param(50.0, gt=0, doc="flight software rate; must divide the physics rate")
+    command_delay_frames: int = param(
+        0, ge=0, le=4, doc="frames from the sensor frame a command answers to the frame it acts in: 0 acts "
+        "at once (ArduPilot-style lockstep), 1 is logical execution time (a command computed from frame k acts "
+        "over frame k+1, as on a robot whose outputs are written at the next tick); see docs/model.md")
 
 
 @dataclass(frozen=True)

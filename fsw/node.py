@@ -2,7 +2,8 @@
 
 Per lockstep frame: receive `RobotInput` (sensors and peers' status) from the plant, step the flight
 software, answer with `RobotOutput`, and send MAVLink telemetry down to the ground. A frame it has
-already answered (a resend) gets the same answer again and is never stepped twice. Liveliness tells
+already answered (a resend) gets the same answer again and is never stepped twice; with a command
+delay the plant keeps several frames in flight, so the last few answers are kept. Liveliness tells
 it when the ground or a peer is gone: then the executive holds.
 """
 
@@ -26,6 +27,8 @@ PLANT_SILENCE_S = 10.0
 # is the latency of each mission-protocol round trip.
 IDLE_POLL_S = 0.02
 GROUND_TOKEN_WAIT_S = 2.0
+# Answers kept for resends: more than the frames the plant keeps in flight (command delay + 1 <= 5).
+KEPT_ANSWERS = 8
 
 
 def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
@@ -52,7 +55,8 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
         control = bus.subscribe(topics.control())
         reply_key, down_key = topics.command(robot), topics.mavlink_down(robot)
         bus.announce()  # subscribers first: the plant takes our token as "ready"
-        last_frame, last_reply = -1, b""
+        last_frame = -1
+        answers: dict[int, bytes] = {}  # frame -> our answer, the last KEPT_ANSWERS frames
         seen_peers: set[int] = set()
         heard_at = time.monotonic()
         freeze_startup_objects()
@@ -81,7 +85,8 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             message = decode(RobotInput, payload_of(sample))
             frame = message.sensors
             if frame.frame <= last_frame:
-                bus.put(reply_key, last_reply)  # a resend: answer again, never step twice
+                if frame.frame in answers:
+                    bus.put(reply_key, answers[frame.frame])  # a resend: answer again, never step twice
                 continue
             peers = {status.robot: status for status in message.peers}
             seen_peers.update(peers)
@@ -92,8 +97,11 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             command, status = fsw.step(frame, peers, links_ok=links_ok, alive=alive)
             events = fsw.take_events()
             last_frame = frame.frame
-            last_reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
-            bus.put(reply_key, last_reply)
+            reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
+            answers[last_frame] = reply
+            if len(answers) > KEPT_ANSWERS:
+                del answers[min(answers)]
+            bus.put(reply_key, reply)
             for ack in link.after_step(frame):  # an operator hop's progress or final ACK
                 bus.put(down_key, ack)
             if events or link.endpoint.telemetry_due(frame.time_s):

@@ -1,7 +1,9 @@
 """The plant process: the pure `Plant` wrapped in a Zenoh node that steps the world in lockstep.
 
 Per frame k the plant sends every live robot its `RobotInput` (sensors of frame k and the peers'
-status from frame k-1) and the `PlantTruth`, then waits until every live robot has answered frame k.
+status from the answers it last applied) and the `PlantTruth`, then waits until every live robot has
+answered the frame that is due, and steps with those answers: frame k itself, or with a command delay
+of L frames frame k-L, so that L + 1 frames are in flight (`sim_hil.lockstep`).
 An answer for an older frame is a repeat and is counted and dropped; a robot that stays silent gets
 its frame again (counted as lost), and one whose liveliness token is gone leaves the team: its
 thrusters stop and its spines stay as they are. `--realtime` paces frames to the wall clock.
@@ -17,8 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.messages import ActuatorCommand, Control, RobotInput, RobotOutput, decode, encode
+from craterhaul.messages import Control, RobotInput, RobotOutput, RobotStatus, decode, encode
 from craterhaul.profile import Profile
+from sim_hil.lockstep import due_frame, idle_command
 from sim_hil.plant import Plant
 
 # How long the plant waits for a robot's answer before sending its frame again. The bus is lossless
@@ -62,14 +65,32 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         members = [i for i in range(team) if presence.alive(robot_role(i))]
         if len(members) < team:
             print(f"plant: starting without robots {sorted(set(range(team)) - set(members))}", file=sys.stderr)
-        statuses = {}
+        statuses: dict[int, RobotStatus] = {}
         frames = plant.sense_initial()
         sensor_keys = [topics.sensor(i) for i in range(team)]
         truth_key = topics.truth()
+        delay = profile.simulation.command_delay_frames
+        # The frames sent and not yet applied: what each robot was sent (kept for a resend), when, and
+        # the answers so far. With a command delay of L frames, L + 1 frames are in flight.
+        in_flight: dict[int, dict[int, bytes]] = {}
+        published_at: dict[int, float] = {}
+        answers_by_frame: dict[int, dict[int, RobotOutput]] = {}
+
+        def publish() -> None:
+            payloads = {}
+            for i in members:
+                peers = [statuses[j] for j in members if j != i and j in statuses]
+                payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
+                bus.put(sensor_keys[i], payloads[i])
+            in_flight[plant.frame], answers_by_frame[plant.frame] = payloads, {}
+            published_at[plant.frame] = time.perf_counter()
+            # The truth goes out while the robots think: it is off the lockstep's critical path.
+            bus.put(truth_key, encode(plant.truth()))
+
         wall_start = time.monotonic()
         loop_began = time.perf_counter()
         round_trips: list[float] = []
-        idle = [ActuatorCommand(robot=i, frame=0, thrust=[0.0, 0.0, 0.0]) for i in range(team)]
+        idle = [idle_command(i) for i in range(team)]
         freeze_startup_objects()
         time_limit_s = profile.mission.time_limit_s
         last_step_at = loop_began
@@ -81,37 +102,40 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 if sample is not None and decode(Control, payload_of(sample)).action == "stop":
                     stop.set()
                 continue
-            frame = plant.frame
-            frame_began = time.perf_counter()
-            # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
-            members = [i for i in range(team) if presence.alive(robot_role(i))]
-            counters.robots_lost = team - len(members)
-            for i in members:
-                peers = [statuses[j] for j in members if j != i and j in statuses]
-                bus.put(sensor_keys[i], encode(RobotInput(sensors=frames[i], peers=peers)))
-            # The truth goes out while the robots think: it is off the lockstep's critical path.
-            bus.put(truth_key, encode(plant.truth()))
+            if plant.frame not in in_flight:
+                # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
+                members = [i for i in range(team) if presence.alive(robot_role(i))]
+                counters.robots_lost = team - len(members)
+                publish()
+            due = due_frame(plant.frame, delay)
             answers: dict[int, RobotOutput] = {}
-            sent_at = time.monotonic()
-            while not stop.is_set() and set(members) - set(answers):
-                sample = replies.recv(timeout_s=0.05)
-                if sample is None:
-                    members = [i for i in members if presence.alive(robot_role(i))]  # only drops mid-frame
-                    if time.monotonic() - sent_at > RESEND_AFTER_S:
-                        for i in set(members) - set(answers):
-                            peers = [statuses[j] for j in members if j != i and j in statuses]
-                            bus.put(sensor_keys[i], encode(RobotInput(sensors=frames[i], peers=peers)))
-                            counters.lost_frames += 1
-                        sent_at = time.monotonic()
-                    continue
-                output = decode(RobotOutput, payload_of(sample))
-                if output.command.frame != frame or output.command.robot in answers:
-                    counters.repeated_replies += 1
-                    continue
-                answers[output.command.robot] = output
-            if stop.is_set():
-                break
-            round_trips.append(time.perf_counter() - frame_began)
+            if due >= 0:
+                answers = answers_by_frame[due]
+                # The robots this frame went to and that are still alive (a robot lost mid-frame drops out).
+                expected = set(in_flight[due])
+                waiting_since = time.monotonic()
+                while not stop.is_set() and expected - set(answers):
+                    sample = replies.recv(timeout_s=0.05)
+                    if sample is None:
+                        expected = {i for i in expected if presence.alive(robot_role(i))}
+                        if time.monotonic() - waiting_since > RESEND_AFTER_S:
+                            for i in expected - set(answers):  # every frame in flight it has not answered
+                                for frame, payloads in in_flight.items():
+                                    if i in payloads and i not in answers_by_frame[frame]:
+                                        bus.put(sensor_keys[i], payloads[i])
+                                        counters.lost_frames += 1
+                            waiting_since = time.monotonic()
+                        continue
+                    output = decode(RobotOutput, payload_of(sample))
+                    book = answers_by_frame.get(output.command.frame)
+                    if book is None or output.command.robot in book:
+                        counters.repeated_replies += 1  # an answer to a frame already applied, or twice
+                        continue
+                    book[output.command.robot] = output
+                if stop.is_set():
+                    break
+                round_trips.append(time.perf_counter() - published_at.pop(due))
+                del in_flight[due], answers_by_frame[due]
             for i, output in answers.items():
                 statuses[i] = output.status
             for i in set(statuses) - set(members):

@@ -44,6 +44,28 @@ def test_same_seed_same_mission(tmp_path):
         assert first[key] == second[key]
 
 
+def test_a_command_delay_holds_each_answer_back_by_its_frames():
+    from craterhaul.messages import ActuatorCommand, RobotStatus
+    from sim_hil.lockstep import CommandDelayLine
+
+    def answers(frame: int) -> tuple[list[ActuatorCommand], dict[int, RobotStatus]]:
+        commands = [ActuatorCommand(robot=i, frame=frame, thrust=[1.0 + frame, 0.0, 0.0], grip="release")
+                    for i in range(2)]
+        return commands, {i: RobotStatus(i, 0.02 * frame, "gripped", "ENGAGED", 0, [0, 0, 0], [0, 0, 0])
+                          for i in range(2)}
+
+    at_once = CommandDelayLine(2, 0)
+    for frame in range(3):
+        assert at_once.push(*answers(frame)) == answers(frame)
+    delayed = CommandDelayLine(2, 1)
+    commands, statuses = delayed.push(*answers(0))
+    # Before the first answer is due: no thrust, grips kept, no peers' statuses.
+    assert [c.thrust for c in commands] == [[0.0, 0.0, 0.0]] * 2 and {c.grip for c in commands} == {"keep"}
+    assert statuses == {}
+    for frame in range(1, 4):
+        assert delayed.push(*answers(frame)) == answers(frame - 1)
+
+
 BAD_PROFILES = [
     ("[robots]\nmass_kg = -1.0\n", "robots.mass_kg = -1.0: must be > 0"),
     ("[environment]\nslope_deg = 90\n", "environment.slope_deg = 90.0: must be >= 0 and < 90"),
@@ -52,6 +74,7 @@ BAD_PROFILES = [
     ("[robots]\nmass = 1.0\n", "robots.mass: unknown key"),
     ("[robots]\ncount = \"three\"\n", "robots.count = 'three': must be an integer"),
     ("[robots\n", "not valid TOML"),
+    ("[simulation]\ncommand_delay_frames = 7\n", "simulation.command_delay_frames = 7: must be >= 0 and <= 4"),
 ]
 
 

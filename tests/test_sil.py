@@ -74,6 +74,37 @@ def test_sil_climb_matches_the_in_process_run(tmp_path):
     assert all(summary.schemas[c.schema_id].encoding == "jsonschema" for c in summary.channels.values())
 
 
+def test_with_a_command_delay_the_sil_reproduces_the_in_process_run_exactly(tmp_path):
+    """Two frames in flight in the SIL, one delay line in process: the same world, to the bit."""
+    from craterhaul.mission import run_mission
+    from craterhaul.profile import load_profile
+
+    profile = _short_profile(tmp_path, time_limit_s="12.0", command_delay_frames="1")
+    assert load_profile(profile).simulation.command_delay_frames == 1
+    in_process = run_mission(load_profile(profile), record_every=10)
+    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / "sil"), "--quiet"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stdout + result.stderr  # the time limit ends it
+    truths = {}
+    with open(tmp_path / "sil" / "run.mcap", "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            if channel.topic == "truth":
+                truth = json.loads(message.data)
+                truths[truth["frame"]] = truth
+    compared = 0
+    for time_s, payload, robots in zip(in_process.times, in_process.payload_positions,
+                                       in_process.robot_positions, strict=True):
+        frame = round(time_s / 0.02)
+        if frame in truths:
+            assert truths[frame]["payload_position"] == payload.tolist(), frame
+            assert truths[frame]["robot_positions"] == robots.tolist(), frame
+            compared += 1
+    assert compared >= 55
+    plant_log = (tmp_path / "sil" / "logs" / "plant.log").read_text()
+    stats = json.loads(next(line for line in plant_log.splitlines() if line.startswith("plant-stats "))[12:])
+    assert stats["lost_frames"] == 0 and stats["repeated_replies"] == 0
+
+
 def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path):
     profile = _short_profile(tmp_path, time_limit_s="12.0")
     runs = []
