@@ -8,6 +8,7 @@ its own figures.
 
     .venv/bin/python bench/bench_lockstep_floor.py                 # N = 3 and N = 12
     .venv/bin/python bench/bench_lockstep_floor.py --robots 3 --receive block poll timed
+    .venv/bin/python bench/bench_lockstep_floor.py --robots 3 --depth 1 2   # two frames in flight
 """
 
 from __future__ import annotations
@@ -104,9 +105,11 @@ def measure_floor(
     lowlatency: bool = True,
     warmup_steps: int = 200,
     lease_ms: int = 1000,
+    depth: int = 1,
 ) -> dict:
     """Run the floor in fresh processes and return its figures (steps/s per repeat and median, round
-    trip median and p99 in microseconds, the machine)."""
+    trip median and p99 in microseconds, the machine). depth: frames kept in flight (1 is strict
+    lockstep; 2 is the SIL with a command delay of one frame), where the "round trip" is a step's time."""
     if receive_mode not in RECEIVE_MODES:
         raise ValueError(f"receive_mode must be one of {RECEIVE_MODES}")
     port = free_port()
@@ -140,22 +143,32 @@ def measure_floor(
             ):
                 raise RuntimeError(f"robots not up after {STARTUP_TIMEOUT_S} s: alive {sorted(presence.roles())}")
             padding = b"s" * (FRAME_BYTES - 12)
-            frame_number = 0
+            published = 0
+            answered: dict[int, int] = {}  # frame -> replies so far, for the frames in flight
 
-            def step() -> None:
-                nonlocal frame_number
-                frame_number += 1
-                frame = f"{frame_number:012d}".encode() + padding
+            def publish() -> None:
+                nonlocal published
+                published += 1
+                answered[published] = 0
+                frame = f"{published:012d}".encode() + padding
                 for key in sensor_keys:
                     bus.put(key, frame)
-                for _ in range(robots):
+
+            def step() -> None:
+                """Keep `depth` frames in flight; a step ends when the oldest is answered by every robot."""
+                while len(answered) < depth:
+                    publish()
+                oldest = min(answered)
+                while answered[oldest] < robots:
                     sample = receive(replies, receive_mode)
                     if sample is None:
                         raise RuntimeError(
-                            f"no reply to frame {frame_number} within {STEP_TIMEOUT_S} s; roles that left: {left}"
-                        )
-                    if int(payload_of(sample)[:12]) != frame_number:
-                        raise RuntimeError(f"reply to another frame during frame {frame_number}")
+                            f"no reply to frame {oldest} within {STEP_TIMEOUT_S} s; roles that left: {left}")
+                    frame = int(payload_of(sample)[:12])
+                    if frame not in answered:
+                        raise RuntimeError(f"reply to frame {frame}, not in flight, during frame {oldest}")
+                    answered[frame] += 1
+                del answered[oldest]
 
             for _ in range(warmup_steps):
                 step()
@@ -182,6 +195,7 @@ def measure_floor(
         "steps": steps,
         "repeats": repeats,
         "receive": receive_mode,
+        "depth": depth,
         "transport": "lowlatency" if lowlatency else "default",
         "frame_bytes": FRAME_BYTES,
         "steps_per_s": statistics.median(rates),
@@ -200,6 +214,8 @@ def main() -> None:
     parser.add_argument("--receive", nargs="+", default=["timed"], choices=RECEIVE_MODES)
     parser.add_argument("--transport", nargs="+", default=["lowlatency"], choices=("lowlatency", "default"))
     parser.add_argument("--lease-ms", type=int, default=1000, help="Zenoh link lease (the SIL uses 1000)")
+    parser.add_argument("--depth", type=int, nargs="+", default=[1],
+                        help="frames in flight: 1 strict lockstep, 2 with a command delay of one frame")
     parser.add_argument("--json", action="store_true", help="print one JSON object per run")
     parser.add_argument("--as-robot", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -213,10 +229,9 @@ def main() -> None:
     printed_machine = False
     for transport in args.transport:
         for mode in args.receive:
-            for robots in args.robots:
-                result = measure_floor(
-                    robots, args.steps, args.repeats, mode, transport == "lowlatency", lease_ms=args.lease_ms
-                )
+            for robots, depth in [(r, d) for r in args.robots for d in args.depth]:
+                result = measure_floor(robots, args.steps, args.repeats, mode, transport == "lowlatency",
+                                       lease_ms=args.lease_ms, depth=depth)
                 if args.json:
                     print(json.dumps(result), flush=True)
                     continue
@@ -226,7 +241,7 @@ def main() -> None:
                     printed_machine = True
                 each = ", ".join(f"{rate:.0f}" for rate in result["steps_per_s_all"])
                 print(
-                    f"plant + {robots:2d} robots  {transport:10s} {mode:5s}  "
+                    f"plant + {robots:2d} robots  {transport:10s} {mode:5s} depth {depth}  "
                     f"{result['steps_per_s']:7.0f} steps/s (repeats {each})  round trip median "
                     f"{result['round_trip_median_us']:6.0f} us  p99 {result['round_trip_p99_us']:6.0f} us",
                     flush=True,

@@ -1,9 +1,10 @@
 """Issue 4's speed figures: the lockstep SIL against the bare Zenoh lockstep floor, in one call.
 
 Runs `craterhaul sil` for real (plant, N robot processes, ground station recording run.mcap) at
-100 Hz flight software and 1 kHz physics, reads the plant's lockstep statistics, then measures the
-bare floor with the same robot count (`bench_lockstep_floor.measure_floor`), and prints our rate as
-a fraction of it. Then the same with 12 robots.
+100 Hz flight software and 1 kHz physics, with each command delay asked for (0: strict lockstep;
+1: a command acts one frame later, two frames in flight), reads the plant's lockstep statistics, then
+measures the bare floor with the same robot count and frames in flight
+(`bench_lockstep_floor.measure_floor`). Then the same with 12 robots.
 
 Run: .venv/bin/python bench/bench_sil.py [--sim-seconds 60]
 """
@@ -30,17 +31,18 @@ from craterhaul.profile import dump_toml, load_profile, profile_to_dict  # noqa:
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def sil_run(robots: int, sim_seconds: float, workdir: Path) -> dict:
+def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0) -> dict:
     data = profile_to_dict(load_profile(ROOT / "mission_profiles" / "climb_up_15deg.toml"))
     data["simulation"]["fsw_rate_hz"] = 100.0
+    data["simulation"]["command_delay_frames"] = delay
     data["mission"]["time_limit_s"] = sim_seconds
     data["mission"]["name"] = f"bench_sil_{robots}"
     data["robots"]["count"] = robots
     if robots != 3:
         data["robots"]["attach_angles_deg"] = [float(a) for a in np.linspace(40.0, 140.0, robots)]
-    profile = workdir / f"bench_{robots}.toml"
+    profile = workdir / f"bench_{robots}_{delay}.toml"
     profile.write_text(dump_toml(data))
-    out = workdir / f"out_{robots}"
+    out = workdir / f"out_{robots}_{delay}"
     subprocess.run([sys.executable, "-m", "craterhaul.cli", "sil", str(profile), "--out", str(out), "--quiet"],
                    capture_output=True, text=True, timeout=1800)
     for line in (out / "logs" / "plant.log").read_text().splitlines():
@@ -55,21 +57,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sim-seconds", type=float, default=60.0)
     parser.add_argument("--robots", type=int, nargs="*", default=[3, 12])
+    parser.add_argument("--delays", type=int, nargs="*", default=[0, 1],
+                        help="simulation.command_delay_frames to run (1 keeps two frames in flight)")
     args = parser.parse_args()
     print(f"machine: {machine_description()}")
     with tempfile.TemporaryDirectory() as scratch:
         for robots in args.robots:
-            ours = sil_run(robots, args.sim_seconds, Path(scratch))
-            floor = measure_floor(robots=robots, steps=2000, repeats=3)
-            fraction = ours["frames_per_s"] / floor["steps_per_s"]
-            print(f"{robots} robots, 100 Hz flight software, 1 kHz physics, ground recording: "
-                  f"{ours['frames_per_s']:,.0f} lockstep frames/s = {ours['realtime_factor']:.1f}x real time; "
-                  f"round trip per frame median {ours['round_trip_median_us']:.0f} us, "
-                  f"p99 {ours['round_trip_p99_us']:.0f} us; lost {ours['lost_frames']}, "
-                  f"repeated {ours['repeated_replies']}")
-            print(f"   bare Zenoh floor, 1 + {robots} processes: {floor['steps_per_s']:,.0f} steps/s "
-                  f"(round trip median {floor['round_trip_median_us']:.0f} us, p99 {floor['round_trip_p99_us']:.0f} us)"
-                  f" -> ours is {fraction:.2f} of the floor")
+            for delay in args.delays:
+                ours = sil_run(robots, args.sim_seconds, Path(scratch), delay)
+                print(f"{robots} robots, 100 Hz flight software, 1 kHz physics, ground recording, command delay "
+                      f"{delay}: {ours['frames_per_s']:,.0f} lockstep frames/s = {ours['realtime_factor']:.1f}x "
+                      f"real time; round trip per frame median {ours['round_trip_median_us']:.0f} us, "
+                      f"p99 {ours['round_trip_p99_us']:.0f} us; lost {ours['lost_frames']}, "
+                      f"repeated {ours['repeated_replies']}", flush=True)
+            # The floors after our runs, in the same call: strict lockstep, and with the frames in flight
+            # that a command delay gives (delay + 1).
+            for depth in sorted({1, *(delay + 1 for delay in args.delays)}):
+                floor = measure_floor(robots=robots, steps=2000, repeats=3, depth=depth)
+                print(f"   bare Zenoh floor, 1 + {robots} processes, {depth} frame{'s' if depth > 1 else ''} in "
+                      f"flight: {floor['steps_per_s']:,.0f} steps/s (step median {floor['round_trip_median_us']:.0f}"
+                      f" us, p99 {floor['round_trip_p99_us']:.0f} us)", flush=True)
 
 
 if __name__ == "__main__":
