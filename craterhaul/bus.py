@@ -90,9 +90,25 @@ class Topics:
     def alive_all(self) -> str:
         return f"{self.root}/alive/**"
 
+    def lockstep_log(self) -> str:
+        """Plant -> recorder: the lockstep's own traffic (`lockstep_keys`) in batches, as the plant sent and
+        received it (`messages.pack_records`)."""
+        return f"{self.root}/log/lockstep"
+
     def everything(self) -> str:
-        """The recorder's wildcard: every data key of the mission."""
+        """Every data key of the mission (a monitor's wildcard)."""
         return f"{self.root}/**"
+
+    def lockstep_keys(self) -> list[str]:
+        """The per-frame traffic the recorder takes from the plant's lockstep log, not from the bus."""
+        return [self.sensor("*"), self.command("*"), self.truth()]
+
+    def recorded(self) -> list[str]:
+        """What the recorder subscribes to: every data key but `lockstep_keys`, whose messages reach it in
+        the lockstep log. Listening to them as well cost the SIL a fifth of its frame rate: each frame's
+        four puts would reach two processes, and the recorder would wake for each."""
+        return [f"{self.root}/mavlink/**", self.status("*"), self.goal(), self.control(), self.event(),
+                self.lockstep_log()]
 
     def role_of(self, alive_key: str) -> str | None:
         """The role named by a liveliness key, or None if the key is not one of this mission's."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import struct
 import types
 import typing
 from dataclasses import dataclass, field
@@ -90,8 +91,9 @@ class PlantTruth:
 class RobotInput:
     """Plant -> robot, once per lockstep frame: the robot's sensors and its peers' status.
 
-    In SIL the plant also stands in for the team's radio: each robot's status from frame k-1 reaches
-    its peers with frame k, exactly as in the in-process run, so both give the same results.
+    In SIL the plant also stands in for the team's radio: the statuses of the answers it applied last
+    (frame k-1, or k-1-L with a command delay of L frames) reach the peers with frame k, exactly as in
+    the in-process run, so both give the same results.
     """
 
     sensors: SensorFrame
@@ -122,6 +124,43 @@ class TeamGoal:
 
     payload_goal: list[float]
     plan: list[list[float]] | None = field(default=None)
+
+
+# One record of a lockstep log: log time (ns), key length, payload length; then the key and the payload.
+_RECORD_HEAD = struct.Struct("<qHI")
+
+
+def pack_records(records: list[tuple[str, bytes, int]]) -> bytes:
+    """A lockstep log batch: (bus key, payload, log time ns) records, each payload kept byte for byte.
+
+    The plant sends these to the recorder instead of the recorder listening to every lockstep message
+    (docs/architecture.md): one sample per batch in place of several per frame.
+    """
+    parts = []
+    for key, payload, time_ns in records:
+        name = key.encode()
+        parts += (_RECORD_HEAD.pack(time_ns, len(name), len(payload)), name, payload)
+    return b"".join(parts)
+
+
+def unpack_records(batch: bytes) -> list[tuple[str, bytes, int]]:
+    """The records of `pack_records`; ValueError naming the byte offset for a torn or foreign batch."""
+    records, at, size = [], 0, len(batch)
+    while at < size:
+        if at + _RECORD_HEAD.size > size:
+            raise ValueError(f"lockstep log: record header cut off at byte {at} of {size}")
+        time_ns, name_length, payload_length = _RECORD_HEAD.unpack_from(batch, at)
+        start = at + _RECORD_HEAD.size
+        end = start + name_length + payload_length
+        if end > size:
+            raise ValueError(f"lockstep log: record at byte {at} runs past the end ({end} > {size})")
+        try:
+            key = batch[start:start + name_length].decode()
+        except UnicodeDecodeError:
+            raise ValueError(f"lockstep log: record at byte {at} has a key that is not UTF-8") from None
+        records.append((key, batch[start + name_length:end], time_ns))
+        at = end
+    return records
 
 
 def to_dict(message: Any) -> Any:

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.messages import Control, PlantTruth, RobotOutput, decode, encode
+from craterhaul.bus import Bus, BusConfig, Topics, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
+from craterhaul.messages import Control, PlantTruth, RobotOutput, decode, encode, unpack_records
 from craterhaul.mission import MissionJudge, summarise
 from craterhaul.output import table, write_json
 from craterhaul.profile import Profile
@@ -108,30 +108,47 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     began = time.monotonic()
     loss_reports: list[str] = []
 
+    log_key = Topics(config.mission).lockstep_log()
+    bad_logs: list[str] = []
+
     def on_sample(sample) -> None:
         # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
-        # lockstep publishers); the main loop records and decodes.
+        # publishers); the main loop records and decodes.
         key = str(sample.key_expr)
         payload = payload_of(sample)
         inbox.append((key, payload, time.time_ns()))
-        if console is not None:
+        if key == log_key:
+            view.new_truth.set()  # the plant's lockstep log: truths, and the robots' answers
+        elif console is not None:
             console.feed(key, payload)
-        if key.endswith("/truth"):
-            view.new_truth.set()
+
+    def take(key: str, payload: bytes, log_time_ns: int) -> None:
+        recorder.record(key, payload, log_time_ns)
+        if "/command/" in key:
+            output = decode(RobotOutput, payload)
+            view.statuses[output.status.robot] = output.status
+            for severity, text in output.events:
+                view.events.append((output.status.time_s, output.status.robot, severity, text))
+        elif key.endswith("/truth"):
+            truth = decode(PlantTruth, payload)
+            view.truth = truth
+            view.truths.append(truth)
 
     def drain() -> None:
         while inbox:
             key, payload, received_ns = inbox.popleft()
-            recorder.record(key, payload, received_ns)
-            if "/command/" in key:
-                output = decode(RobotOutput, payload)
-                view.statuses[output.status.robot] = output.status
-                for severity, text in output.events:
-                    view.events.append((output.status.time_s, output.status.robot, severity, text))
-            elif key.endswith("/truth"):
-                truth = decode(PlantTruth, payload)
-                view.truth = truth
-                view.truths.append(truth)
+            if key != log_key:
+                take(key, payload, received_ns)
+                continue
+            try:
+                records = unpack_records(payload)
+            except ValueError as error:  # not our plant's: say so once, keep the run
+                if not bad_logs:
+                    print(f"ground: {error}; batch dropped", file=sys.stderr, flush=True)
+                bad_logs.append(str(error))
+                continue
+            for record in records:
+                take(*record)
 
     stop_sent = threading.Event()
 
@@ -156,7 +173,8 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         topics = bus.topics
         console = BusConsole(bus, TeamConsole(team, signing_key, system_id=profile.mavlink.ground_system_id,
                                               component_id=GROUND_COMPONENT), subscribe=False)
-        bus.subscribe_callback(topics.everything(), on_sample)
+        for key in topics.recorded():  # the lockstep's own traffic comes in the plant's log
+            bus.subscribe_callback(key, on_sample)
         if mavlink_out:
             from ground.bridge import MavlinkBridge
 
@@ -261,6 +279,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                                          for level in sorted({e[2] for e in events})}
         summary["payload_y_at_loss"] = payload_at_loss
         summary["payload_lowest_y_after_loss"] = lowest_after_loss
+        summary["lockstep_log_batches_dropped"] = len(bad_logs)
         console.pump()
         mavlink_report["robots"] = {str(v.robot): {"mode": v.mode, "counters": v.counters,
                                                    "frames": sum(v.received.values())}

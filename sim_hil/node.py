@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.messages import Control, RobotInput, RobotOutput, RobotStatus, decode, encode
+from craterhaul.messages import Control, RobotInput, RobotOutput, RobotStatus, decode, encode, pack_records
 from craterhaul.profile import Profile
 from sim_hil.lockstep import due_frame, idle_command
 from sim_hil.plant import Plant
@@ -29,6 +29,10 @@ from sim_hil.plant import Plant
 # a robot starved of CPU on a loaded machine is not mistaken for a lost frame.
 RESEND_AFTER_S = 2.0
 START_TIMEOUT_S = 60.0
+# The lockstep log goes to the recorder every this many frames, or sooner once this much wall time has
+# passed (a paced run), so a killed run loses at most a fraction of a second of it.
+LOG_EVERY_FRAMES = 10
+LOG_EVERY_S = 0.05
 
 
 @dataclass
@@ -37,6 +41,32 @@ class LockstepCounters:
     repeated_replies: int = 0
     lost_frames: int = 0
     robots_lost: int = 0
+
+
+class LockstepLog:
+    """The plant's copy of the lockstep traffic (every sensor frame sent, answer received and truth), for
+    the recorder, in batches on `Topics.lockstep_log`: the recorder then wakes once a batch instead of
+    for every message, and no lockstep put has to reach a second process."""
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus, self._key = bus, bus.topics.lockstep_log()
+        self._records: list[tuple[str, bytes, int]] = []
+        self._frames = 0
+        self._sent_at = time.monotonic()
+
+    def add(self, key: str, payload: bytes) -> None:
+        self._records.append((key, payload, time.time_ns()))
+
+    def frame_done(self) -> None:
+        self._frames += 1
+        if self._frames >= LOG_EVERY_FRAMES or time.monotonic() - self._sent_at >= LOG_EVERY_S:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._records:
+            self._bus.put(self._key, pack_records(self._records))
+            self._records = []
+        self._frames, self._sent_at = 0, time.monotonic()
 
 
 def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) -> int:
@@ -75,6 +105,13 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         in_flight: dict[int, dict[int, bytes]] = {}
         published_at: dict[int, float] = {}
         answers_by_frame: dict[int, dict[int, RobotOutput]] = {}
+        log = LockstepLog(bus)
+
+        def put_truth() -> None:
+            truth = encode(plant.truth())
+            log.add(truth_key, truth)
+            if bus.has_subscribers(truth_key):  # a live monitor (the recorder reads the log)
+                bus.put(truth_key, truth)
 
         def publish() -> None:
             payloads = {}
@@ -82,10 +119,12 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 peers = [statuses[j] for j in members if j != i and j in statuses]
                 payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
                 bus.put(sensor_keys[i], payloads[i])
+                log.add(sensor_keys[i], payloads[i])
             in_flight[plant.frame], answers_by_frame[plant.frame] = payloads, {}
             published_at[plant.frame] = time.perf_counter()
-            # The truth goes out while the robots think: it is off the lockstep's critical path.
-            bus.put(truth_key, encode(plant.truth()))
+            # The truth is logged while the robots think: it is off the lockstep's critical path.
+            put_truth()
+            log.frame_done()
 
         wall_start = time.monotonic()
         loop_began = time.perf_counter()
@@ -98,6 +137,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             if plant.time_s >= time_limit_s + plant.frame_period:
                 # The ground ends the mission at its time limit; a ground behind on a loaded machine
                 # must not let the world run on past it: hold here until its stop comes.
+                log.flush()
                 sample = control.recv(timeout_s=0.1)
                 if sample is not None and decode(Control, payload_of(sample)).action == "stop":
                     stop.set()
@@ -123,10 +163,13 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                                 for frame, payloads in in_flight.items():
                                     if i in payloads and i not in answers_by_frame[frame]:
                                         bus.put(sensor_keys[i], payloads[i])
+                                        log.add(sensor_keys[i], payloads[i])
                                         counters.lost_frames += 1
                             waiting_since = time.monotonic()
                         continue
-                    output = decode(RobotOutput, payload_of(sample))
+                    payload = payload_of(sample)
+                    log.add(str(sample.key_expr), payload)
+                    output = decode(RobotOutput, payload)
                     book = answers_by_frame.get(output.command.frame)
                     if book is None or output.command.robot in book:
                         counters.repeated_replies += 1  # an answer to a frame already applied, or twice
@@ -151,7 +194,8 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 ahead = wall_start + plant.time_s - time.monotonic()
                 if ahead > 0:
                     time.sleep(ahead)
-        bus.put(truth_key, encode(plant.truth()))
+        put_truth()
+        log.flush()
         elapsed = last_step_at - loop_began  # the stepping only, not a hold at the time limit
         stats = {"frames": counters.frames, "wall_s": elapsed, "sim_s": plant.time_s,
                  "frames_per_s": counters.frames / elapsed if elapsed > 0 else 0.0,

@@ -116,6 +116,36 @@ def test_topics_are_the_documented_keys() -> None:
         topics.alive("robot/*")
 
 
+def test_the_recorder_hears_every_data_key_once_and_the_lockstep_through_the_plants_log() -> None:
+    import zenoh
+
+    topics = Topics("m1")
+    data_keys = [topics.sensor(0), topics.command(1), topics.status(2), topics.truth(), topics.mavlink_up(0),
+                 topics.mavlink_down(1), topics.goal(), topics.control(), topics.event(), topics.lockstep_log()]
+
+    def heard(key: str, expressions: list[str]) -> int:
+        return sum(zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(e)) for e in expressions)
+
+    for key in data_keys:
+        in_log = heard(key, topics.lockstep_keys())
+        assert in_log + heard(key, topics.recorded()) == 1, key
+    assert heard(topics.alive("plant"), topics.recorded()) == 0  # presence is liveliness, not data
+
+
+def test_a_lockstep_log_batch_keeps_each_payload_and_a_torn_one_is_named() -> None:
+    from craterhaul.messages import pack_records, unpack_records
+
+    records = [("craterhaul/m1/sensor/0", b'{"a":1}', 1_700_000_000_123_456_789),
+               ("craterhaul/m1/command/0", b"", 5), ("craterhaul/m1/truth", bytes(range(256)), 0)]
+    batch = pack_records(records)
+    assert unpack_records(batch) == records
+    assert unpack_records(b"") == []
+    with pytest.raises(ValueError, match="runs past the end"):
+        unpack_records(batch[:-1])
+    with pytest.raises(ValueError, match="header cut off at byte 0"):
+        unpack_records(b"\x01\x02")
+
+
 def test_config_roles_plant_listens_others_connect() -> None:
     plant = BusConfig.for_process("plant", 7500, "m")
     robot = BusConfig.for_process("robot/1", 7500, "m")
