@@ -105,8 +105,8 @@ class Topics:
 
     def recorded(self) -> list[str]:
         """What the recorder subscribes to: every data key but `lockstep_keys`, whose messages reach it in
-        the lockstep log. Listening to them as well cost the SIL a fifth of its frame rate: each frame's
-        four puts would reach two processes, and the recorder would wake for each."""
+        the lockstep log: otherwise each frame's four lockstep puts reach two processes each, and the
+        recorder wakes for every one of them."""
         return [f"{self.root}/mavlink/**", self.status("*"), self.goal(), self.control(), self.event(),
                 self.lockstep_log()]
 
