@@ -63,8 +63,10 @@ def main() -> None:
     print(f"machine: {machine_description()}")
     with tempfile.TemporaryDirectory() as scratch:
         for robots in args.robots:
+            rates = {}
             for delay in args.delays:
                 ours = sil_run(robots, args.sim_seconds, Path(scratch), delay)
+                rates[delay] = ours["frames_per_s"]
                 print(f"{robots} robots, 100 Hz flight software, 1 kHz physics, ground recording, command delay "
                       f"{delay}: {ours['frames_per_s']:,.0f} lockstep frames/s = {ours['realtime_factor']:.1f}x "
                       f"real time; round trip per frame median {ours['round_trip_median_us']:.0f} us, "
@@ -72,12 +74,16 @@ def main() -> None:
                       f"repeated {ours['repeated_replies']}", flush=True)
             # The floors after our runs, in the same call: strict lockstep, and with the frames in flight
             # that a command delay gives (delay + 1).
+            floors = {}
             for depth in sorted({1, *(delay + 1 for delay in args.delays)}):
                 floor = measure_floor(robots=robots, steps=2000, repeats=3, depth=depth)
+                floors[depth] = floor["steps_per_s"]
                 print(f"   bare Zenoh floor, 1 + {robots} processes, {depth} frame{'s' if depth > 1 else ''} in "
                       f"flight: {floor['steps_per_s']:,.0f} steps/s (step median {floor['round_trip_median_us']:.0f}"
                       f" us, p99 {floor['round_trip_p99_us']:.0f} us)", flush=True)
-
+            for delay, rate in rates.items():
+                print(f"   command delay {delay}: ours is {rate / floors[delay + 1]:.2f} of the floor with as many "
+                      f"frames in flight ({rate / floors[1]:.2f} of the strict floor)")
 
 if __name__ == "__main__":
     main()
