@@ -127,9 +127,11 @@ def _start(arguments: list[str], log: Path) -> subprocess.Popen:
                             stdin=subprocess.DEVNULL)
 
 
-def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp_path):
-    profile = PROFILES / "climb_up_15deg.toml"
-    port, key = free_port(), f"kill{os.getpid()}"
+@pytest.mark.parametrize("delay", [0, 1])
+def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp_path, delay):
+    # With a command delay the plant has two frames in flight when the robot dies.
+    profile = _short_profile(tmp_path, command_delay_frames=str(delay))
+    port, key = free_port(), f"kill{os.getpid()}_{delay}"
     common = ["--port", str(port), "--mission-key", key]
     processes = {"plant": _start(["plant", str(profile), *common], tmp_path / "plant.log")}
     for robot in range(3):
