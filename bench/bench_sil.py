@@ -76,7 +76,11 @@ def main() -> None:
             # that a command delay gives (delay + 1).
             floors = {}
             for depth in sorted({1, *(delay + 1 for delay in args.delays)}):
-                floor = measure_floor(robots=robots, steps=2000, repeats=3, depth=depth)
+                try:
+                    floor = measure_floor(robots=robots, steps=2000, repeats=3, depth=depth)
+                except RuntimeError as error:  # a robot not up in 30 s on a loaded machine: once more
+                    print(f"   (floor run failed: {error}; running it again)", flush=True)
+                    floor = measure_floor(robots=robots, steps=2000, repeats=3, depth=depth)
                 floors[depth] = floor["steps_per_s"]
                 print(f"   bare Zenoh floor, 1 + {robots} processes, {depth} frame{'s' if depth > 1 else ''} in "
                       f"flight: {floor['steps_per_s']:,.0f} steps/s (step median {floor['round_trip_median_us']:.0f}"
