@@ -289,6 +289,8 @@ def test_every_command_is_answered_exactly_once(tmp_path):
             results = {c: link.console.command_result(0, c) for c, _ in sent}
             assert results[Command.RELEASE] == Result.DENIED and results[31199] == Result.UNSUPPORTED
             assert results[Command.RUN_PLAN] == Result.DENIED and results[Command.HOLD] == Result.ACCEPTED
+            # A torn batch on the lockstep log's key (not our plant's): one line from the ground, the run goes on.
+            bus.put(bus.topics.lockstep_log(), b"\x01\x02")
         listed = _gcs(out, "params", "0")
         assert listed.returncode == 0 and {"HOP_SETTLE_S", "HOP_ATTEMPTS", "ROBOT_ID"} <= set(listed.stdout.split())
         changed = _gcs(out, "params", "1", "hop_settle_s", "0.5")
@@ -298,6 +300,8 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     finally:
         output = _stop(sil)
     assert "NOT signed" in output  # an unsigned profile says so
+    assert output.count("ground: lockstep log: record header cut off at byte 0 of 2; batch dropped") == 1
+    assert json.loads((out / "summary.json").read_text())["lockstep_log_batches_dropped"] == 1
 
 
 def _free_udp_port() -> int:
