@@ -89,5 +89,6 @@ def main() -> None:
                 print(f"   command delay {delay}: ours is {rate / floors[delay + 1]:.2f} of the floor with as many "
                       f"frames in flight ({rate / floors[1]:.2f} of the strict floor)")
 
+
 if __name__ == "__main__":
     main()

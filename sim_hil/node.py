@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +41,16 @@ class LockstepCounters:
     repeated_replies: int = 0
     lost_frames: int = 0
     robots_lost: int = 0
+
+
+@dataclass
+class FrameInFlight:
+    """A frame sent and not yet applied: what each robot was sent (kept for a resend), when, and the
+    answers so far."""
+
+    payloads: dict[int, bytes]
+    sent_at: float
+    answers: dict[int, RobotOutput] = field(default_factory=dict)
 
 
 class LockstepLog:
@@ -100,11 +110,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         sensor_keys = [topics.sensor(i) for i in range(team)]
         truth_key = topics.truth()
         delay = profile.simulation.command_delay_frames
-        # The frames sent and not yet applied: what each robot was sent (kept for a resend), when, and
-        # the answers so far. With a command delay of L frames, L + 1 frames are in flight.
-        in_flight: dict[int, dict[int, bytes]] = {}
-        published_at: dict[int, float] = {}
-        answers_by_frame: dict[int, dict[int, RobotOutput]] = {}
+        in_flight: dict[int, FrameInFlight] = {}  # with a command delay of L frames, L + 1 of them
         log = LockstepLog(bus)
 
         def put_truth() -> None:
@@ -120,8 +126,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
                 bus.put(sensor_keys[i], payloads[i])
                 log.add(sensor_keys[i], payloads[i])
-            in_flight[plant.frame], answers_by_frame[plant.frame] = payloads, {}
-            published_at[plant.frame] = time.perf_counter()
+            in_flight[plant.frame] = FrameInFlight(payloads, time.perf_counter())
             # The truth is logged while the robots think: it is off the lockstep's critical path.
             put_truth()
             log.frame_done()
@@ -150,9 +155,9 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             due = due_frame(plant.frame, delay)
             answers: dict[int, RobotOutput] = {}
             if due >= 0:
-                answers = answers_by_frame[due]
+                answers = in_flight[due].answers
                 # The robots this frame went to and that are still alive (a robot lost mid-frame drops out).
-                expected = set(in_flight[due])
+                expected = set(in_flight[due].payloads)
                 waiting_since = time.monotonic()
                 while not stop.is_set() and expected - set(answers):
                     sample = replies.recv(timeout_s=0.05)
@@ -160,25 +165,24 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                         expected = {i for i in expected if presence.alive(robot_role(i))}
                         if time.monotonic() - waiting_since > RESEND_AFTER_S:
                             for i in expected - set(answers):  # every frame in flight it has not answered
-                                for frame, payloads in in_flight.items():
-                                    if i in payloads and i not in answers_by_frame[frame]:
-                                        bus.put(sensor_keys[i], payloads[i])
-                                        log.add(sensor_keys[i], payloads[i])
+                                for sent in in_flight.values():
+                                    if i in sent.payloads and i not in sent.answers:
+                                        bus.put(sensor_keys[i], sent.payloads[i])
+                                        log.add(sensor_keys[i], sent.payloads[i])
                                         counters.lost_frames += 1
                             waiting_since = time.monotonic()
                         continue
                     payload = payload_of(sample)
                     log.add(str(sample.key_expr), payload)
                     output = decode(RobotOutput, payload)
-                    book = answers_by_frame.get(output.command.frame)
-                    if book is None or output.command.robot in book:
+                    sent = in_flight.get(output.command.frame)
+                    if sent is None or output.command.robot in sent.answers:
                         counters.repeated_replies += 1  # an answer to a frame already applied, or twice
                         continue
-                    book[output.command.robot] = output
+                    sent.answers[output.command.robot] = output
                 if stop.is_set():
                     break
-                round_trips.append(time.perf_counter() - published_at.pop(due))
-                del in_flight[due], answers_by_frame[due]
+                round_trips.append(time.perf_counter() - in_flight.pop(due).sent_at)
             for i, output in answers.items():
                 statuses[i] = output.status
             for i in set(statuses) - set(members):
