@@ -146,6 +146,22 @@ def test_a_lockstep_log_batch_keeps_each_payload_and_a_torn_one_is_named() -> No
         unpack_records(b"\x01\x02")
 
 
+def test_a_message_round_trips_exactly_and_a_malformed_one_names_its_field() -> None:
+    from craterhaul.messages import MessageError, RobotInput, RobotStatus
+
+    status = RobotStatus(robot=1, time_s=0.1 + 0.2, mode="GRIPPED", grip_state="ENGAGED", hops_done=2,
+                         position=[1.0 / 3.0, -2e-17, 5.0], position_sigma=[0.01, 0.02, 0.03])
+    frame = SensorFrame(robot=0, frame=7, time_s=0.07, imu_specific_force=[0.1, -1.62, 1e300],
+                        spine_load_n=3.25, tether_tension_n=0.0, tether_direction=[0.6, 0.8], contact=True)
+    message = RobotInput(sensors=frame, peers=[status])
+    assert decode(RobotInput, encode(message)) == message  # floats to the bit, nested dataclasses rebuilt
+    bad = encode(message).replace(b'"frame":7', b'"frame":"7"')
+    with pytest.raises(MessageError, match=r"RobotInput: Expected `int`, got `str` - at `\$.sensors.frame`"):
+        decode(RobotInput, bad)
+    with pytest.raises(MessageError, match="RobotInput"):
+        decode(RobotInput, b'{"sensors": {')
+
+
 def test_config_roles_plant_listens_others_connect() -> None:
     plant = BusConfig.for_process("plant", 7500, "m")
     robot = BusConfig.for_process("robot/1", 7500, "m")
