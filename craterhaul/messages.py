@@ -110,6 +110,11 @@ class RobotOutput:
     events: list[list[str]] = field(default_factory=list)  # [severity, text] since the last frame
 
 
+# How the JSON of a `RobotOutput` without events ends (events is its last field): a reader that only
+# wants events can skip decoding such an answer.
+NO_EVENTS_SUFFIX = b'"events":[]}'
+
+
 @dataclass
 class Control:
     """Ground -> everyone: `start` the mission, or `stop` it (with the reason and the result)."""

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, Topics, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.messages import Control, PlantTruth, RobotOutput, decode, encode, unpack_records
+from craterhaul.messages import NO_EVENTS_SUFFIX, Control, PlantTruth, RobotOutput, decode, encode, unpack_records
 from craterhaul.mission import MissionJudge, summarise
 from craterhaul.output import table, write_json
 from craterhaul.profile import Profile
@@ -123,16 +123,21 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
             console.feed(key, payload)
 
     def take(key: str, payload: bytes, log_time_ns: int) -> None:
-        recorder.record(key, payload, log_time_ns)
-        if "/command/" in key:
-            output = decode(RobotOutput, payload)
-            view.statuses[output.status.robot] = output.status
-            for severity, text in output.events:
-                view.events.append((output.status.time_s, output.status.robot, severity, text))
-        elif key.endswith("/truth"):
+        if key.endswith("/truth"):
             truth = decode(PlantTruth, payload)
+            recorder.record(key, payload, log_time_ns, sim_time_s=truth.time_s)
             view.truth = truth
             view.truths.append(truth)
+            return
+        recorder.record(key, payload, log_time_ns)
+        if "/command/" in key:
+            take_answer(payload)
+
+    def take_answer(payload: bytes) -> None:
+        output = decode(RobotOutput, payload)
+        view.statuses[output.status.robot] = output.status
+        for severity, text in output.events:
+            view.events.append((output.status.time_s, output.status.robot, severity, text))
 
     def drain() -> None:
         while inbox:
@@ -147,8 +152,21 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                     print(f"ground: {error}; batch dropped", file=sys.stderr, flush=True)
                 bad_logs.append(str(error))
                 continue
-            for record in records:
-                take(*record)
+            # Of a batch's answers only the events and each robot's last status matter here (the judge
+            # looks at the statuses once the batch is in): decode just those.
+            latest: dict[str, bytes] = {}
+            for record_key, record_payload, log_time_ns in records:
+                if "/command/" not in record_key:
+                    take(record_key, record_payload, log_time_ns)
+                    continue
+                recorder.record(record_key, record_payload, log_time_ns)
+                if record_payload.endswith(NO_EVENTS_SUFFIX):
+                    latest[record_key] = record_payload
+                else:
+                    latest.pop(record_key, None)
+                    take_answer(record_payload)
+            for record_payload in latest.values():
+                take_answer(record_payload)
 
     stop_sent = threading.Event()
 

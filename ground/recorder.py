@@ -274,8 +274,10 @@ class Recorder:
                                  publish_time=log_time_ns, sequence=self._sequence)
         self.messages += 1
 
-    def record(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
-        """Record one bus sample (its key expression and payload)."""
+    def record(self, key: str, payload: bytes, log_time_ns: int | None = None, *,
+               sim_time_s: float | None = None) -> None:
+        """Record one bus sample (its key expression and payload). For a truth whose sim time the
+        caller already decoded, `sim_time_s` spares parsing it again when no scene is due."""
         log_time_ns = time.time_ns() if log_time_ns is None else log_time_ns
         topic = key[len(self._prefix):] if key.startswith(self._prefix) else key
         head = topic.split("/", 1)[0]
@@ -287,7 +289,7 @@ class Recorder:
             elif head in KEY_CLASSES:
                 cls = KEY_CLASSES[head]
                 self._write(topic, cls.__name__, json_schema(cls), payload, log_time_ns)
-                if head == "truth":
+                if head == "truth" and (sim_time_s is None or self._scene_due(sim_time_s)):
                     self._record_scene(payload, log_time_ns)
             else:
                 self._write(topic, "raw", {"type": "object"}, payload if payload[:1] in b"{[" else
@@ -308,16 +310,19 @@ class Recorder:
             data = message.to_dict()
             data["sysid"] = message.get_srcSystem()
             self._write(f"{topic}/{name}", f"mavlink.{name}", mavlink_schema(message),
-                        json.dumps(data, default=_jsonable).encode(), log_time_ns)
+                        orjson.dumps(data, default=_jsonable), log_time_ns)
+
+    def _scene_due(self, time_s: float) -> bool:
+        last = self._last_scene_s
+        # (The 1e-6 absorbs float steps: 0.1 s of 0.02 s frames must count as 0.1 s.)
+        return last is None or not last <= time_s < last + self._scene_period_s - 1e-6
 
     def _record_scene(self, payload: bytes, log_time_ns: int) -> None:
         """The truth for Foxglove, at most every `scene_period` of sim time (and on a clock reset)."""
         try:
             truth = orjson.loads(payload)
             time_s = float(truth["time_s"])
-            last = self._last_scene_s
-            # (The 1e-6 absorbs float steps: 0.1 s of 0.02 s frames must count as 0.1 s.)
-            if last is not None and last <= time_s < last + self._scene_period_s - 1e-6:
+            if not self._scene_due(time_s):
                 return
             self._last_scene_s = time_s
             scene = orjson.dumps(foxglove_scene(truth, self.scene, log_time_ns))

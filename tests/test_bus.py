@@ -162,6 +162,16 @@ def test_a_message_round_trips_exactly_and_a_malformed_one_names_its_field() -> 
         decode(RobotInput, b'{"sensors": {')
 
 
+def test_an_answer_without_events_ends_as_readers_skipping_it_expect() -> None:
+    from craterhaul.messages import NO_EVENTS_SUFFIX, RobotOutput, RobotStatus
+
+    status = RobotStatus(robot=1, time_s=0.3, mode="GRIPPED", grip_state="ENGAGED", hops_done=2,
+                         position=[1.0, 2.0, 0.0], position_sigma=[0.01, 0.02, 0.03])
+    command = ActuatorCommand(robot=1, frame=30, thrust=[0.0, 0.0, 0.0])
+    assert encode(RobotOutput(command=command, status=status)).endswith(NO_EVENTS_SUFFIX)
+    assert not encode(RobotOutput(command=command, status=status, events=[["INFO", "x"]])).endswith(NO_EVENTS_SUFFIX)
+
+
 def test_config_roles_plant_listens_others_connect() -> None:
     plant = BusConfig.for_process("plant", 7500, "m")
     robot = BusConfig.for_process("robot/1", 7500, "m")
