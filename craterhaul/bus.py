@@ -398,6 +398,8 @@ class Presence:
     def __init__(self, bus: Bus, on_change: Callable[[str, bool], Any] | None = None) -> None:
         self._topics = bus.topics
         self._alive: set[str] = set()
+        # The same set, frozen again on each change: a hot loop reads it with no lock (one attribute read).
+        self.alive_now: frozenset[str] = frozenset()
         self._changed = threading.Condition()
         self._on_change = on_change
         self.errors = 0
@@ -417,6 +419,7 @@ class Presence:
                 self._alive.add(role)
             else:
                 self._alive.discard(role)
+            self.alive_now = frozenset(self._alive)
             self._changed.notify_all()
         if self._on_change is not None and was != alive:
             try:

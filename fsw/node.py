@@ -46,6 +46,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
     link = RobotLink(fsw, signing_key, start_timestamp=signing_timestamp(time.time()),
                      rates=telemetry_rates(profile))
     team = profile.robots.count
+    roles = [robot_role(i) for i in range(team)]
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
         topics = bus.topics
@@ -90,10 +91,11 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                 continue
             peers = {status.robot: status for status in message.peers}
             seen_peers.update(peers)
-            alive = [presence.alive(robot_role(i)) for i in range(team)]
+            alive_now = presence.alive_now
+            alive = [role in alive_now for role in roles]
             alive[robot] = True
             # A peer that was part of the team and is gone, or a lost ground station: hold.
-            links_ok = presence.alive("ground") and all(alive[i] for i in seen_peers)
+            links_ok = "ground" in alive_now and all(alive[i] for i in seen_peers)
             command, status = fsw.step(frame, peers, links_ok=links_ok, alive=alive)
             events = fsw.take_events()
             last_frame = frame.frame

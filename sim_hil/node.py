@@ -83,6 +83,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
     stop = install_stop_handlers()
     plant = Plant(profile)
     team = profile.robots.count
+    roles = [robot_role(i) for i in range(team)]
     counters = LockstepCounters()
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
@@ -149,7 +150,8 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 continue
             if plant.frame not in in_flight:
                 # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
-                members = [i for i in range(team) if presence.alive(robot_role(i))]
+                alive_now = presence.alive_now
+                members = [i for i in range(team) if roles[i] in alive_now]
                 counters.robots_lost = team - len(members)
                 publish()
             due = due_frame(plant.frame, delay)
