@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, Topics, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
+from craterhaul.judge import MissionJudge, summarise
 from craterhaul.messages import NO_EVENTS_SUFFIX, Control, PlantTruth, RobotOutput, decode, encode, unpack_records
-from craterhaul.mission import MissionJudge, summarise
 from craterhaul.output import table, write_json
 from craterhaul.profile import Profile
 from fsw.link import signing_key_for

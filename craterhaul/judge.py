@@ -1,0 +1,68 @@
+"""The mission's judge: when a mission is over, whether it succeeded, and the summary it leaves.
+
+One definition for both drivers: `craterhaul.mission.run_mission` in one process and the SIL ground
+station, which imports it without the flight software or the plant (and so without their start-up
+cost).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from craterhaul.profile import Profile
+
+# After the last hop the payload is watched until it rests (or this long) before it is measured.
+SETTLE_LIMIT_S = 30.0
+REST_SPEED_M_S = 0.005
+
+
+
+class MissionJudge:
+    """Decides, frame by frame, when a mission is over and whether it succeeded.
+
+    Fed the same facts in one process and in the SIL ground station: the sim time, the payload's
+    in-plane speed, how many robots the plant says are released, and the robots' statuses. The
+    mission is complete when every robot is DONE and the payload has then come to rest (or
+    `SETTLE_LIMIT_S` passed); it fails when a robot is SAFE, a robot is lost, or time runs out.
+    """
+
+    def __init__(self, profile: Profile, frame_period: float):
+        self.profile = profile
+        self.frame_period = frame_period
+        self.max_released = 0
+        self.finished = False
+        self.over = False
+        self.reason = ""
+        self._still_frames = 0
+        self._settle_until_s = float("inf")
+
+    def observe(self, time_s: float, payload_speed: float, released: int, modes: list[str],
+                robots_lost: int = 0) -> bool:
+        """Take one frame's facts; True once the mission is over (then see `finished`, `reason`)."""
+        self.max_released = max(self.max_released, released)
+        if not self.finished and modes and all(mode == "DONE" for mode in modes):
+            self.finished = True
+            self._settle_until_s = time_s + SETTLE_LIMIT_S
+        if self.finished:
+            # Measure the payload where it comes to rest, not while it still swings.
+            self._still_frames = self._still_frames + 1 if payload_speed < REST_SPEED_M_S else 0
+            if self._still_frames * self.frame_period >= 1.0 or time_s >= self._settle_until_s:
+                self.over, self.reason = True, "complete"
+        elif "SAFE" in modes:
+            self.over, self.reason = True, "a robot is SAFE"
+        elif robots_lost:
+            self.over, self.reason = True, f"{robots_lost} robot(s) lost"
+        elif time_s >= self.profile.mission.time_limit_s:
+            self.over, self.reason = True, "time limit"
+        return self.over
+
+
+def summarise(profile: Profile, payload_final, hops: int, max_released: int, sim_time: float,
+              wall_time: float, finished: bool) -> dict:
+    """The summary both `simulate` and `sil` write (summary.json)."""
+    goal = list(profile.payload.goal)
+    error = float(np.linalg.norm(np.asarray(payload_final[:2]) - np.asarray(goal[:2])))
+    return {"profile": profile.mission.name, "payload_final": [float(v) for v in payload_final], "goal": goal,
+            "goal_error_m": error, "hops": int(hops), "max_released_at_once": int(max_released),
+            "sim_time_s": float(sim_time), "wall_time_s": float(wall_time),
+            "success": bool(finished and error <= profile.mission.goal_tolerance_m and max_released <= 1)}
