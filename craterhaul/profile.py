@@ -364,6 +364,13 @@ class Profile:
     mavlink: MavlinkSection = param(factory=MavlinkSection)
     source: str = param("<defaults>", doc="where the profile was read from")
 
+    def key_file_path(self) -> Path:
+        """Where `mavlink.key_file` is: a relative path is taken from the profile's own directory."""
+        path = Path(self.mavlink.key_file).expanduser()
+        if not path.is_absolute() and self.source not in ("", "<defaults>", "<dict>"):
+            path = Path(self.source).resolve().parent / path
+        return path
+
 
 def _check_whole(profile: Profile) -> None:
     """Checks that span sections."""

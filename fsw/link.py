@@ -20,12 +20,10 @@ Commands (see docs/mavlink.md for the whole table):
 from __future__ import annotations
 
 import math
-import os
 import sys
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 from craterhaul.profile import Profile
-from fsw.flight_software import RobotFlightSoftware
 from fsw.gait import PlannedRoute
 from fsw.grip_sensing import ENGAGED
 from fsw.mavlink.codec import MavlinkCodec, SigningKey, load_signing_key
@@ -45,6 +43,9 @@ from fsw.mavlink.interfaces import (
     TelemetrySnapshot,
 )
 from fsw.mavlink.params import ParameterSpec, ParameterTable, ParamType
+
+if TYPE_CHECKING:  # the ground station and `sil` import this module without the flight software's cost
+    from fsw.flight_software import RobotFlightSoftware
 
 MODES = {"GRIPPED": CustomMode.CLIMB, "RELEASING": CustomMode.HOP, "THRUSTING": CustomMode.HOP,
          "GRIP_ATTEMPT": CustomMode.HOP, "HOLD": CustomMode.HOLD, "SAFE": CustomMode.SAFE,
@@ -67,15 +68,7 @@ def signing_key_for(profile: Profile, warn=None) -> SigningKey | None:
         (warn or _stderr)("WARNING: [mavlink] key_file is empty: MAVLink commands are NOT signed; "
                           "anyone on the bus can command the robots (craterhaul gcs keygen FILE)")
         return None
-    return load_signing_key(key_path(profile))
-
-
-def key_path(profile: Profile) -> Path:
-    """Where the profile's key file is: relative paths are from the profile's directory."""
-    path = Path(os.path.expanduser(profile.mavlink.key_file))
-    if not path.is_absolute() and profile.source not in ("", "<defaults>", "<dict>"):
-        path = Path(profile.source).resolve().parent / path
-    return path
+    return load_signing_key(profile.key_file_path())
 
 
 def _stderr(text: str) -> None:

@@ -9,7 +9,6 @@ which makes the tethers' torques vanish, and picks the least-norm non-negative s
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import lsq_linear
 
 from sim_hil.model import PhysicalConstants
 
@@ -36,6 +35,8 @@ def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, activ
     regularisation = 1e-6
     matrix = np.vstack([directions.T, np.sqrt(regularisation) * np.eye(len(nodes))])
     target = np.concatenate([load, np.zeros(len(nodes))])
+    from scipy.optimize import lsq_linear  # here, not at the top: scipy.optimize costs 0.3 s to import
+
     return lsq_linear(matrix, target, bounds=(0.0, np.inf)).x
 
 

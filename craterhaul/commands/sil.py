@@ -83,7 +83,6 @@ def run(args: argparse.Namespace) -> int:
     port = args.port or free_port()
     mission_key = f"m{os.getpid()}"
     from craterhaul.bus import robot_role  # the role names the nodes announce themselves by
-    from fsw.link import key_path  # the key's path only; nothing here reads the key
 
     # An explicit mesh: every process listens on a port of its own and links to every process started
     # before it (retried until the link stands), so no link depends on gossip succeeding under load.
@@ -91,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     endpoints = {role: f"tcp/127.0.0.1:{port if role == 'plant' else free_port()}" for role in roles}
     bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count, "endpoints": endpoints,
                 "profile": str(profile_path.resolve()),
-                "key_file": str(key_path(profile)) if profile.mavlink.key_file else "",
+                "key_file": str(profile.key_file_path()) if profile.mavlink.key_file else "",
                 "ground_system_id": profile.mavlink.ground_system_id, "mavlink_out": args.mavlink_out,
                 "pid": os.getpid()}
     write_json(out / "bus.json", bus_info)
