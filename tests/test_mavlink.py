@@ -456,6 +456,22 @@ def test_set_message_interval_changes_the_rate():
     assert link.endpoint.interval_s(32) == pytest.approx(0.1)
 
 
+def test_telemetry_due_says_exactly_when_telemetry_would_stream():
+    link = Link()
+    commands = {150: (32, 50_000), 300: (33, -1), 420: (32, 0), 500: (0, 2_000_000)}  # tick -> (msg id, us)
+    due_ticks = 0
+    for tick in range(700):
+        now_s = 0.013 * tick  # off the streams' phase, so that some ticks fall due and some do not
+        if tick in commands:
+            msg_id, interval_us = commands[tick]
+            link.to_robot(command_frame(link.ground_codec, d.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                        (msg_id, interval_us, 0, 0, 0, 0, 0)), now_s)
+        due = link.endpoint.telemetry_due(now_s)
+        assert due == bool(link.endpoint.telemetry(now_s, snapshot())), f"tick {tick}"
+        due_ticks += due
+    assert 0 < due_ticks < 700
+
+
 def test_initial_rates_from_dict_and_request_message():
     link = Link(rates={MessageId.HEARTBEAT: 1.0, MessageId.GRIP_STATE: 2.0})
     assert count_over(link, "GRIP_STATE", 0.0, 5.0) == pytest.approx(10, abs=1)

@@ -133,6 +133,7 @@ class RobotMavlinkEndpoint:
         self._default_interval_s.setdefault(MessageId.HEARTBEAT, 1.0)
         self._interval_s: dict[int, float | None] = dict(self._default_interval_s)
         self._next_due_s: dict[int, float] = {}
+        self._earliest_due_s = -1.0  # min of _next_due_s over the enabled streams (-1: never sent, due)
         self.resend_window_s = resend_window_s
         self.mission_item_timeout_s = mission_item_timeout_s
         self.mission_retries = mission_retries
@@ -385,6 +386,7 @@ class RobotMavlinkEndpoint:
         else:
             self._interval_s[msg_id] = interval_us / 1e6
         self._next_due_s[msg_id] = now_s  # start the new rate at the next telemetry call
+        self._refresh_earliest_due()
         return CommandResult.accepted()
 
     def _get_message_interval(self, params: tuple[float, ...]) -> tuple[CommandResult, list[Any]]:
@@ -596,20 +598,21 @@ class RobotMavlinkEndpoint:
             except Exception as error:  # a malformed snapshot field must not stop the other messages
                 self.protocol_errors["telemetry_error"] += 1
                 self._statustext(out, Severity.ERROR, f"telemetry {msg_id} failed: {type(error).__name__}")
+        self._refresh_earliest_due()
         for event in snapshot.events:
             self._statustext(out, int(event.severity), event.text)
         self._mission_timers(now_s, out)
         return out
 
+    def _refresh_earliest_due(self) -> None:
+        dues = [self._next_due_s.get(msg_id, -1.0) for msg_id, interval in self._interval_s.items()
+                if interval is not None]
+        self._earliest_due_s = min(dues, default=math.inf)
+
     def telemetry_due(self, now_s: float) -> bool:
         """Whether `telemetry(now_s, ...)` would stream anything (events and mission retries aside):
         lets a fast loop skip building a snapshot on most ticks."""
-        if self._upload is not None:
-            return True
-        for msg_id, interval in self._interval_s.items():
-            if interval is not None and now_s >= self._next_due_s.get(msg_id, -1.0):
-                return True
-        return False
+        return self._upload is not None or now_s >= self._earliest_due_s
 
     def interval_s(self, msg_id: int) -> float | None:
         """The current streaming interval of a message, None when disabled."""
