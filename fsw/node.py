@@ -102,7 +102,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
             answers[last_frame] = reply
             if len(answers) > KEPT_ANSWERS:
-                del answers[min(answers)]
+                del answers[next(iter(answers))]  # the oldest: frames are inserted in increasing order
             bus.put(reply_key, reply)
             for ack in link.after_step(frame):  # an operator hop's progress or final ACK
                 bus.put(down_key, ack)
