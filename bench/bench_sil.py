@@ -66,6 +66,19 @@ def main() -> None:
             rates = {}
             for delay in args.delays:
                 ours = sil_run(robots, args.sim_seconds, Path(scratch), delay)
+                for _ in range(2):
+                    if not (ours["robots_lost"] or ours["departures"]):
+                        break
+                    # A robot whose liveliness lapsed (a process starved of CPU past the 1 s lease) leaves
+                    # the team, and the plant then runs on without waiting for it: such a rate says nothing.
+                    print(f"   ({robots} robots, command delay {delay}: a robot left the team "
+                          f"{ours['departures']} time(s) mid-run; {ours['frames_per_s']:,.0f} frames/s does not "
+                          "count; running it again)", flush=True)
+                    ours = sil_run(robots, args.sim_seconds, Path(scratch), delay)
+                if ours["robots_lost"] or ours["departures"]:
+                    print(f"   ({robots} robots, command delay {delay}: robots left the team in three runs; "
+                          "no figure)", flush=True)
+                    continue
                 rates[delay] = ours["frames_per_s"]
                 print(f"{robots} robots, 100 Hz flight software, 1 kHz physics, ground recording, command delay "
                       f"{delay}: {ours['frames_per_s']:,.0f} lockstep frames/s = {ours['realtime_factor']:.1f}x "

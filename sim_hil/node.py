@@ -40,7 +40,8 @@ class LockstepCounters:
     frames: int = 0
     repeated_replies: int = 0
     lost_frames: int = 0
-    robots_lost: int = 0
+    robots_lost: int = 0       # robots out of the team at the end
+    departures: int = 0        # times a robot left the team (one that came back counts too)
 
 
 @dataclass
@@ -151,7 +152,9 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             if plant.frame not in in_flight:
                 # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
                 alive_now = presence.alive_now
-                members = [i for i in range(team) if roles[i] in alive_now]
+                now_members = [i for i in range(team) if roles[i] in alive_now]
+                counters.departures += len(set(members) - set(now_members))
+                members = now_members
                 counters.robots_lost = team - len(members)
                 publish()
             due = due_frame(plant.frame, delay)
@@ -208,7 +211,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                  "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
                  "round_trip_p99_us": 1e6 * float(np.percentile(round_trips, 99)) if round_trips else None,
                  "lost_frames": counters.lost_frames, "repeated_replies": counters.repeated_replies,
-                 "robots_lost": counters.robots_lost}
+                 "robots_lost": counters.robots_lost, "departures": counters.departures}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
               f"repeated replies dropped, {counters.robots_lost} robots lost", file=sys.stderr)
