@@ -297,6 +297,19 @@ class Subscription:
                 pass  # the session is already closed
 
 
+def stop_received(control: Subscription, wait_s: float = 0.0) -> bool:
+    """Drain a subscription to `Topics.control`: True if a stop was among what came. Waits up to
+    `wait_s` for the first sample (0: only what is queued)."""
+    from craterhaul.messages import Control, decode  # the one control message the bus layer reads
+
+    sample = control.recv(timeout_s=wait_s) if wait_s > 0 else control.try_recv()
+    stop = False
+    while sample is not None:
+        stop = stop or decode(Control, payload_of(sample)).action == "stop"
+        sample = control.try_recv()
+    return stop
+
+
 class _Watchdog(threading.Thread):
     """Wakes receives whose deadline passed. One daemon thread per bus, started on first use.
 

@@ -12,8 +12,16 @@ from __future__ import annotations
 import sys
 import time
 
-from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.messages import Control, RobotInput, RobotOutput, decode, encode
+from craterhaul.bus import (
+    Bus,
+    BusConfig,
+    freeze_startup_objects,
+    install_stop_handlers,
+    payload_of,
+    robot_role,
+    stop_received,
+)
+from craterhaul.messages import RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
@@ -70,7 +78,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                 for reply in link.handle(payload_of(up), fsw_time(fsw)):
                     bus.put(down_key, reply)
             if sample is None:
-                if _stop_received(control):
+                if stop_received(control):
                     break
                 if time.monotonic() - heard_at > PLANT_SILENCE_S and not presence.alive("plant"):
                     print(f"robot {robot}: plant gone, exiting", file=sys.stderr)
@@ -114,13 +122,6 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                 if telemetry:
                     bus.put(down_key, b"".join(telemetry))  # one sample may carry several frames
     return 0
-
-
-def _stop_received(control) -> bool:
-    while (sample := control.try_recv()) is not None:
-        if decode(Control, payload_of(sample)).action == "stop":
-            return True
-    return False
 
 
 def fsw_time(fsw: RobotFlightSoftware) -> float:

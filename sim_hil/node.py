@@ -18,7 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.bus import Bus, BusConfig, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
+from craterhaul.bus import (
+    Bus,
+    BusConfig,
+    freeze_startup_objects,
+    install_stop_handlers,
+    payload_of,
+    robot_role,
+    stop_received,
+)
 from craterhaul.messages import Control, RobotInput, RobotOutput, RobotStatus, decode, encode, pack_records
 from craterhaul.profile import Profile
 from sim_hil.lockstep import due_frame, idle_command
@@ -145,8 +153,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                 # The ground ends the mission at its time limit; a ground behind on a loaded machine
                 # must not let the world run on past it: hold here until its stop comes.
                 log.flush()
-                sample = control.recv(timeout_s=0.1)
-                if sample is not None and decode(Control, payload_of(sample)).action == "stop":
+                if stop_received(control, wait_s=0.1):
                     stop.set()
                 continue
             if plant.frame not in in_flight:
@@ -196,9 +203,8 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
             frames = plant.step(commands)
             counters.frames += 1
             last_step_at = time.perf_counter()
-            while (sample := control.try_recv()) is not None:
-                if decode(Control, payload_of(sample)).action == "stop":
-                    stop.set()
+            if stop_received(control):
+                stop.set()
             if realtime:
                 ahead = wall_start + plant.time_s - time.monotonic()
                 if ahead > 0:
