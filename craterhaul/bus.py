@@ -297,17 +297,25 @@ class Subscription:
                 pass  # the session is already closed
 
 
-def stop_received(control: Subscription, wait_s: float = 0.0) -> bool:
-    """Drain a subscription to `Topics.control`: True if a stop was among what came. Waits up to
-    `wait_s` for the first sample (0: only what is queued)."""
-    from craterhaul.messages import Control, decode  # the one control message the bus layer reads
+def control_actions(control: Subscription, wait_s: float = 0.0) -> list[str]:
+    """Drain a subscription to `Topics.control`: the actions that came, in order. Waits up to `wait_s`
+    for the first sample (0: only what is queued). A payload that is no `Control` is not an action."""
+    from craterhaul.messages import Control, MessageError, decode  # the one message the bus layer reads
 
     sample = control.recv(timeout_s=wait_s) if wait_s > 0 else control.try_recv()
-    stop = False
+    actions = []
     while sample is not None:
-        stop = stop or decode(Control, payload_of(sample)).action == "stop"
+        try:
+            actions.append(decode(Control, payload_of(sample)).action)
+        except MessageError:
+            pass
         sample = control.try_recv()
-    return stop
+    return actions
+
+
+def stop_received(control: Subscription, wait_s: float = 0.0) -> bool:
+    """Whether a stop came on the control topic (see `control_actions`)."""
+    return "stop" in control_actions(control, wait_s)
 
 
 class _Watchdog(threading.Thread):

@@ -21,7 +21,7 @@ from craterhaul.bus import (
     robot_role,
     stop_received,
 )
-from craterhaul.messages import RobotInput, RobotOutput, decode, encode
+from craterhaul.messages import MessageError, RobotInput, RobotOutput, decode, encode
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
@@ -37,6 +37,7 @@ IDLE_POLL_S = 0.02
 GROUND_TOKEN_WAIT_S = 2.0
 # Answers kept for resends: more than the frames the plant keeps in flight (command delay + 1 <= 5).
 KEPT_ANSWERS = 8
+BAD_INPUTS_SHOWN = 3
 
 
 def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
@@ -67,6 +68,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
         last_frame = -1
         answers: dict[int, bytes] = {}  # frame -> our answer, the last KEPT_ANSWERS frames
         seen_peers: set[int] = set()
+        bad_inputs = 0
         heard_at = time.monotonic()
         freeze_startup_objects()
         while not stop.is_set() and not bus.stop_requested:
@@ -91,7 +93,13 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                 # Without this wait frame 0 would see "link lost" on a loaded machine (runs differ).
                 presence.wait_for(["ground", *[robot_role(i) for i in range(team) if i != robot]],
                                   GROUND_TOKEN_WAIT_S)
-            message = decode(RobotInput, payload_of(sample))
+            try:
+                message = decode(RobotInput, payload_of(sample))
+            except MessageError as error:  # not our plant's: say so (the first few), keep flying
+                bad_inputs += 1
+                if bad_inputs <= BAD_INPUTS_SHOWN:
+                    print(f"robot {robot}: {inputs.key}: {error}; dropped", file=sys.stderr, flush=True)
+                continue
             frame = message.sensors
             if frame.frame <= last_frame:
                 if frame.frame in answers:

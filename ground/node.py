@@ -27,7 +27,16 @@ import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, Topics, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
 from craterhaul.judge import MissionJudge, summarise
-from craterhaul.messages import NO_EVENTS_SUFFIX, Control, PlantTruth, RobotOutput, decode, encode, unpack_records
+from craterhaul.messages import (
+    NO_EVENTS_SUFFIX,
+    Control,
+    MessageError,
+    PlantTruth,
+    RobotOutput,
+    decode,
+    encode,
+    unpack_records,
+)
 from craterhaul.output import table, write_json
 from craterhaul.profile import Profile
 from fsw.link import signing_key_for
@@ -43,6 +52,7 @@ LOSS_WATCH_S = 5.0
 # Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
 # Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
 PLANT_SILENCE_S = 15.0
+BAD_MESSAGES_SHOWN = 3
 PLAN_UPLOAD_TIMEOUT_S = 60.0
 # The bridge's connection string, from `craterhaul sil --mavlink-out` (the ground command has no flag).
 
@@ -110,6 +120,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
 
     log_key = Topics(config.mission).lockstep_log()
     bad_logs: list[str] = []
+    bad_messages: list[str] = []
 
     def on_sample(sample) -> None:
         # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
@@ -122,19 +133,37 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         elif console is not None:
             console.feed(key, payload)
 
+    def bad_message(key: str, error: MessageError | str) -> None:
+        # Recorded as it came (the log shows what was on the bus), left out of the judging.
+        bad_messages.append(f"{key}: {error}")
+        if len(bad_messages) <= BAD_MESSAGES_SHOWN:
+            print(f"ground: {key}: {error}; not judged", file=sys.stderr, flush=True)
+
     def take(key: str, payload: bytes, log_time_ns: int) -> None:
         if key.endswith("/truth"):
-            truth = decode(PlantTruth, payload)
+            try:
+                truth = decode(PlantTruth, payload)
+            except MessageError as error:
+                recorder.record(key, payload, log_time_ns)
+                bad_message(key, error)
+                return
             recorder.record(key, payload, log_time_ns, sim_time_s=truth.time_s)
             view.truth = truth
             view.truths.append(truth)
             return
         recorder.record(key, payload, log_time_ns)
         if "/command/" in key:
-            take_answer(payload)
+            take_answer(key, payload)
 
-    def take_answer(payload: bytes) -> None:
-        output = decode(RobotOutput, payload)
+    def take_answer(key: str, payload: bytes) -> None:
+        try:
+            output = decode(RobotOutput, payload)
+        except MessageError as error:
+            bad_message(key, error)
+            return
+        if key.rsplit("/", 1)[-1] != str(output.command.robot):  # the plant dropped it too
+            bad_message(key, f"an answer for robot {output.command.robot}")
+            return
         view.statuses[output.status.robot] = output.status
         for severity, text in output.events:
             view.events.append((output.status.time_s, output.status.robot, severity, text))
@@ -164,9 +193,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                     latest[record_key] = record_payload
                 else:
                     latest.pop(record_key, None)
-                    take_answer(record_payload)
-            for record_payload in latest.values():
-                take_answer(record_payload)
+                    take_answer(record_key, record_payload)
+            for record_key, record_payload in latest.items():
+                take_answer(record_key, record_payload)
 
     stop_sent = threading.Event()
 
@@ -298,6 +327,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         summary["payload_y_at_loss"] = payload_at_loss
         summary["payload_lowest_y_after_loss"] = lowest_after_loss
         summary["lockstep_log_batches_dropped"] = len(bad_logs)
+        summary["bad_messages_not_judged"] = len(bad_messages)
         console.pump()
         mavlink_report["robots"] = {str(v.robot): {"mode": v.mode, "counters": v.counters,
                                                    "frames": sum(v.received.values())}

@@ -21,13 +21,14 @@ import numpy as np
 from craterhaul.bus import (
     Bus,
     BusConfig,
+    control_actions,
     freeze_startup_objects,
     install_stop_handlers,
     payload_of,
     robot_role,
     stop_received,
 )
-from craterhaul.messages import Control, RobotInput, RobotOutput, RobotStatus, decode, encode, pack_records
+from craterhaul.messages import MessageError, RobotInput, RobotOutput, RobotStatus, decode, encode, pack_records
 from craterhaul.profile import Profile
 from sim_hil.lockstep import due_frame, idle_command
 from sim_hil.plant import Plant
@@ -40,6 +41,8 @@ START_TIMEOUT_S = 60.0
 # The lockstep log goes to the recorder every this many frames, or sooner once this much wall time has
 # passed (a paced run), so a killed run loses at most a fraction of a second of it.
 LOG_EVERY_FRAMES = 10
+# A publisher gone wrong could flood the log: the first few bad answers are shown, all are counted.
+BAD_ANSWERS_SHOWN = 3
 LOG_EVERY_S = 0.05
 
 
@@ -48,6 +51,7 @@ class LockstepCounters:
     frames: int = 0
     repeated_replies: int = 0
     lost_frames: int = 0
+    bad_answers: int = 0       # answers that were no RobotOutput, or on another robot's key: dropped
     robots_lost: int = 0       # robots out of the team at the end
     departures: int = 0        # times a robot left the team (one that came back counts too)
 
@@ -99,13 +103,13 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         topics = bus.topics
         presence = bus.presence()
         replies = bus.subscribe(topics.command("*"))
+        answer_keys = {topics.command(i): i for i in range(team)}  # key -> the robot that answers on it
         control = bus.subscribe(topics.control())
         bus.announce()
         # Wait for the ground's start (it sends it once every robot and the recorder are up).
         began = time.monotonic()
         while not stop.is_set():
-            sample = control.recv(timeout_s=0.2)
-            if sample is not None and decode(Control, payload_of(sample)).action == "start":
+            if "start" in control_actions(control, wait_s=0.2):
                 break
             if time.monotonic() - began > START_TIMEOUT_S:
                 print("plant: no start from the ground station", file=sys.stderr)
@@ -122,6 +126,11 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         delay = profile.simulation.command_delay_frames
         in_flight: dict[int, FrameInFlight] = {}  # with a command delay of L frames, L + 1 of them
         log = LockstepLog(bus)
+
+        def bad_answer(key: str, why: str) -> None:
+            counters.bad_answers += 1
+            if counters.bad_answers <= BAD_ANSWERS_SHOWN:
+                print(f"plant: {key}: {why}; dropped", file=sys.stderr, flush=True)
 
         def put_truth() -> None:
             truth = encode(plant.truth())
@@ -185,8 +194,16 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                             waiting_since = time.monotonic()
                         continue
                     payload = payload_of(sample)
-                    log.add(str(sample.key_expr), payload)
-                    output = decode(RobotOutput, payload)
+                    key = str(sample.key_expr)
+                    log.add(key, payload)  # recorded as it came, malformed or not
+                    try:
+                        output = decode(RobotOutput, payload)
+                    except MessageError as error:
+                        bad_answer(key, str(error))
+                        continue
+                    if answer_keys.get(key) != output.command.robot:
+                        bad_answer(key, f"an answer for robot {output.command.robot}")
+                        continue
                     sent = in_flight.get(output.command.frame)
                     if sent is None or output.command.robot in sent.answers:
                         counters.repeated_replies += 1  # an answer to a frame already applied, or twice
@@ -217,8 +234,10 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                  "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
                  "round_trip_p99_us": 1e6 * float(np.percentile(round_trips, 99)) if round_trips else None,
                  "lost_frames": counters.lost_frames, "repeated_replies": counters.repeated_replies,
+                 "bad_answers": counters.bad_answers,
                  "robots_lost": counters.robots_lost, "departures": counters.departures}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
-              f"repeated replies dropped, {counters.robots_lost} robots lost", file=sys.stderr)
+              f"repeated replies dropped, {counters.bad_answers} bad answers dropped, "
+              f"{counters.robots_lost} robots lost", file=sys.stderr)
     return 0

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
 
+from craterhaul.messages import ActuatorCommand, RobotOutput, RobotStatus, encode  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
 from fsw.flight_software import RobotFlightSoftware  # noqa: E402
 from fsw.link import RobotLink, UploadedRoute, route_from_mission  # noqa: E402
@@ -291,6 +292,13 @@ def test_every_command_is_answered_exactly_once(tmp_path):
             assert results[Command.RUN_PLAN] == Result.DENIED and results[Command.HOLD] == Result.ACCEPTED
             # A torn batch on the lockstep log's key (not our plant's): one line from the ground, the run goes on.
             bus.put(bus.topics.lockstep_log(), b"\x01\x02")
+            # Payloads that are not what their keys carry: each is dropped with one line, the run goes on.
+            bus.put(bus.topics.command(0), b'{"not": "an answer"}')
+            status = RobotStatus(robot=2, time_s=0.0, mode="GRIPPED", grip_state="ENGAGED", hops_done=0,
+                                 position=[0.0, 0.0, 0.0], position_sigma=[0.1, 0.1, 0.1])
+            bus.put(bus.topics.command(0), encode(RobotOutput(ActuatorCommand(2, 10**9, [0.0, 0.0, 0.0]), status)))
+            bus.put(bus.topics.sensor(1), b"[1, 2]")
+            bus.put(bus.topics.control(), b"not a control")
         listed = _gcs(out, "params", "0")
         assert listed.returncode == 0 and {"HOP_SETTLE_S", "HOP_ATTEMPTS", "ROBOT_ID"} <= set(listed.stdout.split())
         changed = _gcs(out, "params", "1", "hop_settle_s", "0.5")
@@ -301,7 +309,18 @@ def test_every_command_is_answered_exactly_once(tmp_path):
         output = _stop(sil)
     assert "NOT signed" in output  # an unsigned profile says so
     assert output.count("ground: lockstep log: record header cut off at byte 0 of 2; batch dropped") == 1
-    assert json.loads((out / "summary.json").read_text())["lockstep_log_batches_dropped"] == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["lockstep_log_batches_dropped"] == 1
+    # The ground reads the plant's copy: the malformed answer it always reads; the well-formed one for robot 2
+    # only if no later answer of robot 0 follows it in the same batch (it then needs no status of it).
+    assert summary["bad_messages_not_judged"] in (1, 2)
+    assert "/command/0: RobotOutput: Object missing required field `command`; not judged" in output
+    plant_log = (out / "logs" / "plant.log").read_text()
+    assert "/command/0: RobotOutput: Object missing required field `command`; dropped" in plant_log
+    assert "/command/0: an answer for robot 2; dropped" in plant_log
+    assert '"bad_answers": 2' in plant_log
+    assert "robot 1: " in (robot_log := (out / "logs" / "robot_1.log").read_text())
+    assert "/sensor/1: RobotInput: Expected `object`, got `array`; dropped" in robot_log
 
 
 def _free_udp_port() -> int:
