@@ -276,7 +276,14 @@ class RobotFlightSoftware:
             thrust = [0.0, 0.0, 0.0]
         else:
             thrust = self.thrust.tolist()
-            self.impulse_used_n_s += math.sqrt(thrust[0] ** 2 + thrust[1] ** 2 + thrust[2] ** 2) * self.dt
+            if all(map(math.isfinite, thrust)):
+                self.impulse_used_n_s += math.sqrt(thrust[0] ** 2 + thrust[1] ** 2 + thrust[2] ** 2) * self.dt
+            else:  # a diverged estimate or plan: never fire a thrust that is not a number
+                self._event("CRITICAL", f"robot {self.robot}: thrust {thrust} is not finite: thrusters off, "
+                                        "gripping")
+                self.thrust, thrust = NO_THRUST, [0.0, 0.0, 0.0]
+                grip_action, self.engage_commanded = "engage", True
+                self._enter("SAFE", now)
         command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=thrust, grip=grip_action)
         status = RobotStatus(robot=self.robot, time_s=now, mode=self.mode, grip_state=grip_state,
                              hops_done=self.hops_done, position=estimator.ekf.x[:3].tolist(),

@@ -9,6 +9,7 @@ it when the ground or a peer is gone: then the executive holds.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -56,6 +57,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                      rates=telemetry_rates(profile))
     team = profile.robots.count
     roles = [robot_role(i) for i in range(team)]
+    peer_ids = set(range(team)) - {robot}
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
         topics = bus.topics
@@ -101,11 +103,18 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
                     print(f"robot {robot}: {inputs.key}: {error}; dropped", file=sys.stderr, flush=True)
                 continue
             frame = message.sensors
+            if frame.robot != robot or (last_frame >= 0 and frame.frame > last_frame + KEPT_ANSWERS):
+                # Not a frame our plant would send us (another robot's, or far ahead of the lockstep).
+                bad_inputs += 1
+                if bad_inputs <= BAD_INPUTS_SHOWN:
+                    print(f"robot {robot}: {inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
+                          f"{last_frame}; dropped", file=sys.stderr, flush=True)
+                continue
             if frame.frame <= last_frame:
                 if frame.frame in answers:
                     bus.put(reply_key, answers[frame.frame])  # a resend: answer again, never step twice
                 continue
-            peers = {status.robot: status for status in message.peers}
+            peers = {status.robot: status for status in message.peers if status.robot in peer_ids}
             seen_peers.update(peers)
             alive_now = presence.alive_now
             alive = [role in alive_now for role in roles]
@@ -116,6 +125,12 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             events = fsw.take_events()
             last_frame = frame.frame
             reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
+            if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
+                # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
+                print(f"robot {robot}: CRITICAL: frame {frame.frame}: a value of the answer is not finite (thrust "
+                      f"{command.thrust}, estimate {status.position}); stopping so the team sees this robot lost",
+                      file=sys.stderr, flush=True)
+                return 1
             answers[last_frame] = reply
             if len(answers) > KEPT_ANSWERS:
                 del answers[next(iter(answers))]  # the oldest: frames are inserted in increasing order

@@ -98,3 +98,23 @@ def test_range_update_equals_filterpys_own_extended_kalman_update():
         np.testing.assert_allclose(ours.ekf.P, reference.P, rtol=0, atol=1e-14)
         np.testing.assert_allclose(ours.ekf.K, reference.K, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ours.ekf.y, reference.y, rtol=0, atol=1e-12)
+
+
+def test_a_thrust_that_is_not_finite_is_never_fired(monkeypatch):
+    plant = Plant(PROFILE)
+    robots = make_flight_software(PROFILE)
+    frames = plant.sense_initial()
+    robot = robots[0]
+    engaged = {i: RobotStatus(i, 0.0, "GRIPPED", ENGAGED, 0, [0, 0, 0], [0, 0, 0]) for i in (1, 2)}
+    for _ in range(400):
+        command, _ = robot.step(frames[0], engaged)
+        if robot.mode == "THRUSTING":
+            break
+        frames = plant.step([command] + [type(command)(robot=i, frame=0, thrust=[0, 0, 0]) for i in (1, 2)])
+    assert robot.mode == "THRUSTING"
+    robot.take_events()
+    nan = np.full(3, np.nan)
+    monkeypatch.setattr(type(robot.plan), "sample", lambda plan, t: (nan, nan, nan))  # a diverged plan
+    command, _ = robot.step(frames[0], engaged)
+    assert command.thrust == [0.0, 0.0, 0.0] and command.grip == "engage" and robot.mode == "SAFE"
+    assert [severity for severity, _ in robot.take_events()] == ["CRITICAL"]
