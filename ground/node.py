@@ -118,7 +118,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     began = time.monotonic()
     loss_reports: list[str] = []
 
-    log_key = Topics(config.mission).lockstep_log()
+    mission_topics = Topics(config.mission)
+    log_key = mission_topics.lockstep_log()
+    answer_keys = {mission_topics.command(i): i for i in range(team)}  # key -> the robot that answers on it
     bad_logs: list[str] = []
     bad_messages: list[str] = []
 
@@ -155,18 +157,21 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         if "/command/" in key:
             take_answer(key, payload)
 
-    def take_answer(key: str, payload: bytes) -> None:
+    def take_answer(key: str, payload: bytes) -> bool:
+        """Judge by one answer; False if it was not a valid answer of the robot whose key it came on."""
         try:
             output = decode(RobotOutput, payload)
         except MessageError as error:
             bad_message(key, error)
-            return
-        if key.rsplit("/", 1)[-1] != str(output.command.robot):  # the plant dropped it too
-            bad_message(key, f"an answer for robot {output.command.robot}")
-            return
-        view.statuses[output.status.robot] = output.status
+            return False
+        robot = answer_keys.get(key)
+        if not robot == output.command.robot == output.status.robot:  # the plant dropped it too
+            bad_message(key, f"an answer for robot {output.command.robot} (status of robot {output.status.robot})")
+            return False
+        view.statuses[robot] = output.status
         for severity, text in output.events:
-            view.events.append((output.status.time_s, output.status.robot, severity, text))
+            view.events.append((output.status.time_s, robot, severity, text))
+        return True
 
     def drain() -> None:
         while inbox:
@@ -182,20 +187,22 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                 bad_logs.append(str(error))
                 continue
             # Of a batch's answers only the events and each robot's last status matter here (the judge
-            # looks at the statuses once the batch is in): decode just those.
-            latest: dict[str, bytes] = {}
+            # looks at the statuses once the batch is in): decode those answers with events, and of the
+            # ones without, each robot's newest valid one (since its last valid answer read).
+            unread: dict[str, list[bytes]] = {}
             for record_key, record_payload, log_time_ns in records:
                 if "/command/" not in record_key:
                     take(record_key, record_payload, log_time_ns)
                     continue
                 recorder.record(record_key, record_payload, log_time_ns)
                 if record_payload.endswith(NO_EVENTS_SUFFIX):
-                    latest[record_key] = record_payload
-                else:
-                    latest.pop(record_key, None)
-                    take_answer(record_key, record_payload)
-            for record_key, record_payload in latest.items():
-                take_answer(record_key, record_payload)
+                    unread.setdefault(record_key, []).append(record_payload)
+                elif take_answer(record_key, record_payload):
+                    unread.pop(record_key, None)
+            for record_key, payloads in unread.items():
+                for record_payload in reversed(payloads):
+                    if take_answer(record_key, record_payload):
+                        break
 
     stop_sent = threading.Event()
 

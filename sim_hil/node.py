@@ -109,7 +109,10 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         # Wait for the ground's start (it sends it once every robot and the recorder are up).
         began = time.monotonic()
         while not stop.is_set():
-            if "start" in control_actions(control, wait_s=0.2):
+            actions = control_actions(control, wait_s=0.2)
+            if "start" in actions:
+                if "stop" in actions[actions.index("start"):]:  # a stop right behind it: honour it
+                    stop.set()
                 break
             if time.monotonic() - began > START_TIMEOUT_S:
                 print("plant: no start from the ground station", file=sys.stderr)
@@ -201,8 +204,9 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                     except MessageError as error:
                         bad_answer(key, str(error))
                         continue
-                    if answer_keys.get(key) != output.command.robot:
-                        bad_answer(key, f"an answer for robot {output.command.robot}")
+                    if not answer_keys.get(key) == output.command.robot == output.status.robot:
+                        bad_answer(key, f"an answer for robot {output.command.robot} (status of robot "
+                                        f"{output.status.robot})")
                         continue
                     sent = in_flight.get(output.command.frame)
                     if sent is None or output.command.robot in sent.answers:

@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
 
-from craterhaul.messages import ActuatorCommand, RobotOutput, RobotStatus, encode  # noqa: E402
+from craterhaul.messages import ActuatorCommand, RobotInput, RobotOutput, RobotStatus, SensorFrame, encode  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
 from fsw.flight_software import RobotFlightSoftware  # noqa: E402
 from fsw.link import RobotLink, UploadedRoute, route_from_mission  # noqa: E402
@@ -297,6 +297,11 @@ def test_every_command_is_answered_exactly_once(tmp_path):
             status = RobotStatus(robot=2, time_s=0.0, mode="GRIPPED", grip_state="ENGAGED", hops_done=0,
                                  position=[0.0, 0.0, 0.0], position_sigma=[0.1, 0.1, 0.1])
             bus.put(bus.topics.command(0), encode(RobotOutput(ActuatorCommand(2, 10**9, [0.0, 0.0, 0.0]), status)))
+            status.robot = 7  # no robot of this team
+            bus.put(bus.topics.command(7), encode(RobotOutput(ActuatorCommand(7, 10**9, [0.0, 0.0, 0.0]), status)))
+            forged = SensorFrame(robot=0, frame=10**9, time_s=0.0, imu_specific_force=[0.0, 0.0, 0.0], spine_load_n=0.0,
+                                 tether_tension_n=0.0, tether_direction=[1.0, 0.0], contact=True)
+            bus.put(bus.topics.sensor(1), encode(RobotInput(sensors=forged, peers=[status])))
             bus.put(bus.topics.sensor(1), b"[1, 2]")
             bus.put(bus.topics.control(), b"not a control")
         listed = _gcs(out, "params", "0")
@@ -311,16 +316,19 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     assert output.count("ground: lockstep log: record header cut off at byte 0 of 2; batch dropped") == 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["lockstep_log_batches_dropped"] == 1
-    # The ground reads the plant's copy: the malformed answer it always reads; the well-formed one for robot 2
-    # only if no later answer of robot 0 follows it in the same batch (it then needs no status of it).
-    assert summary["bad_messages_not_judged"] in (1, 2)
+    # The ground reads the plant's copy: the malformed answer and the one on robot 7's key it always reads; the
+    # well-formed one for robot 2 only if no later answer of robot 0 follows it in the same batch (it then needs
+    # no status of it).
+    assert summary["bad_messages_not_judged"] in (2, 3)
     assert "/command/0: RobotOutput: Object missing required field `command`; not judged" in output
     plant_log = (out / "logs" / "plant.log").read_text()
     assert "/command/0: RobotOutput: Object missing required field `command`; dropped" in plant_log
-    assert "/command/0: an answer for robot 2; dropped" in plant_log
-    assert '"bad_answers": 2' in plant_log
+    assert "/command/0: an answer for robot 2 (status of robot 2); dropped" in plant_log
+    assert "/command/7: an answer for robot 7 (status of robot 7); dropped" in plant_log
+    assert '"bad_answers": 3' in plant_log
     assert "robot 1: " in (robot_log := (out / "logs" / "robot_1.log").read_text())
     assert "/sensor/1: RobotInput: Expected `object`, got `array`; dropped" in robot_log
+    assert f"/sensor/1: frame {10**9} for robot 0 after frame" in robot_log
 
 
 def _free_udp_port() -> int:
