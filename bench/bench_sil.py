@@ -71,9 +71,9 @@ def main() -> None:
                         break
                     # A robot whose liveliness lapsed (a process starved of CPU past the 1 s lease) leaves
                     # the team, and the plant then runs on without waiting for it: such a rate says nothing.
-                    print(f"   ({robots} robots, command delay {delay}: a robot left the team "
-                          f"{ours['departures']} time(s) mid-run; {ours['frames_per_s']:,.0f} frames/s does not "
-                          "count; running it again)", flush=True)
+                    print(f"   ({robots} robots, command delay {delay}: {ours['departures']} departure(s) from the "
+                          f"team mid-run, {ours['robots_lost']} robot(s) out of it at the end; "
+                          f"{ours['frames_per_s']:,.0f} frames/s does not count; running it again)", flush=True)
                     ours = sil_run(robots, args.sim_seconds, Path(scratch), delay)
                 if ours["robots_lost"] or ours["departures"]:
                     print(f"   ({robots} robots, command delay {delay}: robots left the team in three runs; "

@@ -23,6 +23,8 @@ from typing import Any
 
 import zenoh
 
+from craterhaul.messages import Control, MessageError, decode  # the one message the bus itself reads
+
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 7447
 ROOT = "craterhaul"
@@ -300,8 +302,6 @@ class Subscription:
 def control_actions(control: Subscription, wait_s: float = 0.0) -> list[str]:
     """Drain a subscription to `Topics.control`: the actions that came, in order. Waits up to `wait_s`
     for the first sample (0: only what is queued). A payload that is no `Control` is not an action."""
-    from craterhaul.messages import Control, MessageError, decode  # the one message the bus layer reads
-
     sample = control.recv(timeout_s=wait_s) if wait_s > 0 else control.try_recv()
     actions = []
     while sample is not None:

@@ -16,7 +16,6 @@ SETTLE_LIMIT_S = 30.0
 REST_SPEED_M_S = 0.005
 
 
-
 class MissionJudge:
     """Decides, frame by frame, when a mission is over and whether it succeeded.
 
