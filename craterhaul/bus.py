@@ -59,6 +59,10 @@ class Topics:
         """Robot -> plant: the robot's ActuatorCommand answering a frame (lockstep)."""
         return f"{self.root}/command/{robot}"
 
+    def answer_robots(self, team: int) -> dict[str, int]:
+        """Each robot's answer key (`command`) -> that robot, for a team of `team`."""
+        return {self.command(robot): robot for robot in range(team)}
+
     def status(self, robot: int | str) -> str:
         """Robot -> peers and ground: RobotStatus each tick."""
         return f"{self.root}/status/{robot}"

@@ -110,6 +110,14 @@ class RobotOutput:
     events: list[list[str]] = field(default_factory=list)  # [severity, text] since the last frame
 
 
+def answer_problem(output: RobotOutput, key_robot: int | None) -> str | None:
+    """Why `output`, which came on robot `key_robot`'s answer key (None: a key of no robot of the team),
+    is not that robot's answer; None when it is (its key, command and status name the same robot)."""
+    if key_robot == output.command.robot == output.status.robot:
+        return None
+    return f"an answer for robot {output.command.robot} (status of robot {output.status.robot})"
+
+
 # How the JSON of a `RobotOutput` without events ends (events is its last field): a reader that only
 # wants events can skip decoding such an answer.
 NO_EVENTS_SUFFIX = b'"events":[]}'

@@ -1,9 +1,10 @@
-"""Writing results: whole files or nothing, tables for the terminal."""
+"""Writing results: whole files or nothing, tables for the terminal, problems reported the first few times."""
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -68,3 +69,16 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
              "  ".join("-" * w for w in widths)]
     lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in cells]
     return "\n".join(lines)
+
+
+class FirstFew:
+    """Counts problems of one kind and prints the first `shown` of them, one line each, to stderr: a
+    publisher gone wrong could otherwise flood a process's log. `count` is every one of them."""
+
+    def __init__(self, prefix: str, shown: int = 3) -> None:
+        self.prefix, self.shown, self.count = prefix, shown, 0
+
+    def report(self, text: str) -> None:
+        self.count += 1
+        if self.count <= self.shown:
+            print(f"{self.prefix}: {text}", file=sys.stderr, flush=True)

@@ -23,6 +23,7 @@ from craterhaul.bus import (
     stop_received,
 )
 from craterhaul.messages import MessageError, RobotInput, RobotOutput, decode, encode
+from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
@@ -38,7 +39,6 @@ IDLE_POLL_S = 0.02
 GROUND_TOKEN_WAIT_S = 2.0
 # Answers kept for resends: more than the frames the plant keeps in flight (command delay + 1 <= 5).
 KEPT_ANSWERS = 8
-BAD_INPUTS_SHOWN = 3
 
 
 def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
@@ -70,7 +70,7 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
         last_frame = -1
         answers: dict[int, bytes] = {}  # frame -> our answer, the last KEPT_ANSWERS frames
         seen_peers: set[int] = set()
-        bad_inputs = 0
+        bad_inputs = FirstFew(f"robot {robot}")  # frames that are no RobotInput, or not ours
         heard_at = time.monotonic()
         freeze_startup_objects()
         while not stop.is_set() and not bus.stop_requested:
@@ -98,17 +98,13 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             try:
                 message = decode(RobotInput, payload_of(sample))
             except MessageError as error:  # not our plant's: say so (the first few), keep flying
-                bad_inputs += 1
-                if bad_inputs <= BAD_INPUTS_SHOWN:
-                    print(f"robot {robot}: {inputs.key}: {error}; dropped", file=sys.stderr, flush=True)
+                bad_inputs.report(f"{inputs.key}: {error}; dropped")
                 continue
             frame = message.sensors
             if frame.robot != robot or (last_frame >= 0 and frame.frame > last_frame + KEPT_ANSWERS):
                 # Not a frame our plant would send us (another robot's, or far ahead of the lockstep).
-                bad_inputs += 1
-                if bad_inputs <= BAD_INPUTS_SHOWN:
-                    print(f"robot {robot}: {inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
-                          f"{last_frame}; dropped", file=sys.stderr, flush=True)
+                bad_inputs.report(f"{inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
+                                  f"{last_frame}; dropped")
                 continue
             if frame.frame <= last_frame:
                 if frame.frame in answers:
@@ -124,13 +120,13 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             command, status = fsw.step(frame, peers, links_ok=links_ok, alive=alive)
             events = fsw.take_events()
             last_frame = frame.frame
-            reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
             if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
                 # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
                 print(f"robot {robot}: CRITICAL: frame {frame.frame}: a value of the answer is not finite (thrust "
                       f"{command.thrust}, estimate {status.position}); stopping so the team sees this robot lost",
                       file=sys.stderr, flush=True)
                 return 1
+            reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
             answers[last_frame] = reply
             if len(answers) > KEPT_ANSWERS:
                 del answers[next(iter(answers))]  # the oldest: frames are inserted in increasing order

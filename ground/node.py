@@ -33,11 +33,12 @@ from craterhaul.messages import (
     MessageError,
     PlantTruth,
     RobotOutput,
+    answer_problem,
     decode,
     encode,
     unpack_records,
 )
-from craterhaul.output import table, write_json
+from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
 from fsw.link import signing_key_for
 from fsw.mavlink.codec import MavlinkCodec, SigningKeyError
@@ -52,7 +53,6 @@ LOSS_WATCH_S = 5.0
 # Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
 # Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
 PLANT_SILENCE_S = 15.0
-BAD_MESSAGES_SHOWN = 3
 PLAN_UPLOAD_TIMEOUT_S = 60.0
 # The bridge's connection string, from `craterhaul sil --mavlink-out` (the ground command has no flag).
 
@@ -120,9 +120,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
 
     mission_topics = Topics(config.mission)
     log_key = mission_topics.lockstep_log()
-    answer_keys = {mission_topics.command(i): i for i in range(team)}  # key -> the robot that answers on it
-    bad_logs: list[str] = []
-    bad_messages: list[str] = []
+    answer_robots = mission_topics.answer_robots(team)
+    bad_logs = FirstFew("ground", shown=1)  # lockstep log batches that are not our plant's
+    bad_messages = FirstFew("ground")  # answers and truths it would judge by that are no such message
 
     def on_sample(sample) -> None:
         # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
@@ -137,9 +137,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
 
     def bad_message(key: str, error: MessageError | str) -> None:
         # Recorded as it came (the log shows what was on the bus), left out of the judging.
-        bad_messages.append(f"{key}: {error}")
-        if len(bad_messages) <= BAD_MESSAGES_SHOWN:
-            print(f"ground: {key}: {error}; not judged", file=sys.stderr, flush=True)
+        bad_messages.report(f"{key}: {error}; not judged")
 
     def take(key: str, payload: bytes, log_time_ns: int) -> None:
         if key.endswith("/truth"):
@@ -164,13 +162,12 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         except MessageError as error:
             bad_message(key, error)
             return False
-        robot = answer_keys.get(key)
-        if not robot == output.command.robot == output.status.robot:  # the plant dropped it too
-            bad_message(key, f"an answer for robot {output.command.robot} (status of robot {output.status.robot})")
+        if (problem := answer_problem(output, answer_robots.get(key))) is not None:  # the plant dropped it too
+            bad_message(key, problem)
             return False
-        view.statuses[robot] = output.status
+        view.statuses[output.status.robot] = output.status
         for severity, text in output.events:
-            view.events.append((output.status.time_s, robot, severity, text))
+            view.events.append((output.status.time_s, output.status.robot, severity, text))
         return True
 
     def drain() -> None:
@@ -182,9 +179,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
             try:
                 records = unpack_records(payload)
             except ValueError as error:  # not our plant's: say so once, keep the run
-                if not bad_logs:
-                    print(f"ground: {error}; batch dropped", file=sys.stderr, flush=True)
-                bad_logs.append(str(error))
+                bad_logs.report(f"{error}; batch dropped")
                 continue
             # Of a batch's answers only the events and each robot's last status matter here (the judge
             # looks at the statuses once the batch is in): decode those answers with events, and of the
@@ -333,8 +328,8 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                                          for level in sorted({e[2] for e in events})}
         summary["payload_y_at_loss"] = payload_at_loss
         summary["payload_lowest_y_after_loss"] = lowest_after_loss
-        summary["lockstep_log_batches_dropped"] = len(bad_logs)
-        summary["bad_messages_not_judged"] = len(bad_messages)
+        summary["lockstep_log_batches_dropped"] = bad_logs.count
+        summary["bad_messages_not_judged"] = bad_messages.count
         console.pump()
         mavlink_report["robots"] = {str(v.robot): {"mode": v.mode, "counters": v.counters,
                                                    "frames": sum(v.received.values())}

@@ -28,7 +28,17 @@ from craterhaul.bus import (
     robot_role,
     stop_received,
 )
-from craterhaul.messages import MessageError, RobotInput, RobotOutput, RobotStatus, decode, encode, pack_records
+from craterhaul.messages import (
+    MessageError,
+    RobotInput,
+    RobotOutput,
+    RobotStatus,
+    answer_problem,
+    decode,
+    encode,
+    pack_records,
+)
+from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from sim_hil.lockstep import due_frame, idle_command
 from sim_hil.plant import Plant
@@ -41,8 +51,6 @@ START_TIMEOUT_S = 60.0
 # The lockstep log goes to the recorder every this many frames, or sooner once this much wall time has
 # passed (a paced run), so a killed run loses at most a fraction of a second of it.
 LOG_EVERY_FRAMES = 10
-# A publisher gone wrong could flood the log: the first few bad answers are shown, all are counted.
-BAD_ANSWERS_SHOWN = 3
 LOG_EVERY_S = 0.05
 
 
@@ -51,7 +59,6 @@ class LockstepCounters:
     frames: int = 0
     repeated_replies: int = 0
     lost_frames: int = 0
-    bad_answers: int = 0       # answers that were no RobotOutput, or on another robot's key: dropped
     robots_lost: int = 0       # robots out of the team at the end
     departures: int = 0        # times a robot left the team (one that came back counts too)
 
@@ -103,7 +110,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         topics = bus.topics
         presence = bus.presence()
         replies = bus.subscribe(topics.command("*"))
-        answer_keys = {topics.command(i): i for i in range(team)}  # key -> the robot that answers on it
+        answer_robots = topics.answer_robots(team)
         control = bus.subscribe(topics.control())
         bus.announce()
         # Wait for the ground's start (it sends it once every robot and the recorder are up).
@@ -130,10 +137,7 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
         in_flight: dict[int, FrameInFlight] = {}  # with a command delay of L frames, L + 1 of them
         log = LockstepLog(bus)
 
-        def bad_answer(key: str, why: str) -> None:
-            counters.bad_answers += 1
-            if counters.bad_answers <= BAD_ANSWERS_SHOWN:
-                print(f"plant: {key}: {why}; dropped", file=sys.stderr, flush=True)
+        bad_answers = FirstFew("plant")  # answers that were no RobotOutput, or not their key's robot's
 
         def put_truth() -> None:
             truth = encode(plant.truth())
@@ -202,11 +206,10 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                     try:
                         output = decode(RobotOutput, payload)
                     except MessageError as error:
-                        bad_answer(key, str(error))
+                        bad_answers.report(f"{key}: {error}; dropped")
                         continue
-                    if not answer_keys.get(key) == output.command.robot == output.status.robot:
-                        bad_answer(key, f"an answer for robot {output.command.robot} (status of robot "
-                                        f"{output.status.robot})")
+                    if (problem := answer_problem(output, answer_robots.get(key))) is not None:
+                        bad_answers.report(f"{key}: {problem}; dropped")
                         continue
                     sent = in_flight.get(output.command.frame)
                     if sent is None or output.command.robot in sent.answers:
@@ -238,10 +241,10 @@ def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) 
                  "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
                  "round_trip_p99_us": 1e6 * float(np.percentile(round_trips, 99)) if round_trips else None,
                  "lost_frames": counters.lost_frames, "repeated_replies": counters.repeated_replies,
-                 "bad_answers": counters.bad_answers,
+                 "bad_answers": bad_answers.count,
                  "robots_lost": counters.robots_lost, "departures": counters.departures}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
-              f"repeated replies dropped, {counters.bad_answers} bad answers dropped, "
+              f"repeated replies dropped, {bad_answers.count} bad answers dropped, "
               f"{counters.robots_lost} robots lost", file=sys.stderr)
     return 0
