@@ -222,8 +222,8 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         topics = bus.topics
         console = BusConsole(bus, TeamConsole(team, signing_key, system_id=profile.mavlink.ground_system_id,
                                               component_id=GROUND_COMPONENT), subscribe=False)
-        for key in topics.recorded():  # the lockstep's own traffic comes in the plant's log
-            bus.subscribe_callback(key, on_sample)
+        # The lockstep's own traffic comes in the plant's log.
+        subscriptions = [bus.subscribe_callback(key, on_sample) for key in topics.recorded()]
         if mavlink_out:
             from ground.bridge import MavlinkBridge
 
@@ -266,19 +266,26 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         freeze_startup_objects()
         last_truth_at = time.monotonic()
         while not stop.is_set():
-            if not view.new_truth.wait(timeout=0.2):
+            woken = view.new_truth.wait(timeout=0.2)
+            view.new_truth.clear()
+            drain()  # whatever came, woken or not: silence is judged by the truths taken, not by wake-ups
+            if not view.truths:
                 if not presence.alive("plant"):
                     judge.reason = "plant lost"
                     break
                 if time.monotonic() - last_truth_at > PLANT_SILENCE_S:
                     judge.reason = f"no frames from the plant for {PLANT_SILENCE_S:g} s"
-                    print(f"ground: {judge.reason} (it is alive: the bus links are broken)", file=sys.stderr,
-                          flush=True)
+                    failed = [s for s in subscriptions if s.errors]
+                    print(f"ground: {judge.reason} (it is alive: the bus links are broken; "
+                          f"{sum(s.received for s in subscriptions)} samples came in all, "
+                          f"{sum(s.errors for s in failed)} failed in their callback"
+                          + (f", the last with {failed[-1].last_error!r}" if failed else "") + ")",
+                          file=sys.stderr, flush=True)
                     break
-                continue
-            view.new_truth.clear()
-            last_truth_at = time.monotonic()
-            drain()
+                if not woken:
+                    continue
+            else:
+                last_truth_at = time.monotonic()
             console.pump()  # the robots' telemetry and anything the console owes them
             truths, view.truths = view.truths, []
             statuses = view.statuses
@@ -314,7 +321,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         statuses, events = view.statuses, view.events
         hops = sum(s.hops_done for s in statuses.values())
         if final is None:
-            final = PlantTruth(0, 0.0, [], [], list(profile.payload.start), [0, 0, 0], [0, 0, 0], 0.0, [], [], [], [])
+            final = PlantTruth(frame=0, time_s=0.0, robot_positions=[], robot_velocities=[],
+                               payload_position=list(profile.payload.start), payload_velocity=[0.0, 0.0, 0.0],
+                               payload_phi=0.0, hold=[], tensions_n=[], grip_loads_n=[], capacities_n=[])
         summary = summarise(profile, final.payload_position, hops, judge.max_released, final.time_s,
                             time.monotonic() - began, judge.finished and not lost)
         summary["end"] = judge.reason
