@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from craterhaul.commands.sil import free_port
+from craterhaul.commands.sil import explicit_mesh, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ROOT / "mission_profiles"
@@ -127,18 +127,25 @@ def _start(arguments: list[str], log: Path) -> subprocess.Popen:
                             stdin=subprocess.DEVNULL)
 
 
+def _log_tails(directory: Path, characters: int = 1500) -> str:
+    return "".join(f"\n--- {log.name}\n{log.read_text(errors='replace')[-characters:]}"
+                   for log in sorted(directory.glob("*.log")))
+
+
 @pytest.mark.parametrize("delay", [0, 1])
 def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp_path, delay):
     # With a command delay the plant has two frames in flight when the robot dies.
     profile = _short_profile(tmp_path, command_delay_frames=str(delay))
     port, key = free_port(), f"kill{os.getpid()}_{delay}"
+    # Linked the way `craterhaul sil` links its processes (gossip mode has tests of its own in test_bus).
+    _, mesh = explicit_mesh(["plant", "ground", "robot/0", "robot/1", "robot/2"], port)
     common = ["--port", str(port), "--mission-key", key]
-    processes = {"plant": _start(["plant", str(profile), *common], tmp_path / "plant.log")}
+    processes = {"plant": _start(["plant", str(profile), *common, *mesh["plant"]], tmp_path / "plant.log")}
     for robot in range(3):
-        processes[f"robot{robot}"] = _start(["fsw", str(profile), "--robot", str(robot), *common],
-                                            tmp_path / f"robot{robot}.log")
-    processes["ground"] = _start(["ground", str(profile), "--out", str(tmp_path / "out"), *common],
-                                 tmp_path / "ground.log")
+        processes[f"robot{robot}"] = _start(["fsw", str(profile), "--robot", str(robot), *common,
+                                             *mesh[f"robot/{robot}"]], tmp_path / f"robot{robot}.log")
+    processes["ground"] = _start(["ground", str(profile), "--out", str(tmp_path / "out"), *common,
+                                  *mesh["ground"]], tmp_path / "ground.log")
     try:
         # Wait for the climb to be under way (hops reported on the ground's progress line).
         deadline = time.monotonic() + 120
@@ -148,7 +155,7 @@ def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp
                 break
             time.sleep(0.2)
         else:
-            pytest.fail("the climb did not start: " + (tmp_path / "ground.log").read_text())
+            pytest.fail("the climb did not start:" + _log_tails(tmp_path))
         killed_at = time.time()
         processes["robot1"].send_signal(signal.SIGKILL)
         assert processes["ground"].wait(timeout=120) == 1
@@ -167,6 +174,46 @@ def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp
     assert summary["payload_y_at_loss"] - summary["payload_lowest_y_after_loss"] < 0.5
     # The survivors went to HOLD: gripped, no hop.
     assert summary["final_modes"]["0"] == "HOLD" and summary["final_modes"]["2"] == "HOLD"
+
+
+_SILENT_TEAM = """
+import sys, time
+from craterhaul.bus import Bus, BusConfig, robot_role
+with Bus(BusConfig.for_process("plant", int(sys.argv[1]), sys.argv[2])) as bus:
+    control = bus.subscribe(bus.topics.control())  # the ground waits for the plant's control subscriber
+    tokens = [bus.session.liveliness().declare_token(bus.topics.alive(robot_role(i))) for i in range(3)]
+    print("ready", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_a_plant_that_is_alive_but_sends_no_frames_ends_the_run_in_failure(tmp_path, monkeypatch):
+    """The bus links are broken (the plant and the team are on the bus, no truth comes): one line, a
+    failed summary, no hang."""
+    import ground.node
+    from craterhaul.bus import BusConfig
+    from craterhaul.profile import load_profile
+
+    monkeypatch.setattr(ground.node, "PLANT_SILENCE_S", 1.0)
+    port, key = free_port(), f"silent{os.getpid()}"
+    team = subprocess.Popen([*PYTHON[:1], "-c", _SILENT_TEAM, str(port), key], stdout=subprocess.PIPE, text=True,
+                            cwd=ROOT, stdin=subprocess.DEVNULL)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        assert team.stdout.readline().strip() == "ready"
+        began = time.monotonic()
+        result = ground.node.run_ground_node(load_profile(PROFILES / "climb_up_15deg.toml"),
+                                             BusConfig.for_process("ground", port, key), tmp_path, progress=False)
+        took = time.monotonic() - began
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        team.kill()
+        team.wait(timeout=10)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert result == 1 and summary["success"] is False
+    assert summary["end"] == "no frames from the plant for 1 s"
+    assert took < 10.0
 
 
 def test_sigterm_stops_every_process_and_leaves_a_finished_log(tmp_path):

@@ -42,9 +42,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+    return free_ports(1)[0]
+
+
+def free_ports(count: int) -> list[int]:
+    """`count` different loopback ports free now (all held at once while chosen, so none repeats)."""
+    probes = [socket.socket(socket.AF_INET, socket.SOCK_STREAM) for _ in range(count)]
+    try:
+        for probe in probes:
+            probe.bind(("127.0.0.1", 0))
+        return [probe.getsockname()[1] for probe in probes]
+    finally:
+        for probe in probes:
+            probe.close()
 
 
 def _die_with_parent() -> None:
@@ -71,6 +81,21 @@ def _robot_or_ground_child() -> None:
             pass
 
 
+def explicit_mesh(roles: list[str], plant_port: int) -> tuple[dict[str, str], dict[str, list[str]]]:
+    """Each role's endpoint, and its bus arguments for an explicit mesh of `roles` (plant first).
+
+    Every process listens on a port of its own and links to every process before it in `roles`
+    (retried until the link stands), so no link depends on gossip succeeding under load: a gossip
+    link that fails once is never retried, and peers do not forward for each other (docs/bus.md).
+    """
+    ports = iter(free_ports(len(roles)))
+    endpoints = {role: f"tcp/127.0.0.1:{plant_port if role == 'plant' else next(ports)}" for role in roles}
+    mesh = {role: ["--no-gossip", "--listen", endpoints[role],
+                   *[a for other in roles[: roles.index(role)] for a in ("--connect", endpoints[other])]]
+            for role in roles}
+    return endpoints, mesh
+
+
 def run(args: argparse.Namespace) -> int:
     profile_path = Path(args.profile)
     profile = load_profile(profile_path)  # bad input stops here, before anything starts
@@ -84,10 +109,8 @@ def run(args: argparse.Namespace) -> int:
     mission_key = f"m{os.getpid()}"
     from craterhaul.bus import robot_role  # the role names the nodes announce themselves by
 
-    # An explicit mesh: every process listens on a port of its own and links to every process started
-    # before it (retried until the link stands), so no link depends on gossip succeeding under load.
     roles = ["plant", "ground", *[robot_role(robot) for robot in range(profile.robots.count)]]
-    endpoints = {role: f"tcp/127.0.0.1:{port if role == 'plant' else free_port()}" for role in roles}
+    endpoints, mesh = explicit_mesh(roles, port)
     bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count, "endpoints": endpoints,
                 "profile": str(profile_path.resolve()),
                 "key_file": str(profile.key_file_path()) if profile.mavlink.key_file else "",
@@ -104,10 +127,7 @@ def run(args: argparse.Namespace) -> int:
     def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
         log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
         log_files.append(log)
-        earlier = roles[: roles.index(role)]
-        mesh = ["--no-gossip", "--listen", endpoints[role],
-                *[a for other in earlier for a in ("--connect", endpoints[other])]]
-        children[role] = subprocess.Popen([*python, *arguments, *common, *mesh], stdin=subprocess.DEVNULL,
+        children[role] = subprocess.Popen([*python, *arguments, *common, *mesh[role]], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
                                           stderr=None if to_terminal else log,
                                           preexec_fn=_die_with_parent if role == "plant" else _robot_or_ground_child)
