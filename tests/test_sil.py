@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from craterhaul.commands.sil import explicit_mesh, free_port
+from craterhaul.commands.sil import explicit_mesh, free_port, free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ROOT / "mission_profiles"
@@ -275,21 +275,27 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
             ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
             ip("netns", "exec", ns, "ip", "route", "add", "default", "via", f"10.231.{robot}.1")
         profile = PROFILES / "climb_down_15deg.toml"
-        port, key = free_port(), f"netns{tag}"
+        # An explicit mesh across the network, as `craterhaul sil` links its processes on one host: each
+        # process listens on an address of its own and links to every process before it (plant, ground,
+        # robot 0, 1, 2); the plant listens on the host's end of every robot's link.
+        port, ground_port, key = *free_ports(2), f"netns{tag}"
+        robot_ports = [7500 + robot for robot in range(3)]  # each robot has a namespace of its own
+        ground_at = f"tcp/10.231.0.1:{ground_port}"
         plant_listen = [a for robot in range(3) for a in ("--listen", f"tcp/10.231.{robot}.1:{port}")]
-        processes.append(_start(["plant", str(profile), "--port", str(port), "--mission-key", key, *plant_listen],
-                                tmp_path / "plant.log"))
+        processes.append(_start(["plant", str(profile), "--port", str(port), "--mission-key", key, "--no-gossip",
+                                 *plant_listen], tmp_path / "plant.log"))
+        ground = _start(["ground", str(profile), "--out", str(tmp_path / "out"), "--mission-key", key, "--no-gossip",
+                         "--listen", ground_at, "--connect", f"tcp/10.231.0.1:{port}"], tmp_path / "ground.log")
+        processes.append(ground)
         for robot in range(3):
+            earlier = [f"tcp/10.231.{other}.2:{robot_ports[other]}" for other in range(robot)]
+            links = [a for at in (f"tcp/10.231.{robot}.1:{port}", ground_at, *earlier) for a in ("--connect", at)]
             command = ["ip", "netns", "exec", namespaces[robot], *PYTHON, "fsw", str(profile), "--robot", str(robot),
-                       "--mission-key", key, "--listen", f"tcp/10.231.{robot}.2:0",
-                       "--connect", f"tcp/10.231.{robot}.1:{port}"]
+                       "--mission-key", key, "--no-gossip", "--listen", f"tcp/10.231.{robot}.2:{robot_ports[robot]}",
+                       *links]
             processes.append(subprocess.Popen(command, stdout=open(tmp_path / f"robot{robot}.log", "wb"),
                                               stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
-        ground = _start(["ground", str(profile), "--out", str(tmp_path / "out"), "--mission-key", key,
-                         "--listen", "tcp/10.231.0.1:0", "--connect", f"tcp/10.231.0.1:{port}"],
-                        tmp_path / "ground.log")
-        processes.append(ground)
-        assert ground.wait(timeout=600) == 0, (tmp_path / "ground.log").read_text()[-2000:]
+        assert ground.wait(timeout=600) == 0, _log_tails(tmp_path)
         summary = json.loads((tmp_path / "out" / "summary.json").read_text())
         assert summary["success"] and summary["max_released_at_once"] == 1
     finally:
