@@ -87,7 +87,9 @@ def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path |
                 with _running_lock:
                     process = subprocess.Popen([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial),
                                                 str(source_path)], stdout=subprocess.DEVNULL,
-                                               stderr=subprocess.PIPE, start_new_session=True)
+                                               stderr=subprocess.PIPE, start_new_session=True,
+                                               # its temporaries (cc*.s) go where a stopped build's are removed
+                                               env={**os.environ, "TMPDIR": scratch})
                     _running[process] = (partial, Path(scratch))
                 _, errors = process.communicate()
                 with _running_lock:

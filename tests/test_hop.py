@@ -100,3 +100,33 @@ def test_native_nlp_gives_the_same_hop_as_the_interpreted_one(solver):
     plan = native.solve(*args, warm=False)
     assert plan.solver == solver
     assert plan.effort == pytest.approx(float(expected["f"]), rel=1e-9)
+
+
+def test_a_native_build_stopped_at_exit_leaves_no_compiler_and_no_temporary_file(tmp_path):
+    """A short run (a test, a mission) often ends while a background build still runs."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    from sim_hil.compiled import shared_library
+
+    if shared_library("probe", lambda p: p.write_text("int x;")) is None:
+        pytest.skip("no C compiler")
+    temporary, cache = tmp_path / "tmp", tmp_path / "cache"
+    temporary.mkdir()
+    code = textwrap.dedent("""
+        import threading, time
+        from sim_hil.compiled import shared_library
+        source = "".join(f"double f{i}(double x) {{ return x * {i} + 1.0 / (x + {i}); }}\\n" for i in range(40000))
+        threading.Thread(target=shared_library, args=("slow", lambda p: p.write_text(source)), daemon=True).start()
+        time.sleep(1.0)  # the compiler is running: exit now
+    """)
+    environment = {**os.environ, "TMPDIR": str(temporary), "CRATERHAUL_CACHE": str(cache)}
+    subprocess.run([sys.executable, "-c", code], env=environment, check=True, timeout=60,
+                   cwd=Path(__file__).resolve().parents[1])
+    assert list(temporary.iterdir()) == []
+    assert [path.name for path in (cache / "craterhaul" / "native").iterdir() if not path.name.endswith(".lock")] == []
+    running = subprocess.run(["pgrep", "-f", str(temporary)], capture_output=True, text=True).stdout
+    assert running == ""
