@@ -480,6 +480,25 @@ class Presence:
             pass
 
 
+class _MatchingFlag:
+    """Whether a publisher has subscribers, kept up to date by Zenoh's matching listener."""
+
+    def __init__(self, publisher: zenoh.Publisher) -> None:
+        self.matching = False
+        self._listener = publisher.declare_matching_listener(self._on_status)
+        # Read after the listener is declared, so that no change falls between the two.
+        self.matching = publisher.matching_status.matching
+
+    def _on_status(self, status: zenoh.MatchingStatus) -> None:
+        self.matching = status.matching
+
+    def close(self) -> None:
+        try:
+            self._listener.undeclare()
+        except zenoh.ZError:
+            pass
+
+
 class Bus:
     """One process's Zenoh session. Use as a context manager: closing is what lets a process exit."""
 
@@ -492,7 +511,8 @@ class Bus:
         self.session = zenoh.open(config.to_zenoh())
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscriptions: list[Subscription] = []
-        self._others: list[CallbackSubscription | Presence] = []
+        self._others: list[CallbackSubscription | Presence | _MatchingFlag] = []
+        self._matching: dict[str, _MatchingFlag] = {}
         self._token: zenoh.LivelinessToken | None = None
         self._watchdog_thread: _Watchdog | None = None
         self._lock = threading.Lock()
@@ -528,7 +548,13 @@ class Bus:
         self.publisher(key).put(payload)
 
     def has_subscribers(self, key: str) -> bool:
-        return self.publisher(key).matching_status.matching
+        """Whether anyone subscribes to `key` now: a flag kept by a matching listener, so a hot loop
+        does not ask Zenoh's routing each time (5-6% of the plant's busy samples when it asked every frame)."""
+        flag = self._matching.get(key)
+        if flag is None:
+            flag = self._matching[key] = _MatchingFlag(self.publisher(key))
+            self._others.append(flag)
+        return flag.matching
 
     def wait_for_subscribers(self, keys: Iterable[str], timeout_s: float) -> bool:
         """Wait until every key has at least one remote or local subscriber (so a put is not lost).

@@ -363,3 +363,38 @@ def test_close_is_idempotent() -> None:
     bus.close()
     assert bus.session.is_closed()
     assert subscription.recv(0.05) is None
+
+
+TRUTH_MONITOR = """
+    import sys, time
+    from craterhaul.bus import BusConfig, open_bus
+    port, mission = int(sys.argv[1]), sys.argv[2]
+    with open_bus(BusConfig.for_process("monitor", port, mission)) as bus:
+        truths = bus.subscribe(bus.topics.truth())
+        print("ready", flush=True)
+        sys.stdin.readline()  # until the test says go
+"""
+
+
+def test_has_subscribers_follows_a_monitor_joining_and_leaving() -> None:
+    port, name = free_port(), mission()
+    with open_bus(BusConfig.for_process("plant", port, name)) as bus:
+        key = bus.topics.truth()
+        assert not bus.has_subscribers(key)
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        child = subprocess.Popen([sys.executable, "-c", textwrap.dedent(TRUTH_MONITOR), str(port), name], env=env,
+                                 stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
+        try:
+            wait_line(child, "ready")
+            deadline = time.monotonic() + 5
+            while not bus.has_subscribers(key) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert bus.has_subscribers(key)
+            child.stdin.close()  # the monitor closes its session and exits
+            assert child.wait(timeout=10) == 0
+            deadline = time.monotonic() + 5
+            while bus.has_subscribers(key) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert not bus.has_subscribers(key)
+        finally:
+            reap(child)
