@@ -25,12 +25,19 @@ def prepare_output_directory(path: str | Path) -> Path:
     return path
 
 
+# The process's umask, read once at import (reading it means setting it, which is not thread-safe).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
 def write_atomically(path: str | Path, data: bytes | str) -> None:
-    """Write through a temporary file and rename, so a reader never sees a half-written file."""
+    """Write through a temporary file and rename, so a reader never sees a half-written file. The file
+    gets the permissions an ordinary write would (mkstemp's own are owner-only)."""
     path = Path(path)
     payload = data.encode() if isinstance(data, str) else data
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(handle, 0o666 & ~_UMASK)
         with os.fdopen(handle, "wb") as stream:
             stream.write(payload)
         os.replace(temporary, path)
@@ -47,6 +54,7 @@ def save_figure(figure, path: str | Path) -> None:
     """Save a matplotlib figure as PNG atomically."""
     path = Path(path)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.fchmod(handle, 0o666 & ~_UMASK)
     os.close(handle)
     try:
         figure.savefig(temporary, dpi=120, bbox_inches="tight")
