@@ -13,6 +13,7 @@ from __future__ import annotations
 import atexit
 import gc
 import json
+import re
 import signal
 import threading
 import time
@@ -23,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from craterhaul.errors import UserError
 from craterhaul.messages import Control, MessageError, decode  # the one message the bus itself reads
 
 DEFAULT_HOST = "127.0.0.1"
@@ -480,6 +482,23 @@ class Presence:
             pass
 
 
+class BusOpenError(UserError):
+    """The session would not open on these endpoints; the message is one line naming them."""
+
+
+def describe_open_error(error: str, config: BusConfig) -> str:
+    """Zenoh's open error in one line: the endpoint it names (or ours) and the OS's reason, without
+    Zenoh's source locations."""
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", error).strip()
+    reason = re.search(r"([A-Z][A-Za-z ]+) \(os error \d+\)", text)
+    endpoint = re.search(r"bound to (\S+?):?\s*\[", text)
+    if reason and endpoint:
+        return f"the bus would not open: {endpoint.group(1)}: {reason.group(1).lower()}"
+    where = "; ".join(f"{what} {', '.join(endpoints)}" for what, endpoints in
+                      (("listen", config.listen), ("connect", config.connect)) if endpoints)
+    return f"the bus would not open ({where}): {text.rstrip('.]')}"
+
+
 class _MatchingFlag:
     """Whether a publisher has subscribers, kept up to date by Zenoh's matching listener."""
 
@@ -508,7 +527,10 @@ class Bus:
         self.closed = False
         self.stop_requested = False
         _init_zenoh_log()
-        self.session = zenoh.open(config.to_zenoh())
+        try:
+            self.session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as error:  # a port in use, an address not ours, a host that does not resolve
+            raise BusOpenError(describe_open_error(str(error), config)) from None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscriptions: list[Subscription] = []
         self._others: list[CallbackSubscription | Presence | _MatchingFlag] = []

@@ -398,3 +398,21 @@ def test_has_subscribers_follows_a_monitor_joining_and_leaving() -> None:
             assert not bus.has_subscribers(key)
         finally:
             reap(child)
+
+
+def test_a_port_in_use_or_a_bad_address_is_one_line_and_exit_2(tmp_path) -> None:
+    profile = REPO / "mission_profiles" / "climb_up_15deg.toml"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = {
+            ("plant", str(profile), "--port", str(port)): f"tcp/127.0.0.1:{port}: address already in use",
+            ("fsw", str(profile), "--robot", "0", "--listen", "tcp/999.1.1.1:7447"): "listen tcp/999.1.1.1:7447",
+        }
+        for arguments, expected in cases.items():
+            result = subprocess.run([sys.executable, "-m", "craterhaul.cli", *arguments], capture_output=True,
+                                    text=True, timeout=60, cwd=REPO)
+            assert result.returncode == 2, result.stderr
+            lines = [line for line in result.stderr.splitlines() if "WARNING" not in line]
+            assert len(lines) == 1 and expected in lines[0] and "the bus would not open" in lines[0], result.stderr
