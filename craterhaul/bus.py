@@ -668,11 +668,18 @@ def open_bus(config: BusConfig, announce: bool = True) -> Bus:
     return Bus(config, announce=announce)
 
 
+_STOP = threading.Event()  # a process has one stop, whichever call installed the handlers
+
+
 def install_stop_handlers(bus: Bus | None = None) -> threading.Event:
     """SIGINT and SIGTERM set the returned event (and stop `bus`, waking its receives) so node loops
     end cleanly within milliseconds; a second SIGINT raises KeyboardInterrupt for a stuck loop.
-    Call from the main thread."""
-    stop = threading.Event()
+    Call from the main thread. Every call returns the same event: a node installs the handlers before
+    its bus opens and again with the bus, and a loop may watch the event from either call (the ground's
+    watched one that the second call no longer set, so it never saw a SIGTERM)."""
+    stop = _STOP
+    if bus is not None and stop.is_set():
+        bus.request_stop()  # the signal came before the bus was there
 
     def handle(signum: int, _frame: object) -> None:
         if stop.is_set() and signum == signal.SIGINT:
