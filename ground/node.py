@@ -202,8 +202,8 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     stop_sent = threading.Event()
 
     def on_presence(role: str, alive: bool) -> None:
-        # After our stop the robots leave as told: that is no loss (they now exit within a tick).
-        if not alive and role.startswith("robot/") and not stop_sent.is_set():
+        # After our stop the robots leave as told, and after a Ctrl-C or SIGTERM they leave with us: no loss.
+        if not alive and role.startswith("robot/") and not stop_sent.is_set() and not stop.is_set():
             robot = int(role.split("/")[1])
             lost[robot] = time.monotonic()
             lost_unix[robot] = time.time()
@@ -313,9 +313,10 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                       f"modes {' '.join(statuses[i].mode for i in sorted(statuses))}", file=sys.stderr, flush=True)
         if not judge.over:
             final = view.truth
-            judge.reason = judge.reason or "stopped"
+            judge.reason = judge.reason or "interrupted (SIGINT or SIGTERM)"
         stop_sent.set()
-        bus.put(topics.control(), encode(Control(action="stop", reason=judge.reason, success=False)))
+        succeeded = judge.finished and not lost
+        bus.put(topics.control(), encode(Control(action="stop", reason=judge.reason, success=succeeded)))
         time.sleep(0.2)  # let the last samples arrive before the file is finished
         drain()
         statuses, events = view.statuses, view.events
@@ -325,7 +326,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                                payload_position=list(profile.payload.start), payload_velocity=[0.0, 0.0, 0.0],
                                payload_phi=0.0, hold=[], tensions_n=[], grip_loads_n=[], capacities_n=[])
         summary = summarise(profile, final.payload_position, hops, judge.max_released, final.time_s,
-                            time.monotonic() - began, judge.finished and not lost)
+                            time.monotonic() - began, succeeded)
         summary["end"] = judge.reason
         summary["robots_lost"] = sorted(lost)
         summary["final_modes"] = {str(i): statuses[i].mode for i in sorted(statuses)}
