@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 from craterhaul.profile import Profile
 from fsw.gait import PlannedRoute
 from fsw.grip_sensing import ENGAGED
-from fsw.mavlink.codec import MavlinkCodec, SigningKey, load_signing_key
+from fsw.mavlink.codec import MavlinkCodec, SigningKey, SigningKeyError, load_signing_key
 from fsw.mavlink.endpoint import RobotMavlinkEndpoint
 from fsw.mavlink.interfaces import (
     Command,
@@ -68,7 +68,10 @@ def signing_key_for(profile: Profile, warn=None) -> SigningKey | None:
         (warn or _stderr)("WARNING: [mavlink] key_file is empty: MAVLink commands are NOT signed; "
                           "anyone on the bus can command the robots (craterhaul gcs keygen FILE)")
         return None
-    return load_signing_key(profile.key_file_path())
+    try:
+        return load_signing_key(profile.key_file_path())
+    except SigningKeyError as error:
+        raise SigningKeyError(f"[mavlink] key_file: {error}") from None
 
 
 def _stderr(text: str) -> None:

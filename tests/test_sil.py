@@ -216,10 +216,13 @@ def test_a_plant_that_is_alive_but_sends_no_frames_ends_the_run_in_failure(tmp_p
     assert took < 10.0
 
 
-def test_sigterm_stops_every_process_and_leaves_a_finished_log(tmp_path):
+@pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
+def test_sigterm_or_ctrl_c_stops_every_process_and_leaves_a_finished_log(tmp_path, how):
     profile = PROFILES / "climb_up_15deg.toml"
+    # In a session of its own, so that Ctrl-C can be sent the way a terminal does: to the whole group.
     sil = subprocess.Popen([*PYTHON, "sil", str(profile), "--out", str(tmp_path), "--quiet"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                           start_new_session=True)
     key = f"m{sil.pid}"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
@@ -227,14 +230,21 @@ def test_sigterm_stops_every_process_and_leaves_a_finished_log(tmp_path):
     time.sleep(8.0)  # let the mission run a while
     assert len(_ours_running(key)) == 5  # plant, 3 robots, ground
     stopped_at = time.monotonic()
-    sil.send_signal(signal.SIGTERM)
+    if how == "sigterm":
+        sil.send_signal(signal.SIGTERM)
+    else:
+        os.killpg(sil.pid, signal.SIGINT)
     sil.wait(timeout=10)
     assert time.monotonic() - stopped_at < 5.0
-    assert sil.returncode == 143
+    assert sil.returncode == (143 if how == "sigterm" else 130)
     assert _ours_running(key) == []
     with open(tmp_path / "run.mcap", "rb") as stream:
         summary = make_reader(stream).get_summary()  # the seeking reader: needs a finished file
     assert summary is not None and summary.statistics.message_count > 100
+    # Stopped by the operator: not a mission that lost its team.
+    result = json.loads((tmp_path / "summary.json").read_text())
+    assert result["robots_lost"] == [] and result["end"].startswith("interrupted") and result["success"] is False
+    assert b"LOST" not in sil.stderr.read()
 
 
 def _netns_available() -> str | None:
@@ -311,3 +321,64 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         for link in links:
             subprocess.run(["ip", "link", "del", link], capture_output=True)
+
+
+def _one_line_exit_2(arguments: list[str], expected: str) -> None:
+    result = subprocess.run([*PYTHON, *arguments], capture_output=True, text=True, timeout=60, cwd=ROOT,
+                            stdin=subprocess.DEVNULL)
+    lines = [line for line in result.stderr.splitlines() if "WARNING" not in line]
+    assert result.returncode == 2 and len(lines) == 1 and expected in lines[0], result.stderr
+
+
+def test_sil_refuses_a_taken_port_a_missing_key_and_a_bad_bridge_before_starting_anything(tmp_path):
+    import socket
+
+    out = tmp_path / "out"
+    missing_key = tmp_path / "nokey.toml"
+    missing_key.write_text((PROFILES / "climb_up_15deg.toml").read_text() + '\n[mavlink]\nkey_file = "no_such.key"\n')
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        _one_line_exit_2(["sil", str(PROFILES / "climb_up_15deg.toml"), "--out", str(out), "--port", str(port)],
+                         f"--port {port}: cannot listen on 127.0.0.1 (address already in use)")
+    _one_line_exit_2(["sil", str(PROFILES / "climb_up_15deg.toml"), "--out", str(out), "--port", "70000"],
+                     "--port 70000: must be 1-65535")
+    _one_line_exit_2(["sil", str(missing_key), "--out", str(out)], "[mavlink] key_file: signing key file")
+    _one_line_exit_2(["sil", str(PROFILES / "climb_up_15deg.toml"), "--out", str(out), "--mavlink-out", "bad"],
+                     "--mavlink-out 'bad': a pymavlink connection string")
+    _one_line_exit_2(["ground", str(PROFILES / "climb_up_15deg.toml"), "--out", str(out), "--mavlink-out", "bad"],
+                     "--mavlink-out 'bad': a pymavlink connection string")
+    assert not out.exists()  # nothing started, nothing written
+
+
+def test_a_process_that_stops_on_bad_input_ends_the_sil_at_once_naming_it(tmp_path, monkeypatch):
+    """A port taken between choosing it and binding it: the robot says so, and the run does not wait for it."""
+    import argparse
+    import socket
+
+    from craterhaul.commands import sil
+    from craterhaul.errors import UserError
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    taken_endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+    choose = sil.explicit_mesh
+
+    def mesh_with_a_taken_port(roles, port):
+        endpoints, mesh = choose(roles, port)
+        mesh["robot/1"][mesh["robot/1"].index("--listen") + 1] = taken_endpoint
+        return endpoints, mesh
+
+    monkeypatch.setattr(sil, "explicit_mesh", mesh_with_a_taken_port)
+    args = argparse.Namespace(profile=str(PROFILES / "climb_up_15deg.toml"), out=str(tmp_path / "out"),
+                              realtime=False, port=0, quiet=True, mavlink_out="")
+    began = time.monotonic()
+    try:
+        expected = f"robot/1 stopped on bad input: .*{taken_endpoint}: address already in use"
+        with pytest.raises(UserError, match=expected):
+            sil.run(args)
+    finally:
+        taken.close()
+    assert time.monotonic() - began < 30  # not the ground's 60 s wait for a robot that is gone

@@ -9,6 +9,7 @@ from craterhaul.bus import DEFAULT_PORT, BusConfig
 from craterhaul.errors import UserError
 
 _ENDPOINT = re.compile(r"^(tcp|udp)/[^:/\s]+:\d{1,5}$")
+_MAVLINK_CONNECTION = re.compile(r"^(udpin|udpout|udp|udpbcast|tcp|tcpin):[^:\s]+:\d{1,5}$|^(/dev/\S+|COM\d+)$")
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,3 +40,11 @@ def bus_config(args: argparse.Namespace, role: str) -> BusConfig:
         config.connect = list(args.connect)
     config.gossip = not args.no_gossip
     return config
+
+
+def check_mavlink_out(connection: str) -> None:
+    """`--mavlink-out`: a pymavlink connection string (network or serial), checked before anything starts
+    (pymavlink itself takes any other word for a serial port and fails on a missing module)."""
+    if not _MAVLINK_CONNECTION.match(connection):
+        raise UserError(f"--mavlink-out {connection!r}: a pymavlink connection string like "
+                        "udpout:127.0.0.1:14550, udpin:0.0.0.0:14550, tcp:HOST:PORT or /dev/ttyUSB0")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from craterhaul.commands._bus_args import add_bus_arguments, bus_config
+from craterhaul.commands._bus_args import add_bus_arguments, bus_config, check_mavlink_out
 from craterhaul.output import prepare_output_directory
 from craterhaul.profile import load_profile
 
@@ -22,6 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     config = bus_config(args, "ground")
+    if args.mavlink_out is not None:
+        check_mavlink_out(args.mavlink_out)
     out = prepare_output_directory(args.out)
     from ground.node import run_ground_node
 

@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+from craterhaul.commands._bus_args import check_mavlink_out
 from craterhaul.errors import UserError
 from craterhaul.output import prepare_output_directory, write_json
 from craterhaul.profile import load_profile
@@ -55,6 +56,21 @@ def free_ports(count: int) -> list[int]:
     finally:
         for probe in probes:
             probe.close()
+
+
+def _last_line(log: Path) -> str:
+    lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    return lines[-1].strip() if lines else "(nothing in its log)"
+
+
+def _check_port_free(port: int) -> None:
+    if not 0 < port < 65536:
+        raise UserError(f"--port {port}: must be 1-65535")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as error:
+            raise UserError(f"--port {port}: cannot listen on 127.0.0.1 ({error.strerror.lower()})") from None
 
 
 def _die_with_parent() -> None:
@@ -99,12 +115,20 @@ def explicit_mesh(roles: list[str], plant_port: int) -> tuple[dict[str, str], di
 def run(args: argparse.Namespace) -> int:
     profile_path = Path(args.profile)
     profile = load_profile(profile_path)  # bad input stops here, before anything starts
+    if args.mavlink_out:
+        check_mavlink_out(args.mavlink_out)
+    if profile.mavlink.key_file:  # every process would fail on it, after all of them had started
+        from fsw.mavlink.codec import SigningKeyError, load_signing_key
+
+        try:
+            load_signing_key(profile.key_file_path())
+        except SigningKeyError as error:
+            raise UserError(f"[mavlink] key_file: {error}") from None
+    if args.port:
+        _check_port_free(args.port)
     out = prepare_output_directory(args.out)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    if args.mavlink_out and not args.mavlink_out.startswith(("udp", "tcp", "/dev/", "COM")):
-        raise UserError(f"--mavlink-out {args.mavlink_out!r}: a pymavlink connection string like "
-                        "udpout:127.0.0.1:14550, udpin:0.0.0.0:14550 or tcp:HOST:PORT")
     port = args.port or free_port()
     mission_key = f"m{os.getpid()}"
     from craterhaul.bus import robot_role  # the role names the nodes announce themselves by
@@ -127,9 +151,11 @@ def run(args: argparse.Namespace) -> int:
     def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
         log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
         log_files.append(log)
+        # A session of its own: Ctrl-C at the terminal reaches only us, and we stop the ground first, so
+        # that it ends the mission and records it as stopped instead of seeing every robot die at once.
         children[role] = subprocess.Popen([*python, *arguments, *common, *mesh[role]], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
-                                          stderr=None if to_terminal else log,
+                                          stderr=None if to_terminal else log, start_new_session=True,
                                           preexec_fn=_die_with_parent if role == "plant" else _robot_or_ground_child)
 
     stopping = {"signal": None}
@@ -137,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
     def on_signal(signum: int, _frame: object) -> None:
         stopping["signal"] = signum
 
+    refused: str | None = None
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
@@ -146,16 +173,25 @@ def run(args: argparse.Namespace) -> int:
                          *(["--mavlink-out", args.mavlink_out] if args.mavlink_out else [])],
               to_terminal=True)
         ground = children["ground"]
-        # The ground station judges the mission (it sees any other process go through liveliness).
-        while ground.poll() is None and stopping["signal"] is None:
+        # The ground station judges the mission (it sees any other process go through liveliness). A
+        # process that stops on bad input (exit 2: a port taken, an address not ours) ends the run now.
+        while ground.poll() is None and stopping["signal"] is None and refused is None:
+            refused = next((role for role, child in children.items() if child.poll() == 2), None)
             time.sleep(0.05)
         if stopping["signal"] is not None:
             print("craterhaul sil: stopping every process", file=sys.stderr, flush=True)
     finally:
+        deadline = time.monotonic() + STOP_GRACE_S
+        ground = children.get("ground")
+        if ground is not None and ground.poll() is None:
+            ground.send_signal(signal.SIGTERM)  # it sends the team its stop and finishes run.mcap
+            try:
+                ground.wait(timeout=STOP_GRACE_S - 1.0)
+            except subprocess.TimeoutExpired:
+                pass
         for child in children.values():
             if child.poll() is None:
                 child.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_GRACE_S
         for child in children.values():
             try:
                 child.wait(timeout=max(0.0, deadline - time.monotonic()))
@@ -168,5 +204,7 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
     if stopping["signal"] is not None:
         return 130 if stopping["signal"] == signal.SIGINT else 143
+    if refused is not None:
+        raise UserError(f"{refused} stopped on bad input: {_last_line(logs / (refused.replace('/', '_') + '.log'))}")
     code = children["ground"].returncode
-    return code if code in (0, 1) else 1
+    return code if code in (0, 1, 2) else 1  # the ground said why on the terminal
