@@ -166,6 +166,20 @@ def test_gcs_bad_input_is_one_line_and_exit_2(arguments):
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
 
 
+def test_gcs_bad_mission_files_and_timeouts_are_one_line_and_exit_2(tmp_path):
+    binary, not_finite = tmp_path / "garbage.bin", tmp_path / "nan.csv"
+    binary.write_bytes(bytes(range(256)) * 4)
+    not_finite.write_text("x,y\n1,2\nnan,3\n")
+    cases = {("mission", "upload", "0", str(binary)): "not text",
+             ("mission", "upload", "0", str(not_finite)): "is not finite",
+             ("--timeout", "-1", "status"): "--timeout -1: must be"}
+    for arguments, expected in cases.items():
+        result = subprocess.run([*PYTHON, "gcs", "--robots", "3", *arguments], capture_output=True, text=True,
+                                timeout=60)
+        assert result.returncode == 2 and expected in result.stderr, result.stdout + result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
 def test_keygen_writes_a_private_key_and_never_overwrites(tmp_path):
     path = tmp_path / "mission.key"
     first = subprocess.run([*PYTHON, "gcs", "keygen", str(path)], capture_output=True, text=True, timeout=60)

@@ -19,6 +19,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -96,6 +97,8 @@ def read_points(path: str) -> list[tuple[float, float]]:
         text = Path(path).read_text()
     except OSError as error:
         raise UserError(f"{path}: cannot read ({error.strerror})") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not text; expected a JSON or CSV list of x,y points") from None
     points: list[tuple[float, float]] = []
     try:
         if path.endswith(".json") or text.lstrip().startswith("["):
@@ -115,6 +118,9 @@ def read_points(path: str) -> list[tuple[float, float]]:
         raise UserError(f"{path}: not a list of x,y points ({error})") from None
     if not points:
         raise UserError(f"{path}: no points")
+    bad = next((point for point in points if not all(map(math.isfinite, point))), None)
+    if bad is not None:
+        raise UserError(f"{path}: point {bad} is not finite")
     return points
 
 
@@ -128,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(error)) from None
         print(f"wrote {args.file} (mode 0600, fingerprint {key.fingerprint()})")
         return 0
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise UserError(f"--timeout {args.timeout:g}: must be a number of seconds > 0")
     info = _bus_info(args)
     count = args.robots if args.robots is not None else int(info.get("robots", 3))
     if count < 1:
@@ -150,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(error)) from None
     elif args.action in ("params", "mission"):
         targets = robots_of(args.robot, count)
+        points = read_points(args.file) if args.action == "mission" else []
     config = bus_config(args, "gcs")
     if info.get("endpoints") and args.connect is None:
         config.join_mesh(info["endpoints"].values())  # the SIL is an explicit mesh: link to each process
@@ -169,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
             return _command(link, targets, count, command_id, params, args)
         if args.action == "params":
             return _params(link, targets, args)
-        return _mission(link, targets, args)
+        return _mission(link, targets, points, args)
 
 
 def _status(link, count: int, args) -> int:
@@ -186,7 +195,14 @@ def _status(link, count: int, args) -> int:
                            "counters": v.counters} for v in views]))
     else:
         print(table(STATUS_HEADERS, link.console.status_rows(now)))
-    return 0 if all(v.heard_s is not None for v in views) else 1
+    silent = [v.robot for v in views if v.heard_s is None]
+    if silent:
+        waited = args.timeout or 3.0
+        print(f"craterhaul gcs: no telemetry from robot{'s' if len(silent) > 1 else ''} "
+              f"{', '.join(map(str, silent))} in {waited:g} s"
+              + (" (is the mission still running? a finished SIL leaves bus.json behind)" if len(silent) == count
+                 else ""), file=sys.stderr)
+    return 0 if not silent else 1
 
 
 def _watch(link, count: int, args, headers) -> int:
@@ -271,11 +287,11 @@ def _params(link, targets: list[int], args) -> int:
     return 1 if failed else 0
 
 
-def _mission(link, targets: list[int], args) -> int:
+def _mission(link, targets: list[int], landings: list[tuple[float, float]], args) -> int:
     from fsw.mavlink.ground_client import UploadState
     from fsw.mavlink.interfaces import HopPoint
 
-    points = [HopPoint(x, y) for x, y in read_points(args.file)]
+    points = [HopPoint(x, y) for x, y in landings]
     # A hand-made mission is this robot's alone: its hops are the team's first len(points) hops.
     item_params = [(float(i), float(len(points))) for i in range(len(points))]
     states = link.upload({robot: (points, item_params) for robot in targets}, args.timeout or 30.0)
