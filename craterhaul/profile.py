@@ -423,6 +423,8 @@ def load_profile(path: str | Path) -> Profile:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ProfileError(f"{path}: not valid TOML ({error})") from None
+    if not raw:  # a blank file named by mistake would otherwise run a whole mission on the defaults
+        raise ProfileError(f"{path}: an empty profile (no tables); mission_profiles/ holds whole scenarios")
     return profile_from_dict(raw, source=str(path))
 
 

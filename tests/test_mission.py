@@ -75,6 +75,7 @@ BAD_PROFILES = [
     ("[robots]\ncount = \"three\"\n", "robots.count = 'three': must be an integer"),
     ("[robots\n", "not valid TOML"),
     ("[simulation]\ncommand_delay_frames = 7\n", "simulation.command_delay_frames = 7: must be >= 0 and <= 4"),
+    ("\n# nothing but a comment\n", "an empty profile (no tables)"),
 ]
 
 
