@@ -38,9 +38,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="craterhaul", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = next((a for a in argv if not a.startswith("-")), None)
+    chosen_parser = parser
     for name, help_text in SUBCOMMANDS.items():
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
+            chosen_parser = command_parser
             try:
                 module = _load(name)
             except ModuleNotFoundError as error:
@@ -48,7 +50,9 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             module.add_arguments(command_parser)
             command_parser.set_defaults(handler=module.run)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # with the usage of the command they were given to, not the top level's
+        chosen_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if getattr(args, "handler", None) is None:
         parser.print_help()
         return 2

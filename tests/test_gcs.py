@@ -159,11 +159,13 @@ def test_console_parses_commands_and_refuses_bad_ones():
 
 @pytest.mark.parametrize("arguments", [["--from", "/nonexistent", "status"], ["--robots", "3", "cmd", "5", "hold"],
                                        ["--robots", "3", "cmd", "0", "hop_to", "1"],
-                                       ["--robots", "3", "cmd", "x", "hold"], ["--key", "/nonexistent", "status"]])
+                                       ["--robots", "3", "cmd", "x", "hold"], ["--key", "/nonexistent", "status"],
+                                       ["--robots", "3", "cmd", "0", "fly"]])
 def test_gcs_bad_input_is_one_line_and_exit_2(arguments):
     result = subprocess.run([*PYTHON, "gcs", *arguments], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stdout + result.stderr
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert result.stderr.startswith("craterhaul gcs: "), result.stderr  # the command's name, not the word given
 
 
 def test_gcs_bad_mission_files_and_timeouts_are_one_line_and_exit_2(tmp_path):

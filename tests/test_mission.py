@@ -92,6 +92,14 @@ def test_bad_profile_stops_with_one_line_naming_key_and_value(text, message, tmp
     assert not out.exists()  # nothing written
 
 
+def test_an_unknown_flag_shows_the_usage_of_its_own_command(tmp_path):
+    result = _craterhaul("sil", str(ROOT / "mission_profiles" / "climb_up_15deg.toml"), "--out", str(tmp_path / "out"),
+                         "--bogus")
+    assert result.returncode == 2
+    assert "usage: craterhaul sil" in result.stderr and "unrecognized arguments: --bogus" in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_missing_profile_file_is_one_line(tmp_path):
     result = _craterhaul("simulate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"))
     assert result.returncode == 2 and "no such profile file" in result.stderr

@@ -190,6 +190,8 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys) -> None:
     assert main(["plan", str(tmp_path / "bad.toml"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "planner.algorithm" in err and err.count("\n") == 1
+    assert main(["plan", str(PROFILE), "--out", str(tmp_path / "empty"), "--algorithm", ""]) == 2  # not the default
+    assert "planner.algorithm = ''" in capsys.readouterr().err
     np.save(tmp_path / "dem.npy", np.zeros(3))
     text = open(PROFILE).read().replace('model = "synthetic_crater"', 'model = "file"\nfile = "dem.npy"')
     (tmp_path / "file.toml").write_text(text)

@@ -50,7 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     watch.add_argument("--interval", type=float, default=0.5, help="refresh period (s)")
     cmd = sub.add_parser("cmd", help="send a command and print its ACK")
     cmd.add_argument("robot", help="robot id or 'all'")
-    cmd.add_argument("command", help="hop_to, grip, release, hold, resume, abort, run_plan, or a MAV_CMD id")
+    # Not dest "command": that is the CLI's own subcommand name, which prefixes every error line.
+    cmd.add_argument("mav_command", metavar="command",
+                     help="hop_to, grip, release, hold, resume, abort, run_plan, or a MAV_CMD id")
     cmd.add_argument("arguments", nargs="*", help="the command's parameters")
     params = sub.add_parser("params", help="list, read or set parameters")
     params.add_argument("robot")
@@ -153,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
 
         targets = robots_of(args.robot, count)
         try:
-            command_id, params = parse_command(args.command, args.arguments)
+            command_id, params = parse_command(args.mav_command, args.arguments)
         except ValueError as error:
             raise UserError(str(error)) from None
     elif args.action in ("params", "mission"):

@@ -63,7 +63,7 @@ def _check(surface: SurfaceSection, seed: int, tips: list[float], grid: int | No
                 "--spines": surface.spines, "--landings": landings}
     for flag, value in positive.items():
         if not (np.isfinite(value) and value > 0):
-            raise UserError(f"{flag} {value!r}: must be > 0")
+            raise UserError(f"{flag} {value!r}: must be a finite number > 0")
     if surface.material not in MATERIALS:
         raise UserError(f"--material {surface.material!r}: must be one of {', '.join(MATERIALS)}")
     if not all(np.isfinite(t) and t > 0 for t in tips):

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from craterhaul.errors import UserError
+from craterhaul.output import write_json
 from craterhaul.profile import load_profile
 
 ROBOT_COLOURS = ("tab:red", "tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown",
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from ground.planner import plan_from_profile
 
     profile = load_profile(args.profile)
-    if args.algorithm:
+    if args.algorithm is not None:  # an empty one is checked (and refused), not taken for the default
         profile = dataclasses.replace(profile, planner=dataclasses.replace(profile.planner,
                                                                            algorithm=args.algorithm))
     if args.seed is not None:
@@ -123,9 +123,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--out {out}: cannot create directory ({error.strerror})") from None
     terrain, plan = plan_from_profile(profile)
     document = plan_document(plan, terrain, profile)
-    (out / "plan.json").write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")
+    write_json(out / "plan.json", document)
+    written = [out / "plan.json"]
     if not args.no_picture:
         draw_plan(terrain, plan, out / "plan.png")
+        written.append(out / "plan.png")
     print(f"planner {plan.planner}: {plan.planning_time_s:.3f} s, {plan.attempts} plan(s), "
           f"terrain {terrain.source} ({terrain.obstacle_fraction():.0%} obstacles)")
     print(f"{'robot':>5} {'landings':>8} {'path m':>8} {'longest hop m':>13}")
@@ -134,5 +136,5 @@ def run(args: argparse.Namespace) -> int:
         length = float(np.sum(np.linalg.norm(np.diff(plan.team_path[:, r], axis=0), axis=1)))
         print(f"{r:>5} {len(points):>8} {length:>8.2f} {hops.max():>13.3f}")
     print(f"payload path {len(plan.payload_path)} points; hops {len(plan.hop_order)}; "
-          f"wrote {out / 'plan.json'}")
+          f"wrote {' and '.join(map(str, written))}")
     return 0
