@@ -326,6 +326,8 @@ def test_every_command_is_answered_exactly_once(tmp_path):
         assert changed.returncode == 0 and changed.stdout.strip() == "robot 1: HOP_SETTLE_S = 0.5"
         refused = _gcs(out, "params", "1", "HOP_SETTLE_S", "99")
         assert refused.returncode == 1 and "refused" in refused.stdout and "HOP_SETTLE_S = 0.5" in refused.stdout
+        unknown = _gcs(out, "--timeout", "2", "params", "1", "NO_SUCH_PARAM")
+        assert unknown.returncode == 1 and "NO_SUCH_PARAM: no such parameter (the robot answers" in unknown.stdout
     finally:
         output = _stop(sil)
     assert "NOT signed" in output  # an unsigned profile says so

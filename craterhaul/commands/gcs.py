@@ -268,7 +268,9 @@ def _params(link, targets: list[int], args) -> int:
         name = args.name.upper()
         link.send(robot, client.request_parameter(name))
         if not link.run_until(lambda c=client, n=name: n in c.params, timeout):
-            print(f"robot {robot}: {name}: no such parameter (or no answer)")
+            heard = console.views[robot].heard_s is not None
+            print(f"robot {robot}: {name}: " + ("no such parameter (the robot answers, not to this name)" if heard
+                                                 else f"no answer in {timeout:g} s"))
             failed = True
             continue
         if args.value is not None:
