@@ -14,6 +14,12 @@ Invariants (each held or broken, with the first break's sim time and message):
                       per target system and command id in order; a resend (confirmation > 0) may be
                       answered once more
   frame_counters      truth.frame and each robot's sensor frame count up by one, never skip or repeat
+
+A part of the log the reader had to skip (a damaged chunk) is not judged across: the frame counters
+restart after it, a command open before it or an ACK after it that has no command open may have its
+partner in the lost part, and a release is not judged on a peer whose reports for the frames before
+it were lost. Each such case is counted as `not_judged`, never as held or broken. A log with no
+message read has every invariant not checked (`held` None).
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from ground.review_reader import ChannelInfo, ReadState, read_messages
+from ground.review_reader import ChannelInfo, ReadState, Skipped, channel_info, read_messages
 
 IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS: not a final answer
 MAV_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -61,6 +67,8 @@ class Invariant:
     first_break_time_s: float | None = None
     detail: str = ""
     breaks: int = 0
+    not_judged: int = 0  # cases the lost part of a damaged log leaves open
+    not_judged_detail: str = ""
 
     def broken(self, time_s: float | None, detail: str) -> None:
         # Keep the earliest break: an unanswered command is found at the end but dated when it was sent.
@@ -69,9 +77,16 @@ class Invariant:
             self.held, self.first_break_time_s, self.detail = False, time_s, detail
         self.breaks += 1
 
-    def as_dict(self) -> dict[str, Any]:
-        return {"held": self.held, "first_break_time_s": self.first_break_time_s, "detail": self.detail,
-                "breaks": self.breaks, "description": self.description}
+    def unjudged(self, detail: str) -> None:
+        if not self.not_judged:
+            self.not_judged_detail = detail
+        self.not_judged += 1
+
+    def as_dict(self, checked: bool = True) -> dict[str, Any]:
+        return {"held": self.held if checked else None, "first_break_time_s": self.first_break_time_s,
+                "detail": self.detail if checked else "not checked: no message could be read",
+                "breaks": self.breaks, "not_judged": self.not_judged, "not_judged_detail": self.not_judged_detail,
+                "description": self.description}
 
 
 @dataclass
@@ -81,6 +96,7 @@ class _Command:
     time_s: float | None
     wall_ns: int
     channel: str
+    across_gap: bool = False  # still open when a part of the log was lost: its answer may be in it
 
 
 @dataclass
@@ -90,7 +106,9 @@ class _AckBook:
 
     open: list[_Command] = field(default_factory=list)
     resends: int = 0
-    early: list[tuple[int, float | None, str]] = field(default_factory=list)
+    # (log time, sim time, what to report, whether its command may be in a lost part of the log)
+    early: list[tuple[int, float | None, str, bool]] = field(default_factory=list)
+    gaps_at_command: int = 0  # how many lost parts the log had when this book's last command came
 
 
 @dataclass
@@ -113,6 +131,9 @@ class RobotTrack:
     releases: int = 0
     mode: str = ""
     last_sensor_frame: int | None = None
+    # The newest frame it had reported (-1: none) each time a part of the log was lost: its reports
+    # for the frames after that one, up to its first report after the loss, may be in the lost part.
+    frames_at_gaps: set[int] = field(default_factory=set)
 
     def grip_state_before(self, frame: int) -> str | None:
         """The latest grip state this robot reported for a frame before `frame` (what a peer could know).
@@ -120,6 +141,15 @@ class RobotTrack:
         Call once the log is read: the reports must be in frame order (`sort_reports`)."""
         index = bisect.bisect_left(self.frames, frame) - 1
         return self.states[index] if index >= 0 else None
+
+    def reports_lost_before(self, frame: int) -> bool:
+        """Whether this robot's report for the frame before `frame` may be in a lost part of the log:
+        its latest report before `frame` is the last one before a loss, and older than frame - 1."""
+        if not self.frames_at_gaps:
+            return False
+        index = bisect.bisect_left(self.frames, frame) - 1
+        latest = self.frames[index] if index >= 0 else -1
+        return latest < frame - 1 and latest in self.frames_at_gaps
 
     def sort_reports(self) -> None:
         """Frame order (one robot's samples arrive in order on its link; a repeated frame keeps its last)."""
@@ -174,6 +204,8 @@ class LogReview:
         self.ack_latencies_s: list[float] = []
         self.mission_summary: dict[str, Any] | None = None
         self.control: list[tuple[int, str]] = []
+        # Parts of the log the reader skipped: (what, sim time before it, truth samples read before it)
+        self.gaps: list[tuple[Skipped, float | None, int]] = []
 
     # -- dispatch ----------------------------------------------------------------------------------
 
@@ -195,9 +227,23 @@ class LogReview:
                     topic = self.state.channels[channel].topic if self.state else channel
                     self.first_parse_error = f"{topic}: {type(error).__name__}: {error}"
 
+    def skipped(self, skip: Skipped) -> None:
+        """The reader stepped over a damaged part of the log: nothing is judged across it."""
+        self.gaps.append((skip, self.sim_now, len(self.truth_times)))
+        where = f"bytes {skip.start_byte}-{skip.end_byte}"
+        if self.last_truth_frame is not None or any(t.last_sensor_frame is not None for t in self.robots.values()):
+            self.invariants["frame_counters"].unjudged(f"frames before and after the lost {where} not compared")
+        self.last_truth_frame = None
+        for track in self.robots.values():
+            track.last_sensor_frame = None
+            track.frames_at_gaps.add(max(track.frames, default=-1))
+        for book in self.acks.values():
+            for command in book.open:
+                command.across_gap = True
+
     def _handler_for(self, channel: int) -> tuple[Callable[[Any, int, bytes], None], Any] | None:
         """(handler, its first argument: a robot index or a topic) for a channel, or None: only counted."""
-        info: ChannelInfo = self.state.channels[channel]
+        info: ChannelInfo = channel_info(self.state, channel)
         parts = info.topic.split("/")
         head = parts[0]
         if info.topic == "truth":
@@ -269,6 +315,8 @@ class LogReview:
         if self.sim_now is None or time_s > self.sim_now:
             self.sim_now = time_s
         track = self.robots[robot]
+        if not track.frames and self.gaps:
+            track.frames_at_gaps.add(-1)  # its first report came after a lost part: earlier ones may be in it
         grip_state = status["grip_state"]
         if grip_state != track.grip_state:
             track.grip_changes.append((time_s, grip_state))
@@ -296,7 +344,13 @@ class LogReview:
         for other in range(team):
             if other == robot or self.lost_at.get(other, math.inf) <= time_s:
                 continue
-            state = self.robots[other].grip_state_before(frame) if other in self.robots else None
+            track = self.robots.get(other)
+            if self.gaps and (track is None or track.reports_lost_before(frame)):
+                self.invariants["release_interlock"].unjudged(
+                    f"robot {robot}'s release at t = {time_s:.3f} s (frame {frame}): robot {other}'s reports "
+                    "before it may be in the lost part of the log")
+                continue
+            state = track.grip_state_before(frame) if track is not None else None
             if state != ENGAGED:
                 not_engaged.append(f"robot {other} {state or 'never reported'}")
         if not_engaged:
@@ -313,9 +367,9 @@ class LogReview:
         self.commands += 1
         self.per_command[message["command"]]["sent"] += 1
         book.resends = 0
+        book.gaps_at_command = len(self.gaps)
         while book.early and log_time_ns - book.early[0][0] > EARLY_ACK_WINDOW_NS:
-            _, time_s, detail = book.early.pop(0)
-            self.invariants["command_acks"].broken(time_s, detail)
+            self._extra_ack(*book.early.pop(0)[1:])
         if book.early:
             acked_ns = book.early.pop(0)[0]
             self.ack_latencies_s.append(max(0.0, (acked_ns - log_time_ns) / 1e9))
@@ -339,8 +393,16 @@ class LogReview:
             book.resends -= 1
         else:  # extra, unless its command is logged just after it (see EARLY_ACK_WINDOW_NS)
             when = f"t = {self.sim_now:.3f} s" if self.sim_now is not None else "before any sim time"
+            # With a part of the log lost since this book's last command, the command it answers may be in it.
             book.early.append((log_time_ns, self.sim_now, f"extra final COMMAND_ACK (command {command_id}, "
-                               f"{MAV_RESULTS.get(result, result)}) from system {system} at {when}: no command open"))
+                               f"{MAV_RESULTS.get(result, result)}) from system {system} at {when}: no command open",
+                               book.gaps_at_command < len(self.gaps)))
+
+    def _extra_ack(self, time_s: float | None, detail: str, command_maybe_lost: bool) -> None:
+        if command_maybe_lost:
+            self.invariants["command_acks"].unjudged(f"{detail}, and its command may be in the lost part of the log")
+        else:
+            self.invariants["command_acks"].broken(time_s, detail)
 
     def _statustext(self, _: None, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
@@ -375,14 +437,19 @@ class LogReview:
             self.counts[channel] = self._count[channel]
             self.last_ns[channel] = self._last[channel]
         self.messages = sum(self.counts.values())
+        cut = self.state is not None and not self.state.complete
         for (system, command_id), book in sorted(self.acks.items()):
-            for _, time_s, detail in book.early:
-                self.invariants["command_acks"].broken(time_s, detail)
+            for _, time_s, detail, command_maybe_lost in book.early:
+                self._extra_ack(time_s, detail, command_maybe_lost)
             for command in book.open:
                 when = f"t = {command.time_s:.3f} s" if command.time_s is not None else "before any sim time"
-                self.invariants["command_acks"].broken(
-                    command.time_s, f"command {command_id} to system {system} ({command.channel}) sent at {when} "
-                                    "never got a final COMMAND_ACK")
+                detail = f"command {command_id} to system {system} ({command.channel}) sent at {when}"
+                if command.across_gap or cut:
+                    command.across_gap = True
+                    self.invariants["command_acks"].unjudged(
+                        f"{detail} has no final COMMAND_ACK in what could be read: it may be in the part lost")
+                else:
+                    self.invariants["command_acks"].broken(command.time_s, f"{detail} never got a final COMMAND_ACK")
 
     def summary(self) -> dict[str, Any]:
         state = self.state
@@ -417,7 +484,8 @@ class LogReview:
             "releases_commanded": {str(i): self.robots[i].releases for i in robots if i in self.robots},
             "commands": {"sent": self.commands, "final_acks": dict(self.final_acks),
                          "in_progress_acks": self.in_progress_acks,
-                         "unanswered": sum(len(b.open) for b in self.acks.values()),
+                         "unanswered": sum(not c.across_gap for b in self.acks.values() for c in b.open),
+                         "not_judged": sum(c.across_gap for b in self.acks.values() for c in b.open),
                          "by_command_id": {str(c): dict(n) for c, n in sorted(self.per_command.items())},
                          "median_ack_latency_s": latencies[len(latencies) // 2] if latencies else None},
             "events_by_severity": dict(sorted(self.events.items())),
@@ -436,15 +504,21 @@ class LogReview:
         assert state is not None
         first = min(self.first_ns.values()) if self.first_ns else None
         last = max(self.last_ns.values()) if self.last_ns else None
-        lost: list[str] = []
+        lost = [self._describe(*gap) for gap in self.gaps]
         if not state.complete:
             lost.append(state.stop_reason)
             unread = state.size_bytes - state.good_until_byte
             if unread:
                 lost.append(f"{unread} bytes after byte {state.good_until_byte} could not be read")
-            if self.mission_summary is None:
-                lost.append("no ground/summary: the mission's result is not in the file")
-        return {"complete": state.complete,
+        if lost and self.mission_summary is None:
+            lost.append("no ground/summary: the mission's result is not in what could be read")
+        return {"complete": state.complete and not state.skipped,
+                "read_to_the_end": state.complete,
+                "skipped": [{"start_byte": skip.start_byte, "end_byte": skip.end_byte, "what": skip.what,
+                             "reason": skip.reason, "messages": skip.messages,
+                             "wall_s": _span_s(skip), "sim_from_s": before,
+                             "sim_to_s": self.truth_times[index] if index < len(self.truth_times) else None}
+                            for skip, before, index in self.gaps],
                 "readable_until_s": self.sim_now,
                 "readable_until_wall_s": (last - first) / 1e9 if first is not None else None,
                 "messages_read": self.messages,
@@ -453,8 +527,24 @@ class LogReview:
                 "salvaged_from_cut_chunk": state.partial_chunk_messages,
                 "lost": lost}
 
+    def _describe(self, skip: Skipped, sim_before: float | None, truth_index: int) -> str:
+        """One skipped part in words: where, why, and what went with it."""
+        after = self.truth_times[truth_index] if truth_index < len(self.truth_times) else None
+        messages = "an unknown number of messages" if skip.messages is None else \
+            f"{skip.messages} message{'s' if skip.messages != 1 else ''}"
+        span = _span_s(skip)
+        wall = f" logged over {span:.3f} s" if span is not None else ""
+        sim = f"sim t = {_at(sim_before)} to {_at(after)}"
+        return (f"damaged {skip.what} at bytes {skip.start_byte}-{skip.end_byte} skipped ({skip.reason}): "
+                f"{messages}{wall} lost, {sim}")
+
+    @property
+    def checked(self) -> bool:
+        """Whether the invariants could be checked at all: at least one message was read."""
+        return self.messages > 0
+
     def invariant_report(self) -> dict[str, dict[str, Any]]:
-        return {name: invariant.as_dict() for name, invariant in self.invariants.items()}
+        return {name: invariant.as_dict(self.checked) for name, invariant in self.invariants.items()}
 
     def channels(self) -> list[dict[str, Any]]:
         rows = []
@@ -503,6 +593,16 @@ class LogReview:
         return times, estimate - truth, sigma
 
 
+def _span_s(skip: Skipped) -> float | None:
+    if skip.first_log_ns is None or skip.last_log_ns is None:
+        return None
+    return (skip.last_log_ns - skip.first_log_ns) / 1e9
+
+
+def _at(time_s: float | None) -> str:
+    return "?" if time_s is None else f"{time_s:.2f} s"
+
+
 def _gap(last: int, frame: int) -> str:
     if frame == last:
         return "repeated"
@@ -533,7 +633,7 @@ def review_log(path: str | Path, keep_series: bool = True) -> LogReview:
     collecting = gc.isenabled()
     gc.disable()
     try:
-        read_messages(path, review.sink, review.state)
+        read_messages(path, review.sink, review.state, on_skip=review.skipped)
     finally:
         if collecting:
             gc.enable()

@@ -10,7 +10,7 @@ from typing import Any
 import orjson
 
 from craterhaul.errors import UserError
-from ground.review_reader import ReadState, read_messages
+from ground.review_reader import ReadState, channel_info, nothing_read, read_messages
 
 
 def flatten(value: Any, prefix: str = "", into: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -42,12 +42,14 @@ def export_csv(path: str | Path, wanted: str) -> tuple[str, int, ReadState]:
     state = ReadState(size_bytes=0)
     selected: dict[int, str | None] = {}
     rows: list[tuple[int, str, dict[str, Any]]] = []
+    read = [0]
 
     def sink(channel: int, log_time_ns: int, data: bytes) -> None:
+        read[0] += 1
         topic = selected.get(channel, "")
         if topic == "":
-            topic = selected[channel] = state.channels[channel].topic if _matches(
-                state.channels[channel].topic, wanted) else None
+            info = channel_info(state, channel)
+            topic = selected[channel] = info.topic if _matches(info.topic, wanted) else None
         if topic is not None:
             try:
                 value = orjson.loads(data)
@@ -56,6 +58,8 @@ def export_csv(path: str | Path, wanted: str) -> tuple[str, int, ReadState]:
             rows.append((log_time_ns, topic, flatten(value)))
 
     read_messages(path, sink, state)
+    if not read[0]:
+        raise nothing_read(path, state)
     if not rows:
         topics = sorted({info.topic for info in state.channels.values()})
         hint = ", ".join(topics[:8]) + (", ..." if len(topics) > 8 else "")

@@ -1,14 +1,22 @@
-"""A fast, forgiving MCAP reader for log review: every message up to the last good byte.
+"""A fast, forgiving MCAP reader for log review: every message it can reach, past damage too.
 
 mcap's own readers parse each record into a dataclass; at a million messages that alone costs
 seconds, and the seeking reader refuses a file without its summary section. This one walks the
-records itself (the format is a flat sequence of opcode, u64 length, body), decompresses each
-chunk whole and yields `(channel_id, log_time_ns, data)` with one `unpack_from` per message.
-A file that ends or breaks mid-record stops cleanly: `ReadState` says where and why.
+top-level records (the format is a flat sequence of opcode, u64 length, body), lets mcap's record
+classes parse the few records that are not messages (the footer, chunk headers, channels, schemas,
+message indexes), decompresses each chunk whole and yields `(channel_id, log_time_ns, data)` with one
+`unpack_from` per message.
+
+Every record carries its own length, so a damaged record whose length is sane (it ends inside the
+file and the next record starts with an MCAP opcode) is stepped over: `ReadState.skipped` says which
+bytes, and, from the message index records the writer put after a chunk, how many messages and which
+log-time span went with it. A file that ends mid-record, or a length that cannot be trusted, stops
+the reading cleanly: `ReadState` says where and why.
 """
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from collections.abc import Callable, Iterator
@@ -16,14 +24,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Footer, MessageIndex, Schema
 
 from craterhaul.errors import UserError
 
 MAGIC = b"\x89MCAP0\r\n"
-OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = (Opcode.FOOTER, Opcode.SCHEMA, Opcode.CHANNEL,
+                                                        Opcode.MESSAGE, Opcode.CHUNK)
+OP_MESSAGE_INDEX = Opcode.MESSAGE_INDEX
+KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
+# Opcodes 0x80 and up are private to an application and 0 is none; 0x11-0x7F are kept for future
+# MCAP versions (skipped, as the spec asks).
+RECORD_SIZE_LIMIT = 4 * 2**30  # mcap's StreamReader's default record_size_limit: longer is not believed
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_FOOTER_BYTES = 9 + 20  # opcode, length, summary start, summary offset start, summary crc
+_PARSE_ERRORS = (ValueError, struct.error, zstandard.ZstdError, UnicodeDecodeError, EndOfFile)
 
 
 @dataclass
@@ -35,15 +54,30 @@ class ChannelInfo:
 
 
 @dataclass
+class Skipped:
+    """A damaged record the reader stepped over, by its own length, to read on from the next one."""
+
+    start_byte: int
+    end_byte: int  # exclusive: where the next record starts
+    what: str  # "chunk", "record"
+    reason: str
+    messages: int | None = None  # from the chunk's message index records, when they could be read
+    first_log_ns: int | None = None  # from the message index, else the chunk's header
+    last_log_ns: int | None = None
+    indexed: bool = False  # the count and times come from the message index
+
+
+@dataclass
 class ReadState:
-    """How far the file could be read, and why it stopped if it stopped early."""
+    """How far the file could be read, what was skipped, and why it stopped if it stopped early."""
 
     size_bytes: int
     good_until_byte: int = 0
-    complete: bool = False  # the footer and closing magic were read
+    complete: bool = False  # the footer and closing magic were read (`skipped` may still hold parts)
     stop_reason: str = ""
     chunks: int = 0
     partial_chunk_messages: int = 0  # recovered from a cut chunk by streaming decompression
+    skipped: list[Skipped] = field(default_factory=list)
     schemas: dict[int, str] = field(default_factory=dict)
     channels: dict[int, ChannelInfo] = field(default_factory=dict)
 
@@ -63,6 +97,26 @@ def check_mcap(path: str | Path) -> Path:
     if head != MAGIC:
         raise UserError(f"{path}: not an MCAP file (no MCAP magic at the start)")
     return path
+
+
+def nothing_read(path: str | Path, state: ReadState) -> UserError:
+    """The one-line error for a log of which no message could be read (nothing to review or export)."""
+    why = [f"damaged {skip.what} at byte {skip.start_byte} skipped: {skip.reason}" for skip in state.skipped[:1]]
+    why += [state.stop_reason] if state.stop_reason else []
+    return UserError(f"{path}: no message could be read: {'; '.join(why) or 'a whole MCAP file without any'}")
+
+
+def channel_info(state: ReadState, channel: int) -> ChannelInfo:
+    """A channel by id; one whose record was lost (a damaged file) is registered under a stand-in topic."""
+    info = state.channels.get(channel)
+    if info is None:
+        info = state.channels[channel] = ChannelInfo(channel, f"(channel {channel}: its record was lost)", "", "")
+    return info
+
+
+def _stream(buffer: bytes | memoryview, start: int, end: int) -> ReadDataStream:
+    """mcap's reading stream over one record's body."""
+    return ReadDataStream(io.BytesIO(buffer[start:end]))
 
 
 def _string(buffer: bytes | memoryview, offset: int) -> tuple[str, int]:
@@ -97,6 +151,15 @@ def _salvage(compression: str, data: bytes) -> bytes:
 
 
 MessageSink = Callable[[int, int, bytes], None]
+SkipSink = Callable[[Skipped], None]
+
+
+def _register(record: Schema | Channel, state: ReadState) -> None:
+    if isinstance(record, Schema):
+        state.schemas[record.id] = record.name
+    else:
+        state.channels[record.id] = ChannelInfo(record.id, record.topic, state.schemas.get(record.schema_id, ""),
+                                                record.message_encoding)
 
 
 def _records(buffer: bytes, state: ReadState, sink: MessageSink, base: int, strict: bool) -> int:
@@ -119,54 +182,98 @@ def _records(buffer: bytes, state: ReadState, sink: MessageSink, base: int, stri
             sink(channel, log_time, buffer[body + 22:body + length])
             count += 1
         elif opcode == OP_SCHEMA:
-            (schema_id,) = struct.unpack_from("<H", buffer, body)
-            name, _ = _string(buffer, body + 2)
-            state.schemas[schema_id] = name
+            _register(Schema.read(_stream(buffer, body, body + length)), state)
         elif opcode == OP_CHANNEL:
-            channel_id, schema_id = struct.unpack_from("<HH", buffer, body)
-            topic, at = _string(buffer, body + 4)
-            encoding, _ = _string(buffer, at)
-            state.channels[channel_id] = ChannelInfo(channel_id, topic, state.schemas.get(schema_id, ""), encoding)
+            _register(Channel.read(_stream(buffer, body, body + length)), state)
         offset = body + length
     return count
 
 
-def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None = None) -> ReadState:
+def _read_summary_channels(data: bytes, state: ReadState) -> None:
+    """The schemas and channels of the summary section, if the file ends with an intact footer.
+
+    Read first, so that a damaged chunk that held a channel record (the writer puts each one in the
+    chunk of its first message only) does not make that channel's later messages unreadable."""
+    footer_at = len(data) - len(MAGIC) - _FOOTER_BYTES
+    if footer_at < len(MAGIC) or data[-len(MAGIC):] != MAGIC or _RECORD.unpack_from(data, footer_at) != (OP_FOOTER, 20):
+        return
+    footer = Footer.read(_stream(data, footer_at + 9, footer_at + _FOOTER_BYTES))
+    offset = footer.summary_start
+    if not len(MAGIC) <= offset < footer_at:
+        return
+    while offset + 9 <= footer_at:
+        opcode, length = _RECORD.unpack_from(data, offset)
+        after = offset + 9 + length
+        if after > footer_at:
+            return
+        try:
+            if opcode == OP_SCHEMA:
+                _register(Schema.read(_stream(data, offset + 9, after)), state)
+            elif opcode == OP_CHANNEL:
+                _register(Channel.read(_stream(data, offset + 9, after)), state)
+        except _PARSE_ERRORS:
+            pass  # a damaged summary record: the data section's own channel records may still come
+        offset = after
+
+
+def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None = None,
+                  on_skip: SkipSink | None = None) -> ReadState:
     """Feed every readable message to `sink(channel_id, log_time_ns, data)`, in file order.
 
     Channels are registered in `state.channels` (pass your own `state` to see them from the sink)
-    before their first message reaches the sink.
+    before their first message reaches the sink, unless the record that announced one was lost in a
+    damaged file with a damaged summary too: a sink must allow for an id it does not find
+    (`channel_info`). `on_skip(skipped)` is called when a damaged record is stepped over, before any
+    message after it reaches the sink (its message count is filled in from the index records that
+    follow it).
     """
     path = check_mcap(path)
     data = path.read_bytes()
+    size = len(data)
     state = state if state is not None else ReadState(size_bytes=0)
-    state.size_bytes = len(data)
+    state.size_bytes = size
     view = memoryview(data)
+    _read_summary_channels(data, state)
     offset = len(MAGIC)
     state.good_until_byte = offset
+    last_skip: Skipped | None = None  # the record just skipped: its message index records follow it
+    resyncing = False  # the previous record was skipped: this one must start like a record
     while True:
-        if offset == len(data):
+        if offset == size:
             state.stop_reason = "the file ends without a footer (the writer did not finish)"
             break
-        if offset + 9 > len(data):
+        if offset + 9 > size:
             state.stop_reason = f"the file ends inside a record header at byte {offset}"
             break
         opcode, length = _RECORD.unpack_from(data, offset)
         body, after = offset + 9, offset + 9 + length
-        if after > len(data):
-            state.stop_reason = (f"the file ends inside a {'chunk' if opcode == OP_CHUNK else 'record'} "
-                                 f"at byte {offset} ({after - len(data)} bytes of it missing)")
-            if opcode == OP_CHUNK:
-                _salvage_chunk(view, body, state, sink)
+        if resyncing and opcode not in KNOWN_OPCODES:
+            state.stop_reason = (f"no MCAP record starts at byte {offset}, after the damaged record at byte "
+                                 f"{state.skipped[-1].start_byte}: its length was damaged too, the rest cannot "
+                                 "be found")
             break
+        resyncing = False
+        if after > size:
+            if opcode in KNOWN_OPCODES and length <= RECORD_SIZE_LIMIT:
+                state.stop_reason = (f"the file ends inside a {'chunk' if opcode == OP_CHUNK else 'record'} "
+                                     f"at byte {offset} ({after - size} bytes of it missing)")
+                if opcode == OP_CHUNK:
+                    _salvage_chunk(view, body, state, sink)
+            else:  # not a length a writer could have meant: damaged bytes, nothing to step over
+                state.stop_reason = (f"a record at byte {offset} (opcode 0x{opcode:02x}) claims {length} bytes, "
+                                     f"more than the file's {size}: the bytes from there on are not MCAP records")
+            break
+        if opcode == OP_MESSAGE_INDEX:
+            if last_skip is not None:
+                _count_lost(view, body, after, last_skip)
+            offset = state.good_until_byte = after
+            continue
+        last_skip = None
         try:
             if opcode == OP_CHUNK:
-                _, _, size, crc = _CHUNK_HEAD.unpack_from(data, body)
-                compression, at = _string(view, body + 28)
-                (records_length,) = struct.unpack_from("<Q", data, at)
-                records = bytes(view[at + 8:at + 8 + records_length])
-                inner, _ = _decompress(compression, records, size)
-                if crc and zlib.crc32(inner) != crc:
+                chunk = Chunk.read(_stream(view, body, after))
+                inner, _ = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
+                if chunk.uncompressed_crc and zlib.crc32(inner) != chunk.uncompressed_crc:
                     raise ValueError("chunk CRC mismatch")
                 _records(inner, state, sink, offset, strict=True)
                 state.chunks += 1
@@ -181,12 +288,43 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
             elif opcode == 0 or opcode > 0x7F:
                 # 0 and the high opcodes are not records of any MCAP version: the bytes are damaged.
                 raise ValueError(f"opcode 0x{opcode:02x} is not an MCAP record")
-        except (ValueError, struct.error, zstandard.ZstdError, UnicodeDecodeError) as error:
-            state.stop_reason = f"damaged record at byte {offset}: {error}"
-            break
-        offset = after
-        state.good_until_byte = offset
+        except _PARSE_ERRORS as error:
+            last_skip = _skipped(view, offset, after, opcode, error)
+            state.skipped.append(last_skip)
+            resyncing = True
+            if on_skip is not None:
+                on_skip(last_skip)
+        offset = state.good_until_byte = after
     return state
+
+
+def _skipped(view: memoryview, offset: int, after: int, opcode: int, error: Exception) -> Skipped:
+    reason = f"{type(error).__name__}: {error}" if isinstance(error, (EndOfFile, struct.error)) else str(error)
+    skip = Skipped(offset, after, "chunk" if opcode == OP_CHUNK else "record", reason)
+    if opcode == OP_CHUNK:
+        try:  # the header before the compressed data is often intact: the log-time span of its messages
+            chunk = Chunk.read(_stream(view, offset + 9, after))
+            if chunk.message_start_time <= chunk.message_end_time:
+                skip.first_log_ns, skip.last_log_ns = chunk.message_start_time, chunk.message_end_time
+        except _PARSE_ERRORS:
+            pass
+    return skip
+
+
+def _count_lost(view: memoryview, body: int, after: int, skip: Skipped) -> None:
+    """Add one message index record (one channel's messages in the chunk before it) to a skip's count."""
+    try:
+        index = MessageIndex.read(_stream(view, body, after))
+    except _PARSE_ERRORS:
+        return
+    if not index.records:
+        return
+    times = [time for time, _ in index.records]
+    first, last = min(times), max(times)
+    if skip.indexed and skip.first_log_ns is not None and skip.last_log_ns is not None:
+        first, last = min(first, skip.first_log_ns), max(last, skip.last_log_ns)
+    skip.messages = (skip.messages or 0) + len(index.records)
+    skip.first_log_ns, skip.last_log_ns, skip.indexed = first, last, True
 
 
 def _salvage_chunk(view: memoryview, body: int, state: ReadState, sink: MessageSink) -> None:
@@ -194,7 +332,7 @@ def _salvage_chunk(view: memoryview, body: int, state: ReadState, sink: MessageS
         compression, at = _string(view, body + 28)
         partial = _salvage(compression, bytes(view[at + 8:]))
         state.partial_chunk_messages = _records(partial, state, sink, body, strict=False)
-    except (ValueError, struct.error, UnicodeDecodeError):
+    except (ValueError, struct.error, UnicodeDecodeError, EndOfFile):
         pass
 
 
@@ -203,4 +341,4 @@ def iter_messages(path: str | Path) -> Iterator[tuple[ChannelInfo, int, bytes]]:
     collected: list[tuple[int, int, bytes]] = []
     state = read_messages(path, lambda c, t, d: collected.append((c, t, d)))
     for channel, log_time, data in collected:
-        yield state.channels[channel], log_time, data
+        yield channel_info(state, channel), log_time, data

@@ -243,7 +243,7 @@ def test_the_cli_reports_a_cut_log_instead_of_failing(sil_log, tmp_path, capsys)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:len(data) // 2])
     code, out, _ = _review([str(cut), "--out", str(tmp_path / "out")], capsys)
-    assert code in (0, 1) and "INCOMPLETE" in out and "lost:" in out
+    assert code == 3 and "INCOMPLETE" in out and "lost:" in out  # 3: nothing broke in what could be read
     file = json.loads((tmp_path / "out" / "review.json").read_text())["file"]
     assert file["complete"] is False and file["readable_until_s"] > 0
 
@@ -261,17 +261,136 @@ def _chunk_offsets(data: bytes) -> list[int]:
     return offsets
 
 
-def test_a_damaged_chunk_stops_the_reading_there(sil_log, tmp_path):
-    data = bytearray(sil_log.read_bytes())
-    chunks = _chunk_offsets(bytes(data))
-    middle = chunks[len(chunks) // 2]
-    data[middle + 200:middle + 264] = bytes(64)  # zeros inside the chunk's compressed records
+def _damage_chunk(data: bytes, chunk: int) -> bytes:
+    """One byte flipped in the middle of a chunk record's compressed data."""
+    opcode, length = struct.unpack_from("<BQ", data, chunk)
+    assert opcode == 0x06
+    damaged = bytearray(data)
+    damaged[chunk + 9 + length // 2] ^= 0x5A
+    return bytes(damaged)
+
+
+def test_one_damaged_byte_loses_only_its_chunk(sil_log, tmp_path, capsys):
+    data = sil_log.read_bytes()
+    third = len(data) // 3
+    chunk = min(_chunk_offsets(data), key=lambda offset: abs(offset - third))  # the chunk at a third of the log
     damaged = tmp_path / "damaged.mcap"
-    damaged.write_bytes(bytes(data))
-    file = review_log(damaged).file_report()
-    full = review_log(sil_log).file_report()
-    assert not file["complete"] and f"damaged record at byte {middle}" in file["lost"][0]
-    assert 0.4 < file["messages_read"] / full["messages_read"] < 0.6
+    damaged.write_bytes(_damage_chunk(data, chunk))
+    full, review = review_log(sil_log), review_log(damaged)
+    file, whole = review.file_report(), full.file_report()
+    assert not file["complete"] and file["read_to_the_end"]
+    [skipped] = file["skipped"]
+    assert skipped["start_byte"] == chunk and skipped["what"] == "chunk"
+    # The writer's message index after the chunk says what it held: exactly what is missing.
+    assert 0 < skipped["messages"] < 1000 and file["messages_read"] + skipped["messages"] == whole["messages_read"]
+    assert skipped["sim_from_s"] < skipped["sim_to_s"] < skipped["sim_from_s"] + 5
+    assert file["readable_until_s"] == whole["readable_until_s"]  # read on to the end of the run
+    assert review.summary()["mission_result"] == full.summary()["mission_result"] is not None
+    report = review.invariant_report()
+    assert all(i["held"] for i in report.values()), report  # the lost frames are no frame-counter break
+    assert report["frame_counters"]["not_judged"] == 1
+    code, out, _ = _review([str(damaged)], capsys)
+    assert code == 3 and f"lost: damaged chunk at bytes {chunk}-{skipped['end_byte']} skipped" in out, out
+    assert f"{skipped['messages']} messages" in out and "DAMAGED" in out
+
+
+def test_a_damaged_first_chunk_keeps_the_channels_it_announced(tmp_path):
+    path = tmp_path / "log.mcap"
+    total = write_log(path, 700, command_every=150)
+    data = path.read_bytes()
+    first = _chunk_offsets(data)[0]  # the writer announces each channel in the chunk of its first message
+    (tmp_path / "damaged.mcap").write_bytes(_damage_chunk(data, first))
+    review = review_log(tmp_path / "damaged.mcap")
+    file = review.file_report()
+    [skipped] = file["skipped"]
+    assert skipped["start_byte"] == first and file["messages_read"] + skipped["messages"] == total
+    # The channels come from the summary section: the later truth, statuses and commands are all reviewed.
+    assert {c["topic"] for c in review.channels()} == {c["topic"] for c in review_log(path).channels()}
+    summary = review.summary()
+    assert summary["duration"]["sim_s"] > 0.8 * 699 * DT_S and summary["hops"] == {"0": 5, "1": 5, "2": 4}
+    assert all(i["held"] for i in review.invariant_report().values()), review.invariant_report()
+
+
+def test_a_damaged_length_stops_where_no_record_follows(tmp_path):
+    path = tmp_path / "log.mcap"
+    write_log(path, 700)
+    data = bytearray(path.read_bytes())
+    chunk = _chunk_offsets(bytes(data))[2]
+    _, length = struct.unpack_from("<BQ", data, chunk)
+    struct.pack_into("<Q", data, chunk + 1, length + 1)  # now ends one byte into the next record
+    data[chunk + 9 + length // 2] ^= 0x5A
+    data[chunk + 9 + length + 1] = 0xEE  # and what it points at is no opcode
+    (tmp_path / "damaged.mcap").write_bytes(bytes(data))
+    review = review_log(tmp_path / "damaged.mcap")
+    file = review.file_report()
+    assert not file["read_to_the_end"] and len(file["skipped"]) == 1
+    assert f"no MCAP record starts at byte {chunk + 9 + length + 1}" in file["lost"][1], file["lost"]
+    assert 0 < file["messages_read"] < review_log(path).file_report()["messages_read"]
+
+
+def _answer(robot: int, frame: int, grip_state: str = "ENGAGED", grip: str = "keep") -> dict:
+    return {"command": {"robot": robot, "frame": frame, "thrust": [0.0, 0.0, 0.0], "grip": grip},
+            "status": {"robot": robot, "time_s": frame * DT_S, "mode": "GRIPPED", "grip_state": grip_state,
+                       "hops_done": 0, "position": [0.0, 0.0, 0.0], "position_sigma": [0.01] * 3, "failed_grips": 0,
+                       "hold_reason": ""}, "events": []}
+
+
+def _fed_review(lose: bool):
+    """Two robots, frames 0-29; frames 10-19 are missing from the feed, as a skipped chunk (`lose`) or
+    without a word (a reader that does not know). Robot 0 released at 8-9 and re-engaged in the missing
+    part; robot 1 releases at 20 (robot 0's reports for 10-19 missing) and at 26, when robot 0 slips at
+    25 (a true break). Command 400 (frame 5) is answered at 12, command 401 (15) at 22, 402 (24) never."""
+    from ground.review import LogReview
+    from ground.review_reader import ChannelInfo, ReadState, Skipped
+
+    review = LogReview()
+    review.state = ReadState(size_bytes=0, complete=True)
+    ids: dict[str, int] = {}
+
+    def send(topic: str, value: dict, frame: int) -> None:
+        if topic not in ids:
+            ids[topic] = len(ids) + 1
+            review.state.channels[ids[topic]] = ChannelInfo(ids[topic], topic, "", "json")
+        review.sink(ids[topic], 10**18 + frame * 20_000_000 + len(ids), orjson.dumps(value))
+
+    commands = {5: 400, 15: 401, 24: 402}
+    acks = {12: 400, 22: 401}
+    for frame in range(30):
+        if 10 <= frame < 20:
+            if frame == 10 and lose:
+                review.skipped(Skipped(1000, 2000, "chunk", "test damage"))
+            continue
+        released = [frame in (8, 9), frame in (20, 26)]
+        send("truth", orjson.loads(encode(PlantTruth(
+            frame, frame * DT_S, [[3.5, 9.8, 0.0], [2.5, 9.8, 0.0]], [[0, 0, 0]] * 2, [3.0, 8.0, 0.0], [0, 0, 0],
+            0.0, [not r for r in released], [2.0, 2.0], [3.0, 3.0], [40.0, 40.0]))), frame)
+        state = "RELEASED" if frame in (8, 9) else "SLIPPING" if frame == 25 else "ENGAGED"
+        send("command/0", _answer(0, frame, state), frame)
+        send("command/1", _answer(1, frame, "ENGAGED", "release" if frame in (20, 26) else "keep"), frame)
+        if frame in commands:
+            send("mavlink/up/0/COMMAND_LONG", {"target_system": 1, "command": commands[frame], "confirmation": 0},
+                 frame)
+        if frame in acks:
+            send("mavlink/down/0/COMMAND_ACK", {"sysid": 1, "command": acks[frame], "result": 0}, frame)
+    review.finish()
+    return review.invariant_report()
+
+
+def test_nothing_is_judged_across_a_lost_part_and_later_breaks_still_count():
+    unaware, aware = _fed_review(lose=False), _fed_review(lose=True)
+    # Fed the same messages without the skip, each of these is broken: the scenario is a real test.
+    assert unaware["frame_counters"]["breaks"] == 1 and "truth frame 20 followed frame 9" in \
+        unaware["frame_counters"]["detail"]
+    assert unaware["release_interlock"]["breaks"] == 2 and "robot 0 RELEASED" in unaware["release_interlock"]["detail"]
+    assert unaware["command_acks"]["breaks"] == 3
+    # Told of the loss: what it hides is not judged, what lies after it still is.
+    assert aware["frame_counters"]["held"] and aware["frame_counters"]["not_judged"] == 1
+    interlock = aware["release_interlock"]
+    assert not interlock["held"] and interlock["breaks"] == 1 and "robot 0 SLIPPING" in interlock["detail"]
+    assert interlock["first_break_time_s"] == pytest.approx(26 * DT_S) and interlock["not_judged"] == 1
+    acks = aware["command_acks"]
+    assert acks["breaks"] == 1 and "command 402" in acks["detail"] and acks["not_judged"] == 2, acks
+    assert aware["single_release"]["held"] and aware["single_release"]["not_judged"] == 0
 
 
 # -- export, channels, bad input ---------------------------------------------------------------------------
@@ -391,3 +510,75 @@ def test_commands_are_counted_per_command_id(tmp_path):
     commands = review_log(tmp_path / "log.mcap").summary()["commands"]
     assert commands["by_command_id"] == {"400": {"sent": 2, "ACCEPTED": 1, "DENIED": 1},
                                          "511": {"sent": 3, "ACCEPTED": 3}}
+
+
+# -- logs with nothing in them, flags, the output directory --------------------------------------------------
+
+
+def _header_only(tmp_path: Path) -> Path:
+    """The first 100 bytes of a log: its header record and the start of the first chunk, no message."""
+    write_log(tmp_path / "whole.mcap", 60)
+    path = tmp_path / "header.mcap"
+    path.write_bytes((tmp_path / "whole.mcap").read_bytes()[:100])
+    return path
+
+
+def _magic_and_noise(tmp_path: Path) -> Path:
+    import random
+
+    path = tmp_path / "noise.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + random.Random(8).randbytes(92))
+    return path
+
+
+def _no_messages(tmp_path: Path) -> Path:
+    """A whole, well-formed MCAP file with a channel and no message."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "none.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.register_channel("truth", "json", writer.register_schema("PlantTruth", "jsonschema", b"{}"))
+        writer.finish()
+    return path
+
+
+@pytest.mark.parametrize("make", [_header_only, _magic_and_noise, _no_messages])
+def test_a_log_without_a_message_is_checked_for_nothing_and_writes_nothing(make, tmp_path, capsys):
+    path = make(tmp_path)
+    report = review_log(path).invariant_report()
+    assert all(i["held"] is None and i["detail"].startswith("not checked") for i in report.values()), report
+    out_dir, csv_dir = str(tmp_path / "out"), str(tmp_path / "csv")
+    for flags in (["--out", out_dir], ["--channels"], ["--export", "truth", "--out", csv_dir]):
+        code, out, err = _review([str(path), *flags], capsys)
+        assert code == 2 and out == "" and len(err.strip().splitlines()) == 1, (flags, out, err)
+        assert f"{path}: no message could be read" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "csv").exists()
+
+
+def test_a_nonsense_record_length_is_called_so(tmp_path):
+    noise = _magic_and_noise(tmp_path)
+    data = noise.read_bytes()
+    opcode, length = struct.unpack_from("<BQ", data, 8)
+    assert length > len(data)  # the seed's bytes claim a record longer than the file
+    [stop, *_] = review_log(noise).file_report()["lost"]
+    assert f"a record at byte 8 (opcode 0x{opcode:02x}) claims {length} bytes, more than the file's 100" in stop
+    assert "missing" not in stop
+    # A file truly cut inside a chunk still says how much of that chunk is missing.
+    header = _header_only(tmp_path)
+    whole = (tmp_path / "whole.mcap").read_bytes()
+    chunk = _chunk_offsets(whole)[0]
+    _, chunk_length = struct.unpack_from("<BQ", whole, chunk)
+    [stop, *_] = review_log(header).file_report()["lost"]
+    missing = chunk + 9 + chunk_length - 100
+    assert stop == f"the file ends inside a chunk at byte {chunk} ({missing} bytes of it missing)"
+
+
+def test_an_unknown_export_topic_leaves_no_output_directory(tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 60)
+    code, _, err = _review([str(tmp_path / "log.mcap"), "--export", "nosuch", "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and "--export nosuch" in err and not (tmp_path / "out").exists()
+    code, _, _ = _review([str(tmp_path / "log.mcap"), "--export", "truth", "--out", str(tmp_path / "out")], capsys)
+    assert code == 0 and len((tmp_path / "out" / "truth.csv").read_text().splitlines()) == 61  # header + 60
+

@@ -1,8 +1,9 @@
 """`craterhaul review LOG.mcap [--out DIR] [--channels] [--export TOPIC]`: review a telemetry log.
 
 Prints the summary and the safety invariants; with `--out` also writes review.json and the figures.
-`--channels` and `--export` only list or export (no review). Exit 0 when every invariant held,
-1 when one broke, 2 for a bad file or flag.
+`--channels` and `--export` only list or export (no review). Exit 0 when the whole log was read and
+every invariant held, 1 when one broke, 3 when none broke but part of the log could not be read (cut
+or damaged: the invariants held in what was read), 2 for a bad file or flag (nothing written).
 """
 
 from __future__ import annotations
@@ -33,31 +34,54 @@ def _counts(values: dict[str, int]) -> str:
     return ", ".join(f"{key} {count}" for key, count in values.items()) or "none"
 
 
+def _invariant_detail(invariant: dict) -> str:
+    parts = [f"{invariant['detail']} ({invariant['breaks']} breaks)"] if invariant["held"] is False else []
+    if invariant["not_judged"]:
+        parts.append(f"{invariant['not_judged']} not judged: {invariant['not_judged_detail']}")
+    return "; ".join(parts)
+
+
+def _file_row(file: dict) -> str:
+    skipped = len(file["skipped"])
+    parts = "" if not skipped else f"{skipped} damaged part{'s' if skipped != 1 else ''} skipped"
+    if file["complete"]:
+        return "complete"
+    if file["read_to_the_end"]:
+        return f"DAMAGED: {parts}, read on to the end"
+    return (f"INCOMPLETE: readable until t = {_number(file['readable_until_s'], ' s', 2)}"
+            + (f" ({parts})" if parts else ""))
+
+
 def run(args: argparse.Namespace) -> int:
     from craterhaul.output import prepare_output_directory, table, write_json
-    from ground.review_reader import check_mcap
+    from ground.review_reader import check_mcap, nothing_read
 
     log = check_mcap(args.log)  # a missing or non-MCAP file fails here, before anything is written
-    out = prepare_output_directory(args.out) if args.out else None
     if args.channels or args.export:
-        return _list_or_export(args, log, out)
+        return _list_or_export(args, log)
 
     from ground.review import review_log
 
     review = review_log(log)
+    if not review.checked:
+        raise nothing_read(log, review.state)
+    # The output directory only once the log is known to be worth it: a bad file leaves nothing behind.
+    out = prepare_output_directory(args.out) if args.out else None
     summary, invariants, file = review.summary(), review.invariant_report(), review.file_report()
     result = summary["mission_result"]
     margin, tension, theta = summary["lowest_grip_margin"], summary["highest_tether_tension"], \
         summary["payload_theta_deg"]
     commands = summary["commands"]
-    rows = [
-        ("duration sim / wall (s)", f"{summary['duration']['sim_s']:.2f} / {summary['duration']['wall_s']:.2f}"),
+    duration = summary["duration"]
+    rows = [("duration sim / wall (s)", f"{duration['sim_s']:.2f} / {duration['wall_s']:.2f}")]
+    unanswered = f"{commands['unanswered']} unanswered" + (
+        f", {commands['not_judged']} answer maybe lost" if commands["not_judged"] else "")
+    rows += [
         ("robots", summary["robots"]),
         ("hops per robot", _per_robot(summary["hops"])),
         ("failed grips per robot", _per_robot(summary["failed_grips"])),
         ("slips per robot", _per_robot(summary["slips"])),
-        ("commands / final ACKs", f"{commands['sent']} sent, ACKs: {_counts(commands['final_acks'])}, "
-                                  f"{commands['unanswered']} unanswered"),
+        ("commands / final ACKs", f"{commands['sent']} sent, ACKs: {_counts(commands['final_acks'])}, {unanswered}"),
         ("events by severity", _counts(summary["events_by_severity"])),
         ("lowest grip margin (N)", "-" if margin is None else
          f"{margin['n']:.2f} (robot {margin['robot']}, t = {margin['time_s']:.2f} s)"),
@@ -66,20 +90,17 @@ def run(args: argparse.Namespace) -> int:
         ("payload vartheta max / mean", "-" if theta is None else f"{theta['max']:.2f} / {theta['mean']:.2f} deg"),
         ("mission result", "not in the log" if result is None else
          f"{'SUCCESS' if result['success'] else 'FAILURE'} ({result['end']})"),
-        ("file", "complete" if file["complete"] else
-         f"INCOMPLETE: readable until t = {_number(file['readable_until_s'], ' s', 2)}"),
+        ("file", _file_row(file)),
         ("messages read", file["messages_read"]),
     ]
     if summary["parse_errors"]:
         rows.append(("unparsable messages", f"{summary['parse_errors']} (first: {summary['first_parse_error']})"))
     print(table(["", log.name], rows))
-    if not file["complete"]:
-        for line in file["lost"]:
-            print(f"  lost: {line}")
+    for line in file["lost"]:
+        print(f"  lost: {line}")
     print()
     print(table(["invariant", "", "first break (s)", "detail"],
-                [(name, "held" if i["held"] else "BROKEN", _number(i["first_break_time_s"]),
-                  i["detail"] if i["held"] else f"{i['detail']} ({i['breaks']} breaks)")
+                [(name, "held" if i["held"] else "BROKEN", _number(i["first_break_time_s"]), _invariant_detail(i))
                  for name, i in invariants.items()]))
     if out is not None:
         write_json(out / "review.json", {"log": str(log), "summary": summary, "invariants": invariants,
@@ -91,31 +112,35 @@ def run(args: argparse.Namespace) -> int:
             title = (review.mission_summary or {}).get("profile") or log.stem
             written += plot_review(review, out, str(title))
         print(f"\nwrote {', '.join(written)} to {out}")
-    return 0 if all(i["held"] for i in invariants.values()) else 1
+    if not all(i["held"] for i in invariants.values()):
+        return 1
+    return 0 if file["complete"] else 3
 
 
-def _list_or_export(args: argparse.Namespace, log: Path, out: Path | None) -> int:
-    from craterhaul.output import table, write_atomically
+def _list_or_export(args: argparse.Namespace, log: Path) -> int:
+    from craterhaul.output import prepare_output_directory, table, write_atomically
+    from ground.review_reader import nothing_read
 
     if args.channels:
         from ground.review import review_log
 
         review = review_log(log, keep_series=False)
+        if not review.checked:
+            raise nothing_read(log, review.state)
         rows = [(c["topic"], c["schema"], c["messages"], "-" if c["rate_hz"] is None else f"{c['rate_hz']:.1f}")
                 for c in review.channels()]
         print(table(["channel", "schema", "messages", "rate (Hz, wall)"], rows))
         file = review.file_report()
         if not file["complete"]:
             print(f"  file incomplete: {'; '.join(file['lost'])}")
-    if args.export:
-        from ground.review_export import export_csv
+        return 0
+    from ground.review_export import export_csv
 
-        text, count, _ = export_csv(log, args.export)
-        if out is None:
-            sys.stdout.write(text)
-        else:
-            target = out / (args.export.replace("/", "_") + ".csv")
-            write_atomically(target, text)
-            print(f"wrote {count} rows to {target}", file=sys.stderr)
+    text, count, _ = export_csv(log, args.export)  # an unknown topic fails here, before --out is made
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        target = prepare_output_directory(args.out) / (args.export.replace("/", "_") + ".csv")
+        write_atomically(target, text)
+        print(f"wrote {count} rows to {target}", file=sys.stderr)
     return 0
-
