@@ -575,6 +575,22 @@ def test_a_nonsense_record_length_is_called_so(tmp_path):
     assert stop == f"the file ends inside a chunk at byte {chunk} ({missing} bytes of it missing)"
 
 
+@pytest.mark.parametrize("flags, named", [
+    (["--channels", "--export", "HEARTBEAT"], "--channels and --export HEARTBEAT"),
+    (["--no-plots"], "--no-plots: only with --out"),
+    (["--no-plots", "--export", "truth", "--out", "OUT"], "--no-plots: only for the review"),
+    (["--channels", "--no-plots"], "--no-plots: only for the review"),
+    (["--channels", "--out", "OUT"], "--out OUT: --channels only prints"),
+])
+def test_contradictory_or_meaningless_flags_are_one_line_and_exit_2(flags, named, tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 60)
+    out_dir = tmp_path / "out"
+    flags = [str(out_dir) if flag == "OUT" else flag for flag in flags]
+    code, out, err = _review([str(tmp_path / "log.mcap"), *flags], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1, err
+    assert named.replace("OUT", str(out_dir)) in err and not out_dir.exists()
+
+
 def test_an_unknown_export_topic_leaves_no_output_directory(tmp_path, capsys):
     write_log(tmp_path / "log.mcap", 60)
     code, _, err = _review([str(tmp_path / "log.mcap"), "--export", "nosuch", "--out", str(tmp_path / "out")], capsys)

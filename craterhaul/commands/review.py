@@ -34,6 +34,22 @@ def _counts(values: dict[str, int]) -> str:
     return ", ".join(f"{key} {count}" for key, count in values.items()) or "none"
 
 
+def _check_flags(args: argparse.Namespace) -> None:
+    """Contradictory or meaningless flag combinations: one line, before anything is read or written."""
+    from craterhaul.errors import UserError
+
+    if args.channels and args.export:
+        raise UserError(f"--channels and --export {args.export}: give one of them (--channels lists the channels, "
+                        "--export writes one)")
+    if args.no_plots and (args.channels or args.export):
+        raise UserError(f"--no-plots: only for the review (--{'channels' if args.channels else 'export'} draws no "
+                        "figures)")
+    if args.channels and args.out:
+        raise UserError(f"--out {args.out}: --channels only prints its table, it writes no file")
+    if args.no_plots and not args.out:
+        raise UserError("--no-plots: only with --out (without --out the review writes no figures anyway)")
+
+
 def _invariant_detail(invariant: dict) -> str:
     parts = [f"{invariant['detail']} ({invariant['breaks']} breaks)"] if invariant["held"] is False else []
     if invariant["not_judged"]:
@@ -56,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from craterhaul.output import prepare_output_directory, table, write_json
     from ground.review_reader import check_mcap, nothing_read
 
+    _check_flags(args)
     log = check_mcap(args.log)  # a missing or non-MCAP file fails here, before anything is written
     if args.channels or args.export:
         return _list_or_export(args, log)
