@@ -51,6 +51,10 @@ _LOST = re.compile(r"robot (\d+) lost")
 # on another link: an ACK may be logged up to a few milliseconds before the command it answers.
 EARLY_ACK_WINDOW_NS = 100_000_000
 
+# Every figure `review_plots.plot_review` can write, by file name (a rerun removes the ones it did not write).
+FIGURES = ("robot_heights.png", "payload_path.png", "tether_tensions.png", "grip_timeline.png",
+           "estimator_error.png")
+
 INVARIANTS = {
     "single_release": "never two robots released at once (truth.hold)",
     "release_interlock": "a robot releases only when all others are engaged",

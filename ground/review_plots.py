@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 
 from craterhaul.output import save_figure  # noqa: E402
 from craterhaul.plots import plot_robot_heights, robot_colour  # noqa: E402
-from ground.review import LogReview  # noqa: E402
+from ground.review import FIGURES, LogReview  # noqa: E402
 
 GRIP_COLOURS = {"ENGAGED": "tab:green", "SLIPPING": "tab:red", "RELEASED": "0.85"}
 MAX_POINTS = 4000  # plotted samples per series: a 1000-pixel-wide PNG shows no more; keeps long logs quick
@@ -39,7 +39,7 @@ def envelope(times: np.ndarray, values: np.ndarray, points: int = MAX_POINTS) ->
 
 
 def plot_review(review: LogReview, out: Path, title: str) -> list[str]:
-    """Write every figure the log has data for; returns the file names written."""
+    """Write every figure the log has data for; returns the file names written (all in `FIGURES`)."""
     written: list[str] = []
     times = np.asarray(review.truth_times)
     positions, payload = review.matrix("truth_positions"), review.matrix("truth_payload")
@@ -69,6 +69,7 @@ def plot_review(review: LogReview, out: Path, title: str) -> list[str]:
         written.append("grip_timeline.png")
     if _estimator_error(review, title, out / "estimator_error.png"):
         written.append("estimator_error.png")
+    assert set(written) <= set(FIGURES), written
     return written
 
 

@@ -598,3 +598,24 @@ def test_an_unknown_export_topic_leaves_no_output_directory(tmp_path, capsys):
     code, _, _ = _review([str(tmp_path / "log.mcap"), "--export", "truth", "--out", str(tmp_path / "out")], capsys)
     assert code == 0 and len((tmp_path / "out" / "truth.csv").read_text().splitlines()) == 61  # header + 60
 
+
+def test_a_rerun_removes_the_figures_of_an_earlier_review_and_nothing_else(tmp_path, capsys):
+    from ground.review import FIGURES
+
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    for name in FIGURES:
+        (out_dir / name).write_bytes(b"an earlier log's figure")
+    (out_dir / "notes.png").write_bytes(b"the user's")
+    (out_dir / FIGURES[0]).unlink()
+    (out_dir / FIGURES[0]).mkdir()  # a directory by a figure's name is not the review's to remove
+    write_log(tmp_path / "log.mcap", 300)
+    code, out, _ = _review([str(tmp_path / "log.mcap"), "--no-plots", "--out", str(out_dir)], capsys)
+    assert code == 0
+    assert sorted(p.name for p in out_dir.iterdir()) == sorted([FIGURES[0], "notes.png", "review.json"])
+    assert f"removed {', '.join(FIGURES[1:])} of an earlier review" in out
+    (out_dir / FIGURES[0]).rmdir()
+    code, out, _ = _review([str(tmp_path / "log.mcap"), "--out", str(out_dir)], capsys)
+    written = {p.name for p in out_dir.iterdir()} - {"notes.png", "review.json"}
+    assert code == 0 and written == set(FIGURES) and "removed" not in out  # every figure drawn anew
+

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if args.channels or args.export:
         return _list_or_export(args, log)
 
-    from ground.review import review_log
+    from ground.review import FIGURES, review_log
 
     review = review_log(log)
     if not review.checked:
@@ -128,10 +128,22 @@ def run(args: argparse.Namespace) -> int:
 
             title = (review.mission_summary or {}).get("profile") or log.stem
             written += plot_review(review, out, str(title))
-        print(f"\nwrote {', '.join(written)} to {out}")
+        # An earlier review's figures beside this review.json would pass for this log's: remove the
+        # ones this review did not draw (only the names it writes, nothing else in the directory).
+        stale = [name for name in FIGURES if name not in written and _remove_file(out / name)]
+        print(f"\nwrote {', '.join(written)} to {out}"
+              + (f"; removed {', '.join(stale)} of an earlier review" if stale else ""))
     if not all(i["held"] for i in invariants.values()):
         return 1
     return 0 if file["complete"] else 3
+
+
+def _remove_file(path: Path) -> bool:
+    """Remove a file (or a link), never a directory; whether there was one."""
+    if not (path.is_file() or path.is_symlink()):
+        return False
+    path.unlink(missing_ok=True)
+    return True
 
 
 def _list_or_export(args: argparse.Namespace, log: Path) -> int:
