@@ -92,6 +92,13 @@ def _payload_path(positions: np.ndarray, payload: np.ndarray, title: str, path: 
 
 
 def _grip_timeline(review: LogReview, truth_times: np.ndarray, title: str, path: Path) -> None:
+    figure = grip_timeline_figure(review, truth_times, title)
+    save_figure(figure, path)
+    plt.close(figure)
+
+
+def grip_timeline_figure(review: LogReview, truth_times: np.ndarray, title: str):
+    """Each robot's grip state over time, one bar row per robot (the caller saves and closes it)."""
     robots = sorted(review.robots)
     ends = [float(truth_times[-1])] if len(truth_times) else []
     ends += [track.times[-1] for track in review.robots.values() if track.times]
@@ -109,9 +116,9 @@ def _grip_timeline(review: LogReview, truth_times: np.ndarray, title: str, path:
     axis.set_xlabel("time (s)")
     axis.set_title(f"{title}: grip state")
     handles = [matplotlib.patches.Patch(color=c, label=s) for s, c in GRIP_COLOURS.items()]
-    axis.legend(handles=handles, fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncols=3, frameon=False)
-    save_figure(figure, path)
-    plt.close(figure)
+    # Outside the axes on the right: above them it sat on the title, inside on the bars.
+    axis.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    return figure
 
 
 def _estimator_error(review: LogReview, title: str, path: Path) -> bool:

@@ -619,3 +619,21 @@ def test_a_rerun_removes_the_figures_of_an_earlier_review_and_nothing_else(tmp_p
     written = {p.name for p in out_dir.iterdir()} - {"notes.png", "review.json"}
     assert code == 0 and written == set(FIGURES) and "removed" not in out  # every figure drawn anew
 
+
+def test_the_grip_timeline_legend_covers_neither_the_title_nor_the_bars(tmp_path):
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from ground.review_plots import grip_timeline_figure
+
+    write_log(tmp_path / "log.mcap", 300)
+    review = review_log(tmp_path / "log.mcap")
+    figure = grip_timeline_figure(review, np.asarray(review.truth_times), "climb_down_15deg")
+    figure.canvas.draw()
+    renderer = figure.canvas.get_renderer()
+    axis = figure.axes[0]
+    legend = axis.get_legend().get_window_extent(renderer)
+    assert [t.get_text() for t in axis.get_legend().get_texts()] == ["ENGAGED", "SLIPPING", "RELEASED"]
+    assert not legend.overlaps(axis.title.get_window_extent(renderer))
+    assert not legend.overlaps(axis.get_window_extent(renderer))
+    plt.close(figure)
