@@ -479,8 +479,13 @@ class LogReview:
             result = {"success": bool(self.mission_summary.get("success")),
                       "end": self.mission_summary.get("end"),
                       "goal_error_m": self.mission_summary.get("goal_error_m")}
+        ground_wall = (self.mission_summary or {}).get("wall_time_s")
         return {
-            "duration": {"sim_s": sim_s, "wall_s": wall_s},
+            # wall_s: from the first recorded message to the last (the log times); ground_run_wall_s: the
+            # ground's own wall_time_s from ground/summary (summary.json), from opening the log, before the
+            # plant and robots joined, until the summary: start-up and shut-down included.
+            "duration": {"sim_s": sim_s, "wall_s": wall_s,
+                         "ground_run_wall_s": ground_wall if isinstance(ground_wall, (int, float)) else None},
             "robots": len(robots),
             "hops": {str(i): self.robots[i].hops for i in robots if i in self.robots},
             "failed_grips": {str(i): self.robots[i].failed_grips for i in robots if i in self.robots},

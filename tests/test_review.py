@@ -50,6 +50,12 @@ def _review(args: list[str], capsys) -> tuple[int, str, str]:
 # -- a real log -------------------------------------------------------------------------------------------
 
 
+def _row(out: str, label: str) -> str:
+    """The value column of the summary table's row `label`."""
+    line = next(line for line in out.splitlines() if line.startswith(label))
+    return line[len(label):].strip()
+
+
 def test_review_of_a_real_sil_log(sil_log, tmp_path, capsys):
     code, out, _ = _review([str(sil_log), "--out", str(tmp_path)], capsys)
     report = json.loads((tmp_path / "review.json").read_text())
@@ -69,6 +75,12 @@ def test_review_of_a_real_sil_log(sil_log, tmp_path, capsys):
     for name in ("robot_heights", "tether_tensions", "grip_timeline", "payload_path", "estimator_error"):
         assert (tmp_path / f"{name}.png").stat().st_size > 5000, name
     assert "release_interlock" in out and "BROKEN" not in out
+    # Two different wall times, each named: the log's span, and the ground's run as summary.json has it.
+    ground = json.loads((sil_log.parent / "summary.json").read_text())["wall_time_s"]
+    duration = summary["duration"]
+    assert duration["ground_run_wall_s"] == pytest.approx(ground) and 0 < duration["wall_s"] < ground
+    assert _row(out, "wall time, first to last message (s)") == f"{duration['wall_s']:.2f}"
+    assert _row(out, "wall time, ground's whole run (s)").startswith(f"{ground:.2f} (summary.json wall_time_s")
 
 
 def test_the_recorder_writes_foxglove_scenes_of_the_truth(sil_log):

@@ -90,7 +90,13 @@ def run(args: argparse.Namespace) -> int:
         summary["payload_theta_deg"]
     commands = summary["commands"]
     duration = summary["duration"]
-    rows = [("duration sim / wall (s)", f"{duration['sim_s']:.2f} / {duration['wall_s']:.2f}")]
+    rows = [
+        ("sim time recorded (s)", f"{duration['sim_s']:.2f}"),
+        ("wall time, first to last message (s)", f"{duration['wall_s']:.2f}"),
+    ]
+    if duration["ground_run_wall_s"] is not None:
+        rows.append(("wall time, ground's whole run (s)", f"{duration['ground_run_wall_s']:.2f} "
+                     "(summary.json wall_time_s: the ground's start to its summary)"))
     unanswered = f"{commands['unanswered']} unanswered" + (
         f", {commands['not_judged']} answer maybe lost" if commands["not_judged"] else "")
     rows += [
