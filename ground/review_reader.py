@@ -3,19 +3,22 @@
 mcap's own readers parse each record into a dataclass; at a million messages that alone costs
 seconds, and the seeking reader refuses a file without its summary section. This one walks the
 top-level records (the format is a flat sequence of opcode, u64 length, body), lets mcap's record
-classes parse the few records that are not messages (the footer, chunk headers, channels, schemas,
-message indexes), decompresses each chunk whole and yields `(channel_id, log_time_ns, data)` with one
-`unpack_from` per message.
+classes parse the few records that are not messages (the footer, chunk headers and indexes, channels,
+schemas, message indexes), decompresses each chunk whole and yields `(channel_id, log_time_ns, data)`
+with one `unpack_from` per message.
 
 Every record carries its own length, so a damaged record whose length is sane (it ends inside the
 file and the next record starts with an MCAP opcode) is stepped over: `ReadState.skipped` says which
 bytes, and, from the message index records the writer put after a chunk, how many messages and which
-log-time span went with it. A file that ends mid-record, or a length that cannot be trusted, stops
-the reading cleanly: `ReadState` says where and why.
+log-time span went with it. A length that cannot be followed (past the end of a whole file, or onto
+no record) is read past by the summary's chunk index: reading goes on at the next chunk it knows.
+Without one, a file that ends mid-record, or such a length, stops the reading cleanly: `ReadState`
+says where and why.
 """
 
 from __future__ import annotations
 
+import bisect
 import io
 import struct
 import zlib
@@ -27,14 +30,14 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Footer, MessageIndex, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, Footer, MessageIndex, Schema
 
 from craterhaul.errors import UserError
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = (Opcode.FOOTER, Opcode.SCHEMA, Opcode.CHANNEL,
                                                         Opcode.MESSAGE, Opcode.CHUNK)
-OP_MESSAGE_INDEX = Opcode.MESSAGE_INDEX
+OP_MESSAGE_INDEX, OP_CHUNK_INDEX = Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX
 KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
 # Opcodes 0x80 and up are private to an application and 0 is none; 0x11-0x7F are kept for future
 # MCAP versions (skipped, as the spec asks).
@@ -189,31 +192,54 @@ def _records(buffer: bytes, state: ReadState, sink: MessageSink, base: int, stri
     return count
 
 
-def _read_summary_channels(data: bytes, state: ReadState) -> None:
-    """The schemas and channels of the summary section, if the file ends with an intact footer.
+@dataclass
+class _Summary:
+    """What the summary section says about the data section: where each chunk starts (a place to read
+    on from when a damaged length hides the next record) and where its message index records are."""
+
+    chunks: dict[int, ChunkIndex] = field(default_factory=dict)  # by chunk start offset
+    starts: list[int] = field(default_factory=list)  # the chunk starts in order, then the summary's start
+    counted_until: int = 0  # the lost chunks before this offset are accounted for
+
+    def next_start(self, offset: int) -> int | None:
+        """The first chunk start (or the summary section) after `offset`."""
+        index = bisect.bisect_right(self.starts, offset)
+        return self.starts[index] if index < len(self.starts) else None
+
+
+def _read_summary(data: bytes, state: ReadState) -> _Summary:
+    """The schemas, channels and chunk indexes of the summary section, if the file ends with an intact footer.
 
     Read first, so that a damaged chunk that held a channel record (the writer puts each one in the
     chunk of its first message only) does not make that channel's later messages unreadable."""
+    summary = _Summary()
     footer_at = len(data) - len(MAGIC) - _FOOTER_BYTES
     if footer_at < len(MAGIC) or data[-len(MAGIC):] != MAGIC or _RECORD.unpack_from(data, footer_at) != (OP_FOOTER, 20):
-        return
+        return summary
     footer = Footer.read(_stream(data, footer_at + 9, footer_at + _FOOTER_BYTES))
     offset = footer.summary_start
     if not len(MAGIC) <= offset < footer_at:
-        return
+        return summary
+    summary_start = offset
     while offset + 9 <= footer_at:
         opcode, length = _RECORD.unpack_from(data, offset)
         after = offset + 9 + length
         if after > footer_at:
-            return
+            break
         try:
             if opcode == OP_SCHEMA:
                 _register(Schema.read(_stream(data, offset + 9, after)), state)
             elif opcode == OP_CHANNEL:
                 _register(Channel.read(_stream(data, offset + 9, after)), state)
+            elif opcode == OP_CHUNK_INDEX:
+                index = ChunkIndex.read(_stream(data, offset + 9, after))
+                if len(MAGIC) <= index.chunk_start_offset < summary_start:
+                    summary.chunks[index.chunk_start_offset] = index
         except _PARSE_ERRORS:
-            pass  # a damaged summary record: the data section's own channel records may still come
+            pass  # a damaged summary record: the data section's own records may still tell
         offset = after
+    summary.starts = [*sorted(summary.chunks), summary_start]
+    return summary
 
 
 def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None = None,
@@ -233,11 +259,32 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
     state = state if state is not None else ReadState(size_bytes=0)
     state.size_bytes = size
     view = memoryview(data)
-    _read_summary_channels(data, state)
+    summary = _read_summary(data, state)
+    read_chunks: set[int] = set()
     offset = len(MAGIC)
     state.good_until_byte = offset
     last_skip: Skipped | None = None  # the record just skipped: its message index records follow it
     resyncing = False  # the previous record was skipped: this one must start like a record
+
+    def read_on(at: int, what: str, reason: str) -> int | None:
+        """Where to read on after a length that cannot be followed, from the summary's chunk index (None:
+        nowhere). Everything up to there is one skipped part (continuing the one just before, if any)."""
+        point = summary.next_start(at)
+        if point is None:
+            return None
+        if resyncing:  # the record just skipped ran on into these bytes: one part, counted anew from the index
+            skip = state.skipped[-1]
+            skip.end_byte, skip.reason = point, f"{skip.reason}; then {reason}"
+            skip.messages, skip.first_log_ns, skip.last_log_ns, skip.indexed = None, None, None, False
+            summary.counted_until = skip.start_byte
+        else:
+            skip = Skipped(at, point, what, reason)
+            state.skipped.append(skip)
+            if on_skip is not None:
+                on_skip(skip)
+        _count_unread_chunks(view, summary, read_chunks, skip, point)
+        return point
+
     while True:
         if offset == size:
             state.stop_reason = "the file ends without a footer (the writer did not finish)"
@@ -248,21 +295,35 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
         opcode, length = _RECORD.unpack_from(data, offset)
         body, after = offset + 9, offset + 9 + length
         if resyncing and opcode not in KNOWN_OPCODES:
-            state.stop_reason = (f"no MCAP record starts at byte {offset}, after the damaged record at byte "
-                                 f"{state.skipped[-1].start_byte}: its length was damaged too, the rest cannot "
-                                 "be found")
-            break
-        resyncing = False
+            reason = f"no MCAP record starts at byte {offset} after it (its length was damaged too)"
+            point = read_on(offset, "record", reason)
+            if point is None:
+                state.stop_reason = (f"{reason}, after the damaged record at byte {state.skipped[-1].start_byte}: "
+                                     "the rest cannot be found")
+                break
+            offset = state.good_until_byte = point
+            last_skip, resyncing = None, False
+            continue
         if after > size:
-            if opcode in KNOWN_OPCODES and length <= RECORD_SIZE_LIMIT:
-                state.stop_reason = (f"the file ends inside a {'chunk' if opcode == OP_CHUNK else 'record'} "
-                                     f"at byte {offset} ({after - size} bytes of it missing)")
+            what = "chunk" if opcode == OP_CHUNK else "record"
+            cut = opcode in KNOWN_OPCODES and length <= RECORD_SIZE_LIMIT
+            claim = (f"a {what if cut else 'record'} at byte {offset} (opcode 0x{opcode:02x}) claims {length} bytes, "
+                     f"more than the file's {size}")
+            # With an intact footer and chunk index the file is whole: the length is damaged, not cut.
+            point = read_on(offset, what, claim)
+            if point is not None:
+                offset = state.good_until_byte = point
+                last_skip, resyncing = None, False
+                continue
+            if cut:
+                state.stop_reason = (f"the file ends inside a {what} at byte {offset} ({after - size} bytes of it "
+                                     "missing)")
                 if opcode == OP_CHUNK:
                     _salvage_chunk(view, body, state, sink)
             else:  # not a length a writer could have meant: damaged bytes, nothing to step over
-                state.stop_reason = (f"a record at byte {offset} (opcode 0x{opcode:02x}) claims {length} bytes, "
-                                     f"more than the file's {size}: the bytes from there on are not MCAP records")
+                state.stop_reason = f"{claim}: the bytes from there on are not MCAP records"
             break
+        resyncing = False
         if opcode == OP_MESSAGE_INDEX:
             if last_skip is not None:
                 _count_lost(view, body, after, last_skip)
@@ -277,6 +338,7 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
                     raise ValueError("chunk CRC mismatch")
                 _records(inner, state, sink, offset, strict=True)
                 state.chunks += 1
+                read_chunks.add(offset)
             elif opcode == OP_FOOTER:
                 state.good_until_byte = after
                 state.complete = data[after:after + len(MAGIC)] == MAGIC
@@ -291,6 +353,7 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
         except _PARSE_ERRORS as error:
             last_skip = _skipped(view, offset, after, opcode, error)
             state.skipped.append(last_skip)
+            summary.counted_until = max(summary.counted_until, after)  # its own index records will count it
             resyncing = True
             if on_skip is not None:
                 on_skip(last_skip)
@@ -325,6 +388,36 @@ def _count_lost(view: memoryview, body: int, after: int, skip: Skipped) -> None:
         first, last = min(first, skip.first_log_ns), max(last, skip.last_log_ns)
     skip.messages = (skip.messages or 0) + len(index.records)
     skip.first_log_ns, skip.last_log_ns, skip.indexed = first, last, True
+
+
+def _count_unread_chunks(view: memoryview, summary: _Summary, read_chunks: set[int], skip: Skipped,
+                         point: int) -> None:
+    """Add the chunks the index places before `point` that were neither read nor counted yet to a skip:
+    their messages (from their message index records), their log times, and the skip's first byte."""
+    lost = [summary.chunks[start] for start in summary.starts[:-1]
+            if summary.counted_until <= start < point and start not in read_chunks]
+    summary.counted_until = max(summary.counted_until, point)
+    if not lost:
+        if skip.messages is None and not skip.indexed:
+            skip.messages, skip.indexed = 0, True  # only index or padding bytes went: every chunk was read
+        return
+    skip.start_byte = min(skip.start_byte, lost[0].chunk_start_offset)
+    first, last = min(c.message_start_time for c in lost), max(c.message_end_time for c in lost)
+    if skip.indexed and skip.first_log_ns is not None and skip.last_log_ns is not None:
+        first, last = min(first, skip.first_log_ns), max(last, skip.last_log_ns)
+    skip.first_log_ns, skip.last_log_ns = first, last
+    count = 0
+    for chunk in lost:
+        for offset in chunk.message_index_offsets.values():
+            try:
+                opcode, length = _RECORD.unpack_from(view, offset)
+                if opcode != OP_MESSAGE_INDEX:
+                    raise ValueError("no message index record there")
+                count += len(MessageIndex.read(_stream(view, offset + 9, offset + 9 + length)).records)
+            except _PARSE_ERRORS:
+                skip.messages, skip.indexed = None, False  # some of it unknown: say so rather than guess
+                return
+    skip.messages, skip.indexed = (skip.messages or 0) + count, True
 
 
 def _salvage_chunk(view: memoryview, body: int, state: ReadState, sink: MessageSink) -> None:

@@ -323,21 +323,44 @@ def test_a_damaged_first_chunk_keeps_the_channels_it_announced(tmp_path):
     assert all(i["held"] for i in review.invariant_report().values()), review.invariant_report()
 
 
-def test_a_damaged_length_stops_where_no_record_follows(tmp_path):
+@pytest.mark.parametrize("summary", [True, False])
+def test_a_damaged_length_reads_on_from_the_chunk_index(summary, tmp_path):
     path = tmp_path / "log.mcap"
-    write_log(path, 700)
+    total = write_log(path, 700)
     data = bytearray(path.read_bytes())
-    chunk = _chunk_offsets(bytes(data))[2]
+    chunks = _chunk_offsets(bytes(data))
+    chunk = chunks[2]
     _, length = struct.unpack_from("<BQ", data, chunk)
     struct.pack_into("<Q", data, chunk + 1, length + 1)  # now ends one byte into the next record
     data[chunk + 9 + length // 2] ^= 0x5A
     data[chunk + 9 + length + 1] = 0xEE  # and what it points at is no opcode
+    if not summary:
+        data = data[:len(data) - 8]  # no closing magic: no summary to find the next chunk by
     (tmp_path / "damaged.mcap").write_bytes(bytes(data))
-    review = review_log(tmp_path / "damaged.mcap")
-    file = review.file_report()
-    assert not file["read_to_the_end"] and len(file["skipped"]) == 1
-    assert f"no MCAP record starts at byte {chunk + 9 + length + 1}" in file["lost"][1], file["lost"]
-    assert 0 < file["messages_read"] < review_log(path).file_report()["messages_read"]
+    file = review_log(tmp_path / "damaged.mcap").file_report()
+    [skipped] = file["skipped"]
+    assert skipped["start_byte"] == chunk
+    if summary:  # the summary's chunk index says where the next chunk starts, and what the lost one held
+        assert file["read_to_the_end"] and skipped["end_byte"] == chunks[3]
+        assert file["messages_read"] + skipped["messages"] == total and skipped["messages"] > 0
+    else:
+        assert not file["read_to_the_end"] and skipped["messages"] is None
+        assert f"no MCAP record starts at byte {chunk + 9 + length + 1}" in file["lost"][1], file["lost"]
+        assert 0 < file["messages_read"] < total
+
+
+def test_a_length_beyond_a_whole_file_is_damage_not_a_cut(tmp_path):
+    path = tmp_path / "log.mcap"
+    total = write_log(path, 700)
+    data = bytearray(path.read_bytes())
+    chunks = _chunk_offsets(bytes(data))
+    struct.pack_into("<Q", data, chunks[4] + 1, 1 << 40)  # a high bit of the chunk's length flipped
+    (tmp_path / "damaged.mcap").write_bytes(bytes(data))
+    file = review_log(tmp_path / "damaged.mcap").file_report()
+    [skipped] = file["skipped"]
+    assert file["read_to_the_end"] and (skipped["start_byte"], skipped["end_byte"]) == (chunks[4], chunks[5])
+    assert f"claims {1 << 40} bytes, more than the file's {len(data)}" in skipped["reason"]
+    assert file["messages_read"] + skipped["messages"] == total
 
 
 def _answer(robot: int, frame: int, grip_state: str = "ENGAGED", grip: str = "keep") -> dict:
