@@ -112,10 +112,16 @@ class RobotOutput:
 
 def answer_problem(output: RobotOutput, key_robot: int | None) -> str | None:
     """Why `output`, which came on robot `key_robot`'s answer key (None: a key of no robot of the team),
-    is not that robot's answer; None when it is (its key, command and status name the same robot)."""
-    if key_robot == output.command.robot == output.status.robot:
-        return None
-    return f"an answer for robot {output.command.robot} (status of robot {output.status.robot})"
+    is not that robot's answer, or not one the plant can apply; None when it is (its key, command and
+    status name the same robot, and its thrust and grip are a command's)."""
+    command = output.command
+    if not key_robot == command.robot == output.status.robot:
+        return f"an answer for robot {command.robot} (status of robot {output.status.robot})"
+    if len(command.thrust) != 3:  # JSON holds no NaN or infinity: a well-formed thrust is finite
+        return f"thrust of {len(command.thrust)} values, not 3"
+    if command.grip not in GRIP_COMMANDS:
+        return f"grip {command.grip!r}: not one of {', '.join(GRIP_COMMANDS)}"
+    return None
 
 
 # How the JSON of a `RobotOutput` without events ends (events is its last field): a reader that only

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame
+from craterhaul.messages import GRIP_COMMANDS, ActuatorCommand, PlantTruth, SensorFrame
 from craterhaul.profile import Profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.model import PhysicalConstants
@@ -25,12 +25,27 @@ from sim_hil.statics import initial_robot_positions, node_positions_body, rest_p
 ENGAGE_WINDOW_S = 0.5
 
 
+def _command_problem(command: ActuatorCommand, robots: int, commanded: set[int]) -> str | None:
+    """Why the plant cannot apply `command` this frame (None: it can)."""
+    if not (type(command.robot) is int and 0 <= command.robot < robots):
+        return f"no robot {command.robot!r} in a team of {robots}"
+    if command.robot in commanded:
+        return "a second command in one frame"
+    if len(command.thrust) != 3 or not all(map(math.isfinite, command.thrust)):
+        return f"thrust {command.thrust!r} is not three finite newtons"
+    if command.grip not in GRIP_COMMANDS:
+        return f"grip {command.grip!r}: not one of {', '.join(GRIP_COMMANDS)}"
+    return None
+
+
 def capacity_source(profile: Profile) -> Callable[[np.random.Generator], float]:
     """How each grip attempt's capacity f_load is drawn: the surface model, or the profile's constant."""
     if profile.grip.use_surface:
         from sim_hil.grip.capacity import GripCapacityModel
 
-        return GripCapacityModel.from_section(profile.surface, seed=profile.mission.seed).draw
+        # The same surface `craterhaul grip` analyses: its seed is added to the run's (docs/grip.md).
+        return GripCapacityModel.from_section(profile.surface,
+                                              seed=profile.mission.seed + profile.surface.seed).draw
     constant = profile.grip.capacity_n
     return lambda rng: constant
 
@@ -132,6 +147,12 @@ class Plant:
         d = self.dynamics
         limit = self.profile.robots.thrust_max_n
         efficiency = self.profile.faults.thrust_efficiency
+        commanded: set[int] = set()
+        for command in commands:  # all checked before any is applied: a bad one changes nothing
+            problem = _command_problem(command, len(self.spines), commanded)
+            if problem is not None:  # one bad command would spread NaN through the whole team
+                raise ValueError(f"command for robot {command.robot}, frame {command.frame}: {problem}")
+            commanded.add(command.robot)
         for command in commands:
             tx, ty, tz = command.thrust
             magnitude = math.sqrt(tx * tx + ty * ty + tz * tz)

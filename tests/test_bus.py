@@ -416,3 +416,19 @@ def test_a_port_in_use_or_a_bad_address_is_one_line_and_exit_2(tmp_path) -> None
             assert result.returncode == 2, result.stderr
             lines = [line for line in result.stderr.splitlines() if "WARNING" not in line]
             assert len(lines) == 1 and expected in lines[0] and "the bus would not open" in lines[0], result.stderr
+
+
+def test_an_answer_the_plant_could_not_apply_is_not_an_answer() -> None:
+    from craterhaul.messages import RobotOutput, RobotStatus, answer_problem
+
+    status = RobotStatus(robot=1, time_s=0.0, mode="GRIPPED", grip_state="ENGAGED", hops_done=0,
+                         position=[0.0, 0.0, 0.0], position_sigma=[0.1, 0.1, 0.1])
+
+    def answer(**command: object) -> RobotOutput:
+        return RobotOutput(command=ActuatorCommand(**{"robot": 1, "frame": 4, "thrust": [0.0, 0.0, 0.0], **command}),
+                           status=status)
+
+    assert answer_problem(answer(), 1) is None
+    assert answer_problem(answer(), 2) == "an answer for robot 1 (status of robot 1)"
+    assert answer_problem(answer(grip="grab"), 1) == "grip 'grab': not one of keep, engage, release"
+    assert answer_problem(answer(thrust=[1.0]), 1) == "thrust of 1 values, not 3"

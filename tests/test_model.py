@@ -192,3 +192,41 @@ def test_batch_of_systems_steps_like_each_system_alone():
         for _ in range(20):
             single.advance()
         np.testing.assert_allclose(single.state[0], batch.state[b], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad, problem", [
+    ({"thrust": [float("nan"), 0.0, 0.0]}, "not three finite newtons"),
+    ({"thrust": [float("inf"), 0.0, 0.0]}, "not three finite newtons"),
+    ({"thrust": [1.0, 0.0]}, "not three finite newtons"),
+    ({"robot": -1}, "no robot -1 in a team of 3"),
+    ({"robot": 3}, "no robot 3 in a team of 3"),
+    ({"robot": 0}, "a second command in one frame"),
+    ({"grip": "grab"}, "grip 'grab': not one of keep, engage, release"),
+])
+def test_a_command_the_plant_cannot_apply_is_refused_and_changes_nothing(bad, problem):
+    """One NaN thrust used to turn the whole team and the payload into NaN within a few frames."""
+    plant = Plant(PROFILE)
+    before = plant.dynamics.state.copy()
+    commands = [ActuatorCommand(robot=i, frame=0, thrust=[0.0, 0.0, 0.0]) for i in range(2)]
+    commands.append(dataclasses.replace(ActuatorCommand(robot=2, frame=0, thrust=[0.0, 0.0, 0.0]), **bad))
+    with pytest.raises(ValueError, match=problem):
+        plant.step(commands)
+    assert np.array_equal(plant.dynamics.state, before) and plant.frame == 0
+    assert np.array_equal(plant.dynamics.thrust, np.zeros_like(plant.dynamics.thrust))
+
+
+def test_the_plant_grips_on_the_surface_the_grip_command_analyses():
+    """Both draw from mission.seed + surface.seed (the plant used to leave surface.seed out)."""
+    from sim_hil.grip.capacity import GripCapacityModel
+    from sim_hil.plant import capacity_source
+
+    def draws(profile, count: int = 20) -> list[float]:
+        draw, rng = capacity_source(profile), np.random.default_rng(11)
+        return [draw(rng) for _ in range(count)]
+
+    base = {"mission": {"seed": 1}, "grip": {"use_surface": True}}
+    seeded = profile_from_dict({**base, "surface": {"seed": 5}})
+    model = GripCapacityModel.from_section(seeded.surface, seed=1 + 5)
+    rng = np.random.default_rng(11)
+    assert draws(seeded) == [model.draw(rng) for _ in range(20)]
+    assert draws(seeded) != draws(profile_from_dict(base))
