@@ -17,6 +17,7 @@ f_load_i (N). Constants (`PhysicalConstants`): masses, tether, contact, grip and
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -26,6 +27,9 @@ from craterhaul.profile import Profile
 
 # A tether shorter than this is treated as having no direction (avoids 0/0).
 _LENGTH_EPSILON = 1e-9
+
+
+_POSITIVE_CONSTANTS = frozenset({"robot_mass", "payload_mass", "payload_inertia"})
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,18 @@ class PhysicalConstants:
     grip_sigmoid_k: float        # k of eq. 8
     anchor_stiffness: float      # stiffness of engaged spines
     anchor_damping: float        # damping of engaged spines
+
+    def __post_init__(self) -> None:
+        # A profile is checked when loaded; constants built by hand (or by dataclasses.replace) are
+        # checked here, since a negative mass or a NaN only shows later as a state full of NaN.
+        for name, value in dataclasses.asdict(self).items():
+            if not math.isfinite(value):
+                raise ValueError(f"PhysicalConstants.{name} = {value!r}: must be finite")
+            positive = name in _POSITIVE_CONSTANTS
+            if value < 0 or (positive and value == 0):
+                raise ValueError(f"PhysicalConstants.{name} = {value!r}: must be {'> 0' if positive else '>= 0'}")
+        if self.slope >= math.pi / 2:
+            raise ValueError(f"PhysicalConstants.slope = {self.slope!r}: must be below pi/2 (radians)")
 
     @classmethod
     def from_profile(cls, profile: Profile) -> PhysicalConstants:

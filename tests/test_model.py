@@ -230,3 +230,21 @@ def test_the_plant_grips_on_the_surface_the_grip_command_analyses():
     rng = np.random.default_rng(11)
     assert draws(seeded) == [model.draw(rng) for _ in range(20)]
     assert draws(seeded) != draws(profile_from_dict(base))
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("robot_mass", -1.0, "robot_mass = -1.0: must be > 0"),
+    ("payload_mass", float("nan"), "payload_mass = nan: must be finite"),
+    ("tether_stiffness", -5.0, "tether_stiffness = -5.0: must be >= 0"),
+    ("slope", 2.0, "slope = 2.0: must be below pi/2"),
+])
+def test_constants_built_by_hand_are_checked_like_a_profile(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(CONSTANTS, **{field: value})
+    assert dataclasses.replace(CONSTANTS, gravity=0.0).gravity == 0.0  # zero is a valid g (the tests use it)
+
+
+def test_a_plant_from_a_profile_edited_in_python_is_checked_too():
+    edited = dataclasses.replace(PROFILE, robots=dataclasses.replace(PROFILE.robots, mass_kg=-1.0))
+    with pytest.raises(ValueError, match="robot_mass = -1.0"):
+        Plant(edited)
