@@ -244,7 +244,8 @@ class FaultsSection:
 
 @dataclass(frozen=True)
 class TerrainSection:
-    """Terrain for planning (and for the plant). Owned by the planning work (issue 6)."""
+    """Terrain for the planner (section VIII). The plant's dynamics stay on the [environment] plane
+    (docs/model.md): `plant_terrain_note` says so when a profile names another terrain."""
     # Not named `source`: build_section reserves that name (Profile.source) and skips it.
     model: str = param("plane", choices=("plane", "synthetic_crater", "file"),
                        doc="'plane' (from [environment]), 'synthetic_crater', or 'file'")
@@ -408,6 +409,15 @@ def profile_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Profile:
     profile = dataclasses.replace(profile, source=source)
     _check_whole(profile)
     return profile
+
+
+def plant_terrain_note(profile: Profile) -> str | None:
+    """The line a mission run prints when the profile's terrain is not the plane the plant simulates."""
+    if profile.terrain.model == "plane":
+        return None
+    return (f"note: the plant simulates the [environment] plane ({profile.environment.slope_deg:g} deg), not "
+            f"terrain.model = {profile.terrain.model!r}: its obstacles are the planner's (craterhaul plan, "
+            "[mavlink] upload_plan), and a climb without a plan goes straight through them")
 
 
 def load_profile(path: str | Path) -> Profile:

@@ -103,3 +103,15 @@ def test_an_unknown_flag_shows_the_usage_of_its_own_command(tmp_path):
 def test_missing_profile_file_is_one_line(tmp_path):
     result = _craterhaul("simulate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"))
     assert result.returncode == 2 and "no such profile file" in result.stderr
+
+
+def test_a_run_on_a_terrain_the_plant_does_not_simulate_says_so(tmp_path):
+    text = (ROOT / "mission_profiles" / "crater_wall_traverse.toml").read_text()
+    short = tmp_path / "short.toml"
+    short.write_text(text.replace("time_limit_s = ", "time_limit_s = 2.0 # ", 1))
+    result = _craterhaul("simulate", str(short), "--out", str(tmp_path / "out"), "--quiet")
+    assert "note: the plant simulates the [environment] plane" in result.stderr
+    assert "terrain.model = 'synthetic_crater'" in result.stderr
+    plain = _craterhaul("simulate", str(ROOT / "mission_profiles" / "climb_up_15deg.toml"), "--out",
+                        str(tmp_path / "plain"), "--quiet")
+    assert "note:" not in plain.stderr

@@ -26,7 +26,7 @@ from pathlib import Path
 from craterhaul.commands._bus_args import check_mavlink_out
 from craterhaul.errors import UserError
 from craterhaul.output import prepare_output_directory, write_json
-from craterhaul.profile import load_profile
+from craterhaul.profile import load_profile, plant_terrain_note
 
 STOP_GRACE_S = 4.0
 
@@ -127,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
     if args.port:
         _check_port_free(args.port)
     out = prepare_output_directory(args.out)
+    if (note := plant_terrain_note(profile)) is not None:
+        print(note, file=sys.stderr, flush=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     port = args.port or free_port()

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from craterhaul.output import prepare_output_directory, table, write_json
-from craterhaul.profile import load_profile
+from craterhaul.profile import load_profile, plant_terrain_note
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +27,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--seed {args.seed}: must be >= 0")
         profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
     out = prepare_output_directory(args.out)
+    if (note := plant_terrain_note(profile)) is not None:
+        print(note, file=sys.stderr, flush=True)
 
     from craterhaul.mission import run_mission
     from craterhaul.plots import plot_robot_heights, plot_snapshots
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
             ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
             ("failed grips", summary["failed_grips"]), ("most released at once", summary["max_released_at_once"]),
             ("sim time (s)", f"{summary['sim_time_s']:.1f}"), ("wall time (s)", f"{summary['wall_time_s']:.2f}"),
-            ("result", "SUCCESS" if summary["success"] else "FAILURE")]
+            ("end", summary["end"]), ("result", "SUCCESS" if summary["success"] else "FAILURE")]
     print(table(["", name], rows))
     print(f"wrote {out / 'summary.json'}, {out / 'snapshots.png'}, {out / 'robot_y.png'}")
     return 0 if summary["success"] else 1
