@@ -387,3 +387,6 @@ def test_cli_writes_outputs_and_best_toml_runs(tmp_path):
     result = run_mission(best)
     assert result.summary["sim_time_s"] > 0
     assert main(["optimize", str(profile_path), "--out", str(out), "--population", "2"]) == 2
+    # A flag meets the profile's own bounds (optimizer.workers <= 64), and nothing is written.
+    assert main(["optimize", str(profile_path), "--out", str(tmp_path / "many"), "--workers", "99"]) == 2
+    assert not (tmp_path / "many").exists()

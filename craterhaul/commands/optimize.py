@@ -15,7 +15,7 @@ import numpy as np
 
 from craterhaul.errors import UserError
 from craterhaul.output import prepare_output_directory, save_figure, table, write_atomically, write_json
-from craterhaul.profile import Profile, dump_toml, load_profile
+from craterhaul.profile import Profile, dump_toml, load_profile, profile_from_dict, profile_to_dict
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +40,9 @@ def _overridden(profile: Profile, args: argparse.Namespace) -> Profile:
         if args.seed < 0:
             raise UserError(f"--seed {args.seed}: must be >= 0")
         mission = dataclasses.replace(mission, seed=args.seed)
-    return dataclasses.replace(profile, optimizer=optimizer, mission=mission)
+    # Checked again as a whole, so a flag meets the same bounds as the profile's own value.
+    overridden = dataclasses.replace(profile, optimizer=optimizer, mission=mission)
+    return profile_from_dict(profile_to_dict(overridden), source=profile.source)
 
 
 def _bits(genotype: np.ndarray) -> str:
