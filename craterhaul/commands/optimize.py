@@ -143,7 +143,7 @@ def plot_fitness(result, profile: Profile, path: Path) -> None:
     axes.set_ylabel("fitness")
     axes.set_xticks(generations[:: max(1, len(generations) // 10)])
     axes.grid(alpha=0.3)
-    axes.legend(loc="upper left", fontsize=8)
+    axes.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # outside: it hid generation 1
     # The fittest configuration, drawn in its formation, in the bottom-right corner (as in Fig. 8).
     inset = axes.inset_axes([0.68, 0.04, 0.3, 0.42])
     radius = profile.payload.radius_m
