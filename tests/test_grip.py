@@ -199,6 +199,107 @@ def test_model_from_the_profile_surface_section() -> None:
         GripCapacityModel.from_section(SurfaceSection(material="cheese"), seed=1)
 
 
+# --- argument checks (QA sweep) ---------------------------------------------------------------
+
+SURFACE = {"rms_um": 100.0, "correlation_length_um": 100.0, "material": "basalt", "tip_radius_um": 25.0,
+           "spines": 10, "seed": 1}
+
+
+@pytest.mark.parametrize("radius", [-20.0, 0.0, math.nan, math.inf, -math.inf])
+def test_spine_capacity_refuses_a_radius_that_is_not_positive_and_finite(radius: float) -> None:
+    # -20 used to give 1.0 N, the same as +20: the radius is squared.
+    with pytest.raises(ValueError, match=r"effective_radius_um .*finite number > 0"):
+        spine_capacity_n(radius, MATERIALS["basalt"])
+    with pytest.raises(ValueError, match="effective_radius_um"):
+        spine_capacity_n(np.array([20.0, radius]), MATERIALS["basalt"])
+
+
+def test_effective_radius_refuses_bad_radii_but_takes_a_flat_asperity() -> None:
+    assert effective_radius_um(25.0, math.inf) == pytest.approx(25.0)
+    with pytest.raises(ValueError, match="tip_radius_um"):
+        effective_radius_um(0.0, 100.0)
+    with pytest.raises(ValueError, match="asperity_radius_um"):
+        effective_radius_um(25.0, -100.0)
+
+
+@pytest.mark.parametrize(("argument", "value"), [
+    ("tip_radius_um", 0.0), ("tip_radius_um", -25.0), ("tip_radius_um", math.nan),
+    ("correlation_length_um", 0.0), ("correlation_length_um", -5.0), ("rms_um", 0.0),
+    ("rms_um", math.inf), ("drag_um", math.inf), ("drag_um", -1.0), ("friction", math.nan),
+    ("friction", -0.1), ("hold_threshold_n", math.nan), ("seed", -1), ("spacing_um", 0.0),
+    ("grid_points", 1), ("spines", 0), ("spines", 2.5), ("spines", True), ("load_angle_deg", 120.0),
+    ("load_angle_deg", -90.0), ("load_angle_deg", math.nan), ("form", "hertzian"),
+])
+def test_from_surface_names_the_bad_argument(argument: str, value: object) -> None:
+    # Before: ZeroDivisionError (tip or correlation length 0), "math domain error" (negative),
+    # OverflowError (infinite drag), 2.5 spines truncated to 2, psi_load 120 all-zero capacities.
+    arguments = {**SURFACE, argument: value}
+    with pytest.raises(ValueError, match=rf"^{argument} {value!r}"):
+        GripCapacityModel.from_surface(**arguments)
+
+
+def test_from_heights_refuses_non_finite_heights() -> None:
+    # Before: 0 N everywhere and numpy's "invalid value encountered in cast" warning.
+    z = height_field(100.0, 100.0, (64, 64), 5.0, seed=1)
+    assert GripCapacityModel.from_heights(z, 5.0, "basalt", 25.0, 10).catch_fraction > 0
+    for bad in (math.nan, math.inf):
+        broken = z.copy()
+        broken[3, 5] = bad
+        with pytest.raises(ValueError, match=r"heights_um: 1 of 4096 heights are not finite .*\(3, 5\)"):
+            GripCapacityModel.from_heights(broken, 5.0, "basalt", 25.0, 10)
+        with pytest.raises(ValueError, match="heights_um"):
+            engage(broken, 5.0, 25.0, friction=0.3, load_angle_deg=0.0)
+
+
+def test_spines_must_be_an_integer_everywhere() -> None:
+    z = height_field(100.0, 100.0, (64, 64), 5.0, seed=1)
+    with pytest.raises(ValueError, match=r"^spines 2\.5: must be an integer >= 1"):
+        GripCapacityModel.from_heights(z, 5.0, "basalt", 25.0, 2.5)
+    model = GripCapacityModel.from_heights(z, 5.0, "basalt", 25.0, np.int64(3))
+    assert model.spines == 3 and type(model.spines) is int
+    with pytest.raises(ValueError, match="spines"):
+        GripCapacityModel(2.5, model.landing_capacity_n, 1.0, model.grippable_fraction)
+
+
+def test_a_pull_steeper_than_the_friction_cone_holds_nowhere_but_is_in_range() -> None:
+    # eq. 5: psi < 90 deg on any traced surface, so nothing holds once psi_load >= arctan(mu);
+    # that is the model's answer (documented in engage), while |psi_load| >= 90 is refused.
+    z = height_field(100.0, 100.0, (128, 128), 2.5, seed=1)
+    limit = math.degrees(math.atan(0.3))
+    below = GripCapacityModel.from_heights(z, 2.5, "basalt", 25.0, 10, load_angle_deg=-10.0)
+    beyond = GripCapacityModel.from_heights(z, 2.5, "basalt", 25.0, 10, load_angle_deg=limit + 0.5)
+    assert below.catch_fraction > 0
+    assert beyond.catch_fraction == 0.0 and beyond.draw(np.random.default_rng(0)) == 0.0
+    for angle in (90.0, 120.0, -95.0):
+        with pytest.raises(ValueError, match=rf"^load_angle_deg {angle!r}: must be > -90 and < 90"):
+            engage(z, 2.5, 25.0, friction=0.3, load_angle_deg=angle)
+    with pytest.raises(ValueError, match="load_angle_rad"):
+        minimum_grip_angle(math.radians(120.0), 0.3)
+
+
+def test_from_heights_refuses_an_engagement_made_for_other_settings() -> None:
+    z = height_field(100.0, 100.0, (64, 64), 5.0, seed=1)
+    engagement = engage(z, 5.0, 25.0, friction=0.3, load_angle_deg=0.0)
+    with pytest.raises(ValueError, match="friction or load_angle_deg"):
+        GripCapacityModel.from_heights(z, 5.0, "basalt", 25.0, 10, friction=0.6, engagement=engagement)
+    with pytest.raises(ValueError, match="surface"):
+        GripCapacityModel.from_heights(z[:32], 5.0, "basalt", 25.0, 10, engagement=engagement)
+
+
+def test_a_patch_far_shorter_than_its_correlation_length_is_refused() -> None:
+    # Every non-zero wavenumber's spectrum underflows to 0: the heights came out NaN (0 / 0).
+    with pytest.raises(ValueError, match=r"^correlation_length_um 100\.0: far longer than the patch"):
+        height_field(10.0, 100.0, (64, 64), 1e-3, seed=1)
+
+
+def test_a_huge_finite_drag_reaches_across_the_patch() -> None:
+    # floor(drag / spacing) used to be cast to int: OverflowError once the quotient overflowed.
+    z = height_field(20.0, 4.0, (64, 64), 0.5, seed=2)
+    huge = GripCapacityModel.from_heights(z, 0.5, "basalt", 2.0, 10, drag_um=1e308)  # 2e308 steps: inf
+    across = GripCapacityModel.from_heights(z, 0.5, "basalt", 2.0, 10, drag_um=63 * 0.5)  # a whole row
+    assert 0 < huge.catch_fraction == across.catch_fraction
+
+
 # --- CLI -------------------------------------------------------------------------------------
 
 

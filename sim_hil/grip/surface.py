@@ -47,6 +47,10 @@ def random_surface(rms_um: float, correlation_length_um: float, shape: int | Seq
     quarter_l2 = correlation_length_um ** 2 / 4.0
     full_psd = np.exp(-k_squared(axes_k) * quarter_l2)
     full_psd.flat[0] = 0.0
+    if not full_psd.any():
+        raise ValueError(f"correlation_length_um {correlation_length_um!r}: far longer than the patch "
+                         f"({' x '.join(str(n) for n in shape)} points at spacing_um {spacing_um!r}), "
+                         "which then has no roughness at all")
     # For unit white noise and numpy's ifft, Var(z) = mean(|H|^2) over the full k grid.
     scale = rms_um / np.sqrt(full_psd.mean())
     filt = np.sqrt(np.exp(-k_squared(half_k) * quarter_l2)) * scale
