@@ -333,3 +333,37 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys, bad: list[str]) -> 
     assert main(["grip", *bad, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("craterhaul grip:")
+
+
+@pytest.mark.parametrize(("bad", "named"), [
+    (["--drag-um", "inf"], "--drag-um inf: must be a finite number >= 0"),  # was an OverflowError traceback
+    (["--drag-um", "nan"], "--drag-um nan:"),
+    (["--friction", "inf"], "--friction inf:"),
+    (["--load-angle-deg", "120"], "--load-angle-deg 120.0: must be > -90 and < 90"),
+    (["--correlation-um", "0.01"], "--correlation-um 0.01)"),  # blamed --tips-um, which was not given
+    (["--tips-um", "1", "100"], "--tips-um [1.0, 100.0]:"),
+])
+def test_cli_names_the_flag_in_one_line_and_writes_nothing(tmp_path, capsys, bad: list[str],
+                                                           named: str) -> None:
+    out = tmp_path / "x"
+    assert main(["grip", *bad, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("craterhaul grip:") and named in err[0]
+    assert not out.exists()  # checked before the output directory is made
+
+
+def test_cli_names_the_profile_field_or_the_flag_the_bad_value_came_from(tmp_path, capsys) -> None:
+    profile = tmp_path / "p.toml"
+    profile.write_text("[surface]\nmaterial = 'cheese'\ntip_radius_um = 1.0\n")
+    out = tmp_path / "x"
+    assert main(["grip", str(profile), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("craterhaul grip: surface.material = 'cheese': must be one of basalt,")
+    assert "--material" not in err
+    assert main(["grip", str(profile), "--material", "granit", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.startswith("craterhaul grip: --material 'granit': must be one of")
+    # The profile's tip is among the default tips: name it, not --tips-um, which was not given.
+    assert main(["grip", str(profile), "--material", "granite", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "surface.tip_radius_um = 1.0" in err and "--tips-um [" not in err
+    assert not out.exists()

@@ -40,44 +40,76 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="grip attempts per tip for the percentiles")
 
 
-def _settings(args: argparse.Namespace) -> tuple[SurfaceSection, int]:
-    """The [surface] to analyse and its seed, from the profile and the options."""
+# The option that overrides each [surface] field.
+FLAGS = {"rms_um": "--rms-um", "correlation_length_um": "--correlation-um", "material": "--material",
+         "spines": "--spines", "friction": "--friction", "load_angle_deg": "--load-angle-deg",
+         "drag_um": "--drag-um", "form": "--form"}
+
+
+def _settings(args: argparse.Namespace) -> tuple[SurfaceSection, int, dict[str, str]]:
+    """The [surface] to analyse, its seed, and where each field came from.
+
+    The last maps a field to what an error about its value must name: the flag if the user gave
+    it, else the profile key (surface.material), which is also what a default is called.
+    """
     if args.profile:
         profile = load_profile(args.profile)
         surface, seed = profile.surface, profile.mission.seed + profile.surface.seed
     else:
         surface, seed = SurfaceSection(), 1 + SurfaceSection().seed
-    overrides = {"rms_um": args.rms_um, "correlation_length_um": args.correlation_um,
-                 "material": args.material, "spines": args.spines, "friction": args.friction,
-                 "load_angle_deg": args.load_angle_deg, "drag_um": args.drag_um, "form": args.form}
-    surface = dataclasses.replace(surface, **{k: v for k, v in overrides.items() if v is not None})
+    overrides = {name: getattr(args, flag[2:].replace("-", "_")) for name, flag in FLAGS.items()}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    surface = dataclasses.replace(surface, **overrides)
+    sources = {f.name: FLAGS[f.name] if f.name in overrides else f"surface.{f.name}"
+               for f in dataclasses.fields(SurfaceSection)}
     if args.seed is not None:
         seed = args.seed
-    return surface, seed
+    return surface, seed, sources
 
 
-def _check(surface: SurfaceSection, seed: int, tips: list[float], grid: int | None, landings: int) -> None:
+def _named(sources: dict[str, str], field: str, value: Any) -> str:
+    """`--flag VALUE` for a value given as an option, `surface.key = VALUE` for one from the profile."""
+    source = sources[field]
+    return f"{source} {value!r}" if source.startswith("--") else f"{source} = {value!r}"
+
+
+def _check(surface: SurfaceSection, sources: dict[str, str], seed: int, tips: list[float],
+           tips_given: bool, grid: int | None, landings: int) -> float:
+    """Every setting, before anything is written; returns the grid spacing (um)."""
+    from sim_hil.grip.capacity import default_spacing_um
     from sim_hil.grip.materials import MATERIALS
 
-    positive = {"--rms-um": surface.rms_um, "--correlation-um": surface.correlation_length_um,
-                "--spines": surface.spines, "--landings": landings}
-    for flag, value in positive.items():
+    for field in ("rms_um", "correlation_length_um", "spines"):
+        value = getattr(surface, field)
         if not (np.isfinite(value) and value > 0):
-            raise UserError(f"{flag} {value!r}: must be a finite number > 0")
+            raise UserError(f"{_named(sources, field, value)}: must be a finite number > 0")
+    if not landings > 0:
+        raise UserError(f"--landings {landings!r}: must be > 0")
     if surface.material not in MATERIALS:
-        raise UserError(f"--material {surface.material!r}: must be one of {', '.join(MATERIALS)}")
+        raise UserError(f"{_named(sources, 'material', surface.material)}: must be one of "
+                        f"{', '.join(MATERIALS)}")
     if not all(np.isfinite(t) and t > 0 for t in tips):
-        raise UserError(f"--tips-um {tips!r}: every tip radius must be > 0")
+        raise UserError(f"--tips-um {tips!r}: every tip radius must be a finite number > 0")
     if not (np.isfinite(surface.friction) and surface.friction >= 0):
-        raise UserError(f"--friction {surface.friction!r}: must be >= 0")
+        raise UserError(f"{_named(sources, 'friction', surface.friction)}: must be a finite number >= 0")
     if not -90 < surface.load_angle_deg < 90:
-        raise UserError(f"--load-angle-deg {surface.load_angle_deg!r}: must be > -90 and < 90")
-    if not surface.drag_um >= 0:
-        raise UserError(f"--drag-um {surface.drag_um!r}: must be >= 0")
+        raise UserError(f"{_named(sources, 'load_angle_deg', surface.load_angle_deg)}: "
+                        "must be > -90 and < 90")
+    if not (np.isfinite(surface.drag_um) and surface.drag_um >= 0):
+        raise UserError(f"{_named(sources, 'drag_um', surface.drag_um)}: must be a finite number >= 0")
     if seed < 0:
         raise UserError(f"--seed {seed!r}: must be >= 0")
     if grid is not None and not 64 <= grid <= 2048:
         raise UserError(f"--grid {grid!r}: must be between 64 and 2048")
+    spacing = default_spacing_um(surface.correlation_length_um, tips)
+    # The dilation costs (r_s / step)^2 per point: one grid cannot serve tips 50x apart.
+    if max(tips) / spacing > 48:
+        named = (f"--tips-um {tips!r}" if tips_given else
+                 f"the tips {tips!r} (10 50 100 and {_named(sources, 'tip_radius_um', surface.tip_radius_um)})")
+        correlation = _named(sources, "correlation_length_um", surface.correlation_length_um)
+        raise UserError(f"{named}: the largest tip is over 48 grid steps of {spacing:g} um (set by the "
+                        f"smallest tip and {correlation}); analyse them separately with --tips-um")
+    return spacing
 
 
 def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dict[float, Any],
@@ -124,24 +156,19 @@ def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dic
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim_hil.grip.capacity import GripCapacityModel, default_grid_points, default_spacing_um
+    from sim_hil.grip.capacity import GripCapacityModel, default_grid_points
     from sim_hil.grip.engagement import engage
     from sim_hil.grip.surface import height_field
 
-    surface, seed = _settings(args)
+    surface, seed, sources = _settings(args)
     tips = list(args.tips_um) if args.tips_um else sorted({*FIGURE_TIPS_UM, surface.tip_radius_um})
-    _check(surface, seed, tips, args.grid, args.landings)
+    spacing = _check(surface, sources, seed, tips, bool(args.tips_um), args.grid, args.landings)
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise UserError(f"--out {args.out}: cannot create ({error.strerror})") from None
 
-    spacing = default_spacing_um(surface.correlation_length_um, tips)
-    # The dilation costs (r_s / step)^2 per point: one grid cannot serve tips 50x apart.
-    if max(tips) / spacing > 48:
-        raise UserError(f"--tips-um {tips!r}: the largest tip is over 48 grid steps of {spacing:g} um "
-                        "(set by the smallest tip and the correlation length); analyse them separately")
     # 512 points a side keep the 100 um tip (40 grid steps of radius at 2.5 um) to about a second.
     grid = args.grid or default_grid_points(surface.correlation_length_um, spacing, surface.drag_um, 512)
     heights = height_field(surface.rms_um, surface.correlation_length_um, (grid, grid), spacing, seed)
