@@ -19,6 +19,7 @@ once per problem structure and reused for every hop.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -38,8 +39,34 @@ SOLVERS = ("fatrop", "ipopt")
 STAGE_SIZE = {"fatrop": 15, "ipopt": 9}
 
 
+# How far below the surface plane (z = 0) a hop's target may lie. A resting robot sinks by its contact
+# penetration (under a millimetre for the profiles here) and an estimate wobbles by a few millimetres;
+# anything deeper is inside the rock. It is refused rather than solved: the clearance floor is measured
+# from the lower of start and target, so a buried target would drag the whole trajectory underground.
+TARGET_DEPTH_TOLERANCE_M = 0.05
+
+
 class HopInfeasible(RuntimeError):
     """No hop satisfies eq. 9's constraints; the message says which and why."""
+
+
+class HopInputError(ValueError, HopInfeasible):
+    """`solve` was given a position that is not a finite 3-vector (or a buried target).
+
+    A ValueError for the caller's mistake, and a HopInfeasible too: the flight software passes its
+    estimate straight in and treats a HopInfeasible as a failed hop (CRITICAL event, then SAFE and
+    gripped), so a diverged (NaN) estimate ends there instead of in an exception out of `step`.
+    """
+
+
+def _positive(name: str, value) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not (math.isfinite(number) and number > 0):
+        raise ValueError(f"{name} = {value!r}: must be a finite number > 0")
+    return number
 
 
 @dataclass(frozen=True)
@@ -116,6 +143,14 @@ class HopOptimizer:
         `solver`: "fatrop" (IPOPT as its fallback) or "ipopt" alone."""
         if solver not in SOLVERS:
             raise ValueError(f"hop solver {solver!r}: must be one of {SOLVERS}")
+        # Checked up front: a zero, negative or NaN value here does not fail, it makes the solver spin.
+        thrust_max, duration = _positive("thrust_max", thrust_max), _positive("duration", duration)
+        if isinstance(intervals, bool) or not isinstance(intervals, (int, np.integer)) or intervals < 1:
+            raise ValueError(f"intervals = {intervals!r}: must be an integer >= 1")
+        intervals = int(intervals)
+        if not (isinstance(clearance, (int, float, np.number)) and math.isfinite(clearance) and clearance >= 0):
+            raise ValueError(f"clearance = {clearance!r}: must be a finite number >= 0")
+        clearance = float(clearance)
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
         self.intervals, self.clearance, self.tether, self.solver = intervals, clearance, tether, solver
         self._previous: dict[str, np.ndarray] | None = None
@@ -228,7 +263,11 @@ class HopOptimizer:
         than warm-started (whose worst cases took 40 iterations) and found hops of less effort (warm
         starts settle in the local minimum next to the previous hop). `warm` applies to IPOPT only.
         """
-        start, target, node = (np.asarray(a, dtype=float) for a in (start, target, node))
+        start, target, node = (_position(name, value) for name, value in
+                               (("start", start), ("target", target), ("node", node)))
+        if target[2] < -TARGET_DEPTH_TOLERANCE_M:
+            raise HopInputError(f"target = {target.tolist()}: z is {-target[2]:g} m below the surface "
+                                f"(at most {TARGET_DEPTH_TOLERANCE_M:g} m allowed)")
         params = np.concatenate([start, target, node])
         solvers = self._solvers
         guess = {"x0": self._initial_guess(start, target)}
@@ -265,6 +304,19 @@ class HopOptimizer:
             raise HopInfeasible(f"hop solution needs {peak:.3f} N, above |T|max = {self.thrust_max:g} N")
         return HopPlan(times=self._times.copy(), states=states, thrust=thrust, effort=float(result["f"]),
                        iterations=int(stats["iter_count"]), solve_time_s=elapsed, solver=used)
+
+
+def _position(name: str, value) -> np.ndarray:
+    """`value` as a finite 3-vector, or a HopInputError naming it (a few numpy calls: solve's hot path)."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise HopInputError(f"{name} = {value!r}: must be a 3-vector of numbers") from None
+    if array.shape != (3,):
+        raise HopInputError(f"{name} = {value!r}: must be a 3-vector (x, y, z), not shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise HopInputError(f"{name} = {array.tolist()}: must be finite")
+    return array
 
 
 def wait_for_native(timeout_s: float = 120.0) -> bool:

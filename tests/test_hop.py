@@ -130,3 +130,79 @@ def test_a_native_build_stopped_at_exit_leaves_no_compiler_and_no_temporary_file
     assert [path.name for path in (cache / "craterhaul" / "native").iterdir() if not path.name.endswith(".lock")] == []
     running = subprocess.run(["pgrep", "-f", str(temporary)], capture_output=True, text=True).stdout
     assert running == ""
+
+
+# --- API misuse: a clear ValueError up front (these used to hang in the solver or fail obscurely) ---
+
+GOOD_HOP = ([4.04, 3.80, 0.0], [4.05, 4.09, 0.0], [3.5, 2.87, 0.0])
+
+
+@pytest.mark.timeout(60, method="thread")  # without the checks these spin in the solver: fail, do not hang
+@pytest.mark.parametrize("keyword, value, expected", [
+    ("thrust_max", -5.0, r"thrust_max = -5\.0: must be a finite number > 0"),
+    ("thrust_max", 0.0, "thrust_max = 0.0"),
+    ("thrust_max", float("nan"), "thrust_max = nan"),
+    ("duration", 0.0, r"duration = 0\.0: must be a finite number > 0"),
+    ("duration", float("inf"), "duration = inf"),
+    ("intervals", 0, r"intervals = 0: must be an integer >= 1"),
+    ("intervals", 2.5, "intervals = 2.5"),
+    ("clearance", float("nan"), "clearance = nan"),
+    ("clearance", -0.1, "clearance = -0.1"),
+])
+def test_bad_optimizer_settings_are_refused_up_front(keyword, value, expected):
+    settings = {"thrust_max": 15.0, "duration": 1.5, "intervals": 10, "clearance": 0.1, **{keyword: value}}
+    with pytest.raises(ValueError, match=expected):
+        HopOptimizer(CONSTANTS, native=False, **settings)
+
+
+@pytest.fixture(scope="module")
+def small_optimizer():
+    return HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=10, clearance=0.1, native=False)
+
+
+@pytest.mark.timeout(60, method="thread")
+@pytest.mark.parametrize("which", [0, 1, 2])
+@pytest.mark.parametrize("value, expected", [
+    ([float("nan"), 4.3, 0.0], "must be finite"),
+    ([1.0, float("inf"), 0.0], "must be finite"),
+    ([4.0, 4.3], r"must be a 3-vector \(x, y, z\), not shape \(2,\)"),
+    ([[4.0, 4.3, 0.0]], r"not shape \(1, 3\)"),
+    ("here", "must be a 3-vector of numbers"),
+])
+def test_bad_positions_are_refused_before_the_solver(small_optimizer, which, value, expected):
+    from fsw.hop import HopInputError
+
+    args = list(GOOD_HOP)
+    args[which] = value
+    name = ("start", "target", "node")[which]
+    with pytest.raises(HopInputError, match=rf"^{name} = .*{expected}") as caught:
+        small_optimizer.solve(*args)
+    # A ValueError for callers, and a HopInfeasible: what the flight software already treats as a failed hop.
+    assert isinstance(caught.value, ValueError) and isinstance(caught.value, HopInfeasible)
+
+
+def test_target_below_the_surface_is_refused_but_contact_depth_is_not(small_optimizer):
+    from fsw.hop import TARGET_DEPTH_TOLERANCE_M, HopInputError
+
+    start, target, node = GOOD_HOP
+    with pytest.raises(HopInputError, match=r"target = \[4\.05, 4\.09, -1\.0\]: z is 1 m below the surface"):
+        small_optimizer.solve(start, [4.05, 4.09, -1.0], node)
+    with pytest.raises(HopInputError, match="below the surface"):
+        small_optimizer.solve(start, [4.05, 4.09, -2 * TARGET_DEPTH_TOLERANCE_M], node)
+    # A resting robot sits its contact penetration (under a millimetre) below the plane: still a hop.
+    plan = small_optimizer.solve(start, [4.05, 4.09, -0.001], node, warm=False)
+    np.testing.assert_allclose(plan.states[-1, :3], [4.05, 4.09, -0.001], atol=1e-6)
+
+
+def test_flight_software_goes_safe_on_a_nan_estimate_instead_of_raising():
+    """The flight software passes its estimate straight to solve: a diverged one must end in SAFE."""
+    from fsw.flight_software import RobotFlightSoftware
+
+    profile = profile_from_dict({})
+    optimizer = HopOptimizer(CONSTANTS, profile.robots.thrust_max_n, profile.hop.duration_s, 10,
+                             profile.hop.clearance_m, native=False)
+    software = RobotFlightSoftware(profile, 0, [0.0, 0.0, 0.0], hop_optimizer=optimizer)
+    software.estimator.ekf.x[0] = np.nan
+    assert software._plan_hop(now=1.0) is False  # a failed hop, not an exception out of step
+    assert software.plan is None
+    assert any(severity == "CRITICAL" and "start = [nan" in text for severity, text in software.events)
