@@ -36,6 +36,38 @@ class PlanningFailed(UserError):
     """No acceptable plan within the limits; the message says why in one line."""
 
 
+class PlannerInputError(UserError, ValueError):
+    """A planner argument out of range: a ValueError for API callers, a UserError (exit 2) on the CLI."""
+
+
+def _check(name: str, value, low: float = 0.0, strict: bool = True, integer: bool = False) -> None:
+    """`value` must be a finite number above `low` (or at least `low`); an integer where `integer`."""
+    if integer:
+        ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
+        if not ok:
+            raise PlannerInputError(f"{name} = {value!r}: must be an integer >= {low:g}")
+        return
+    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value) \
+        and (value > low if strict else value >= low)
+    if not ok:
+        raise PlannerInputError(f"{name} = {value!r}: must be a finite number {'>' if strict else '>='} {low:g}")
+
+
+def _points(name: str, value, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """`value` as a finite float array (of `shape`, -1 for any length), or a PlannerInputError naming it."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise PlannerInputError(f"{name} = {value!r}: must be numbers") from None
+    if shape is not None and (array.ndim != len(shape) or any(
+            want not in (-1, got) for want, got in zip(shape, array.shape, strict=True))):
+        wanted = " x ".join("N" if want == -1 else str(want) for want in shape)
+        raise PlannerInputError(f"{name} = {array.tolist()}: must be {wanted}, not shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise PlannerInputError(f"{name} = {array.tolist()}: must be finite")
+    return array
+
+
 @dataclass(frozen=True)
 class PlannerSettings:
     """How to plan; mirrors the profile's [planner] section (robot_radius_m from [robots])."""
@@ -54,6 +86,16 @@ class PlannerSettings:
     payload_proxy: bool = True
     payload_swing_m: float = 0.2
 
+    def __post_init__(self) -> None:
+        # Up front: out of range, these give OMPL errors, misleading failures or silently bad plans.
+        for name in ("time_limit_s", "range_m", "projection_cell_m", "max_separation_m", "max_hop_m",
+                     "robot_radius_m"):
+            _check(name, getattr(self, name))
+        for name in ("min_spacing_m", "payload_swing_m"):
+            _check(name, getattr(self, name), strict=False)
+        _check("payload_retries", self.payload_retries, integer=True)
+        _check("seed", self.seed, integer=True)
+
 
 @dataclass(frozen=True)
 class PayloadModel:
@@ -71,6 +113,12 @@ class PayloadModel:
     gravity_m_s2: float = 3.71
     friction_n_s_m: float = 20.0
     team_speed_m_s: float = 0.07
+
+    def __post_init__(self) -> None:
+        _check("radius_m", self.radius_m)
+        _check("mass_kg", self.mass_kg)
+        for name in ("offset_m", "gravity_m_s2", "friction_n_s_m", "team_speed_m_s"):
+            _check(name, getattr(self, name), strict=False)
 
 
 @dataclass
@@ -512,9 +560,11 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
     payload still collides after payload_retries re-plans.
     """
     payload = payload or PayloadModel()
-    start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
-    if start.ndim != 2 or start.shape[1] != 2 or goal.shape != start.shape:
-        raise UserError(f"start {start.shape} and goal {goal.shape}: both must be N x 2 robot positions")
+    start, goal = _points("start", start, (-1, 2)), _points("goal", goal, (-1, 2))
+    if goal.shape != start.shape or len(start) == 0:
+        raise PlannerInputError(f"start {start.shape} and goal {goal.shape}: both must be N x 2 robot positions")
+    if payload_start_m is not None:
+        payload_start_m = tuple(_points("payload_start_m", payload_start_m, (2,)))
     n = len(start)
     space = TeamSpace(terrain, n, settings, payload)
     for what, config in (("start", start), ("goal", goal)):

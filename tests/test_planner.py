@@ -197,3 +197,49 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys) -> None:
     (tmp_path / "file.toml").write_text(text)
     assert main(["plan", str(tmp_path / "file.toml"), "--out", str(tmp_path)]) == 2
     assert "dem.npy" in capsys.readouterr().err
+
+
+# --- API misuse: a ValueError naming the argument, before any planning ---
+
+
+@pytest.mark.parametrize("keyword, value", [
+    ("time_limit_s", -1.0), ("time_limit_s", 0.0), ("max_hop_m", 0.0), ("max_hop_m", float("nan")),
+    ("robot_radius_m", -0.1), ("range_m", 0.0), ("projection_cell_m", float("inf")),
+    ("max_separation_m", -2.5), ("min_spacing_m", -0.4), ("payload_swing_m", float("nan")),
+    ("payload_retries", -1), ("payload_retries", 2.5), ("seed", -3),
+])
+def test_bad_settings_are_a_value_error_naming_the_argument(keyword, value) -> None:
+    with pytest.raises(ValueError, match=rf"^{keyword} = {value!r}: must be") as caught:
+        PlannerSettings(**{keyword: value})
+    assert isinstance(caught.value, UserError)  # the CLI still prints it in one line, exit 2
+
+
+def test_bad_payload_model_is_a_value_error_naming_the_argument() -> None:
+    with pytest.raises(ValueError, match=r"^radius_m = 0\.0: must be a finite number > 0"):
+        PayloadModel(radius_m=0.0)
+    with pytest.raises(ValueError, match=r"^friction_n_s_m = nan"):
+        PayloadModel(friction_n_s_m=float("nan"))
+
+
+def test_non_finite_or_misshapen_positions_are_a_value_error_naming_the_argument(terrain) -> None:
+    settings = PlannerSettings()
+    bad = START.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"^start = .*nan.*: must be finite"):
+        plan_team(terrain, bad, GOAL, settings, PAYLOAD)
+    with pytest.raises(ValueError, match=r"^goal = .*inf.*: must be finite"):
+        plan_team(terrain, START, GOAL + [0.0, np.inf], settings, PAYLOAD)
+    with pytest.raises(ValueError, match=r"^start = .*: must be N x 2, not shape \(3, 3\)"):
+        plan_team(terrain, np.zeros((3, 3)), GOAL, settings, PAYLOAD)
+    with pytest.raises(ValueError, match=r"^payload_start_m = \[4\.0, nan\]: must be finite"):
+        plan_team(terrain, START, GOAL, settings, PAYLOAD, (4.0, float("nan")))
+    with pytest.raises(ValueError, match=r"both must be N x 2"):
+        plan_team(terrain, START, GOAL[:2], settings, PAYLOAD)
+
+
+def test_cli_still_reports_bad_planner_values_through_the_profile(tmp_path, capsys) -> None:
+    text = open(PROFILE).read().replace("max_hop_m = 0.5", "max_hop_m = 0.0")
+    (tmp_path / "hop.toml").write_text(text)
+    assert main(["plan", str(tmp_path / "hop.toml"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "planner.max_hop_m" in err and err.count("\n") == 1
