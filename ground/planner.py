@@ -135,6 +135,11 @@ class TeamPlan:
     max_hop_m: float
     blocked_regions: list[tuple[float, float, float]] = field(default_factory=list)  # payload (x, y, r)
     timings: dict[str, float] = field(default_factory=dict)  # solve_s, simplify_s over all attempts
+    # How far the modelled payload path's first and last points lie from the payload's given start and
+    # goal (None where not given): the endpoint formation is the slope frame's, the towed payload hangs
+    # along the local gradient (docs/planning.md, "Payload at the endpoints").
+    payload_start_miss_m: float | None = None
+    payload_goal_miss_m: float | None = None
 
     @property
     def robot_count(self) -> int:
@@ -552,7 +557,8 @@ def _round_order(space: TeamSpace, here: np.ndarray, there: np.ndarray) -> list[
 
 def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: PlannerSettings,
               payload: PayloadModel | None = None,
-              payload_start_m: tuple[float, float] | None = None) -> TeamPlan:
+              payload_start_m: tuple[float, float] | None = None,
+              payload_goal_m: tuple[float, float] | None = None) -> TeamPlan:
     """Plan the team from start to goal ((N, 2) robot positions) and the payload behind it.
 
     Raises UserError for a start or goal that is off the map, on an obstacle or breaks the
@@ -565,6 +571,8 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
         raise PlannerInputError(f"start {start.shape} and goal {goal.shape}: both must be N x 2 robot positions")
     if payload_start_m is not None:
         payload_start_m = tuple(_points("payload_start_m", payload_start_m, (2,)))
+    if payload_goal_m is not None:
+        payload_goal_m = tuple(_points("payload_goal_m", payload_goal_m, (2,)))
     n = len(start)
     space = TeamSpace(terrain, n, settings, payload)
     for what, config in (("start", start), ("goal", goal)):
@@ -612,10 +620,12 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
                                  "overlaps an obstacle or the map's edge")
         space.block_payload_region(payload_path[hit], [start.mean(axis=0), goal.mean(axis=0)])
     landings, order = discretise_hops(space, team_path, settings.max_hop_m)
+    misses = [None if given is None else float(np.hypot(*(point - np.asarray(given))))
+              for given, point in ((payload_start_m, payload_path[0]), (payload_goal_m, payload_path[-1]))]
     return TeamPlan(team_path=team_path, landings=landings, hop_order=order, payload_path=payload_path,
                     planner=name, planning_time_s=time.perf_counter() - began, attempts=attempts,
                     max_hop_m=settings.max_hop_m, blocked_regions=list(space.blocked_regions),
-                    timings=timings)
+                    timings=timings, payload_start_miss_m=misses[0], payload_goal_miss_m=misses[1])
 
 
 # --------------------------------------------------------------------------------------------
@@ -667,6 +677,7 @@ def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:
     terrain = terrain_from_profile(profile)
     start, goal = team_endpoints(profile)
     payload_start = None if profile.planner.start_m else tuple(profile.payload.start[:2])
+    payload_goal = None if profile.planner.goal_m else tuple(profile.payload.goal[:2])
     plan = plan_team(terrain, start, goal, settings_from_profile(profile), payload_from_profile(profile),
-                     payload_start)
+                     payload_start, payload_goal)
     return terrain, plan

@@ -243,3 +243,21 @@ def test_cli_still_reports_bad_planner_values_through_the_profile(tmp_path, caps
     assert main(["plan", str(tmp_path / "hop.toml"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "planner.max_hop_m" in err and err.count("\n") == 1
+
+
+def test_plan_reports_how_far_its_payload_path_misses_the_profiles_start_and_goal() -> None:
+    """The endpoint formation is the slope frame's; the towed payload hangs along the local gradient.
+    The plan says by how much its payload path's ends miss the profile's payload start and goal."""
+    from craterhaul.profile import load_profile
+    from ground.planner import plan_from_profile
+
+    profile = load_profile(PROFILE)
+    _, plan = plan_from_profile(profile)
+    start, goal = np.array(profile.payload.start[:2]), np.array(profile.payload.goal[:2])
+    assert plan.payload_start_miss_m == pytest.approx(np.linalg.norm(plan.payload_path[0] - start))
+    assert plan.payload_goal_miss_m == pytest.approx(np.linalg.norm(plan.payload_path[-1] - goal))
+    # On a tilted plane (down-slope is -y everywhere) formation and towed model agree at the start.
+    plane = tilted_plane((12.0, 12.0), 0.05, 20.0)
+    flat = plan_team(plane, START, GOAL, PlannerSettings(seed=3), PAYLOAD, (4.0, 1.5), (4.0, 8.5))
+    assert flat.payload_start_miss_m == pytest.approx(0.0, abs=1e-9)
+    assert flat.payload_goal_miss_m < profile.mission.goal_tolerance_m
