@@ -179,7 +179,15 @@ def test_cli_writes_plan_json_and_picture(tmp_path, capsys) -> None:
     assert plan["planning_time_s"] < 5.0 and plan["planner"]
     assert plan["terrain"]["cell_size_m"] == 0.05 and "synthetic crater" in plan["terrain"]["source"]
     assert (tmp_path / "plan.png").stat().st_size > 10_000
-    assert "robot" in capsys.readouterr().out
+    # The payload path's distance from the profile's payload start and goal is reported, not hidden.
+    start, goal = np.array(plan["payload_path"][0]), np.array(plan["payload_path"][-1])
+    from craterhaul.profile import load_profile
+
+    profile = load_profile(PROFILE)
+    assert plan["payload_start_miss_m"] == pytest.approx(np.linalg.norm(start - profile.payload.start[:2]), abs=1e-3)
+    assert plan["payload_goal_miss_m"] == pytest.approx(np.linalg.norm(goal - profile.payload.goal[:2]), abs=1e-3)
+    printed = capsys.readouterr().out
+    assert "robot" in printed and f"payload path starts {plan['payload_start_miss_m']:.2f} m" in printed
 
 
 def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys) -> None:

@@ -45,6 +45,9 @@ def plan_document(plan: Any, terrain: Any, profile: Any) -> dict[str, Any]:
                    for r, points in enumerate(plan.landings)],
         "hop_order": [[int(r), int(k)] for r, k in plan.hop_order],
         "payload_path": np.round(plan.payload_path, 4).tolist(),
+        # How far the modelled payload path starts and ends from payload.start and goal (docs/planning.md).
+        "payload_start_miss_m": _rounded(plan.payload_start_miss_m),
+        "payload_goal_miss_m": _rounded(plan.payload_goal_miss_m),
         "payload_radius_m": profile.payload.radius_m,
         "blocked_regions": [list(region) for region in plan.blocked_regions],
         "terrain": {
@@ -59,8 +62,14 @@ def plan_document(plan: Any, terrain: Any, profile: Any) -> dict[str, Any]:
     }
 
 
-def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "") -> None:
-    """A picture like the paper's Fig. 9: shaded terrain, obstacles, robot paths and landings."""
+def _rounded(value: float | None) -> float | None:
+    return None if value is None else round(float(value), 4)
+
+
+def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "", payload_start: Any = None,
+              payload_goal: Any = None) -> None:
+    """A picture like the paper's Fig. 9: shaded terrain, obstacles, robot paths and landings, and the
+    payload's start and goal from the profile when given."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -91,6 +100,10 @@ def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "") -> None:
     start, goal = plan.team_path[0], plan.team_path[-1]
     ax.plot(start[:, 0], start[:, 1], "s", mfc="none", mec="white", ms=8, label="start")
     ax.plot(goal[:, 0], goal[:, 1], "*", color="yellow", mec="k", ms=12, label="goal")
+    if payload_start is not None:
+        ax.plot(*payload_start[:2], "o", mfc="none", mec="white", mew=2.0, ms=11, label="payload start")
+    if payload_goal is not None:
+        ax.plot(*payload_goal[:2], "P", color="white", mec="k", ms=11, label="payload goal")
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
@@ -126,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
     write_json(out / "plan.json", document)
     written = [out / "plan.json"]
     if not args.no_picture:
-        draw_plan(terrain, plan, out / "plan.png")
+        draw_plan(terrain, plan, out / "plan.png", payload_start=profile.payload.start,
+                  payload_goal=profile.payload.goal)
         written.append(out / "plan.png")
     print(f"planner {plan.planner}: {plan.planning_time_s:.3f} s, {plan.attempts} plan(s), "
           f"terrain {terrain.source} ({terrain.obstacle_fraction():.0%} obstacles)")
@@ -135,6 +149,9 @@ def run(args: argparse.Namespace) -> int:
         hops = np.linalg.norm(np.diff(points, axis=0), axis=1) if len(points) > 1 else np.zeros(1)
         length = float(np.sum(np.linalg.norm(np.diff(plan.team_path[:, r], axis=0), axis=1)))
         print(f"{r:>5} {len(points):>8} {length:>8.2f} {hops.max():>13.3f}")
+    if plan.payload_start_miss_m is not None and plan.payload_goal_miss_m is not None:
+        print(f"payload path starts {plan.payload_start_miss_m:.2f} m from payload.start and ends "
+              f"{plan.payload_goal_miss_m:.2f} m from its goal (docs/planning.md, payload at the endpoints)")
     print(f"payload path {len(plan.payload_path)} points; hops {len(plan.hop_order)}; "
           f"wrote {' and '.join(map(str, written))}")
     return 0
