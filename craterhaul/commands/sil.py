@@ -153,11 +153,13 @@ def run(args: argparse.Namespace) -> int:
     def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
         log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
         log_files.append(log)
-        # A session of its own: Ctrl-C at the terminal reaches only us, and we stop the ground first, so
-        # that it ends the mission and records it as stopped instead of seeing every robot die at once.
+        # A process group of its own: Ctrl-C at the terminal reaches only our group, and we stop the
+        # ground first, so that it ends the mission and records it as stopped instead of seeing every
+        # robot die at once. Not a session of its own: with the kernel's autogroup scheduling each
+        # session is a group that gets an equal CPU share, and the SIL ran about 10% slower that way.
         children[role] = subprocess.Popen([*python, *arguments, *common, *mesh[role]], stdin=subprocess.DEVNULL,
                                           stdout=None if to_terminal else log,
-                                          stderr=None if to_terminal else log, start_new_session=True,
+                                          stderr=None if to_terminal else log, process_group=0,
                                           preexec_fn=_die_with_parent if role == "plant" else _robot_or_ground_child)
 
     stopping = {"signal": None}
