@@ -28,6 +28,7 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from sim_hil.compiled import shared_library
 from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
@@ -256,7 +257,7 @@ class HopOptimizer:
         guess[size * K:size * K + 3] += shift[-1]
         return guess
 
-    def solve(self, start, target, node, warm: bool = True) -> HopPlan:
+    def solve(self, start: ArrayLike, target: ArrayLike, node: ArrayLike, warm: bool = True) -> HopPlan:
         """The minimum-effort hop from `start` to `target` with the tether to `node` (all 3-vectors).
 
         fatrop always starts from the straight-line guess: from it, it was faster over a whole climb

@@ -25,6 +25,11 @@ import numpy as np
 
 from craterhaul.profile import Profile
 
+# A CasADi expression (SX in the step function and the hop NLP; numbers and arrays are taken too), and
+# the constants by name (`_unpack_constants`).
+Expr = ca.SX | ca.MX | ca.DM
+Constants = dict[str, Expr]
+
 # A tether shorter than this is treated as having no direction (avoids 0/0).
 _LENGTH_EPSILON = 1e-9
 
@@ -103,7 +108,7 @@ class PhysicalConstants:
 CONSTANT_NAMES = tuple(f.name for f in dataclasses.fields(PhysicalConstants))
 
 
-def _unpack_constants(c: ca.SX) -> dict[str, ca.SX]:
+def _unpack_constants(c: Expr) -> Constants:
     return {name: c[i] for i, name in enumerate(CONSTANT_NAMES)}
 
 
@@ -148,7 +153,7 @@ class InputLayout:
 # The force laws, each once.
 
 
-def gravity_vector(c: dict[str, ca.SX]) -> ca.SX:
+def gravity_vector(c: Constants) -> Expr:
     """f_g = [0, -g sin(theta), -g cos(theta)] (an acceleration)."""
     return ca.vertcat(0, -c["gravity"] * ca.sin(c["slope"]), -c["gravity"] * ca.cos(c["slope"]))
 
@@ -158,7 +163,8 @@ def _smooth_max0(value, width):
     return 0.5 * (value + ca.sqrt(value**2 + width**2))
 
 
-def tether_tension(robot_position, robot_velocity, node_position, node_velocity, c, smoothing: float = 0.0):
+def tether_tension(robot_position: Expr, robot_velocity: Expr, node_position: Expr, node_velocity: Expr,
+                   c: Constants, smoothing: float = 0.0) -> tuple[Expr, Expr]:
     """Eq. 2: Kelvin-Voigt tether, tension only. Returns (force on the robot, tension magnitude).
 
     l_i = node - r_i points from the robot to its node on the payload rim; the tether pulls the
@@ -183,7 +189,7 @@ def tether_tension(robot_position, robot_velocity, node_position, node_velocity,
     return magnitude * l / length, magnitude
 
 
-def contact_force(height, normal_velocity, c):
+def contact_force(height: Expr, normal_velocity: Expr, c: Constants) -> Expr:
     """Eq. 3: Hertz contact with n = 3/2 plus damping, along +z; it never pulls.
 
     The penetration delta = -height; delta_dot = -normal_velocity.
@@ -193,7 +199,8 @@ def contact_force(height, normal_velocity, c):
     return ca.if_else(delta > 0, ca.fmax(0, force), 0)
 
 
-def grip_force(robot_position, robot_velocity, anchor, capacity, hold, c):
+def grip_force(robot_position: Expr, robot_velocity: Expr, anchor: Expr, capacity: Expr, hold: Expr,
+               c: Constants) -> tuple[Expr, Expr]:
     """Eq. 8, read physically: engaged spines hold the robot up to their capacity f_load.
 
     The engaged spines act as a stiff tangential spring-damper to the point where they caught.
@@ -209,14 +216,14 @@ def grip_force(robot_position, robot_velocity, anchor, capacity, hold, c):
     return ca.vertcat(force, 0), hold * load
 
 
-def rotate(phi, node):
+def rotate(phi: Expr, node: Expr) -> Expr:
     """A^T p_i: a node on the payload rim (body frame, 2-D) in the slope frame, as a 3-vector."""
     return ca.vertcat(ca.cos(phi) * node[0] - ca.sin(phi) * node[1],
                       ca.sin(phi) * node[0] + ca.cos(phi) * node[1], 0)
 
 
-def robot_forces(robot_position, robot_velocity, thrust, node_position, node_velocity,
-                 anchor, capacity, hold, c):
+def robot_forces(robot_position: Expr, robot_velocity: Expr, thrust: Expr, node_position: Expr, node_velocity: Expr,
+                 anchor: Expr, capacity: Expr, hold: Expr, c: Constants) -> tuple[Expr, Expr, Expr, Expr]:
     """Every force on robot i of eq. 1 except gravity: tether, contact, grip and thrust T.
 
     Eq. 1 writes u = T / m_r added to forces; we read T as the thrust force, so the robot's
@@ -230,7 +237,7 @@ def robot_forces(robot_position, robot_velocity, thrust, node_position, node_vel
     return total, tether, tension, load
 
 
-def system_derivative(state, inputs, constants, robots: int):
+def system_derivative(state: Expr, inputs: Expr, constants: Expr, robots: int) -> tuple[Expr, Expr, Expr]:
     """Eq. 1 for the whole system: the time derivative of the state, plus diagnostics.
 
     Returns (state_dot, tensions (N), grip loads (N)). The hold flags have zero derivative; they
@@ -274,7 +281,7 @@ def system_derivative(state, inputs, constants, robots: int):
     return state_dot, ca.vertcat(*tensions), ca.vertcat(*loads)
 
 
-def mechanical_energy(state, inputs, constants, robots: int):
+def mechanical_energy(state: Expr, inputs: Expr, constants: Expr, robots: int) -> Expr:
     """Kinetic plus potential energy (gravity, tethers, contacts, torsion, engaged spines)."""
     c = _unpack_constants(constants)
     s, u = StateLayout(robots).slices(), InputLayout(robots).slices()
