@@ -423,6 +423,7 @@ class Presence:
     """
 
     def __init__(self, bus: Bus, on_change: Callable[[str, bool], Any] | None = None) -> None:
+        self._bus = bus
         self._topics = bus.topics
         self._alive: set[str] = set()
         # The same set, frozen again on each change: a hot loop reads it with no lock (one attribute read).
@@ -464,14 +465,15 @@ class Presence:
             return set(self._alive)
 
     def wait_for(self, roles: Iterable[str], timeout_s: float, alive: bool = True) -> bool:
-        """Wait until every role in `roles` is alive (or, with alive=False, gone). False on timeout."""
+        """Wait until every role in `roles` is alive (or, with alive=False, gone). False on timeout, and
+        at once when a stop is requested on the bus (a SIGTERM must not wait out a start-up timeout)."""
         wanted = set(roles)
         deadline = time.monotonic() + timeout_s
         with self._changed:
             while True:
                 done = wanted <= self._alive if alive else not (wanted & self._alive)
                 remaining = deadline - time.monotonic()
-                if done or remaining <= 0:
+                if done or remaining <= 0 or self._bus.stop_requested:
                     return done
                 self._changed.wait(min(remaining, 0.1))
 
@@ -669,6 +671,7 @@ def open_bus(config: BusConfig, announce: bool = True) -> Bus:
 
 
 _STOP = threading.Event()  # a process has one stop, whichever call installed the handlers
+_SIGNALS: set[int] = set()  # the signals that set it (a node may set it itself on the ground's stop)
 
 
 def install_stop_handlers(bus: Bus | None = None) -> threading.Event:
@@ -678,16 +681,20 @@ def install_stop_handlers(bus: Bus | None = None) -> threading.Event:
     its bus opens and again with the bus, and a loop may watch the event from either call (the ground's
     watched one that the second call no longer set, so it never saw a SIGTERM)."""
     stop = _STOP
-    if bus is not None and stop.is_set():
-        bus.request_stop()  # the signal came before the bus was there
+    if bus is None:
+        stop.clear()  # a node starting (again, in a test's process): no stop yet
+        _SIGNALS.clear()
 
     def handle(signum: int, _frame: object) -> None:
-        if stop.is_set() and signum == signal.SIGINT:
-            raise KeyboardInterrupt
+        if signum == signal.SIGINT and signal.SIGINT in _SIGNALS:
+            raise KeyboardInterrupt  # a second Ctrl-C: the loop is stuck somewhere
+        _SIGNALS.add(signum)
         stop.set()
         if bus is not None:
             bus.request_stop()
 
     signal.signal(signal.SIGINT, handle)
     signal.signal(signal.SIGTERM, handle)
+    if bus is not None and stop.is_set():
+        bus.request_stop()  # the signal came before the bus was there
     return stop
