@@ -56,12 +56,22 @@ class MissionJudge:
         return self.over
 
 
+def goal_error_m(profile: Profile, payload_final) -> float:
+    return float(np.linalg.norm(np.asarray(payload_final[:2]) - np.asarray(profile.payload.goal[:2])))
+
+
+def succeeded(profile: Profile, payload_final, max_released: int, finished: bool) -> bool:
+    """The mission's result: finished, the payload within the goal tolerance, never two robots released."""
+    return bool(finished and goal_error_m(profile, payload_final) <= profile.mission.goal_tolerance_m
+                and max_released <= 1)
+
+
 def summarise(profile: Profile, payload_final, hops: int, max_released: int, sim_time: float,
               wall_time: float, finished: bool) -> dict:
     """The summary both `simulate` and `sil` write (summary.json)."""
     goal = list(profile.payload.goal)
-    error = float(np.linalg.norm(np.asarray(payload_final[:2]) - np.asarray(goal[:2])))
+    error = goal_error_m(profile, payload_final)
     return {"profile": profile.mission.name, "payload_final": [float(v) for v in payload_final], "goal": goal,
             "goal_error_m": error, "hops": int(hops), "max_released_at_once": int(max_released),
             "sim_time_s": float(sim_time), "wall_time_s": float(wall_time),
-            "success": bool(finished and error <= profile.mission.goal_tolerance_m and max_released <= 1)}
+            "success": succeeded(profile, payload_final, max_released, finished)}

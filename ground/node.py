@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, Topics, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.judge import MissionJudge, summarise
+from craterhaul.judge import MissionJudge, succeeded, summarise
 from craterhaul.messages import (
     NO_EVENTS_SUFFIX,
     Control,
@@ -111,8 +111,6 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     team = profile.robots.count
     view = TeamView(team)
     inbox: deque[tuple[str, bytes, int]] = deque()
-    recorder = Recorder(out / "run.mcap", f"craterhaul/{config.mission}", MavlinkCodec(255, 190),
-                        scene=SceneGeometry.from_profile(profile))
     lost: dict[int, float] = {}
     lost_unix: dict[int, float] = {}
     began = time.monotonic()
@@ -218,6 +216,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
     bridge = None
     mavlink_report: dict = {"signed": signing_key is not None}
     with Bus(config, announce=False) as bus:
+        # Opened once the bus is: a bus that will not open must not replace the last run's log.
+        recorder = Recorder(out / "run.mcap", f"craterhaul/{config.mission}", MavlinkCodec(255, 190),
+                            scene=SceneGeometry.from_profile(profile))
         install_stop_handlers(bus)
         topics = bus.topics
         console = BusConsole(bus, TeamConsole(team, signing_key, system_id=profile.mavlink.ground_system_id,
@@ -238,6 +239,10 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         bus.announce()
         roles = ["plant", *[robot_role(i) for i in range(team)]]
         if not presence.wait_for(roles, STARTUP_TIMEOUT_S):
+            if bus.stop_requested:  # SIGINT or SIGTERM before the team was up: a finished, empty log
+                recorder.close()
+                write_json(out / "summary.json", {"success": False, "end": "interrupted before the start"})
+                return 1
             missing = sorted(set(roles) - presence.roles())
             print(f"ground: not on the bus after {STARTUP_TIMEOUT_S:g} s: {', '.join(missing)}", file=sys.stderr)
             recorder.close()
@@ -315,8 +320,9 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
             final = view.truth
             judge.reason = judge.reason or "interrupted (SIGINT or SIGTERM)"
         stop_sent.set()
-        succeeded = judge.finished and not lost
-        bus.put(topics.control(), encode(Control(action="stop", reason=judge.reason, success=succeeded)))
+        finished = judge.finished and not lost
+        success = final is not None and succeeded(profile, final.payload_position, judge.max_released, finished)
+        bus.put(topics.control(), encode(Control(action="stop", reason=judge.reason, success=success)))
         time.sleep(0.2)  # let the last samples arrive before the file is finished
         drain()
         statuses, events = view.statuses, view.events
@@ -326,7 +332,7 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
                                payload_position=list(profile.payload.start), payload_velocity=[0.0, 0.0, 0.0],
                                payload_phi=0.0, hold=[], tensions_n=[], grip_loads_n=[], capacities_n=[])
         summary = summarise(profile, final.payload_position, hops, judge.max_released, final.time_s,
-                            time.monotonic() - began, succeeded)
+                            time.monotonic() - began, finished)
         summary["end"] = judge.reason
         summary["robots_lost"] = sorted(lost)
         summary["final_modes"] = {str(i): statuses[i].mode for i in sorted(statuses)}
