@@ -382,3 +382,25 @@ def test_a_process_that_stops_on_bad_input_ends_the_sil_at_once_naming_it(tmp_pa
     finally:
         taken.close()
     assert time.monotonic() - began < 30  # not the ground's 60 s wait for a robot that is gone
+    # The ground left when told, before the kill: its log is a finished file (the seeking reader needs one).
+    with open(tmp_path / "out" / "run.mcap", "rb") as stream:
+        assert make_reader(stream).get_summary() is not None
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["end"] == "interrupted before the start"
+
+
+def test_a_port_whose_last_connections_linger_in_time_wait_is_free_to_run_on_again():
+    """Rerunning `sil --port P` straight after a run: Zenoh can listen there, so the check must agree."""
+    import socket
+
+    from craterhaul.commands.sil import _check_port_free
+
+    with socket.socket() as listener:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener does
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        client = socket.create_connection(("127.0.0.1", port))
+        server, _ = listener.accept()
+        server.close()  # the side that closes first keeps the port in TIME_WAIT
+        client.close()
+    _check_port_free(port)  # no error

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -60,13 +61,16 @@ def free_ports(count: int) -> list[int]:
 
 def _last_line(log: Path) -> str:
     lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
-    return lines[-1].strip() if lines else "(nothing in its log)"
+    # Its own "craterhaul fsw: " prefix goes: ours comes first.
+    return re.sub(r"^craterhaul \w+: ", "", lines[-1].strip()) if lines else "(nothing in its log)"
 
 
 def _check_port_free(port: int) -> None:
     if not 0 < port < 65536:
         raise UserError(f"--port {port}: must be 1-65535")
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        # As Zenoh binds: a port whose last run's connections are in TIME_WAIT is free to listen on.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             probe.bind(("127.0.0.1", port))
         except OSError as error:
@@ -180,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
         # The ground station judges the mission (it sees any other process go through liveliness). A
         # process that stops on bad input (exit 2: a port taken, an address not ours) ends the run now.
         while ground.poll() is None and stopping["signal"] is None and refused is None:
-            refused = next((role for role, child in children.items() if child.poll() == 2), None)
+            refused = next((role for role, child in children.items()
+                            if role != "ground" and child.poll() == 2), None)  # the ground's own code is returned
             time.sleep(0.05)
         if stopping["signal"] is not None:
             print("craterhaul sil: stopping every process", file=sys.stderr, flush=True)
