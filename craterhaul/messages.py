@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import struct
 import types
 import typing
@@ -117,8 +118,14 @@ def answer_problem(output: RobotOutput, key_robot: int | None) -> str | None:
     command = output.command
     if not key_robot == command.robot == output.status.robot:
         return f"an answer for robot {command.robot} (status of robot {output.status.robot})"
-    if len(command.thrust) != 3:  # JSON holds no NaN or infinity: a well-formed thrust is finite
-        return f"thrust of {len(command.thrust)} values, not 3"
+    return command_problem(command)
+
+
+def command_problem(command: ActuatorCommand) -> str | None:
+    """Why the plant could not apply this thrust and grip (None: it could). The one rule for the plant's
+    own check and for the answers the SIL takes off the bus."""
+    if len(command.thrust) != 3 or not all(map(math.isfinite, command.thrust)):
+        return f"thrust {command.thrust!r} is not three finite newtons"
     if command.grip not in GRIP_COMMANDS:
         return f"grip {command.grip!r}: not one of {', '.join(GRIP_COMMANDS)}"
     return None

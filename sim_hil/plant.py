@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from craterhaul.messages import GRIP_COMMANDS, ActuatorCommand, PlantTruth, SensorFrame
+from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame, command_problem
 from craterhaul.profile import Profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.model import PhysicalConstants
@@ -31,11 +31,7 @@ def _command_problem(command: ActuatorCommand, robots: int, commanded: set[int])
         return f"no robot {command.robot!r} in a team of {robots}"
     if command.robot in commanded:
         return "a second command in one frame"
-    if len(command.thrust) != 3 or not all(map(math.isfinite, command.thrust)):
-        return f"thrust {command.thrust!r} is not three finite newtons"
-    if command.grip not in GRIP_COMMANDS:
-        return f"grip {command.grip!r}: not one of {', '.join(GRIP_COMMANDS)}"
-    return None
+    return command_problem(command)
 
 
 def capacity_source(profile: Profile) -> Callable[[np.random.Generator], float]:

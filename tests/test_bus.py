@@ -431,4 +431,4 @@ def test_an_answer_the_plant_could_not_apply_is_not_an_answer() -> None:
     assert answer_problem(answer(), 1) is None
     assert answer_problem(answer(), 2) == "an answer for robot 1 (status of robot 1)"
     assert answer_problem(answer(grip="grab"), 1) == "grip 'grab': not one of keep, engage, release"
-    assert answer_problem(answer(thrust=[1.0]), 1) == "thrust of 1 values, not 3"
+    assert answer_problem(answer(thrust=[1.0]), 1) == "thrust [1.0] is not three finite newtons"
