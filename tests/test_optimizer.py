@@ -367,7 +367,7 @@ def test_simulated_climb_scores_a_holding_team_and_a_team_that_cannot_hold():
     assert scores.distance_m[2] == 0.0 and scores.theta_max_deg[2] == 180.0  # no robot: not simulated
 
 
-def test_cli_writes_outputs_and_best_toml_runs(tmp_path):
+def test_cli_writes_outputs_and_best_toml_runs(tmp_path, capsys):
     profile_path = tmp_path / "short.toml"
     from craterhaul.profile import dump_toml
 
@@ -388,5 +388,7 @@ def test_cli_writes_outputs_and_best_toml_runs(tmp_path):
     assert result.summary["sim_time_s"] > 0
     assert main(["optimize", str(profile_path), "--out", str(out), "--population", "2"]) == 2
     # A flag meets the profile's own bounds (optimizer.workers <= 64), and nothing is written.
+    capsys.readouterr()
     assert main(["optimize", str(profile_path), "--out", str(tmp_path / "many"), "--workers", "99"]) == 2
+    assert "--workers 99: must be >= 1 and <= 64" in capsys.readouterr().err
     assert not (tmp_path / "many").exists()

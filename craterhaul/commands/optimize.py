@@ -15,7 +15,7 @@ import numpy as np
 
 from craterhaul.errors import UserError
 from craterhaul.output import prepare_output_directory, save_figure, table, write_atomically, write_json
-from craterhaul.profile import Profile, dump_toml, load_profile, profile_from_dict, profile_to_dict
+from craterhaul.profile import Profile, ProfileError, dump_toml, load_profile, profile_from_dict, profile_to_dict
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +42,16 @@ def _overridden(profile: Profile, args: argparse.Namespace) -> Profile:
         mission = dataclasses.replace(mission, seed=args.seed)
     # Checked again as a whole, so a flag meets the same bounds as the profile's own value.
     overridden = dataclasses.replace(profile, optimizer=optimizer, mission=mission)
-    return profile_from_dict(profile_to_dict(overridden), source=profile.source)
+    try:
+        return profile_from_dict(profile_to_dict(overridden), source=profile.source)
+    except ProfileError as error:
+        message = str(error)
+        for flag in ("generations", "population", "workers"):
+            value = getattr(args, flag)
+            field = f"optimizer.{flag} = {value}: "
+            if value is not None and message.startswith(field):  # name the flag the value came from
+                raise UserError(f"--{flag} {value}: {message[len(field):]}") from None
+        raise
 
 
 def _bits(genotype: np.ndarray) -> str:
