@@ -20,13 +20,12 @@ Commands (see docs/mavlink.md for the whole table):
 from __future__ import annotations
 
 import math
-import sys
 from typing import TYPE_CHECKING
 
 from craterhaul.profile import Profile
 from fsw.gait import PlannedRoute
 from fsw.grip_sensing import ENGAGED
-from fsw.mavlink.codec import MavlinkCodec, SigningKey, SigningKeyError, load_signing_key
+from fsw.mavlink.codec import MavlinkCodec, SigningKey
 from fsw.mavlink.endpoint import RobotMavlinkEndpoint
 from fsw.mavlink.interfaces import (
     Command,
@@ -56,26 +55,6 @@ SEVERITIES = {"INFO": Severity.INFO, "WARNING": Severity.WARNING, "CRITICAL": Se
 IN_FLIGHT = ("RELEASING", "THRUSTING", "GRIP_ATTEMPT")
 # An operator hop's progress is reported in steps of this many percent (not every tick).
 PROGRESS_STEP_PCT = 10
-
-
-def signing_key_for(profile: Profile, warn=None) -> SigningKey | None:
-    """The profile's signing key ([mavlink] key_file, relative to the profile), or None (unsigned).
-
-    Raises SigningKeyError (one line naming the file) when the file is named but unusable. An unsigned
-    profile prints one loud warning through `warn` (default: stderr); the key itself is never printed."""
-    name = profile.mavlink.key_file
-    if not name:
-        (warn or _stderr)("WARNING: [mavlink] key_file is empty: MAVLink commands are NOT signed; "
-                          "anyone on the bus can command the robots (craterhaul gcs keygen FILE)")
-        return None
-    try:
-        return load_signing_key(profile.key_file_path())
-    except SigningKeyError as error:
-        raise SigningKeyError(f"[mavlink] key_file: {error}") from None
-
-
-def _stderr(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
 
 
 def telemetry_rates(profile: Profile) -> dict[int, float]:

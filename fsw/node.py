@@ -27,8 +27,8 @@ from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
-from fsw.link import RobotLink, signing_key_for, telemetry_rates
-from fsw.mavlink.codec import SigningKeyError, signing_timestamp
+from fsw.link import RobotLink, telemetry_rates
+from fsw.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
 from sim_hil.statics import initial_robot_positions
 
 # A robot that hears nothing from the plant for this long decides the plant is gone.

@@ -40,8 +40,7 @@ from craterhaul.messages import (
 )
 from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
-from fsw.link import signing_key_for
-from fsw.mavlink.codec import MavlinkCodec, SigningKeyError
+from fsw.mavlink.codec import MavlinkCodec, SigningKeyError, signing_key_for
 from fsw.mavlink.ground_client import UploadState
 from fsw.mavlink.interfaces import Command, Result
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name

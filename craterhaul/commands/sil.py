@@ -122,12 +122,12 @@ def run(args: argparse.Namespace) -> int:
     if args.mavlink_out:
         check_mavlink_out(args.mavlink_out)
     if profile.mavlink.key_file:  # every process would fail on it, after all of them had started
-        from fsw.mavlink.codec import SigningKeyError, load_signing_key
+        from fsw.mavlink.codec import SigningKeyError, signing_key_for
 
         try:
-            load_signing_key(profile.key_file_path())
+            signing_key_for(profile)
         except SigningKeyError as error:
-            raise UserError(f"[mavlink] key_file: {error}") from None
+            raise UserError(str(error)) from None
     if args.port:
         _check_port_free(args.port)
     out = prepare_output_directory(args.out)

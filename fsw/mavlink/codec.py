@@ -22,9 +22,14 @@ import os
 import secrets
 import stat
 import struct
+import sys
 from collections import Counter
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from craterhaul.profile import Profile
 from typing import Any
 
 from fastcrc import crc16
@@ -130,6 +135,26 @@ def load_signing_key(path: str | os.PathLike[str]) -> SigningKey:
         f"signing key file {path}: {len(data)} bytes; expected {2 * SIGNING_KEY_BYTES} hex digits or "
         f"{SIGNING_KEY_BYTES} raw bytes"
     )
+
+
+def signing_key_for(profile: Profile, warn=None) -> SigningKey | None:
+    """The profile's signing key ([mavlink] key_file, relative to the profile), or None (unsigned).
+
+    Raises SigningKeyError (one line naming the file) when the file is named but unusable. An unsigned
+    profile prints one loud warning through `warn` (default: stderr); the key itself is never printed."""
+    name = profile.mavlink.key_file
+    if not name:
+        (warn or _stderr)("WARNING: [mavlink] key_file is empty: MAVLink commands are NOT signed; "
+                          "anyone on the bus can command the robots (craterhaul gcs keygen FILE)")
+        return None
+    try:
+        return load_signing_key(profile.key_file_path())
+    except SigningKeyError as error:
+        raise SigningKeyError(f"[mavlink] key_file: {error}") from None
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def write_signing_key(path: str | os.PathLike[str], key: SigningKey | None = None) -> SigningKey:
