@@ -30,14 +30,20 @@ _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
 
+def _temporary_beside(path: Path, suffix: str) -> tuple[int, str]:
+    """A temporary file next to `path` (renamed onto it once whole), with the permissions an ordinary
+    write would give (mkstemp's own are owner-only)."""
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.fchmod(handle, 0o666 & ~_UMASK)
+    return handle, temporary
+
+
 def write_atomically(path: str | Path, data: bytes | str) -> None:
-    """Write through a temporary file and rename, so a reader never sees a half-written file. The file
-    gets the permissions an ordinary write would (mkstemp's own are owner-only)."""
+    """Write through a temporary file and rename, so a reader never sees a half-written file."""
     path = Path(path)
     payload = data.encode() if isinstance(data, str) else data
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    handle, temporary = _temporary_beside(path, ".tmp")
     try:
-        os.fchmod(handle, 0o666 & ~_UMASK)
         with os.fdopen(handle, "wb") as stream:
             stream.write(payload)
         os.replace(temporary, path)
@@ -53,8 +59,7 @@ def write_json(path: str | Path, data: Any) -> None:
 def save_figure(figure, path: str | Path) -> None:
     """Save a matplotlib figure as PNG atomically."""
     path = Path(path)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.fchmod(handle, 0o666 & ~_UMASK)
+    handle, temporary = _temporary_beside(path, ".png")
     os.close(handle)
     try:
         figure.savefig(temporary, dpi=120, bbox_inches="tight")
