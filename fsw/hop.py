@@ -19,7 +19,6 @@ once per problem structure and reused for every hop.
 
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -30,6 +29,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from craterhaul.checks import check_number
 from sim_hil.compiled import shared_library
 from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
 
@@ -58,16 +58,6 @@ class HopInputError(ValueError, HopInfeasible):
     estimate straight in and treats a HopInfeasible as a failed hop (CRITICAL event, then SAFE and
     gripped), so a diverged (NaN) estimate ends there instead of in an exception out of `step`.
     """
-
-
-def _positive(name: str, value) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = math.nan
-    if not (math.isfinite(number) and number > 0):
-        raise ValueError(f"{name} = {value!r}: must be a finite number > 0")
-    return number
 
 
 @dataclass(frozen=True)
@@ -145,13 +135,12 @@ class HopOptimizer:
         if solver not in SOLVERS:
             raise ValueError(f"hop solver {solver!r}: must be one of {SOLVERS}")
         # Checked up front: a zero, negative or NaN value here does not fail, it makes the solver spin.
-        thrust_max, duration = _positive("thrust_max", thrust_max), _positive("duration", duration)
-        if isinstance(intervals, bool) or not isinstance(intervals, (int, np.integer)) or intervals < 1:
-            raise ValueError(f"intervals = {intervals!r}: must be an integer >= 1")
+        check_number("thrust_max", thrust_max)
+        check_number("duration", duration)
+        check_number("intervals", intervals, low=1, integer=True)
+        check_number("clearance", clearance, strict=False)
+        thrust_max, duration, clearance = float(thrust_max), float(duration), float(clearance)
         intervals = int(intervals)
-        if not (isinstance(clearance, (int, float, np.number)) and math.isfinite(clearance) and clearance >= 0):
-            raise ValueError(f"clearance = {clearance!r}: must be a finite number >= 0")
-        clearance = float(clearance)
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
         self.intervals, self.clearance, self.tether, self.solver = intervals, clearance, tether, solver
         self._previous: dict[str, np.ndarray] | None = None

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
+from craterhaul.checks import check_number
 from craterhaul.errors import UserError
 from sim_hil.terrain import Terrain
 
@@ -41,16 +42,7 @@ class PlannerInputError(UserError, ValueError):
 
 
 def _check(name: str, value, low: float = 0.0, strict: bool = True, integer: bool = False) -> None:
-    """`value` must be a finite number above `low` (or at least `low`); an integer where `integer`."""
-    if integer:
-        ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
-        if not ok:
-            raise PlannerInputError(f"{name} = {value!r}: must be an integer >= {low:g}")
-        return
-    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value) \
-        and (value > low if strict else value >= low)
-    if not ok:
-        raise PlannerInputError(f"{name} = {value!r}: must be a finite number {'>' if strict else '>='} {low:g}")
+    check_number(name, value, low, strict, integer, error=PlannerInputError)
 
 
 def _points(name: str, value, shape: tuple[int, ...] | None = None) -> np.ndarray:
