@@ -17,12 +17,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from machine import machine_description, median_of  # noqa: E402
 
-from craterhaul.mission import run_mission  # noqa: E402
+from craterhaul.app.mission import run_mission  # noqa: E402
+from craterhaul.model import PhysicalConstants  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
+from craterhaul.statics import formation_slots, node_positions_body  # noqa: E402
 from fsw.hop import HopOptimizer, wait_for_native  # noqa: E402
 from sim_hil.batch import BatchDynamics  # noqa: E402
-from sim_hil.model import PhysicalConstants  # noqa: E402
-from sim_hil.statics import formation_slots, node_positions_body  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

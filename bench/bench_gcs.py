@@ -25,9 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_description  # noqa: E402
 
 from craterhaul.bus import Bus, BusConfig  # noqa: E402
-from fsw.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp  # noqa: E402
-from fsw.mavlink.endpoint import RobotMavlinkEndpoint  # noqa: E402
-from fsw.mavlink.interfaces import (  # noqa: E402
+from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp  # noqa: E402
+from craterhaul.mavlink.interfaces import (  # noqa: E402
     CommandResult,
     CustomMode,
     GripState,
@@ -35,6 +34,7 @@ from fsw.mavlink.interfaces import (  # noqa: E402
     SystemStatus,
     TelemetrySnapshot,
 )
+from fsw.mavlink.endpoint import RobotMavlinkEndpoint  # noqa: E402
 from fsw.mavlink.params import ParameterSpec, ParameterTable, ParamType  # noqa: E402
 from ground.gcs import BusConsole, TeamConsole  # noqa: E402
 
@@ -95,7 +95,7 @@ def main() -> int:
     if args.publisher:
         publish(args.port, args.robots, args.rate_hz, args.seconds, not args.unsigned)
         return 0
-    from craterhaul.commands.sil import free_port
+    from craterhaul.app.commands.sil import free_port
 
     port = args.port or free_port()
     print(machine_description())

@@ -22,9 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pymavlink  # noqa: E402
 from machine import cpu_model  # noqa: E402
 
-from fsw.mavlink.codec import MavlinkCodec, signing_timestamp  # noqa: E402
-from fsw.mavlink.endpoint import RobotMavlinkEndpoint  # noqa: E402
-from fsw.mavlink.interfaces import (  # noqa: E402
+from craterhaul.mavlink.codec import MavlinkCodec, signing_timestamp  # noqa: E402
+from craterhaul.mavlink.interfaces import (  # noqa: E402
     CommandResult,
     CustomMode,
     GripState,
@@ -32,6 +31,7 @@ from fsw.mavlink.interfaces import (  # noqa: E402
     SystemStatus,
     TelemetrySnapshot,
 )
+from fsw.mavlink.endpoint import RobotMavlinkEndpoint  # noqa: E402
 from fsw.mavlink.params import ParameterSpec, ParameterTable, ParamType  # noqa: E402
 
 KEY = bytes(range(32))

@@ -27,9 +27,9 @@ import dataclasses  # noqa: E402
 import numpy as np  # noqa: E402
 from machine import cpu_model  # noqa: E402
 
+from craterhaul.app import config_fitness  # noqa: E402
+from craterhaul.app.optimizer import optimize_configuration  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
-from ground import config_fitness  # noqa: E402
-from ground.optimizer import optimize_configuration  # noqa: E402
 
 
 def load_average() -> str:

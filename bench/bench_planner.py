@@ -25,6 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from craterhaul.errors import UserError  # noqa: E402
+from craterhaul.terrain import CraterParameters, Terrain, crater_patch  # noqa: E402
 from ground.planner import (  # noqa: E402
     DEFAULT_ALGORITHM,
     PAPER_ALGORITHM,
@@ -35,7 +36,6 @@ from ground.planner import (  # noqa: E402
     payload_offset,
     plan_team,
 )
-from sim_hil.terrain import CraterParameters, Terrain, crater_patch  # noqa: E402
 
 PATCH_CENTER = (18.0, -296.0)  # the crater_wall_traverse patch (mission seed 7)
 TERRAIN_SEED = 7

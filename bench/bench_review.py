@@ -84,7 +84,7 @@ def main() -> int:
         review = review_log(path)
         held = all(i["held"] for i in review.invariant_report().values())
         print(f"  every invariant held: {held}; messages read {review.file_report()['messages_read']:,}")
-        from ground.review_plots import plot_review
+        from craterhaul.app.review_plots import plot_review
 
         plots_s = timed(lambda: plot_review(review, workdir, "bench"))
         print(f"figures (5 PNGs, about 4k points a series): {plots_s:.2f} s")

@@ -43,7 +43,7 @@ def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0) -> d
     profile = workdir / f"bench_{robots}_{delay}.toml"
     profile.write_text(dump_toml(data))
     out = workdir / f"out_{robots}_{delay}"
-    subprocess.run([sys.executable, "-m", "craterhaul.cli", "sil", str(profile), "--out", str(out), "--quiet"],
+    subprocess.run([sys.executable, "-m", "craterhaul.app.cli", "sil", str(profile), "--out", str(out), "--quiet"],
                    capture_output=True, text=True, timeout=1800)
     for line in (out / "logs" / "plant.log").read_text().splitlines():
         if line.startswith("plant-stats "):

@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from sim_hil.compiled import compile_function
+from craterhaul.native import compile_function
 
 
 def _range_measurement(x: ca.SX, positions: ca.SX) -> tuple[ca.SX, ca.SX]:

@@ -22,13 +22,13 @@ import math
 import numpy as np
 
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
+from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
+from craterhaul.statics import node_positions_body
 from fsw.estimator import PositionEstimator
 from fsw.gait import Gait
 from fsw.grip_sensing import ENGAGED, RELEASED, GripSensing
 from fsw.hop import HopInfeasible, HopOptimizer, HopPlan
-from sim_hil.model import PhysicalConstants
-from sim_hil.statics import node_positions_body
 
 # Feedback on the estimate around the eq. 9 trajectory (a 1 kg robot: about 4.5 rad/s, zeta 0.9).
 POSITION_GAIN_N_M = 20.0

@@ -3,7 +3,7 @@
 One robot hops at a time, in id order, round after round. In round k the team draws the payload
 to the waypoint R_k, k steps of `step_m` along the line from R_0 to the goal (or along the
 planner's payload path when there is one); robot i lands at its formation slot for R_k (see
-`sim_hil.statics.formation_slots`), so that once every robot of round k has landed the payload
+`craterhaul.statics.formation_slots`), so that once every robot of round k has landed the payload
 rests at R_k. Everything here is a pure function of the mission and of the peers' hop counts.
 """
 
@@ -13,8 +13,8 @@ import math
 
 import numpy as np
 
-from sim_hil.model import PhysicalConstants
-from sim_hil.statics import equilibrium_stretches, formation_slots
+from craterhaul.model import PhysicalConstants
+from craterhaul.statics import equilibrium_stretches, formation_slots
 
 
 class Gait:

@@ -5,7 +5,7 @@
          r(0) = r_0, r(tau) = r_tau, r'(0) = r'(tau) = 0,  |T| <= T_max,
          z(t) >= clearance * 4 t (tau - t) / tau^2   (so the hop leaves the ground)
 
-The tether force is `sim_hil.model.tether_tension`, the same expression the plant integrates;
+The tether force is `craterhaul.model.tether_tension`, the same expression the plant integrates;
 the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
 collocation (Hermite-Simpson) with piecewise-constant thrust, written stage by stage (x_k, T_k,
 and the interval's end state v_k, with x_{k+1} = v_k) so that an optimal-control solver sees its
@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from craterhaul.checks import check_number
-from sim_hil.compiled import shared_library
-from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
+from craterhaul.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
+from craterhaul.native import shared_library
 
 # Rounding of the tether's slack/taut switch for the solvers (metres of stretch); the plant is exact.
 TETHER_SMOOTHING_M = 0.005

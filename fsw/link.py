@@ -22,12 +22,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from craterhaul.profile import Profile
-from fsw.gait import PlannedRoute
-from fsw.grip_sensing import ENGAGED
-from fsw.mavlink.codec import MavlinkCodec, SigningKey
-from fsw.mavlink.endpoint import RobotMavlinkEndpoint
-from fsw.mavlink.interfaces import (
+from craterhaul.mavlink.codec import MavlinkCodec, SigningKey
+from craterhaul.mavlink.interfaces import (
     Command,
     CommandResult,
     CommandSource,
@@ -41,6 +37,10 @@ from fsw.mavlink.interfaces import (
     SystemStatus,
     TelemetrySnapshot,
 )
+from craterhaul.profile import Profile
+from fsw.gait import PlannedRoute
+from fsw.grip_sensing import ENGAGED
+from fsw.mavlink.endpoint import RobotMavlinkEndpoint
 from fsw.mavlink.params import ParameterSpec, ParameterTable, ParamType
 
 if TYPE_CHECKING:  # the ground station and `sil` import this module without the flight software's cost

@@ -22,14 +22,14 @@ from craterhaul.bus import (
     robot_role,
     stop_received,
 )
+from craterhaul.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
 from craterhaul.messages import MessageError, RobotInput, RobotOutput, decode, encode
 from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
+from craterhaul.statics import initial_robot_positions
 from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED
 from fsw.link import RobotLink, telemetry_rates
-from fsw.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
-from sim_hil.statics import initial_robot_positions
 
 # A robot that hears nothing from the plant for this long decides the plant is gone.
 PLANT_SILENCE_S = 10.0

@@ -18,7 +18,7 @@ import threading
 import time
 from collections import Counter
 
-from fsw.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
+from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported anywhere: MAVLink 2 framing
 BRIDGE_LINK_ID = 2

@@ -15,9 +15,8 @@ from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from fsw.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
-from fsw.mavlink.ground_client import CommandState, GroundClient, UploadState
-from fsw.mavlink.interfaces import (
+from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
+from craterhaul.mavlink.interfaces import (
     Command,
     CustomMode,
     GripState,
@@ -25,6 +24,7 @@ from fsw.mavlink.interfaces import (
     Result,
     ned_to_slope,
 )
+from ground.ground_client import CommandState, GroundClient, UploadState
 
 # Command names the console accepts, with how many parameters each takes at most.
 COMMAND_NAMES: dict[str, tuple[int, int]] = {

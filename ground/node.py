@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from craterhaul.bus import Bus, BusConfig, Topics, freeze_startup_objects, install_stop_handlers, payload_of, robot_role
-from craterhaul.judge import MissionJudge, succeeded, summarise
+from craterhaul.mavlink.codec import MavlinkCodec, SigningKeyError, signing_key_for
+from craterhaul.mavlink.interfaces import Command, Result
 from craterhaul.messages import (
     NO_EVENTS_SUFFIX,
     Control,
@@ -40,10 +41,9 @@ from craterhaul.messages import (
 )
 from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
-from fsw.mavlink.codec import MavlinkCodec, SigningKeyError, signing_key_for
-from fsw.mavlink.ground_client import UploadState
-from fsw.mavlink.interfaces import Command, Result
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name
+from ground.ground_client import UploadState
+from ground.judge import MissionJudge, succeeded, summarise
 from ground.recorder import Recorder, SceneGeometry
 
 STARTUP_TIMEOUT_S = 60.0

@@ -23,7 +23,7 @@ from scipy import ndimage
 
 from craterhaul.checks import check_number
 from craterhaul.errors import UserError
-from sim_hil.terrain import Terrain
+from craterhaul.terrain import Terrain
 
 if TYPE_CHECKING:
     from craterhaul.profile import Profile
@@ -664,7 +664,7 @@ def payload_from_profile(profile: Profile) -> PayloadModel:
 
 def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:
     """Build the terrain and plan the profile's traverse."""
-    from sim_hil.terrain import terrain_from_profile
+    from craterhaul.terrain import terrain_from_profile
 
     terrain = terrain_from_profile(profile)
     start, goal = team_endpoints(profile)

@@ -12,8 +12,8 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from sim_hil.compiled import compile_function
-from sim_hil.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
+from craterhaul.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
+from craterhaul.native import compile_function
 from sim_hil.sensors import SensorLayout, build_sensor_function
 
 

@@ -15,11 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame, command_problem
+from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
+from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration
 from sim_hil.batch import BatchDynamics
-from sim_hil.model import PhysicalConstants
 from sim_hil.sensors import CONTACT_HEIGHT_M, build_sensor_function
-from sim_hil.statics import initial_robot_positions, node_positions_body, rest_penetration
 
 # How long deployed spines wait for a touchdown before the attempt counts as failed.
 ENGAGE_WINDOW_S = 0.5

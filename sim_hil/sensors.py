@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from sim_hil.model import InputLayout, StateLayout
+from craterhaul.model import InputLayout, StateLayout
 
 # Spines can catch only when the robot is touching the plane (z is the lowest point's height).
 CONTACT_HEIGHT_M = 0.005

@@ -411,7 +411,7 @@ def test_a_port_in_use_or_a_bad_address_is_one_line_and_exit_2(tmp_path) -> None
             ("fsw", str(profile), "--robot", "0", "--listen", "tcp/999.1.1.1:7447"): "listen tcp/999.1.1.1:7447",
         }
         for arguments, expected in cases.items():
-            result = subprocess.run([sys.executable, "-m", "craterhaul.cli", *arguments], capture_output=True,
+            result = subprocess.run([sys.executable, "-m", "craterhaul.app.cli", *arguments], capture_output=True,
                                     text=True, timeout=60, cwd=REPO)
             assert result.returncode == 2, result.stderr
             lines = [line for line in result.stderr.splitlines() if "WARNING" not in line]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from craterhaul.app.mission import make_flight_software
 from craterhaul.messages import RobotStatus
-from craterhaul.mission import make_flight_software
 from craterhaul.profile import profile_from_dict
 from fsw.grip_sensing import ENGAGED, RELEASED, SLIPPING, GripSensing
 from sim_hil.plant import Plant

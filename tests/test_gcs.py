@@ -20,19 +20,19 @@ from mcap.reader import make_reader
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
 
+from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, write_signing_key  # noqa: E402
+from craterhaul.mavlink.interfaces import Command, HopPoint, Result  # noqa: E402
 from craterhaul.messages import ActuatorCommand, RobotInput, RobotOutput, RobotStatus, SensorFrame, encode  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
+from craterhaul.statics import initial_robot_positions  # noqa: E402
 from fsw.flight_software import RobotFlightSoftware  # noqa: E402
 from fsw.link import RobotLink, UploadedRoute, route_from_mission  # noqa: E402
-from fsw.mavlink.codec import MavlinkCodec, SigningKey, write_signing_key  # noqa: E402
-from fsw.mavlink.ground_client import CommandState, GroundClient, UploadState  # noqa: E402
-from fsw.mavlink.interfaces import Command, HopPoint, Result  # noqa: E402
 from ground.gcs import BusConsole, TeamConsole, parse_command, plan_items  # noqa: E402
-from sim_hil.statics import initial_robot_positions  # noqa: E402
+from ground.ground_client import CommandState, GroundClient, UploadState  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ROOT / "mission_profiles"
-PYTHON = [sys.executable, "-m", "craterhaul.cli"]
+PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 
 
 def _profile(tmp_path: Path, source: str, name: str, mavlink: str, **mission: str) -> Path:

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from craterhaul.cli import main
+from craterhaul.app.cli import main
 from craterhaul.profile import ProfileError, SurfaceSection
 from sim_hil.grip.capacity import (
     GripCapacityModel,

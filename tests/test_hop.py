@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from craterhaul.model import PhysicalConstants
 from craterhaul.profile import profile_from_dict
 from fsw.hop import HopInfeasible, HopOptimizer, analytic_minimum_effort
-from sim_hil.model import PhysicalConstants
 
 CONSTANTS = PhysicalConstants.from_profile(profile_from_dict({}))
 
@@ -110,7 +110,7 @@ def test_a_native_build_stopped_at_exit_leaves_no_compiler_and_no_temporary_file
     import textwrap
     from pathlib import Path
 
-    from sim_hil.compiled import shared_library
+    from craterhaul.native import shared_library
 
     if shared_library("probe", lambda p: p.write_text("int x;")) is None:
         pytest.skip("no C compiler")
@@ -118,7 +118,7 @@ def test_a_native_build_stopped_at_exit_leaves_no_compiler_and_no_temporary_file
     temporary.mkdir()
     code = textwrap.dedent("""
         import threading, time
-        from sim_hil.compiled import shared_library
+        from craterhaul.native import shared_library
         source = "".join(f"double f{i}(double x) {{ return x * {i} + 1.0 / (x + {i}); }}\\n" for i in range(40000))
         threading.Thread(target=shared_library, args=("slow", lambda p: p.write_text(source)), daemon=True).start()
         time.sleep(1.0)  # the compiler is running: exit now

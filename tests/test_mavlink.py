@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fsw.mavlink import dialect as dialect_module
-from fsw.mavlink.codec import (
+from craterhaul.mavlink import dialect as dialect_module
+from craterhaul.mavlink.codec import (
     BAD_CRC,
     BAD_SIGNATURE,
     REPLAY,
@@ -27,9 +27,7 @@ from fsw.mavlink.codec import (
     signing_timestamp,
     write_signing_key,
 )
-from fsw.mavlink.endpoint import RobotMavlinkEndpoint
-from fsw.mavlink.ground_client import CommandState, GroundClient, UploadState
-from fsw.mavlink.interfaces import (
+from craterhaul.mavlink.interfaces import (
     Command,
     CommandResult,
     CommandSink,
@@ -45,7 +43,9 @@ from fsw.mavlink.interfaces import (
     TelemetrySnapshot,
     TetherDirection,
 )
+from fsw.mavlink.endpoint import RobotMavlinkEndpoint
 from fsw.mavlink.params import ParameterError, ParameterSpec, ParameterTable, ParamType
+from ground.ground_client import CommandState, GroundClient, UploadState
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = SigningKey(bytes(range(1, 33)))
@@ -156,7 +156,7 @@ def test_generated_module_lives_in_the_cache_not_the_repo():
 
 def test_concurrent_generation_in_fresh_cache(tmp_path):
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
-    code = "from fsw.mavlink.dialect import load_dialect; print(load_dialect().__file__)"
+    code = "from craterhaul.mavlink.dialect import load_dialect; print(load_dialect().__file__)"
     procs = [
         subprocess.Popen([sys.executable, "-c", code], cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
         for _ in range(4)
@@ -172,7 +172,7 @@ def test_concurrent_generation_in_fresh_cache(tmp_path):
 
 def test_damaged_cache_file_is_regenerated(tmp_path):
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
-    code = "from fsw.mavlink.dialect import load_dialect; print(load_dialect().MAVLINK_MSG_ID_GRIP_STATE)"
+    code = "from craterhaul.mavlink.dialect import load_dialect; print(load_dialect().MAVLINK_MSG_ID_GRIP_STATE)"
     first = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True)
     (cached,) = tmp_path.glob("craterhaul/mavlink/*/craterhaul_dialect.py")
     cached.write_text("this is not python (\n")
@@ -265,7 +265,7 @@ def test_bad_signatures_rejected_counted_never_executed(who):
 
 
 def test_unsigned_telemetry_allowed_by_policy_but_commands_still_need_signatures():
-    from fsw.mavlink.codec import MUST_SIGN_NAMES
+    from craterhaul.mavlink.codec import MUST_SIGN_NAMES
 
     receiver = MavlinkCodec(*GROUND, KEY, True, T0, allow_unsigned_callback=lambda msg_id: True)
     plain = MavlinkCodec(*ROBOT)

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _craterhaul(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "craterhaul.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "craterhaul.app.cli", *args], capture_output=True, text=True,
                           cwd=cwd or ROOT, timeout=300)
 
 
@@ -35,7 +35,7 @@ def test_paper_climb_reaches_goal_one_robot_released_at_a_time(name, tmp_path):
 
 
 def test_same_seed_same_mission(tmp_path):
-    from craterhaul.mission import run_mission
+    from craterhaul.app.mission import run_mission
     from craterhaul.profile import profile_from_dict
 
     profile = profile_from_dict({"mission": {"seed": 5, "time_limit_s": 20.0}})

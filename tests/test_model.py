@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from craterhaul.messages import ActuatorCommand
+from craterhaul.model import CONSTANT_NAMES, PhysicalConstants, build_energy_function, tether_tension
 from craterhaul.profile import profile_from_dict
+from craterhaul.statics import node_positions_body
 from sim_hil.batch import BatchDynamics
-from sim_hil.model import CONSTANT_NAMES, PhysicalConstants, build_energy_function, tether_tension
 from sim_hil.plant import Plant
-from sim_hil.statics import node_positions_body
 
 PROFILE = profile_from_dict({})
 CONSTANTS = PhysicalConstants.from_profile(PROFILE)

@@ -12,10 +12,8 @@ import pytest
 from pymoo.indicators.hv import HV
 from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 
-from craterhaul.cli import main
-from craterhaul.profile import load_profile, profile_from_dict
-from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
-from ground.config_fitness import (
+from craterhaul.app.cli import main
+from craterhaul.app.config_fitness import (
     ACCUMULATORS,
     DONE,
     FLY,
@@ -34,10 +32,12 @@ from ground.config_fitness import (
     tether_pairs,
     vartheta_deg,
 )
-from ground.optimizer import optimize_configuration
+from craterhaul.app.optimizer import optimize_configuration
+from craterhaul.model import InputLayout, StateLayout
+from craterhaul.profile import load_profile, profile_from_dict
+from craterhaul.statics import rest_penetration
+from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from sim_hil.batch import BatchDynamics
-from sim_hil.model import InputLayout, StateLayout
-from sim_hil.statics import rest_penetration
 
 
 def short_profile(**optimizer) -> dict:
@@ -382,7 +382,7 @@ def test_cli_writes_outputs_and_best_toml_runs(tmp_path, capsys):
     raw = tomllib.loads((out / "best.toml").read_text())
     assert best.robots.count == len(best.robots.attach_angles_deg) == raw["robots"]["count"]
     assert set(best.robots.attach_angles_deg) <= set(np.arange(0, 360, 30.0))
-    from craterhaul.mission import run_mission
+    from craterhaul.app.mission import run_mission
 
     result = run_mission(best)
     assert result.summary["sim_time_s"] > 0

@@ -8,8 +8,9 @@ import time
 import numpy as np
 import pytest
 
-from craterhaul.cli import main
+from craterhaul.app.cli import main
 from craterhaul.errors import UserError
+from craterhaul.terrain import Terrain, tilted_plane
 from ground.planner import (
     PAPER_ALGORITHM,
     PayloadModel,
@@ -20,7 +21,6 @@ from ground.planner import (
     payload_offset,
     plan_team,
 )
-from sim_hil.terrain import Terrain, tilted_plane
 
 PROFILE = "mission_profiles/crater_wall_traverse.toml"
 REACH, ANGLES = 2.0, [60.0, 90.0, 120.0]

@@ -15,7 +15,7 @@ import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
-from craterhaul.cli import main
+from craterhaul.app.cli import main
 from craterhaul.messages import PlantTruth, encode
 from ground.recorder import FRAME_TRANSFORM_SCHEMA, SCENE_UPDATE_SCHEMA, Recorder, SceneGeometry
 from ground.review import review_log
@@ -23,7 +23,7 @@ from ground.review_export import flatten
 from ground.review_synthetic import DT_S, write_log
 
 ROOT = Path(__file__).resolve().parents[1]
-PYTHON = [sys.executable, "-m", "craterhaul.cli"]
+PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 
 
 @pytest.fixture(scope="module")
@@ -488,7 +488,7 @@ def test_a_broken_invariant_exits_1(tmp_path, capsys):
 def test_plot_decimation_keeps_a_one_sample_spike():
     import numpy as np
 
-    from ground.review_plots import envelope
+    from craterhaul.app.review_plots import envelope
 
     times = np.arange(100_001, dtype=float)
     values = np.zeros_like(times)
@@ -501,7 +501,7 @@ def test_plot_decimation_keeps_a_one_sample_spike():
 @pytest.fixture(scope="module")
 def plan_log(tmp_path_factory) -> Path:
     """A short SIL run on the crater profile with plan upload: real COMMAND_LONGs (RUN_PLAN) and ACKs."""
-    from fsw.mavlink.codec import write_signing_key
+    from craterhaul.mavlink.codec import write_signing_key
 
     directory = tmp_path_factory.mktemp("plan")
     write_signing_key(directory / "mission.key")
@@ -659,7 +659,7 @@ def test_the_grip_timeline_legend_covers_neither_the_title_nor_the_bars(tmp_path
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from ground.review_plots import grip_timeline_figure
+    from craterhaul.app.review_plots import grip_timeline_figure
 
     write_log(tmp_path / "log.mcap", 300)
     review = review_log(tmp_path / "log.mcap")

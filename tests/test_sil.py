@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from craterhaul.commands.sil import explicit_mesh, free_port, free_ports
+from craterhaul.app.commands.sil import explicit_mesh, free_port, free_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ROOT / "mission_profiles"
-PYTHON = [sys.executable, "-m", "craterhaul.cli"]
+PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 
 pytestmark = pytest.mark.slow
 
@@ -76,7 +76,7 @@ def test_sil_climb_matches_the_in_process_run(tmp_path):
 
 def test_with_a_command_delay_the_sil_reproduces_the_in_process_run_exactly(tmp_path):
     """Two frames in flight in the SIL, one delay line in process: the same world, to the bit."""
-    from craterhaul.mission import run_mission
+    from craterhaul.app.mission import run_mission
     from craterhaul.profile import load_profile
 
     profile = _short_profile(tmp_path, time_limit_s="12.0", command_delay_frames="1")
@@ -357,7 +357,7 @@ def test_a_process_that_stops_on_bad_input_ends_the_sil_at_once_naming_it(tmp_pa
     import argparse
     import socket
 
-    from craterhaul.commands import sil
+    from craterhaul.app.commands import sil
     from craterhaul.errors import UserError
 
     taken = socket.socket()
@@ -392,7 +392,7 @@ def test_a_port_whose_last_connections_linger_in_time_wait_is_free_to_run_on_aga
     """Rerunning `sil --port P` straight after a run: Zenoh can listen there, so the check must agree."""
     import socket
 
-    from craterhaul.commands.sil import _check_port_free
+    from craterhaul.app.commands.sil import _check_port_free
 
     with socket.socket() as listener:
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener does

@@ -9,7 +9,7 @@ import pytest
 
 from craterhaul.errors import UserError
 from craterhaul.profile import load_profile
-from sim_hil.terrain import (
+from craterhaul.terrain import (
     CraterParameters,
     Terrain,
     crater_height,

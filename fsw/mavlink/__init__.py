@@ -1,1 +1,1 @@
-"""Transport-free MAVLink 2 layer: dialect, codec with signing, robot endpoint and ground helper (issue 5)."""
+"""The robot side of MAVLink: its endpoint and its parameter table."""

@@ -22,8 +22,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from fsw.mavlink.codec import MavlinkCodec
-from fsw.mavlink.interfaces import (
+from craterhaul.mavlink.codec import MavlinkCodec
+from craterhaul.mavlink.interfaces import (
     DEFAULT_TELEMETRY_RATES_HZ,
     MISSION_FRAME_LOCAL_NED,
     Command,

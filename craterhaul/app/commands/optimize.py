@@ -60,13 +60,13 @@ def _bits(genotype: np.ndarray) -> str:
 
 def run(args: argparse.Namespace) -> int:
     profile = _overridden(load_profile(args.profile), args)  # every check before anything runs
-    from ground.optimizer import check_node_angle
+    from craterhaul.app.optimizer import check_node_angle
 
     check_node_angle(profile)
     out = prepare_output_directory(args.out)
 
-    from ground.config_fitness import genotype_angles
-    from ground.optimizer import configuration_profile, optimize_configuration, score_fields
+    from craterhaul.app.config_fitness import genotype_angles
+    from craterhaul.app.optimizer import configuration_profile, optimize_configuration, score_fields
 
     if not args.quiet:
         print(f"{'gen':>4} {'evals':>6} {'best':>7} {'mean':>7} {'front':>6} {'elapsed':>9}", file=sys.stderr)
@@ -134,7 +134,7 @@ def plot_fitness(result, profile: Profile, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sim_hil.statics import node_positions_body
+    from craterhaul.statics import node_positions_body
 
     figure, axes = plt.subplots(figsize=(8, 5))
     for record in result.history:

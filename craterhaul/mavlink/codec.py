@@ -34,7 +34,7 @@ from typing import Any
 
 from fastcrc import crc16
 
-from fsw.mavlink.dialect import load_dialect
+from craterhaul.mavlink.dialect import load_dialect
 
 mcrf4xx = crc16.mcrf4xx
 

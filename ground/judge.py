@@ -1,6 +1,6 @@
 """The mission's judge: when a mission is over, whether it succeeded, and the summary it leaves.
 
-One definition for both drivers: `craterhaul.mission.run_mission` in one process and the SIL ground
+One definition for both drivers: `craterhaul.app.mission.run_mission` in one process and the SIL ground
 station, which imports it without the flight software or the plant (and so without their start-up
 cost).
 """

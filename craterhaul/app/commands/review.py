@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
                                          "file": file, "channels": review.channels()})
         written = ["review.json"]
         if not args.no_plots:
-            from ground.review_plots import plot_review
+            from craterhaul.app.review_plots import plot_review
 
             title = (review.mission_summary or {}).get("profile") or log.stem
             written += plot_review(review, out, str(title))

@@ -2,11 +2,11 @@
 
 A configuration is a genotype of m = 360 / alpha bits, bit j set when a robot is tethered to rim
 node j (at angle j * alpha from the payload's x axis; robot order = node order). Its climb runs on
-the plant's own step function (`sim_hil.model.build_step_function`, eq. 1-4 and 8, compiled) beside
+the plant's own step function (`craterhaul.model.build_step_function`, eq. 1-4 and 8, compiled) beside
 other configurations of the population, with a simplified version of the flight software's gait:
 
 * one robot hops at a time, in node order, round after round; in round k every robot lands at its
-  formation slot for waypoint R_k (`fsw.gait.Gait` waypoints, `sim_hil.statics.formation_slots`);
+  formation slot for waypoint R_k (`fsw.gait.Gait` waypoints, `craterhaul.statics.formation_slots`);
 * a hop is the closed-form rest-to-rest minimum-effort path (in-plane acceleration linear in time,
   the cubic blend that minimises the integral of |a|^2) plus a quartic lift to `hop.clearance_m`,
   flown with feed-forward thrust m a - m f_g - f_t (the eq. 2 tether force along the planned path
@@ -45,12 +45,12 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from craterhaul.model import CONSTANT_NAMES, InputLayout, PhysicalConstants, StateLayout, build_step_function
+from craterhaul.native import shared_library
 from craterhaul.profile import Profile
+from craterhaul.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from fsw.gait import Gait
-from sim_hil.compiled import shared_library
-from sim_hil.model import CONSTANT_NAMES, InputLayout, PhysicalConstants, StateLayout, build_step_function
-from sim_hil.statics import equilibrium_stretches, formation_slots, node_positions_body, rest_penetration
 
 # Robot counts teams are padded up to, and the systems per batch: every count is one compiled shape.
 ROBOT_BUCKETS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 20, 24, 32, 48, 64)
@@ -404,7 +404,7 @@ def _climb_name(robots: int, batch: int, substeps: int, calls_per_frame: int, fr
 @lru_cache(maxsize=64)
 def climb_library(robots: int, batch: int, dt: float, substeps: int, calls_per_frame: int, frames: int
                   ) -> str | None:
-    """The shared object of `climb_expression` (built once per machine, see `sim_hil.compiled`), or None."""
+    """The shared object of `climb_expression` (built once per machine, see `craterhaul.native`), or None."""
     function = climb_expression(robots, batch, dt, substeps, calls_per_frame, frames)
 
     def write(path) -> None:

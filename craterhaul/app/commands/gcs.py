@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from craterhaul.commands._bus_args import add_bus_arguments, bus_config
+from craterhaul.app.commands._bus_args import add_bus_arguments, bus_config
 from craterhaul.errors import UserError
 from craterhaul.output import table
 
@@ -127,7 +127,7 @@ def read_points(path: str) -> list[tuple[float, float]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fsw.mavlink.codec import SigningKeyError, load_signing_key, write_signing_key
+    from craterhaul.mavlink.codec import SigningKeyError, load_signing_key, write_signing_key
 
     if args.action == "keygen":
         try:
@@ -222,7 +222,7 @@ def _watch(link, count: int, args, headers) -> int:
 
 
 def _command(link, targets: list[int], count: int, command_id: int, params, args) -> int:
-    from fsw.mavlink.interfaces import Command, Result
+    from craterhaul.mavlink.interfaces import Command, Result
     from ground.gcs import command_name, result_name
 
     name = command_name(command_id)
@@ -292,8 +292,8 @@ def _params(link, targets: list[int], args) -> int:
 
 
 def _mission(link, targets: list[int], landings: list[tuple[float, float]], args) -> int:
-    from fsw.mavlink.ground_client import UploadState
-    from fsw.mavlink.interfaces import HopPoint
+    from craterhaul.mavlink.interfaces import HopPoint
+    from ground.ground_client import UploadState
 
     points = [HopPoint(x, y) for x, y in landings]
     # A hand-made mission is this robot's alone: its hops are the team's first len(points) hops.

@@ -30,9 +30,9 @@ def run(args: argparse.Namespace) -> int:
     if (note := plant_terrain_note(profile)) is not None:
         print(note, file=sys.stderr, flush=True)
 
-    from craterhaul.mission import run_mission
-    from craterhaul.plots import plot_robot_heights, plot_snapshots
-    from sim_hil.statics import node_positions_body
+    from craterhaul.app.mission import run_mission
+    from craterhaul.app.plots import plot_robot_heights, plot_snapshots
+    from craterhaul.statics import node_positions_body
 
     def progress(sim_time: float, hops: int, payload) -> None:
         if not args.quiet:

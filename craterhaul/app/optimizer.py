@@ -1,6 +1,6 @@
 """Configuration design by NSGA-II (paper section VII, eq. 10 and 11), with pymoo.
 
-The genotype is the paper's m = 360 / alpha bits (see `ground.config_fitness`). pymoo minimises, so
+The genotype is the paper's m = 360 / alpha bits (see `craterhaul.app.config_fitness`). pymoo minimises, so
 the objectives it sees are F = [-f1, f2, f3]; the constraints (pymoo's G <= 0, handled by NSGA-II's
 constrained domination) are
   g1 tether-crossing pair seconds (eq. 10's l_i cap l_j = empty),
@@ -30,8 +30,8 @@ from pymoo.operators.mutation.bitflip import BitflipMutation
 from pymoo.operators.sampling.rnd import BinaryRandomSampling
 from pymoo.optimize import minimize
 
+from craterhaul.app.config_fitness import ClimbScores, ConfigurationFitness, genotype_angles, node_count
 from craterhaul.profile import Profile, ProfileError
-from ground.config_fitness import ClimbScores, ConfigurationFitness, genotype_angles, node_count
 
 
 def check_node_angle(profile: Profile) -> int:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from craterhaul.commands._bus_args import add_bus_arguments, bus_config, check_mavlink_out
+from craterhaul.app.commands._bus_args import add_bus_arguments, bus_config, check_mavlink_out
 from craterhaul.output import prepare_output_directory
 from craterhaul.profile import load_profile
 

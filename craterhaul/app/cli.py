@@ -1,6 +1,6 @@
 """The one command line, `craterhaul SUBCOMMAND ...`.
 
-Each subcommand lives in `craterhaul.commands.<name>` with `add_arguments(parser)` and
+Each subcommand lives in `craterhaul.app.commands.<name>` with `add_arguments(parser)` and
 `run(args) -> int`; modules are imported only when their command runs, so a broken optional
 part never stops the others.
 """
@@ -30,7 +30,7 @@ SUBCOMMANDS: dict[str, str] = {
 
 
 def _load(name: str):
-    return importlib.import_module(f"craterhaul.commands.{name}")
+    return importlib.import_module(f"craterhaul.app.commands.{name}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.judge import MissionJudge, summarise
 from craterhaul.messages import RobotStatus
 from craterhaul.profile import Profile
+from craterhaul.statics import initial_robot_positions
 from fsw.flight_software import RobotFlightSoftware
+from ground.judge import MissionJudge, summarise
 from sim_hil.lockstep import CommandDelayLine
 from sim_hil.plant import Plant
-from sim_hil.statics import initial_robot_positions
 
 
 @dataclass

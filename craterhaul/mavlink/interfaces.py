@@ -1,6 +1,6 @@
 """What the robot's executive and the MAVLink endpoint exchange: plain data, no pymavlink import.
 
-The enums mirror the dialect (fsw/mavlink/craterhaul.xml) and MAVLink common; tests check they agree.
+The enums mirror the dialect (craterhaul/mavlink/craterhaul.xml) and MAVLink common; tests check they agree.
 
 Frames: the slope frame has x across the slope, y up the slope and z out of the surface (right-handed, as
 in the paper's inclined-plane frame). MAVLink's local frame is NED; the mapping used everywhere on the

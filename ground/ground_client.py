@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
-from fsw.mavlink.codec import MavlinkCodec
-from fsw.mavlink.interfaces import MISSION_FRAME_LOCAL_NED, Command, HopPoint, Result, hop_to_wire
+from craterhaul.mavlink.codec import MavlinkCodec
+from craterhaul.mavlink.interfaces import MISSION_FRAME_LOCAL_NED, Command, HopPoint, Result, hop_to_wire
 
 MAX_CONFIRMATION = 255
 

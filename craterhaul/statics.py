@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_hil.model import PhysicalConstants
+from craterhaul.model import PhysicalConstants
 
 
 def node_positions_body(attach_angles_deg: list[float] | np.ndarray, radius: float) -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from craterhaul.commands._bus_args import add_bus_arguments, bus_config
+from craterhaul.app.commands._bus_args import add_bus_arguments, bus_config
 from craterhaul.profile import load_profile
 
 

@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from craterhaul.commands._bus_args import check_mavlink_out
+from craterhaul.app.commands._bus_args import check_mavlink_out
 from craterhaul.errors import UserError
 from craterhaul.output import prepare_output_directory, write_json
 from craterhaul.profile import load_profile, plant_terrain_note
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if args.mavlink_out:
         check_mavlink_out(args.mavlink_out)
     if profile.mavlink.key_file:  # every process would fail on it, after all of them had started
-        from fsw.mavlink.codec import SigningKeyError, signing_key_for
+        from craterhaul.mavlink.codec import SigningKeyError, signing_key_for
 
         try:
             signing_key_for(profile)
@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"craterhaul sil: bus tcp/127.0.0.1:{port}, mission key {mission_key} ({out / 'bus.json'}; "
           f"join with: craterhaul gcs --from {out} status)", file=sys.stderr, flush=True)
     common = ["--port", str(port), "--mission-key", mission_key]
-    python = [sys.executable, "-m", "craterhaul.cli"]
+    python = [sys.executable, "-m", "craterhaul.app.cli"]
     children: dict[str, subprocess.Popen] = {}
     log_files = []
 

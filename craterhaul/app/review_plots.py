@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from craterhaul.app.plots import plot_robot_heights, robot_colour  # noqa: E402
 from craterhaul.output import save_figure  # noqa: E402
-from craterhaul.plots import plot_robot_heights, robot_colour  # noqa: E402
 from ground.review import FIGURES, LogReview  # noqa: E402
 
 GRIP_COLOURS = {"ENGAGED": "tab:green", "SLIPPING": "tab:red", "RELEASED": "0.85"}
