@@ -7,11 +7,17 @@ OUT ?= out/run
 
 .PHONY: run simulate test bench
 
+# First use only: say what the minute or two of set-up is waiting for, instead of sitting silent.
 $(STAMP): pyproject.toml
-	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	@echo "craterhaul set-up (first run only): [1/3] creating $(VENV) with $(PYTHON)"
+	@test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	@echo "craterhaul set-up: [2/3] upgrading pip"
+	@$(VENV)/bin/python -m pip install --quiet --upgrade pip
+	@echo "craterhaul set-up: [3/3] installing craterhaul and its dependencies (numpy, scipy, casadi, eclipse-zenoh,"
+	@echo "    pymavlink, ompl, pymoo, mcap, matplotlib, ...): about 1-2 minutes on a fresh machine"
+	@$(VENV)/bin/python -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+	@echo "craterhaul set-up: done"
 
 run: $(STAMP)
 	$(VENV)/bin/craterhaul sil $(PROFILE) --out $(OUT)

@@ -63,6 +63,11 @@ def _compiler() -> str | None:
     return compiler
 
 
+def _notice(text: str) -> None:
+    # A build takes seconds to a minute: say what the wait is for, on stderr so tables on stdout stay clean.
+    print(f"craterhaul: {text}", file=sys.stderr, flush=True)
+
+
 def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path | None:
     """The cached shared object built from the C that `write_source(path)` writes, or None (no compiler).
 
@@ -81,8 +86,13 @@ def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path |
         if library.exists():
             return library
         with open(cache_directory() / f"{name}_{digest}.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                _notice(f"waiting for another process to finish building {name} to native code")
+                fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
             if not library.exists():
+                _notice(f"building {name} to native code (first use only; cached in {cache_directory()})")
                 partial = library.with_suffix(f".{os.getpid()}.tmp")
                 with _running_lock:
                     process = subprocess.Popen([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial),
