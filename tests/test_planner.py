@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
 
+import ground.planner as planner_module
 from craterhaul.app.cli import main
 from craterhaul.errors import UserError
 from craterhaul.terrain import Terrain, tilted_plane
@@ -114,22 +114,35 @@ def test_other_planner_by_name(terrain) -> None:
         plan_team(terrain, START, GOAL, PlannerSettings(algorithm="NoSuchPlanner"), PAYLOAD)
 
 
-def test_cut_off_goal_fails_at_once() -> None:
+@pytest.fixture
+def searches(monkeypatch) -> list[int]:
+    """Counts the OMPL searches a plan_team call runs: "fails at once" means before any search, which a
+    count shows on a busy machine where a stopwatch would not."""
+    calls: list[int] = []
+    solve = planner_module._solve_ompl
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(planner_module, "_solve_ompl", counted)
+    return calls
+
+
+def test_cut_off_goal_fails_at_once(searches) -> None:
     closed = walled_slope(gap=(20.0, 20.0))
-    began = time.perf_counter()
     with pytest.raises(PlanningFailed, match="unreachable"):
         plan_team(closed, START, GOAL, PlannerSettings(time_limit_s=5.0), PAYLOAD)
-    assert time.perf_counter() - began < 1.0
+    assert searches == []
 
 
-def test_passage_too_narrow_for_the_payload_fails_at_once() -> None:
+def test_passage_too_narrow_for_the_payload_fails_at_once(searches) -> None:
     # Single robots fit through the gap (1.6 m less 0.5 m of step hazard on each side), so every
     # robot's map is connected, but the hanging payload's is not.
     narrow = walled_slope(gap=(8.2, 9.8))
-    began = time.perf_counter()
     with pytest.raises(PlanningFailed, match="unreachable for the payload") as caught:
         plan_team(narrow, START, GOAL, PlannerSettings(time_limit_s=5.0), PAYLOAD, (4.0, 1.5))
-    assert time.perf_counter() - began < 1.0
+    assert searches == []
     assert "\n" not in str(caught.value)
 
 
@@ -143,15 +156,16 @@ def test_lazy_payload_check_replans_until_the_payload_is_clear(terrain) -> None:
     assert plan.attempts >= len(plan.blocked_regions) + 1
 
 
-def test_payload_that_cannot_follow_is_reported_plainly() -> None:
+def test_payload_that_cannot_follow_is_reported_plainly(searches) -> None:
     # Robots fit through the gap one by one; the 2 m payload does not. Lazily, that shows only
     # after a team path exists; the bounded re-plans then give up with one line.
     narrow = walled_slope(gap=(8.2, 9.8))
     settings = PlannerSettings(payload_proxy=False, payload_retries=2, time_limit_s=3.0, max_separation_m=3.0)
-    began = time.perf_counter()
     with pytest.raises(PlanningFailed) as caught:
         plan_team(narrow, START, GOAL, settings, PAYLOAD, (4.0, 1.5))
-    assert time.perf_counter() - began < 4.0
+    # Bounded, not a loop: each collision blocks one region, each failed search unblocks one, so at most
+    # retries + 1 collisions, as many unblocks, and the first search.
+    assert 1 <= len(searches) <= 2 * (settings.payload_retries + 1) + 1
     assert "payload" in str(caught.value) or "no path" in str(caught.value)
     assert "\n" not in str(caught.value)
 
