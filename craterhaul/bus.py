@@ -4,7 +4,8 @@ One `Bus` (one Zenoh session) per OS process. The plant listens on a known port;
 listens on an OS-chosen loopback port and connects to the plant, and Zenoh's gossip then links every
 pair directly (a connect-only peer is reachable through nobody: peers do not route for each other).
 
-Message contents live in `craterhaul.messages`; this module moves bytes.
+Message contents live in `craterhaul.messages`, the table of topics in `craterhaul.topics`; this module
+moves bytes.
 See docs/bus.md for the choices and the measurements behind them.
 """
 
@@ -26,10 +27,23 @@ import zenoh
 
 from craterhaul.errors import UserError
 from craterhaul.messages import Control, MessageError, decode  # the one message the bus itself reads
+from craterhaul.topics import (
+    ALIVE,
+    COMMAND,
+    CONTROL,
+    LOCKSTEP_LOG,
+    MAVLINK_DOWN,
+    MAVLINK_UP,
+    ROOT,
+    SENSOR,
+    TOPICS,
+    TRUTH,
+    Topic,
+    TopicIndex,
+)
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 7447
-ROOT = "craterhaul"
 
 # A local-only sample with this attachment wakes a blocked receive; real traffic never carries it.
 _WAKE = b"\x00craterhaul-wake"
@@ -47,61 +61,49 @@ def _check_name(what: str, value: str, allow_slash: bool = False) -> str:
 
 
 class Topics:
-    """Every key expression of one mission, defined once. `robot="*"` gives the wildcard over robots."""
+    """Every key expression of one mission, built from the table in `craterhaul.topics` (which says what
+    each carries and who publishes it). `robot="*"` gives the wildcard over robots."""
 
     def __init__(self, mission: str) -> None:
         self.mission = _check_name("mission", mission)
         self.root = f"{ROOT}/{mission}"
+        self.index = TopicIndex(self.root)  # key -> topic, for the readers that take several topics
+
+    def key(self, topic: Topic, chunk: int | str = "*") -> str:
+        """The full key of `topic`, with `chunk` for its robot (or role)."""
+        return f"{self.root}/{topic.below_root(chunk)}"
 
     def sensor(self, robot: int | str) -> str:
-        """Plant -> robot: the robot's SensorFrame for a frame (lockstep)."""
-        return f"{self.root}/sensor/{robot}"
+        return self.key(SENSOR, robot)
 
     def command(self, robot: int | str) -> str:
-        """Robot -> plant: the robot's ActuatorCommand answering a frame (lockstep)."""
-        return f"{self.root}/command/{robot}"
+        return self.key(COMMAND, robot)
 
     def answer_robots(self, team: int) -> dict[str, int]:
         """Each robot's answer key (`command`) -> that robot, for a team of `team`."""
         return {self.command(robot): robot for robot in range(team)}
 
-    def status(self, robot: int | str) -> str:
-        """Robot -> peers and ground: RobotStatus each tick."""
-        return f"{self.root}/status/{robot}"
-
     def truth(self) -> str:
-        """Plant -> recorder: PlantTruth, never read by robots."""
-        return f"{self.root}/truth"
+        return self.key(TRUTH)
 
     def mavlink_up(self, robot: int | str) -> str:
-        """Ground -> robot: MAVLink frames."""
-        return f"{self.root}/mavlink/up/{robot}"
+        return self.key(MAVLINK_UP, robot)
 
     def mavlink_down(self, robot: int | str) -> str:
-        """Robot -> ground: MAVLink frames."""
-        return f"{self.root}/mavlink/down/{robot}"
-
-    def goal(self) -> str:
-        return f"{self.root}/goal"
+        return self.key(MAVLINK_DOWN, robot)
 
     def control(self) -> str:
-        """Mission start/stop."""
-        return f"{self.root}/control"
-
-    def event(self) -> str:
-        return f"{self.root}/event"
+        return self.key(CONTROL)
 
     def alive(self, role: str) -> str:
         """Liveliness token of one process (role like 'plant', 'robot/0', 'ground')."""
-        return f"{self.root}/alive/{_check_name('role', role, allow_slash=True)}"
+        return self.key(ALIVE, _check_name("role", role, allow_slash=True))
 
     def alive_all(self) -> str:
         return f"{self.root}/alive/**"
 
     def lockstep_log(self) -> str:
-        """Plant -> recorder: the lockstep's own traffic (`lockstep_keys`) in batches, as the plant sent and
-        received it (`messages.pack_records`)."""
-        return f"{self.root}/log/lockstep"
+        return self.key(LOCKSTEP_LOG)
 
     def everything(self) -> str:
         """Every data key of the mission (a monitor's wildcard)."""
@@ -109,14 +111,12 @@ class Topics:
 
     def lockstep_keys(self) -> list[str]:
         """The per-frame traffic the recorder takes from the plant's lockstep log, not from the bus."""
-        return [self.sensor("*"), self.command("*"), self.truth()]
+        return [self.key(topic) for topic in TOPICS if topic.in_lockstep_log]
 
     def recorded(self) -> list[str]:
-        """What the recorder subscribes to: every data key but `lockstep_keys`, whose messages reach it in
-        the lockstep log: otherwise each frame's four lockstep puts reach two processes each, and the
-        recorder wakes for every one of them."""
-        return [f"{self.root}/mavlink/**", self.status("*"), self.goal(), self.control(), self.event(),
-                self.lockstep_log()]
+        """What the recorder subscribes to: every data topic but `lockstep_keys`, whose messages reach it
+        in the lockstep log."""
+        return [self.key(topic) for topic in TOPICS if topic.data and not topic.in_lockstep_log]
 
     def role_of(self, alive_key: str) -> str | None:
         """The role named by a liveliness key, or None if the key is not one of this mission's."""

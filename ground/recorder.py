@@ -1,9 +1,11 @@
 """MCAP recording of everything on the bus, with a JSON schema for every channel.
 
-Channels are named by the bus key below the mission (`sensor/0`, `command/1`, `truth`, ...); MAVLink
-frames are decoded and recorded per message type (`mavlink/down/0/HEARTBEAT`), each with the schema
-of its fields. Chunks are small and the file is flushed every second, so a killed run leaves a file
-readable (by the non-seeking reader) up to its last second or so; a clean stop writes the index.
+Channels are named by the bus key below the mission (`sensor/0`, `command/1`, `truth`, ...), and the
+table of topics (`craterhaul.topics`) says what each carries: a message's channel has that dataclass's
+schema; MAVLink frames are decoded and recorded per message type (`mavlink/down/0/HEARTBEAT`), each with
+the schema of its fields; anything else is recorded raw. Chunks are small and the file is flushed every
+second, so a killed run leaves a file readable (by the non-seeking reader) up to its last second or so; a
+clean stop writes the index.
 
 The plant's truth is also drawn for Foxglove (~10 Hz of sim time, to keep files small): a
 `foxglove.SceneUpdate` on `foxglove/scene` (slope, payload, robots, tethers, in frame `slope`) and
@@ -25,13 +27,12 @@ from typing import Any
 import orjson
 from mcap.writer import CompressionType, Writer
 
-from craterhaul.messages import Control, PlantTruth, RobotInput, RobotOutput, json_schema
+from craterhaul.messages import json_schema
+from craterhaul.topics import MAVLINK_FRAMES, TRUTH, TopicIndex
 
 CHUNK_BYTES = 64 * 1024
 FLUSH_EVERY_S = 1.0
-
-# Which message class each bus key carries (by its first segment below the mission).
-KEY_CLASSES = {"sensor": RobotInput, "command": RobotOutput, "truth": PlantTruth, "control": Control}
+_MAX_ROUTES = 4096  # keys are few (a handful per robot); a flood of strange ones is not kept
 
 _MAVLINK_TYPES = {"char": {"type": "string"}, "float": {"type": "number"}, "double": {"type": "number"}}
 
@@ -232,6 +233,27 @@ def foxglove_transforms(truth: dict[str, Any], geometry: SceneGeometry, time_ns:
     ]
 
 
+@dataclass(frozen=True)
+class _Route:
+    """How one bus key is recorded, worked out from the table of topics the first time the key comes."""
+
+    channel: str  # the MCAP channel: the key below the mission
+    schema_name: str  # "raw" for a key that carries no message of craterhaul.messages
+    schema: dict
+    mavlink: bool = False  # frames, decoded and recorded per message type
+    truth: bool = False  # also drawn for Foxglove
+
+
+def _route(topics: TopicIndex, key: str) -> _Route:
+    topic = topics.topic_of(key)
+    channel = key[len(topics.prefix):] if key.startswith(topics.prefix) else key
+    if topic is None or (isinstance(topic.carries, str) and topic.carries != MAVLINK_FRAMES):
+        return _Route(channel, "raw", {"type": "object"})
+    if topic.carries == MAVLINK_FRAMES:
+        return _Route(channel, "", {}, mavlink=True)
+    return _Route(channel, topic.carries_name, json_schema(topic.carries), truth=topic is TRUTH)
+
+
 class Recorder:
     """Thread-safe MCAP writer: `record(key, payload)` from any Zenoh callback thread."""
 
@@ -245,7 +267,8 @@ class Recorder:
         self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="craterhaul")
-        self._prefix = mission_root + "/"
+        self._topics = TopicIndex(mission_root)
+        self._routes: dict[str, _Route] = {}  # bus key -> how it is recorded, built once per key
         self._codec = mavlink_codec
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -279,20 +302,22 @@ class Recorder:
         """Record one bus sample (its key expression and payload). For a truth whose sim time the
         caller already decoded, `sim_time_s` spares parsing it again when no scene is due."""
         log_time_ns = time.time_ns() if log_time_ns is None else log_time_ns
-        topic = key[len(self._prefix):] if key.startswith(self._prefix) else key
-        head = topic.split("/", 1)[0]
+        route = self._routes.get(key)
         with self._lock:
             if self.closed:
                 return
-            if head == "mavlink":
-                self._record_mavlink(topic, payload, log_time_ns)
-            elif head in KEY_CLASSES:
-                cls = KEY_CLASSES[head]
-                self._write(topic, cls.__name__, json_schema(cls), payload, log_time_ns)
-                if head == "truth" and (sim_time_s is None or self._scene_due(sim_time_s)):
+            if route is None:
+                route = _route(self._topics, key)
+                if len(self._routes) < _MAX_ROUTES:
+                    self._routes[key] = route
+            if route.mavlink:
+                self._record_mavlink(route.channel, payload, log_time_ns)
+            elif route.schema_name != "raw":
+                self._write(route.channel, route.schema_name, route.schema, payload, log_time_ns)
+                if route.truth and (sim_time_s is None or self._scene_due(sim_time_s)):
                     self._record_scene(payload, log_time_ns)
             else:
-                self._write(topic, "raw", {"type": "object"}, payload if payload[:1] in b"{[" else
+                self._write(route.channel, "raw", route.schema, payload if payload[:1] in b"{[" else
                             json.dumps({"hex": payload.hex()}).encode(), log_time_ns)
             self._maybe_flush()
 

@@ -98,15 +98,11 @@ def test_topics_are_the_documented_keys() -> None:
     topics = Topics("m1")
     assert topics.sensor(2) == "craterhaul/m1/sensor/2"
     assert topics.command("*") == "craterhaul/m1/command/*"
-    assert topics.status(0) == "craterhaul/m1/status/0"
     assert topics.truth() == "craterhaul/m1/truth"
     assert topics.mavlink_up(1) == "craterhaul/m1/mavlink/up/1"
     assert topics.mavlink_down(1) == "craterhaul/m1/mavlink/down/1"
-    assert (topics.goal(), topics.control(), topics.event()) == (
-        "craterhaul/m1/goal",
-        "craterhaul/m1/control",
-        "craterhaul/m1/event",
-    )
+    assert topics.control() == "craterhaul/m1/control"
+    assert topics.lockstep_log() == "craterhaul/m1/log/lockstep"
     assert topics.alive(robot_role(3)) == "craterhaul/m1/alive/robot/3"
     assert topics.role_of("craterhaul/m1/alive/robot/3") == "robot/3"
     assert topics.role_of("craterhaul/other/alive/plant") is None
@@ -116,20 +112,69 @@ def test_topics_are_the_documented_keys() -> None:
         topics.alive("robot/*")
 
 
+def test_every_topic_of_the_table_has_its_method_and_is_found_by_its_key() -> None:
+    from craterhaul.topics import ALIVE, COMMAND, TOPICS, TRUTH
+
+    topics = Topics("m1")
+    for topic in TOPICS:
+        method, chunk = getattr(topics, topic.name), "robot/3" if topic is ALIVE else 3
+        key = method(chunk) if "<" in topic.pattern else method()
+        assert key == f"craterhaul/m1/{topic.below_root(chunk)}" == topics.key(topic, chunk)
+        assert topics.index.topic_of(key) is (topic if topic is not ALIVE else None)  # liveliness is no data
+    assert topics.index.topic_of("craterhaul/m1/command/x") is COMMAND  # an answer key all the same
+    assert topics.index.topic_of("craterhaul/m2/truth") is None  # another mission's
+    assert topics.index.topic_of("craterhaul/m1/truth/0") is None
+    assert topics.index.topic_of(topics.truth()) is TRUTH  # and again, from what it kept
+    # Nothing declared that no process publishes (status, goal and event were, and went).
+    assert {topic.name for topic in TOPICS} == {"sensor", "command", "truth", "lockstep_log", "mavlink_up",
+                                                 "mavlink_down", "control", "alive"}
+    assert {topic.publisher for topic in TOPICS} == {"plant", "robot", "ground", "every process"}
+
+
+def test_the_documented_table_of_topics_is_the_one_in_the_code() -> None:
+    from craterhaul.topics import markdown_table
+
+    document = (REPO / "docs" / "bus.md").read_text()
+    assert markdown_table() in document, "docs/bus.md: paste the output of python -m craterhaul.topics"
+
+
 def test_the_recorder_hears_every_data_key_once_and_the_lockstep_through_the_plants_log() -> None:
     import zenoh
 
+    from craterhaul.topics import TOPICS
+
     topics = Topics("m1")
-    data_keys = [topics.sensor(0), topics.command(1), topics.status(2), topics.truth(), topics.mavlink_up(0),
-                 topics.mavlink_down(1), topics.goal(), topics.control(), topics.event(), topics.lockstep_log()]
 
     def heard(key: str, expressions: list[str]) -> int:
         return sum(zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(e)) for e in expressions)
 
-    for key in data_keys:
+    for topic in TOPICS:
+        key = topics.key(topic, 2)
         in_log = heard(key, topics.lockstep_keys())
-        assert in_log + heard(key, topics.recorded()) == 1, key
-    assert heard(topics.alive("plant"), topics.recorded()) == 0  # presence is liveliness, not data
+        assert in_log == topic.in_lockstep_log, key
+        assert in_log + heard(key, topics.recorded()) == topic.data, key  # presence is liveliness, not data
+
+
+def test_the_recorder_names_and_types_each_channel_by_the_table(tmp_path) -> None:
+    from mcap.reader import make_reader
+
+    from craterhaul.messages import Control
+    from ground.recorder import Recorder
+
+    topics = Topics("m1")
+    recorder = Recorder(tmp_path / "r.mcap", topics.root, None, scene_rate_hz=0)
+    recorder.record(topics.sensor(0), b"{}")
+    recorder.record(topics.command(1), b"{}")
+    recorder.record(topics.control(), encode(Control("start")))
+    recorder.record(topics.lockstep_log(), b"\x01")
+    recorder.record(topics.mavlink_down(0), b"\xfd")  # no codec: frames are not recorded
+    recorder.record("craterhaul/m1/somewhere/else", b"[1]")
+    recorder.close()
+    with open(tmp_path / "r.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    schemas = {channel.topic: summary.schemas[channel.schema_id].name for channel in summary.channels.values()}
+    assert schemas == {"sensor/0": "RobotInput", "command/1": "RobotOutput", "control": "Control",
+                       "log/lockstep": "raw", "somewhere/else": "raw"}
 
 
 def test_a_lockstep_log_batch_keeps_each_payload_and_a_torn_one_is_named() -> None:
@@ -183,7 +228,7 @@ def test_config_roles_plant_listens_others_connect() -> None:
 
 def test_recv_times_out_with_none_and_still_receives_afterwards() -> None:
     with open_bus(BusConfig.for_process("plant", free_port(), mission())) as bus:
-        subscription = bus.subscribe(bus.topics.event())
+        subscription = bus.subscribe(bus.topics.control())
         assert subscription.recv(0) is None
         for timeout_s in (0.02, 0.2):
             started = time.monotonic()
@@ -191,7 +236,7 @@ def test_recv_times_out_with_none_and_still_receives_afterwards() -> None:
             elapsed = time.monotonic() - started
             assert timeout_s <= elapsed < timeout_s + 0.1, elapsed
         assert subscription.try_recv() is None  # the wake sample never leaks out
-        bus.put(bus.topics.event(), b"hello")  # local delivery reaches the session's own subscriber
+        bus.put(bus.topics.control(), b"hello")  # local delivery reaches the session's own subscriber
         sample = subscription.recv(2.0)
         assert sample is not None and payload_of(sample) == b"hello"
         bus.request_stop()
@@ -211,7 +256,7 @@ def test_callback_exceptions_are_caught_and_counted() -> None:
 
         recorder = bus.subscribe_callback(bus.topics.everything(), record)
         for index in range(6):
-            bus.put(bus.topics.event(), str(index).encode())
+            bus.put(bus.topics.control(), str(index).encode())
         deadline = time.monotonic() + 2
         while recorder.received < 6 and time.monotonic() < deadline:
             time.sleep(0.01)
