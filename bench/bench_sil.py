@@ -7,15 +7,19 @@ measures the bare floor with the same robot count and frames in flight
 (`bench_lockstep_floor.measure_floor`). Then the same with 12 robots.
 
 Run: .venv/bin/python bench/bench_sil.py [--sim-seconds 60]
+     .venv/bin/python bench/bench_sil.py --robots 3 --delays 0 --baseline /path/to/old/checkout  (before/after)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -26,13 +30,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_lockstep_floor import measure_floor  # noqa: E402
 from machine import machine_description  # noqa: E402
 
-from craterhaul.profile import dump_toml, load_profile, profile_to_dict  # noqa: E402
+from craterhaul.profile import dump_toml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0) -> dict:
-    data = profile_to_dict(load_profile(ROOT / "mission_profiles" / "climb_up_15deg.toml"))
+def cli_of(tree: Path) -> list[str]:
+    """How to start `craterhaul` from a source tree: this one, or an older checkout (the CLI moved)."""
+    module = "craterhaul.app.cli" if (tree / "craterhaul" / "app" / "cli.py").exists() else "craterhaul.cli"
+    return [sys.executable, "-m", module]
+
+
+def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0, tree: Path = ROOT) -> dict:
+    """One `craterhaul sil` run of the tree's own climb_up_15deg profile, changed for the bench."""
+    data = tomllib.loads((tree / "mission_profiles" / "climb_up_15deg.toml").read_text())
     data["simulation"]["fsw_rate_hz"] = 100.0
     data["simulation"]["command_delay_frames"] = delay
     data["mission"]["time_limit_s"] = sim_seconds
@@ -40,11 +51,15 @@ def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0) -> d
     data["robots"]["count"] = robots
     if robots != 3:
         data["robots"]["attach_angles_deg"] = [float(a) for a in np.linspace(40.0, 140.0, robots)]
-    profile = workdir / f"bench_{robots}_{delay}.toml"
+    tag = "ours" if tree == ROOT else "baseline"
+    profile = workdir / f"bench_{robots}_{delay}_{tag}.toml"
     profile.write_text(dump_toml(data))
-    out = workdir / f"out_{robots}_{delay}"
-    subprocess.run([sys.executable, "-m", "craterhaul.app.cli", "sil", str(profile), "--out", str(out), "--quiet"],
-                   capture_output=True, text=True, timeout=1800)
+    out = workdir / f"out_{robots}_{delay}_{tag}"
+    shutil.rmtree(out, ignore_errors=True)
+    # An older tree runs with its own sources first on the path (its children inherit it).
+    env = {**os.environ, "PYTHONPATH": str(tree)} if tree != ROOT else None
+    subprocess.run([*cli_of(tree), "sil", str(profile), "--out", str(out), "--quiet"],
+                   capture_output=True, text=True, timeout=1800, env=env, cwd=tree)
     for line in (out / "logs" / "plant.log").read_text().splitlines():
         if line.startswith("plant-stats "):
             stats = json.loads(line.split(" ", 1)[1])
@@ -53,14 +68,40 @@ def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0) -> d
     raise RuntimeError(f"no plant statistics in {out / 'logs' / 'plant.log'}")
 
 
+def compare(baseline: Path, robots: int, delay: int, sim_seconds: float, pairs: int) -> None:
+    """This tree against `baseline`, alternated in one call (the machine's speed drifts within minutes)."""
+    ours, theirs = [], []
+    with tempfile.TemporaryDirectory() as scratch:
+        for pair in range(pairs):
+            for tree, rates in ((ROOT, ours), (baseline, theirs)) if pair % 2 == 0 else \
+                    ((baseline, theirs), (ROOT, ours)):
+                stats = sil_run(robots, sim_seconds, Path(scratch), delay, tree)
+                clean = not (stats["robots_lost"] or stats["departures"])
+                if clean:
+                    rates.append(stats["frames_per_s"])
+                print(f"pair {pair + 1}: {'ours    ' if tree == ROOT else 'baseline'} {stats['frames_per_s']:,.0f} "
+                      f"frames/s{'' if clean else ' (robots left the team: not counted)'}", flush=True)
+    print(f"{robots} robots, command delay {delay}, {sim_seconds:g} s of sim, {pairs} alternated pairs: "
+          f"ours median {np.median(ours):,.0f} frames/s, baseline ({baseline}) median {np.median(theirs):,.0f}; "
+          f"ratio {np.median(ours) / np.median(theirs):.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sim-seconds", type=float, default=60.0)
     parser.add_argument("--robots", type=int, nargs="*", default=[3, 12])
     parser.add_argument("--delays", type=int, nargs="*", default=[0, 1],
                         help="simulation.command_delay_frames to run (1 keeps two frames in flight)")
+    parser.add_argument("--baseline", type=Path, help="another checkout (e.g. a git worktree of an older commit) "
+                        "to alternate with this tree, for a before/after ratio in one call")
+    parser.add_argument("--pairs", type=int, default=5, help="with --baseline: alternated pairs of runs")
     args = parser.parse_args()
     print(f"machine: {machine_description()}")
+    if args.baseline:
+        for robots in args.robots:
+            for delay in args.delays:
+                compare(args.baseline.resolve(), robots, delay, args.sim_seconds, args.pairs)
+        return
     with tempfile.TemporaryDirectory() as scratch:
         for robots in args.robots:
             rates = {}
