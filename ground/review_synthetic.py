@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,190 @@ def _mavlink(channels: _Channels, direction: str, robot: int, kind: str, fields:
     channels.write(f"mavlink/{direction}/{robot}/{kind}", f"mavlink.{kind}", {"type": "object"}, value, log_time_ns)
 
 
+@dataclass
+class _Options:
+    """What `write_log` was asked to write and to break, by frame."""
+
+    robots: int
+    hop_frames: int
+    release_frames: int
+    overrides: dict[tuple[int, int], dict[str, Any]]
+    double: set[int]
+    no_truth: set[int]
+    no_sensor: set[tuple[int, int]]
+    delayed: set[tuple[int, int]]
+    lag: tuple[int, int] | None
+    command_at: dict[int, list[tuple[int, int, int]]]
+    ack_at: dict[int, list[tuple[int, int, int]]]
+    command_every: int
+    telemetry: bool
+
+
+@dataclass
+class _Frame:
+    """One lockstep frame of the synthetic team: who is released, the grip commands, where everything is."""
+
+    frame: int
+    time_s: float
+    log_ns: int
+    released: list[bool]
+    grips: list[str]
+    positions: list[list[float]]
+    payload: list[float]
+
+
+def _by_frame(rows: Iterable[tuple[int, int, int, int]]) -> dict[int, list[tuple[int, int, int]]]:
+    at: dict[int, list[tuple[int, int, int]]] = {}
+    for frame, *rest in rows:
+        at.setdefault(frame, []).append(tuple(rest))
+    return at
+
+
+class _MissionWriter:
+    """The synthetic team's frames, written channel by channel; the late samples are held here."""
+
+    def __init__(self, channels: _Channels, options: _Options):
+        self.channels, self.options = channels, options
+        self.truth_schema, self.input_schema, self.output_schema = json_schema(PlantTruth), \
+            json_schema(RobotInput), json_schema(RobotOutput)
+        robots = options.robots
+        self.base = [[3.0 + 1.0 * (i - (robots - 1) / 2), 10.0, 0.0] for i in range(robots)]
+        self.hops = [0] * robots
+        self.grip_state = ["ENGAGED"] * robots
+        self.held_back: list[tuple[str, dict, int]] = []
+        self.lagging: deque[tuple[int, tuple[str, dict, int]]] = deque()  # (frame to write it in, record)
+
+    def frame(self, frame: int) -> None:
+        state = self._advance(frame)
+        if frame not in self.options.no_truth:
+            self._truth(state)
+        self._sensors(state)
+        self._answers(state)
+        self._flush_late(state)
+        if self.options.telemetry:
+            self._telemetry(state)
+        self._commands(state)
+
+    def _advance(self, frame: int) -> _Frame:
+        """Robots take turns: released for `release_frames` from phase 5 of their turn, then engage."""
+        options, robots = self.options, self.options.robots
+        time_s = round(frame * DT_S, 6)
+        log_ns = START_NS + int(frame * DT_S * WALL_PER_SIM * 1e9)
+        turn, phase = (frame // options.hop_frames) % robots, frame % options.hop_frames
+        descent = 0.3 * (frame / (options.hop_frames * robots))
+        released = [False] * robots
+        grips = ["keep"] * robots
+        if 5 <= phase < 5 + options.release_frames:
+            released[turn] = True
+            if phase == 5:
+                grips[turn] = "release"
+        if phase == 5 + options.release_frames:
+            grips[turn] = "engage"
+            self.hops[turn] += 1
+        if frame in options.double:
+            released[0] = released[1] = True
+        positions = [[p[0], p[1] - descent - (0.15 if released[i] else 0.0), p[2]] for i, p in enumerate(self.base)]
+        return _Frame(frame, time_s, log_ns, released, grips, positions, [3.0, 8.0 - descent, 0.0])
+
+    def _truth(self, state: _Frame) -> None:
+        robots, released = self.options.robots, state.released
+        self.channels.write("truth", "PlantTruth", self.truth_schema, {
+            "frame": state.frame, "time_s": state.time_s, "robot_positions": state.positions,
+            "robot_velocities": [[0.0, -0.01, 0.0]] * robots, "payload_position": state.payload,
+            "payload_velocity": [0.0, -0.01, 0.0], "payload_phi": 0.01 * (state.frame % 7),
+            "hold": [not r for r in released], "tensions_n": [2.0 + 0.1 * (state.frame % 5)] * robots,
+            "grip_loads_n": [0.0 if r else 3.0 for r in released], "capacities_n": [40.0] * robots}, state.log_ns)
+
+    def _sensors(self, state: _Frame) -> None:
+        for robot in range(self.options.robots):
+            if (state.frame, robot) not in self.options.no_sensor:
+                self.channels.write(f"sensor/{robot}", "RobotInput", self.input_schema, {
+                    "sensors": {"robot": robot, "frame": state.frame, "time_s": state.time_s,
+                                "imu_specific_force": [0.01, 0.41, 1.53], "spine_load_n": 3.0,
+                                "tether_tension_n": 2.0, "tether_direction": [-0.5, -0.86, 0.0], "contact": True,
+                                "beacon_ranges": None, "payload_fix": None},
+                    "peers": []}, state.log_ns + 1000)
+
+    def _answers(self, state: _Frame) -> None:
+        options = self.options
+        for robot in range(options.robots):
+            record = (f"command/{robot}", self._answer(state, robot), state.log_ns + 2000 + robot)
+            if (state.frame, robot) in options.delayed:
+                self.held_back.append(record)
+            elif options.lag is not None and robot == options.lag[0]:
+                self.lagging.append((state.frame + options.lag[1], record))
+            else:
+                self.channels.write(record[0], "RobotOutput", self.output_schema, record[1], record[2])
+
+    def _answer(self, state: _Frame, robot: int) -> dict[str, Any]:
+        """Robot `robot`'s RobotOutput for the frame, with the frame's overrides applied."""
+        released, position = state.released[robot], state.positions[robot]
+        self.grip_state[robot] = "RELEASED" if released else "ENGAGED"
+        status = {"robot": robot, "time_s": state.time_s, "mode": "HOP" if released else "GRIPPED",
+                  "grip_state": self.grip_state[robot], "hops_done": self.hops[robot],
+                  "position": [position[0] + 0.002, position[1] - 0.003, 0.0],
+                  "position_sigma": [0.007, 0.007, 0.02], "failed_grips": 0, "hold_reason": ""}
+        command = {"robot": robot, "frame": state.frame, "thrust": [0.0, 0.0, 0.0], "grip": state.grips[robot]}
+        for key, value in self.options.overrides.get((state.frame, robot), {}).items():
+            (command if key in command else status)[key] = value
+        events = [["INFO", f"robot {robot} hop {self.hops[robot]} done"]] if state.grips[robot] == "engage" else []
+        return {"command": command, "status": status, "events": events}
+
+    def _flush_late(self, state: _Frame) -> None:
+        """The held-back answers once a later frame's were written; the lagging ones when their frame comes."""
+        held_back, frame = self.held_back, state.frame
+        if frame - 1 >= 0 and held_back and held_back[0][1]["command"]["frame"] < frame:
+            for topic, value, _ in held_back:
+                self.channels.write(topic, "RobotOutput", self.output_schema, value, state.log_ns + 2500)
+            held_back.clear()
+        while self.lagging and self.lagging[0][0] <= frame:
+            topic, value, _ = self.lagging.popleft()[1]
+            self.channels.write(topic, "RobotOutput", self.output_schema, value, state.log_ns + 2600)
+
+    def _telemetry(self, state: _Frame) -> None:
+        frame, log_ns, time_ms = state.frame, state.log_ns + 3000, int(state.time_s * 1000)
+        for robot in range(self.options.robots):
+            if frame % 5 == robot % 5:
+                _mavlink(self.channels, "down", robot, "LOCAL_POSITION_NED",
+                         {"time_boot_ms": time_ms, "x": state.positions[robot][1], "y": state.positions[robot][0],
+                          "z": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "sysid": robot + 1}, log_ns)
+            if frame % 10 == 3:
+                _mavlink(self.channels, "down", robot, "GRIP_STATE",
+                         {"time_boot_ms": time_ms, "capacity": 40.0, "load": 3.0, "margin": 37.0,
+                          "state": 1, "sysid": robot + 1}, log_ns)
+            if frame % 50 == 7:
+                _mavlink(self.channels, "down", robot, "HEARTBEAT",
+                         {"type": 10, "autopilot": 0, "base_mode": 133, "custom_mode": 2, "system_status": 4,
+                          "mavlink_version": 3, "sysid": robot + 1}, log_ns)
+
+    def _commands(self, state: _Frame) -> None:
+        """The frame's COMMAND_LONGs up and COMMAND_ACKs down (with `command_every`, one more every so often)."""
+        options, frame, robots = self.options, state.frame, self.options.robots
+        scheduled = list(options.command_at.get(frame, []))
+        if options.command_every and frame % options.command_every == 11:
+            scheduled.append((frame // options.command_every % robots, 511, 0))
+            options.ack_at.setdefault(frame + 2, []).append((frame // options.command_every % robots, 511, 0))
+        for robot, command_id, confirmation in scheduled:
+            _mavlink(self.channels, "up", robot, "COMMAND_LONG",
+                     {"target_system": robot + 1, "target_component": 1, "command": command_id,
+                      "confirmation": confirmation, **{f"param{k}": 0.0 for k in range(1, 8)}, "sysid": 255},
+                     state.log_ns + 4000)
+        for robot, command_id, result in options.ack_at.get(frame, []):
+            _mavlink(self.channels, "down", robot, "COMMAND_ACK",
+                     {"command": command_id, "result": result, "progress": 0, "result_param2": 0,
+                      "target_system": 255, "target_component": 190, "sysid": robot + 1}, state.log_ns + 5000)
+
+    def finish(self, frames: int, summary: bool) -> None:
+        """The answers still lagging, then the ground's summary."""
+        end_ns = START_NS + int(frames * DT_S * WALL_PER_SIM * 1e9)
+        for _, (topic, value, _) in self.lagging:
+            self.channels.write(topic, "RobotOutput", self.output_schema, value, end_ns - 1)
+        if summary:
+            self.channels.write("ground/summary", "summary", {"type": "object"},
+                                {"profile": "synthetic", "success": True, "end": "complete", "goal_error_m": 0.01,
+                                 "hops": sum(self.hops)}, end_ns)
+
+
 def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int = 50, release_frames: int = 15,
               overrides: dict[tuple[int, int], dict[str, Any]] | None = None,
               double_release: Iterable[int] = (), skip_truth: Iterable[int] = (),
@@ -70,118 +255,16 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
     commands: (frame, robot, command id, confirmation) COMMAND_LONGs up; acks: (frame, robot, command id,
       result) COMMAND_ACKs down. command_every > 0 adds a command with its ACK two frames later every so often.
     """
-    overrides = overrides or {}
-    double, no_truth, no_sensor, delayed = set(double_release), set(skip_truth), set(skip_sensor), set(late)
-    held_back: list[tuple[str, dict, int]] = []
-    lagging: deque[tuple[int, tuple[str, dict, int]]] = deque()  # (frame to write it in, record)
-    command_at: dict[int, list[tuple[int, int, int]]] = {}
-    for frame, robot, command_id, confirmation in commands:
-        command_at.setdefault(frame, []).append((robot, command_id, confirmation))
-    ack_at: dict[int, list[tuple[int, int, int]]] = {}
-    for frame, robot, command_id, result in acks:
-        ack_at.setdefault(frame, []).append((robot, command_id, result))
-    stream = open(path, "wb")  # noqa: SIM115 - closed at the end
-    writer = Writer(stream, chunk_size=chunk_size, compression=compression)
-    writer.start(profile="", library="craterhaul-synthetic")
-    channels = _Channels(writer)
-    truth_schema, input_schema, output_schema = json_schema(PlantTruth), json_schema(RobotInput), \
-        json_schema(RobotOutput)
-    base = [[3.0 + 1.0 * (i - (robots - 1) / 2), 10.0, 0.0] for i in range(robots)]
-    hops = [0] * robots
-    grip_state = ["ENGAGED"] * robots
-    for frame in range(frames):
-        time_s = round(frame * DT_S, 6)
-        log_ns = START_NS + int(frame * DT_S * WALL_PER_SIM * 1e9)
-        turn, phase = (frame // hop_frames) % robots, frame % hop_frames
-        descent = 0.3 * (frame / (hop_frames * robots))
-        released = [False] * robots
-        grips = ["keep"] * robots
-        if 5 <= phase < 5 + release_frames:
-            released[turn] = True
-            if phase == 5:
-                grips[turn] = "release"
-        if phase == 5 + release_frames:
-            grips[turn] = "engage"
-            hops[turn] += 1
-        if frame in double:
-            released[0] = released[1] = True
-        positions = [[p[0], p[1] - descent - (0.15 if released[i] else 0.0), p[2]] for i, p in enumerate(base)]
-        payload = [3.0, 8.0 - descent, 0.0]
-        if frame not in no_truth:
-            channels.write("truth", "PlantTruth", truth_schema, {
-                "frame": frame, "time_s": time_s, "robot_positions": positions,
-                "robot_velocities": [[0.0, -0.01, 0.0]] * robots, "payload_position": payload,
-                "payload_velocity": [0.0, -0.01, 0.0], "payload_phi": 0.01 * (frame % 7),
-                "hold": [not r for r in released], "tensions_n": [2.0 + 0.1 * (frame % 5)] * robots,
-                "grip_loads_n": [0.0 if r else 3.0 for r in released], "capacities_n": [40.0] * robots}, log_ns)
-        for robot in range(robots):
-            if (frame, robot) not in no_sensor:
-                channels.write(f"sensor/{robot}", "RobotInput", input_schema, {
-                    "sensors": {"robot": robot, "frame": frame, "time_s": time_s,
-                                "imu_specific_force": [0.01, 0.41, 1.53], "spine_load_n": 3.0,
-                                "tether_tension_n": 2.0, "tether_direction": [-0.5, -0.86, 0.0], "contact": True,
-                                "beacon_ranges": None, "payload_fix": None},
-                    "peers": []}, log_ns + 1000)
-        for robot in range(robots):
-            change = overrides.get((frame, robot), {})
-            grip_state[robot] = "RELEASED" if released[robot] else "ENGAGED"
-            status = {"robot": robot, "time_s": time_s, "mode": "HOP" if released[robot] else "GRIPPED",
-                      "grip_state": grip_state[robot], "hops_done": hops[robot],
-                      "position": [positions[robot][0] + 0.002, positions[robot][1] - 0.003, 0.0],
-                      "position_sigma": [0.007, 0.007, 0.02], "failed_grips": 0, "hold_reason": ""}
-            command = {"robot": robot, "frame": frame, "thrust": [0.0, 0.0, 0.0], "grip": grips[robot]}
-            for key, value in change.items():
-                (command if key in command else status)[key] = value
-            events = [["INFO", f"robot {robot} hop {hops[robot]} done"]] if grips[robot] == "engage" else []
-            record = (f"command/{robot}", {"command": command, "status": status, "events": events},
-                      log_ns + 2000 + robot)
-            if (frame, robot) in delayed:
-                held_back.append(record)
-            elif lag is not None and robot == lag[0]:
-                lagging.append((frame + lag[1], record))
-            else:
-                channels.write(record[0], "RobotOutput", output_schema, record[1], record[2])
-        if frame - 1 >= 0 and held_back and held_back[0][1]["command"]["frame"] < frame:
-            for topic, value, _ in held_back:
-                channels.write(topic, "RobotOutput", output_schema, value, log_ns + 2500)
-            held_back.clear()
-        while lagging and lagging[0][0] <= frame:
-            topic, value, _ = lagging.popleft()[1]
-            channels.write(topic, "RobotOutput", output_schema, value, log_ns + 2600)
-        if telemetry:
-            for robot in range(robots):
-                if frame % 5 == robot % 5:
-                    _mavlink(channels, "down", robot, "LOCAL_POSITION_NED",
-                             {"time_boot_ms": int(time_s * 1000), "x": positions[robot][1], "y": positions[robot][0],
-                              "z": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "sysid": robot + 1}, log_ns + 3000)
-                if frame % 10 == 3:
-                    _mavlink(channels, "down", robot, "GRIP_STATE",
-                             {"time_boot_ms": int(time_s * 1000), "capacity": 40.0, "load": 3.0, "margin": 37.0,
-                              "state": 1, "sysid": robot + 1}, log_ns + 3000)
-                if frame % 50 == 7:
-                    _mavlink(channels, "down", robot, "HEARTBEAT",
-                             {"type": 10, "autopilot": 0, "base_mode": 133, "custom_mode": 2, "system_status": 4,
-                              "mavlink_version": 3, "sysid": robot + 1}, log_ns + 3000)
-        scheduled = list(command_at.get(frame, []))
-        if command_every and frame % command_every == 11:
-            scheduled.append((frame // command_every % robots, 511, 0))
-            ack_at.setdefault(frame + 2, []).append((frame // command_every % robots, 511, 0))
-        for robot, command_id, confirmation in scheduled:
-            _mavlink(channels, "up", robot, "COMMAND_LONG",
-                     {"target_system": robot + 1, "target_component": 1, "command": command_id,
-                      "confirmation": confirmation, **{f"param{k}": 0.0 for k in range(1, 8)}, "sysid": 255},
-                     log_ns + 4000)
-        for robot, command_id, result in ack_at.get(frame, []):
-            _mavlink(channels, "down", robot, "COMMAND_ACK",
-                     {"command": command_id, "result": result, "progress": 0, "result_param2": 0,
-                      "target_system": 255, "target_component": 190, "sysid": robot + 1}, log_ns + 5000)
-    end_ns = START_NS + int(frames * DT_S * WALL_PER_SIM * 1e9)
-    for _, (topic, value, _) in lagging:
-        channels.write(topic, "RobotOutput", output_schema, value, end_ns - 1)
-    if summary:
-        channels.write("ground/summary", "summary", {"type": "object"},
-                       {"profile": "synthetic", "success": True, "end": "complete", "goal_error_m": 0.01,
-                        "hops": sum(hops)}, end_ns)
-    writer.finish()
-    stream.close()
+    options = _Options(robots, hop_frames, release_frames, overrides or {}, set(double_release), set(skip_truth),
+                       set(skip_sensor), set(late), lag, _by_frame(commands), _by_frame(acks), command_every,
+                       telemetry)
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=chunk_size, compression=compression)
+        writer.start(profile="", library="craterhaul-synthetic")
+        channels = _Channels(writer)
+        mission = _MissionWriter(channels, options)
+        for frame in range(frames):
+            mission.frame(frame)
+        mission.finish(frames, summary)
+        writer.finish()
     return channels.sequence
