@@ -1,5 +1,6 @@
 """Grip sensing: the robot infers its own grip state from its sensors, never from the plant.
 
+The states are the kernel's `craterhaul.modes.GripState`.
 ENGAGED: the spines were commanded to engage and their load cells carry the load the robot
 feels (tether tension along the plane plus its own weight along the slope) while the estimate
 says it is still. SLIPPING: engaged, but the spines carry much less than that load or the robot
@@ -13,7 +14,10 @@ import math
 
 import numpy as np
 
-ENGAGED, SLIPPING, RELEASED = "ENGAGED", "SLIPPING", "RELEASED"
+from craterhaul.modes import GripState
+
+# The kernel's enum members under their old names (fsw.link and fsw.node import them).
+ENGAGED, SLIPPING, RELEASED = GripState.ENGAGED, GripState.SLIPPING, GripState.RELEASED
 
 
 class GripSensing:
@@ -24,7 +28,7 @@ class GripSensing:
         self.robot_mass = robot_mass
         self.gravity = np.asarray(gravity_vector, dtype=float)
         self.confirm_ticks, self.slip_speed, self.bearing_ratio = confirm_ticks, slip_speed, bearing_ratio
-        self.state = ENGAGED
+        self.state: GripState = GripState.ENGAGED
         self._evidence = 0
         self.expected_load = 0.0
         self.margin = 0.0
@@ -36,19 +40,19 @@ class GripSensing:
         return math.hypot(tension * direction[0] + weight_x + thrust[0], tension * direction[1] + weight_y + thrust[1])
 
     def update(self, *, engage_commanded: bool, spine_load: float, tension: float, direction, thrust,
-               speed: float, contact: bool) -> str:
+               speed: float, contact: bool) -> GripState:
         self.expected_load = self.expected_spine_load(tension, direction, thrust)
         bearing = spine_load >= self.bearing_ratio * self.expected_load - 0.1
         still = speed < self.slip_speed
         self.margin = spine_load - self.expected_load
         if not engage_commanded:
-            wanted = RELEASED if spine_load < 0.2 else self.state
-        elif self.state == ENGAGED:
-            wanted = ENGAGED if (bearing and still) else SLIPPING
-        elif self.state == SLIPPING:
-            wanted = ENGAGED if (bearing and still) else RELEASED
+            wanted = GripState.RELEASED if spine_load < 0.2 else self.state
+        elif self.state == GripState.ENGAGED:
+            wanted = GripState.ENGAGED if (bearing and still) else GripState.SLIPPING
+        elif self.state == GripState.SLIPPING:
+            wanted = GripState.ENGAGED if (bearing and still) else GripState.RELEASED
         else:  # RELEASED, engagement commanded: engaged once it bears the load in contact
-            wanted = ENGAGED if (bearing and still and contact and spine_load > 0.05) else RELEASED
+            wanted = GripState.ENGAGED if (bearing and still and contact and spine_load > 0.05) else GripState.RELEASED
         if wanted == self.state:
             self._evidence = 0
         else:

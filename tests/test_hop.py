@@ -203,6 +203,6 @@ def test_flight_software_goes_safe_on_a_nan_estimate_instead_of_raising():
                              profile.hop.clearance_m, native=False)
     software = RobotFlightSoftware(profile, 0, [0.0, 0.0, 0.0], hop_optimizer=optimizer)
     software.estimator.ekf.x[0] = np.nan
-    assert software._plan_hop(now=1.0) is False  # a failed hop, not an exception out of step
+    assert software.commander.plan_hop(now=1.0) is False  # a failed hop, not an exception out of step
     assert software.plan is None
     assert any(severity == "CRITICAL" and "start = [nan" in text for severity, text in software.events)

@@ -1,0 +1,62 @@
+"""The estimator glue: from one `SensorFrame` to what the robot believes of its state this tick.
+
+`Navigation.step` feeds the sensors to the position EKF (`fsw.estimator`): a stationary model
+while the spines hold (anchored), the accelerometer and the foot switch otherwise, the beacon ranges
+when an epoch falls in the frame. It smooths the camera's payload fixes, and classifies the grip
+from the load cells (`fsw.grip_sensing`). Every number it assumes comes from the robot's belief.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from craterhaul.messages import SensorFrame
+from craterhaul.modes import GripState
+from fsw.belief import RobotBelief
+from fsw.estimator import PositionEstimator
+from fsw.grip_sensing import GripSensing
+
+# The payload moves slowly: average the camera fixes (time constant ~1 s at 5 Hz) to beat their noise.
+PAYLOAD_FIX_GAIN = 0.2
+
+
+class Navigation:
+    """Position estimate, payload fix and grip state of one robot; `step` once per tick."""
+
+    def __init__(self, belief: RobotBelief, dt: float):
+        gravity = belief.constants.gravity_vector
+        self.estimator = PositionEstimator(belief.start_position, gravity, dt, belief.beacons,
+                                           imu_noise=belief.imu_noise_m_s2,
+                                           range_noise=max(belief.beacon_noise_m, 1e-3),
+                                           bias_walk=max(belief.imu_bias_m_s2, 1e-3))
+        self.grip = GripSensing(belief.constants.robot_mass, gravity)
+        self.payload_fix = np.array(list(belief.payload_start[:2]) + [0.0])  # [x, y, phi]
+        self._node = belief.attach_nodes[belief.robot]
+
+    def step(self, frame: SensorFrame, *, grounded: bool, engage_commanded: bool, thrust: np.ndarray) -> GripState:
+        """Sense one frame. `grounded`: the commander's mode keeps the robot on its spines;
+        `engage_commanded` and `thrust` are what the robot commanded last tick."""
+        estimator = self.estimator
+        if grounded and self.grip.state == GripState.ENGAGED:  # anchored: it cannot move
+            estimator.hold_still()
+        else:
+            estimator.predict(frame.imu_specific_force)
+            if frame.contact:
+                estimator.update_contact_height()
+        if frame.beacon_ranges is not None:
+            estimator.update_ranges(frame.beacon_ranges)
+        if frame.payload_fix is not None:
+            fix = np.asarray(frame.payload_fix, dtype=float)
+            self.payload_fix += PAYLOAD_FIX_GAIN * (fix - self.payload_fix)
+        return self.grip.update(engage_commanded=engage_commanded, spine_load=frame.spine_load_n,
+                                tension=frame.tether_tension_n, direction=frame.tether_direction,
+                                thrust=thrust, speed=math.hypot(estimator.ekf.x[3], estimator.ekf.x[4]),
+                                contact=frame.contact)
+
+    def node_position(self) -> np.ndarray:
+        """Where this robot's tether node is, as the payload fix places it: [x, y, 0]."""
+        x, y, phi = self.payload_fix
+        px, py = self._node
+        return np.array([x + np.cos(phi) * px - np.sin(phi) * py, y + np.sin(phi) * px + np.cos(phi) * py, 0.0])
