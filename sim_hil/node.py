@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,6 +44,9 @@ from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from sim_hil.lockstep import due_frame, idle_command
 from sim_hil.plant import Plant
+
+if TYPE_CHECKING:
+    import zenoh
 
 # How long the plant waits for a robot's answer before sending its frame again. The bus is lossless
 # (BLOCK congestion control), so this only fires for a frame lost with a link; keep it long enough that
@@ -99,152 +104,210 @@ class LockstepLog:
         self._frames, self._sent_at = 0, time.monotonic()
 
 
-def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) -> int:
-    stop = install_stop_handlers()
-    plant = Plant(profile)
-    team = profile.robots.count
-    roles = [robot_role(i) for i in range(team)]
-    counters = LockstepCounters()
-    with Bus(config, announce=False) as bus:
-        install_stop_handlers(bus)
+class PlantNode:
+    """The plant on an open bus: waits for the ground's start, then steps the world in lockstep with the
+    live robots until a stop (the time limit's hold included), and reports its lockstep statistics."""
+
+    def __init__(self, profile: Profile, plant: Plant, bus: Bus, stop: threading.Event, realtime: bool) -> None:
+        self.profile, self.plant, self.bus, self.stop, self.realtime = profile, plant, bus, stop, realtime
+        self.team = team = profile.robots.count
+        self.roles = [robot_role(i) for i in range(team)]
+        self.counters = LockstepCounters()
         topics = bus.topics
-        presence = bus.presence()
-        replies = bus.subscribe(topics.command("*"))
-        answer_robots = topics.answer_robots(team)
-        control = bus.subscribe(topics.control())
-        bus.announce()
-        # Wait for the ground's start (it sends it once every robot and the recorder are up).
+        self.presence = bus.presence()
+        self.replies = bus.subscribe(topics.command("*"))
+        self.answer_robots = topics.answer_robots(team)
+        self.control = bus.subscribe(topics.control())
+        self.sensor_keys = [topics.sensor(i) for i in range(team)]
+        self.truth_key = topics.truth()
+        self.delay = profile.simulation.command_delay_frames
+        self.idle = [idle_command(i) for i in range(team)]
+        self.members: list[int] = []
+        self.statuses: dict[int, RobotStatus] = {}
+        self.frames: list = []  # each robot's SensorFrame of the frame to send
+        self.in_flight: dict[int, FrameInFlight] = {}  # with a command delay of L frames, L + 1 of them
+        self.round_trips: list[float] = []
+        self.bad_answers = FirstFew("plant")  # answers that were no RobotOutput, or not their key's robot's
+        self.log: LockstepLog | None = None
+        self.loop_began = self.last_step_at = 0.0
+
+    def run(self) -> int:
+        self.bus.announce()
+        if not self._wait_for_start():
+            return 1
+        self._join_team()
+        self.frames = self.plant.sense_initial()
+        self.log = LockstepLog(self.bus)
+        self._lockstep()
+        self._put_truth()
+        self.log.flush()
+        self._report()
+        return 0
+
+    def _wait_for_start(self) -> bool:
+        """Wait for the ground's start (it sends it once every robot and the recorder are up); False if
+        none came in `START_TIMEOUT_S`. A stop right behind the start is honoured."""
         began = time.monotonic()
-        while not stop.is_set():
-            actions = control_actions(control, wait_s=0.2)
+        while not self.stop.is_set():
+            actions = control_actions(self.control, wait_s=0.2)
             if "start" in actions:
-                if "stop" in actions[actions.index("start"):]:  # a stop right behind it: honour it
-                    stop.set()
-                break
+                if "stop" in actions[actions.index("start"):]:
+                    self.stop.set()
+                return True
             if time.monotonic() - began > START_TIMEOUT_S:
                 print("plant: no start from the ground station", file=sys.stderr)
-                return 1
+                return False
+        return True
+
+    def _join_team(self) -> None:
         # The ground starts us once it sees the whole team; our own view may lag by a few ms.
-        presence.wait_for([robot_role(i) for i in range(team)], timeout_s=10.0)
-        members = [i for i in range(team) if presence.alive(robot_role(i))]
-        if len(members) < team:
-            print(f"plant: starting without robots {sorted(set(range(team)) - set(members))}", file=sys.stderr)
-        statuses: dict[int, RobotStatus] = {}
-        frames = plant.sense_initial()
-        sensor_keys = [topics.sensor(i) for i in range(team)]
-        truth_key = topics.truth()
-        delay = profile.simulation.command_delay_frames
-        in_flight: dict[int, FrameInFlight] = {}  # with a command delay of L frames, L + 1 of them
-        log = LockstepLog(bus)
+        self.presence.wait_for(self.roles, timeout_s=10.0)
+        self.members = [i for i in range(self.team) if self.presence.alive(self.roles[i])]
+        if len(self.members) < self.team:
+            print(f"plant: starting without robots {sorted(set(range(self.team)) - set(self.members))}",
+                  file=sys.stderr)
 
-        bad_answers = FirstFew("plant")  # answers that were no RobotOutput, or not their key's robot's
-
-        def put_truth() -> None:
-            truth = encode(plant.truth())
-            log.add(truth_key, truth)
-            if bus.has_subscribers(truth_key):  # a live monitor (the recorder reads the log)
-                bus.put(truth_key, truth)
-
-        def publish() -> None:
-            payloads = {}
-            for i in members:
-                peers = [statuses[j] for j in members if j != i and j in statuses]
-                payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
-                bus.put(sensor_keys[i], payloads[i])
-                log.add(sensor_keys[i], payloads[i])
-            in_flight[plant.frame] = FrameInFlight(payloads, time.perf_counter())
-            # The truth is logged while the robots think: it is off the lockstep's critical path.
-            put_truth()
-            log.frame_done()
-
+    def _lockstep(self) -> None:
+        plant, stop, bus = self.plant, self.stop, self.bus
         wall_start = time.monotonic()
-        loop_began = time.perf_counter()
-        round_trips: list[float] = []
-        idle = [idle_command(i) for i in range(team)]
+        self.loop_began = self.last_step_at = time.perf_counter()
         freeze_startup_objects()
-        time_limit_s = profile.mission.time_limit_s
-        last_step_at = loop_began
+        time_limit_s = self.profile.mission.time_limit_s
         while not stop.is_set() and not bus.stop_requested:
             if plant.time_s >= time_limit_s + plant.frame_period:
-                # The ground ends the mission at its time limit; a ground behind on a loaded machine
-                # must not let the world run on past it: hold here until its stop comes.
-                log.flush()
-                if stop_received(control, wait_s=0.1):
-                    stop.set()
+                self._hold_at_the_time_limit()
                 continue
-            if plant.frame not in in_flight:
-                # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
-                alive_now = presence.alive_now
-                now_members = [i for i in range(team) if roles[i] in alive_now]
-                counters.departures += len(set(members) - set(now_members))
-                members = now_members
-                counters.robots_lost = team - len(members)
-                publish()
-            due = due_frame(plant.frame, delay)
+            if plant.frame not in self.in_flight:
+                self._update_members()
+                self._publish()
+            due = due_frame(plant.frame, self.delay)
             answers: dict[int, RobotOutput] = {}
             if due >= 0:
-                answers = in_flight[due].answers
-                # The robots this frame went to and that are still alive (a robot lost mid-frame drops out).
-                expected = set(in_flight[due].payloads)
-                waiting_since = time.monotonic()
-                while not stop.is_set() and expected - set(answers):
-                    sample = replies.recv(timeout_s=0.05)
-                    if sample is None:
-                        expected = {i for i in expected if presence.alive(robot_role(i))}
-                        if time.monotonic() - waiting_since > RESEND_AFTER_S:
-                            for i in expected - set(answers):  # every frame in flight it has not answered
-                                for sent in in_flight.values():
-                                    if i in sent.payloads and i not in sent.answers:
-                                        bus.put(sensor_keys[i], sent.payloads[i])
-                                        log.add(sensor_keys[i], sent.payloads[i])
-                                        counters.lost_frames += 1
-                            waiting_since = time.monotonic()
-                        continue
-                    payload = payload_of(sample)
-                    key = str(sample.key_expr)
-                    log.add(key, payload)  # recorded as it came, malformed or not
-                    try:
-                        output = decode(RobotOutput, payload)
-                    except MessageError as error:
-                        bad_answers.report(f"{key}: {error}; dropped")
-                        continue
-                    if (problem := answer_problem(output, answer_robots.get(key))) is not None:
-                        bad_answers.report(f"{key}: {problem}; dropped")
-                        continue
-                    sent = in_flight.get(output.command.frame)
-                    if sent is None or output.command.robot in sent.answers:
-                        counters.repeated_replies += 1  # an answer to a frame already applied, or twice
-                        continue
-                    sent.answers[output.command.robot] = output
-                if stop.is_set():
+                answers = self._collect(due)
+                if answers is None:
                     break
-                round_trips.append(time.perf_counter() - in_flight.pop(due).sent_at)
-            for i, output in answers.items():
-                statuses[i] = output.status
-            for i in set(statuses) - set(members):
-                del statuses[i]
-            commands = [answers[i].command if i in answers else idle[i] for i in range(team)]
-            frames = plant.step(commands)
-            counters.frames += 1
-            last_step_at = time.perf_counter()
-            if stop_received(control):
-                stop.set()
-            if realtime:
+            self._step(answers)
+            if self.realtime:
                 ahead = wall_start + plant.time_s - time.monotonic()
                 if ahead > 0:
                     time.sleep(ahead)
-        put_truth()
-        log.flush()
-        elapsed = last_step_at - loop_began  # the stepping only, not a hold at the time limit
-        stats = {"frames": counters.frames, "wall_s": elapsed, "sim_s": plant.time_s,
+
+    def _hold_at_the_time_limit(self) -> None:
+        # The ground ends the mission at its time limit; a ground behind on a loaded machine must not let
+        # the world run on past it: hold here until its stop comes.
+        self.log.flush()
+        if stop_received(self.control, wait_s=0.1):
+            self.stop.set()
+
+    def _update_members(self) -> None:
+        # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
+        alive_now = self.presence.alive_now
+        members = [i for i in range(self.team) if self.roles[i] in alive_now]
+        self.counters.departures += len(set(self.members) - set(members))
+        self.members = members
+        self.counters.robots_lost = self.team - len(members)
+
+    def _publish(self) -> None:
+        """Send each member its frame (sensors and its peers' last status), then the truth."""
+        payloads = {}
+        statuses, members, frames, log, bus = self.statuses, self.members, self.frames, self.log, self.bus
+        for i in members:
+            peers = [statuses[j] for j in members if j != i and j in statuses]
+            payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
+            bus.put(self.sensor_keys[i], payloads[i])
+            log.add(self.sensor_keys[i], payloads[i])
+        self.in_flight[self.plant.frame] = FrameInFlight(payloads, time.perf_counter())
+        # The truth is logged while the robots think: it is off the lockstep's critical path.
+        self._put_truth()
+        log.frame_done()
+
+    def _put_truth(self) -> None:
+        truth = encode(self.plant.truth())
+        self.log.add(self.truth_key, truth)
+        if self.bus.has_subscribers(self.truth_key):  # a live monitor (the recorder reads the log)
+            self.bus.put(self.truth_key, truth)
+
+    def _collect(self, due: int) -> dict[int, RobotOutput] | None:
+        """Every answer to frame `due` from the robots it went to that are still alive; None on a stop."""
+        stop, replies, presence, roles = self.stop, self.replies, self.presence, self.roles
+        answers = self.in_flight[due].answers
+        # The robots this frame went to and that are still alive (a robot lost mid-frame drops out).
+        expected = set(self.in_flight[due].payloads)
+        waiting_since = time.monotonic()
+        while not stop.is_set() and expected - set(answers):
+            sample = replies.recv(timeout_s=0.05)
+            if sample is not None:
+                self._take_answer(sample)
+                continue
+            expected = {i for i in expected if presence.alive(roles[i])}
+            if time.monotonic() - waiting_since > RESEND_AFTER_S:
+                self._resend(expected - set(answers))
+                waiting_since = time.monotonic()
+        if stop.is_set():
+            return None
+        self.round_trips.append(time.perf_counter() - self.in_flight.pop(due).sent_at)
+        return answers
+
+    def _resend(self, robots: set[int]) -> None:
+        """Every frame in flight these robots have not answered, again (counted as lost)."""
+        for i in robots:
+            for sent in self.in_flight.values():
+                if i in sent.payloads and i not in sent.answers:
+                    self.bus.put(self.sensor_keys[i], sent.payloads[i])
+                    self.log.add(self.sensor_keys[i], sent.payloads[i])
+                    self.counters.lost_frames += 1
+
+    def _take_answer(self, sample: zenoh.Sample) -> None:
+        payload = payload_of(sample)
+        key = str(sample.key_expr)
+        self.log.add(key, payload)  # recorded as it came, malformed or not
+        try:
+            output = decode(RobotOutput, payload)
+        except MessageError as error:
+            self.bad_answers.report(f"{key}: {error}; dropped")
+            return
+        if (problem := answer_problem(output, self.answer_robots.get(key))) is not None:
+            self.bad_answers.report(f"{key}: {problem}; dropped")
+            return
+        sent = self.in_flight.get(output.command.frame)
+        if sent is None or output.command.robot in sent.answers:
+            self.counters.repeated_replies += 1  # an answer to a frame already applied, or twice
+            return
+        sent.answers[output.command.robot] = output
+
+    def _step(self, answers: dict[int, RobotOutput]) -> None:
+        """Step the world with these answers (a robot without one idles), and look for the ground's stop."""
+        statuses = self.statuses
+        for i, output in answers.items():
+            statuses[i] = output.status
+        for i in set(statuses) - set(self.members):
+            del statuses[i]
+        commands = [answers[i].command if i in answers else self.idle[i] for i in range(self.team)]
+        self.frames = self.plant.step(commands)
+        self.counters.frames += 1
+        self.last_step_at = time.perf_counter()
+        if stop_received(self.control):
+            self.stop.set()
+
+    def _report(self) -> None:
+        counters, round_trips = self.counters, self.round_trips
+        elapsed = self.last_step_at - self.loop_began  # the stepping only, not a hold at the time limit
+        stats = {"frames": counters.frames, "wall_s": elapsed, "sim_s": self.plant.time_s,
                  "frames_per_s": counters.frames / elapsed if elapsed > 0 else 0.0,
                  "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
                  "round_trip_p99_us": 1e6 * float(np.percentile(round_trips, 99)) if round_trips else None,
                  "lost_frames": counters.lost_frames, "repeated_replies": counters.repeated_replies,
-                 "bad_answers": bad_answers.count,
+                 "bad_answers": self.bad_answers.count,
                  "robots_lost": counters.robots_lost, "departures": counters.departures}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
-              f"repeated replies dropped, {bad_answers.count} bad answers dropped, "
+              f"repeated replies dropped, {self.bad_answers.count} bad answers dropped, "
               f"{counters.robots_lost} robots lost", file=sys.stderr)
-    return 0
+
+
+def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) -> int:
+    stop = install_stop_handlers()
+    plant = Plant(profile)
+    with Bus(config, announce=False) as bus:
+        install_stop_handlers(bus)
+        return PlantNode(profile, plant, bus, stop, realtime).run()
