@@ -27,7 +27,7 @@ import dataclasses  # noqa: E402
 import numpy as np  # noqa: E402
 from machine import cpu_model  # noqa: E402
 
-from craterhaul.app import config_fitness  # noqa: E402
+from craterhaul.app import fitness_climb  # noqa: E402
 from craterhaul.app.optimizer import optimize_configuration  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
 
@@ -42,9 +42,8 @@ def machine() -> str:
 
 def clear_caches() -> None:
     """Forget the native climbs this process built or loaded (the disk cache stays)."""
-    config_fitness.climb_expression.cache_clear()
-    config_fitness.climb_library.cache_clear()
-    config_fitness._loaded.clear()
+    for cache in (fitness_climb.frame_functions, fitness_climb.climb_expression, fitness_climb.climb_function):
+        cache.cache_clear()
 
 
 def children_cpu() -> float:

@@ -14,23 +14,24 @@ from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 
 from craterhaul.app.cli import main
 from craterhaul.app.config_fitness import (
-    ACCUMULATORS,
     DONE,
     FLY,
     PADDING_CAPACITY_N,
-    SETTING_NAMES,
     SETTLE,
-    CarryLayout,
     ClimbScores,
     ConfigurationFitness,
     FitnessSettings,
     TeamSetup,
-    _frame_functions,
-    _simulate_chunk,
-    crossing_counts,
     genotype_angles,
-    tether_pairs,
-    vartheta_deg,
+    simulate_batch,
+)
+from craterhaul.app.fitness_climb import (
+    ACCUMULATORS,
+    SETTING_NAMES,
+    CarryLayout,
+    frame_functions,
+    hop_reference,
+    segments_cross,
 )
 from craterhaul.app.optimizer import optimize_configuration
 from craterhaul.model import InputLayout, StateLayout
@@ -38,6 +39,32 @@ from craterhaul.profile import load_profile, profile_from_dict
 from craterhaul.statics import rest_penetration
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from sim_hil.batch import BatchDynamics
+
+
+def tether_pairs(robots: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(robots, k=1)
+
+
+def crossing_counts(node_xy: np.ndarray, robot_xy: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Number of crossing tether pairs per system: nodes, robots (B x N x 2), active robots (B x N)."""
+    first, second = tether_pairs(node_xy.shape[1])
+    if len(first) == 0:
+        return np.zeros(len(node_xy), dtype=int)
+
+    def point(array, robots):
+        return array[:, robots, 0], array[:, robots, 1]
+
+    cross = segments_cross(point(node_xy, first), point(robot_xy, first), point(node_xy, second),
+                           point(robot_xy, second))
+    return np.sum(cross & active[:, first] & active[:, second], axis=1)
+
+
+def vartheta_deg(robot_xy: np.ndarray, payload_xy: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """vartheta (B): angle between -y and the line from the robots' centre of mass to the payload's CG."""
+    weights = active.astype(float)
+    centre = np.einsum("bn,bnk->bk", weights, robot_xy) / np.maximum(weights.sum(axis=1), 1.0)[:, None]
+    line = payload_xy - centre
+    return np.degrees(np.arctan2(np.abs(line[:, 0]), -line[:, 1]))
 
 
 def short_profile(**optimizer) -> dict:
@@ -79,7 +106,7 @@ def test_crossing_counts_match_brute_force_geometry():
 def test_native_samples_match_crossing_counts_and_vartheta():
     rng = np.random.default_rng(3)
     robots = 6
-    _, after = _frame_functions(robots)
+    _, after = frame_functions(robots)
     layout = CarryLayout(robots)
     sl, xs, us = layout.slices(), StateLayout(robots).slices(), InputLayout(robots).slices()
     total = 0
@@ -176,12 +203,12 @@ def test_batched_fitness_equals_running_alone():
     rng = np.random.default_rng(11)
     others = [sorted(rng.choice(12, 3, replace=False) * 30.0) for _ in range(3)]
     target = [60.0, 90.0, 150.0]
-    alone = _simulate_chunk(settings, [target], 3, 1)
-    together = _simulate_chunk(settings, others[:1] + [target] + others[1:], 3, 4)
+    alone = simulate_batch(settings, [target], 3, 1)
+    together = simulate_batch(settings, others[:1] + [target] + others[1:], 3, 4)
     for name in ClimbScores.__dataclass_fields__:
         assert getattr(together, name)[1] == pytest.approx(getattr(alone, name)[0], rel=1e-9, abs=1e-9), name
     # Padding robots (a 3-robot team in a 4-robot system) exert nothing either.
-    padded = _simulate_chunk(settings, [target], 4, 1)
+    padded = simulate_batch(settings, [target], 4, 1)
     assert padded.distance_m[0] == pytest.approx(alone.distance_m[0], abs=1e-9)
     assert padded.fuel_n_s[0] == pytest.approx(alone.fuel_n_s[0], abs=1e-9)
 
@@ -196,16 +223,15 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
     c = settings.constants
     real = len(configurations)
     team = TeamSetup.of(settings, configurations, robots, batch)  # their results are dropped for padding
-    counts, active, nodes, offsets = team.counts, team.active, team.nodes, team.offsets
-    waypoints, start, heading = team.waypoints, team.start, team.heading
+    counts, active, nodes = team.counts, team.active, team.nodes
+    start, heading, rounds = team.start, team.heading, team.gaits[0].rounds
 
     d = BatchDynamics(robots, batch, settings.physics_dt_s, settings.substeps_for(robots))
     calls_per_frame = settings.steps_per_frame // d.substeps
     robot_z, payload_z = -rest_penetration(c.robot_mass, c), -rest_penetration(c.payload_mass, c)
     r, v, R = d.view("r"), d.view("v"), d.view("R")
     phi, hold = d.view("phi"), d.view("hold")
-    slots = start[None, None, :] + offsets
-    slots[~active] = start
+    slots = team.slots(0)
     r[:, :, :2], r[:, :, 2] = slots, robot_z
     R[:] = [start[0], start[1], payload_z]
     hold[:] = 1.0
@@ -214,7 +240,6 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
     d.capacity[:] = np.where(active, settings.capacity_n, PADDING_CAPACITY_N)
     d.constants[:] = c.as_vector()
     pad_b, pad_i = np.nonzero(~active)
-    pairs = tether_pairs(robots)
 
     phase = np.full(batch, SETTLE)
     phase_start = np.zeros(batch)
@@ -258,7 +283,7 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
             wrapped = landed[hopper[landed] >= counts[landed]]
             hopper[wrapped] = 0
             round_index[wrapped] += 1
-            final_settle[wrapped[round_index[wrapped] > team.rounds]] = True
+            final_settle[wrapped[round_index[wrapped] > rounds]] = True
             phase[landed], phase_start[landed] = SETTLE, now
         settled = np.flatnonzero((phase == SETTLE) & (now - phase_start >= settings.settle_s - 1e-9))
         if len(settled):
@@ -269,24 +294,17 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
             who = hopper[go]
             hold[go, who] = 0.0
             hop_from[go] = r[go, who]
-            hop_to[go, :2] = waypoints[round_index[go]] + offsets[go, who]
+            hop_to[go, :2] = [team.gaits[b].landing(i, round_index[b]) for b, i in zip(go, who, strict=True)]
             hop_to[go, 2] = robot_z
             phase[go], phase_start[go] = FLY, now
 
         flying = np.flatnonzero(phase == FLY)
         if len(flying):
             who = hopper[flying]
-            s = np.clip((now - phase_start[flying]) / tau, 0.0, 1.0)[:, None]
-            delta = hop_to[flying] - hop_from[flying]
-            # Rest-to-rest minimum effort: cubic blend, acceleration linear in time.
-            plan_r = hop_from[flying] + delta * (3 * s**2 - 2 * s**3)
-            plan_v = delta * (6 * s - 6 * s**2) / tau
-            plan_a = delta * (6 - 12 * s) / tau**2
-            # Lift to the clearance and back: a quartic bump with zero rate at both ends.
-            lift = settings.clearance_m * 16
-            plan_r[:, 2:] += lift * s**2 * (1 - s) ** 2
-            plan_v[:, 2:] += lift * (2 * s - 6 * s**2 + 4 * s**3) / tau
-            plan_a[:, 2:] += lift * (2 - 12 * s + 12 * s**2) / tau**2
+            s = np.clip((now - phase_start[flying]) / tau, 0.0, 1.0)
+            plans = [hop_reference(s[k], hop_from[b], hop_to[b], tau, settings.clearance_m)
+                     for k, b in enumerate(flying)]
+            plan_r, plan_v, plan_a = (np.array([plan[part] for plan in plans]) for part in range(3))
             # The tether force along the planned path, towards the true node (payload held still).
             angle = phi[flying, 0]
             cos, sin = np.cos(angle), np.sin(angle)
@@ -325,7 +343,7 @@ def per_frame_reference(settings: FitnessSettings, configurations: list[list[flo
         cos, sin = np.cos(phi[:, 0])[:, None], np.sin(phi[:, 0])[:, None]
         node_xy = np.stack([R[:, None, 0] + cos * nodes[..., 0] - sin * nodes[..., 1],
                             R[:, None, 1] + sin * nodes[..., 0] + cos * nodes[..., 1]], axis=-1)
-        crossing += np.where(running, crossing_counts(node_xy, robot_xy, active, pairs), 0) * dt
+        crossing += np.where(running, crossing_counts(node_xy, robot_xy, active), 0) * dt
     else:
         still = np.flatnonzero(phase != DONE)
         stop(still, settings.time_limit_s)
@@ -345,7 +363,7 @@ def test_native_climb_reproduces_the_per_frame_python_gait():
     profile = profile_from_dict(short_profile(fuel_budget_n_s=50.0, time_limit_s=22.0))
     settings = FitnessSettings.from_profile(profile)
     teams = [[60.0, 90.0, 120.0], [0.0, 90.0, 180.0], [270.0], [90.0, 150.0]]
-    native = _simulate_chunk(settings, teams, 3, 4)
+    native = simulate_batch(settings, teams, 3, 4)
     reference = per_frame_reference(settings, teams, 3, 4)
     for name in ClimbScores.__dataclass_fields__:
         assert getattr(native, name) == pytest.approx(getattr(reference, name), rel=1e-9, abs=1e-9), name
