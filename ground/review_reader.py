@@ -255,24 +255,128 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
     """
     path = check_mcap(path)
     data = path.read_bytes()
-    size = len(data)
     state = state if state is not None else ReadState(size_bytes=0)
-    state.size_bytes = size
-    view = memoryview(data)
-    summary = _read_summary(data, state)
-    read_chunks: set[int] = set()
-    offset = len(MAGIC)
-    state.good_until_byte = offset
-    last_skip: Skipped | None = None  # the record just skipped: its message index records follow it
-    resyncing = False  # the previous record was skipped: this one must start like a record
+    state.size_bytes = len(data)
+    walk = _Walk(data, state, sink, on_skip)
+    while walk.step():
+        pass
+    return state
 
-    def read_on(at: int, what: str, reason: str) -> int | None:
+
+class _Walk:
+    """One walk over the top-level records of a file, record by record (`step`)."""
+
+    def __init__(self, data: bytes, state: ReadState, sink: MessageSink, on_skip: SkipSink | None):
+        self.data, self.view, self.size = data, memoryview(data), len(data)
+        self.state, self.sink, self.on_skip = state, sink, on_skip
+        self.summary = _read_summary(data, state)
+        self.read_chunks: set[int] = set()
+        self.offset = state.good_until_byte = len(MAGIC)
+        self.last_skip: Skipped | None = None  # the record just skipped: its message index records follow it
+        self.resyncing = False  # the previous record was skipped: this one must start like a record
+
+    def step(self) -> bool:
+        """Read the record at `offset`; False once the walk is over (`state.stop_reason` says why, if early)."""
+        state, offset, size = self.state, self.offset, self.size
+        if offset == size:
+            state.stop_reason = "the file ends without a footer (the writer did not finish)"
+            return False
+        if offset + 9 > size:
+            state.stop_reason = f"the file ends inside a record header at byte {offset}"
+            return False
+        opcode, length = _RECORD.unpack_from(self.data, offset)
+        body, after = offset + 9, offset + 9 + length
+        if self.resyncing and opcode not in KNOWN_OPCODES:
+            return self._resync()
+        if after > size:
+            return self._past_the_end(opcode, length, body, after)
+        self.resyncing = False
+        if opcode == OP_MESSAGE_INDEX:
+            if self.last_skip is not None:
+                _count_lost(self.view, body, after, self.last_skip)
+            self.offset = state.good_until_byte = after
+            return True
+        self.last_skip = None
+        go_on = self._record(opcode, body, after)
+        if go_on:
+            self.offset = state.good_until_byte = after
+        return go_on
+
+    def _jump(self, point: int) -> bool:
+        self.offset = self.state.good_until_byte = point
+        self.last_skip, self.resyncing = None, False
+        return True
+
+    def _resync(self) -> bool:
+        """After a skipped record, bytes that start no record: its length was damaged too."""
+        offset, state = self.offset, self.state
+        reason = f"no MCAP record starts at byte {offset} after it (its length was damaged too)"
+        point = self._read_on(offset, "record", reason)
+        if point is None:
+            state.stop_reason = (f"{reason}, after the damaged record at byte {state.skipped[-1].start_byte}: "
+                                 "the rest cannot be found")
+            return False
+        return self._jump(point)
+
+    def _past_the_end(self, opcode: int, length: int, body: int, after: int) -> bool:
+        """A record whose length runs past the end of the file: a damaged length, or a cut file."""
+        offset, size, state = self.offset, self.size, self.state
+        what = "chunk" if opcode == OP_CHUNK else "record"
+        cut = opcode in KNOWN_OPCODES and length <= RECORD_SIZE_LIMIT
+        claim = (f"a {what if cut else 'record'} at byte {offset} (opcode 0x{opcode:02x}) claims {length} bytes, "
+                 f"more than the file's {size}")
+        # With an intact footer and chunk index the file is whole: the length is damaged, not cut.
+        point = self._read_on(offset, what, claim)
+        if point is not None:
+            return self._jump(point)
+        if cut:
+            state.stop_reason = f"the file ends inside a {what} at byte {offset} ({after - size} bytes of it missing)"
+            if opcode == OP_CHUNK:
+                _salvage_chunk(self.view, body, state, self.sink)
+        else:  # not a length a writer could have meant: damaged bytes, nothing to step over
+            state.stop_reason = f"{claim}: the bytes from there on are not MCAP records"
+        return False
+
+    def _record(self, opcode: int, body: int, after: int) -> bool:
+        """One whole record: its messages to the sink, or stepped over when damaged; False after the footer."""
+        state, view, offset = self.state, self.view, self.offset
+        try:
+            if opcode == OP_CHUNK:
+                chunk = Chunk.read(_stream(view, body, after))
+                inner, _ = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
+                if chunk.uncompressed_crc and zlib.crc32(inner) != chunk.uncompressed_crc:
+                    raise ValueError("chunk CRC mismatch")
+                _records(inner, state, self.sink, offset, strict=True)
+                state.chunks += 1
+                self.read_chunks.add(offset)
+            elif opcode == OP_FOOTER:
+                state.good_until_byte = after
+                state.complete = self.data[after:after + len(MAGIC)] == MAGIC
+                if not state.complete:
+                    state.stop_reason = "the footer is not followed by the closing magic"
+                return False
+            elif opcode in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
+                _records(bytes(view[offset:after]), state, self.sink, offset, strict=True)
+            elif opcode == 0 or opcode > 0x7F:
+                # 0 and the high opcodes are not records of any MCAP version: the bytes are damaged.
+                raise ValueError(f"opcode 0x{opcode:02x} is not an MCAP record")
+        except _PARSE_ERRORS as error:
+            self.last_skip = _skipped(view, offset, after, opcode, error)
+            state.skipped.append(self.last_skip)
+            self.summary.counted_until = max(self.summary.counted_until, after)  # its own index records count it
+            self.resyncing = True
+            if self.on_skip is not None:
+                self.on_skip(self.last_skip)
+        return True
+
+    def _read_on(self, at: int, what: str, reason: str) -> int | None:
         """Where to read on after a length that cannot be followed, from the summary's chunk index (None:
         nowhere). Everything up to there is one skipped part (continuing the one just before, if any)."""
+        summary, state = self.summary, self.state
         point = summary.next_start(at)
         if point is None:
             return None
-        if resyncing:  # the record just skipped ran on into these bytes: one part, counted anew from the index
+        if self.resyncing:  # the record just skipped ran on into these bytes: one part, counted anew from the index
             skip = state.skipped[-1]
             skip.end_byte, skip.reason = point, f"{skip.reason}; then {reason}"
             skip.messages, skip.first_log_ns, skip.last_log_ns, skip.indexed = None, None, None, False
@@ -280,85 +384,10 @@ def read_messages(path: str | Path, sink: MessageSink, state: ReadState | None =
         else:
             skip = Skipped(at, point, what, reason)
             state.skipped.append(skip)
-            if on_skip is not None:
-                on_skip(skip)
-        _count_unread_chunks(view, summary, read_chunks, skip, point)
+            if self.on_skip is not None:
+                self.on_skip(skip)
+        _count_unread_chunks(self.view, summary, self.read_chunks, skip, point)
         return point
-
-    while True:
-        if offset == size:
-            state.stop_reason = "the file ends without a footer (the writer did not finish)"
-            break
-        if offset + 9 > size:
-            state.stop_reason = f"the file ends inside a record header at byte {offset}"
-            break
-        opcode, length = _RECORD.unpack_from(data, offset)
-        body, after = offset + 9, offset + 9 + length
-        if resyncing and opcode not in KNOWN_OPCODES:
-            reason = f"no MCAP record starts at byte {offset} after it (its length was damaged too)"
-            point = read_on(offset, "record", reason)
-            if point is None:
-                state.stop_reason = (f"{reason}, after the damaged record at byte {state.skipped[-1].start_byte}: "
-                                     "the rest cannot be found")
-                break
-            offset = state.good_until_byte = point
-            last_skip, resyncing = None, False
-            continue
-        if after > size:
-            what = "chunk" if opcode == OP_CHUNK else "record"
-            cut = opcode in KNOWN_OPCODES and length <= RECORD_SIZE_LIMIT
-            claim = (f"a {what if cut else 'record'} at byte {offset} (opcode 0x{opcode:02x}) claims {length} bytes, "
-                     f"more than the file's {size}")
-            # With an intact footer and chunk index the file is whole: the length is damaged, not cut.
-            point = read_on(offset, what, claim)
-            if point is not None:
-                offset = state.good_until_byte = point
-                last_skip, resyncing = None, False
-                continue
-            if cut:
-                state.stop_reason = (f"the file ends inside a {what} at byte {offset} ({after - size} bytes of it "
-                                     "missing)")
-                if opcode == OP_CHUNK:
-                    _salvage_chunk(view, body, state, sink)
-            else:  # not a length a writer could have meant: damaged bytes, nothing to step over
-                state.stop_reason = f"{claim}: the bytes from there on are not MCAP records"
-            break
-        resyncing = False
-        if opcode == OP_MESSAGE_INDEX:
-            if last_skip is not None:
-                _count_lost(view, body, after, last_skip)
-            offset = state.good_until_byte = after
-            continue
-        last_skip = None
-        try:
-            if opcode == OP_CHUNK:
-                chunk = Chunk.read(_stream(view, body, after))
-                inner, _ = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
-                if chunk.uncompressed_crc and zlib.crc32(inner) != chunk.uncompressed_crc:
-                    raise ValueError("chunk CRC mismatch")
-                _records(inner, state, sink, offset, strict=True)
-                state.chunks += 1
-                read_chunks.add(offset)
-            elif opcode == OP_FOOTER:
-                state.good_until_byte = after
-                state.complete = data[after:after + len(MAGIC)] == MAGIC
-                if not state.complete:
-                    state.stop_reason = "the footer is not followed by the closing magic"
-                break
-            elif opcode in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
-                _records(bytes(view[offset:after]), state, sink, offset, strict=True)
-            elif opcode == 0 or opcode > 0x7F:
-                # 0 and the high opcodes are not records of any MCAP version: the bytes are damaged.
-                raise ValueError(f"opcode 0x{opcode:02x} is not an MCAP record")
-        except _PARSE_ERRORS as error:
-            last_skip = _skipped(view, offset, after, opcode, error)
-            state.skipped.append(last_skip)
-            summary.counted_until = max(summary.counted_until, after)  # its own index records will count it
-            resyncing = True
-            if on_skip is not None:
-                on_skip(last_skip)
-        offset = state.good_until_byte = after
-    return state
 
 
 def _skipped(view: memoryview, offset: int, after: int, opcode: int, error: Exception) -> Skipped:
