@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 
 from craterhaul.bus import (
@@ -23,12 +24,12 @@ from craterhaul.bus import (
     stop_received,
 )
 from craterhaul.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
-from craterhaul.messages import MessageError, RobotInput, RobotOutput, decode, encode
+from craterhaul.messages import MessageError, RobotInput, RobotOutput, RobotStatus, SensorFrame, decode, encode
+from craterhaul.modes import GripState
 from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
 from fsw.flight_software import RobotFlightSoftware
-from fsw.grip_sensing import ENGAGED
 from fsw.link import RobotLink, telemetry_rates
 
 # A robot that hears nothing from the plant for this long decides the plant is gone.
@@ -39,6 +40,118 @@ IDLE_POLL_S = 0.02
 GROUND_TOKEN_WAIT_S = 2.0
 # Answers kept for resends: more than the frames the plant keeps in flight (command delay + 1 <= 5).
 KEPT_ANSWERS = 8
+
+
+class RobotNode:
+    """One robot's flight software on an open bus: answers each lockstep frame once (a resend gets the same
+    answer), serves the operator's uplink, and sends telemetry down."""
+
+    def __init__(self, profile: Profile, robot: int, fsw: RobotFlightSoftware, link: RobotLink, bus: Bus,
+                 stop: threading.Event) -> None:
+        self.robot, self.fsw, self.link, self.bus, self.stop = robot, fsw, link, bus, stop
+        self.team = team = profile.robots.count
+        self.roles = [robot_role(i) for i in range(team)]
+        self.peer_ids = set(range(team)) - {robot}
+        topics = bus.topics
+        self.presence = bus.presence()
+        self.inputs = bus.subscribe(topics.sensor(robot))
+        self.uplink = bus.subscribe(topics.mavlink_up(robot))
+        self.control = bus.subscribe(topics.control())
+        self.reply_key, self.down_key = topics.command(robot), topics.mavlink_down(robot)
+        self.last_frame = -1
+        self.answers: dict[int, bytes] = {}  # frame -> our answer, the last KEPT_ANSWERS frames
+        self.seen_peers: set[int] = set()
+        self.bad_inputs = FirstFew(f"robot {robot}")  # frames that are no RobotInput, or not ours
+        self.heard_at = time.monotonic()
+
+    def run(self) -> int:
+        """Fly until the ground's stop or a stop signal (0); 1 if the plant is gone or an answer is not finite."""
+        self.bus.announce()  # subscribers first: the plant takes our token as "ready"
+        self.heard_at = time.monotonic()
+        freeze_startup_objects()
+        while not self.stop.is_set() and not self.bus.stop_requested:
+            sample = self.inputs.recv(timeout_s=IDLE_POLL_S)
+            self._serve_uplink()
+            if sample is not None:
+                self.heard_at = time.monotonic()
+                if not self._take_frame(payload_of(sample)):
+                    return 1
+                continue
+            if stop_received(self.control):
+                break
+            if time.monotonic() - self.heard_at > PLANT_SILENCE_S and not self.presence.alive("plant"):
+                print(f"robot {self.robot}: plant gone, exiting", file=sys.stderr)
+                return 1
+        return 0
+
+    def _serve_uplink(self) -> None:
+        """Operator commands, whenever they come."""
+        while (up := self.uplink.try_recv()) is not None:
+            for reply in self.link.handle(payload_of(up), fsw_time(self.fsw)):
+                self.bus.put(self.down_key, reply)
+
+    def _take_frame(self, payload: bytes) -> bool:
+        """Answer one frame from the plant (stepping only a frame not answered yet); False: stop flying."""
+        if self.last_frame < 0:
+            # The start came from the ground once it saw the whole team, so the ground and every peer are
+            # up: their tokens may just not have reached us yet (each link forms on its own). Without this
+            # wait frame 0 would see "link lost" on a loaded machine (runs differ).
+            self.presence.wait_for(["ground", *[self.roles[i] for i in sorted(self.peer_ids)]], GROUND_TOKEN_WAIT_S)
+        try:
+            message = decode(RobotInput, payload)
+        except MessageError as error:  # not our plant's: say so (the first few), keep flying
+            self.bad_inputs.report(f"{self.inputs.key}: {error}; dropped")
+            return True
+        frame, last_frame = message.sensors, self.last_frame
+        if frame.robot != self.robot or (last_frame >= 0 and frame.frame > last_frame + KEPT_ANSWERS):
+            # Not a frame our plant would send us (another robot's, or far ahead of the lockstep).
+            self.bad_inputs.report(f"{self.inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
+                                   f"{last_frame}; dropped")
+            return True
+        if frame.frame <= last_frame:
+            if frame.frame in self.answers:
+                self.bus.put(self.reply_key, self.answers[frame.frame])  # a resend: answer again, never step twice
+            return True
+        return self._step(frame, message)
+
+    def _step(self, frame: SensorFrame, message: RobotInput) -> bool:
+        """Step the flight software on a new frame, answer it, and send what the ground is owed."""
+        peers = {status.robot: status for status in message.peers if status.robot in self.peer_ids}
+        self.seen_peers.update(peers)
+        alive_now = self.presence.alive_now
+        alive = [role in alive_now for role in self.roles]
+        alive[self.robot] = True
+        # A peer that was part of the team and is gone, or a lost ground station: hold.
+        links_ok = "ground" in alive_now and all(alive[i] for i in self.seen_peers)
+        command, status = self.fsw.step(frame, peers, links_ok=links_ok, alive=alive)
+        events = self.fsw.take_events()
+        self.last_frame = frame.frame
+        if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
+            # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
+            print(f"robot {self.robot}: CRITICAL: frame {frame.frame}: a value of the answer is not finite (thrust "
+                  f"{command.thrust}, estimate {status.position}); stopping so the team sees this robot lost",
+                  file=sys.stderr, flush=True)
+            return False
+        reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
+        answers = self.answers
+        answers[frame.frame] = reply
+        if len(answers) > KEPT_ANSWERS:
+            del answers[next(iter(answers))]  # the oldest: frames are inserted in increasing order
+        self.bus.put(self.reply_key, reply)
+        for ack in self.link.after_step(frame):  # an operator hop's progress or final ACK
+            self.bus.put(self.down_key, ack)
+        if events or self.link.endpoint.telemetry_due(frame.time_s):
+            self._send_telemetry(frame, peers, alive, events)
+        return True
+
+    def _send_telemetry(self, frame: SensorFrame, peers: dict[int, RobotStatus], alive: list[bool],
+                        events: list[tuple[str, str]]) -> None:
+        not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != GripState.ENGAGED]
+        reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
+        snapshot = self.link.snapshot(not not_engaged, reason, frame, events)
+        telemetry = self.link.telemetry(frame.time_s, snapshot)
+        if telemetry:
+            self.bus.put(self.down_key, b"".join(telemetry))  # one sample may carry several frames
 
 
 def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=None) -> int:
@@ -55,92 +168,9 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
     fsw = RobotFlightSoftware(profile, robot, initial_robot_positions(profile)[robot])
     link = RobotLink(fsw, signing_key, start_timestamp=signing_timestamp(time.time()),
                      rates=telemetry_rates(profile))
-    team = profile.robots.count
-    roles = [robot_role(i) for i in range(team)]
-    peer_ids = set(range(team)) - {robot}
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
-        topics = bus.topics
-        presence = bus.presence()
-        inputs = bus.subscribe(topics.sensor(robot))
-        uplink = bus.subscribe(topics.mavlink_up(robot))
-        control = bus.subscribe(topics.control())
-        reply_key, down_key = topics.command(robot), topics.mavlink_down(robot)
-        bus.announce()  # subscribers first: the plant takes our token as "ready"
-        last_frame = -1
-        answers: dict[int, bytes] = {}  # frame -> our answer, the last KEPT_ANSWERS frames
-        seen_peers: set[int] = set()
-        bad_inputs = FirstFew(f"robot {robot}")  # frames that are no RobotInput, or not ours
-        heard_at = time.monotonic()
-        freeze_startup_objects()
-        while not stop.is_set() and not bus.stop_requested:
-            sample = inputs.recv(timeout_s=IDLE_POLL_S)
-            while True:  # operator commands, whenever they come
-                up = uplink.try_recv()
-                if up is None:
-                    break
-                for reply in link.handle(payload_of(up), fsw_time(fsw)):
-                    bus.put(down_key, reply)
-            if sample is None:
-                if stop_received(control):
-                    break
-                if time.monotonic() - heard_at > PLANT_SILENCE_S and not presence.alive("plant"):
-                    print(f"robot {robot}: plant gone, exiting", file=sys.stderr)
-                    return 1
-                continue
-            heard_at = time.monotonic()
-            if last_frame < 0:
-                # The start came from the ground once it saw the whole team, so the ground and every peer
-                # are up: their tokens may just not have reached us yet (each link forms on its own).
-                # Without this wait frame 0 would see "link lost" on a loaded machine (runs differ).
-                presence.wait_for(["ground", *[robot_role(i) for i in range(team) if i != robot]],
-                                  GROUND_TOKEN_WAIT_S)
-            try:
-                message = decode(RobotInput, payload_of(sample))
-            except MessageError as error:  # not our plant's: say so (the first few), keep flying
-                bad_inputs.report(f"{inputs.key}: {error}; dropped")
-                continue
-            frame = message.sensors
-            if frame.robot != robot or (last_frame >= 0 and frame.frame > last_frame + KEPT_ANSWERS):
-                # Not a frame our plant would send us (another robot's, or far ahead of the lockstep).
-                bad_inputs.report(f"{inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
-                                  f"{last_frame}; dropped")
-                continue
-            if frame.frame <= last_frame:
-                if frame.frame in answers:
-                    bus.put(reply_key, answers[frame.frame])  # a resend: answer again, never step twice
-                continue
-            peers = {status.robot: status for status in message.peers if status.robot in peer_ids}
-            seen_peers.update(peers)
-            alive_now = presence.alive_now
-            alive = [role in alive_now for role in roles]
-            alive[robot] = True
-            # A peer that was part of the team and is gone, or a lost ground station: hold.
-            links_ok = "ground" in alive_now and all(alive[i] for i in seen_peers)
-            command, status = fsw.step(frame, peers, links_ok=links_ok, alive=alive)
-            events = fsw.take_events()
-            last_frame = frame.frame
-            if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
-                # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
-                print(f"robot {robot}: CRITICAL: frame {frame.frame}: a value of the answer is not finite (thrust "
-                      f"{command.thrust}, estimate {status.position}); stopping so the team sees this robot lost",
-                      file=sys.stderr, flush=True)
-                return 1
-            reply = encode(RobotOutput(command=command, status=status, events=[list(e) for e in events]))
-            answers[last_frame] = reply
-            if len(answers) > KEPT_ANSWERS:
-                del answers[next(iter(answers))]  # the oldest: frames are inserted in increasing order
-            bus.put(reply_key, reply)
-            for ack in link.after_step(frame):  # an operator hop's progress or final ACK
-                bus.put(down_key, ack)
-            if events or link.endpoint.telemetry_due(frame.time_s):
-                not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != ENGAGED]
-                reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
-                snapshot = link.snapshot(not not_engaged, reason, frame, events)
-                telemetry = link.telemetry(frame.time_s, snapshot)
-                if telemetry:
-                    bus.put(down_key, b"".join(telemetry))  # one sample may carry several frames
-    return 0
+        return RobotNode(profile, robot, fsw, link, bus, stop).run()
 
 
 def fsw_time(fsw: RobotFlightSoftware) -> float:

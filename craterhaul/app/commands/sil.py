@@ -27,7 +27,7 @@ from pathlib import Path
 from craterhaul.app.commands._bus_args import check_mavlink_out
 from craterhaul.errors import UserError
 from craterhaul.output import prepare_output_directory, write_json
-from craterhaul.profile import load_profile, plant_terrain_note
+from craterhaul.profile import Profile, load_profile, plant_terrain_note
 
 STOP_GRACE_S = 4.0
 
@@ -116,7 +116,8 @@ def explicit_mesh(roles: list[str], plant_port: int) -> tuple[dict[str, str], di
     return endpoints, mesh
 
 
-def run(args: argparse.Namespace) -> int:
+def _checked_profile(args: argparse.Namespace) -> tuple[Path, Profile]:
+    """The profile, with everything every process would refuse checked before any starts."""
     profile_path = Path(args.profile)
     profile = load_profile(profile_path)  # bad input stops here, before anything starts
     if args.mavlink_out:
@@ -130,6 +131,110 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(error)) from None
     if args.port:
         _check_port_free(args.port)
+    return profile_path, profile
+
+
+def _write_bus_info(out: Path, profile_path: Path, profile: Profile, port: int, mission_key: str,
+                    endpoints: dict[str, str], mavlink_out: str) -> None:
+    """DIR/bus.json, which `craterhaul gcs --from DIR` joins the running mission by."""
+    bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count, "endpoints": endpoints,
+                "profile": str(profile_path.resolve()),
+                "key_file": str(profile.key_file_path()) if profile.mavlink.key_file else "",
+                "ground_system_id": profile.mavlink.ground_system_id, "mavlink_out": mavlink_out,
+                "pid": os.getpid()}
+    write_json(out / "bus.json", bus_info)
+    print(f"craterhaul sil: bus tcp/127.0.0.1:{port}, mission key {mission_key} ({out / 'bus.json'}; "
+          f"join with: craterhaul gcs --from {out} status)", file=sys.stderr, flush=True)
+
+
+class StopSignals:
+    """SIGINT and SIGTERM, noted while the team runs (the ground is stopped first, then the rest)."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.received = signum
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+class Processes:
+    """The SIL's child processes, each with its stderr in logs/ROLE.log (the ground's on the terminal)."""
+
+    def __init__(self, logs: Path, common: list[str], mesh: dict[str, list[str]]) -> None:
+        self.logs, self.common, self.mesh = logs, common, mesh
+        self.children: dict[str, subprocess.Popen] = {}
+        self._log_files: list = []
+
+    def log_of(self, role: str) -> Path:
+        return self.logs / f"{role.replace('/', '_')}.log"
+
+    def start(self, role: str, arguments: list[str], to_terminal: bool = False) -> None:
+        log = open(self.log_of(role), "wb")  # noqa: SIM115 - closed in stop()
+        self._log_files.append(log)
+        # A process group of its own: Ctrl-C at the terminal reaches only our group, and we stop the
+        # ground first, so that it ends the mission and records it as stopped instead of seeing every
+        # robot die at once. Not a session of its own: with the kernel's autogroup scheduling each
+        # session is a group that gets an equal CPU share, and the SIL ran about 10% slower that way.
+        self.children[role] = subprocess.Popen(
+            [sys.executable, "-m", "craterhaul.app.cli", *arguments, *self.common, *self.mesh[role]],
+            stdin=subprocess.DEVNULL, stdout=None if to_terminal else log, stderr=None if to_terminal else log,
+            process_group=0, preexec_fn=_die_with_parent if role == "plant" else _robot_or_ground_child)
+
+    def refused(self) -> str | None:
+        """A process that stopped on bad input (exit 2: a port taken, an address not ours), but the ground,
+        whose own code is returned."""
+        return next((role for role, child in self.children.items() if role != "ground" and child.poll() == 2), None)
+
+    def stop(self) -> None:
+        """The ground first (it sends the team its stop and finishes run.mcap), then the rest; killed after
+        `STOP_GRACE_S`."""
+        deadline = time.monotonic() + STOP_GRACE_S
+        ground = self.children.get("ground")
+        if ground is not None and ground.poll() is None:
+            ground.send_signal(signal.SIGTERM)
+            try:
+                ground.wait(timeout=STOP_GRACE_S - 1.0)
+            except subprocess.TimeoutExpired:
+                pass
+        for child in self.children.values():
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+        for child in self.children.values():
+            try:
+                child.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        for log in self._log_files:
+            log.close()
+
+
+def _run_team(processes: Processes, profile_path: Path, robot_roles: list[str], args: argparse.Namespace, out: Path,
+              signals: StopSignals) -> str | None:
+    """Start the plant, the robots and the ground, and wait for the ground to judge the mission (it sees any
+    other process go through liveliness); the role of a process that stopped on bad input, if one did."""
+    processes.start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
+    for robot, role in enumerate(robot_roles):
+        processes.start(role, ["fsw", str(profile_path), "--robot", str(robot)])
+    processes.start("ground", ["ground", str(profile_path), "--out", str(out), *(["--quiet"] if args.quiet else []),
+                               *(["--mavlink-out", args.mavlink_out] if args.mavlink_out else [])], to_terminal=True)
+    ground = processes.children["ground"]
+    refused = None
+    while ground.poll() is None and signals.received is None and refused is None:
+        refused = processes.refused()
+        time.sleep(0.05)
+    if signals.received is not None:
+        print("craterhaul sil: stopping every process", file=sys.stderr, flush=True)
+    return refused
+
+
+def run(args: argparse.Namespace) -> int:
+    profile_path, profile = _checked_profile(args)
     out = prepare_output_directory(args.out)
     if (note := plant_terrain_note(profile)) is not None:
         print(note, file=sys.stderr, flush=True)
@@ -139,81 +244,19 @@ def run(args: argparse.Namespace) -> int:
     mission_key = f"m{os.getpid()}"
     from craterhaul.bus import robot_role  # the role names the nodes announce themselves by
 
-    roles = ["plant", "ground", *[robot_role(robot) for robot in range(profile.robots.count)]]
-    endpoints, mesh = explicit_mesh(roles, port)
-    bus_info = {"port": port, "mission_key": mission_key, "robots": profile.robots.count, "endpoints": endpoints,
-                "profile": str(profile_path.resolve()),
-                "key_file": str(profile.key_file_path()) if profile.mavlink.key_file else "",
-                "ground_system_id": profile.mavlink.ground_system_id, "mavlink_out": args.mavlink_out,
-                "pid": os.getpid()}
-    write_json(out / "bus.json", bus_info)
-    print(f"craterhaul sil: bus tcp/127.0.0.1:{port}, mission key {mission_key} ({out / 'bus.json'}; "
-          f"join with: craterhaul gcs --from {out} status)", file=sys.stderr, flush=True)
-    common = ["--port", str(port), "--mission-key", mission_key]
-    python = [sys.executable, "-m", "craterhaul.app.cli"]
-    children: dict[str, subprocess.Popen] = {}
-    log_files = []
-
-    def start(role: str, arguments: list[str], to_terminal: bool = False) -> None:
-        log = open(logs / f"{role.replace('/', '_')}.log", "wb")  # noqa: SIM115 - closed at the end
-        log_files.append(log)
-        # A process group of its own: Ctrl-C at the terminal reaches only our group, and we stop the
-        # ground first, so that it ends the mission and records it as stopped instead of seeing every
-        # robot die at once. Not a session of its own: with the kernel's autogroup scheduling each
-        # session is a group that gets an equal CPU share, and the SIL ran about 10% slower that way.
-        children[role] = subprocess.Popen([*python, *arguments, *common, *mesh[role]], stdin=subprocess.DEVNULL,
-                                          stdout=None if to_terminal else log,
-                                          stderr=None if to_terminal else log, process_group=0,
-                                          preexec_fn=_die_with_parent if role == "plant" else _robot_or_ground_child)
-
-    stopping = {"signal": None}
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stopping["signal"] = signum
-
-    refused: str | None = None
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    robot_roles = [robot_role(robot) for robot in range(profile.robots.count)]
+    endpoints, mesh = explicit_mesh(["plant", "ground", *robot_roles], port)
+    _write_bus_info(out, profile_path, profile, port, mission_key, endpoints, args.mavlink_out)
+    processes = Processes(logs, ["--port", str(port), "--mission-key", mission_key], mesh)
+    signals = StopSignals()
     try:
-        start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
-        for robot in range(profile.robots.count):
-            start(f"robot/{robot}", ["fsw", str(profile_path), "--robot", str(robot)])
-        start("ground", ["ground", str(profile_path), "--out", str(out), *(["--quiet"] if args.quiet else []),
-                         *(["--mavlink-out", args.mavlink_out] if args.mavlink_out else [])],
-              to_terminal=True)
-        ground = children["ground"]
-        # The ground station judges the mission (it sees any other process go through liveliness). A
-        # process that stops on bad input (exit 2: a port taken, an address not ours) ends the run now.
-        while ground.poll() is None and stopping["signal"] is None and refused is None:
-            refused = next((role for role, child in children.items()
-                            if role != "ground" and child.poll() == 2), None)  # the ground's own code is returned
-            time.sleep(0.05)
-        if stopping["signal"] is not None:
-            print("craterhaul sil: stopping every process", file=sys.stderr, flush=True)
+        refused = _run_team(processes, profile_path, robot_roles, args, out, signals)
     finally:
-        deadline = time.monotonic() + STOP_GRACE_S
-        ground = children.get("ground")
-        if ground is not None and ground.poll() is None:
-            ground.send_signal(signal.SIGTERM)  # it sends the team its stop and finishes run.mcap
-            try:
-                ground.wait(timeout=STOP_GRACE_S - 1.0)
-            except subprocess.TimeoutExpired:
-                pass
-        for child in children.values():
-            if child.poll() is None:
-                child.send_signal(signal.SIGTERM)
-        for child in children.values():
-            try:
-                child.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
-        for log in log_files:
-            log.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    if stopping["signal"] is not None:
-        return 130 if stopping["signal"] == signal.SIGINT else 143
+        processes.stop()
+        signals.restore()
+    if signals.received is not None:
+        return 130 if signals.received == signal.SIGINT else 143
     if refused is not None:
-        raise UserError(f"{refused} stopped on bad input: {_last_line(logs / (refused.replace('/', '_') + '.log'))}")
-    code = children["ground"].returncode
+        raise UserError(f"{refused} stopped on bad input: {_last_line(processes.log_of(refused))}")
+    code = processes.children["ground"].returncode
     return code if code in (0, 1, 2) else 1  # the ground said why on the terminal
