@@ -34,9 +34,9 @@ from craterhaul.app.fitness_climb import (
     segments_cross,
 )
 from craterhaul.app.optimizer import optimize_configuration
-from craterhaul.model import InputLayout, StateLayout
+from craterhaul.model import InputLayout, PhysicalConstants, StateLayout
 from craterhaul.profile import load_profile, profile_from_dict
-from craterhaul.statics import rest_penetration
+from craterhaul.statics import initial_robot_positions, rest_penetration
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from sim_hil.batch import BatchDynamics
 
@@ -410,3 +410,55 @@ def test_cli_writes_outputs_and_best_toml_runs(tmp_path, capsys):
     assert main(["optimize", str(profile_path), "--out", str(tmp_path / "many"), "--workers", "99"]) == 2
     assert "--workers 99: must be >= 1 and <= 64" in capsys.readouterr().err
     assert not (tmp_path / "many").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# The fitness climb against `simulate` (craterhaul.app.mission), on the same configurations
+
+
+def mission_scores(profile) -> tuple[float, float, float]:
+    """f1, f2, f3 of an in-process `simulate` run, from its per-frame truth (every robot in the CM)."""
+    from craterhaul.app.mission import run_mission
+
+    result = run_mission(profile, record_every=1)
+    assert result.summary["end"] == "complete"
+    start, goal = np.asarray(profile.payload.start[:2]), np.asarray(profile.payload.goal[:2])
+    distance = (result.payload_positions[-1, :2] - start) @ (goal - start) / np.linalg.norm(goal - start)
+    robots = result.robot_positions[:, :, :2]
+    theta = vartheta_deg(robots, result.payload_positions[:, :2], np.ones(robots.shape[:2], dtype=bool))
+    return float(distance), float(theta.max()), float(theta.mean())
+
+
+def distance_bound_m(profile) -> float:
+    """How far short of `simulate`'s f1 the fitness may stop: it ends hop.settle_s after the last landing,
+    `simulate` once the payload is at rest. The payload (mass M, viscous friction mu_v) relaxes towards
+    its last waypoint no slower than the envelope exp(-mu_v t / 2M) of its damped tether mode, from at
+    most one step away; plus 1 cm of landing error (PD on an estimate against PD on truth)."""
+    c = PhysicalConstants.from_profile(profile)
+    decay = math.exp(-c.payload_friction * profile.hop.settle_s / (2 * c.payload_mass))
+    return profile.hop.step_m * decay + 0.01
+
+
+def vartheta_bound_deg(profile) -> float:
+    """How far the two vartheta may differ: both runs pass through the same gripped formations (same gait,
+    same slots); between them one robot hops about a step (closed-form path against eq. 9's), which moves
+    the team's centre of mass by at most step / N, seen from the payload at the formation's reach."""
+    robots = initial_robot_positions(profile)[:, :2]
+    reach = float(np.linalg.norm(robots.mean(axis=0) - np.asarray(profile.payload.start[:2])))
+    return math.degrees(math.atan2(profile.hop.step_m / len(robots), reach))
+
+
+def test_fitness_agrees_with_simulate_within_the_physical_bounds():
+    """Four teams (three above the payload, one alone) climb the short profile to its goal both ways."""
+    teams = [[60.0, 90.0, 120.0], [90.0], [30.0, 90.0, 150.0], [60.0, 120.0]]
+    base = short_profile(fuel_budget_n_s=1000.0, time_limit_s=120.0)
+    profiles = [profile_from_dict({**base, "robots": {"count": len(team), "attach_angles_deg": team},
+                                   "mission": {**base["mission"], "time_limit_s": 120.0}}) for team in teams]
+    fitness = simulate_batch(FitnessSettings.from_profile(profiles[0]), teams, 3, 4)
+    assert fitness.reached_goal.all()
+    for k, profile in enumerate(profiles):
+        distance, theta_max, theta_mean = mission_scores(profile)
+        assert abs(fitness.distance_m[k] - distance) <= distance_bound_m(profile), teams[k]
+        bound = vartheta_bound_deg(profile)
+        assert abs(fitness.theta_max_deg[k] - theta_max) <= bound, (teams[k], fitness.theta_max_deg[k], theta_max)
+        assert abs(fitness.theta_mean_deg[k] - theta_mean) <= bound, (teams[k], fitness.theta_mean_deg[k], theta_mean)
