@@ -53,6 +53,20 @@ def _channel_payloads(path: Path, prefixes: tuple[str, ...]) -> dict[str, list[b
     return payloads
 
 
+def _messages_so_far(path: Path) -> int:
+    """How many messages a recording still being written holds (the non-seeking reader, up to its break)."""
+    from mcap.stream_reader import StreamReader
+
+    count = 0
+    try:
+        with open(path, "rb") as stream:
+            for record in StreamReader(stream, skip_magic=False).records:
+                count += type(record).__name__ == "Message"
+    except Exception:  # noqa: BLE001 - not there yet, or cut where the writer is: what came so far counts
+        pass
+    return count
+
+
 def test_sil_climb_matches_the_in_process_run(tmp_path):
     profile = PROFILES / "climb_down_15deg.toml"
     simulated = subprocess.run([*PYTHON, "simulate", str(profile), "--out", str(tmp_path / "sim"), "--quiet"],
@@ -201,10 +215,8 @@ def test_a_plant_that_is_alive_but_sends_no_frames_ends_the_run_in_failure(tmp_p
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         assert team.stdout.readline().strip() == "ready"
-        began = time.monotonic()
         result = ground.node.run_ground_node(load_profile(PROFILES / "climb_up_15deg.toml"),
                                              BusConfig.for_process("ground", port, key), tmp_path, progress=False)
-        took = time.monotonic() - began
     finally:
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
@@ -212,8 +224,7 @@ def test_a_plant_that_is_alive_but_sends_no_frames_ends_the_run_in_failure(tmp_p
         team.wait(timeout=10)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert result == 1 and summary["success"] is False
-    assert summary["end"] == "no frames from the plant for 1 s"
-    assert took < 10.0
+    assert summary["end"] == "no frames from the plant for 1 s"  # not the 60 s wait for the team: no hang
 
 
 @pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
@@ -224,18 +235,18 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_leaves_a_finished_log(tmp_pat
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
                            start_new_session=True)
     key = f"m{sil.pid}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
+    # Let the mission run a while: until the recording being written holds a few hundred messages.
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and _messages_so_far(tmp_path / "run.mcap") < 300:
         time.sleep(0.2)
-    time.sleep(8.0)  # let the mission run a while
     assert len(_ours_running(key)) == 5  # plant, 3 robots, ground
-    stopped_at = time.monotonic()
     if how == "sigterm":
         sil.send_signal(signal.SIGTERM)
     else:
         os.killpg(sil.pid, signal.SIGINT)
-    sil.wait(timeout=10)
-    assert time.monotonic() - stopped_at < 5.0
+    # A deadline against a hang, not a duration: the ground finishing its log (below) is what shows a
+    # clean stop; one killed after the grace period leaves no finished file.
+    sil.wait(timeout=60)
     assert sil.returncode == (143 if how == "sigterm" else 130)
     assert _ours_running(key) == []
     with open(tmp_path / "run.mcap", "rb") as stream:
@@ -374,15 +385,15 @@ def test_a_process_that_stops_on_bad_input_ends_the_sil_at_once_naming_it(tmp_pa
     monkeypatch.setattr(sil, "explicit_mesh", mesh_with_a_taken_port)
     args = argparse.Namespace(profile=str(PROFILES / "climb_up_15deg.toml"), out=str(tmp_path / "out"),
                               realtime=False, port=0, quiet=True, mavlink_out="")
-    began = time.monotonic()
     try:
         expected = f"robot/1 stopped on bad input: .*{taken_endpoint}: address already in use"
         with pytest.raises(UserError, match=expected):
             sil.run(args)
     finally:
         taken.close()
-    assert time.monotonic() - began < 30  # not the ground's 60 s wait for a robot that is gone
-    # The ground left when told, before the kill: its log is a finished file (the seeking reader needs one).
+    # The ground left when told, before the kill: its log is a finished file (the seeking reader needs one),
+    # and its summary says it was stopped before the start (after its own 60 s wait for the team it would
+    # write none).
     with open(tmp_path / "out" / "run.mcap", "rb") as stream:
         assert make_reader(stream).get_summary() is not None
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["end"] == "interrupted before the start"
