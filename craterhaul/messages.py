@@ -9,6 +9,7 @@ channel's JSON schema from the dataclass (`json_schema`).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import math
 import struct
@@ -19,6 +20,8 @@ from typing import Any
 
 import msgspec
 import orjson
+
+from craterhaul.modes import GripState, Mode
 
 GRIP_COMMANDS = ("keep", "engage", "release")
 
@@ -63,8 +66,8 @@ class RobotStatus:
 
     robot: int
     time_s: float
-    mode: str
-    grip_state: str
+    mode: Mode  # the words as before ("GRIPPED"): a log written before these were enums reads the same
+    grip_state: GripState
     hops_done: int
     position: list[float]
     position_sigma: list[float]
@@ -235,6 +238,8 @@ def _schema_of(kind: Any) -> dict[str, Any]:
         return {"anyOf": [_schema_of(options[0]), {"type": "null"}]}
     if origin is list:
         return {"type": "array", "items": _schema_of(typing.get_args(kind)[0])}
+    if isinstance(kind, type) and issubclass(kind, enum.StrEnum):
+        return {"type": "string", "enum": [member.value for member in kind]}
     return {float: {"type": "number"}, int: {"type": "integer"}, bool: {"type": "boolean"},
             str: {"type": "string"}}.get(kind, {})
 

@@ -2,7 +2,10 @@
 progress lines, `gcs`, `summary.json` and the review.
 
 Both are string enums: on the bus and in the logs they are the same words as before (`"GRIPPED"`,
-`"ENGAGED"`), so old logs read the same, and a member compares equal to its word.
+`"ENGAGED"`), so old logs read the same, and a member compares equal to its word. The messages type their
+fields with them (msgspec refuses any other word on the way in; orjson writes the word). How a Mode shows
+on MAVLink (HEARTBEAT custom mode, system status, hop phase) is `craterhaul.mavlink.interfaces.MODE_ON_WIRE`;
+a grip state's dialect value is its `wire`.
 """
 
 from __future__ import annotations
@@ -43,8 +46,9 @@ class GripState(StrEnum):
         return _GRIP_WIRE[self]
 
     @classmethod
-    def from_wire(cls, value: int) -> GripState:
-        return _GRIP_FROM_WIRE[value]
+    def from_wire(cls, value: int) -> GripState | None:
+        """The grip state of a CRATERHAUL_GRIP_STATE value; None for a value outside the dialect."""
+        return _GRIP_FROM_WIRE.get(value)
 
 
 _GRIP_WIRE = {GripState.RELEASED: 0, GripState.ENGAGED: 1, GripState.SLIPPING: 2}

@@ -27,32 +27,27 @@ from craterhaul.mavlink.interfaces import (
     Command,
     CommandResult,
     CommandSource,
-    CustomMode,
-    GripState,
-    HopPhase,
     HopPoint,
     MessageId,
     Severity,
     StatusEvent,
-    SystemStatus,
     TelemetrySnapshot,
+    mode_to_wire,
 )
+from craterhaul.modes import GripState, Mode
 from craterhaul.profile import Profile
 from fsw.gait import PlannedRoute
-from fsw.grip_sensing import ENGAGED
 from fsw.mavlink.endpoint import RobotMavlinkEndpoint
 from fsw.mavlink.params import ParameterSpec, ParameterTable, ParamType
 
 if TYPE_CHECKING:  # the ground station and `sil` import this module without the flight software's cost
     from fsw.flight_software import RobotFlightSoftware
 
-MODES = {"GRIPPED": CustomMode.CLIMB, "RELEASING": CustomMode.HOP, "THRUSTING": CustomMode.HOP,
-         "GRIP_ATTEMPT": CustomMode.HOP, "HOLD": CustomMode.HOLD, "SAFE": CustomMode.SAFE,
-         "DONE": CustomMode.HOLD}
-PHASES = {"RELEASING": HopPhase.RELEASING, "THRUSTING": HopPhase.FLIGHT, "GRIP_ATTEMPT": HopPhase.GRIPPING}
-GRIP_STATES = {"ENGAGED": GripState.ENGAGED, "SLIPPING": GripState.SLIPPING, "RELEASED": GripState.RELEASED}
 SEVERITIES = {"INFO": Severity.INFO, "WARNING": Severity.WARNING, "CRITICAL": Severity.CRITICAL}
-IN_FLIGHT = ("RELEASING", "THRUSTING", "GRIP_ATTEMPT")
+# Where a plan may start and an operator hop ends: gripped and waiting, or held.
+WAITING = (Mode.GRIPPED, Mode.HOLD)
+# How far an operator hop is in each airborne mode before the flight itself reports (THRUSTING: 10-90).
+HOP_PROGRESS_PCT = {Mode.RELEASING: 5, Mode.GRIP_ATTEMPT: 90}
 # An operator hop's progress is reported in steps of this many percent (not every tick).
 PROGRESS_STEP_PCT = 10
 
@@ -126,7 +121,7 @@ class FlightCommandSink:
             fsw.operator_hold(True)
             return CommandResult.accepted()
         if command_id == Command.RESUME:
-            if fsw.mode == "SAFE":
+            if fsw.mode == Mode.SAFE:
                 return CommandResult.denied("robot is SAFE: abort state needs an engineer")
             fsw.operator_hold(False)
             return CommandResult.accepted()
@@ -138,7 +133,7 @@ class FlightCommandSink:
                 return CommandResult.denied(f"release denied: {self.peers_engaged_reason}")
             return CommandResult.denied("release only as part of a hop: send HOP_TO or RESUME")
         if command_id == Command.GRIP:
-            if fsw.mode in IN_FLIGHT:
+            if Mode(fsw.mode).airborne:
                 return CommandResult.denied(f"robot is {fsw.mode}: the spines engage at landing")
             return CommandResult.accepted()  # gripped, or re-engaging by itself (see the executive)
         if command_id == Command.HOP_TO:
@@ -151,7 +146,7 @@ class FlightCommandSink:
         x, y = params[0], params[1]
         if not (math.isfinite(x) and math.isfinite(y)):
             return CommandResult.denied("HOP_TO needs a finite x and y")
-        if self.fsw.aborted or self.fsw.mode == "SAFE":
+        if self.fsw.aborted or self.fsw.mode == Mode.SAFE:
             return CommandResult.denied("robot is aborted/SAFE")
         reason = self.fsw.request_hop(float(x), float(y))
         if reason:
@@ -164,7 +159,7 @@ class FlightCommandSink:
         first = params[0]
         if math.isfinite(first) and first != 0:
             return CommandResult.denied("RUN_PLAN flies a plan from its first hop only (param1 0)")
-        if fsw.hops_done != 0 or fsw.mode not in ("GRIPPED", "HOLD"):
+        if fsw.hops_done != 0 or fsw.mode not in WAITING:
             return CommandResult.denied(f"robot is {fsw.mode} after {fsw.hops_done} hops: a plan starts "
                                         "from the mission start")
         if endpoint is None or endpoint.mission_upload_active:
@@ -199,19 +194,19 @@ class RobotLink:
         fsw = self.fsw
         self.sink.peers_engaged, self.sink.peers_engaged_reason = peers_engaged, reason
         estimate = fsw.estimator
-        mode = fsw.mode
-        status = {"SAFE": SystemStatus.CRITICAL, "DONE": SystemStatus.STANDBY}.get(mode, SystemStatus.ACTIVE)
+        mode = Mode(fsw.mode)
+        wire = mode_to_wire(mode)
         tension = frame.tether_tension_n if frame is not None else 0.0
         statustexts = tuple(StatusEvent(SEVERITIES.get(severity, Severity.INFO), text) for severity, text in events)
         return TelemetrySnapshot(
-            mode=MODES.get(mode, CustomMode.INIT), system_status=status, armed=mode not in ("DONE",),
+            mode=wire.custom_mode, system_status=wire.system_status, armed=mode != Mode.DONE,
             position_m=tuple(float(v) for v in estimate.position),
             velocity_m_s=tuple(float(v) for v in estimate.velocity),
-            grip_state=GRIP_STATES[fsw.grip.state], grip_capacity_n=fsw.profile.grip.capacity_n,
+            grip_state=GripState(fsw.grip.state), grip_capacity_n=fsw.profile.grip.capacity_n,
             grip_load_n=float(frame.spine_load_n) if frame is not None else 0.0,
             tether_tension_n=float(tension),
             tether_length_m=fsw.constants.tether_rest_length + tension / fsw.constants.tether_stiffness,
-            hop_index=fsw.hops_done, hop_phase=PHASES.get(mode, HopPhase.IDLE),
+            hop_index=fsw.hops_done, hop_phase=wire.hop_phase,
             hop_progress=self._flight_fraction(frame),
             hop_target_m=(float(fsw.target[0]), float(fsw.target[1])),
             payload_pose=tuple(float(v) for v in fsw.payload_fix),
@@ -221,7 +216,7 @@ class RobotLink:
 
     def _flight_fraction(self, frame) -> float:
         fsw = self.fsw
-        if fsw.mode == "THRUSTING" and fsw.plan is not None and frame is not None:
+        if fsw.mode == Mode.THRUSTING and fsw.plan is not None and frame is not None:
             return min(1.0, max(0.0, (frame.time_s - fsw.plan_started_s) / fsw.plan.duration))
         return 0.0
 
@@ -230,15 +225,15 @@ class RobotLink:
         sink, fsw, endpoint = self.sink, self.fsw, self.endpoint
         if not sink.hop_in_progress:
             return []
-        if fsw.mode == "SAFE":
+        if fsw.mode == Mode.SAFE:
             sink.hop_in_progress, self._progress_sent = False, 0
             return endpoint.complete_command(Command.HOP_TO, CommandResult.failed(
                 "hop failed: robot SAFE" + (" (aborted)" if fsw.aborted else "")))
-        if fsw.manual_target is None and fsw.mode in ("GRIPPED", "HOLD") and fsw.grip.state == ENGAGED:
+        if fsw.manual_target is None and fsw.mode in WAITING and fsw.grip.state == GripState.ENGAGED:
             sink.hop_in_progress, self._progress_sent = False, 0
             return endpoint.complete_command(Command.HOP_TO, CommandResult.accepted())
-        progress = {"RELEASING": 5, "GRIP_ATTEMPT": 90}.get(fsw.mode, 0)
-        if fsw.mode == "THRUSTING":
+        progress = HOP_PROGRESS_PCT.get(fsw.mode, 0)
+        if fsw.mode == Mode.THRUSTING:
             progress = 10 + int(80 * self._flight_fraction(frame))
         bucket = progress - progress % PROGRESS_STEP_PCT if progress >= PROGRESS_STEP_PCT else progress
         if bucket == self._progress_sent:

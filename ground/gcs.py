@@ -18,12 +18,13 @@ from dataclasses import dataclass, field
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
 from craterhaul.mavlink.interfaces import (
     Command,
-    CustomMode,
-    GripState,
+    HopPhase,
     HopPoint,
     Result,
+    mode_from_wire,
     ned_to_slope,
 )
+from craterhaul.modes import GripState
 from ground.ground_client import CommandState, GroundClient, UploadState
 
 # Command names the console accepts, with how many parameters each takes at most.
@@ -79,8 +80,10 @@ class RobotView:
 
     robot: int
     heard_s: float | None = None  # console clock of the last frame
-    mode: str = "?"
-    grip: str = "?"
+    mode: str = "?"  # a `Mode` word, from the last HEARTBEAT and HOP_PROGRESS ("?": none yet, or not a Mode's)
+    grip: str = "?"  # a `GripState` word
+    heartbeat: tuple[int, int] | None = None  # the last HEARTBEAT's (custom_mode, system_status)
+    hop_phase: int = HopPhase.IDLE  # the last HOP_PROGRESS's phase
     position: tuple[float, float, float] | None = None
     energy_pct: int | None = None
     hops: int | None = None
@@ -99,6 +102,13 @@ class RobotView:
 
 
 STATUS_HEADERS = ["robot", "mode", "grip", "position (slope m)", "hops", "fuel", "link age"]
+
+
+def _mode_word(view: RobotView) -> str:
+    """The robot's `Mode`, the same word its status, the progress lines and summary.json use."""
+    if view.heartbeat is None:
+        return "?"
+    return mode_from_wire(*view.heartbeat, view.hop_phase) or "?"
 
 
 class TeamConsole:
@@ -140,13 +150,15 @@ class TeamConsole:
         view.heard_s = now_s
         view.received[kind] += 1
         if kind == "HEARTBEAT":
-            view.mode = CustomMode(message.custom_mode).name if message.custom_mode in set(CustomMode) else "?"
+            view.heartbeat = (message.custom_mode, message.system_status)
+            view.mode = _mode_word(view)
         elif kind == "GRIP_STATE":
-            view.grip = GripState(message.state).name if message.state in set(GripState) else "?"
+            view.grip = GripState.from_wire(message.state) or "?"
         elif kind == "LOCAL_POSITION_NED":
             view.position = ned_to_slope(message.x, message.y, message.z)
         elif kind == "HOP_PROGRESS":
-            view.hops = message.hop_index
+            view.hops, view.hop_phase = message.hop_index, message.phase
+            view.mode = _mode_word(view)
         elif kind == "SYS_STATUS":
             view.energy_pct = message.battery_remaining
             view.counters = {"commands_accepted": message.errors_count1, "commands_rejected": message.errors_count2,

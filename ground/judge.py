@@ -7,8 +7,11 @@ cost).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
 import numpy as np
 
+from craterhaul.modes import Mode
 from craterhaul.profile import Profile
 
 # After the last hop the payload is watched until it rests (or this long) before it is measured.
@@ -35,11 +38,11 @@ class MissionJudge:
         self._still_frames = 0
         self._settle_until_s = float("inf")
 
-    def observe(self, time_s: float, payload_speed: float, released: int, modes: list[str],
+    def observe(self, time_s: float, payload_speed: float, released: int, modes: Sequence[Mode | str],
                 robots_lost: int = 0) -> bool:
         """Take one frame's facts; True once the mission is over (then see `finished`, `reason`)."""
         self.max_released = max(self.max_released, released)
-        if not self.finished and modes and all(mode == "DONE" for mode in modes):
+        if not self.finished and modes and all(mode == Mode.DONE for mode in modes):
             self.finished = True
             self._settle_until_s = time_s + SETTLE_LIMIT_S
         if self.finished:
@@ -47,7 +50,7 @@ class MissionJudge:
             self._still_frames = self._still_frames + 1 if payload_speed < REST_SPEED_M_S else 0
             if self._still_frames * self.frame_period >= 1.0 or time_s >= self._settle_until_s:
                 self.over, self.reason = True, "complete"
-        elif "SAFE" in modes:
+        elif Mode.SAFE in modes:
             self.over, self.reason = True, "a robot is SAFE"
         elif robots_lost:
             self.over, self.reason = True, f"{robots_lost} robot(s) lost"
@@ -75,3 +78,14 @@ def summarise(profile: Profile, payload_final, hops: int, max_released: int, sim
             "goal_error_m": error, "hops": int(hops), "max_released_at_once": int(max_released),
             "sim_time_s": float(sim_time), "wall_time_s": float(wall_time),
             "success": succeeded(profile, payload_final, max_released, finished)}
+
+
+def final_modes(modes: Mapping[int, Mode | str]) -> dict[str, str]:
+    """summary.json's `final_modes`: each robot's last `Mode` word, by robot number."""
+    return {str(robot): str(Mode(modes[robot])) for robot in sorted(modes)}
+
+
+def progress_line(time_s: float, hops: int, payload, modes: Sequence[Mode | str]) -> str:
+    """The progress line `simulate` and `sil` print: sim time, hops, payload position, each robot's Mode."""
+    return (f"  t = {time_s:7.1f} s   hops {hops:3d}   payload [{payload[0]:.2f}, {payload[1]:.2f}]   "
+            f"modes {' '.join(str(Mode(mode)) for mode in modes)}")

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from craterhaul.modes import GripState
 from ground.review_reader import ChannelInfo, ReadState, Skipped, channel_info, read_messages
 
 IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS: not a final answer
@@ -44,7 +45,6 @@ MAV_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPP
                5: "IN_PROGRESS", 6: "CANCELLED", 7: "COMMAND_LONG_ONLY", 8: "COMMAND_INT_ONLY",
                9: "COMMAND_UNSUPPORTED_MAV_FRAME"}
 STATUSTEXT_SEVERITIES = ["EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG"]
-ENGAGED = "ENGAGED"
 _LOST = re.compile(r"robot (\d+) lost")
 
 # The ground records its own commands from its subscription to the bus, and a robot's answer comes in
@@ -133,7 +133,7 @@ class RobotTrack:
     failed_grips: int = 0
     slips: int = 0
     releases: int = 0
-    mode: str = ""
+    mode: str = ""  # its latest status's Mode word, as it wrote it
     last_sensor_frame: int | None = None
     # The newest frame it had reported (-1: none) each time a part of the log was lost: its reports
     # for the frames after that one, up to its first report after the loss, may be in the lost part.
@@ -324,7 +324,7 @@ class LogReview:
         grip_state = status["grip_state"]
         if grip_state != track.grip_state:
             track.grip_changes.append((time_s, grip_state))
-            if grip_state == "SLIPPING":
+            if grip_state == GripState.SLIPPING:
                 track.slips += 1
         frame = command["frame"]
         if command["grip"] == "release":
@@ -355,7 +355,7 @@ class LogReview:
                     "before it may be in the lost part of the log")
                 continue
             state = track.grip_state_before(frame) if track is not None else None
-            if state != ENGAGED:
+            if state != GripState.ENGAGED:
                 not_engaged.append(f"robot {other} {state or 'never reported'}")
         if not_engaged:
             self.invariants["release_interlock"].broken(
@@ -491,6 +491,8 @@ class LogReview:
             "failed_grips": {str(i): self.robots[i].failed_grips for i in robots if i in self.robots},
             "slips": {str(i): self.robots[i].slips for i in robots if i in self.robots},
             "releases_commanded": {str(i): self.robots[i].releases for i in robots if i in self.robots},
+            # as summary.json's final_modes: each robot's last status's Mode word
+            "final_modes": {str(i): self.robots[i].mode for i in robots if i in self.robots and self.robots[i].mode},
             "commands": {"sent": self.commands, "final_acks": dict(self.final_acks),
                          "in_progress_acks": self.in_progress_acks,
                          "unanswered": sum(not c.across_gap for b in self.acks.values() for c in b.open),

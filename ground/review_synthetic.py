@@ -3,7 +3,9 @@
 `write_log` writes a plausible lockstep mission with mcap's own Writer: per frame one `truth`, and per
 robot one `sensor/<i>` and one `command/<i>`, MAVLink telemetry at reduced rates, commands with their
 ACKs, and the ground's summary. Robots take turns releasing (one at a time, the others engaged), so a
-nominal log holds every invariant; the keyword arguments break them on purpose.
+nominal log holds every invariant; the keyword arguments break them on purpose. Modes and grip states are
+the `craterhaul.modes` words (a robot's turn: RELEASING, then THRUSTING while released, else GRIPPED), and
+the MAVLink telemetry carries them as the robots send them (`mode_to_wire`, `GripState.wire`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ from typing import Any
 import orjson
 from mcap.writer import CompressionType, Writer
 
+from craterhaul.mavlink.interfaces import mode_to_wire
 from craterhaul.messages import PlantTruth, RobotInput, RobotOutput, json_schema
+from craterhaul.modes import GripState, Mode
 
 DT_S = 0.02  # 50 Hz lockstep, as the profiles' fsw_rate_hz
 WALL_PER_SIM = 1 / 12  # the SIL runs about 12 times faster than real time here
@@ -77,6 +81,7 @@ class _Frame:
     time_s: float
     log_ns: int
     released: list[bool]
+    modes: list[Mode]
     grips: list[str]
     positions: list[list[float]]
     payload: list[float]
@@ -99,7 +104,6 @@ class _MissionWriter:
         robots = options.robots
         self.base = [[3.0 + 1.0 * (i - (robots - 1) / 2), 10.0, 0.0] for i in range(robots)]
         self.hops = [0] * robots
-        self.grip_state = ["ENGAGED"] * robots
         self.held_back: list[tuple[str, dict, int]] = []
         self.lagging: deque[tuple[int, tuple[str, dict, int]]] = deque()  # (frame to write it in, record)
 
@@ -122,18 +126,21 @@ class _MissionWriter:
         turn, phase = (frame // options.hop_frames) % robots, frame % options.hop_frames
         descent = 0.3 * (frame / (options.hop_frames * robots))
         released = [False] * robots
+        modes = [Mode.GRIPPED] * robots
         grips = ["keep"] * robots
         if 5 <= phase < 5 + options.release_frames:
             released[turn] = True
+            modes[turn] = Mode.THRUSTING
             if phase == 5:
-                grips[turn] = "release"
+                grips[turn], modes[turn] = "release", Mode.RELEASING
         if phase == 5 + options.release_frames:
             grips[turn] = "engage"
             self.hops[turn] += 1
         if frame in options.double:
             released[0] = released[1] = True
+            modes[0] = modes[1] = Mode.THRUSTING
         positions = [[p[0], p[1] - descent - (0.15 if released[i] else 0.0), p[2]] for i, p in enumerate(self.base)]
-        return _Frame(frame, time_s, log_ns, released, grips, positions, [3.0, 8.0 - descent, 0.0])
+        return _Frame(frame, time_s, log_ns, released, modes, grips, positions, [3.0, 8.0 - descent, 0.0])
 
     def _truth(self, state: _Frame) -> None:
         robots, released = self.options.robots, state.released
@@ -167,10 +174,10 @@ class _MissionWriter:
 
     def _answer(self, state: _Frame, robot: int) -> dict[str, Any]:
         """Robot `robot`'s RobotOutput for the frame, with the frame's overrides applied."""
-        released, position = state.released[robot], state.positions[robot]
-        self.grip_state[robot] = "RELEASED" if released else "ENGAGED"
-        status = {"robot": robot, "time_s": state.time_s, "mode": "HOP" if released else "GRIPPED",
-                  "grip_state": self.grip_state[robot], "hops_done": self.hops[robot],
+        position = state.positions[robot]
+        grip_state = GripState.RELEASED if state.released[robot] else GripState.ENGAGED
+        status = {"robot": robot, "time_s": state.time_s, "mode": state.modes[robot],
+                  "grip_state": grip_state, "hops_done": self.hops[robot],
                   "position": [position[0] + 0.002, position[1] - 0.003, 0.0],
                   "position_sigma": [0.007, 0.007, 0.02], "failed_grips": 0, "hold_reason": ""}
         command = {"robot": robot, "frame": state.frame, "thrust": [0.0, 0.0, 0.0], "grip": state.grips[robot]}
@@ -198,13 +205,16 @@ class _MissionWriter:
                          {"time_boot_ms": time_ms, "x": state.positions[robot][1], "y": state.positions[robot][0],
                           "z": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "sysid": robot + 1}, log_ns)
             if frame % 10 == 3:
+                grip_state = GripState.RELEASED if state.released[robot] else GripState.ENGAGED
                 _mavlink(self.channels, "down", robot, "GRIP_STATE",
                          {"time_boot_ms": time_ms, "capacity": 40.0, "load": 3.0, "margin": 37.0,
-                          "state": 1, "sysid": robot + 1}, log_ns)
+                          "state": grip_state.wire, "sysid": robot + 1}, log_ns)
             if frame % 50 == 7:
+                wire = mode_to_wire(state.modes[robot])
                 _mavlink(self.channels, "down", robot, "HEARTBEAT",
-                         {"type": 10, "autopilot": 0, "base_mode": 133, "custom_mode": 2, "system_status": 4,
-                          "mavlink_version": 3, "sysid": robot + 1}, log_ns)
+                         {"type": 10, "autopilot": 0, "base_mode": 133, "custom_mode": int(wire.custom_mode),
+                          "system_status": int(wire.system_status), "mavlink_version": 3, "sysid": robot + 1},
+                         log_ns)
 
     def _commands(self, state: _Frame) -> None:
         """The frame's COMMAND_LONGs up and COMMAND_ACKs down (with `command_every`, one more every so often)."""

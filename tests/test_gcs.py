@@ -23,6 +23,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, write_signing_key  # noqa: E402
 from craterhaul.mavlink.interfaces import Command, HopPoint, Result  # noqa: E402
 from craterhaul.messages import ActuatorCommand, RobotInput, RobotOutput, RobotStatus, SensorFrame, encode  # noqa: E402
+from craterhaul.modes import Mode  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
 from craterhaul.statics import initial_robot_positions  # noqa: E402
 from fsw.flight_software import RobotFlightSoftware  # noqa: E402
@@ -334,6 +335,9 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     assert output.count("ground: lockstep log: record header cut off at byte 0 of 2; batch dropped") == 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["lockstep_log_batches_dropped"] == 1
+    # The team held: the robots' statuses and what the console heard over MAVLink say the same Mode word.
+    assert summary["final_modes"] == {robot: report["mode"] for robot, report in summary["mavlink"]["robots"].items()}
+    assert set(summary["final_modes"].values()) == {"HOLD"}
     # The ground reads the plant's copy: the malformed answer and the one on robot 7's key it always reads; the
     # well-formed one for robot 2 only if no later answer of robot 0 follows it in the same batch (it then needs
     # no status of it).
@@ -399,6 +403,8 @@ def test_the_ground_uploads_its_plan_and_the_robots_fly_it(tmp_path):
                             text=True, timeout=300)
     assert result.returncode == 1, result.stdout + result.stderr  # the short time limit ends it
     summary = json.loads((out / "summary.json").read_text())
+    modes = {*summary["final_modes"].values(), *(robot["mode"] for robot in summary["mavlink"]["robots"].values())}
+    assert modes <= set(Mode), modes  # one vocabulary in summary.json: the executive's modes, not MAVLink's
     report = summary["mavlink"]["plan_upload"]
     assert report["ok"] and set(report["uploads"].values()) == {"accepted"}, report
     assert set(report["run_plan"].values()) == {"ACCEPTED"}

@@ -133,7 +133,6 @@ def test_dialect_ids_and_enums_match_the_interface_mirrors():
     assert d.MAVLINK_MSG_ID_PAYLOAD_ESTIMATE == 42103
     for mirror, prefix in [
         (CustomMode, "CRATERHAUL_MODE_"),
-        (GripState, "CRATERHAUL_GRIP_STATE_"),
         (TetherDirection, "CRATERHAUL_TETHER_DIRECTION_"),
         (HopPhase, "CRATERHAUL_HOP_PHASE_"),
         (Command, "MAV_CMD_CRATERHAUL_"),
@@ -143,6 +142,8 @@ def test_dialect_ids_and_enums_match_the_interface_mirrors():
     ]:
         for member in mirror:
             assert getattr(d, prefix + member.name) == member.value, (prefix, member)
+    for state in GripState:  # the one grip vocabulary (a string enum) carries its dialect value
+        assert getattr(d, "CRATERHAUL_GRIP_STATE_" + state.name) == state.wire, state
     # our command ids are not common's user commands
     assert not {c.value for c in Command} & set(range(31000, 31015))
 
@@ -503,7 +504,7 @@ def test_heartbeat_position_and_sys_status_content():
     assert status.errors_count4 >= 1 and status.errors_comm == status.errors_count3 + status.errors_count4
     assert status.voltage_battery == 11700 and status.battery_remaining == 80
     grip = messages["GRIP_STATE"]
-    assert grip.state == GripState.ENGAGED and grip.margin == pytest.approx(0.75)
+    assert grip.state == GripState.ENGAGED.wire and grip.margin == pytest.approx(0.75)
     assert messages["HOP_PROGRESS"].phase == HopPhase.FLIGHT and messages[
         "TETHER_STATE"
     ].length == pytest.approx(4.5)

@@ -30,6 +30,7 @@ def test_paper_climb_reaches_goal_one_robot_released_at_a_time(name, tmp_path):
     assert summary["goal_error_m"] < 0.25
     assert summary["max_released_at_once"] == 1
     assert summary["hops"] >= 3 * 10  # each robot hops many times, one at a time
+    assert summary["final_modes"] == {"0": "DONE", "1": "DONE", "2": "DONE"}  # the words sil's summary uses
     for figure in ("snapshots.png", "robot_y.png"):
         assert (tmp_path / figure).stat().st_size > 10_000
 
@@ -46,12 +47,13 @@ def test_same_seed_same_mission(tmp_path):
 
 def test_a_command_delay_holds_each_answer_back_by_its_frames():
     from craterhaul.messages import ActuatorCommand, RobotStatus
+    from craterhaul.modes import GripState, Mode
     from sim_hil.lockstep import CommandDelayLine
 
     def answers(frame: int) -> tuple[list[ActuatorCommand], dict[int, RobotStatus]]:
         commands = [ActuatorCommand(robot=i, frame=frame, thrust=[1.0 + frame, 0.0, 0.0], grip="release")
                     for i in range(2)]
-        return commands, {i: RobotStatus(i, 0.02 * frame, "gripped", "ENGAGED", 0, [0, 0, 0], [0, 0, 0])
+        return commands, {i: RobotStatus(i, 0.02 * frame, Mode.GRIPPED, GripState.ENGAGED, 0, [0, 0, 0], [0, 0, 0])
                           for i in range(2)}
 
     at_once = CommandDelayLine(2, 0)

@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from craterhaul.messages import RobotStatus
+from craterhaul.modes import Mode
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
 from fsw.flight_software import RobotFlightSoftware
-from ground.judge import MissionJudge, summarise
+from ground.judge import MissionJudge, final_modes, summarise
 from sim_hil.lockstep import CommandDelayLine
 from sim_hil.plant import Plant
 
@@ -34,7 +35,7 @@ class MissionResult:
     payload_phi: np.ndarray
     hold: np.ndarray                # (frames, N) bool
     tensions: np.ndarray            # (frames, N)
-    modes: list[list[str]] = field(default_factory=list)
+    modes: list[list[Mode]] = field(default_factory=list)
     events: list[tuple[float, int, str, str]] = field(default_factory=list)
 
 
@@ -43,8 +44,9 @@ def make_flight_software(profile: Profile) -> list[RobotFlightSoftware]:
     return [RobotFlightSoftware(profile, i, starts[i]) for i in range(profile.robots.count)]
 
 
-def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], None] | None = None,
+def run_mission(profile: Profile, progress: Callable[[float, int, list[float], list[Mode]], None] | None = None,
                 record_every: int = 10) -> MissionResult:
+    """The mission in lockstep; `progress(sim time, hops, payload position, modes)` every 500 frames."""
     began = time.perf_counter()
     plant = Plant(profile)
     robots = make_flight_software(profile)
@@ -75,7 +77,8 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
             tensions.append(truth.tensions_n)
             modes.append([s.mode for s in new_statuses.values()])
         if progress is not None and frame_index % 500 == 0:
-            progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position)
+            progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position,
+                     [Mode(r.mode) for r in robots])
         frame_index += 1
         payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
         if judge.observe(plant.time_s, math.hypot(payload_vx, payload_vy), plant.released_count,
@@ -86,6 +89,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float]], 
                         truth.time_s, time.perf_counter() - began, judge.finished)
     summary["end"] = judge.reason
     summary["failed_grips"] = int(sum(r.failed_grips for r in robots))
+    summary["final_modes"] = final_modes({r.robot: r.mode for r in robots})  # as the SIL's summary.json
     solve_times = [t for r in robots for t in r.hop_solve_times]
     summary["hop_solve_ms_median"] = float(np.median(solve_times) * 1e3) if solve_times else None
     summary["seed"] = profile.mission.seed

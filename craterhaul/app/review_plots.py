@@ -11,10 +11,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from craterhaul.app.plots import plot_robot_heights, robot_colour  # noqa: E402
+from craterhaul.modes import GripState  # noqa: E402
 from craterhaul.output import save_figure  # noqa: E402
 from ground.review import FIGURES, LogReview  # noqa: E402
 
-GRIP_COLOURS = {"ENGAGED": "tab:green", "SLIPPING": "tab:red", "RELEASED": "0.85"}
+GRIP_COLOURS = {GripState.ENGAGED: "tab:green", GripState.SLIPPING: "tab:red", GripState.RELEASED: "0.85"}
 MAX_POINTS = 4000  # plotted samples per series: a 1000-pixel-wide PNG shows no more; keeps long logs quick
 
 

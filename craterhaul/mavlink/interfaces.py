@@ -1,6 +1,9 @@
 """What the robot's executive and the MAVLink endpoint exchange: plain data, no pymavlink import.
 
 The enums mirror the dialect (craterhaul/mavlink/craterhaul.xml) and MAVLink common; tests check they agree.
+The robot's own vocabulary is `craterhaul.modes` (`Mode`, `GripState`): `MODE_ON_WIRE` below is the one place
+a `Mode` becomes HEARTBEAT.custom_mode, HEARTBEAT.system_status and HOP_PROGRESS.phase, and `mode_from_wire`
+the one place the ground reads it back; `GripState.wire` is GRIP_STATE.state.
 
 Frames: the slope frame has x across the slope, y up the slope and z out of the surface (right-handed, as
 in the paper's inclined-plane frame). MAVLink's local frame is NED; the mapping used everywhere on the
@@ -11,7 +14,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
+
+from craterhaul.modes import GripState, Mode
 
 
 class CustomMode(IntEnum):
@@ -23,14 +28,6 @@ class CustomMode(IntEnum):
     HOP = 3
     RUN_PLAN = 4
     SAFE = 5
-
-
-class GripState(IntEnum):
-    """Dialect enum CRATERHAUL_GRIP_STATE."""
-
-    RELEASED = 0
-    ENGAGED = 1
-    SLIPPING = 2
 
 
 class TetherDirection(IntEnum):
@@ -100,6 +97,46 @@ class SystemStatus(IntEnum):
     EMERGENCY = 6
     POWEROFF = 7
     FLIGHT_TERMINATION = 8
+
+
+class ModeOnWire(NamedTuple):
+    """How a `Mode` shows on the wire: HEARTBEAT.custom_mode and .system_status, HOP_PROGRESS.phase."""
+
+    custom_mode: CustomMode
+    system_status: SystemStatus
+    hop_phase: HopPhase
+
+
+# The one mapping of the executive's modes to the dialect. HEARTBEAT alone tells the gripped modes apart
+# (DONE is HOLD on standby); the hop phase tells which part of a HOP the robot is in.
+MODE_ON_WIRE: dict[Mode, ModeOnWire] = {
+    Mode.GRIPPED: ModeOnWire(CustomMode.CLIMB, SystemStatus.ACTIVE, HopPhase.IDLE),
+    Mode.RELEASING: ModeOnWire(CustomMode.HOP, SystemStatus.ACTIVE, HopPhase.RELEASING),
+    Mode.THRUSTING: ModeOnWire(CustomMode.HOP, SystemStatus.ACTIVE, HopPhase.FLIGHT),
+    Mode.GRIP_ATTEMPT: ModeOnWire(CustomMode.HOP, SystemStatus.ACTIVE, HopPhase.GRIPPING),
+    Mode.HOLD: ModeOnWire(CustomMode.HOLD, SystemStatus.ACTIVE, HopPhase.IDLE),
+    Mode.SAFE: ModeOnWire(CustomMode.SAFE, SystemStatus.CRITICAL, HopPhase.IDLE),
+    Mode.DONE: ModeOnWire(CustomMode.HOLD, SystemStatus.STANDBY, HopPhase.IDLE),
+}
+
+
+def mode_to_wire(mode: Mode | str) -> ModeOnWire:
+    """The custom mode, system status and hop phase a robot in `mode` sends (KeyError: not a Mode word)."""
+    return MODE_ON_WIRE[Mode(mode)]
+
+
+def mode_from_wire(custom_mode: int, system_status: int, hop_phase: int) -> Mode | None:
+    """The `Mode` a robot that sends these is in; None when no Mode sends that custom mode (INIT, RUN_PLAN,
+    or a number outside the dialect).
+
+    HEARTBEAT and HOP_PROGRESS arrive apart, so the phase may be older than the heartbeat: the custom mode
+    decides (with the system status, then the phase, choosing among the modes that send it), and a phase
+    that fits none of them picks the first (a HOP heard before its phase reads RELEASING, how a hop begins).
+    """
+    modes = [mode for mode, wire in MODE_ON_WIRE.items() if wire.custom_mode == custom_mode]
+    by_status = [mode for mode in modes if MODE_ON_WIRE[mode].system_status == system_status] or modes
+    by_phase = [mode for mode in by_status if MODE_ON_WIRE[mode].hop_phase == hop_phase] or by_status
+    return by_phase[0] if by_phase else None
 
 
 class Result(IntEnum):

@@ -31,6 +31,7 @@ from craterhaul.mavlink.interfaces import (
     CommandSink,
     CommandSource,
     CustomMode,
+    GripState,
     HopPoint,
     MessageId,
     Result,
@@ -678,8 +679,9 @@ class RobotMavlinkEndpoint:
         return self.mav.local_position_ned_encode(time_ms, north, east, down, v_north, v_east, v_down)
 
     def _grip_state(self, s: TelemetrySnapshot, time_ms: int) -> Any:
+        state = s.grip_state.wire if isinstance(s.grip_state, GripState) else s.grip_state  # or a raw value
         return self.dialect.MAVLink_grip_state_message(
-            time_ms, _f(s.grip_capacity_n), _f(s.grip_load_n), _f(s.grip_margin), _u8(s.grip_state)
+            time_ms, _f(s.grip_capacity_n), _f(s.grip_load_n), _f(s.grip_margin), _u8(state)
         )
 
     def _tether_state(self, s: TelemetrySnapshot, time_ms: int) -> Any:

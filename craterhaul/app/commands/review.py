@@ -69,7 +69,7 @@ def _file_row(file: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from craterhaul.output import prepare_output_directory, table, write_json
+    from craterhaul.output import prepare_output_directory
     from ground.review_reader import check_mcap, nothing_read
 
     _check_flags(args)
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if args.channels or args.export:
         return _list_or_export(args, log)
 
-    from ground.review import FIGURES, review_log
+    from ground.review import review_log
 
     review = review_log(log)
     if not review.checked:
@@ -85,12 +85,22 @@ def run(args: argparse.Namespace) -> int:
     # The output directory only once the log is known to be worth it: a bad file leaves nothing behind.
     out = prepare_output_directory(args.out) if args.out else None
     summary, invariants, file = review.summary(), review.invariant_report(), review.file_report()
+    _print_review(log, summary, invariants, file)
+    if out is not None:
+        _write_review(review, log, out, {"log": str(log), "summary": summary, "invariants": invariants,
+                                         "file": file, "channels": review.channels()}, args.no_plots)
+    if not all(i["held"] for i in invariants.values()):
+        return 1
+    return 0 if file["complete"] else 3
+
+
+def _summary_rows(summary: dict, file: dict) -> list[tuple[str, object]]:
+    """The review's summary table, a row per figure."""
     result = summary["mission_result"]
     margin, tension, theta = summary["lowest_grip_margin"], summary["highest_tether_tension"], \
         summary["payload_theta_deg"]
-    commands = summary["commands"]
-    duration = summary["duration"]
-    rows = [
+    commands, duration = summary["commands"], summary["duration"]
+    rows: list[tuple[str, object]] = [
         ("sim time recorded (s)", f"{duration['sim_s']:.2f}"),
         ("wall time, first to last message (s)", f"{duration['wall_s']:.2f}"),
     ]
@@ -104,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         ("hops per robot", _per_robot(summary["hops"])),
         ("failed grips per robot", _per_robot(summary["failed_grips"])),
         ("slips per robot", _per_robot(summary["slips"])),
+        ("final mode per robot", _per_robot(summary["final_modes"])),
         ("commands / final ACKs", f"{commands['sent']} sent, ACKs: {_counts(commands['final_acks'])}, {unanswered}"),
         ("events by severity", _counts(summary["events_by_severity"])),
         ("lowest grip margin (N)", "-" if margin is None else
@@ -118,30 +129,38 @@ def run(args: argparse.Namespace) -> int:
     ]
     if summary["parse_errors"]:
         rows.append(("unparsable messages", f"{summary['parse_errors']} (first: {summary['first_parse_error']})"))
-    print(table(["", log.name], rows))
+    return rows
+
+
+def _print_review(log: Path, summary: dict, invariants: dict, file: dict) -> None:
+    from craterhaul.output import table
+
+    print(table(["", log.name], _summary_rows(summary, file)))
     for line in file["lost"]:
         print(f"  lost: {line}")
     print()
     print(table(["invariant", "", "first break (s)", "detail"],
                 [(name, "held" if i["held"] else "BROKEN", _number(i["first_break_time_s"]), _invariant_detail(i))
                  for name, i in invariants.items()]))
-    if out is not None:
-        write_json(out / "review.json", {"log": str(log), "summary": summary, "invariants": invariants,
-                                         "file": file, "channels": review.channels()})
-        written = ["review.json"]
-        if not args.no_plots:
-            from craterhaul.app.review_plots import plot_review
 
-            title = (review.mission_summary or {}).get("profile") or log.stem
-            written += plot_review(review, out, str(title))
-        # An earlier review's figures beside this review.json would pass for this log's: remove the
-        # ones this review did not draw (only the names it writes, nothing else in the directory).
-        stale = [name for name in FIGURES if name not in written and _remove_file(out / name)]
-        print(f"\nwrote {', '.join(written)} to {out}"
-              + (f"; removed {', '.join(stale)} of an earlier review" if stale else ""))
-    if not all(i["held"] for i in invariants.values()):
-        return 1
-    return 0 if file["complete"] else 3
+
+def _write_review(review, log: Path, out: Path, report: dict, no_plots: bool) -> None:
+    """review.json and (unless `no_plots`) the figures; an earlier review's other figures are removed."""
+    from craterhaul.output import write_json
+    from ground.review import FIGURES
+
+    write_json(out / "review.json", report)
+    written = ["review.json"]
+    if not no_plots:
+        from craterhaul.app.review_plots import plot_review
+
+        title = (review.mission_summary or {}).get("profile") or log.stem
+        written += plot_review(review, out, str(title))
+    # An earlier review's figures beside this review.json would pass for this log's: remove the
+    # ones this review did not draw (only the names it writes, nothing else in the directory).
+    stale = [name for name in FIGURES if name not in written and _remove_file(out / name)]
+    print(f"\nwrote {', '.join(written)} to {out}"
+          + (f"; removed {', '.join(stale)} of an earlier review" if stale else ""))
 
 
 def _remove_file(path: Path) -> bool:

@@ -33,11 +33,11 @@ def run(args: argparse.Namespace) -> int:
     from craterhaul.app.mission import run_mission
     from craterhaul.app.plots import plot_robot_heights, plot_snapshots
     from craterhaul.statics import node_positions_body
+    from ground.judge import progress_line
 
-    def progress(sim_time: float, hops: int, payload) -> None:
+    def progress(sim_time: float, hops: int, payload, modes) -> None:
         if not args.quiet:
-            print(f"  t = {sim_time:7.1f} s   hops {hops:3d}   payload [{payload[0]:.2f}, {payload[1]:.2f}]",
-                  file=sys.stderr, flush=True)
+            print(progress_line(sim_time, hops, payload, modes), file=sys.stderr, flush=True)
 
     result = run_mission(profile, progress=progress)
     summary = result.summary
