@@ -314,8 +314,15 @@ def mechanical_energy(state: Expr, inputs: Expr, constants: Expr, robots: int) -
 
 SCHEMES = ("verlet", "symplectic_euler")
 
+# The most robot-steps (robots x physics steps) written out in one expression. Up to it an interval is
+# unrolled, as one SX Function a caller may inline; beyond it the interval is a loop (`fold`) over a chunk
+# of that size, so the generated C, and its build's time and memory, stay bounded whatever the profile's
+# physics rate (at 100 kHz a 50 Hz frame has 2,000 steps: unrolled, its build ran for minutes at 1.7 GB).
+UNROLLED_ROBOT_STEPS = 96
 
-def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "verlet") -> ca.Function:
+
+def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "verlet",
+                        unroll: int | None = None) -> ca.Function:
     """One control interval: `substeps` fixed steps of `dt` with the inputs held, as one Function.
 
     `verlet` is velocity Verlet (kick-drift-kick, second order and symplectic for the conservative
@@ -323,44 +330,133 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
     order and half the cost. After each substep a robot whose grip load passed its capacity
     f_load loses its hold (the spines slip) and keeps it lost until the executive grips again.
 
-    Signature: (state, inputs, constants) -> (state_next, tensions, grip_loads), the last two at the end.
+    Signature: (state, inputs, constants) -> (state_next, tensions, grip_loads); the tensions and grip
+    loads are those of the last substep's force evaluation (at its end positions, before its slip latch).
+    Up to `unroll` steps (default: `UNROLLED_ROBOT_STEPS` robot-steps) the Function is SX, the steps
+    unrolled; beyond, MX looping over chunks of `unroll` steps: the same operations in the same order,
+    so the same numbers to the bit.
     """
     if scheme not in SCHEMES:
         raise ValueError(f"integrator scheme {scheme!r}: must be one of {SCHEMES}")
-    layout = StateLayout(robots)
-    s = layout.slices()
-    x = ca.SX.sym("state", layout.size)
-    u = ca.SX.sym("inputs", InputLayout(robots).size)
-    c = ca.SX.sym("constants", len(CONSTANT_NAMES))
-    capacity = u[InputLayout(robots).slices()["capacity"]]
-    n3 = 3 * robots
-    positions = ca.vertcat(x[s["r"]], x[s["R"]], x[s["phi"]])
-    velocities = ca.vertcat(x[s["v"]], x[s["V"]], x[s["omega"]])
-    hold = x[s["hold"]]
+    if substeps < 0:
+        raise ValueError(f"substeps = {substeps!r}: must be >= 0")
+    chunk = max(1, UNROLLED_ROBOT_STEPS // robots) if unroll is None else unroll
+    if chunk < 1:
+        raise ValueError(f"unroll = {unroll!r}: must be >= 1")
+    if substeps <= chunk:
+        return _unrolled_interval(robots, dt, substeps, scheme)
+    return _looped_interval(robots, dt, substeps, scheme, chunk)
 
-    def assemble(q, qd, h):
-        return ca.vertcat(q[0:n3], qd[0:n3], q[n3:n3 + 3], qd[n3:n3 + 3], q[n3 + 3], qd[n3 + 3], h)
 
-    def acceleration(q, qd, h):
-        xdot, tensions, loads = system_derivative(assemble(q, qd, h), u, c, robots)
-        acc = ca.vertcat(xdot[s["v"]], xdot[s["V"]], xdot[s["omega"]])
-        return acc, tensions, loads
+def _interval_symbols(robots: int) -> tuple[ca.SX, ca.SX, ca.SX]:
+    return (ca.SX.sym("state", StateLayout(robots).size), ca.SX.sym("inputs", InputLayout(robots).size),
+            ca.SX.sym("constants", len(CONSTANT_NAMES)))
 
-    acc, tensions, loads = acceleration(positions, velocities, hold)
-    for _ in range(substeps):
-        if scheme == "verlet":
-            half = velocities + 0.5 * dt * acc
-            positions = positions + dt * half
-            acc, tensions, loads = acceleration(positions, half, hold)
-            velocities = half + 0.5 * dt * acc
-        else:
-            velocities = velocities + dt * acc
-            positions = positions + dt * velocities
-            acc, tensions, loads = acceleration(positions, velocities, hold)
-        hold = hold * (loads < capacity)
-    state_next = assemble(positions, velocities, hold)
-    return ca.Function(f"step_n{robots}_k{substeps}_{scheme}", [x, u, c],
-                       [state_next, tensions, loads],
+
+def _interval_name(robots: int, substeps: int, scheme: str) -> str:
+    return f"step_n{robots}_k{substeps}_{scheme}"
+
+
+class _Stepper:
+    """The integrator's pieces over generalised coordinates q = (r, R, phi), q' = (v, V, omega)."""
+
+    def __init__(self, robots: int, dt: float, scheme: str, inputs: ca.SX, constants: ca.SX):
+        self.robots, self.dt, self.scheme, self.inputs, self.constants = robots, dt, scheme, inputs, constants
+        self.slices = StateLayout(robots).slices()
+        self.capacity = inputs[InputLayout(robots).slices()["capacity"]]
+
+    def split(self, state: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        s = self.slices
+        return (ca.vertcat(state[s["r"]], state[s["R"]], state[s["phi"]]),
+                ca.vertcat(state[s["v"]], state[s["V"]], state[s["omega"]]), state[s["hold"]])
+
+    def assemble(self, q: Expr, qd: Expr, hold: Expr) -> Expr:
+        n3 = 3 * self.robots
+        return ca.vertcat(q[0:n3], qd[0:n3], q[n3:n3 + 3], qd[n3:n3 + 3], q[n3 + 3], qd[n3 + 3], hold)
+
+    def acceleration(self, q: ca.SX, qd: ca.SX, hold: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        """(q'', tensions, grip loads) at this state."""
+        s = self.slices
+        xdot, tensions, loads = system_derivative(self.assemble(q, qd, hold), self.inputs, self.constants,
+                                                  self.robots)
+        return ca.vertcat(xdot[s["v"]], xdot[s["V"]], xdot[s["omega"]]), tensions, loads
+
+    def steps(self, count: int, q, qd, acc, hold, tensions, loads) -> tuple[ca.SX, ...]:
+        """`count` physics steps from (q, q', q'' at q, hold), each ending with the slip latch."""
+        dt = self.dt
+        for _ in range(count):
+            if self.scheme == "verlet":
+                half = qd + 0.5 * dt * acc
+                q = q + dt * half
+                acc, tensions, loads = self.acceleration(q, half, hold)
+                qd = half + 0.5 * dt * acc
+            else:
+                qd = qd + dt * acc
+                q = q + dt * qd
+                acc, tensions, loads = self.acceleration(q, qd, hold)
+            hold = hold * (loads < self.capacity)
+        return q, qd, acc, hold, tensions, loads
+
+
+def _unrolled_interval(robots: int, dt: float, substeps: int, scheme: str) -> ca.Function:
+    x, u, c = _interval_symbols(robots)
+    stepper = _Stepper(robots, dt, scheme, u, c)
+    q, qd, hold = stepper.split(x)
+    acc, tensions, loads = stepper.acceleration(q, qd, hold)
+    q, qd, acc, hold, tensions, loads = stepper.steps(substeps, q, qd, acc, hold, tensions, loads)
+    return ca.Function(_interval_name(robots, substeps, scheme), [x, u, c],
+                       [stepper.assemble(q, qd, hold), tensions, loads],
+                       ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads"])
+
+
+# CasADi writes `fold(n)` as calls in a tree of ten a level and keeps every call's result (memory grows
+# with n); folds of at most this many calls, nested by the digits of the count, keep it logarithmic.
+_FOLD_BASE = 10
+
+
+def _repeated(body: ca.Function, count: int, value: ca.MX) -> ca.MX:
+    """`body` (carry -> carry) applied `count` times to `value`: generated code and memory O(log count)."""
+    power = body  # body applied _FOLD_BASE ** digit-position times
+    while count:
+        count, digit = divmod(count, _FOLD_BASE)
+        if digit:
+            value = power.fold(digit)(value)
+        if count:
+            power = power.fold(_FOLD_BASE)
+    return value
+
+
+def _looped_interval(robots: int, dt: float, substeps: int, scheme: str, chunk: int) -> ca.Function:
+    """The interval as loops: a chunk of `chunk` unrolled steps repeated, then one step for the rest.
+
+    The loop carries (q, q', q'', hold, tensions, grip loads) with the inputs and constants, so the
+    chunk is one Function of one argument and the generated C holds it once.
+    """
+    x, u, c = _interval_symbols(robots)
+    stepper = _Stepper(robots, dt, scheme, u, c)
+    q, qd, hold = stepper.split(x)
+    acc, tensions, loads = stepper.acceleration(q, qd, hold)
+    sizes = [q.numel(), q.numel(), q.numel(), robots, robots, robots, u.numel(), c.numel()]
+    carry = ca.SX.sym("carry", sum(sizes))
+    ends = [int(end) for end in np.cumsum([0, *sizes])]
+
+    def carried(count: int) -> ca.Function:
+        parts = ca.vertsplit(carry, ends)
+        inner = _Stepper(robots, dt, scheme, parts[6], parts[7])
+        moved = inner.steps(count, *parts[:6])
+        return ca.Function(f"{_interval_name(robots, count, scheme)}_carried", [carry],
+                           [ca.vertcat(*moved, parts[6], parts[7])])
+
+    start = ca.Function(f"{_interval_name(robots, 0, scheme)}_carry", [x, u, c],
+                        [ca.vertcat(q, qd, acc, hold, tensions, loads, u, c)])
+    state, inputs, constants = (ca.MX.sym(name, size) for name, size in
+                                (("state", x.numel()), ("inputs", u.numel()), ("constants", c.numel())))
+    value = _repeated(carried(chunk), substeps // chunk, start(state, inputs, constants))
+    if substeps % chunk:  # the rest one step at a time: a loop too, so the C holds no second chunk
+        value = _repeated(carried(1), substeps % chunk, value)
+    q, qd, _, hold, tensions, loads, _, _ = ca.vertsplit(value, ends)
+    return ca.Function(_interval_name(robots, substeps, scheme), [state, inputs, constants],
+                       [stepper.assemble(q, qd, hold), tensions, loads],
                        ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads"])
 
 

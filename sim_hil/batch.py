@@ -21,13 +21,15 @@ from sim_hil.sensors import SensorLayout, build_sensor_function
 def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int,
                    beacons: int | None = None) -> ca.Function:
     single = build_step_function(robots, dt, substeps, scheme)
-    arguments = single.sx_in()
+    # An unrolled interval (SX) is inlined with the sensors into one expression; a looped one (MX) is called.
+    arguments = single.sx_in() if single.is_a("SXFunction") else single.mx_in()
     outputs = single.call(arguments)
     names_in, names_out = single.name_in(), single.name_out()
     name = single.name()
     if beacons is not None:
         sense = build_sensor_function(robots, beacons, dt * substeps)
-        parameters, noise = sense.sx_in("parameters"), sense.sx_in("noise")
+        symbolic = sense.sx_in if single.is_a("SXFunction") else sense.mx_in
+        parameters, noise = symbolic("parameters"), symbolic("noise")
         state_next, tensions, loads = outputs
         readings = sense(arguments[0], state_next, arguments[1], tensions, loads, parameters, noise)
         arguments, outputs = [*arguments, parameters, noise], [*outputs, readings]
