@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import shutil
 import tomllib
 
 import numpy as np
@@ -387,9 +388,9 @@ def test_simulated_climb_scores_a_holding_team_and_a_team_that_cannot_hold():
 
 def test_cli_writes_outputs_and_best_toml_runs(tmp_path, capsys):
     profile_path = tmp_path / "short.toml"
-    from craterhaul.profile import dump_toml
+    from craterhaul.profile import dump_toml, profile_to_dict
 
-    profile_path.write_text(dump_toml(short_profile()))
+    profile_path.write_text(dump_toml(profile_to_dict(profile_from_dict(short_profile()))))
     out = tmp_path / "out"
     code = main(["optimize", str(profile_path), "--out", str(out), "--generations", "2", "--population", "8",
                  "--quiet"])
@@ -462,3 +463,27 @@ def test_fitness_agrees_with_simulate_within_the_physical_bounds():
         bound = vartheta_bound_deg(profile)
         assert abs(fitness.theta_max_deg[k] - theta_max) <= bound, (teams[k], fitness.theta_max_deg[k], theta_max)
         assert abs(fitness.theta_mean_deg[k] - theta_mean) <= bound, (teams[k], fitness.theta_mean_deg[k], theta_mean)
+
+
+def test_a_first_run_says_it_compiles_and_a_second_does_not(tmp_path, monkeypatch):
+    from craterhaul.app import fitness_climb
+
+    monkeypatch.setenv("CRATERHAUL_CACHE", str(tmp_path))  # an empty disk cache: a first run
+    fitness_climb.climb_function.cache_clear()
+    profile = profile_from_dict(short_profile(fuel_budget_n_s=5.0))
+    genotype = np.zeros((1, 12), dtype=bool)
+    genotype[0, 3] = True
+    notices: list[str] = []
+    with ConfigurationFitness(profile, workers=1, notice=notices.append) as fitness:
+        first = fitness.evaluate(genotype)
+    assert len(notices) == 2, notices
+    assert notices[0].startswith("compiling the fitness climb for team sizes 1 (first run only, ~")
+    assert notices[1].startswith("fitness climb compiled in ")
+    assert any(tmp_path.rglob("fit_n1_*.so")) == bool(shutil.which("gcc") or shutil.which("cc"))
+    fitness_climb.climb_function.cache_clear()
+    notices.clear()
+    with ConfigurationFitness(profile, workers=1, notice=notices.append) as fitness:
+        again = fitness.evaluate(genotype)
+    if any(tmp_path.rglob("fit_n1_*.so")):
+        assert notices == []
+    assert again.distance_m[0] == first.distance_m[0]

@@ -50,7 +50,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import casadi as ca
@@ -63,8 +63,10 @@ from craterhaul.app.fitness_climb import (
     CarryLayout,
     NativeClimb,
     climb_function,
+    climb_name,
 )
 from craterhaul.model import InputLayout, PhysicalConstants, StateLayout
+from craterhaul.native import cache_directory
 from craterhaul.profile import Profile
 from craterhaul.statics import node_positions_body, rest_penetration
 from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
@@ -78,10 +80,9 @@ BATCH_SIZE = 4
 ROBOT_SUBSTEPS_PER_CALL = 96
 # Grip capacity of padding robots: they must never slip.
 PADDING_CAPACITY_N = 1.0e9
-# gcc time per robot of a shape at -O2 on one core (measured, docs/optimizer.md): the compile notice's estimate.
-COMPILE_S_PER_ROBOT = 0.35
-# A preparation that is not done by then is compiling: say so.
-COMPILE_NOTICE_AFTER_S = 1.0
+# Build time per robot of a shape (code generation and gcc -O2, one core; measured on the 2-core machine of
+# docs/optimizer.md, 89 robots' worth of shapes in 50 s on two): the compile notice's estimate.
+COMPILE_S_PER_ROBOT = 1.0
 
 SETTLE, FLY, DONE = 0, 1, 2
 _A = {name: index for index, name in enumerate(ACCUMULATORS)}
@@ -155,6 +156,11 @@ class FitnessSettings:
     def climb_shape(self, robots: int, batch: int) -> tuple[int, int, float, int, int, int]:
         substeps = self.substeps_for(robots)
         return robots, batch, self.physics_dt_s, substeps, self.steps_per_frame // substeps, self.frames_per_call
+
+    def climb_name(self, robots: int, batch: int) -> str:
+        """The native climb's name: its shared objects in the disk cache start with it."""
+        robots, batch, _, substeps, calls_per_frame, frames = self.climb_shape(robots, batch)
+        return climb_name(robots, batch, substeps, calls_per_frame, frames)
 
     def function(self, robots: int, batch: int) -> ca.Function:
         """The native climb of this shape (built on first use, from the disk cache after)."""
@@ -383,6 +389,11 @@ def simulate_batch(settings: FitnessSettings, configurations: list[list[float]],
     return BatchClimb(settings, configurations, robots, batch, function).run()
 
 
+def _prepare(job: tuple[FitnessSettings, int, int]) -> ca.Function:
+    settings, robots, batch = job
+    return settings.function(robots, batch)
+
+
 def _run_job(job: tuple[FitnessSettings, list[list[float]], int, int, ca.Function]) -> ClimbScores:
     return simulate_batch(*job)
 
@@ -430,28 +441,31 @@ class ConfigurationFitness:
         return jobs
 
     def prepare(self, shapes: list[tuple[int, int]]) -> None:
-        """Build (or load from the disk cache) the native climb of every new (robots, batch) shape.
-
-        Largest first on `workers` threads (the compiler runs as a subprocess, so they compile in
-        parallel). A preparation still running after a second is compiling: `notice` hears what for and
-        about how long, then each team size as it is done."""
+        """Build (or load from the disk cache) the native climb of every new (robots, batch) shape, largest
+        first, shared over the workers. Shapes the disk cache has never held are compiled: `notice` hears
+        which and about how long before, and when it is done."""
         shapes = sorted(set(shapes) - set(self._functions), key=lambda shape: -shape[0])
         if not shapes:
             return
+        cache = cache_directory()
+        cold = [shape for shape in shapes if not any(cache.glob(f"{self.settings.climb_name(*shape)}_*.so"))]
         began = time.perf_counter()
-        with ThreadPoolExecutor(self.workers) as threads:
-            pending = {threads.submit(self.settings.function, *shape): shape for shape in shapes}
-            done, waiting = wait(pending, timeout=COMPILE_NOTICE_AFTER_S)
-            if waiting and self.notice is not None:
-                estimate = sum(pending[f][0] for f in waiting) * COMPILE_S_PER_ROBOT / self.workers
-                sizes = ", ".join(str(pending[f][0]) for f in waiting)
-                self.notice(f"compiling the fitness climb for teams of {sizes} robots "
-                            f"(first run only, ~{max(estimate, 1.0):.0f} s)...")
-            for future in pending:
-                self._functions[pending[future]] = future.result()
-                if future in waiting and self.notice is not None:
-                    self.notice(f"  teams of {pending[future][0]} robots ready "
-                                f"({time.perf_counter() - began:.0f} s)")
+        if cold and self.notice is not None:
+            estimate = sum(robots for robots, _ in cold) * COMPILE_S_PER_ROBOT / self.workers
+            self.notice(f"compiling the fitness climb for team sizes {', '.join(str(r) for r, _ in cold)} "
+                        f"(first run only, ~{max(estimate, 1.0):.0f} s)...")
+        # A native climb pickles as the path of its shared object: built in a worker, loaded here.
+        arguments = [(self.settings, *shape) for shape in shapes]
+        functions = (self._worker_pool().map(_prepare, arguments) if self.workers > 1 and len(shapes) > 1
+                     else map(_prepare, arguments))
+        self._functions.update(zip(shapes, functions, strict=True))
+        if cold and self.notice is not None:
+            self.notice(f"fitness climb compiled in {time.perf_counter() - began:.0f} s")
+
+    def _worker_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers)
+        return self._pool
 
     def evaluate(self, genotypes: np.ndarray) -> ClimbScores:
         """Scores of every genotype (P x m). Teams with no robot or above max_robots are not simulated:
@@ -466,9 +480,7 @@ class ConfigurationFitness:
         # A native climb pickles as the path of its shared object: the workers only load it.
         jobs = [(index, (*job, self._functions[job[2:4]])) for index, job in jobs]
         if self.workers > 1 and len(jobs) > 1:
-            if self._pool is None:
-                self._pool = ProcessPoolExecutor(self.workers)
-            results = list(self._pool.map(_run_job, [job for _, job in jobs]))
+            results = list(self._worker_pool().map(_run_job, [job for _, job in jobs]))
         else:
             results = [_run_job(job) for _, job in jobs]
         for (index, _), result in zip(jobs, results, strict=True):

@@ -176,15 +176,17 @@ def build_algorithm(profile: Profile, bits: int) -> NSGA2:
 
 def optimize_configuration(profile: Profile, report: Callable[[GenerationRecord], None] | None = None,
                            evaluate: Callable[[np.ndarray], ClimbScores] | None = None,
-                           climb_length_m: float | None = None) -> OptimizationResult:
-    """Run NSGA-II on the profile's climb. `evaluate` replaces the simulated climbs (tests, stand-ins)."""
+                           climb_length_m: float | None = None,
+                           notice: Callable[[str], None] | None = None) -> OptimizationResult:
+    """Run NSGA-II on the profile's climb. `evaluate` replaces the simulated climbs (tests, stand-ins);
+    `notice` hears about long waits (the first run's native compiles)."""
     bits = check_node_angle(profile)
     opt = profile.optimizer
     seed = profile.mission.seed + opt.seed_offset
     began = time.perf_counter()
     fitness_model = None
     if evaluate is None:
-        fitness_model = ConfigurationFitness(profile)
+        fitness_model = ConfigurationFitness(profile, notice=notice)
         evaluate = fitness_model.evaluate
         climb_length_m = fitness_model.settings.climb_length_m
     if climb_length_m is None:

@@ -58,27 +58,31 @@ def _bits(genotype: np.ndarray) -> str:
     return "".join("1" if b else "0" for b in genotype)
 
 
-def run(args: argparse.Namespace) -> int:
-    profile = _overridden(load_profile(args.profile), args)  # every check before anything runs
-    from craterhaul.app.optimizer import check_node_angle
+def _progress(args: argparse.Namespace, generations: int):
+    """(report, notice) for the run: a line per generation with its ETA, and what a long wait is for, on
+    stderr (the tables stay alone on stdout); nothing with --quiet."""
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
 
-    check_node_angle(profile)
-    out = prepare_output_directory(args.out)
-
-    from craterhaul.app.config_fitness import genotype_angles
-    from craterhaul.app.optimizer import configuration_profile, optimize_configuration, score_fields
-
-    if not args.quiet:
-        print(f"{'gen':>4} {'evals':>6} {'best':>7} {'mean':>7} {'front':>6} {'elapsed':>9}", file=sys.stderr)
+    last = {"elapsed_s": 0.0}
 
     def report(record) -> None:
-        if not args.quiet:
-            print(f"{record.generation:4d} {record.evaluations:6d} {record.fitness.max():7.3f} "
-                  f"{record.fitness.mean():7.3f} {record.front_size:6d} {record.elapsed_s:8.1f}s",
-                  file=sys.stderr, flush=True)
+        # What is left at the pace of the last generation (the first one's includes any compiling).
+        remaining = (record.elapsed_s - last["elapsed_s"]) * (generations - record.generation)
+        last["elapsed_s"] = record.elapsed_s
+        say(f"{f'{record.generation}/{generations}':>7} {record.evaluations:6d} {record.fitness.max():7.3f} "
+            f"{record.fitness.mean():7.3f} {record.front_size:6d} {record.elapsed_s:8.1f}s {remaining:6.0f}s")
 
-    result = optimize_configuration(profile, report=report)
-    alpha = profile.optimizer.node_angle_deg
+    say(f"{'gen':>7} {'evals':>6} {'best':>7} {'mean':>7} {'front':>6} {'elapsed':>9} {'left':>7}")
+    return report, say
+
+
+def _front_entries(result, alpha: float) -> list[dict]:
+    """The final front as pareto.json's entries."""
+    from craterhaul.app.config_fitness import genotype_angles
+    from craterhaul.app.optimizer import score_fields
+
     fields = score_fields()
     entries = []
     for k, genotype in enumerate(result.genotypes):
@@ -91,7 +95,14 @@ def run(args: argparse.Namespace) -> int:
                                        "f3_theta_mean_deg": float(result.objectives[k, 2])},
                         "normalised": [float(v) for v in result.normalised[k]],
                         "fitness": float(result.fitness[k]), "scores": scores, "best": k == result.best})
-    opt = profile.optimizer
+    return entries
+
+
+def _write_files(out: Path, profile: Profile, result, entries: list[dict]) -> None:
+    """pareto.json, pareto.csv, best.toml and fitness.png."""
+    from craterhaul.app.optimizer import configuration_profile
+
+    opt, alpha = profile.optimizer, profile.optimizer.node_angle_deg
     write_json(out / "pareto.json", {
         "profile": profile.mission.name, "source": profile.source, "seed": result.seed,
         "node_angle_deg": alpha, "population": opt.population, "generations": opt.generations,
@@ -111,13 +122,25 @@ def run(args: argparse.Namespace) -> int:
         f"{e['objectives']['f3_theta_mean_deg']:.6f},{e['fitness']:.6f},{e['scores']['fuel_n_s']:.6f},"
         f"{e['scores']['crossing_pair_s']:.6f},{int(e['best'])}" for e in entries]
     write_atomically(out / "pareto.csv", "\n".join(lines) + "\n")
-    best = result.best_genotype
     comment = (f"# {profile.mission.name} with the fittest team of `craterhaul optimize` (seed {result.seed}, "
                f"{opt.generations} generations of {opt.population}): "
                f"eq. 11 fitness {result.fitness[result.best]:.4f}\n")
-    write_atomically(out / "best.toml", comment + dump_toml(configuration_profile(profile, best)))
+    write_atomically(out / "best.toml", comment + dump_toml(configuration_profile(profile, result.best_genotype)))
     plot_fitness(result, profile, out / "fitness.png")
 
+
+def run(args: argparse.Namespace) -> int:
+    profile = _overridden(load_profile(args.profile), args)  # every check before anything runs
+    from craterhaul.app.optimizer import check_node_angle
+
+    check_node_angle(profile)
+    out = prepare_output_directory(args.out)
+    from craterhaul.app.optimizer import optimize_configuration
+
+    report, notice = _progress(args, profile.optimizer.generations)
+    result = optimize_configuration(profile, report=report, notice=notice)
+    entries = _front_entries(result, profile.optimizer.node_angle_deg)
+    _write_files(out, profile, result, entries)
     rows = [(e["genotype"], e["robots"], " ".join(f"{a:g}" for a in e["attach_angles_deg"]),
              e["objectives"]["f1_distance_m"], e["objectives"]["f2_theta_max_deg"],
              e["objectives"]["f3_theta_mean_deg"], e["fitness"], "*" if e["best"] else "") for e in entries]
