@@ -9,6 +9,7 @@ message naming the key path, the value and what is allowed. Components receive t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import types
@@ -117,8 +118,12 @@ def _coerce(path: str, value: Any, kind: Any, meta: dict[str, Any]) -> Any:
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ProfileError(f"{path} = {shown(value)}: must be a number")
-        _check_number(path, value, meta)  # before float(): an integer past 1.8e308 has no float
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer past 1.8e308: refused by its limits, named as written
+            _check_number(path, value, meta)
+            raise ProfileError(f"{path} = {shown(value)}: must be a number within +-1.8e308") from None
+        _check_number(path, value, meta)
     elif kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ProfileError(f"{path} = {shown(value)}: must be an integer")
@@ -136,12 +141,17 @@ def _coerce(path: str, value: Any, kind: Any, meta: dict[str, Any]) -> Any:
     return value
 
 
+@functools.cache
+def _section_fields(cls: type) -> tuple[dict[str, Any], dict[str, dataclasses.Field]]:
+    """A section's type hints and fields by name (resolving the hints is slow; profiles are loaded often)."""
+    return typing.get_type_hints(cls), {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+
+
 def build_section(cls: type, raw: Any, path: str) -> Any:
     """Build the dataclass `cls` from the table `raw`, rejecting unknown keys and bad values."""
     if not isinstance(raw, dict):
         raise ProfileError(f"{path} = {shown(raw)}: must be a table")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    hints, fields = _section_fields(cls)
     for key in raw:
         if key not in fields:
             allowed = ", ".join(sorted(fields))
@@ -678,8 +688,8 @@ def _check_complete(raw: dict[str, Any], path: Path) -> None:
         if name not in raw:
             missing.append(f"[{name}]")
             continue
-        section_fields = dataclasses.fields(typing.get_type_hints(Profile)[name])
-        missing += [f"{name}.{f.name}" for f in section_fields if f.name not in raw[name]]
+        _, section_fields = _section_fields(_section_fields(Profile)[0][name])
+        missing += [f"{name}.{key}" for key in section_fields if key not in raw[name]]
     if missing:
         listed = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6 else "")
         raise ProfileError(f"{path}: incomplete (cut short?): missing {listed}; a mission profile gives every key "
