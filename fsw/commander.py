@@ -24,12 +24,16 @@ from craterhaul.messages import RobotStatus, SensorFrame
 from craterhaul.modes import AIRBORNE, GripState, Mode
 from fsw.controller import HopController
 from fsw.gait import Gait, PlannedRoute
+from fsw.grip_sensing import ENGAGED, RELEASED
 from fsw.hop import HopInfeasible
 from fsw.navigation import Navigation
 
 GRIP_CONFIRM_TIMEOUT_S = 0.6   # after the thrust ramp: how long the spines may take to report ENGAGED
 RELEASE_TIMEOUT_S = 0.5        # the load cells should read zero by then; fly anyway
-WAITING = (Mode.GRIPPED, Mode.HOLD)  # on its spines, and may still hop (not SAFE, not DONE)
+# The members as module names: a global is read about ten times faster than an enum class attribute.
+GRIPPED, RELEASING, THRUSTING, GRIP_ATTEMPT = Mode.GRIPPED, Mode.RELEASING, Mode.THRUSTING, Mode.GRIP_ATTEMPT
+HOLD, SAFE, DONE = Mode.HOLD, Mode.SAFE, Mode.DONE
+WAITING = (GRIPPED, HOLD)  # on its spines, and may still hop (not SAFE, not DONE)
 KEEP = "keep"
 
 
@@ -41,7 +45,7 @@ class Commander:
         self.robot, self.gait = robot, gait
         self.navigation, self.controller = navigation, controller
         self.settle_s, self.max_attempts = settle_s, max_attempts
-        self.mode = Mode.GRIPPED
+        self.mode = GRIPPED
         self.mode_entered_s = 0.0
         self.hops_done = 0
         self.failed_grips = 0
@@ -86,19 +90,19 @@ class Commander:
         now = frame.time_s
         self._supervise(now, links_ok)
         mode = self.mode
-        if mode == Mode.GRIPPED:
+        if mode == GRIPPED:
             action = self._gripped(now, grip_state, peers, alive)
-        elif mode == Mode.RELEASING:
+        elif mode == RELEASING:
             action = self._releasing(now, grip_state)
-        elif mode == Mode.THRUSTING:
+        elif mode == THRUSTING:
             action = self._thrusting(now, frame)
-        elif mode == Mode.GRIP_ATTEMPT:
+        elif mode == GRIP_ATTEMPT:
             action = self._grip_attempt(now, frame, grip_state)
         else:
             action = KEEP
         if self.mode not in AIRBORNE:  # on its spines: never thrust
             self.controller.off()
-            if grip_state == GripState.RELEASED and action == KEEP:
+            if grip_state == RELEASED and action == KEEP:
                 # The spines slipped off (or never caught): keep trying to grip where it stands.
                 action = self._grip(engage=True)
         return action
@@ -107,7 +111,7 @@ class Commander:
         """The interlock on a thrust that is not a number (a diverged estimate or plan): off, grip, SAFE."""
         self._event("CRITICAL", f"robot {self.robot}: thrust {thrust} is not finite: thrusters off, gripping")
         self.controller.off()
-        self._enter(Mode.SAFE, now)
+        self._enter(SAFE, now)
         return self._grip(engage=True)
 
     def plan_hop(self, now: float) -> bool:
@@ -140,17 +144,17 @@ class Commander:
             return
         if self.aborted:
             self._event("CRITICAL", f"robot {self.robot}: aborted, gripped and staying")
-            self._enter(Mode.SAFE, now)
+            self._enter(SAFE, now)
         elif not links_ok or self.operator_holding:
             reason = "operator hold" if self.operator_holding else "link lost"
-            if mode != Mode.HOLD or reason != self.hold_reason:
+            if mode != HOLD or reason != self.hold_reason:
                 self._event("WARNING", f"robot {self.robot}: {reason}, holding")
             self.hold_reason = reason
-            self._enter(Mode.HOLD, now)
-        elif mode == Mode.HOLD:
+            self._enter(HOLD, now)
+        elif mode == HOLD:
             self._event("INFO", f"robot {self.robot}: {self.hold_reason} cleared, resuming")
             self.hold_reason = ""
-            self._enter(Mode.GRIPPED, now)
+            self._enter(GRIPPED, now)
 
     def _gripped(self, now: float, grip_state: GripState, peers: dict[int, RobotStatus],
                  alive: list[bool] | None) -> str:
@@ -160,14 +164,14 @@ class Commander:
         manual = self.manual_target is not None
         if self.gait.finished(hops) and not manual:
             self._event("INFO", f"robot {self.robot}: mission complete")
-            self._enter(Mode.DONE, now)
+            self._enter(DONE, now)
         elif ((manual or self.gait.is_turn(self.robot, hops, alive)) and self._others_engaged(peers, alive)
-              and grip_state == GripState.ENGAGED):
+              and grip_state == ENGAGED):
             self.manual_hop = manual
             if self.settled_since_s is None:
                 self.settled_since_s = now
             if now - self.settled_since_s >= self.settle_s:
-                self._enter(Mode.RELEASING, now)
+                self._enter(RELEASING, now)
                 return self._grip(engage=False)
         else:
             self.settled_since_s = None
@@ -175,19 +179,19 @@ class Commander:
 
     def _others_engaged(self, peers: dict[int, RobotStatus], alive: list[bool] | None) -> bool:
         """The release interlock: every other live robot reports ENGAGED (no report: not engaged)."""
-        return all(i in peers and peers[i].grip_state == GripState.ENGAGED for i in range(self.gait.robots)
+        return all(i in peers and peers[i].grip_state == ENGAGED for i in range(self.gait.robots)
                    if i != self.robot and (alive is None or alive[i]))
 
     def _releasing(self, now: float, grip_state: GripState) -> str:
-        if grip_state == GripState.RELEASED or now - self.mode_entered_s > RELEASE_TIMEOUT_S:
+        if grip_state == RELEASED or now - self.mode_entered_s > RELEASE_TIMEOUT_S:
             self.attempts = 0
             if self.plan_hop(now):
                 target = self.controller.target
                 self._event("INFO", f"robot {self.robot}: hop {self.hops_done + 1} to "
                                     f"[{target[0]:.2f}, {target[1]:.2f}]")
-                self._enter(Mode.THRUSTING, now)
+                self._enter(THRUSTING, now)
             else:
-                self._enter(Mode.SAFE, now)
+                self._enter(SAFE, now)
                 return self._grip(engage=True)
         return KEEP
 
@@ -195,14 +199,14 @@ class Commander:
         estimator = self.navigation.estimator
         if self.controller.track(now, estimator.position, estimator.velocity):
             self.controller.hold(frame)
-            self._enter(Mode.GRIP_ATTEMPT, now)
+            self._enter(GRIP_ATTEMPT, now)
             return self._grip(engage=True)
         return KEEP
 
     def _grip_attempt(self, now: float, frame: SensorFrame, grip_state: GripState) -> str:
         elapsed = now - self.mode_entered_s
         fraction = self.controller.ramp_off(elapsed, frame)
-        if fraction >= 1.0 and grip_state == GripState.ENGAGED:
+        if fraction >= 1.0 and grip_state == ENGAGED:
             self._landed(now)
         elif elapsed > self.controller.ramp_end_s + GRIP_CONFIRM_TIMEOUT_S:
             return self._grip_failed(now)
@@ -216,7 +220,7 @@ class Commander:
             self._event("INFO", f"robot {self.robot}: operator hop done, holding")
         else:
             self.hops_done += 1
-        self._enter(Mode.GRIPPED, now)
+        self._enter(GRIPPED, now)
 
     def _grip_failed(self, now: float) -> str:
         """No grip at the landing: fly the hop again from where it is, or SAFE after `max_attempts`."""
@@ -226,12 +230,12 @@ class Commander:
                                f"(attempt {self.attempts})")
         if self.attempts >= self.max_attempts:
             self._event("CRITICAL", f"robot {self.robot}: {self.attempts} failed grips, SAFE")
-            self._enter(Mode.SAFE, now)
+            self._enter(SAFE, now)
             return self._grip(engage=True)
         if self.plan_hop(now):
-            self._enter(Mode.THRUSTING, now)
+            self._enter(THRUSTING, now)
             return self._grip(engage=False)
-        self._enter(Mode.SAFE, now)
+        self._enter(SAFE, now)
         return KEEP
 
     def _grip(self, engage: bool) -> str:

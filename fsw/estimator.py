@@ -2,7 +2,8 @@
 
 Predict with the accelerometer (a = specific force + f_g, the attitude being known), update
 with ranges to the rim beacons (the nonlinear measurement the EKF linearises), and with a zero
-velocity pseudo-measurement while the spines are engaged (the robot cannot move then).
+velocity pseudo-measurement while the spines are engaged (the robot cannot move then). Its
+gravity, beacons and noises are the robot's belief (`fsw.belief`); `fsw.navigation` feeds it each tick.
 """
 
 from __future__ import annotations

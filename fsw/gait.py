@@ -4,7 +4,8 @@ One robot hops at a time, in id order, round after round. In round k the team dr
 to the waypoint R_k, k steps of `step_m` along the line from R_0 to the goal (or along the
 planner's payload path when there is one); robot i lands at its formation slot for R_k (see
 `craterhaul.statics.formation_slots`), so that once every robot of round k has landed the payload
-rests at R_k. Everything here is a pure function of the mission and of the peers' hop counts.
+rests at R_k. Everything here is a pure function of the mission, of the robot's believed constants
+(`fsw.belief`: the slots are where it believes the tethers balance the payload) and of the peers' hop counts.
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ import numpy as np
 
 from craterhaul.modes import GripState
 
-# The kernel's enum members under their old names (fsw.link and fsw.node import them).
+# The kernel's enum members as module names: fsw.link and fsw.node import them, and a global is read
+# about ten times faster than an enum class attribute (this runs every tick for every robot).
 ENGAGED, SLIPPING, RELEASED = GripState.ENGAGED, GripState.SLIPPING, GripState.RELEASED
 
 
@@ -28,7 +29,7 @@ class GripSensing:
         self.robot_mass = robot_mass
         self.gravity = np.asarray(gravity_vector, dtype=float)
         self.confirm_ticks, self.slip_speed, self.bearing_ratio = confirm_ticks, slip_speed, bearing_ratio
-        self.state: GripState = GripState.ENGAGED
+        self.state: GripState = ENGAGED
         self._evidence = 0
         self.expected_load = 0.0
         self.margin = 0.0
@@ -46,13 +47,13 @@ class GripSensing:
         still = speed < self.slip_speed
         self.margin = spine_load - self.expected_load
         if not engage_commanded:
-            wanted = GripState.RELEASED if spine_load < 0.2 else self.state
-        elif self.state == GripState.ENGAGED:
-            wanted = GripState.ENGAGED if (bearing and still) else GripState.SLIPPING
-        elif self.state == GripState.SLIPPING:
-            wanted = GripState.ENGAGED if (bearing and still) else GripState.RELEASED
+            wanted = RELEASED if spine_load < 0.2 else self.state
+        elif self.state == ENGAGED:
+            wanted = ENGAGED if (bearing and still) else SLIPPING
+        elif self.state == SLIPPING:
+            wanted = ENGAGED if (bearing and still) else RELEASED
         else:  # RELEASED, engagement commanded: engaged once it bears the load in contact
-            wanted = GripState.ENGAGED if (bearing and still and contact and spine_load > 0.05) else GripState.RELEASED
+            wanted = ENGAGED if (bearing and still and contact and spine_load > 0.05) else RELEASED
         if wanted == self.state:
             self._evidence = 0
         else:

@@ -5,7 +5,8 @@
          r(0) = r_0, r(tau) = r_tau, r'(0) = r'(tau) = 0,  |T| <= T_max,
          z(t) >= clearance * 4 t (tau - t) / tau^2   (so the hop leaves the ground)
 
-The tether force is `craterhaul.model.tether_tension`, the same expression the plant integrates;
+The tether force is `craterhaul.model.tether_tension`, the same expression the plant integrates, but
+with the constants the robot believes (`fsw.belief.RobotBelief`), which may differ from the plant's;
 the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
 collocation (Hermite-Simpson) with piecewise-constant thrust, written stage by stage (x_k, T_k,
 and the interval's end state v_k, with x_{k+1} = v_k) so that an optimal-control solver sees its

@@ -16,7 +16,7 @@ from craterhaul.messages import SensorFrame
 from craterhaul.modes import GripState
 from fsw.belief import RobotBelief
 from fsw.estimator import PositionEstimator
-from fsw.grip_sensing import GripSensing
+from fsw.grip_sensing import ENGAGED, GripSensing
 
 # The payload moves slowly: average the camera fixes (time constant ~1 s at 5 Hz) to beat their noise.
 PAYLOAD_FIX_GAIN = 0.2
@@ -39,7 +39,7 @@ class Navigation:
         """Sense one frame. `grounded`: the commander's mode keeps the robot on its spines;
         `engage_commanded` and `thrust` are what the robot commanded last tick."""
         estimator = self.estimator
-        if grounded and self.grip.state == GripState.ENGAGED:  # anchored: it cannot move
+        if grounded and self.grip.state == ENGAGED:  # anchored: it cannot move
             estimator.hold_still()
         else:
             estimator.predict(frame.imu_specific_force)
