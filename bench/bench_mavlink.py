@@ -72,7 +72,7 @@ def telemetry_messages(codec: MavlinkCodec) -> list:
         d.MAVLink_heartbeat_message(10, 0, 129, CustomMode.CLIMB, SystemStatus.ACTIVE, 3),
         d.MAVLink_sys_status_message(0, 0, 0, 10, 11700, -1, 80, 0, 0, 1, 0, 0, 0),
         d.MAVLink_local_position_ned_message(1, 8.0, 3.0, -0.1, 0.2, 0.1, 0.0),
-        d.MAVLink_grip_state_message(1, 60.0, 15.0, 0.75, GripState.ENGAGED),
+        d.MAVLink_grip_state_message(1, 60.0, 15.0, 0.75, GripState.ENGAGED.wire),
         d.MAVLink_tether_state_message(1, 22.0, 4.5, 2),
         d.MAVLink_hop_progress_message(1, 0.5, 3.1, 8.4, 2, 2),
         d.MAVLink_payload_estimate_message(1, 3.0, 6.0, 0.2, [0.01, 0.02, 0.003]),
