@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from craterhaul.app.mission import make_flight_software
-from craterhaul.messages import RobotStatus
+from craterhaul.messages import RobotStatus, SensorFrame
+from craterhaul.modes import GripState, Mode
 from craterhaul.profile import profile_from_dict
+from fsw.belief import RobotBelief
+from fsw.controller import RAMP_MARGIN_S, THRUST_RAMP_S, HopController
 from fsw.grip_sensing import ENGAGED, RELEASED, SLIPPING, GripSensing
 from sim_hil.plant import Plant
 
@@ -69,8 +73,9 @@ def test_release_is_held_back_while_a_peer_is_not_engaged():
 
     actions = []
     for _ in range(200):  # 4 s: well past the settle time
-        command, _ = robot.step(frames[0], peers(SLIPPING))
+        command, status = robot.step(frames[0], peers(SLIPPING))
         actions.append(command.grip)
+        assert status.mode is Mode.GRIPPED and status.grip_state is GripState.ENGAGED  # the kernel's enums
         frames = plant.step([command] + [type(command)(robot=i, frame=0, thrust=[0, 0, 0]) for i in (1, 2)])
     assert "release" not in actions and robot.mode == "GRIPPED"
     for _ in range(100):
@@ -118,3 +123,25 @@ def test_a_thrust_that_is_not_finite_is_never_fired(monkeypatch):
     command, _ = robot.step(frames[0], engaged)
     assert command.thrust == [0.0, 0.0, 0.0] and command.grip == "engage" and robot.mode == "SAFE"
     assert [severity for severity, _ in robot.take_events()] == ["CRITICAL"]
+
+
+def test_the_controller_holds_against_tether_and_slope_then_ramps_the_thrust_off_linearly():
+    constants = RobotBelief.from_profile(PROFILE, 0).constants
+    controller = HopController(constants, hop_optimizer=None, grip_actuation_s=0.1)
+    frame = SensorFrame(robot=0, frame=0, time_s=0.0, imu_specific_force=[0.0, 0.0, 0.0], spine_load_n=0.0,
+                        tether_tension_n=4.0, tether_direction=[0.6, -0.8, 0.0], contact=True)
+    controller.hold(frame)
+    holding = controller.thrust.copy()
+    weight = constants.robot_mass * constants.gravity_vector
+    # In the plane, thrust + tether + weight = 0; along the normal it presses with half the normal weight.
+    np.testing.assert_allclose(holding[:2] + 4.0 * np.array([0.6, -0.8]) + weight[:2], 0.0, atol=1e-12)
+    assert holding[2] == pytest.approx(0.5 * weight[2])
+    ramp_start = 0.1 + RAMP_MARGIN_S
+    assert controller.ramp_off(ramp_start, frame) == 0.0
+    np.testing.assert_allclose(controller.thrust, holding, atol=1e-12)
+    assert controller.ramp_off(ramp_start + THRUST_RAMP_S / 4, frame) == pytest.approx(0.25)
+    np.testing.assert_allclose(controller.thrust, 0.75 * holding, atol=1e-12)
+    _, finite = controller.burn(0.02)
+    assert finite and controller.impulse_used_n_s == pytest.approx(0.02 * np.linalg.norm(0.75 * holding))
+    assert controller.ramp_off(ramp_start + THRUST_RAMP_S, frame) == 1.0
+    np.testing.assert_allclose(controller.thrust, 0.0, atol=1e-12)
