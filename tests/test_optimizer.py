@@ -38,7 +38,7 @@ from craterhaul.app.optimizer import optimize_configuration
 from craterhaul.model import InputLayout, PhysicalConstants, StateLayout
 from craterhaul.profile import load_profile, profile_from_dict
 from craterhaul.statics import initial_robot_positions, rest_penetration
-from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
+from fsw.controller import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from sim_hil.batch import BatchDynamics
 
 
@@ -417,17 +417,22 @@ def test_cli_writes_outputs_and_best_toml_runs(tmp_path, capsys):
 # The fitness climb against `simulate` (craterhaul.app.mission), on the same configurations
 
 
-def mission_scores(profile) -> tuple[float, float, float]:
-    """f1, f2, f3 of an in-process `simulate` run, from its per-frame truth (every robot in the CM)."""
-    from craterhaul.app.mission import run_mission
+def mission_scores(profile, monkeypatch) -> dict:
+    """f1, f2, f3, fuel and hops of an in-process `simulate` run, from its per-frame truth (every robot in
+    the CM) and its flight software's fuel counters."""
+    from craterhaul.app import mission
 
-    result = run_mission(profile, record_every=1)
+    teams = []
+    make = mission.make_flight_software
+    monkeypatch.setattr(mission, "make_flight_software", lambda p: teams.append(make(p)) or teams[-1])
+    result = mission.run_mission(profile, record_every=1)
     assert result.summary["end"] == "complete"
     start, goal = np.asarray(profile.payload.start[:2]), np.asarray(profile.payload.goal[:2])
     distance = (result.payload_positions[-1, :2] - start) @ (goal - start) / np.linalg.norm(goal - start)
     robots = result.robot_positions[:, :, :2]
     theta = vartheta_deg(robots, result.payload_positions[:, :2], np.ones(robots.shape[:2], dtype=bool))
-    return float(distance), float(theta.max()), float(theta.mean())
+    return {"distance": float(distance), "theta_max": float(theta.max()), "theta_mean": float(theta.mean()),
+            "fuel": sum(robot.impulse_used_n_s for robot in teams[-1]), "hops": result.summary["hops"]}
 
 
 def distance_bound_m(profile) -> float:
@@ -449,7 +454,14 @@ def vartheta_bound_deg(profile) -> float:
     return math.degrees(math.atan2(profile.hop.step_m / len(robots), reach))
 
 
-def test_fitness_agrees_with_simulate_within_the_physical_bounds():
+# The fuel the fitness leaves out: the grip sequence's holding thrust (the tether's pull plus m g sin theta,
+# about 2 N) over the ramp's start plus half the ramp (0.15 + 0.15 s), some 0.6 N s of the 6 N s a hop
+# costs. Measured 9-10 % on the four teams; the bound allows twice that, and 2 % the other way for the
+# closed-form path against eq. 9's.
+FUEL_RATIO_BOUNDS = (0.8, 1.02)
+
+
+def test_fitness_agrees_with_simulate_within_the_physical_bounds(monkeypatch):
     """Four teams (three above the payload, one alone) climb the short profile to its goal both ways."""
     teams = [[60.0, 90.0, 120.0], [90.0], [30.0, 90.0, 150.0], [60.0, 120.0]]
     base = short_profile(fuel_budget_n_s=1000.0, time_limit_s=120.0)
@@ -458,11 +470,14 @@ def test_fitness_agrees_with_simulate_within_the_physical_bounds():
     fitness = simulate_batch(FitnessSettings.from_profile(profiles[0]), teams, 3, 4)
     assert fitness.reached_goal.all()
     for k, profile in enumerate(profiles):
-        distance, theta_max, theta_mean = mission_scores(profile)
-        assert abs(fitness.distance_m[k] - distance) <= distance_bound_m(profile), teams[k]
+        simulated = mission_scores(profile, monkeypatch)
+        assert fitness.hops[k] == simulated["hops"], teams[k]  # the same gait: the same hops to the goal
+        assert abs(fitness.distance_m[k] - simulated["distance"]) <= distance_bound_m(profile), teams[k]
         bound = vartheta_bound_deg(profile)
-        assert abs(fitness.theta_max_deg[k] - theta_max) <= bound, (teams[k], fitness.theta_max_deg[k], theta_max)
-        assert abs(fitness.theta_mean_deg[k] - theta_mean) <= bound, (teams[k], fitness.theta_mean_deg[k], theta_mean)
+        for name in ("theta_max", "theta_mean"):
+            assert abs(getattr(fitness, f"{name}_deg")[k] - simulated[name]) <= bound, (teams[k], name)
+        ratio = fitness.fuel_n_s[k] / simulated["fuel"]
+        assert FUEL_RATIO_BOUNDS[0] <= ratio <= FUEL_RATIO_BOUNDS[1], (teams[k], ratio)
 
 
 def test_a_first_run_says_it_compiles_and_a_second_does_not(tmp_path, monkeypatch):

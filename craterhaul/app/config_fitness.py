@@ -69,7 +69,7 @@ from craterhaul.model import InputLayout, PhysicalConstants, StateLayout
 from craterhaul.native import cache_directory
 from craterhaul.profile import Profile
 from craterhaul.statics import node_positions_body, rest_penetration
-from fsw.flight_software import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
+from fsw.controller import POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M
 from fsw.gait import Gait
 
 # Robot counts teams are padded up to, and the systems per batch: every count is one compiled shape.
