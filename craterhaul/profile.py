@@ -235,8 +235,9 @@ class RobotsSection:
 
 @dataclass(frozen=True)
 class TetherSection:
-    stiffness_n_m: float = param(20.0, gt=0, le=1e5, doc="k_t of eq. 2, N/m; the stiff end is set by the integrator "
-                                                          "step (docs/profile.md)")
+    stiffness_n_m: float = param(20.0, ge=0.1, le=1e5, doc="k_t of eq. 2, N/m; the team holds the payload "
+                                                            "at a stretch of at most 5 l_0, and the stiff end is "
+                                                            "set by the integrator step (docs/profile.md)")
     damping_n_s_m: float = param(4.0, ge=0, le=1e4, doc="c_t of eq. 2, N s/m")
     rest_length_m: float = param(1.0, ge=0.05, le=50, doc="l_0 of eq. 2, m")
 
@@ -485,6 +486,7 @@ def _check_team(profile: Profile) -> None:
         if abs(z) > 0.1:  # the plant puts the payload on the plane; a z off it is a typo, not a start
             raise ProfileError(f"payload.{key} = {getattr(payload, key)!r}: z must be within 0.1 m of the plane "
                                "(the payload rests on it)")
+    _check_tether_stretch(profile)
     weight = robots.mass_kg * env.gravity_m_s2
     delivered = robots.thrust_max_n * profile.faults.thrust_efficiency
     if not delivered > weight:
@@ -494,6 +496,20 @@ def _check_team(profile: Profile) -> None:
             f"robots.thrust_max_n = {robots.thrust_max_n!r}{efficiency}: must exceed the robot's weight m_r g = "
             f"{weight:.4g} N (robots.mass_kg = {robots.mass_kg!r}, environment.gravity_m_s2 = "
             f"{env.gravity_m_s2!r}), or no robot can hop off the slope and up it")
+
+
+def _check_tether_stretch(profile: Profile) -> None:
+    """The team starts holding the payload at rest: its weight along the slope, shared by N tethers,
+    stretches each by M g sin(theta) / (N k_t) at the least; past 5 l_0 that is no tether (the robots'
+    starting slots, R_0 + node + (l_0 + stretch) u, run off to wherever the division puts them)."""
+    env, payload, tether, count = profile.environment, profile.payload, profile.tether, profile.robots.count
+    along = payload.mass_kg * env.gravity_m_s2 * math.sin(math.radians(env.slope_deg))
+    stretch = along / (count * tether.stiffness_n_m)
+    if stretch > 5 * tether.rest_length_m:
+        raise ProfileError(
+            f"tether.stiffness_n_m = {tether.stiffness_n_m!r}: {count} tethers (robots.count) hold payload.mass_kg "
+            f"= {payload.mass_kg!r} on environment.slope_deg = {env.slope_deg!r} only stretched {stretch:.4g} m "
+            f"each; must be at most 5 x tether.rest_length_m = {5 * tether.rest_length_m:g} m")
 
 
 def _check_rates(profile: Profile) -> None:

@@ -129,7 +129,7 @@ def test_an_oversize_file_string_or_nesting_is_refused(tmp_path) -> None:
 IMPOSSIBLE = [
     ("payload", "mass_kg", "1e308", "payload.mass_kg = 1e+308: must be > 0 and <= 10000"),
     ("payload", "mass_kg", "1e-30", "with payload.mass_kg = 1e-30: the stiffest oscillation"),
-    ("tether", "stiffness_n_m", "1e308", "tether.stiffness_n_m = 1e+308: must be > 0 and <= 100000"),
+    ("tether", "stiffness_n_m", "1e308", "tether.stiffness_n_m = 1e+308: must be >= 0.1 and <= 100000"),
     ("hop", "duration_s", "1e30", "hop.duration_s = 1e+30: must be >= 0.1 and <= 30"),
     ("robots", "thrust_max_n", "1e-300", "robots.thrust_max_n = 1e-300: must exceed the robot's weight"),
     ("robots", "thrust_max_n", "1e308", "robots.thrust_max_n = 1e+308: must be > 0 and <= 10000"),
@@ -141,6 +141,11 @@ IMPOSSIBLE = [
     ("mission", "time_limit_s", "1e30", "mission.time_limit_s = 1e+30: must be > 0 and <= 7200"),
     ("mission", "seed", str(2**64), "mission.seed = 18446744073709551616: must be >= 0 and <= 4294967295"),
     ("payload", "mass_kg", "nan", "payload.mass_kg = nan: must be a finite number > 0 and <= 10000"),
+    # The robots' starting slots were 1e300 m away (the payload's weight over k_t): found by the fuzzer.
+    ("tether", "stiffness_n_m", "1e-300", "tether.stiffness_n_m = 1e-300: must be >= 0.1 and <= 100000"),
+    ("tether", "stiffness_n_m", "0.2", "tether.stiffness_n_m = 0.2: 3 tethers (robots.count) hold payload.mass_kg "
+                                       "= 10.0 on environment.slope_deg = 15.0 only stretched 6.988 m each; must be "
+                                       "at most 5 x tether.rest_length_m = 5 m"),
 ]
 
 
@@ -411,10 +416,12 @@ if __name__ == "__main__":  # a long run: python tests/test_profile.py [MUTANTS 
         with tempfile.TemporaryDirectory() as directory:
             try:
                 outcome = check_mutant(raw, Path(directory), run_every=every)
-            except Exception as error:  # counted, the first few shown; the run goes on
+            except Exception as error:  # counted and kept; the run goes on
                 outcome = f"other: {type(error).__name__}"
-                if tally[outcome] < 3:
-                    print(outcome, str(error)[:300], raw[:2000], file=sys.stderr)
+                kept = Path(tempfile.gettempdir(), "profile_fuzz_failures")
+                kept.mkdir(exist_ok=True)
+                (kept / f"{sum(tally.values())}.toml").write_bytes(raw)
+                print(outcome, str(error)[:200].replace("\n", " "), file=sys.stderr)
         OUTCOMES[outcome.split()[0]] += 1
         tally[outcome] += 1
 
