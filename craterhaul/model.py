@@ -445,7 +445,7 @@ def _looped_interval(robots: int, dt: float, substeps: int, scheme: str, chunk: 
         inner = _Stepper(robots, dt, scheme, parts[6], parts[7])
         moved = inner.steps(count, *parts[:6])
         return ca.Function(f"{_interval_name(robots, count, scheme)}_carried", [carry],
-                           [ca.vertcat(*moved, parts[6], parts[7])])
+                           [ca.vertcat(*moved, parts[6], parts[7])], {"cse": True})
 
     start = ca.Function(f"{_interval_name(robots, 0, scheme)}_carry", [x, u, c],
                         [ca.vertcat(q, qd, acc, hold, tensions, loads, u, c)])

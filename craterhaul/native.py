@@ -8,9 +8,11 @@ compiler the function runs in CasADi's own virtual machine: the same results, on
 from __future__ import annotations
 
 import atexit
+import ctypes
 import fcntl
 import hashlib
 import os
+import resource
 import shutil
 import signal
 import subprocess
@@ -29,7 +31,11 @@ _running: dict[subprocess.Popen, tuple[Path, Path]] = {}  # compiler -> (partial
 _running_lock = threading.Lock()
 
 
+_exiting = threading.Event()  # set at exit: a build stopped then is no failure to report
+
+
 def _stop_running_compilers() -> None:
+    _exiting.set()
     with _running_lock:
         for process, (partial, scratch) in list(_running.items()):
             try:
@@ -43,6 +49,74 @@ def _stop_running_compilers() -> None:
 
 
 atexit.register(_stop_running_compilers)
+
+# Bounds on one build, whatever the source: past either, the build stops and the function runs interpreted.
+BUILD_TIME_LIMIT_S = 300.0  # wall clock (and each compiler process's CPU time)
+BUILD_MEMORY_LIMIT_BYTES = 2 * 1024**3  # address space of each compiler process
+
+# atexit does not run when the process is killed (SIGKILL, the OOM killer). On Linux the compiler is
+# started under a shell that the kernel signals when its parent dies (PR_SET_PDEATHSIG) and that then
+# removes the build's files and kills its whole process group: the gcc driver and its cc1, as and ld,
+# which a death signal of their own would not reach (it is not inherited).
+_PR_SET_PDEATHSIG = 1
+_libc = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+_GROUP_GUARD = """partial=$1; shift; trap 'rm -rf "$TMPDIR" "$partial"; kill -9 0' TERM; "$@" & wait $!"""
+
+
+def _bounded_start(parent: int):
+    """The function the compiler's shell runs before it starts: limits, and death with `parent`."""
+    memory, seconds = int(BUILD_MEMORY_LIMIT_BYTES), max(1, int(BUILD_TIME_LIMIT_S))
+
+    def bound() -> None:  # runs in the child between fork and exec: plain system calls only
+        resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
+        resource.setrlimit(resource.RLIMIT_CPU, (seconds, seconds))
+        if _libc is not None:
+            _libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+            if os.getppid() != parent:  # the parent died before the death signal was armed
+                os._exit(1)
+
+    return bound
+
+
+def _compile(command: list[str], scratch: str, partial: Path) -> tuple[int | None, bytes]:
+    """Run the compiler within the bounds: (exit status, its stderr); status None when stopped at the limit."""
+    if _libc is not None:
+        command = ["/bin/sh", "-c", _GROUP_GUARD, "craterhaul-cc", str(partial), *command]
+    with _running_lock:
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                   start_new_session=True, preexec_fn=_bounded_start(os.getpid()),
+                                   # its temporaries (cc*.s) go where a stopped build's are removed
+                                   env={**os.environ, "TMPDIR": scratch})
+        _running[process] = (partial, Path(scratch))
+    try:
+        _, errors = process.communicate(timeout=BUILD_TIME_LIMIT_S)
+        status: int | None = process.returncode
+    except subprocess.TimeoutExpired:
+        _kill_group(process)
+        errors, status = b"", None
+    finally:
+        with _running_lock:
+            _running.pop(process, None)
+    return status, errors
+
+
+def _kill_group(process: subprocess.Popen) -> None:
+    try:
+        os.killpg(process.pid, signal.SIGKILL)  # the shell, the driver and its cc1/as: they share a group
+    except ProcessLookupError:
+        pass
+    process.communicate()
+
+
+def _build_failure(name: str, status: int | None, errors: bytes) -> str:
+    """One line saying why a build gave no library (the compiler's last line of stderr, if any)."""
+    if status is None:
+        return f"building {name} took over {BUILD_TIME_LIMIT_S:g} s (the limit); it runs interpreted (slower)"
+    lines = [line.strip() for line in errors.decode(errors="replace").splitlines() if line.strip()]
+    lines = [line for line in lines if "error" in line.lower()] or lines  # not gcc's advice on bug reports
+    reason = lines[0][:200] if lines else (f"signal {-status}" if status < 0 else f"exit status {status}")
+    return (f"building {name} failed within its bounds ({BUILD_MEMORY_LIMIT_BYTES / 2**30:g} GiB, "
+            f"{BUILD_TIME_LIMIT_S:g} s): {reason}; it runs interpreted (slower)")
 
 
 def cache_directory() -> Path:
@@ -69,7 +143,9 @@ def _notice(text: str) -> None:
 
 
 def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path | None:
-    """The cached shared object built from the C that `write_source(path)` writes, or None (no compiler).
+    """The cached shared object built from the C that `write_source(path)` writes, or None: no compiler,
+    or a build that failed or passed its bounds (`BUILD_TIME_LIMIT_S`, `BUILD_MEMORY_LIMIT_BYTES`; one line
+    on stderr says which). The compiler dies with this process, even a killed one (Linux).
 
     The library is keyed by the hash of its source; a file lock makes concurrent processes (a SIL
     mission's robots starting together) build it once while the others wait for it.
@@ -94,25 +170,20 @@ def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path |
             if not library.exists():
                 _notice(f"building {name} to native code (first use only; cached in {cache_directory()})")
                 partial = library.with_suffix(f".{os.getpid()}.tmp")
-                with _running_lock:
-                    process = subprocess.Popen([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial),
-                                                str(source_path)], stdout=subprocess.DEVNULL,
-                                               stderr=subprocess.PIPE, start_new_session=True,
-                                               # its temporaries (cc*.s) go where a stopped build's are removed
-                                               env={**os.environ, "TMPDIR": scratch})
-                    _running[process] = (partial, Path(scratch))
-                _, errors = process.communicate()
-                with _running_lock:
-                    _running.pop(process, None)
-                if process.returncode != 0:
+                status, errors = _compile([compiler, optimisation, "-shared", "-fPIC", "-o", str(partial),
+                                           str(source_path)], scratch, partial)
+                if status != 0:
                     partial.unlink(missing_ok=True)
-                    raise subprocess.CalledProcessError(process.returncode, compiler, stderr=errors)
+                    if not _exiting.is_set():
+                        _notice(_build_failure(name, status, errors))
+                    return None
                 os.replace(partial, library)  # atomic: a reader never loads a half-written file
     return library
 
 
 def compile_function(function: ca.Function) -> ca.Function:
-    """A native build of `function` (same signature), or `function` itself where no compiler is."""
+    """A native build of `function` (same signature), or `function` itself (interpreted) where no compiler is
+    or the build failed or passed its bounds."""
     name = function.name()
 
     def write(path: Path) -> None:
