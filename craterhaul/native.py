@@ -83,10 +83,13 @@ def _compile(command: list[str], scratch: str, partial: Path) -> tuple[int | Non
     if _libc is not None:
         command = ["/bin/sh", "-c", _GROUP_GUARD, "craterhaul-cc", str(partial), *command]
     with _running_lock:
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                   start_new_session=True, preexec_fn=_bounded_start(os.getpid()),
-                                   # its temporaries (cc*.s) go where a stopped build's are removed
-                                   env={**os.environ, "TMPDIR": scratch})
+        try:
+            process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                       start_new_session=True, preexec_fn=_bounded_start(os.getpid()),
+                                       # its temporaries (cc*.s) go where a stopped build's are removed
+                                       env={**os.environ, "TMPDIR": scratch})
+        except OSError as error:  # could not start at all (within the memory bound, say)
+            return 127, f"error: {error}".encode()
         _running[process] = (partial, Path(scratch))
     try:
         _, errors = process.communicate(timeout=BUILD_TIME_LIMIT_S)
