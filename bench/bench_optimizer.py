@@ -77,6 +77,8 @@ def main() -> int:
         best = result.best_genotype
         print(f"run {repeat + 1}: {elapsed:.1f} s wall, CPU {parent:.1f} s parent + {children:.1f} s workers, "
               f"{result.evaluations} evaluations, {result.simulated} climbs simulated, "
+              f"{result.simulated / elapsed:.1f} climbs/s wall, {result.simulated / (parent + children):.1f} "
+              f"per CPU s, "
               f"front {len(result.genotypes)}, best {np.flatnonzero(best) * 15} "
               f"fitness {result.fitness[result.best]:.3f}; load average after: {load_average()}", flush=True)
     print(f"median: {statistics.median(times):.1f} s wall, {statistics.median(cpus):.1f} s CPU "
