@@ -63,8 +63,8 @@ class RobotFlightSoftware:
         elif belief.robot != robot:
             raise ValueError(f"belief.robot = {belief.robot}: a belief of another robot than robot {robot}")
         elif initial_position is not None and tuple(np.asarray(initial_position, dtype=float)) != belief.start_position:
-            raise ValueError(f"initial_position = {list(initial_position)!r}: differs from the belief's start "
-                             f"{list(belief.start_position)!r} (give the start in one of them)")
+            raise ValueError(f"initial_position = {np.asarray(initial_position, dtype=float).tolist()}: differs "
+                             f"from the belief's start {list(belief.start_position)} (give the start in one of them)")
         self.profile, self.robot, self.belief = profile, robot, belief
         hop = profile.hop
         self.dt = 1.0 / profile.simulation.fsw_rate_hz
