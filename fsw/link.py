@@ -15,6 +15,8 @@ Commands (see docs/mavlink.md for the whole table):
     ABORT        land, grip and stay (SAFE); the console sends it to every robot
     RUN_PLAN     fly the uploaded mission (HOP_TO items whose param1 is the item's index in the team's
                  hop order and param2 the team's total hops) instead of the straight-line gait
+    DO_SET_MODE  (and SET_MODE) with base_mode CUSTOM_MODE_ENABLED: custom mode HOLD is HOLD, CLIMB is
+                 RESUME, RUN_PLAN is RUN_PLAN, SAFE is ABORT; HOP and INIT are DENIED with the reason
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from craterhaul.mavlink.interfaces import (
     Command,
     CommandResult,
     CommandSource,
+    CustomMode,
     HopPoint,
     MessageId,
     Severity,
@@ -43,6 +46,11 @@ from fsw.mavlink.params import ParameterSpec, ParameterTable, ParamType
 if TYPE_CHECKING:  # the ground station and `sil` import this module without the flight software's cost
     from fsw.flight_software import RobotFlightSoftware
 
+MAV_CMD_DO_SET_MODE = 176
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+# What a ground station's "mode X" (DO_SET_MODE or SET_MODE with a custom mode) does: the command it stands for.
+MODE_COMMANDS = {CustomMode.HOLD: Command.HOLD, CustomMode.CLIMB: Command.RESUME,
+                 CustomMode.RUN_PLAN: Command.RUN_PLAN, CustomMode.SAFE: Command.ABORT}
 SEVERITIES = {"INFO": Severity.INFO, "WARNING": Severity.WARNING, "CRITICAL": Severity.CRITICAL}
 # Where a plan may start and an operator hop ends: gripped and waiting, or held.
 WAITING = (Mode.GRIPPED, Mode.HOLD)
@@ -140,7 +148,22 @@ class FlightCommandSink:
             return self._hop_to(params)
         if command_id == Command.RUN_PLAN:
             return self._run_plan(params)
+        if command_id == MAV_CMD_DO_SET_MODE:
+            return self._set_mode(params, source)
         return CommandResult.unsupported(f"command {command_id} is not implemented")
+
+    def _set_mode(self, params: tuple[float, ...], source: CommandSource) -> CommandResult:
+        """A stock ground station's mode change: the command the custom mode stands for, or a refusal."""
+        base_mode, custom = params[0], params[1]
+        names = ", ".join(f"{mode.name} {int(mode)}" for mode in MODE_COMMANDS)
+        if not (math.isfinite(base_mode) and int(base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            return CommandResult.denied(f"set a custom mode (base_mode flag 1): {names}")
+        if custom == CustomMode.HOP:
+            return CommandResult.denied("mode HOP needs a target: send HOP_TO x y")
+        command = MODE_COMMANDS.get(int(custom)) if math.isfinite(custom) and custom == int(custom) else None
+        if command is None:
+            return CommandResult.denied(f"custom mode {custom:g} cannot be set; modes: {names}")
+        return self.execute(command, (0.0,) * 7, source)
 
     def _hop_to(self, params: tuple[float, ...]) -> CommandResult:
         x, y = params[0], params[1]

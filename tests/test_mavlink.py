@@ -319,6 +319,30 @@ def test_resend_not_executed_twice_and_each_receipt_answered_with_the_same_ack()
     assert len(link.sink.calls) == 2
 
 
+def test_a_resend_after_another_command_in_between_is_carried_out_again():
+    # HOLD, RESUME, then HOLD resent (same command, confirmation 1): the last command handled from this
+    # source is RESUME, so this HOLD is new and runs; an ACK from HOLD's old record would leave it hopping.
+    link = Link()
+    for command, confirmation in [(Command.HOLD, 0), (Command.RESUME, 0), (Command.HOLD, 1)]:
+        acks = acks_for(link, command_frame(link.ground_codec, command, confirmation), 1.0)
+        assert [(a.command, a.result) for a in acks] == [(command, Result.ACCEPTED)]
+    assert [call[0] for call in link.sink.calls] == [Command.HOLD, Command.RESUME, Command.HOLD]
+    assert link.endpoint.retransmissions_answered == 0
+    # A resend of the last one handled is still answered from the record, not run again.
+    acks_for(link, command_frame(link.ground_codec, Command.HOLD, 2), 1.5)
+    assert len(link.sink.calls) == 3 and link.endpoint.retransmissions_answered == 1
+
+
+def test_resend_of_a_command_in_progress_after_another_gets_in_progress_not_a_rejection():
+    link = Link(RecordingSink({Command.HOP_TO: CommandResult.in_progress(0)}))
+    hop = command_frame(link.ground_codec, Command.HOP_TO, 0, (1.0, 2.0) + (0.0,) * 5)
+    acks_for(link, hop, 0.0)
+    acks_for(link, command_frame(link.ground_codec, Command.GRIP), 0.5)
+    resent = command_frame(link.ground_codec, Command.HOP_TO, 1, (1.0, 2.0) + (0.0,) * 5)
+    assert [a.result for a in acks_for(link, resent, 1.0)] == [Result.IN_PROGRESS]
+    assert [call[0] for call in link.sink.calls] == [Command.HOP_TO, Command.GRIP]
+
+
 def test_client_marks_done_on_ack_and_times_out_without_one():
     link = Link()
     link.to_ground(link.to_robot(link.client.send_command(Command.HOLD, now_s=0.0), 0.0), 0.0)
@@ -510,6 +534,63 @@ def test_heartbeat_position_and_sys_status_content():
     ].length == pytest.approx(4.5)
 
 
+def test_heartbeat_type_has_no_other_vehicles_mode_table():
+    link = Link()
+    messages = link.ground_codec.decode(b"".join(link.endpoint.telemetry(0.0, snapshot())))
+    (heartbeat,) = of_type(messages, "HEARTBEAT")
+    # GENERIC + GENERIC: pymavlink (MAVProxy) and QGroundControl have no mode names for it, so they show
+    # the custom mode as a number; GROUND_ROVER got ArduRover's table (CLIMB read as LEARNING).
+    assert (heartbeat.type, heartbeat.autopilot) == (d.MAV_TYPE_GENERIC, d.MAV_AUTOPILOT_GENERIC)
+    assert heartbeat.base_mode & d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+@pytest.mark.parametrize("ask", ["get_home_position", "request_message"])
+def test_home_position_answered_in_the_local_frame(ask):
+    link = Link()
+    request = (command_frame(link.ground_codec, d.MAV_CMD_GET_HOME_POSITION) if ask == "get_home_position" else
+               command_frame(link.ground_codec, d.MAV_CMD_REQUEST_MESSAGE, 0, (242.0,) + (0.0,) * 6))
+    early = acks_for(link, request, 0.0)
+    assert [a.result for a in early] == [Result.TEMPORARILY_REJECTED]  # no position heard yet
+    link.endpoint.telemetry(0.0, snapshot(position_m=(3.0, 8.0, 0.1)))
+    link.endpoint.telemetry(1.0, snapshot(position_m=(5.0, 9.0, 0.1)))  # home stays where it was first heard
+    request = (command_frame(link.ground_codec, d.MAV_CMD_GET_HOME_POSITION) if ask == "get_home_position" else
+               command_frame(link.ground_codec, d.MAV_CMD_REQUEST_MESSAGE, 0, (242.0,) + (0.0,) * 6))
+    messages = link.ground_codec.decode(b"".join(link.to_robot(request, 2.0)))
+    assert [(a.result) for a in of_type(messages, "COMMAND_ACK")] == [Result.ACCEPTED]
+    assert of_type(messages, "STATUSTEXT") == []
+    (home,) = of_type(messages, "HOME_POSITION")
+    assert (home.x, home.y, home.z) == pytest.approx((8.0, 3.0, -0.1))  # NED of the slope frame
+    assert (home.latitude, home.longitude) == (0, 0)
+
+
+def test_same_statustext_at_most_once_per_window_and_counted():
+    link = Link(RecordingSink({Command.RELEASE: CommandResult.denied("release only as part of a hop")}),
+                statustext_repeat_s=10.0)
+
+    def texts_at(now_s: float) -> list[str]:
+        frame = command_frame(link.ground_codec, Command.RELEASE)
+        return joined_texts(link.ground_codec.decode(b"".join(link.to_robot(frame, now_s))))
+
+    assert len(texts_at(0.0)) == 1
+    assert texts_at(2.0) == [] and texts_at(9.9) == []  # each still ACKed, the text not repeated
+    assert link.endpoint.counters()["statustexts_suppressed"] == 2
+    assert len(texts_at(10.0)) == 1
+    assert link.endpoint.commands_rejected == 4
+
+
+def test_set_mode_goes_to_the_sink_as_do_set_mode_and_is_acked():
+    link = Link(RecordingSink({d.MAV_CMD_DO_SET_MODE: CommandResult.denied("mode HOP needs a target")}))
+    frame = link.ground_codec.encode(d.MAVLink_set_mode_message(ROBOT[0], 1, int(CustomMode.HOP)))
+    messages = link.ground_codec.decode(b"".join(link.to_robot(frame, 0.0)))
+    (ack,) = of_type(messages, "COMMAND_ACK")
+    assert (ack.command, ack.result) == (d.MAVLINK_MSG_ID_SET_MODE, Result.DENIED)  # as ArduPilot answers
+    assert "needs a target" in joined_texts(messages)[0]
+    ((command_id, params, _),) = link.sink.calls
+    assert command_id == d.MAV_CMD_DO_SET_MODE and params[:2] == (1.0, float(CustomMode.HOP))
+    unsigned = MavlinkCodec(*GROUND).encode(d.MAVLink_set_mode_message(ROBOT[0], 1, int(CustomMode.HOLD)))
+    assert link.to_robot(unsigned, 1.0) == [] and len(link.sink.calls) == 1  # SET_MODE must be signed
+
+
 def test_events_sent_once_and_long_text_chunked():
     link = Link(rates={MessageId.HEARTBEAT: 1.0})
     long_text = "slip detected on robot 2; load shifted to robots 1 and 3; holding until the grip recovers"
@@ -545,7 +626,8 @@ def test_params_list_read_and_set_with_range_checks():
     for name, value, kind in [
         ("GRIP_FORCE_N", 500.0, ParamType.REAL32),  # above max
         ("HOP_RETRIES", 2.5, ParamType.UINT8),  # not an integer
-        ("HOP_RETRIES", 4, ParamType.REAL32),  # wrong type
+        ("HOP_RETRIES", 4.5, ParamType.REAL32),  # REAL32 is taken for an integer parameter, but whole only
+        ("TETHER_MAX_M", 3, ParamType.INT32),  # wrong type: a REAL32 parameter takes REAL32 only
         ("ROBOT_INDEX", -6, ParamType.INT32),  # below min
         ("TETHER_MAX_M", float("nan"), ParamType.REAL32),
     ]:
@@ -558,9 +640,34 @@ def test_params_list_read_and_set_with_range_checks():
         assert link.endpoint.params.get(name) == before
         (text,) = joined_texts(messages)
         assert name in text and "refused" in text
-    assert link.endpoint.params_rejected == 5
+    assert link.endpoint.params_rejected == 6
     unknown = link.ground_codec.decode(b"".join(link.to_robot(link.client.set_parameter("NOPE", 1, 9), 3.0)))
     assert [m.get_type() for m in unknown] == ["STATUSTEXT"]
+
+
+def test_integer_parameters_take_real32_c_cast_and_bytewise_sets():
+    import struct
+
+    link = Link()
+    # MAVProxy sends every set as REAL32 with the number itself (C-cast): an integer parameter takes it.
+    (value,) = of_type(link.ground_codec.decode(b"".join(
+        link.to_robot(link.client.set_parameter("HOP_RETRIES", 7, ParamType.REAL32), 0.0))), "PARAM_VALUE")
+    assert (value.param_value, value.param_type) == (7.0, ParamType.UINT8)
+    assert link.endpoint.params.get("HOP_RETRIES") == 7
+    # Byte-wise (PX4 style, the integer's bytes in the float) with the parameter's own type is read too.
+    for name, kind, number, pattern in [("HOP_RETRIES", ParamType.UINT8, 9, ">xxxB"),
+                                        ("ROBOT_INDEX", ParamType.INT32, -4, ">i"),
+                                        ("ROBOT_INDEX", ParamType.INT32, 42, ">i")]:
+        (encoded,) = struct.unpack(">f", struct.pack(pattern, number))
+        assert not float(encoded).is_integer()  # never a whole number: never taken for a C-cast value
+        link.to_robot(link.client.set_parameter(name, encoded, kind), 1.0)
+        assert link.endpoint.params.get(name) == number
+    # The robot declares the encoding it sends and honours: C-cast.
+    version = link.ground_codec.decode(b"".join(link.to_robot(
+        command_frame(link.ground_codec, d.MAV_CMD_REQUEST_MESSAGE, 0, (148.0,) + (0.0,) * 6), 2.0)))
+    (autopilot,) = of_type(version, "AUTOPILOT_VERSION")
+    assert autopilot.capabilities & d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    assert not autopilot.capabilities & d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
 
 
 def test_parameter_specs_are_checked():

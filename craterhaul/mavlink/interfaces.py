@@ -220,6 +220,7 @@ class TelemetrySnapshot:
     battery_current_a: float | None = None
     energy_remaining_pct: int | None = None  # battery or fuel-cell reserve
     cpu_load_pct: float = 0.0
+    home_m: tuple[float, float, float] | None = None  # HOME_POSITION; None: where the robot was first heard
     events: tuple[StatusEvent, ...] = field(default_factory=tuple)
 
     @property

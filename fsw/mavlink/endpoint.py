@@ -45,6 +45,8 @@ from fsw.mavlink.params import ParameterTable
 
 STATUSTEXT_CHUNK = 50
 STATUSTEXT_MAX = 8 * STATUSTEXT_CHUNK
+STATUSTEXT_REPEAT_S = 10.0  # the same text at most once in this long (MAVProxy asks for home every 2 s)
+STATUSTEXT_MEMORY = 256  # texts remembered for the rate limit
 MIN_INTERVAL_US = 1000  # nothing streams faster than 1 kHz
 U16_MAX = 0xFFFF
 # COMMAND_INT frames whose x/y are local positions (metres x 1e4 on the wire).
@@ -78,8 +80,10 @@ def _wire(params: tuple[float, ...]) -> bytes:
 
 @dataclass(slots=True)
 class _CommandRecord:
-    """The last handled COMMAND_LONG per (source, command): answers retransmissions without re-executing."""
+    """The last COMMAND_LONG handled from one source: a resend of exactly it is answered without running
+    it again. Keyed on the source alone, so a HOLD resent after a RESUME in between is a new HOLD."""
 
+    command: int
     params: bytes  # the float32 wire bytes, so NaN parameters ("unset") compare equal on resend
     result: int
     progress: int
@@ -89,7 +93,8 @@ class _CommandRecord:
 @dataclass(slots=True)
 class _Pending:
     source: CommandSource
-    key: tuple[int, int, int]
+    params: bytes
+    record: _CommandRecord | None
 
 
 @dataclass(slots=True)
@@ -118,6 +123,7 @@ class RobotMavlinkEndpoint:
         mission_retries: int = 5,
         max_mission_items: int = 1000,
         vehicle_type: int | None = None,
+        statustext_repeat_s: float = STATUSTEXT_REPEAT_S,
     ) -> None:
         self.system_id = system_id
         self.component_id = codec.component_id
@@ -139,8 +145,11 @@ class RobotMavlinkEndpoint:
         self.mission_item_timeout_s = mission_item_timeout_s
         self.mission_retries = mission_retries
         self.max_mission_items = max_mission_items
-        # No standard MAV_TYPE for a hopping climber; GROUND_ROVER is the closest ground-vehicle type.
-        self.vehicle_type = self.dialect.MAV_TYPE_GROUND_ROVER if vehicle_type is None else vehicle_type
+        # No standard MAV_TYPE fits a hopping climber. GENERIC has no mode table in pymavlink (MAVProxy) or
+        # QGroundControl, so they show our custom mode as a number, never another vehicle's mode name (a
+        # GROUND_ROVER got ArduRover's names: CLIMB showed as LEARNING).
+        self.vehicle_type = self.dialect.MAV_TYPE_GENERIC if vehicle_type is None else vehicle_type
+        self.statustext_repeat_s = statustext_repeat_s
 
         self.mission: tuple[HopPoint, ...] = ()
         # Each item's (param1, param2) as uploaded: the SIL puts the hop-order index and team total there.
@@ -150,18 +159,23 @@ class RobotMavlinkEndpoint:
         self.commands_rejected = 0
         self.retransmissions_answered = 0
         self.params_rejected = 0
+        self.statustexts_suppressed = 0
         self.protocol_errors: Counter[str] = Counter()
         self.ignored: Counter[str] = Counter()
 
         self._snapshot: TelemetrySnapshot | None = None
-        self._records: dict[tuple[int, int, int], _CommandRecord] = {}
+        self._records: dict[tuple[int, int], _CommandRecord] = {}
         self._pending: dict[int, _Pending] = {}
         self._upload: _Upload | None = None
         self._statustext_id = 0
+        self._statustext_sent_s: dict[str, float] = {}  # text -> when last sent (rate limit)
+        self._now_s = 0.0  # the latest time handed in: STATUSTEXT's rate limit reads it
+        self._home_m: tuple[float, float, float] | None = None
         d = self.dialect
         self._handlers: dict[int, Callable[[Any, float, list[bytes]], None]] = {
             d.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
             d.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            d.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
             d.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
             d.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
             d.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
@@ -189,6 +203,7 @@ class RobotMavlinkEndpoint:
     def handle(self, frame_bytes: bytes, now_s: float) -> list[bytes]:
         """Process one received sample (one or several frames); the frames to send back."""
         replies: list[bytes] = []
+        self._now_s = now_s
         for message in self.codec.decode(frame_bytes):
             handler = self._handlers.get(message.get_msgId())
             if handler is None:
@@ -215,7 +230,11 @@ class RobotMavlinkEndpoint:
         out.append(self.codec.encode(message))
 
     def _statustext(self, out: list[bytes], severity: int, text: str) -> None:
-        """STATUSTEXT, in 50-character chunks sharing an id when longer (the last chunk is under 50)."""
+        """STATUSTEXT, in 50-character chunks sharing an id when longer (the last chunk is under 50).
+        The same text goes out at most once per `statustext_repeat_s`; the others are counted."""
+        if not self._statustext_allowed(text):
+            self.statustexts_suppressed += 1
+            return
         raw = text.encode("ascii", errors="replace")[:STATUSTEXT_MAX]
         if len(raw) <= STATUSTEXT_CHUNK:
             self._send(out, self.mav.statustext_encode(int(severity), raw, 0, 0))
@@ -226,6 +245,17 @@ class RobotMavlinkEndpoint:
             chunks.append(b"")
         for sequence, chunk in enumerate(chunks):
             self._send(out, self.mav.statustext_encode(int(severity), chunk, self._statustext_id, sequence))
+
+    def _statustext_allowed(self, text: str) -> bool:
+        now, sent = self._now_s, self._statustext_sent_s
+        last = sent.get(text)
+        if last is not None and now - last < self.statustext_repeat_s:
+            return False
+        if len(sent) >= STATUSTEXT_MEMORY:  # forget texts whose window has passed (bounded memory)
+            for old in [t for t, when in sent.items() if now - when >= self.statustext_repeat_s] or list(sent):
+                del sent[old]
+        sent[text] = now
+        return True
 
     # ------------------------------------------------------------------------------------------------------
     # commands
@@ -256,6 +286,12 @@ class RobotMavlinkEndpoint:
         # COMMAND_INT has no confirmation field, so a resend cannot be told from a new command: each one runs.
         self._command(message, message.command, params, None, now_s, out)
 
+    def _on_set_mode(self, message: Any, now_s: float, out: list[bytes]) -> None:
+        # SET_MODE is DO_SET_MODE as a message: the sink decides; the ACK names SET_MODE's id, as ArduPilot's.
+        params = (float(message.base_mode), float(message.custom_mode), 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._command(message, self.dialect.MAV_CMD_DO_SET_MODE, params, None, now_s, out,
+                      ack_id=self.dialect.MAVLINK_MSG_ID_SET_MODE)
+
     def _command(
         self,
         message: Any,
@@ -264,19 +300,13 @@ class RobotMavlinkEndpoint:
         confirmation: int | None,
         now_s: float,
         out: list[bytes],
+        ack_id: int | None = None,
     ) -> None:
         source = CommandSource(message.get_srcSystem(), message.get_srcComponent(), message.get_signed())
-        key = (source.system_id, source.component_id, command_id)
-        if confirmation:
-            record = self._records.get(key)
-            if (
-                record is not None
-                and record.params == _wire(params)
-                and now_s - record.first_seen_s <= self.resend_window_s
-            ):
-                self.retransmissions_answered += 1
-                self._ack(out, command_id, record.result, record.progress, source)
-                return
+        key = (source.system_id, source.component_id)
+        wire = _wire(params)
+        if confirmation and self._answer_resend(key, command_id, wire, source, now_s, out):
+            return
         if command_id in self._pending:
             outcome = CommandResult(Result.TEMPORARILY_REJECTED, f"command {command_id} still in progress")
             extra: list[Any] = []
@@ -284,15 +314,37 @@ class RobotMavlinkEndpoint:
             outcome, extra = self._execute(command_id, params, source, now_s)
         result = int(outcome.result)
         progress = _u8(outcome.progress) if result == Result.IN_PROGRESS else 0
+        record = None
         if confirmation is not None and result != Result.TEMPORARILY_REJECTED:
-            self._records[key] = _CommandRecord(_wire(params), result, progress, now_s)
+            record = self._records[key] = _CommandRecord(command_id, wire, result, progress, now_s)
         if result == Result.IN_PROGRESS:
-            self._pending[command_id] = _Pending(source, key)
+            self._pending[command_id] = _Pending(source, wire, record)
             self._ack(out, command_id, result, progress, source)
             return
-        self._final(out, command_id, result, outcome.reason_text, source)
+        self._final(out, command_id if ack_id is None else ack_id, result, outcome.reason_text, source)
         for reply in extra:
             self._send(out, reply)
+
+    def _answer_resend(
+        self, key: tuple[int, int], command_id: int, wire: bytes, source: CommandSource, now_s: float,
+        out: list[bytes],
+    ) -> bool:
+        """Answer a retransmission (confirmation > 0) from the record; False when it is a new command.
+
+        A resend is the last command handled from its source, same id and parameters, within the window, or
+        the same command still in progress from that source. Anything else in between makes it new."""
+        record = self._records.get(key)
+        if (record is not None and record.command == command_id and record.params == wire
+                and now_s - record.first_seen_s <= self.resend_window_s):
+            self.retransmissions_answered += 1
+            self._ack(out, command_id, record.result, record.progress, source)
+            return True
+        pending = self._pending.get(command_id)
+        if pending is not None and pending.source == source and pending.params == wire:
+            self.retransmissions_answered += 1
+            self._ack(out, command_id, Result.IN_PROGRESS, pending.record.progress if pending.record else 0, source)
+            return True
+        return False
 
     def _execute(
         self, command_id: int, params: tuple[float, ...], source: CommandSource, now_s: float
@@ -304,6 +356,10 @@ class RobotMavlinkEndpoint:
             return self._get_message_interval(params)
         if command_id == d.MAV_CMD_REQUEST_MESSAGE:
             return self._request_message(params, now_s)
+        if command_id == d.MAV_CMD_GET_HOME_POSITION:  # MAVProxy asks every 2 s
+            return self._request_message((float(d.MAVLINK_MSG_ID_HOME_POSITION),), now_s)
+        if command_id == d.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return CommandResult.accepted(), [self._autopilot_version()]
         try:
             outcome = self.command_sink.execute(command_id, params, source)
         except Exception as error:
@@ -340,9 +396,8 @@ class RobotMavlinkEndpoint:
         if pending is None:
             self.protocol_errors["progress_without_pending"] += 1
             return []
-        record = self._records.get(pending.key)
-        if record is not None:
-            record.progress = _u8(progress)
+        if pending.record is not None:
+            pending.record.progress = _u8(progress)
         out: list[bytes] = []
         self._ack(out, command_id, Result.IN_PROGRESS, _u8(progress), pending.source)
         return out
@@ -357,9 +412,8 @@ class RobotMavlinkEndpoint:
         if result == Result.IN_PROGRESS:
             return self.command_progress(command_id, outcome.progress)
         del self._pending[command_id]
-        record = self._records.get(pending.key)
-        if record is not None:
-            record.result, record.progress = result, 0
+        if pending.record is not None:
+            pending.record.result, pending.record.progress = result, 0
         out: list[bytes] = []
         self._final(out, command_id, result, outcome.reason_text, pending.source)
         return out
@@ -405,6 +459,10 @@ class RobotMavlinkEndpoint:
         msg_id = int(params[0]) if math.isfinite(params[0]) else -1
         if msg_id == self.dialect.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return CommandResult.accepted(), [self._autopilot_version()]
+        if msg_id == self.dialect.MAVLINK_MSG_ID_HOME_POSITION:
+            if self._home_m is None:
+                return CommandResult(Result.TEMPORARILY_REJECTED, "no position yet"), []
+            return CommandResult.accepted(), [self._home_position(now_s)]
         builder = self._builders.get(msg_id)
         if builder is None:
             return CommandResult.denied(f"message {msg_id} cannot be requested"), []
@@ -583,6 +641,11 @@ class RobotMavlinkEndpoint:
     def telemetry(self, now_s: float, snapshot: TelemetrySnapshot) -> list[bytes]:
         """Frames due now: streamed messages per their intervals, the snapshot's events, mission retries."""
         self._snapshot = snapshot
+        self._now_s = now_s
+        if snapshot.home_m is not None:
+            self._home_m = snapshot.home_m
+        elif self._home_m is None:
+            self._home_m = snapshot.position_m  # no home given: where the robot was first heard
         out: list[bytes] = []
         time_ms = self._time_boot_ms(now_s)
         for msg_id, interval in self._interval_s.items():
@@ -652,6 +715,7 @@ class RobotMavlinkEndpoint:
             "frames_decoded": codec.decoded_count,
             "retransmissions_answered": self.retransmissions_answered,
             "params_rejected": self.params_rejected,
+            "statustexts_suppressed": self.statustexts_suppressed,
             "protocol_errors": sum(self.protocol_errors.values()),
         }
 
@@ -701,13 +765,21 @@ class RobotMavlinkEndpoint:
             time_ms, _f(x), _f(y), _f(phi), [_f(v) for v in s.payload_variance]
         )
 
+    def _home_position(self, now_s: float) -> Any:
+        """HOME_POSITION: home in the local frame (NED of the slope frame). No geodetic fix on a crater
+        wall, so latitude, longitude and altitude are 0."""
+        north, east, down = slope_to_ned(*(_f(v) for v in self._home_m))
+        return self.mav.home_position_encode(
+            0, 0, 0, north, east, down, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(max(0.0, now_s) * 1e6)
+        )
+
     def _autopilot_version(self) -> Any:
         d = self.dialect
         capabilities = (
             d.MAV_PROTOCOL_CAPABILITY_MAVLINK2
             | d.MAV_PROTOCOL_CAPABILITY_MISSION_INT
             | d.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-            | d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+            | d.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST  # the encoding we send and honour (params.py)
         )
         return self.mav.autopilot_version_encode(
             capabilities, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.system_id

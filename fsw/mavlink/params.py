@@ -1,7 +1,15 @@
 """A MAVLink parameter table: names of at most 16 characters, MAV_PARAM_TYPE types, range checks.
 
-Values travel in PARAM_VALUE.param_value (a float) "C-cast" style (value converted, as ArduPilot does), not
-byte-wise. Integer parameters are therefore limited to |value| <= 2**24, where a float is exact.
+Values travel in PARAM_VALUE.param_value (a float) "C-cast" style (value converted, as ArduPilot does): the
+robot declares MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST. Integer parameters are therefore limited to
+|value| <= 2**24, where a float is exact.
+
+What a set accepts for an integer parameter:
+* the parameter's own type or REAL32 (MAVProxy and most ground stations send every set as REAL32) with the
+  number itself (C-cast);
+* the parameter's own type with the integer's bytes in the float (byte-wise, PX4 style). The two never
+  collide: a byte-wise integer up to 2**24 is a float below 2**-125 (or a NaN when negative), never a whole
+  number, and a C-cast value is always one; 0 is 0 in both.
 """
 
 from __future__ import annotations
@@ -36,6 +44,26 @@ _INTEGER_LIMITS: dict[ParamType, tuple[int, int]] = {
     ParamType.UINT32: (0, FLOAT_EXACT_INT),
     ParamType.INT32: (-FLOAT_EXACT_INT, FLOAT_EXACT_INT),
 }
+
+
+_WIDTH_BITS = {ParamType.UINT8: 8, ParamType.INT8: 8, ParamType.UINT16: 16, ParamType.INT16: 16,
+               ParamType.UINT32: 32, ParamType.INT32: 32}
+_SIGNED = frozenset({ParamType.INT8, ParamType.INT16, ParamType.INT32})
+
+
+def _bytewise_integer(kind: ParamType, value: float) -> float:
+    """A byte-wise encoded integer's value (its bytes in the float's), or `value` when it is a C-cast one
+    (a whole number). A float holding neither stays as it is and is refused by the range checks."""
+    if math.isfinite(value) and value == int(value):
+        return value
+    bits = struct.unpack("<I", struct.pack("<f", value))[0]
+    width = _WIDTH_BITS[kind]
+    if width < 32 and bits >> width:
+        return value  # stray high bytes: not a byte-wise integer of this width
+    number = bits & ((1 << width) - 1)
+    if kind in _SIGNED and number >> (width - 1):
+        number -= 1 << width
+    return float(number)
 
 
 class ParameterError(ValueError):
@@ -131,8 +159,12 @@ class ParameterTable:
         if position is None:
             return False, f"unknown parameter {name}"
         spec = self._specs[position]
-        if param_type is not None and param_type != spec.param_type:
+        if param_type is not None and param_type != spec.param_type and not (
+            spec.is_integer and param_type == ParamType.REAL32
+        ):
             return False, f"{name}: type {param_type} sent, parameter is {spec.param_type.name}"
+        if spec.is_integer and param_type == spec.param_type and isinstance(value, float):
+            value = _bytewise_integer(spec.param_type, value)
         if not isinstance(value, int | float) or not math.isfinite(value):
             return False, f"{name}: {value} is not a finite number"
         if spec.is_integer and value != int(value):
