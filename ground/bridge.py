@@ -4,25 +4,36 @@
 the ground station open the connection with `mavutil.mavlink_connection`. Each frame a robot sends
 on `mavlink_down(i)` goes out as one datagram, unchanged (signed frames too: a receiver without the
 key accepts them). Frames from the peer addressed to a robot (target_system = robot id + 1, or 0 for
-every robot) go up on `mavlink_up(i)`; when the mission is signed, the bridge re-signs them with the
-mission key under the peer's own system and component ids, on link id BRIDGE_LINK_ID. So the peer
-needs no key, and whoever can reach the bridge's port can command the robots: keep it on loopback
-or a trusted link.
+every robot) go up on `mavlink_up(i)`.
+
+On a signed mission signing holds end to end: the bridge never signs for the peer. What goes up must
+arrive signed with the mission key (MAVProxy's `signing key` and QGroundControl sign) and goes up
+unchanged; unsigned, wrongly signed and replayed frames are rejected at the bridge and counted, with
+one log line at most every LOG_EVERY_S. Only untargeted frames (the peer's HEARTBEAT) may be unsigned:
+they never go up. The explicit opt-out, `unsigned_gcs` (`--mavlink-unsigned-gcs`; until `sil` passes
+that flag, the environment variable CRATERHAUL_MAVLINK_UNSIGNED_GCS=1), re-signs the peer's frames
+with the mission key under its own ids on link id BRIDGE_LINK_ID, with a warning: then whoever
+reaches the bridge's port commands the team.
+
+`UplinkGate` is the decision (bytes and a time in, where they go out), `MavlinkBridge` the sockets.
 """
 
 from __future__ import annotations
 
 import os
 import select
+import sys
 import threading
 import time
 from collections import Counter
 
-from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
+from craterhaul.mavlink.codec import SECURITY_REASONS, MavlinkCodec, SigningKey, signing_timestamp
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported anywhere: MAVLink 2 framing
 BRIDGE_LINK_ID = 2
 MAX_BUFFER = 1 << 16
+LOG_EVERY_S = 10.0  # at most one "rejected" line this often
+UNSIGNED_GCS_ENV = "CRATERHAUL_MAVLINK_UNSIGNED_GCS"
 
 
 def split_frames(buffer: bytearray) -> list[bytes]:
@@ -48,22 +59,101 @@ def split_frames(buffer: bytearray) -> list[bytes]:
         del buffer[:length]
 
 
+class UplinkGate:
+    """What the bridge lets up to the robots, as a pure object: a frame and the wall time in, the robots
+    and the bytes to send them out (or nothing, counted in `counts`)."""
+
+    def __init__(self, robots: int, key: SigningKey | None, wall_time_s: float, unsigned_gcs: bool = False,
+                 system_id: int = 255, log_every_s: float = LOG_EVERY_S) -> None:
+        self.robots, self.key, self.unsigned_gcs = robots, key, unsigned_gcs and key is not None
+        self.log_every_s = log_every_s
+        checking = key is not None and not self.unsigned_gcs
+        # With the key, the reader verifies as a robot does; untargeted messages may come unsigned.
+        self.reader = MavlinkCodec(system_id, 190, signing_key=key if checking else None,
+                                   initial_timestamp=signing_timestamp(wall_time_s),
+                                   allow_unsigned_callback=self._untargeted if checking else None)
+        self.signers: dict[tuple[int, int], MavlinkCodec] = {}
+        self.counts: Counter[str] = Counter()
+        self._logged_s: float | None = None
+        self._logged_rejections = 0
+
+    def _untargeted(self, msg_id: int) -> bool:
+        cls = self.reader.dialect.mavlink_map.get(msg_id)
+        return cls is not None and "target_system" not in cls.fieldnames
+
+    @property
+    def rejections(self) -> int:
+        return sum(self.counts[f"rejected_{reason}"] for reason in SECURITY_REASONS)
+
+    def admit(self, frame: bytes, wall_time_s: float) -> tuple[list[int], bytes]:
+        """The robots (0-based) this frame goes up to and the bytes to send them; ([], b"") for none."""
+        before = {reason: self.reader.dropped[reason] for reason in SECURITY_REASONS}
+        messages = self.reader.decode(frame)
+        for reason in SECURITY_REASONS:
+            self.counts[f"rejected_{reason}"] += self.reader.dropped[reason] - before[reason]
+        if not messages:
+            if not any(self.reader.dropped[reason] > before[reason] for reason in SECURITY_REASONS):
+                self.counts["frames_in_dropped"] += 1
+            return [], b""
+        message = messages[0]
+        self.counts["frames_in"] += 1
+        target = getattr(message, "target_system", None)
+        if target is None:
+            self.counts["frames_in_untargeted"] += 1  # the peer's HEARTBEAT and the like: not for robots
+            return [], b""
+        robots = list(range(self.robots)) if target == 0 else [target - 1] if 1 <= target <= self.robots else []
+        if not robots:
+            self.counts["frames_in_other_target"] += 1
+            return [], b""
+        data = self._resign(message, wall_time_s) if self.unsigned_gcs else frame
+        self.counts["frames_up"] += len(robots)
+        return robots, data
+
+    def _resign(self, message, wall_time_s: float) -> bytes:
+        source = (message.get_srcSystem(), message.get_srcComponent())
+        signer = self.signers.get(source)
+        if signer is None:
+            signer = self.signers[source] = MavlinkCodec(
+                source[0], source[1], signing_key=self.key, sign_outgoing=True,
+                initial_timestamp=signing_timestamp(wall_time_s), link_id=BRIDGE_LINK_ID)
+        signer.advance_signing_clock(signing_timestamp(wall_time_s))
+        signer.mav.seq = message.get_seq()  # keep the peer's sequence numbers (its loss accounting)
+        return signer.encode(message)
+
+    def log_line(self, now_s: float) -> str | None:
+        """One line on frames rejected since the last line, at most every `log_every_s`; else None."""
+        total = self.rejections
+        if total == self._logged_rejections:
+            return None
+        if self._logged_s is not None and now_s - self._logged_s < self.log_every_s:
+            return None
+        self._logged_s, new = now_s, total - self._logged_rejections
+        self._logged_rejections = total
+        parts = ", ".join(f"{reason} {self.counts[f'rejected_{reason}']}" for reason in SECURITY_REASONS)
+        return (f"ground: MAVLink bridge rejected {new} frame(s) from the peer not signed with the mission key "
+                f"(total: {parts})")
+
+
 class MavlinkBridge:
     """One pymavlink connection joined to the robots' MAVLink topics on the bus."""
 
-    def __init__(self, bus, connection: str, robots: int, key: SigningKey | None, system_id: int = 255) -> None:
+    def __init__(self, bus, connection: str, robots: int, key: SigningKey | None, system_id: int = 255,
+                 unsigned_gcs: bool | None = None) -> None:
         from pymavlink import mavutil  # only when a bridge is asked for
 
+        if unsigned_gcs is None:
+            unsigned_gcs = os.environ.get(UNSIGNED_GCS_ENV, "") not in ("", "0")
         self.bus, self.robots, self.key = bus, robots, key
         self.connection_string = connection
+        self.gate = UplinkGate(robots, key, time.time(), unsigned_gcs, system_id)
+        self.counts = self.gate.counts
+        if self.gate.unsigned_gcs:
+            _log("ground: WARNING: --mavlink-unsigned-gcs: the bridge signs whatever reaches "
+                 f"{connection} with the mission key: anyone who can reach it commands the team")
         self.connection = mavutil.mavlink_connection(connection, source_system=system_id, source_component=190,
                                                      dialect="common", autoreconnect=True)
-        self.reader = MavlinkCodec(system_id, 190)  # no key: reads signed or unsigned frames from the peer
-        self.signers: dict[tuple[int, int], MavlinkCodec] = {}
-        self.counts: Counter[str] = Counter()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self._down_prefix = bus.topics.mavlink_down("")
         bus.subscribe_callback(bus.topics.mavlink_down("*"), self._on_down)
         self._thread = threading.Thread(target=self._read_loop, name="mavlink-bridge", daemon=True)
         self._thread.start()
@@ -103,35 +193,12 @@ class MavlinkBridge:
                 self._forward_up(frame)
 
     def _forward_up(self, frame: bytes) -> None:
-        messages = self.reader.decode(frame)
-        if not messages:
-            self.counts["frames_in_dropped"] += 1
-            return
-        message = messages[0]
-        self.counts["frames_in"] += 1
-        target = getattr(message, "target_system", None)
-        if target is None:
-            self.counts["frames_in_untargeted"] += 1  # the peer's HEARTBEAT and the like: not for robots
-            return
-        robots = range(self.robots) if target == 0 else [target - 1] if 1 <= target <= self.robots else []
-        if not robots:
-            self.counts["frames_in_other_target"] += 1
-            return
-        data = frame if self.key is None else self._resign(message)
+        robots, data = self.gate.admit(frame, time.time())
         for robot in robots:
             self.bus.put(self.bus.topics.mavlink_up(robot), data)
-            self.counts["frames_up"] += 1
-
-    def _resign(self, message) -> bytes:
-        source = (message.get_srcSystem(), message.get_srcComponent())
-        signer = self.signers.get(source)
-        if signer is None:
-            signer = self.signers[source] = MavlinkCodec(
-                source[0], source[1], signing_key=self.key, sign_outgoing=True,
-                initial_timestamp=signing_timestamp(time.time()), link_id=BRIDGE_LINK_ID)
-        signer.advance_signing_clock(signing_timestamp(time.time()))
-        signer.mav.seq = message.get_seq()  # keep the peer's sequence numbers (its loss accounting)
-        return signer.encode(message)
+        line = self.gate.log_line(time.monotonic())
+        if line:
+            _log(line)
 
     def close(self) -> None:
         self._stop.set()
@@ -140,3 +207,7 @@ class MavlinkBridge:
             self.connection.close()
         except OSError:
             pass
+
+
+def _log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
