@@ -220,7 +220,7 @@ class PayloadSection:
 
 @dataclass(frozen=True)
 class RobotsSection:
-    count: int = param(3, ge=1, le=64, doc="N")
+    count: int = param(3, ge=1, le=64, doc="N, robots in the team (each adds a copy of the robot to the native step)")
     mass_kg: float = param(1.0, gt=0, le=1000, doc="m_r, kg; the light end is set by the integrator step "
                                                    "(docs/profile.md)")
     radius_m: float = param(0.15, ge=0.01, le=2, doc="m, sphere radius (collision only; dynamics are point "
@@ -285,7 +285,7 @@ class HopSection:
     step_m: float = param(0.3, ge=0.01, le=5, doc="m, payload advance per gait round")
     duration_s: float = param(1.5, ge=0.1, le=30, doc="tau of eq. 9, s; each of its intervals lasts at least one "
                                                       "flight-software frame")
-    intervals: int = param(15, ge=4, le=400, doc="control intervals of the hop optimization")
+    intervals: int = param(15, ge=4, le=400, doc="control intervals of the hop optimization (its NLP grows with them)")
     clearance_m: float = param(0.1, ge=0, le=5, doc="m, least apex height over the plane")
     solver: str = param("fatrop", choices=("fatrop", "ipopt"),
                         doc="eq. 9's NLP solver: fatrop (IPOPT as its fallback) or IPOPT alone")
@@ -329,7 +329,7 @@ class SensorsSection:
 @dataclass(frozen=True)
 class FaultsSection:
     """Faults the plant injects, each drawn from the mission seed."""
-    grip_fail_probability: float = param(0.0, ge=0, le=1, doc="chance that an engage catches nothing")
+    grip_fail_probability: float = param(0.0, ge=0, le=1, doc="probability that an engage catches nothing")
     thrust_efficiency: float = param(1.0, gt=0, le=1, doc="fraction of commanded thrust delivered")
 
 
@@ -346,28 +346,29 @@ class TerrainSection:
     cell_size_m: float = param(0.05, ge=0.001, le=100, doc="m, grid cell: of the patch, of a .npy, of a mesh's "
                                                               f"raster; at most {MAX_TERRAIN_CELLS_PER_SIDE} a side")
     patch_center_m: list[float] = param(factory=lambda: [0.0, -300.0], length=2, ge=-1e5, le=1e5,
-                                        doc="synthetic crater: patch centre in the crater frame; "
+                                        doc="m, synthetic crater: patch centre in the crater frame; "
                                             "the patch's y axis points up-slope")
     patch_size_m: list[float] = param(factory=lambda: [16.0, 16.0], length=2, ge=1, le=1e4,
                                       doc="m, synthetic crater: patch size")
-    slope_limit_deg: float = param(35.0, gt=0, lt=90, doc="steeper cells are obstacles")
-    max_step_m: float = param(0.3, gt=0, le=100, doc="a larger height change within one hop is an obstacle")
-    step_span_m: float = param(0.5, gt=0, le=100, doc="the hop length over which the step is measured")
-    footprint_m: float = param(0.3, gt=0, le=100, doc="the slope is averaged over this window (robot contact)")
-    crater_diameter_m: float = param(750.0, ge=10, le=1e6, doc="rim-to-rim diameter (Victoria: about 750 m)")
-    crater_depth_m: float = param(70.0, gt=0, le=1e4, doc="floor below the surrounding plain")
-    rim_height_m: float = param(5.0, ge=0, le=1e3, doc="raised rim above the plain")
-    wall_slope_deg: float = param(24.0, gt=0, lt=80, doc="steepest slope of the smooth wall")
-    cliff_height_m: float = param(2.0, ge=0, le=100, doc="height of the terraced cliff bands")
-    cliff_slope_deg: float = param(60.0, gt=0, lt=90, doc="slope of a cliff face")
-    cliff_band_spacing_m: float = param(22.0, ge=0.5, le=1e5, doc="radial spacing of cliff bands")
-    cliff_gap_length_m: float = param(14.0, ge=0.5, le=1e5, doc="along-rim length scale of cliffs and their breaches")
-    ridge_amplitude_m: float = param(0.8, ge=0, le=100, doc="height of the radial ridges")
-    ridge_wavelength_m: float = param(7.0, ge=0.5, le=1e5, doc="along-rim spacing of the ridges")
+    slope_limit_deg: float = param(35.0, gt=0, lt=90, doc="deg, steeper cells are obstacles")
+    max_step_m: float = param(0.3, gt=0, le=100, doc="m, a larger height change within one hop is an obstacle")
+    step_span_m: float = param(0.5, gt=0, le=100, doc="m, the hop length over which the step is measured")
+    footprint_m: float = param(0.3, gt=0, le=100, doc="m, the slope is averaged over this window (robot contact)")
+    crater_diameter_m: float = param(750.0, ge=10, le=1e6, doc="m, rim-to-rim diameter (Victoria: about 750 m)")
+    crater_depth_m: float = param(70.0, gt=0, le=1e4, doc="m, floor below the surrounding plain")
+    rim_height_m: float = param(5.0, ge=0, le=1e3, doc="m, raised rim above the plain")
+    wall_slope_deg: float = param(24.0, gt=0, lt=80, doc="deg, steepest slope of the smooth wall")
+    cliff_height_m: float = param(2.0, ge=0, le=100, doc="m, height of the terraced cliff bands")
+    cliff_slope_deg: float = param(60.0, gt=0, lt=90, doc="deg, slope of a cliff face")
+    cliff_band_spacing_m: float = param(22.0, ge=0.5, le=1e5, doc="m, radial spacing of cliff bands")
+    cliff_gap_length_m: float = param(14.0, ge=0.5, le=1e5,
+                                      doc="m, along-rim length scale of cliffs and their breaches")
+    ridge_amplitude_m: float = param(0.8, ge=0, le=100, doc="m, height of the radial ridges")
+    ridge_wavelength_m: float = param(7.0, ge=0.5, le=1e5, doc="m, along-rim spacing of the ridges")
     boulder_density_per_m2: float = param(0.01, ge=0, le=10, doc="boulders per square metre of wall; "
                                                                  f"at most {MAX_BOULDERS} in the patch")
-    boulder_max_radius_m: float = param(0.8, gt=0.15, le=50, doc="largest boulder radius")
-    roughness_rms_m: float = param(0.01, ge=0, le=10, doc="RMS of the fine roughness (0.4-4 m wavelengths)")
+    boulder_max_radius_m: float = param(0.8, gt=0.15, le=50, doc="m, largest boulder radius")
+    roughness_rms_m: float = param(0.01, ge=0, le=10, doc="m, RMS of the fine roughness (0.4-4 m wavelengths)")
 
 
 @dataclass(frozen=True)
@@ -375,26 +376,28 @@ class PlannerSection:
     """OMPL planning of the team's hops. Owned by the planning work (issue 6)."""
     algorithm: str = param("BKPIECE1", doc="an OMPL geometric planner by name (paper: LBKPIECE1)")
     time_limit_s: float = param(5.0, gt=0, le=3600, doc="s, planning time limit, over all payload re-plans")
-    range_m: float = param(1.0, gt=0, le=1e3, doc="the planner's longest motion in the 2N-D team space")
-    projection_cell_m: float = param(0.5, ge=0.01, le=1e3, doc="KPIECE cell size of the team-centroid projection")
-    max_separation_m: float = param(2.5, gt=0, le=1e3, doc="p/2: consecutive robots stay within this distance")
-    min_spacing_m: float = param(0.4, ge=0, le=1e3, doc="every pair of robots stays at least this far apart")
-    max_hop_m: float = param(0.5, gt=0, le=1e3, doc="largest distance between a robot's landing points")
+    range_m: float = param(1.0, gt=0, le=1e3, doc="m, the planner's longest motion in the 2N-D team space")
+    projection_cell_m: float = param(0.5, ge=0.01, le=1e3, doc="m, KPIECE cell size of the team-centroid projection")
+    max_separation_m: float = param(2.5, gt=0, le=1e3, doc="m, p/2: consecutive robots stay within this distance")
+    min_spacing_m: float = param(0.4, ge=0, le=1e3, doc="m, every pair of robots stays at least this far apart")
+    max_hop_m: float = param(0.5, gt=0, le=1e3, doc="m, largest distance between a robot's landing points")
     payload_retries: int = param(3, ge=0, le=100, doc="re-plans with a payload-collision region blocked")
     simplify: bool = param(True, doc="shortcut the solution path (within the time limit)")
     payload_proxy: bool = param(True, doc="also keep the payload's down-slope rest point clear while "
                                           "planning (the lazy towed-payload check runs regardless)")
-    start_m: list[list[float]] = param(factory=list, ge=-1e4, le=1e4, doc="each robot's [x, y] at the start; empty: "
-                                                         "the formation above payload.start")
-    goal_m: list[list[float]] = param(factory=list, ge=-1e4, le=1e4, doc="each robot's [x, y] at the goal; empty: "
-                                                        "the formation above payload.goal")
+    start_m: list[list[float]] = param(factory=list, ge=-1e4, le=1e4,
+                                       doc="m, each robot's [x, y] at the start (one per robot); empty: "
+                                           "the formation above payload.start")
+    goal_m: list[list[float]] = param(factory=list, ge=-1e4, le=1e4,
+                                      doc="m, each robot's [x, y] at the goal (one per robot); empty: "
+                                          "the formation above payload.goal")
 
 
 @dataclass(frozen=True)
 class OptimizerSection:
     """NSGA-II configuration design (issue 7); see docs/optimizer.md."""
     node_angle_deg: float = param(15.0, ge=5, le=180,
-                                  doc="alpha: rim node spacing, m = 360 / alpha bits (must divide 360)")
+                                  doc="alpha, deg: rim node spacing, m = 360 / alpha bits (must divide 360)")
     population: int = param(50, ge=4, le=10_000, doc="A, NSGA-II population")
     generations: int = param(21, ge=1, le=10_000, doc="generations")
     crossover_probability: float = param(0.8, ge=0, le=1, doc="[paper] chance a mating pair is crossed")
@@ -409,7 +412,7 @@ class OptimizerSection:
     weights: list[float] = param(factory=lambda: [0.6, 0.2, 0.2], length=3, ge=0, le=1e3,
                                  doc="alpha_1..3 of eq. 11 for distance, theta_max, theta_mean")
     angle_scale_deg: float = param(90.0, gt=0, le=180,
-                                   doc="theta at which a normalised angle objective reaches 0")
+                                   doc="deg, theta at which a normalised angle objective reaches 0")
     fuel_budget_n_s: float = param(150.0, gt=0, le=1e6,
                                    doc="impulse integral |T| dt (N s) a team may spend; f1 is the "
                                        "distance it buys")
@@ -429,13 +432,13 @@ class MavlinkSection:
     ground_system_id: int = param(255, ge=1, le=255, doc="MAVLink system id of the ground station")
     upload_plan: bool = param(False, doc="the ground plans ([planner]) before the start, uploads each robot's "
                                          "landings as a mission and sends RUN_PLAN")
-    heartbeat_hz: float = param(1.0, gt=0, le=1000, doc="HEARTBEAT rate (sim time)")
-    sys_status_hz: float = param(1.0, ge=0, le=1000, doc="SYS_STATUS rate; 0 off")
-    local_position_hz: float = param(10.0, ge=0, le=1000, doc="LOCAL_POSITION_NED rate; 0 off")
-    grip_state_hz: float = param(5.0, ge=0, le=1000, doc="GRIP_STATE rate; 0 off")
-    tether_state_hz: float = param(5.0, ge=0, le=1000, doc="TETHER_STATE rate; 0 off")
-    hop_progress_hz: float = param(2.0, ge=0, le=1000, doc="HOP_PROGRESS rate; 0 off")
-    payload_estimate_hz: float = param(5.0, ge=0, le=1000, doc="PAYLOAD_ESTIMATE rate; 0 off")
+    heartbeat_hz: float = param(1.0, gt=0, le=1000, doc="Hz, HEARTBEAT rate (sim time)")
+    sys_status_hz: float = param(1.0, ge=0, le=1000, doc="Hz, SYS_STATUS rate; 0 off")
+    local_position_hz: float = param(10.0, ge=0, le=1000, doc="Hz, LOCAL_POSITION_NED rate; 0 off")
+    grip_state_hz: float = param(5.0, ge=0, le=1000, doc="Hz, GRIP_STATE rate; 0 off")
+    tether_state_hz: float = param(5.0, ge=0, le=1000, doc="Hz, TETHER_STATE rate; 0 off")
+    hop_progress_hz: float = param(2.0, ge=0, le=1000, doc="Hz, HOP_PROGRESS rate; 0 off")
+    payload_estimate_hz: float = param(5.0, ge=0, le=1000, doc="Hz, PAYLOAD_ESTIMATE rate; 0 off")
 
 
 @dataclass(frozen=True)

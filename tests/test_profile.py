@@ -14,6 +14,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import typing
 from collections import Counter
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from craterhaul.profile import (
     MISSION_SECTIONS,
     Profile,
     ProfileError,
+    _describe_limits,
     dump_toml,
     load_profile,
     profile_from_dict,
@@ -243,6 +245,19 @@ def test_a_truncated_profile_lists_what_is_missing(tmp_path) -> None:
         assert f"[{name}]" in text
 
 
+def test_docs_list_every_key_with_its_current_bounds() -> None:
+    """docs/profile.md's table of keys is the one users read: it must not drift from the code."""
+    rows = {line.split("|")[1].strip(" `"): line for line in (ROOT / "docs" / "profile.md").read_text().splitlines()
+            if line.startswith("| `")}
+    for section, kind in typing.get_type_hints(Profile).items():
+        if not dataclasses.is_dataclass(kind):
+            continue
+        for f in dataclasses.fields(kind):
+            row = rows.get(f"{section}.{f.name}")
+            assert row is not None, f"{section}.{f.name} is not in docs/profile.md"
+            assert _describe_limits(dict(f.metadata)) in row, row
+
+
 # ------------------------------------------------------------------------------------------------
 # Through the command line: exit 2, one line, nothing written
 
@@ -402,6 +417,45 @@ def test_profile_mutants_load_or_are_refused_in_one_line_and_the_accepted_run_fi
         outcome = check_mutant(raw, Path(directory))
     OUTCOMES[outcome.split()[0]] += 1
     event(outcome)
+
+
+# The sections the plant's dynamics and sensors read: their numbers drawn anywhere inside their own bounds.
+PLANT_SECTIONS = ("environment", "payload", "robots", "tether", "contact", "grip", "faults", "sensors")
+
+
+@st.composite
+def inside_the_bounds(draw) -> dict:
+    data = copy.deepcopy(SHIPPED_DATA["climb_up_15deg"])
+    for section in PLANT_SECTIONS:
+        kind = typing.get_type_hints(Profile)[section]
+        for f in dataclasses.fields(kind):
+            meta = f.metadata
+            low = meta["gt"] if meta["gt"] is not None else meta["ge"]
+            high = meta["lt"] if meta["lt"] is not None else meta["le"]
+            if typing.get_type_hints(kind)[f.name] is not float or not draw(st.booleans()):
+                continue
+            if low > 0 and high / low > 100:  # log-uniform over decades
+                value = math.exp(draw(st.floats(math.log(low), math.log(high))))
+            else:
+                value = draw(st.floats(low, high, exclude_min=meta["gt"] is not None,
+                                       exclude_max=meta["lt"] is not None))
+            data[section][f.name] = min(max(value, low), high)
+    return data
+
+
+@settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+@given(inside_the_bounds())
+def test_values_anywhere_inside_their_bounds_are_refused_by_a_rule_or_run_finite(data: dict) -> None:
+    """The per-key bounds are wide; the rules across keys (weight, stretch, stiffness per step) refuse
+    what the plant cannot step, and the rest stays finite."""
+    try:
+        profile = profile_from_dict(data)
+    except ProfileError as error:
+        assert "\n" not in str(error)
+        event("refused: " + str(error).split(" = ")[0])
+        return
+    event("accepted")
+    assert first_frames_finite(profile, frames=100), data
 
 
 if __name__ == "__main__":  # a long run: python tests/test_profile.py [MUTANTS [RUN_EVERY]]
