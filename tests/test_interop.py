@@ -27,6 +27,7 @@ from fsw.link import RobotLink
 from ground.bridge import BRIDGE_LINK_ID, MavlinkBridge, UplinkGate
 
 ROOT = Path(__file__).resolve().parents[1]
+PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 KEY = SigningKey(bytes(range(7, 39)))
 OTHER_KEY = SigningKey(bytes(range(70, 102)))
 WALL = 1_800_000_000.0  # a fixed wall time for the pure gate
@@ -253,3 +254,47 @@ def test_mavutil_drives_the_robots_through_the_signed_bridge_as_mavproxy_does(tm
     assert any("HOP needs a target" in text for text in out["texts"])
     assert [1, 11, Result.ACCEPTED] in out["acks"] and [1, int(Command.HOLD), Result.ACCEPTED] in out["acks"]
     assert team.fsws[0].operator_holding
+
+
+MODE_NAMES = r'''
+import json, os, sys
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+heartbeat = mavutil.mavlink.MAVLink_heartbeat_message(int(sys.argv[1]), int(sys.argv[2]), 1, 2, 4, 3)
+print(json.dumps([mavutil.mode_string_v10(heartbeat), mavutil.mode_mapping_byname(int(sys.argv[1]))]))
+'''
+
+
+def _mode_names(tmp_path: Path, home: Path, heartbeat_type: int, autopilot: int = 8):
+    script = tmp_path / "modes.py"
+    script.write_text(MODE_NAMES)
+    result = subprocess.run([sys.executable, str(script), str(heartbeat_type), str(autopilot)], capture_output=True,
+                            text=True, env={**os.environ, "HOME": str(home)}, timeout=60, check=True)
+    return json.loads(result.stdout)
+
+
+def test_pymavlink_names_our_modes_only_with_the_mode_map_we_print(tmp_path):
+    from craterhaul.mavlink.interfaces import MAV_TYPE_GENERIC, pymavlink_mode_map
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    # What went wrong: a GROUND_ROVER (10) that is not PX4 gets ArduRover's names; CLIMB (2) read LEARNING.
+    assert _mode_names(tmp_path, bare, 10)[0] == "LEARNING"
+    assert _mode_names(tmp_path, bare, MAV_TYPE_GENERIC) == ["Mode(2)", None]  # no name rather than a wrong one
+    printed = subprocess.run([*PYTHON, "gcs", "mode-map"], capture_output=True, text=True, timeout=60, check=True)
+    assert json.loads(printed.stdout) == pymavlink_mode_map()
+    mapped = tmp_path / "mapped"
+    (mapped / ".pymavlink").mkdir(parents=True)
+    (mapped / ".pymavlink" / "custom_mode_map.json").write_text(printed.stdout)
+    name, by_name = _mode_names(tmp_path, mapped, MAV_TYPE_GENERIC)
+    assert name == "CLIMB" and by_name["HOLD"] == int(CustomMode.HOLD)  # so MAVProxy's `mode HOLD` sends 1
+
+
+def test_keygen_from_a_passphrase_is_the_key_mavproxy_signs_with(tmp_path):
+    import hashlib
+
+    from craterhaul.mavlink.codec import load_signing_key
+
+    subprocess.run([*PYTHON, "gcs", "keygen", str(tmp_path / "k"), "--passphrase-stdin"], input="crater wall\n",
+                   capture_output=True, text=True, timeout=60, check=True)
+    assert load_signing_key(tmp_path / "k").secret == hashlib.sha256(b"crater wall").digest()

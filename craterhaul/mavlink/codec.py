@@ -109,6 +109,14 @@ class SigningKey:
         return hash(self.fingerprint())
 
 
+def passphrase_key(passphrase: str) -> SigningKey:
+    """The key MAVProxy's `signing key PASSPHRASE` signs with (SHA-256 of the ASCII passphrase), so a
+    mission key made from a passphrase can be typed into MAVProxy."""
+    if not passphrase or not passphrase.isascii():
+        raise SigningKeyError("a signing passphrase is 1 or more ASCII characters")
+    return SigningKey(hashlib.sha256(passphrase.encode("ascii")).digest())
+
+
 def load_signing_key(path: str | os.PathLike[str]) -> SigningKey:
     """Read a key file: 64 hex digits (as write_signing_key writes) or 32 raw bytes, mode 0600 or tighter."""
     path = Path(path)

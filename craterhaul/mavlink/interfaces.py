@@ -120,6 +120,17 @@ MODE_ON_WIRE: dict[Mode, ModeOnWire] = {
 }
 
 
+# HEARTBEAT.type the robot sends: GENERIC, for which stock ground stations have no mode table of their own.
+MAV_TYPE_GENERIC = 0
+
+
+def pymavlink_mode_map() -> dict[str, dict[str, str]]:
+    """Our custom modes as pymavlink's ~/.pymavlink/custom_mode_map.json wants them ({type: {number: name}}):
+    with it, pymavlink and MAVProxy name our modes and MAVProxy's `mode HOLD` sends DO_SET_MODE HOLD. It
+    names every MAV_TYPE_GENERIC vehicle's modes so, which is why it is the user's choice, not a default."""
+    return {str(MAV_TYPE_GENERIC): {str(int(mode)): mode.name for mode in CustomMode}}
+
+
 def mode_to_wire(mode: Mode | str) -> ModeOnWire:
     """The custom mode, system status and hop phase a robot in `mode` sends (KeyError: not a Mode word)."""
     return MODE_ON_WIRE[Mode(mode)]

@@ -1,6 +1,9 @@
 """`craterhaul gcs`: the operator console for a running SIL (or any robots on the bus).
 
-    craterhaul gcs keygen FILE                      write a new signing key (mode 0600)
+    craterhaul gcs keygen FILE [--passphrase-stdin] write a new signing key (mode 0600); from a passphrase
+                                                    read on stdin: the key MAVProxy's `signing key PASS` uses
+    craterhaul gcs mode-map                         JSON for ~/.pymavlink/custom_mode_map.json: our mode names
+                                                    in pymavlink and MAVProxy (`mode HOLD`)
     craterhaul gcs --from DIR status [--json]       one table: mode, grip, position, fuel, link age
     craterhaul gcs --from DIR watch [--seconds N]   the table, live, until Ctrl-C or N seconds
     craterhaul gcs --from DIR cmd ROBOT COMMAND [ARGS]   e.g. cmd 0 hop_to 3.2 2.9, cmd all hold
@@ -43,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub.required = True
     keygen = sub.add_parser("keygen", help="write a new 32-byte signing key file (0600)")
     keygen.add_argument("file")
+    keygen.add_argument("--passphrase-stdin", action="store_true",
+                        help="derive the key from a passphrase on stdin, as MAVProxy's `signing key` does")
+    sub.add_parser("mode-map", help="print our custom modes as pymavlink's custom_mode_map.json")
     status = sub.add_parser("status", help="a table of every robot")
     status.add_argument("--json", action="store_true", help="JSON instead of a table")
     watch = sub.add_parser("watch", help="the status table, live")
@@ -126,15 +132,27 @@ def read_points(path: str) -> list[tuple[float, float]]:
     return points
 
 
+def _keygen(args: argparse.Namespace) -> int:
+    from craterhaul.mavlink.codec import SigningKeyError, passphrase_key, write_signing_key
+
+    try:
+        key = passphrase_key(sys.stdin.readline().rstrip("\r\n")) if args.passphrase_stdin else None
+        key = write_signing_key(args.file, key)
+    except SigningKeyError as error:
+        raise UserError(str(error)) from None
+    print(f"wrote {args.file} (mode 0600, fingerprint {key.fingerprint()})")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
-    from craterhaul.mavlink.codec import SigningKeyError, load_signing_key, write_signing_key
+    from craterhaul.mavlink.codec import SigningKeyError, load_signing_key
 
     if args.action == "keygen":
-        try:
-            key = write_signing_key(args.file)
-        except SigningKeyError as error:
-            raise UserError(str(error)) from None
-        print(f"wrote {args.file} (mode 0600, fingerprint {key.fingerprint()})")
+        return _keygen(args)
+    if args.action == "mode-map":
+        from craterhaul.mavlink.interfaces import pymavlink_mode_map
+
+        print(json.dumps(pymavlink_mode_map(), indent=2))
         return 0
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise UserError(f"--timeout {args.timeout:g}: must be a number of seconds > 0")
