@@ -52,7 +52,7 @@ from craterhaul.messages import (
 )
 from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
-from craterhaul.topics import COMMAND, LOCKSTEP_LOG, TRUTH
+from craterhaul.topics import COMMAND, LOCKSTEP_LOG, TRUTH, Topic
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name
 from ground.ground_client import UploadState
 from ground.judge import MissionJudge, succeeded, summarise
@@ -137,20 +137,20 @@ class Intake:
             self.console.feed(key, payload)
 
     def drain(self) -> None:
-        inbox = self.inbox
+        inbox, topic_of = self.inbox, self.index.topic_of
         while inbox:
             key, payload, received_ns = inbox.popleft()
-            if self.index.topic_of(key) is LOCKSTEP_LOG:
+            topic = topic_of(key)
+            if topic is LOCKSTEP_LOG:
                 self._take_batch(payload)
             else:
-                self._take(key, payload, received_ns)
+                self._take(key, topic, payload, received_ns)
 
     def _bad_message(self, key: str, error: MessageError | str) -> None:
         # Recorded as it came (the log shows what was on the bus), left out of the judging.
         self.bad_messages.report(f"{key}: {error}; not judged")
 
-    def _take(self, key: str, payload: bytes, log_time_ns: int) -> None:
-        topic = self.index.topic_of(key)
+    def _take(self, key: str, topic: Topic | None, payload: bytes, log_time_ns: int) -> None:
         if topic is TRUTH:
             self._take_truth(key, payload, log_time_ns)
             return
@@ -194,11 +194,13 @@ class Intake:
         # at the statuses once the batch is in): decode those answers with events, and of the ones
         # without, each robot's newest valid one (since its last valid answer read).
         unread: dict[str, list[bytes]] = {}
+        topic_of, record = self.index.topic_of, self.recorder.record
         for key, record_payload, log_time_ns in records:
-            if self.index.topic_of(key) is not COMMAND:
-                self._take(key, record_payload, log_time_ns)
+            topic = topic_of(key)
+            if topic is not COMMAND:
+                self._take(key, topic, record_payload, log_time_ns)
                 continue
-            self.recorder.record(key, record_payload, log_time_ns)
+            record(key, record_payload, log_time_ns)
             if record_payload.endswith(NO_EVENTS_SUFFIX):
                 unread.setdefault(key, []).append(record_payload)
             elif self._take_answer(key, record_payload):
