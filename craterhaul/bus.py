@@ -100,7 +100,7 @@ class Topics:
         return self.key(ALIVE, _check_name("role", role, allow_slash=True))
 
     def alive_all(self) -> str:
-        return f"{self.root}/alive/**"
+        return self.key(ALIVE, "**")
 
     def lockstep_log(self) -> str:
         return self.key(LOCKSTEP_LOG)
@@ -120,7 +120,7 @@ class Topics:
 
     def role_of(self, alive_key: str) -> str | None:
         """The role named by a liveliness key, or None if the key is not one of this mission's."""
-        prefix = f"{self.root}/alive/"
+        prefix = self.key(ALIVE, "")
         return alive_key[len(prefix) :] if alive_key.startswith(prefix) else None
 
 
