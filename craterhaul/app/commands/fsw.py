@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from craterhaul.app.commands._bus_args import add_bus_arguments, bus_config
+from craterhaul.bus import robot_role
 from craterhaul.errors import UserError
 from craterhaul.profile import load_profile
 
@@ -19,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     if not 0 <= args.robot < profile.robots.count:
         raise UserError(f"--robot {args.robot}: the profile has robots 0 to {profile.robots.count - 1}")
-    config = bus_config(args, f"robot/{args.robot}")
+    config = bus_config(args, robot_role(args.robot))
     from fsw.node import run_robot_node
 
     return run_robot_node(profile, args.robot, config)
