@@ -634,11 +634,21 @@ def _check_planning(profile: Profile) -> None:
         if points and (len(points) != count or any(len(point) != 2 for point in points)):
             raise ProfileError(f"planner.{key} = {shown(points)}: must be empty or one [x, y] per robot "
                                f"(robots.count = {count})")
-    cells = max(terrain.patch_size_m) / terrain.cell_size_m
-    if terrain.model == "synthetic_crater" and cells > MAX_TERRAIN_CELLS_PER_SIDE:
+    env = profile.environment
+    # The planner's grid: the patch of a synthetic crater, the [environment] extent of the plane.
+    area_key, size = (("terrain.patch_size_m", terrain.patch_size_m) if terrain.model == "synthetic_crater" else
+                      ("environment.extent_*_m", [env.extent_x_m[1] - env.extent_x_m[0],
+                                                  env.extent_y_m[1] - env.extent_y_m[0]]))
+    cells = max(size) / terrain.cell_size_m
+    if terrain.model != "file" and cells > MAX_TERRAIN_CELLS_PER_SIDE:
         raise ProfileError(f"terrain.cell_size_m = {terrain.cell_size_m!r}: {cells:.0f} cells across "
-                           f"terrain.patch_size_m = {terrain.patch_size_m!r}; must be at most "
-                           f"{MAX_TERRAIN_CELLS_PER_SIDE}")
+                           f"{area_key} = {size!r}; must be at most {MAX_TERRAIN_CELLS_PER_SIDE}")
+    if terrain.model == "synthetic_crater":  # the patch's own frame: x in [0, size_x], y in [0, size_y]
+        for key in ("start", "goal"):
+            x, y, _ = getattr(profile.payload, key)
+            if not (0 <= x <= size[0] and 0 <= y <= size[1]):
+                raise ProfileError(f"payload.{key} = {getattr(profile.payload, key)!r}: outside the terrain patch "
+                                   f"x in [0, {size[0]:g}], y in [0, {size[1]:g}] (terrain.patch_size_m)")
     boulders = terrain.boulder_density_per_m2 * terrain.patch_size_m[0] * terrain.patch_size_m[1]
     if terrain.model == "synthetic_crater" and boulders > MAX_BOULDERS:
         raise ProfileError(f"terrain.boulder_density_per_m2 = {terrain.boulder_density_per_m2!r}: {boulders:.3g} "

@@ -190,6 +190,20 @@ def test_cross_field_rules_name_both_keys_and_values(tmp_path) -> None:
         tmp_path / "p.toml", _set(text, "goal", "[3.1, 40.0, 0.0]"))
 
 
+def test_the_planners_terrain_must_fit_in_memory_and_hold_the_payloads_way(tmp_path) -> None:
+    fine = CLIMB_UP.read_text() + "\n[terrain]\ncell_size_m = 0.001\n"  # 12,000 cells across 12 m
+    assert _refusal(tmp_path / "p.toml", fine) == (
+        "terrain.cell_size_m = 0.001: 12000 cells across environment.extent_*_m = [10.0, 12.0]; must be at most 4096")
+    crater = (PROFILES / "crater_wall_traverse.toml").read_text()
+    narrow = _set(crater, "patch_size_m", "[8.0, 16.0]")
+    assert _refusal(tmp_path / "p.toml", narrow) == (
+        "payload.start = [10.0, 1.6, 0.0]: outside the terrain patch x in [0, 8], y in [0, 16] (terrain.patch_size_m)")
+    boulders = _set(crater, "boulder_density_per_m2", "10.0")
+    assert _refusal(tmp_path / "p.toml", _set(boulders, "patch_size_m", "[200.0, 200.0]")).startswith(
+        "terrain.boulder_density_per_m2 = 10.0: 4e+05 boulders on terrain.patch_size_m = [200.0, 200.0]; must be at "
+        "most 100000")
+
+
 def test_a_spring_too_stiff_for_the_step_is_refused_until_the_step_resolves_it(tmp_path) -> None:
     """omega = sqrt((k_anchor + k_t + 1.5 k_c sqrt(1 cm)) / m_r), and omega / physics_rate_hz <= 0.5."""
     k_anchor, k_t, k_c, m_r = 1.0e7, 20.0, 1.0e5, 1.0
