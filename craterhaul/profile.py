@@ -264,11 +264,13 @@ class GripSection:
 
 @dataclass(frozen=True)
 class SurfaceSection:
-    rms_um: float = param(100.0, gt=0, le=1e4, doc="um, RMS roughness of the rock (at most 1 cm)")
-    correlation_length_um: float = param(100.0, gt=0, le=1e5,
+    rms_um: float = param(100.0, ge=0.01, le=1e4, doc="um, RMS roughness of the rock: from polished (10 nm) to "
+                                                         "1 cm")
+    correlation_length_um: float = param(100.0, ge=0.1, le=1e5,
                                          doc="um, correlation length; near rms_um, or no face is steep enough")
     material: str = param("basalt", doc="rock type, sets E and effective strength")
-    tip_radius_um: float = param(25.0, gt=0, le=1e4, doc="r_s, um, of the robot's spines")
+    tip_radius_um: float = param(25.0, ge=0.1, le=1e4, doc="r_s, um, of the robot's spines (100 nm: a sharp "
+                                                              "needle)")
     spines: int = param(40, ge=1, le=10_000, doc="s, spines per robot")
     friction: float = param(0.3, ge=0, le=5, doc="mu of eq. 5, spine-rock friction coefficient")
     load_angle_deg: float = param(0.0, gt=-90, lt=90,
