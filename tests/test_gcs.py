@@ -363,7 +363,7 @@ def _free_udp_port() -> int:
 def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
     from pymavlink import mavutil
 
-    write_signing_key(tmp_path / "mission.key")
+    key = write_signing_key(tmp_path / "mission.key")
     profile = _profile(tmp_path, "climb_up_15deg.toml", "bridge", 'key_file = "mission.key"', time_limit_s="300.0")
     port = _free_udp_port()
     client = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=190)
@@ -382,6 +382,9 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
             if message.get_type() == "COMMAND_ACK" and message.target_system == 250:
                 acks.append((message.get_srcSystem(), message.command, message.result))
             if sent_at is None and all({"HEARTBEAT", "LOCAL_POSITION_NED"} <= seen.get(s, set()) for s in (1, 2, 3)):
+                # Unsigned first: the bridge must stop it (it never signs for the peer); then signed.
+                client.mav.command_long_send(2, 1, int(Command.ABORT), 0, 0, 0, 0, 0, 0, 0, 0)
+                client.setup_signing(key.secret, sign_outgoing=True)
                 client.mav.command_long_send(2, 1, int(Command.HOLD), 0, 0, 0, 0, 0, 0, 0, 0)
                 sent_at = time.monotonic()
             if sent_at is not None and time.monotonic() - sent_at > 3.0:
@@ -390,7 +393,9 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
         _stop(sil)
         client.close()
     assert all({"HEARTBEAT", "LOCAL_POSITION_NED"} <= seen.get(system, set()) for system in (1, 2, 3)), seen
-    assert acks == [(2, int(Command.HOLD), int(Result.ACCEPTED))]  # re-signed by the bridge, answered once
+    assert acks == [(2, int(Command.HOLD), int(Result.ACCEPTED))]  # the signed HOLD only, answered once
+    bridge = json.loads((out / "summary.json").read_text())["mavlink"]["bridge"]
+    assert bridge["rejected_unsigned"] == 1 and bridge["frames_up"] == 1
 
 
 @pytest.mark.slow
