@@ -298,3 +298,16 @@ def test_keygen_from_a_passphrase_is_the_key_mavproxy_signs_with(tmp_path):
     subprocess.run([*PYTHON, "gcs", "keygen", str(tmp_path / "k"), "--passphrase-stdin"], input="crater wall\n",
                    capture_output=True, text=True, timeout=60, check=True)
     assert load_signing_key(tmp_path / "k").secret == hashlib.sha256(b"crater wall").digest()
+
+
+def test_unsigned_gcs_is_an_explicit_opt_out_with_a_warning(monkeypatch, capsys):
+    from ground.bridge import UNSIGNED_GCS_ENV
+
+    team = InMemoryTeam(KEY, robots=1)
+    bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{_free_udp_port()}", 1, KEY)
+    bridge.close()
+    assert not bridge.gate.unsigned_gcs and "WARNING" not in capsys.readouterr().err  # the default checks
+    monkeypatch.setenv(UNSIGNED_GCS_ENV, "1")  # how `sil` reaches the bridge until it passes the flag
+    bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{_free_udp_port()}", 1, KEY)
+    bridge.close()
+    assert bridge.gate.unsigned_gcs and "WARNING: --mavlink-unsigned-gcs" in capsys.readouterr().err
