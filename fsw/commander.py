@@ -11,9 +11,12 @@ tells the hop controller (`fsw.controller`) what to fly, and returns the grip ac
     SAFE          the grip failed too often, no hop is feasible, or a thrust was not finite: stay gripped
     DONE          the mission's last round is complete
 
-Interlocks: a robot releases only on its turn of the gait, once it has been engaged for `settle_s`
-and every other live robot reports ENGAGED; abort, hold and resume act only while it is on its
-spines (a hop in the air lands first); a robot on its spines never thrusts, and re-grips if they slip.
+Interlocks: a robot releases only on its turn of the gait (or for an operator hop), once it has been
+engaged for `settle_s`, and only under the team rule (docs/interlock.md): every other live robot's
+status of this frame's peers reports ENGAGED in a mode on its spines (not RELEASING, THRUSTING or
+GRIP_ATTEMPT), and the frame is the robot's own release slot, so that two robots can never decide
+in frames too close for either to see the other's status. Abort, hold and resume act only while it is
+on its spines (a hop in the air lands first); a robot on its spines never thrusts, and re-grips if they slip.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ RELEASE_TIMEOUT_S = 0.5        # the load cells should read zero by then; fly an
 GRIPPED, RELEASING, THRUSTING, GRIP_ATTEMPT = Mode.GRIPPED, Mode.RELEASING, Mode.THRUSTING, Mode.GRIP_ATTEMPT
 HOLD, SAFE, DONE = Mode.HOLD, Mode.SAFE, Mode.DONE
 WAITING = (GRIPPED, HOLD)  # on its spines, and may still hop (not SAFE, not DONE)
+# A peer in one of these may begin a release on its turn at any frame (HOLD, SAFE and DONE may not).
+WAITING_TO_TURN = frozenset({GRIPPED, *AIRBORNE})
 KEEP = "keep"
 
 
@@ -41,8 +46,11 @@ class Commander:
     """Modes and interlocks of robot `robot` (see the module docstring)."""
 
     def __init__(self, robot: int, gait: Gait | PlannedRoute, navigation: Navigation, controller: HopController,
-                 *, settle_s: float, max_attempts: int):
+                 *, settle_s: float, max_attempts: int, frame_period_s: float, status_latency_frames: int = 0):
         self.robot, self.gait = robot, gait
+        # The team rule's timing: a peer's status reaches this robot L + 1 frames after the frame it
+        # describes (L = simulation.command_delay_frames, sim_hil/lockstep.py).
+        self.frame_period_s, self.status_latency_frames = frame_period_s, status_latency_frames
         self.navigation, self.controller = navigation, controller
         self.settle_s, self.max_attempts = settle_s, max_attempts
         self.mode = GRIPPED
@@ -58,6 +66,9 @@ class Commander:
         self.manual_hop = False                   # the hop in flight is the operator's
         self.aborted = False
         self.events: list[tuple[str, str]] = []  # (severity, text) since the last take
+        # The peers' statuses and liveliness of the frame stepped last: what an operator request is judged on.
+        self.peers: dict[int, RobotStatus] = {}
+        self.alive: list[bool] | None = None
 
     # ------------------------------------------------------------------------------------------
     # Operator requests (from MAVLink commands); they take effect at the next safe point.
@@ -71,8 +82,17 @@ class Commander:
         self._event("WARNING", f"robot {self.robot}: abort commanded")
 
     def request_hop(self, x: float, y: float) -> str:
+        """An operator hop: '' (queued: it leaves its grip once the team rule holds in its slot) or why not.
+
+        Denied when the robot is not on its spines and waiting, or when a peer's status of the last frame
+        already breaks the team rule (a peer off its grip or not ENGAGED). A peer not heard from yet does
+        not deny the request: the release itself still waits for every live peer's report."""
         if self.mode not in WAITING:
             return f"robot is {self.mode}, not gripped"
+        reason = self.peer_off_grip(self.peers, self.alive)
+        if reason:
+            self._event("WARNING", f"robot {self.robot}: operator hop to [{x:.2f}, {y:.2f}] denied: {reason}")
+            return f"hop denied: {reason}"
         self.manual_target = np.array([x, y, 0.0])
         self.operator_holding = False
         self._event("INFO", f"robot {self.robot}: operator hop to [{x:.2f}, {y:.2f}] queued")
@@ -88,10 +108,11 @@ class Commander:
              alive: list[bool] | None = None) -> str:
         """One tick of the mode machine; the grip action ("keep", "engage" or "release")."""
         now = frame.time_s
+        self.peers, self.alive = peers, alive
         self._supervise(now, links_ok)
         mode = self.mode
         if mode == GRIPPED:
-            action = self._gripped(now, grip_state, peers, alive)
+            action = self._gripped(frame, grip_state, peers, alive)
         elif mode == RELEASING:
             action = self._releasing(now, grip_state)
         elif mode == THRUSTING:
@@ -150,37 +171,89 @@ class Commander:
             if mode != HOLD or reason != self.hold_reason:
                 self._event("WARNING", f"robot {self.robot}: {reason}, holding")
             self.hold_reason = reason
+            self.settled_since_s = None  # back from HOLD, the settle time starts again
             self._enter(HOLD, now)
         elif mode == HOLD:
             self._event("INFO", f"robot {self.robot}: {self.hold_reason} cleared, resuming")
             self.hold_reason = ""
             self._enter(GRIPPED, now)
 
-    def _gripped(self, now: float, grip_state: GripState, peers: dict[int, RobotStatus],
+    def _gripped(self, frame: SensorFrame, grip_state: GripState, peers: dict[int, RobotStatus],
                  alive: list[bool] | None) -> str:
         self.controller.off()
+        now = frame.time_s
         hops = [peers[i].hops_done if i in peers else 0 for i in range(self.gait.robots)]
         hops[self.robot] = self.hops_done
         manual = self.manual_target is not None
         if self.gait.finished(hops) and not manual:
             self._event("INFO", f"robot {self.robot}: mission complete")
             self._enter(DONE, now)
-        elif ((manual or self.gait.is_turn(self.robot, hops, alive)) and self._others_engaged(peers, alive)
-              and grip_state == ENGAGED):
+            return KEEP
+        my_turn = self.gait.is_turn(self.robot, hops, alive)
+        if ((my_turn or (manual and self._turn_holder_held(hops, peers, alive))) and grip_state == ENGAGED
+                and not self.team_interlock(now, peers, alive)):
             self.manual_hop = manual
             if self.settled_since_s is None:
                 self.settled_since_s = now
-            if now - self.settled_since_s >= self.settle_s:
+            # The gait's own turns never overlap (a turn passes on only once the robot before has landed);
+            # an operator hop takes its robot's release slot so that it never overlaps another one.
+            if now - self.settled_since_s >= self._settle_needed_s() and (not manual or self.release_slot(frame.frame)):
                 self._enter(RELEASING, now)
                 return self._grip(engage=False)
         else:
             self.settled_since_s = None
         return KEEP
 
-    def _others_engaged(self, peers: dict[int, RobotStatus], alive: list[bool] | None) -> bool:
-        """The release interlock: every other live robot reports ENGAGED (no report: not engaged)."""
-        return all(i in peers and peers[i].grip_state == ENGAGED for i in range(self.gait.robots)
-                   if i != self.robot and (alive is None or alive[i]))
+    def _settle_needed_s(self) -> float:
+        """How long to stay engaged before a release: `settle_s`, but never under 2 L + 1 frames (and a half,
+        for rounding), so that a robot back from HOLD cannot release before a peer that saw it held does."""
+        return max(self.settle_s, (2 * self.status_latency_frames + 1.5) * self.frame_period_s)
+
+    def _turn_holder_held(self, hops: list[int], peers: dict[int, RobotStatus], alive: list[bool] | None) -> bool:
+        """Off its turn, an operator hop waits until the robot whose turn it is (as far as this robot can tell
+        from its peers' hop counts) is held (HOLD, SAFE or DONE), gone, or the route is finished: that robot
+        cannot then begin the gait's release before seeing this one in the air. A route that does not name
+        the other robots' turns (an uploaded plan) needs every other live robot held."""
+        if self.gait.finished(hops):
+            return True
+        others = [i for i in range(self.gait.robots) if i != self.robot and (alive is None or alive[i])]
+        holders = [i for i in others if self.gait.is_turn(i, hops, alive)] or others
+        return all(i in peers and peers[i].mode not in WAITING_TO_TURN for i in holders)
+
+    def peer_off_grip(self, peers: dict[int, RobotStatus], alive: list[bool] | None) -> str:
+        """The first live peer whose status breaks the team rule (off its grip by mode, or not ENGAGED), in
+        words ("robot 1 is RELEASING"); '' when none does. Peers with no status are not judged here."""
+        for other, status in peers.items():
+            if other == self.robot or (alive is not None and not alive[other]):
+                continue
+            if status.mode in AIRBORNE:
+                return f"robot {other} is {status.mode}"
+            if status.grip_state != ENGAGED:
+                return f"robot {other} is {status.grip_state}"
+        return ""
+
+    def team_interlock(self, now: float, peers: dict[int, RobotStatus], alive: list[bool] | None) -> str:
+        """The team rule on this frame's peers: '' when every other live robot reports ENGAGED in a mode on
+        its spines, in a status at most L + 1 frames old (the lockstep's latency: an older one may hide a
+        release); else why not, in words. A live robot that has not reported blocks the release."""
+        latest = self.status_latency_frames + 1
+        for other in range(self.gait.robots):
+            if other == self.robot or (alive is not None and not alive[other]):
+                continue
+            status = peers.get(other)
+            if status is None:
+                return f"robot {other} has not reported"
+            age = round((now - status.time_s) / self.frame_period_s)
+            if age > latest:
+                return f"robot {other}'s status is {age} frames old (more than {latest})"
+        return self.peer_off_grip(peers, alive)
+
+    def release_slot(self, frame_index: int) -> bool:
+        """Whether frame `frame_index` is this robot's slot to begin a release: frames k with
+        k mod (N (L + 1)) = i (L + 1). Two robots' slots are always at least L + 1 frames apart, so the
+        later of two releases sees the earlier one in its peers' statuses (docs/interlock.md)."""
+        width = self.status_latency_frames + 1
+        return frame_index % (self.gait.robots * width) == self.robot * width
 
     def _releasing(self, now: float, grip_state: GripState) -> str:
         if grip_state == RELEASED or now - self.mode_entered_s > RELEASE_TIMEOUT_S:

@@ -6,7 +6,8 @@ and on what its peers report; it has no clock (time comes in the frame) and does
 in-process simulator and the Zenoh robot node run exactly the same code. One tick, by job:
 
     navigation  (fsw/navigation.py)  sensors -> estimate (EKF, fsw/estimator.py), payload fix, grip state
-    commander   (fsw/commander.py)   modes and interlocks: the mode machine, release interlock, hold/abort
+    commander   (fsw/commander.py)   modes and interlocks: the mode machine, the team's release rule
+                                     (docs/interlock.md), hold/abort
     controller  (fsw/controller.py)  thrust: eq. 9 hop plans (fsw/hop.py) tracked with feedback, thrust
                                      ramp, fuel bookkeeping
 
@@ -73,8 +74,10 @@ class RobotFlightSoftware:
             belief.constants, belief.thrust_max_n, hop.duration_s, hop.intervals, hop.clearance_m,
             solver=hop.solver), belief.grip_actuation_s)
         gait = Gait(belief.payload_start, profile.payload.goal, hop.step_m, belief.nodes, belief.constants)
+        # Peers' statuses come with the frames, L + 1 frames old (the lockstep's command delay L).
         self.commander = Commander(robot, gait, self.navigation, self.controller, settle_s=hop.settle_s,
-                                   max_attempts=hop.max_attempts)
+                                   max_attempts=hop.max_attempts, frame_period_s=self.dt,
+                                   status_latency_frames=profile.simulation.command_delay_frames)
         self.last_time_s = 0.0
 
     # What the link, the node and the tests read (and a few set) of the parts.
@@ -112,8 +115,15 @@ class RobotFlightSoftware:
         self.commander.abort()
 
     def request_hop(self, x: float, y: float) -> str:
-        """HOP_TO: one operator hop to (x, y) when the interlocks allow, then HOLD. '' or why not."""
+        """HOP_TO: one operator hop to (x, y), then HOLD. '' (queued: the robot leaves its grip once the team
+        rule holds, in its release slot) or why not ("hop denied: robot 1 is RELEASING")."""
         return self.commander.request_hop(x, y)
+
+    def interlock_reason(self) -> str:
+        """Why the team rule forbids this robot to leave its grip now, judged on the peers of the last frame
+        stepped ('' when it allows it): what a RELEASE command's refusal can name."""
+        commander = self.commander
+        return commander.team_interlock(self.last_time_s, commander.peers, commander.alive)
 
     def load_route(self, route: PlannedRoute) -> None:
         """Fly the ground's plan (a `PlannedRoute`) instead of the straight-line gait, from now on."""

@@ -68,8 +68,9 @@ def test_release_is_held_back_while_a_peer_is_not_engaged():
     robot = robots[0]
 
     def peers(grip_state: str) -> dict[int, RobotStatus]:
-        return {i: RobotStatus(i, 0.0, "GRIPPED", grip_state if i == 2 else ENGAGED, 0, [0, 0, 0], [0, 0, 0])
-                for i in (1, 2)}
+        # Statuses of the frame before, as the lockstep delivers them (an older one would hide a release).
+        return {i: RobotStatus(i, frames[0].time_s - plant.frame_period, "GRIPPED",
+                               grip_state if i == 2 else ENGAGED, 0, [0, 0, 0], [0, 0, 0]) for i in (1, 2)}
 
     actions = []
     for _ in range(200):  # 4 s: well past the settle time
@@ -110,9 +111,12 @@ def test_a_thrust_that_is_not_finite_is_never_fired(monkeypatch):
     robots = make_flight_software(PROFILE)
     frames = plant.sense_initial()
     robot = robots[0]
-    engaged = {i: RobotStatus(i, 0.0, "GRIPPED", ENGAGED, 0, [0, 0, 0], [0, 0, 0]) for i in (1, 2)}
+    def engaged() -> dict[int, RobotStatus]:
+        return {i: RobotStatus(i, frames[0].time_s - plant.frame_period, "GRIPPED", ENGAGED, 0, [0, 0, 0], [0, 0, 0])
+                for i in (1, 2)}
+
     for _ in range(400):
-        command, _ = robot.step(frames[0], engaged)
+        command, _ = robot.step(frames[0], engaged())
         if robot.mode == "THRUSTING":
             break
         frames = plant.step([command] + [type(command)(robot=i, frame=0, thrust=[0, 0, 0]) for i in (1, 2)])
@@ -120,7 +124,7 @@ def test_a_thrust_that_is_not_finite_is_never_fired(monkeypatch):
     robot.take_events()
     nan = np.full(3, np.nan)
     monkeypatch.setattr(type(robot.plan), "sample", lambda plan, t: (nan, nan, nan))  # a diverged plan
-    command, _ = robot.step(frames[0], engaged)
+    command, _ = robot.step(frames[0], engaged())
     assert command.thrust == [0.0, 0.0, 0.0] and command.grip == "engage" and robot.mode == "SAFE"
     assert [severity for severity, _ in robot.take_events()] == ["CRITICAL"]
 

@@ -4,14 +4,16 @@ The order of one frame is the SIL's: the plant publishes frame k's sensors; ever
 on them with its peers' statuses and answers; the plant advances with the answers that are due
 (those to frame k, or with a command delay of L frames those to frame k-L: `sim_hil.lockstep`), and
 their statuses travel with the next frame. `run_mission` returns a `MissionResult` with the summary
-and the time histories.
+and the time histories. `beliefs=` gives each robot its own model of the world (`fsw.belief`), and
+`each_frame(plant, robots)` runs after every plant step, where the SIL's robots serve their uplink:
+tests send operator requests (`RobotFlightSoftware.request_hop`) and read the plant's truth there.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,6 +22,7 @@ from craterhaul.messages import RobotStatus
 from craterhaul.modes import Mode
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
+from fsw.belief import RobotBelief
 from fsw.flight_software import RobotFlightSoftware
 from ground.judge import MissionJudge, final_modes, summarise
 from sim_hil.lockstep import CommandDelayLine
@@ -39,17 +42,29 @@ class MissionResult:
     events: list[tuple[float, int, str, str]] = field(default_factory=list)
 
 
-def make_flight_software(profile: Profile) -> list[RobotFlightSoftware]:
+def make_flight_software(profile: Profile, beliefs: Sequence[RobotBelief] | None = None) -> list[RobotFlightSoftware]:
+    """One flight software per robot: on the profile's belief from its formation slot, or on `beliefs[i]`."""
+    count = profile.robots.count
+    if beliefs is not None:
+        if len(beliefs) != count:
+            raise ValueError(f"beliefs: {len(beliefs)} given for robots.count = {count}")
+        return [RobotFlightSoftware(profile, i, belief=beliefs[i]) for i in range(count)]
     starts = initial_robot_positions(profile)
-    return [RobotFlightSoftware(profile, i, starts[i]) for i in range(profile.robots.count)]
+    return [RobotFlightSoftware(profile, i, starts[i]) for i in range(count)]
+
+
+FrameHook = Callable[[Plant, list[RobotFlightSoftware]], None]
 
 
 def run_mission(profile: Profile, progress: Callable[[float, int, list[float], list[Mode]], None] | None = None,
-                record_every: int = 10) -> MissionResult:
-    """The mission in lockstep; `progress(sim time, hops, payload position, modes)` every 500 frames."""
+                record_every: int = 10, *, beliefs: Sequence[RobotBelief] | None = None,
+                each_frame: FrameHook | None = None) -> MissionResult:
+    """The mission in lockstep; `progress(sim time, hops, payload position, modes)` every 500 frames;
+    `beliefs`: one per robot (default: the profile's); `each_frame(plant, robots)` after every plant step."""
     began = time.perf_counter()
     plant = Plant(profile)
-    robots = make_flight_software(profile)
+    # Called with the profile alone when no beliefs are given: tests replace make_flight_software so.
+    robots = make_flight_software(profile) if beliefs is None else make_flight_software(profile, beliefs)
     frames = plant.sense_initial()
     statuses: dict[int, RobotStatus] = {}
     judge = MissionJudge(profile, plant.frame_period)
@@ -67,6 +82,8 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
                 events.append((frame.time_s, robot.robot, severity, text))
         due_commands, statuses = delay_line.push(commands, new_statuses)
         frames = plant.step(due_commands)
+        if each_frame is not None:
+            each_frame(plant, robots)
         if frame_index % record_every == 0:
             truth = plant.truth()
             times.append(truth.time_s)
