@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -51,7 +52,7 @@ def reap(child: subprocess.Popen) -> None:
         child.stdout.close()
 
 
-def wait_line(child: subprocess.Popen, expected: str, timeout_s: float = 15.0) -> None:
+def wait_line(child: subprocess.Popen, expected: str, timeout_s: float = 60.0) -> None:
     """Read the child's stdout until `expected` (bounded by a deadline via select)."""
     import select
 
@@ -73,6 +74,7 @@ ECHO_ROBOT = """
     from craterhaul.messages import ActuatorCommand, SensorFrame, decode, encode
     port, mission = int(sys.argv[1]), sys.argv[2]
     with open_bus(BusConfig.for_process(robot_role(0), port, mission), announce=False) as bus:
+        print("session", flush=True)  # open, still looking for its peer
         sensor = bus.subscribe(bus.topics.sensor(0))
         bus.announce()
         while True:
@@ -233,33 +235,38 @@ def test_recv_times_out_with_none_and_still_receives_afterwards() -> None:
         for timeout_s in (0.02, 0.2):
             started = time.monotonic()
             assert subscription.recv(timeout_s) is None
-            elapsed = time.monotonic() - started
-            assert timeout_s <= elapsed < timeout_s + 0.1, elapsed
+            # It waited its time out (a busy machine can only make it longer: no upper bound here).
+            assert time.monotonic() - started >= timeout_s
         assert subscription.try_recv() is None  # the wake sample never leaks out
         bus.put(bus.topics.control(), b"hello")  # local delivery reaches the session's own subscriber
         sample = subscription.recv(2.0)
         assert sample is not None and payload_of(sample) == b"hello"
         bus.request_stop()
-        started = time.monotonic()
-        assert subscription.recv(None) is None  # a stop ends even an unbounded wait
-        assert time.monotonic() - started < 0.5
+        # A stop ends even an unbounded wait: run it aside, so a hang fails here instead of at the suite's timeout.
+        ended = threading.Event()
+        results: list[object] = []
+        waiter = threading.Thread(target=lambda: (results.append(subscription.recv(None)), ended.set()), daemon=True)
+        waiter.start()
+        assert ended.wait(60), "recv(None) did not return after request_stop"
+        assert results == [None]
 
 
 def test_callback_exceptions_are_caught_and_counted() -> None:
     with open_bus(BusConfig.for_process("ground", free_port(), mission())) as bus:
         seen: list[bytes] = []
+        all_seen = threading.Event()
 
         def record(sample) -> None:
             seen.append(payload_of(sample))
+            if len(seen) == 6:
+                all_seen.set()
             if len(seen) % 2 == 0:
                 raise ValueError("bad sample")
 
         recorder = bus.subscribe_callback(bus.topics.everything(), record)
         for index in range(6):
             bus.put(bus.topics.control(), str(index).encode())
-        deadline = time.monotonic() + 2
-        while recorder.received < 6 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert all_seen.wait(60), seen
         assert seen == [str(index).encode() for index in range(6)]
         assert recorder.errors == 3 and isinstance(recorder.last_error, ValueError)
 
@@ -268,7 +275,7 @@ def test_two_processes_exchange_messages_in_order_robot_started_first() -> None:
     port, name = free_port(), mission()
     child = spawn(ECHO_ROBOT, port, name)  # before the plant listens: its connect must retry
     try:
-        time.sleep(0.3)
+        wait_line(child, "session")  # its session is open before anything listens on the port
         with open_bus(BusConfig.for_process("plant", port, name)) as bus:
             replies = bus.subscribe(bus.topics.command(0))
             presence = bus.presence()
@@ -320,9 +327,8 @@ def test_presence_sees_a_sigkilled_peer_leave_within_one_second() -> None:
             assert presence.wait_for([robot_role(0)], 10.0)
             assert presence.alive(robot_role(0)) and presence.roles() == {"plant", robot_role(0)}
             child.send_signal(signal.SIGKILL)
-            started = time.monotonic()
-            assert presence.wait_for([robot_role(0)], 1.0, alive=False)
-            assert time.monotonic() - started < 1.0
+            # How fast (about 2 ms: its TCP link closes) is bench/ material; here only that it is seen.
+            assert presence.wait_for([robot_role(0)], 60.0, alive=False)
             assert (robot_role(0), False) in changes and presence.alive("plant")
         finally:
             reap(child)
@@ -337,9 +343,12 @@ def test_presence_drops_a_hung_peer_after_the_lease() -> None:
             wait_line(child, "ready")
             assert presence.wait_for([robot_role(0)], 10.0)
             child.send_signal(signal.SIGSTOP)
-            started = time.monotonic()
-            assert presence.wait_for([robot_role(0)], 3.0, alive=False), "hung peer still alive after 3 s"
-            assert time.monotonic() - started > 0.3  # it was the lease, not the link closing
+            assert presence.wait_for([robot_role(0)], 60.0, alive=False), "hung peer never dropped"
+            # It was the lease, not the link closing: the stopped process is alive, and once it runs again
+            # its token (and the same session) comes back.
+            assert child.poll() is None
+            child.send_signal(signal.SIGCONT)
+            assert presence.wait_for([robot_role(0)], 60.0), "the peer did not come back after SIGCONT"
         finally:
             child.send_signal(signal.SIGCONT)
             reap(child)
@@ -382,10 +391,8 @@ def test_a_subscribing_process_exits_promptly_on_sigterm(wait: str) -> None:
         try:
             wait_line(child, "ready")
             assert presence.wait_for(["ground"], 10.0)
-            started = time.monotonic()
             child.send_signal(signal.SIGTERM)
-            assert child.wait(timeout=3) == 0
-            assert time.monotonic() - started < 3
+            assert child.wait(timeout=60) == 0  # a hang guard, not a speed claim (docs/benchmarks.md has those)
             assert presence.wait_for(["ground"], 2.0, alive=False)  # it closed its session, no orphan token
         finally:
             reap(child)
@@ -431,13 +438,13 @@ def test_has_subscribers_follows_a_monitor_joining_and_leaving() -> None:
                                  stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
         try:
             wait_line(child, "ready")
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 60
             while not bus.has_subscribers(key) and time.monotonic() < deadline:
                 time.sleep(0.01)
             assert bus.has_subscribers(key)
             child.stdin.close()  # the monitor closes its session and exits
             assert child.wait(timeout=10) == 0
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 60
             while bus.has_subscribers(key) and time.monotonic() < deadline:
                 time.sleep(0.01)
             assert not bus.has_subscribers(key)

@@ -118,10 +118,14 @@ def test_a_native_build_stopped_at_exit_leaves_no_compiler_and_no_temporary_file
     temporary.mkdir()
     code = textwrap.dedent("""
         import threading, time
-        from craterhaul.native import shared_library
+        from craterhaul import native
         source = "".join(f"double f{i}(double x) {{ return x * {i} + 1.0 / (x + {i}); }}\\n" for i in range(40000))
-        threading.Thread(target=shared_library, args=("slow", lambda p: p.write_text(source)), daemon=True).start()
-        time.sleep(1.0)  # the compiler is running: exit now
+        threading.Thread(target=native.shared_library, args=("slow", lambda p: p.write_text(source)),
+                         daemon=True).start()
+        deadline = time.monotonic() + 60
+        while not native._running and time.monotonic() < deadline:  # until the compiler runs: then exit
+            time.sleep(0.01)
+        assert native._running, "the compiler never started"
     """)
     environment = {**os.environ, "TMPDIR": str(temporary), "CRATERHAUL_CACHE": str(cache)}
     subprocess.run([sys.executable, "-c", code], env=environment, check=True, timeout=60,
