@@ -148,14 +148,6 @@ class Control:
     success: bool = False
 
 
-@dataclass
-class TeamGoal:
-    """The ground station's goal for the team: the payload's goal and the hop plan, if any."""
-
-    payload_goal: list[float]
-    plan: list[list[float]] | None = field(default=None)
-
-
 # One record of a lockstep log: log time (ns), key length, payload length; then the key and the payload.
 _RECORD_HEAD = struct.Struct("<qHI")
 
