@@ -6,10 +6,12 @@ needs are parsed (orjson); telemetry streams like LOCAL_POSITION_NED are only co
 
 Invariants (each held or broken, with the first break's sim time and message):
   single_release      never two robots released at once (truth.hold)
-  release_interlock   a robot commands `release` only while every other live robot's latest status
-                      from an earlier frame than the release reports ENGAGED (what the robot could know);
-                      checked by frame after the pass, so however late one robot's samples reached the
-                      recorder against another's, the log's order does not matter
+  release_interlock   the team rule (docs/interlock.md): a robot commands `release` only while every other
+                      live robot's latest status from an earlier frame than the release reports ENGAGED in
+                      a mode on its spines (not RELEASING, THRUSTING or GRIP_ATTEMPT), and no other live
+                      robot's status of the release's own frame is in one of those modes (two releases
+                      decided in the same frame); checked by frame after the pass, so however late one
+                      robot's samples reached the recorder against another's, the log's order does not matter
   command_acks        every command got exactly one final COMMAND_ACK (result != IN_PROGRESS), matched
                       per target system and command id in order; a resend (confirmation > 0) may be
                       answered once more
@@ -37,7 +39,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from craterhaul.modes import GripState
+from craterhaul.modes import AIRBORNE, GripState
 from ground.review_reader import ChannelInfo, ReadState, Skipped, channel_info, read_messages
 
 IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS: not a final answer
@@ -57,7 +59,7 @@ FIGURES = ("robot_heights.png", "payload_path.png", "tether_tensions.png", "grip
 
 INVARIANTS = {
     "single_release": "never two robots released at once (truth.hold)",
-    "release_interlock": "a robot releases only when all others are engaged",
+    "release_interlock": "a robot releases only when all others are engaged and on their spines by mode",
     "command_acks": "every command got exactly one final ACK",
     "frame_counters": "frame counters never skip in lockstep (truth, sensor per robot)",
 }
@@ -129,6 +131,7 @@ class RobotTrack:
     # state is looked up by frame once the whole log is read.
     frames: list[int] = field(default_factory=list)
     states: list[str] = field(default_factory=list)
+    modes: list[str] = field(default_factory=list)  # the Mode word of each of those reports
     hops: int = 0
     failed_grips: int = 0
     slips: int = 0
@@ -146,6 +149,16 @@ class RobotTrack:
         index = bisect.bisect_left(self.frames, frame) - 1
         return self.states[index] if index >= 0 else None
 
+    def mode_before(self, frame: int) -> str | None:
+        """The Mode word of its latest report for a frame before `frame` (as `grip_state_before`)."""
+        index = bisect.bisect_left(self.frames, frame) - 1
+        return self.modes[index] if index >= 0 else None
+
+    def mode_at(self, frame: int) -> str | None:
+        """The Mode word of its report for frame `frame` itself, if it has one."""
+        index = bisect.bisect_left(self.frames, frame)
+        return self.modes[index] if index < len(self.frames) and self.frames[index] == frame else None
+
     def reports_lost_before(self, frame: int) -> bool:
         """Whether this robot's report for the frame before `frame` may be in a lost part of the log:
         its latest report before `frame` is the last one before a loss, and older than frame - 1."""
@@ -158,8 +171,8 @@ class RobotTrack:
     def sort_reports(self) -> None:
         """Frame order (one robot's samples arrive in order on its link; a repeated frame keeps its last)."""
         if any(later < earlier for earlier, later in zip(self.frames, self.frames[1:], strict=False)):
-            ordered = sorted(zip(self.frames, self.states, strict=True), key=lambda report: report[0])
-            self.frames, self.states = [f for f, _ in ordered], [state for _, state in ordered]
+            ordered = sorted(zip(self.frames, self.states, self.modes, strict=True), key=lambda report: report[0])
+            self.frames, self.states, self.modes = ([report[k] for report in ordered] for k in range(3))
 
 
 class LogReview:
@@ -333,6 +346,7 @@ class LogReview:
         track.grip_state = grip_state
         track.frames.append(frame)
         track.states.append(grip_state)
+        track.modes.append(status["mode"])
         track.hops, track.failed_grips, track.mode = status["hops_done"], status["failed_grips"], status["mode"]
         if self.keep_series:
             track.times.append(time_s)
@@ -343,8 +357,10 @@ class LogReview:
             self.event_log.append((time_s, f"robot {robot}", severity, text))
 
     def _check_interlock(self, robot: int, time_s: float, frame: int) -> None:
+        """The team rule at one `release` (robot, frame): each other live robot's report for the frame before
+        (ENGAGED, in a mode on its spines) and for the same frame (not off its grip by mode)."""
         team = max(self.robot_count, max(self.robots) + 1 if self.robots else 0)
-        not_engaged = []
+        breaking = []
         for other in range(team):
             if other == robot or self.lost_at.get(other, math.inf) <= time_s:
                 continue
@@ -354,13 +370,13 @@ class LogReview:
                     f"robot {robot}'s release at t = {time_s:.3f} s (frame {frame}): robot {other}'s reports "
                     "before it may be in the lost part of the log")
                 continue
-            state = track.grip_state_before(frame) if track is not None else None
-            if state != GripState.ENGAGED:
-                not_engaged.append(f"robot {other} {state or 'never reported'}")
-        if not_engaged:
+            why = _off_its_grip(track, frame)
+            if why:
+                breaking.append(f"robot {other} {why}")
+        if breaking:
             self.invariants["release_interlock"].broken(
                 time_s, f"robot {robot} commanded release at t = {time_s:.3f} s (frame {frame}) while "
-                        + ", ".join(not_engaged))
+                        + ", ".join(breaking))
 
     def _mavlink_command(self, topic: str, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
@@ -602,6 +618,23 @@ class LogReview:
         if estimate.shape != truth.shape or sigma.shape != truth.shape:
             return None
         return times, estimate - truth, sigma
+
+
+def _off_its_grip(track: RobotTrack | None, frame: int) -> str:
+    """Why a peer breaks the team rule for a release in `frame`, in words ('' when it does not): its report
+    before the frame not ENGAGED or off its grip by mode, or its report of the frame itself off its grip."""
+    state = track.grip_state_before(frame) if track is not None else None
+    if state is None:
+        return "never reported"
+    mode = track.mode_before(frame)
+    if mode in AIRBORNE:
+        return f"{mode} (grip {state})"
+    if state != GripState.ENGAGED:
+        return state
+    same_frame = track.mode_at(frame)
+    if same_frame in AIRBORNE:
+        return f"{same_frame} in the same frame"
+    return ""
 
 
 def _span_s(skip: Skipped) -> float | None:

@@ -5,7 +5,9 @@ robot one `sensor/<i>` and one `command/<i>`, MAVLink telemetry at reduced rates
 ACKs, and the ground's summary. Robots take turns releasing (one at a time, the others engaged), so a
 nominal log holds every invariant; the keyword arguments break them on purpose. Modes and grip states are
 the `craterhaul.modes` words (a robot's turn: RELEASING, then THRUSTING while released, else GRIPPED), and
-the MAVLink telemetry carries them as the robots send them (`mode_to_wire`, `GripState.wire`).
+the MAVLink telemetry carries them as the robots send them (`mode_to_wire`, `GripState.wire`). As on a real
+robot, a releasing robot's grip may still read ENGAGED for a few frames (`release_grip_lag`), and an
+operator hop (`operator_hops`) releases a robot off its turn, as a HOP_TO does.
 """
 
 from __future__ import annotations
@@ -71,6 +73,8 @@ class _Options:
     ack_at: dict[int, list[tuple[int, int, int]]]
     command_every: int
     telemetry: bool
+    operator_hops: dict[int, int]  # robot -> frame of its operator hop's release
+    grip_lag: int
 
 
 @dataclass
@@ -83,6 +87,7 @@ class _Frame:
     released: list[bool]
     modes: list[Mode]
     grips: list[str]
+    grip_states: list[GripState]  # what each robot's grip sensing reads
     positions: list[list[float]]
     payload: list[float]
 
@@ -119,28 +124,41 @@ class _MissionWriter:
         self._commands(state)
 
     def _advance(self, frame: int) -> _Frame:
-        """Robots take turns: released for `release_frames` from phase 5 of their turn, then engage."""
+        """Robots take turns: released for `release_frames` from phase 5 of their turn, then engage; an
+        operator hop does the same off its turn (and is not counted as a hop of the gait)."""
         options, robots = self.options, self.options.robots
         time_s = round(frame * DT_S, 6)
         log_ns = START_NS + int(frame * DT_S * WALL_PER_SIM * 1e9)
         turn, phase = (frame // options.hop_frames) % robots, frame % options.hop_frames
         descent = 0.3 * (frame / (options.hop_frames * robots))
-        released = [False] * robots
-        modes = [Mode.GRIPPED] * robots
-        grips = ["keep"] * robots
-        if 5 <= phase < 5 + options.release_frames:
-            released[turn] = True
-            modes[turn] = Mode.THRUSTING
-            if phase == 5:
-                grips[turn], modes[turn] = "release", Mode.RELEASING
-        if phase == 5 + options.release_frames:
-            grips[turn] = "engage"
+        state = _Frame(frame, time_s, log_ns, [False] * robots, [Mode.GRIPPED] * robots, ["keep"] * robots,
+                       [GripState.ENGAGED] * robots, [], [3.0, 8.0 - descent, 0.0])
+        if self._hop(state, turn, phase - 5):
             self.hops[turn] += 1
+        for robot, start in options.operator_hops.items():
+            self._hop(state, robot, frame - start)
         if frame in options.double:
-            released[0] = released[1] = True
-            modes[0] = modes[1] = Mode.THRUSTING
-        positions = [[p[0], p[1] - descent - (0.15 if released[i] else 0.0), p[2]] for i, p in enumerate(self.base)]
-        return _Frame(frame, time_s, log_ns, released, modes, grips, positions, [3.0, 8.0 - descent, 0.0])
+            state.released[0] = state.released[1] = True
+            state.modes[0] = state.modes[1] = Mode.THRUSTING
+            state.grip_states[0] = state.grip_states[1] = GripState.RELEASED
+        state.positions = [[p[0], p[1] - descent - (0.15 if state.released[i] else 0.0), p[2]]
+                           for i, p in enumerate(self.base)]
+        return state
+
+    def _hop(self, state: _Frame, robot: int, step: int) -> bool:
+        """Robot `robot` at frame `step` of a hop (0: the release); True at its landing (grip engaged)."""
+        options = self.options
+        if 0 <= step < options.release_frames:
+            state.released[robot] = True
+            # RELEASING while the load cells still read a load (the grip sensing's hysteresis), then flying.
+            state.modes[robot] = Mode.RELEASING if step < max(1, options.grip_lag) else Mode.THRUSTING
+            state.grip_states[robot] = GripState.ENGAGED if step < options.grip_lag else GripState.RELEASED
+            if step == 0:
+                state.grips[robot] = "release"
+        elif step == options.release_frames:
+            state.grips[robot] = "engage"
+            return True
+        return False
 
     def _truth(self, state: _Frame) -> None:
         robots, released = self.options.robots, state.released
@@ -175,9 +193,8 @@ class _MissionWriter:
     def _answer(self, state: _Frame, robot: int) -> dict[str, Any]:
         """Robot `robot`'s RobotOutput for the frame, with the frame's overrides applied."""
         position = state.positions[robot]
-        grip_state = GripState.RELEASED if state.released[robot] else GripState.ENGAGED
         status = {"robot": robot, "time_s": state.time_s, "mode": state.modes[robot],
-                  "grip_state": grip_state, "hops_done": self.hops[robot],
+                  "grip_state": state.grip_states[robot], "hops_done": self.hops[robot],
                   "position": [position[0] + 0.002, position[1] - 0.003, 0.0],
                   "position_sigma": [0.007, 0.007, 0.02], "failed_grips": 0, "hold_reason": ""}
         command = {"robot": robot, "frame": state.frame, "thrust": [0.0, 0.0, 0.0], "grip": state.grips[robot]}
@@ -205,7 +222,7 @@ class _MissionWriter:
                          {"time_boot_ms": time_ms, "x": state.positions[robot][1], "y": state.positions[robot][0],
                           "z": 0.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "sysid": robot + 1}, log_ns)
             if frame % 10 == 3:
-                grip_state = GripState.RELEASED if state.released[robot] else GripState.ENGAGED
+                grip_state = state.grip_states[robot]
                 _mavlink(self.channels, "down", robot, "GRIP_STATE",
                          {"time_boot_ms": time_ms, "capacity": 40.0, "load": 3.0, "margin": 37.0,
                           "state": grip_state.wire, "sysid": robot + 1}, log_ns)
@@ -251,6 +268,7 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
               lag: tuple[int, int] | None = None,
               commands: Iterable[tuple[int, int, int, int]] = (), acks: Iterable[tuple[int, int, int, int]] = (),
               command_every: int = 0, telemetry: bool = True, summary: bool = True,
+              operator_hops: Iterable[tuple[int, int]] = (), release_grip_lag: int = 0,
               chunk_size: int = 64 * 1024, compression: CompressionType = CompressionType.ZSTD) -> int:
     """Write a mission of `frames` lockstep frames; returns the number of messages.
 
@@ -264,10 +282,14 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
       recorder reads one link long after another); the rest are flushed at the end.
     commands: (frame, robot, command id, confirmation) COMMAND_LONGs up; acks: (frame, robot, command id,
       result) COMMAND_ACKs down. command_every > 0 adds a command with its ACK two frames later every so often.
+    operator_hops: (robot, frame): that robot also releases at that frame, off its turn, for `release_frames`
+      (an operator's HOP_TO), then engages; one per robot.
+    release_grip_lag: for this many frames from each release the releasing robot stays RELEASING with its grip
+      still reading ENGAGED (the truth shows it released), as a real robot's grip sensing does.
     """
     options = _Options(robots, hop_frames, release_frames, overrides or {}, set(double_release), set(skip_truth),
                        set(skip_sensor), set(late), lag, _by_frame(commands), _by_frame(acks), command_every,
-                       telemetry)
+                       telemetry, dict(operator_hops), release_grip_lag)
     with open(path, "wb") as stream:
         writer = Writer(stream, chunk_size=chunk_size, compression=compression)
         writer.start(profile="", library="craterhaul-synthetic")

@@ -194,6 +194,10 @@ HELD = {
     "an ACK logged just before its command": {"commands": [(201, 1, 400, 0)], "acks": [(200, 1, 400, 0)]},
     # A starved recorder read robot 0's link two seconds behind the others': the order is the frames'.
     "one robot's samples 200 frames late": {"lag": (0, 200)},
+    # As a real robot: RELEASING for 5 frames with its load cells still reading ENGAGED, the others gripped.
+    "a releasing robot still reads ENGAGED": {"release_grip_lag": 5},
+    # An operator hop off its turn, once robot 0 has landed (320) and before robot 1's turn (355).
+    "an operator hop between two turns": {"release_grip_lag": 5, "operator_hops": [(1, 330)]},
 }
 
 
@@ -204,6 +208,35 @@ def test_lawful_logs_hold_every_invariant(case, tmp_path):
     assert all(i["held"] for i in review.invariant_report().values()), review.invariant_report()
     commands = review.summary()["commands"]
     assert commands["unanswered"] == 0 and commands["sent"] >= 4
+
+
+# The finding of issue 16: HOP_TOs to robots 1 and 2 while robot 0 releases (its grip still reading ENGAGED).
+# Every peer's grip read ENGAGED in the frame before each release, so a check of grip states alone held.
+OVERLAPS = {
+    "operator hops during a release": ({"release_grip_lag": 5, "operator_hops": [(1, 307), (2, 308)]}, 307,
+                                       "robot 1 commanded release at t = 6.140 s (frame 307) while robot 0 "
+                                       "RELEASING (grip ENGAGED)", "robots 0, 1 released at once at t = 6.140 s"),
+    "two releases in the same frame": ({"operator_hops": [(1, 305)]}, 305,
+                                       "robot 0 commanded release at t = 6.100 s (frame 305) while robot 1 "
+                                       "RELEASING in the same frame", "robots 0, 1 released at once at t = 6.100 s"),
+}
+
+
+@pytest.mark.parametrize("case", list(OVERLAPS))
+def test_overlapping_releases_break_the_interlock_where_grip_states_alone_held(case, tmp_path):
+    keywords, frame, interlock_words, truth_words = OVERLAPS[case]
+    write_log(tmp_path / "log.mcap", 700, command_every=150, **keywords)
+    review = review_log(tmp_path / "log.mcap")
+    report = review.invariant_report()
+    interlock, single = report["release_interlock"], report["single_release"]
+    assert not interlock["held"] and interlock["first_break_time_s"] == pytest.approx(frame * DT_S)
+    assert interlock["detail"] == interlock_words
+    assert not single["held"] and single["first_break_time_s"] == pytest.approx(frame * DT_S)
+    assert single["detail"].startswith(truth_words), single["detail"]
+    assert report["command_acks"]["held"] and report["frame_counters"]["held"]
+    releases = [(robot, f) for robot, _, f in review.release_commands if 300 <= f < 320]
+    assert all(review.robots[other].grip_state_before(f) == "ENGAGED"
+               for robot, f in releases for other in range(3) if other != robot)
 
 
 def test_summary_figures_of_a_crafted_log(tmp_path):
