@@ -1,15 +1,39 @@
-"""Terrain: digital elevation models for planning (ground) and for contact (plant).
+"""Terrain: the one surface model of the kernel, for the plant, the flight software and the planner.
 
-A `Terrain` is a regular grid of heights z(x, y) in the slope frame of the paper (x across, y up-slope,
-metres), with the slope map and the obstacle map the planner needs (paper section VIII: "steep
-gradients were marked as obstacles"). It comes from a height-map file (.npy, .npz, GeoTIFF where
-rasterio is importable), a triangle mesh (.obj, ascii .ply) rasterised onto the grid, a tilted plane, or
-a synthetic crater evaluated analytically at the grid's points, so a 5 cm patch of a 750 m crater
-never needs the whole crater at 5 cm.
+A `Terrain` is a regular grid of heights on square cells. Its frame is set by `mean_slope_deg`
+(theta): x across, y up the mean plane, z along the mean plane's normal, the slope frame of the paper
+in which everything that moves is simulated. `heights` is then the RELIEF d(x, y), the surface's
+offset along the mean plane's normal; the paper's inclined plane is d = 0 exactly. With theta = 0 the
+frame is the horizontal map frame (z true vertical) and every query below reduces to the map-frame
+formula (`tilted_plane`, the map-frame patches and files, before `to_slope_frame`).
+
+The queries, vectorised over arrays of points (x, y in the terrain's frame, metres):
+    height(x, y)          relief d by bilinear interpolation (NaN outside the grid)
+    surface_point(x, y)   (..., 3): the point (x, y, d) on the surface
+    surface_normal(x, y)  (..., 3): unit outward normal, from the unsmoothed gradient (contact's normal)
+    relief_gradient(x, y) (..., 2): (dd/dx, dd/dy), bilinear over the unsmoothed central differences
+    tangent_planes(x, y)  (normal (..., 3), offset (...)): the plane n . r = offset touching the surface
+                          at (x, y, d); a body's gap to the surface is n . r - offset (what the plant uses)
+    slope_deg(x, y)       TRUE slope against the horizontal (deg): the angle between the footprint-averaged
+                          normal and the true vertical (0, sin theta, cos theta)
+    downslope(x, y)       (..., 2): xy components of the unit gravity vector projected on the tangent plane
+                          (footprint-averaged): the way, and per unit weight the pull, of gravity along
+                          the surface; magnitude sin(slope) on the plane. With theta = 0 it points along
+                          -grad z as before, with length |grad z| / (1 + |grad z|^2).
+    is_obstacle(x, y), contains(x, y), nearest_index(x, y)
+Maps on the nodes: slope_map (true slope, deg), step_map (largest relief change within one hop),
+obstacle_map, gradient (footprint-averaged dd/dx, dd/dy), true_vertical, gravity_direction.
+
+Sources: `terrain_from_profile(profile)` gives the slope-frame terrain of every model: the plane
+(zeros), the synthetic crater (evaluated analytically in the map frame, so a 5 cm patch of a 750 m
+crater never needs the whole crater at 5 cm) and files (.npy, .npz, .tif/.tiff via tifffile, meshes
+.obj and ascii .ply rasterised), all given in a map frame with +y up-slope and resampled by
+`to_slope_frame` (docs/model.md, "Terrain"). Rectangular file cells are resampled to square ones on load.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +56,10 @@ ArrayLike = np.ndarray | float
 
 @dataclass
 class Terrain:
-    """Heights on grid nodes: heights[j, i] is z at (x0 + i * cell, y0 + j * cell).
+    """Heights on grid nodes: heights[j, i] is z (the relief d in a slope frame) at (x0 + i * cell, y0 + j * cell).
+
+    mean_slope_deg: the tilt theta of the frame's x-y plane against the horizontal (0: map frame; the
+    mission's environment.slope_deg: the slope frame). The true vertical is (0, sin theta, cos theta).
 
     slope_limit_deg: cells steeper than this (averaged over `footprint_m`, the robot's contact
     patch) are obstacles. max_step_m over step_span_m: cells from which the ground rises or falls
@@ -48,6 +75,8 @@ class Terrain:
     step_span_m: float = 0.5
     footprint_m: float = 0.3
     source: str = "array"
+    mean_slope_deg: float = 0.0
+    _contact_gradient: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _slope: np.ndarray | None = field(default=None, repr=False)
     _obstacle: np.ndarray | None = field(default=None, repr=False)
     _gradient: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
@@ -61,6 +90,8 @@ class Terrain:
             raise UserError(f"{self.source}: cell size {self.cell_size_m!r} must be a positive number")
         if np.isnan(self.heights).all():
             raise UserError(f"{self.source}: height map has no valid heights (all NaN)")
+        if not (math.isfinite(self.mean_slope_deg) and -90 < self.mean_slope_deg < 90):
+            raise UserError(f"{self.source}: mean slope {self.mean_slope_deg!r} deg must be within (-90, 90)")
 
     # ---- geometry
     @property
@@ -92,28 +123,60 @@ class Terrain:
                 np.clip(np.rint(fi), 0, nx - 1).astype(np.intp))
 
     # ---- queries, vectorised over arrays of points
-    def height(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
-        """z by bilinear interpolation; NaN outside the grid."""
+    def _bilinear(self, grid: np.ndarray, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """`grid` (on the nodes) interpolated bilinearly; points outside take the nearest edge's values."""
         fi, fj = self._fractional_index(x, y)
         ny, nx = self.heights.shape
-        i0 = np.clip(np.floor(fi), 0, nx - 2).astype(np.intp)
-        j0 = np.clip(np.floor(fj), 0, ny - 2).astype(np.intp)
+        fi, fj = np.clip(fi, 0, nx - 1), np.clip(fj, 0, ny - 1)
+        i0 = np.minimum(np.floor(fi), nx - 2).astype(np.intp)
+        j0 = np.minimum(np.floor(fj), ny - 2).astype(np.intp)
         u, v = fi - i0, fj - j0
-        h = self.heights
-        z = ((1 - u) * (1 - v) * h[j0, i0] + u * (1 - v) * h[j0, i0 + 1]
-             + (1 - u) * v * h[j0 + 1, i0] + u * v * h[j0 + 1, i0 + 1])
-        return np.where(self.contains(x, y), z, np.nan)
+        return ((1 - u) * (1 - v) * grid[j0, i0] + u * (1 - v) * grid[j0, i0 + 1]
+                + (1 - u) * v * grid[j0 + 1, i0] + u * v * grid[j0 + 1, i0 + 1])
+
+    def height(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """z (the relief d in a slope frame) by bilinear interpolation; NaN outside the grid."""
+        return np.where(self.contains(x, y), self._bilinear(self.heights, x, y), np.nan)
+
+    def surface_point(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """(..., 3): the point (x, y, d(x, y)) of the surface; z NaN outside the grid."""
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        return np.stack([x, y, self.height(x, y)], axis=-1)
+
+    def relief_gradient(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """(..., 2): (dd/dx, dd/dy), the unsmoothed central differences interpolated bilinearly (edge outside)."""
+        gx, gy = self.contact_gradient
+        return np.stack([self._bilinear(gx, x, y), self._bilinear(gy, x, y)], axis=-1)
+
+    def surface_normal(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """(..., 3): the unit outward normal (-dd/dx, -dd/dy, 1) / norm, in this terrain's frame."""
+        g = self.relief_gradient(x, y)
+        norm = np.sqrt(1.0 + g[..., 0] ** 2 + g[..., 1] ** 2)
+        return np.stack([-g[..., 0] / norm, -g[..., 1] / norm, 1.0 / norm], axis=-1)
+
+    def tangent_planes(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """(..., 3): (d0, dd/dx, dd/dy) of the plane z = d0 + dd/dx (x' - x) + dd/dy (y' - y) touching at (x, y).
+
+        The plant's contact input (`craterhaul.model.surface_gap`). Outside the grid the edge's values
+        are continued; no-data nodes count as the map's mean relief.
+        """
+        g = self.relief_gradient(x, y)
+        return np.concatenate([self._bilinear(self.filled_heights, x, y)[..., None], g], axis=-1)
 
     def slope_deg(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
-        """Local slope (deg) at the nearest node; NaN outside the grid."""
+        """True slope (deg) against the horizontal at the nearest node; NaN outside the grid."""
         j, i = self.nearest_index(x, y)
         return np.where(self.contains(x, y), self.slope_map[j, i], np.nan)
 
     def downslope(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
-        """-grad z at the nearest node, shape (..., 2): the way a hanging payload is pulled."""
+        """(..., 2): xy of the unit gravity vector projected on the (footprint-averaged) tangent plane.
+
+        The way gravity pulls along the surface and, per unit weight, how hard: a payload of weight W
+        hanging on the surface feels W * downslope in x, y. Bilinear over the nodes, so continuous.
+        With mean_slope_deg = 0 it points along -grad z, length |grad z| / (1 + |grad z|^2).
+        """
         gx, gy = self.gradient
-        j, i = self.nearest_index(x, y)
-        return np.stack([-gx[j, i], -gy[j, i]], axis=-1)
+        return _gravity_along_surface(self._bilinear(gx, x, y), self._bilinear(gy, x, y), self.mean_slope_deg)
 
     def is_obstacle(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
         """True where the nearest node is an obstacle, and everywhere outside the grid."""
@@ -125,9 +188,7 @@ class Terrain:
     def gradient(self) -> tuple[np.ndarray, np.ndarray]:
         """(dz/dx, dz/dy) averaged over the robot's footprint (NaN treated as flat, then masked)."""
         if self._gradient is None:
-            h = self.heights
-            filled = np.where(np.isnan(h), np.nanmean(h), h)
-            gy, gx = np.gradient(filled, self.cell_size_m)
+            gy, gx = np.gradient(self.filled_heights, self.cell_size_m)
             # Average the gradient (not the heights): a plane's gradient is constant, so the
             # average is exact up to the edges, where smoothing heights would bend the plane.
             window = max(1, int(round(self.footprint_m / self.cell_size_m)))
@@ -138,11 +199,31 @@ class Terrain:
         return self._gradient
 
     @property
+    def filled_heights(self) -> np.ndarray:
+        """Heights with no-data nodes set to the mean (what contact and gradients see)."""
+        h = self.heights
+        return np.where(np.isnan(h), np.nanmean(h), h) if np.isnan(h).any() else h
+
+    @property
+    def contact_gradient(self) -> tuple[np.ndarray, np.ndarray]:
+        """(dd/dx, dd/dy) at every node, central differences, unsmoothed: what the plant's contact uses."""
+        if self._contact_gradient is None:
+            gy, gx = np.gradient(self.filled_heights, self.cell_size_m)
+            self._contact_gradient = (gx, gy)
+        return self._contact_gradient
+
+    @property
+    def true_vertical(self) -> np.ndarray:
+        """The true vertical (up) in this terrain's frame: (0, sin theta, cos theta)."""
+        t = math.radians(self.mean_slope_deg)
+        return np.array([0.0, math.sin(t), math.cos(t)])
+
+    @property
     def slope_map(self) -> np.ndarray:
-        """Slope in degrees at every node."""
+        """True slope in degrees at every node: the footprint-averaged normal against the true vertical."""
         if self._slope is None:
             gx, gy = self.gradient
-            self._slope = np.degrees(np.arctan(np.hypot(gx, gy)))
+            self._slope = _true_slope_deg(gx, gy, self.mean_slope_deg)
         return self._slope
 
     @property
@@ -183,6 +264,23 @@ class Terrain:
         return x0 + np.arange(nx) * self.cell_size_m, y0 + np.arange(ny) * self.cell_size_m
 
 
+def _true_slope_deg(gx: np.ndarray, gy: np.ndarray, mean_slope_deg: float) -> np.ndarray:
+    """Angle (deg) between the normal (-gx, -gy, 1) and the true vertical (0, sin theta, cos theta).
+
+    atan2(|n x v|, n . v) rather than arccos: exact to rounding near 0 (arctan(|grad|) when theta = 0).
+    """
+    s, c = math.sin(math.radians(mean_slope_deg)), math.cos(math.radians(mean_slope_deg))
+    return np.degrees(np.arctan2(np.sqrt((gy * c + s) ** 2 + gx ** 2), c - gy * s))
+
+
+def _gravity_along_surface(gx: ArrayLike, gy: ArrayLike, mean_slope_deg: float) -> np.ndarray:
+    """xy of the unit gravity -(0, sin theta, cos theta) minus its part along the normal (-gx, -gy, 1)."""
+    s, c = math.sin(math.radians(mean_slope_deg)), math.cos(math.radians(mean_slope_deg))
+    gx, gy = np.asarray(gx, dtype=float), np.asarray(gy, dtype=float)
+    along = (gy * s - c) / (1.0 + gx ** 2 + gy ** 2)  # (g . n) / |(-gx, -gy, 1)|
+    return np.stack([gx * along, -s + gy * along], axis=-1)
+
+
 # --------------------------------------------------------------------------------------------
 # Planes
 
@@ -196,6 +294,91 @@ def tilted_plane(size_m: tuple[float, float], cell_size_m: float, slope_deg: flo
     a = math.radians(direction_deg)
     z = math.tan(math.radians(slope_deg)) * (x * math.cos(a) + y * math.sin(a))
     return Terrain(z, cell_size_m, source=f"plane {slope_deg:g} deg", **limits)
+
+
+def slope_plane(extent_x_m: tuple[float, float], extent_y_m: tuple[float, float], cell_size_m: float,
+                slope_deg: float, **limits: float) -> Terrain:
+    """The paper's inclined plane in its own slope frame: relief d = 0 exactly, tilt slope_deg."""
+    nx = int(round((extent_x_m[1] - extent_x_m[0]) / cell_size_m)) + 1
+    ny = int(round((extent_y_m[1] - extent_y_m[0]) / cell_size_m)) + 1
+    return Terrain(np.zeros((max(ny, 2), max(nx, 2))), cell_size_m, origin_m=(extent_x_m[0], extent_y_m[0]),
+                   source=f"plane {slope_deg:g} deg", mean_slope_deg=slope_deg, **limits)
+
+
+# --------------------------------------------------------------------------------------------
+# From the map frame (z true vertical, +y up-slope) to the slope frame of a mean plane
+
+
+def _fill_columns(z: np.ndarray) -> np.ndarray:
+    """NaN nodes filled along each column by linear interpolation (all-NaN columns stay NaN)."""
+    if not np.isnan(z).any():
+        return z
+    filled = z.copy()
+    rows = np.arange(z.shape[0])
+    for i in range(z.shape[1]):
+        valid = ~np.isnan(z[:, i])
+        if valid.any() and not valid.all():
+            filled[~valid, i] = np.interp(rows[~valid], rows[valid], z[valid, i])
+    return filled
+
+
+def to_slope_frame(terrain: Terrain, slope_deg: float, pivot_m: tuple[float, float] = (0.0, 0.0),
+                   pivot_slope_y_m: float | None = None, rows_m: tuple[float, int] | None = None) -> Terrain:
+    """Resample a map-frame terrain (z true vertical, +y up-slope) as relief over the mean plane of slope_deg.
+
+    The rotation about x by theta through the map point (y, z) = pivot_m, which lands at slope-frame
+    y = pivot_slope_y_m (default pivot_m[0]) on the plane: y_s = y_p' + (y_h - y_p) cos + (z_h - z_p) sin,
+    d = -(y_h - y_p) sin + (z_h - z_p) cos. x is unchanged. Per column, y_s(y_h) is monotone while no
+    face leans back past 90 - theta deg (dz/dy > -cot theta); where it folds the terrain is refused, by
+    place. rows_m = (first y_s, count) of the slope-frame rows; by default every row some column covers.
+    Rows a column does not reach, and no-data nodes, are NaN (obstacles).
+    """
+    if terrain.mean_slope_deg != 0.0:
+        raise ValueError(f"{terrain.source}: already tilted by {terrain.mean_slope_deg:g} deg")
+    s, c = math.sin(math.radians(slope_deg)), math.cos(math.radians(slope_deg))
+    y_p, z_p = pivot_m
+    y_p_slope = y_p if pivot_slope_y_m is None else pivot_slope_y_m
+    xs, ys = terrain.node_coordinates()
+    z = _fill_columns(terrain.heights)
+    missing = np.isnan(terrain.heights).astype(float)
+    y_s = y_p_slope + (ys[:, None] - y_p) * c + (z - z_p) * s
+    relief = -(ys[:, None] - y_p) * s + (z - z_p) * c
+    folds = np.diff(y_s, axis=0) <= 0
+    if folds.any():
+        j, i = (int(k[0]) for k in np.nonzero(folds))
+        rise = (z[j + 1, i] - z[j, i]) / terrain.cell_size_m
+        raise UserError(f"{terrain.source}: the surface folds over the {slope_deg:g} deg mean plane at x = "
+                        f"{xs[i]:.4g} m, y = {ys[j]:.4g} m (map frame): its face leans back "
+                        f"(dz/dy = {rise:.3g}, past -cot {slope_deg:g} deg = {-c / s:.3g})")
+    cell = terrain.cell_size_m
+    if rows_m is None:
+        finite = y_s[:, ~np.isnan(y_s).all(axis=0)]
+        first = y_p_slope + math.floor((np.nanmin(finite[0]) - y_p_slope) / cell + 1e-9) * cell
+        rows_m = (first, int(math.floor((np.nanmax(finite[-1]) - first) / cell + 1e-9)) + 1)
+    targets = rows_m[0] + np.arange(rows_m[1]) * cell
+    out = np.full((rows_m[1], len(xs)), np.nan)
+    for i in range(len(xs)):
+        if np.isnan(y_s[0, i]):
+            continue
+        column = np.interp(targets, y_s[:, i], relief[:, i], left=np.nan, right=np.nan)
+        gaps = np.interp(targets, y_s[:, i], missing[:, i]) > 0
+        out[:, i] = np.where(gaps, np.nan, column)
+    return dataclasses.replace(terrain, heights=out, origin_m=(terrain.origin_m[0], float(rows_m[0])),
+                               mean_slope_deg=slope_deg, _slope=None, _obstacle=None, _gradient=None,
+                               _contact_gradient=None)
+
+
+def square_cells(heights: np.ndarray, cell_size_m: tuple[float, float]) -> tuple[np.ndarray, float]:
+    """Heights on cells dx by dy resampled bilinearly to square cells of min(dx, dy) (NaN spreads to its cells)."""
+    dx, dy = cell_size_m
+    if dx == dy:
+        return heights, dx
+    cell = min(dx, dy)
+    ny, nx = heights.shape
+    cols = int(math.floor((nx - 1) * dx / cell + 1e-9)) + 1
+    rows = int(math.floor((ny - 1) * dy / cell + 1e-9)) + 1
+    jj, ii = np.meshgrid(np.arange(rows) * cell / dy, np.arange(cols) * cell / dx, indexing="ij")
+    return ndimage.map_coordinates(heights, [jj, ii], order=1, mode="nearest"), cell
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,7 +497,11 @@ def crater_height(x: np.ndarray, y: np.ndarray, params: CraterParameters, seed: 
 
 
 def _boulders(x: np.ndarray, y: np.ndarray, params: CraterParameters, seed: int) -> np.ndarray:
-    """Boulders as spherical caps, drawn per 8 m cell from that cell's own seed (so any patch agrees)."""
+    """Boulders as smooth domes 0.7 r (1 - (d/r)^2)^1.5, drawn per 8 m cell from that cell's own seed.
+
+    Any patch agrees. The dome's steepest flank is 46 deg: a spherical cap's vertical edge would lean back
+    past 90 - theta over the wall's mean plane, where the slope frame cannot hold it (`to_slope_frame`).
+    """
     z = np.zeros(np.broadcast(x, y).shape)
     if params.boulder_density_per_m2 <= 0 or z.size == 0:
         return z
@@ -337,31 +524,63 @@ def _boulders(x: np.ndarray, y: np.ndarray, params: CraterParameters, seed: int)
                 if not near.any():
                     continue
                 d2 = ((x - bx) ** 2 + (y - by) ** 2) / radius ** 2
-                z = z + np.where(near, 0.7 * radius * np.sqrt(np.clip(1 - d2, 0, None)), 0.0)
+                z = z + np.where(near, 0.7 * radius * np.clip(1 - d2, 0, None) ** 1.5, 0.0)
     return z
 
 
-def crater_patch(params: CraterParameters, seed: int, center_m: tuple[float, float],
-                 size_m: tuple[float, float], cell_size_m: float, **limits: float) -> Terrain:
-    """A patch of the crater wall in the slope frame: local y points up-slope (radially outward).
-
-    center_m is the patch centre in the crater frame (crater centre at the origin). The local
-    frame's origin is the patch's lower-left corner, so x in [0, size_x], y in [0, size_y].
-    """
+def _crater_grid(params: CraterParameters, seed: int, center_m: tuple[float, float], size_x_m: float,
+                 local_y_m: tuple[float, float], cell_size_m: float) -> np.ndarray:
+    """Crater heights on a patch's nodes: local x in [-size_x/2, size_x/2], local y from local_y_m (up-slope)."""
     cx, cy = center_m
     radius = math.hypot(cx, cy)
     if radius < 1e-9:
         raise UserError("terrain.patch_center_m = [0, 0]: the crater centre has no up-slope direction")
     ux, uy = cx / radius, cy / radius  # up-slope = radially outward
-    nx = int(round(size_m[0] / cell_size_m)) + 1
-    ny = int(round(size_m[1] / cell_size_m)) + 1
-    lx, ly = np.meshgrid(np.arange(nx) * cell_size_m - size_m[0] / 2,
-                         np.arange(ny) * cell_size_m - size_m[1] / 2)
+    nx = int(round(size_x_m / cell_size_m)) + 1
+    ny = int(round((local_y_m[1] - local_y_m[0]) / cell_size_m)) + 1
+    lx, ly = np.meshgrid(np.arange(nx) * cell_size_m - size_x_m / 2, local_y_m[0] + np.arange(ny) * cell_size_m)
     # local x = (uy, -ux), local y = (ux, uy): right-handed, y up-slope.
-    wx = cx + lx * uy + ly * ux
-    wy = cy - lx * ux + ly * uy
-    z = crater_height(wx, wy, params, seed)
+    return crater_height(cx + lx * uy + ly * ux, cy - lx * ux + ly * uy, params, seed)
+
+
+def crater_patch(params: CraterParameters, seed: int, center_m: tuple[float, float],
+                 size_m: tuple[float, float], cell_size_m: float, **limits: float) -> Terrain:
+    """A patch of the crater wall in the MAP frame (z true vertical): local y points up-slope (radially out).
+
+    center_m is the patch centre in the crater frame (crater centre at the origin). The local
+    frame's origin is the patch's lower-left corner, so x in [0, size_x], y in [0, size_y].
+    """
+    z = _crater_grid(params, seed, center_m, size_m[0], (-size_m[1] / 2, size_m[1] / 2), cell_size_m)
+    cx, cy = center_m
     return Terrain(z, cell_size_m, source=f"synthetic crater seed {seed} at ({cx:g}, {cy:g})", **limits)
+
+
+def crater_patch_slope_frame(params: CraterParameters, seed: int, center_m: tuple[float, float],
+                             size_m: tuple[float, float], cell_size_m: float, slope_deg: float,
+                             **limits: float) -> Terrain:
+    """The patch as relief over the mean plane of slope_deg through its centre: x in [0, size_x], y in [0, size_y].
+
+    size_m is measured along the mean plane (the slope frame, where the mission's coordinates live);
+    the plane passes through the crater's surface at the patch centre, which sits at (size_x/2, size_y/2, 0).
+    The map-frame patch evaluated is taller than size_y by a margin, widened until every column covers it.
+    """
+    cx, cy = center_m
+    source = f"synthetic crater seed {seed} at ({cx:g}, {cy:g})"
+    z_center = float(_crater_grid(params, seed, center_m, 0.0, (0.0, 0.0), cell_size_m)[0, 0])
+    half = size_m[1] / 2
+    rows = (0.0, int(round(size_m[1] / cell_size_m)) + 1)
+    margin = 0.1 * size_m[1] + 2.0
+    for _ in range(8):
+        reach = math.ceil((half + margin) / cell_size_m) * cell_size_m
+        z = _crater_grid(params, seed, center_m, size_m[0], (-reach, reach), cell_size_m)
+        patch = Terrain(z, cell_size_m, origin_m=(0.0, half - reach), source=source, **limits)
+        y_s = half + (np.arange(z.shape[0])[:, None] * cell_size_m - reach) * math.cos(math.radians(slope_deg)) \
+            + (z - z_center) * math.sin(math.radians(slope_deg))
+        if y_s[0].max() <= 0.0 and y_s[-1].min() >= size_m[1]:
+            return to_slope_frame(patch, slope_deg, pivot_m=(half, z_center), pivot_slope_y_m=half, rows_m=rows)
+        margin *= 2
+    raise UserError(f"{source}: the wall departs too far from the {slope_deg:g} deg mean plane "
+                    f"(environment.slope_deg) to cover a {size_m[1]:g} m patch")
 
 
 def crater_overview(params: CraterParameters, seed: int, cell_size_m: float = 2.0) -> Terrain:
@@ -379,9 +598,19 @@ def crater_overview(params: CraterParameters, seed: int, cell_size_m: float = 2.
 # Files
 
 
+def _pair(path: Path, name: str, value: np.ndarray) -> tuple[float, float]:
+    """A scalar or a pair from a file's field (a scalar stands for both axes)."""
+    flat = np.asarray(value, dtype=float).ravel()
+    if flat.size not in (1, 2) or not np.isfinite(flat).all():
+        raise UserError(f"{path}: {name} = {flat.tolist()}: must be one number or two [x, y]")
+    return (float(flat[0]), float(flat[-1]))
+
+
 def load_height_map(path: str | Path, cell_size_m: float | None = None, **limits: float) -> Terrain:
-    """A DEM from .npy (2-D array), .npz (array 'heights', optional 'cell_size_m' and 'origin_m'),
-    .tif/.tiff (with rasterio), or a mesh .obj / ascii .ply rasterised at cell_size_m."""
+    """A map-frame DEM (z true vertical) from .npy (2-D array), .npz (array 'heights', optional
+    'cell_size_m' (one number or [dx, dy]) and 'origin_m' (one number or [x, y])), .tif/.tiff
+    (GeoTIFF through tifffile: ModelPixelScale and ModelTiepoint), or a mesh .obj / ascii .ply
+    rasterised at cell_size_m. Cells that are not square are resampled to square ones of the smaller side."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such terrain file")
@@ -391,49 +620,80 @@ def load_height_map(path: str | Path, cell_size_m: float | None = None, **limits
             raise UserError(f"{path}: a mesh needs a cell size to rasterise at (terrain.cell_size_m)")
         return load_mesh(path, cell_size_m, **limits)
     origin = (0.0, 0.0)
+    cells = None if cell_size_m is None else (float(cell_size_m), float(cell_size_m))
     if suffix == ".npy":
         try:
             heights = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as error:
             raise UserError(f"{path}: not a readable .npy array ({error})") from None
     elif suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as archive:
-                names = list(archive.keys())
-                key = next((k for k in ("heights", "height", "z", "dem") if k in names),
-                           names[0] if len(names) == 1 else None)
-                if key is None:
-                    raise UserError(f"{path}: .npz has arrays {names}; name the height map 'heights'")
-                heights = archive[key]
-                if "cell_size_m" in names:
-                    cell_size_m = float(archive["cell_size_m"])
-                if "origin_m" in names:
-                    origin = tuple(float(v) for v in np.asarray(archive["origin_m"]).ravel()[:2])
-        except (ValueError, OSError) as error:
-            raise UserError(f"{path}: not a readable .npz archive ({error})") from None
+        heights, file_cells, file_origin = _load_npz(path)
+        cells, origin = file_cells or cells, file_origin or origin
     elif suffix in (".tif", ".tiff"):
-        heights, cell_size_m = _load_geotiff(path)
+        heights, cells, origin = _load_geotiff(path)
     else:
         raise UserError(f"{path}: unknown terrain file type '{suffix}' (use .npy, .npz, .tif, .obj or .ply)")
     if heights.dtype.kind not in "fiu":
         raise UserError(f"{path}: height map must hold numbers, not {heights.dtype}")
     if heights.ndim != 2:
         raise UserError(f"{path}: height map must be 2-D, not shape {heights.shape}")
-    if cell_size_m is None:
+    if cells is None:
         raise UserError(f"{path}: no cell size in the file; set terrain.cell_size_m")
-    return Terrain(heights.astype(float), float(cell_size_m), origin_m=origin, source=str(path), **limits)
+    if not all(math.isfinite(v) and v > 0 for v in cells):
+        raise UserError(f"{path}: cell size {list(cells)} must be positive")
+    heights, cell = square_cells(heights.astype(float), cells)
+    return Terrain(heights, cell, origin_m=origin, source=str(path), **limits)
 
 
-def _load_geotiff(path: Path) -> tuple[np.ndarray, float]:
+def _load_npz(path: Path) -> tuple[np.ndarray, tuple[float, float] | None, tuple[float, float] | None]:
     try:
-        import rasterio  # optional; only where installed
-    except ModuleNotFoundError:
-        raise UserError(f"{path}: reading GeoTIFF needs rasterio, which is not installed "
-                        "(convert to .npy or .npz)") from None
-    with rasterio.open(path) as dataset:
-        band = dataset.read(1, masked=True).astype(float).filled(np.nan)
-        cell = abs(dataset.transform.a)
-    return band[::-1].copy(), float(cell)  # rasters run north-down; the grid runs y-up
+        with np.load(path, allow_pickle=False) as archive:
+            names = list(archive.keys())
+            key = next((k for k in ("heights", "height", "z", "dem") if k in names),
+                       names[0] if len(names) == 1 else None)
+            if key is None:
+                raise UserError(f"{path}: .npz has arrays {names}; name the height map 'heights'")
+            heights = archive[key]
+            cells = _pair(path, "cell_size_m", archive["cell_size_m"]) if "cell_size_m" in names else None
+            origin = _pair(path, "origin_m", archive["origin_m"]) if "origin_m" in names else None
+    except (ValueError, OSError) as error:
+        raise UserError(f"{path}: not a readable .npz archive ({error})") from None
+    return heights, cells, origin
+
+
+# GeoTIFF keys (GeoTIFF 1.0, section 2.6): pixel size in map units, and tie points pixel (i, j, k) -> (x, y, z).
+_MODEL_PIXEL_SCALE, _MODEL_TIEPOINT, _GDAL_NODATA = 33550, 33922, 42113
+
+
+def _load_geotiff(path: Path) -> tuple[np.ndarray, tuple[float, float], tuple[float, float]]:
+    """Band 1 of a GeoTIFF, rows turned to run y-up; cells from ModelPixelScale, origin from ModelTiepoint."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages[0]
+            band = page.asarray()
+            tags = {tag.code: tag.value for tag in page.tags.values()}
+    except Exception as error:  # a damaged TIFF raises struct, index and key errors from deep inside
+        raise UserError(f"{path}: not a readable TIFF ({error})") from None
+    if band.ndim == 3:
+        band = band[..., 0] if band.shape[-1] <= 4 else band[0]
+    if _MODEL_PIXEL_SCALE not in tags:
+        raise UserError(f"{path}: no ModelPixelScale tag: not a GeoTIFF (no cell size)")
+    scale = tags[_MODEL_PIXEL_SCALE]
+    cells = (abs(float(scale[0])), abs(float(scale[1])))
+    tie = tags.get(_MODEL_TIEPOINT, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    rows = band.shape[0]
+    # Pixel (i, j) lies at (X + (i - I) dx, Y - (j - J) dy): the last row is the southern, lowest y.
+    origin = (float(tie[3]) - float(tie[0]) * cells[0], float(tie[4]) - (rows - 1 - float(tie[1])) * cells[1])
+    heights = band.astype(float)
+    nodata = tags.get(_GDAL_NODATA)
+    if nodata not in (None, ""):
+        try:
+            heights[heights == float(str(nodata).strip("\x00 "))] = np.nan
+        except ValueError:
+            raise UserError(f"{path}: GDAL_NODATA = {nodata!r} is not a number") from None
+    return heights[::-1].copy(), cells, origin
 
 
 def _parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -556,17 +816,19 @@ def save_obj(terrain: Terrain, path: str | Path) -> None:
 
 
 def terrain_from_profile(profile: Profile) -> Terrain:
-    """The terrain the profile's [terrain] section describes ('plane' takes [environment])."""
-    section = profile.terrain
+    """The SLOPE-FRAME terrain of the profile's [terrain] section, tilted by environment.slope_deg.
+
+    'plane': relief 0 over environment.extent_*_m. 'synthetic_crater': the patch (size along the mean
+    plane) through the wall's surface at its centre. 'file': the DEM or mesh in its map frame (+y up-slope),
+    rotated about x through its origin node's height (the slope frame's y starts at origin_m's y).
+    """
+    section, env = profile.terrain, profile.environment
     limits = dict(slope_limit_deg=section.slope_limit_deg, max_step_m=section.max_step_m,
                   step_span_m=section.step_span_m, footprint_m=section.footprint_m)
     seed = profile.mission.seed + section.seed
     if section.model == "plane":
-        env = profile.environment
-        size = (env.extent_x_m[1] - env.extent_x_m[0], env.extent_y_m[1] - env.extent_y_m[0])
-        plane = tilted_plane(size, section.cell_size_m, env.slope_deg, **limits)
-        plane.origin_m = (env.extent_x_m[0], env.extent_y_m[0])
-        return plane
+        return slope_plane(tuple(env.extent_x_m), tuple(env.extent_y_m), section.cell_size_m, env.slope_deg,
+                           **limits)
     if section.model == "synthetic_crater":
         params = CraterParameters(
             diameter_m=section.crater_diameter_m, depth_m=section.crater_depth_m,
@@ -576,12 +838,18 @@ def terrain_from_profile(profile: Profile) -> Terrain:
             ridge_amplitude_m=section.ridge_amplitude_m, ridge_wavelength_m=section.ridge_wavelength_m,
             boulder_density_per_m2=section.boulder_density_per_m2,
             boulder_max_radius_m=section.boulder_max_radius_m, roughness_rms_m=section.roughness_rms_m)
-        return crater_patch(params, seed, tuple(section.patch_center_m), tuple(section.patch_size_m),
-                            section.cell_size_m, **limits)
+        return crater_patch_slope_frame(params, seed, tuple(section.patch_center_m), tuple(section.patch_size_m),
+                                        section.cell_size_m, env.slope_deg, **limits)
     if not section.file:
         raise UserError("terrain.file is empty: model = 'file' needs a height-map or mesh path")
     path = Path(section.file)
     if not path.is_absolute() and profile.source not in ("<defaults>", "<dict>"):
         beside = Path(profile.source).parent / path
         path = beside if beside.exists() else path
-    return load_height_map(path, section.cell_size_m, **limits)
+    return file_in_slope_frame(load_height_map(path, section.cell_size_m, **limits), env.slope_deg)
+
+
+def file_in_slope_frame(terrain: Terrain, slope_deg: float) -> Terrain:
+    """A map-frame DEM as relief over the mean plane through its origin node (the map's mean if it has no data)."""
+    pivot_z = float(terrain.filled_heights[0, 0])
+    return to_slope_frame(terrain, slope_deg, pivot_m=(terrain.origin_m[1], pivot_z))

@@ -94,7 +94,7 @@ def test_ply_ascii_mesh(tmp_path) -> None:
     ("bad.obj", b"v 0 0 0\nv 1 x 0\n", "bad OBJ line"),
     ("bin.ply", b"ply\nformat binary_little_endian 1.0\nend_header\n", "only ascii PLY"),
     ("empty.obj", b"# nothing\n", "need a surface"),
-    ("dem.tif", b"II*\x00", "rasterio"),
+    ("dem.tif", b"II*\x00", "not a readable TIFF"),
 ])
 def test_bad_files_give_one_line_errors(tmp_path, name: str, content, message: str) -> None:
     path = tmp_path / name
