@@ -324,7 +324,8 @@ def _new_value(draw, old):
     kind = draw(st.sampled_from(["odd", "scaled", "scaled", "float", "integer", "text"]))
     if kind == "scaled" and isinstance(old, int | float) and not isinstance(old, bool):
         factor = draw(st.sampled_from([-1.0, 1.0])) * 10.0 ** draw(st.integers(-8, 8))
-        value = (old or 1.0) * factor
+        base = old if abs(old) < 1e300 else 1.0  # an earlier mutation may have left 10**400 here
+        value = (base or 1.0) * factor
         return int(value) if isinstance(old, int) and math.isfinite(value) else value
     if kind == "float":
         return draw(st.floats(allow_nan=True, allow_infinity=True))
