@@ -444,6 +444,15 @@ class MavlinkSection:
 
 
 @dataclass(frozen=True)
+class SilSection:
+    """The multi-process run's rules for a robot gone from the bus (docs/endings.md)."""
+    robot_lost_after_s: float = param(6.0, gt=0, le=600, doc="s of wall time the lockstep holds for a robot gone "
+                                      "from the bus (a hang or a crash) before it counts as lost")
+    loss_watch_s: float = param(5.0, ge=0, le=600, doc="s of sim time the survivors are watched holding after a "
+                                "robot is lost before the mission ends in failure (0: at once)")
+
+
+@dataclass(frozen=True)
 class Profile:
     mission: MissionSection = param(factory=MissionSection)
     environment: EnvironmentSection = param(factory=EnvironmentSection)
@@ -461,6 +470,7 @@ class Profile:
     planner: PlannerSection = param(factory=PlannerSection)
     optimizer: OptimizerSection = param(factory=OptimizerSection)
     mavlink: MavlinkSection = param(factory=MavlinkSection)
+    sil: SilSection = param(factory=SilSection)
     source: str = param("<defaults>", doc="where the profile was read from")
 
     def key_file_path(self) -> Path:
