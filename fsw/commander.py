@@ -13,10 +13,12 @@ tells the hop controller (`fsw.controller`) what to fly, and returns the grip ac
 
 Interlocks: a robot releases only on its turn of the gait (or for an operator hop), once it has been
 engaged for `settle_s`, and only under the team rule (docs/interlock.md): every other live robot's
-status of this frame's peers reports ENGAGED in a mode on its spines (not RELEASING, THRUSTING or
-GRIP_ATTEMPT), and the frame is the robot's own release slot, so that two robots can never decide
-in frames too close for either to see the other's status. Abort, hold and resume act only while it is
-on its spines (a hop in the air lands first); a robot on its spines never thrusts, and re-grips if they slip.
+status among this frame's peers reports ENGAGED in a mode on its spines (not RELEASING, THRUSTING or
+GRIP_ATTEMPT), no more than L + 1 frames old. The gait's turns never overlap; an operator hop begins only
+in its robot's release slot and, off its turn, once the robot whose turn it is is held, so that two
+robots can never decide in frames too close for either to see the other's status. Abort, hold and
+resume act only while it is on its spines (a hop in the air lands first); a robot on its spines never
+thrusts, and re-grips if they slip.
 """
 
 from __future__ import annotations

@@ -129,6 +129,22 @@ def test_hop_to_while_a_robot_is_releasing_is_denied_and_never_two_robots_leave_
     assert denied == [(1, "WARNING", True), (2, "WARNING", True)]  # each robot says so in its events
 
 
+def _robot_0_releasing_unseen(plant: Plant, robots: list[RobotFlightSoftware]) -> bool:
+    seen = [robots[i].commander.peers.get(0) for i in (1, 2)]
+    return robots[0].mode is Mode.RELEASING and all(s is not None and s.mode is Mode.GRIPPED for s in seen)
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_hop_tos_accepted_before_a_release_is_seen_wait_for_it_and_then_one_another(delay):
+    """The same requests a frame too early for robots 1 and 2 to see robot 0's release: accepted (queued),
+    then flown one at a time once robot 0 has landed (robot 1 on its turn, robot 2 once robot 1 holds)."""
+    watch = _Watch(_robot_0_releasing_unseen, _hop_up)
+    result = run_mission(_profile(delay, time_limit_s=30.0), each_frame=watch)
+    assert watch.answers == {1: "", 2: ""}
+    assert max(watch.released_at_once) == 1
+    assert sorted(robot for _, robot, _, text in result.events if "operator hop done" in text) == [1, 2]
+
+
 def test_the_old_interlock_let_the_same_hop_tos_put_the_whole_team_in_the_air(monkeypatch):
     """The finding, reproduced with the interlock as it was (grip states one frame old, no modes): the same
     requests are accepted and all three robots are off their grips together."""
