@@ -336,6 +336,33 @@ class FaultsSection:
 
 
 @dataclass(frozen=True)
+class CampaignSection:
+    """Ranges `craterhaul campaign` draws each run's variation from (issue 16); see docs/campaign.md.
+    A [low, high] pair is drawn uniformly, both ends included."""
+    seed: int = param(0, ge=0, le=2**32 - 1, doc="seed of the campaign's own draws (0: mission.seed); --seed "
+                                                 "overrides it")
+    seeds: list[int] = param(factory=lambda: [1, 1_000_000], length=2, ge=0, le=2**32 - 1,
+                             doc="[low, high] of each run's mission.seed")
+    fault_kinds: list[str] = param(factory=lambda: ["none", "grip_fail", "thruster_weak"],
+                                   doc="kinds each fault is drawn from, uniformly ('none': no fault); "
+                                       "docs/campaign.md lists the kinds")
+    faults_per_run: int = param(1, ge=0, le=8, doc="faults drawn for each run")
+    targets: list[int] = param(factory=list, ge=0, le=63, doc="robots a fault may strike (each below "
+                                                               "robots.count); empty: every robot")
+    start_s: list[float] = param(factory=lambda: [20.0, 150.0], length=2, ge=0, le=7200,
+                                 doc="s of sim time, [low, high] of a fault's start")
+    duration_s: list[float] = param(factory=lambda: [1.0, 5.0], length=2, ge=0, le=7200,
+                                    doc="s of sim time, [low, high] of a fault's duration")
+    magnitude: list[float] = param(factory=lambda: [0.1, 0.5], length=2, ge=0, le=1e6,
+                                   doc="[low, high] of a fault's magnitude, in its kind's unit (docs/campaign.md)")
+    sensor_noise_scale: list[float] = param(factory=lambda: [1.0, 1.0], length=2, ge=0, le=100,
+                                            doc="[low, high] of one factor on every [sensors] noise of a run")
+    time_limit_s: float = param(0.0, ge=0, le=7200, doc="s of sim time a run may last (0: mission.time_limit_s)")
+    wall_limit_s: float = param(600.0, ge=1, le=86400, doc="s of wall time a --sil run may last: stopped "
+                                                            "then, killed 10 s later")
+
+
+@dataclass(frozen=True)
 class TerrainSection:
     """Terrain for the planner (section VIII). The plant's dynamics stay on the [environment] plane
     (docs/model.md): `plant_terrain_note` says so when a profile names another terrain."""
@@ -470,6 +497,7 @@ class Profile:
     planner: PlannerSection = param(factory=PlannerSection)
     optimizer: OptimizerSection = param(factory=OptimizerSection)
     mavlink: MavlinkSection = param(factory=MavlinkSection)
+    campaign: CampaignSection = param(factory=CampaignSection)
     sil: SilSection = param(factory=SilSection)
     source: str = param("<defaults>", doc="where the profile was read from")
 
@@ -668,6 +696,22 @@ def _check_planning(profile: Profile) -> None:
                            f"{MAX_BOULDERS}")
 
 
+def _check_campaign(profile: Profile) -> None:
+    """The campaign's ranges: low <= high, kinds given, targets in the team."""
+    campaign = profile.campaign
+    for key in ("seeds", "start_s", "duration_s", "magnitude", "sensor_noise_scale"):
+        low, high = getattr(campaign, key)
+        if low > high:
+            raise ProfileError(f"campaign.{key} = {shown(getattr(campaign, key))}: must be [low, high] with "
+                               "low <= high")
+    if not campaign.fault_kinds:
+        raise ProfileError("campaign.fault_kinds = []: must name at least one kind ('none': runs without faults)")
+    for i, target in enumerate(campaign.targets):
+        if target >= profile.robots.count:
+            raise ProfileError(f"campaign.targets[{i}] = {target}: must be below robots.count = "
+                               f"{profile.robots.count}")
+
+
 def _check_whole(profile: Profile) -> None:
     """Checks that span sections."""
     _check_team(profile)
@@ -675,6 +719,7 @@ def _check_whole(profile: Profile) -> None:
     _check_rates(profile)
     _check_stability(profile)
     _check_planning(profile)
+    _check_campaign(profile)
 
 
 def profile_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Profile:
