@@ -16,6 +16,7 @@ fetched at run time); Foxglove recognises the channels by the schema names.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import threading
@@ -34,16 +35,67 @@ CHUNK_BYTES = 64 * 1024
 FLUSH_EVERY_S = 1.0
 _MAX_ROUTES = 4096  # keys are few (a handful per robot); a flood of strange ones is not kept
 
-_MAVLINK_TYPES = {"char": {"type": "string"}, "float": {"type": "number"}, "double": {"type": "number"}}
+# The integer range of each MAVLink wire type: a schema that says "integer" alone lets any value through.
+_INTEGER_BITS = {"int8_t": (8, True), "uint8_t": (8, False), "int16_t": (16, True), "uint16_t": (16, False),
+                 "int32_t": (32, True), "uint32_t": (32, False), "int64_t": (64, True), "uint64_t": (64, False)}
+# JSON has no NaN or infinity: orjson writes them as null (MAVLink sends NaN for "no value", e.g. in params).
+_FLOAT = {"type": ["number", "null"], "description": "null: NaN or infinite on the wire"}
+# What the recorder adds to every decoded MAVLink message besides its fields.
+LINK_CHECKS = ("valid", "unsigned", "bad_signature", "replay", "no_key", "unchecked")
+_LINK_FIELDS = {
+    "mavpackettype": {"type": "string"},
+    "sysid": {"type": "integer", "minimum": 0, "maximum": 255},
+    "compid": {"type": "integer", "minimum": 0, "maximum": 255},
+    "signed": {"type": "boolean", "description": "the frame carries a MAVLink 2 signature block"},
+    "link_check": {"enum": list(LINK_CHECKS), "description": (
+        "what a receiver holding the mission's key makes of the frame: valid (signed with it, fresh), unsigned, "
+        "bad_signature, replay (all three rejected by the robots), no_key (an unsigned mission: every frame is "
+        "taken), unchecked (the recorder was not given the mission's key)")},
+}
+
+
+def _mavlink_field_schema(kind: str, length: int) -> dict[str, Any]:
+    if kind == "char":  # a char array is one string (pymavlink decodes it, undecodable bytes escaped)
+        return {"type": "string"}
+    if kind in ("float", "double"):
+        scalar = _FLOAT
+    else:
+        bits, signed = _INTEGER_BITS[kind]
+        scalar = {"type": "integer", "minimum": -(2 ** (bits - 1)) if signed else 0,
+                  "maximum": 2 ** (bits - 1) - 1 if signed else 2 ** bits - 1}
+    return {"type": "array", "items": scalar, "minItems": length, "maxItems": length} if length else scalar
+
+
+@functools.cache
+def _mavlink_schema_of(cls: type) -> dict:
+    # pymavlink keeps `fieldnames` and `fieldtypes` in declared order, `array_lengths` in wire order (that of
+    # `ordered_fieldnames`, sorted by type size): pair each list with its own names.
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    properties: dict[str, Any] = dict(_LINK_FIELDS)
+    for name, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+        properties[name] = _mavlink_field_schema(kind, lengths[name])
+    return {"title": f"mavlink.{cls.msgname}", "type": "object", "properties": properties,
+            "required": list(properties)}
 
 
 def mavlink_schema(message: Any) -> dict:
-    """A JSON schema from a pymavlink message's declared fields."""
-    properties: dict[str, Any] = {"mavpackettype": {"type": "string"}, "sysid": {"type": "integer"}}
-    for name, kind, length in zip(message.fieldnames, message.fieldtypes, message.array_lengths, strict=True):
-        scalar = _MAVLINK_TYPES.get(kind, {"type": "integer"})
-        properties[name] = {"type": "array", "items": scalar} if length and kind != "char" else scalar
-    return {"title": f"mavlink.{message.get_type()}", "type": "object", "properties": properties}
+    """The JSON schema of a pymavlink message type (a message or its class): its declared fields with their
+    wire ranges and array lengths, and the fields the recorder adds (`_LINK_FIELDS`)."""
+    return _mavlink_schema_of(message if isinstance(message, type) else type(message))
+
+
+def mavlink_record(message: Any, signed: bool, link_check: str) -> dict[str, Any]:
+    """One decoded message as the recorder writes it (and the live view sends it): `mavlink_schema`'s shape."""
+    data = message.to_dict()
+    header = message.get_header()
+    data["sysid"], data["compid"] = header.srcSystem, header.srcComponent
+    data["signed"], data["link_check"] = signed, link_check
+    return data
+
+
+def mavlink_json(record: dict[str, Any]) -> bytes:
+    """JSON of a MAVLink record: NaN and infinities become null (as `mavlink_schema` allows)."""
+    return orjson.dumps(record, default=_jsonable)
 
 
 # -- Foxglove well-known schemas (JSON encoding) ------------------------------------------------------
@@ -248,18 +300,55 @@ def _route(topics: TopicIndex, key: str) -> _Route:
     topic = topics.topic_of(key)
     channel = key[len(topics.prefix):] if key.startswith(topics.prefix) else key
     if topic is None or (isinstance(topic.carries, str) and topic.carries != MAVLINK_FRAMES):
-        return _Route(channel, "raw", {"type": "object"})
+        return _Route(channel, "raw", RAW_SCHEMA)
     if topic.carries == MAVLINK_FRAMES:
         return _Route(channel, "", {}, mavlink=True)
     return _Route(channel, topic.carries_name, json_schema(topic.carries), truth=topic is TRUTH)
+
+
+class _NotGiven:
+    def __repr__(self) -> str:
+        return "NOT_GIVEN"
+
+
+NOT_GIVEN: Any = _NotGiven()  # the recorder was not told the mission's key (None: the mission is unsigned)
+
+
+class LinkCheck:
+    """Each MAVLink frame of one link as the receiver holding the mission's key judges it (one per bus key,
+    as each robot keeps its own signing streams): `check(frame)` -> one of `LINK_CHECKS`. The judging is the
+    codec's own (signature first, then the stream's timestamp), on a keyed codec of the recorder's."""
+
+    def __init__(self, signing_key: Any) -> None:
+        self._codec = None
+        self._verdict = "unchecked" if signing_key is NOT_GIVEN else "no_key" if signing_key is None else ""
+        if not self._verdict:
+            from craterhaul.mavlink.codec import MavlinkCodec, signing_timestamp
+
+            self._codec = MavlinkCodec(0, 0, signing_key=signing_key, initial_timestamp=signing_timestamp(time.time()))
+
+    def check(self, frame: bytes) -> str:
+        codec = self._codec
+        if codec is None:
+            return self._verdict
+        before = dict(codec.dropped)
+        if codec.decode(frame):
+            return "valid"
+        grown = [reason for reason, count in codec.dropped.items() if count > before.get(reason, 0)]
+        return next((reason for reason in grown if reason in LINK_CHECKS), "bad_signature")
 
 
 class Recorder:
     """Thread-safe MCAP writer: `record(key, payload)` from any Zenoh callback thread."""
 
     def __init__(self, path: str | Path, mission_root: str, mavlink_codec=None, *,
-                 scene: SceneGeometry | None = None, scene_rate_hz: float = SCENE_RATE_HZ):
+                 scene: SceneGeometry | None = None, scene_rate_hz: float = SCENE_RATE_HZ,
+                 signing_key: Any = NOT_GIVEN):
+        """`signing_key`: the mission's key (None for an unsigned mission), with which every MAVLink frame is
+        judged as the robots judge it (`link_check`); not given, frames are recorded `unchecked`."""
         self.path = Path(path)
+        self._signing_key = signing_key
+        self._link_checks: dict[str, LinkCheck] = {}
         self.scene = scene if scene is not None else SceneGeometry()
         self._scene_period_s = 1.0 / scene_rate_hz if scene_rate_hz > 0 else math.inf
         self._last_scene_s: float | None = None
@@ -317,25 +406,32 @@ class Recorder:
                 if route.truth and (sim_time_s is None or self._scene_due(sim_time_s)):
                     self._record_scene(payload, log_time_ns)
             else:
-                self._write(route.channel, "raw", route.schema, payload if payload[:1] in b"{[" else
-                            json.dumps({"hex": payload.hex()}).encode(), log_time_ns)
+                self._write(route.channel, "raw", route.schema, raw_json(payload), log_time_ns)
             self._maybe_flush()
 
     def record_json(self, topic: str, schema_name: str, schema: dict, value: Any) -> None:
         """Record a value the ground station itself produced (events, summaries)."""
         with self._lock:
             if not self.closed:
-                self._write(topic, schema_name, schema, json.dumps(value).encode(), time.time_ns())
+                self._write(topic, schema_name, schema, ground_json(value), time.time_ns())
 
     def _record_mavlink(self, topic: str, payload: bytes, log_time_ns: int) -> None:
         if self._codec is None:
             return
-        for message in self._codec.decode(payload):
+        messages = self._codec.decode(payload)  # every frame that parses, forged or not: the log shows what came
+        if not messages:
+            return
+        link = self._link_checks.get(topic)
+        if link is None:
+            link = LinkCheck(self._signing_key)
+            if len(self._link_checks) < _MAX_ROUTES:
+                self._link_checks[topic] = link
+        for message in messages:
+            frame = bytes(message._msgbuf)
             name = message.get_type()
-            data = message.to_dict()
-            data["sysid"] = message.get_srcSystem()
-            self._write(f"{topic}/{name}", f"mavlink.{name}", mavlink_schema(message),
-                        orjson.dumps(data, default=_jsonable), log_time_ns)
+            record = mavlink_record(message, bool(frame[2] & 0x01), link.check(frame))
+            self._write(f"{topic}/{name}", f"mavlink.{name}", mavlink_schema(message), mavlink_json(record),
+                        log_time_ns)
 
     def _scene_due(self, time_s: float) -> bool:
         last = self._last_scene_s
@@ -373,6 +469,27 @@ class Recorder:
             self.closed = True
             self._writer.finish()
             self._stream.close()
+
+
+RAW_SCHEMA = {"title": "raw", "type": "object", "description": (
+    "a payload of a key that carries no craterhaul message: the JSON object itself, or {\"hex\": its bytes}")}
+
+
+def raw_json(payload: bytes) -> bytes:
+    """A raw payload as a JSON object: itself if it is one, else its bytes in hex (so the channel's schema holds)."""
+    if payload[:1] == b"{":
+        try:
+            if isinstance(orjson.loads(payload), dict):
+                return payload
+        except orjson.JSONDecodeError:
+            pass
+    return orjson.dumps({"hex": payload.hex()})
+
+
+def ground_json(value: Any) -> bytes:
+    """A value of the ground's own (events, the summary) as valid JSON: NaN and infinities become null, where
+    json.dumps would write NaN, which no JSON reader takes."""
+    return orjson.dumps(value, default=_jsonable, option=orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY)
 
 
 def _jsonable(value: Any) -> Any:
