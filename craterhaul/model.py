@@ -3,15 +3,21 @@
 Everything that needs the physics calls into this module: the plant simulator evaluates the
 compiled step function numerically (batched over a leading axis of systems), and the hop
 optimizer (eq. 9) uses the same `robot_forces` symbolically. Frames follow the paper: x across
-the slope, y up the slope, z along the plane's normal; a body's z is the height of its lowest
-point above the plane, so contact starts at z = 0.
+the mean slope, y up it, z along the mean plane's normal (environment.slope_deg; gravity keeps the
+paper's f_g). A body's position is its lowest point. The surface is a relief over the mean plane
+(`craterhaul.terrain`): each body's contact sees the local tangent plane z = c + a x + b y, given as
+an input per body (`InputLayout` "surface": c, a, b), so the compiled step stays small and
+independent of the terrain; the plant takes the plane where each body is at the start of a frame.
+The gap along that plane's normal (`surface_gap`) is where contact starts (gap 0). All-zero surface
+inputs are the paper's plane z = 0, to the bit.
 
 State of one system with N robots (`StateLayout`):
     r (N x 3) robot positions r_i, v (N x 3) velocities v_i,
     R (3) payload position, V (3) payload velocity, phi, omega (payload yaw and rate),
     hold (N): 1 while robot i's spines are engaged, 0 when released or slipped.
 Inputs (`InputLayout`): thrust T_i (N x 3, newtons), grip anchor points (N x 2), capacity
-f_load_i (N). Constants (`PhysicalConstants`): masses, tether, contact, grip and payload terms.
+f_load_i (N), nodes p_i (N x 2), surface (N + 1 bodies x 3: robots then payload).
+Constants (`PhysicalConstants`): masses, tether, contact, grip and payload terms.
 """
 
 from __future__ import annotations
@@ -135,18 +141,20 @@ class StateLayout:
 
 @dataclass(frozen=True)
 class InputLayout:
-    """Where each input sits: thrust (N x 3), anchors (N x 2), capacity f_load (N), nodes p_i (N x 2)."""
+    """Where each input sits: thrust (N x 3), anchors (N x 2), capacity f_load (N), nodes p_i (N x 2),
+    surface ((N + 1) x 3: the tangent plane z = c + a x + b y under each robot, then the payload; zeros: the plane)."""
 
     robots: int
 
     @property
     def size(self) -> int:
-        return 8 * self.robots
+        return 8 * self.robots + 3 * (self.robots + 1)
 
     def slices(self) -> dict[str, slice]:
         n = self.robots
         return {"thrust": slice(0, 3 * n), "anchor": slice(3 * n, 5 * n),
-                "capacity": slice(5 * n, 6 * n), "nodes": slice(6 * n, 8 * n)}
+                "capacity": slice(5 * n, 6 * n), "nodes": slice(6 * n, 8 * n),
+                "surface": slice(8 * n, 11 * n + 3)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,10 +197,36 @@ def tether_tension(robot_position: Expr, robot_velocity: Expr, node_position: Ex
     return magnitude * l / length, magnitude
 
 
-def contact_force(height: Expr, normal_velocity: Expr, c: Constants) -> Expr:
-    """Eq. 3: Hertz contact with n = 3/2 plus damping, along +z; it never pulls.
+def surface_gap(position: Expr, surface: Expr | None) -> tuple[Expr, Expr | None]:
+    """(gap, unit normal) of a point over the tangent plane z = c + a x + b y, surface = (c, a, b).
 
-    The penetration delta = -height; delta_dot = -normal_velocity.
+    The gap is the signed distance along the plane's normal n = (-a, -b, 1) / sqrt(1 + a^2 + b^2):
+    (z - c - a x - b y) / sqrt(1 + a^2 + b^2). surface None: the plane z = 0 written as the paper does
+    (gap z, normal None meaning +z); zeros give the same numbers to the bit. Within one frame the
+    plane is held: on a relief of curvature kappa a body that moved s from where it was taken sees
+    its gap off by at most kappa s^2 / 2 (docs/model.md).
+    """
+    if surface is None:
+        return position[2], None
+    slope_x, slope_y = surface[1], surface[2]
+    norm = ca.sqrt(1 + slope_x * slope_x + slope_y * slope_y)
+    gap = (position[2] - surface[0] - slope_x * position[0] - slope_y * position[1]) / norm
+    return gap, ca.vertcat(-slope_x / norm, -slope_y / norm, 1 / norm)
+
+
+def _along(magnitude: Expr, normal: Expr | None) -> Expr:
+    """A force of `magnitude` along the surface normal (None: +z)."""
+    return ca.vertcat(0, 0, magnitude) if normal is None else magnitude * normal
+
+
+def _normal_component(vector: Expr, normal: Expr | None) -> Expr:
+    return vector[2] if normal is None else ca.dot(normal, vector)
+
+
+def contact_force(height: Expr, normal_velocity: Expr, c: Constants) -> Expr:
+    """Eq. 3: Hertz contact with n = 3/2 plus damping, its magnitude along the surface normal; it never pulls.
+
+    The penetration delta = -height (the gap of `surface_gap`); delta_dot = -normal_velocity.
     """
     delta = ca.fmax(0, -height)
     force = c["contact_stiffness"] * delta * ca.sqrt(delta) - c["contact_damping"] * normal_velocity
@@ -223,25 +257,38 @@ def rotate(phi: Expr, node: Expr) -> Expr:
 
 
 def robot_forces(robot_position: Expr, robot_velocity: Expr, thrust: Expr, node_position: Expr, node_velocity: Expr,
-                 anchor: Expr, capacity: Expr, hold: Expr, c: Constants) -> tuple[Expr, Expr, Expr, Expr]:
+                 anchor: Expr, capacity: Expr, hold: Expr, c: Constants,
+                 surface: Expr | None = None) -> tuple[Expr, Expr, Expr, Expr]:
     """Every force on robot i of eq. 1 except gravity: tether, contact, grip and thrust T.
 
     Eq. 1 writes u = T / m_r added to forces; we read T as the thrust force, so the robot's
-    acceleration is (f_t + m_r f_g + f_c + f_grip + T) / m_r.
+    acceleration is (f_t + m_r f_g + f_c + f_grip + T) / m_r. The contact acts along the normal of
+    the tangent plane `surface` = (c, a, b) under the robot (None: the plane z = 0).
     Returns (total force, tether force on the robot, tension, grip load).
     """
     tether, tension = tether_tension(robot_position, robot_velocity, node_position, node_velocity, c)
-    contact = contact_force(robot_position[2], robot_velocity[2], c)
+    gap, normal = surface_gap(robot_position, surface)
+    contact = contact_force(gap, _normal_component(robot_velocity, normal), c)
     grip, load = grip_force(robot_position, robot_velocity, anchor, capacity, hold, c)
-    total = tether + ca.vertcat(0, 0, contact) + grip + thrust
+    total = tether + _along(contact, normal) + grip + thrust
     return total, tether, tension, load
 
 
-def system_derivative(state: Expr, inputs: Expr, constants: Expr, robots: int) -> tuple[Expr, Expr, Expr]:
+def _surfaces(inputs: Expr, robots: int, terrain: bool) -> list[Expr | None]:
+    """Each body's tangent plane (c, a, b) from the inputs (robots, then the payload); None for the plane."""
+    if not terrain:
+        return [None] * (robots + 1)
+    surface = inputs[InputLayout(robots).slices()["surface"]]
+    return [surface[3 * k:3 * k + 3] for k in range(robots + 1)]
+
+
+def system_derivative(state: Expr, inputs: Expr, constants: Expr, robots: int,
+                      terrain: bool = True) -> tuple[Expr, Expr, Expr]:
     """Eq. 1 for the whole system: the time derivative of the state, plus diagnostics.
 
     Returns (state_dot, tensions (N), grip loads (N)). The hold flags have zero derivative; they
-    change only through the slip latch in the step function.
+    change only through the slip latch in the step function. terrain False: every contact on the
+    plane z = 0 as the paper writes it, the surface inputs unread (the reference the zeros must match).
     """
     c = _unpack_constants(constants)
     s, u = StateLayout(robots).slices(), InputLayout(robots).slices()
@@ -255,6 +302,7 @@ def system_derivative(state: Expr, inputs: Expr, constants: Expr, robots: int) -
     capacity = inputs[u["capacity"]]
     nodes = ca.reshape(inputs[u["nodes"]], 2, robots)
     g = gravity_vector(c)
+    surfaces = _surfaces(inputs, robots, terrain)
 
     robot_acc, tensions, loads = [], [], []
     payload_force = c["payload_mass"] * g
@@ -264,7 +312,8 @@ def system_derivative(state: Expr, inputs: Expr, constants: Expr, robots: int) -
         node_position = R + arm
         node_velocity = V + ca.vertcat(-omega * arm[1], omega * arm[0], 0)
         force, tether_on_robot, tension, load = robot_forces(
-            r[:, i], v[:, i], thrust[:, i], node_position, node_velocity, anchor[:, i], capacity[i], hold[i], c)
+            r[:, i], v[:, i], thrust[:, i], node_position, node_velocity, anchor[:, i], capacity[i], hold[i], c,
+            surfaces[i])
         robot_acc.append(force / c["robot_mass"] + g)
         # The tether pulls the payload's node towards the robot: -f_t on the payload (eq. 1),
         # and its torque about the centre is arm x (-f_t), the z component of the planar cross.
@@ -272,17 +321,21 @@ def system_derivative(state: Expr, inputs: Expr, constants: Expr, robots: int) -
         payload_torque = payload_torque + arm[0] * (-tether_on_robot[1]) - arm[1] * (-tether_on_robot[0])
         tensions.append(tension)
         loads.append(load)
-    payload_contact = contact_force(R[2], V[2], c)
-    # Eq. 4 as printed (f_f = mu_v V) lacks the sign: viscous friction opposes the sliding motion.
-    friction = -c["payload_friction"] * ca.vertcat(V[0], V[1], 0)
-    payload_force = payload_force + ca.vertcat(0, 0, payload_contact) + friction
+    gap, normal = surface_gap(R, surfaces[robots])
+    normal_speed = _normal_component(V, normal)
+    payload_contact = contact_force(gap, normal_speed, c)
+    # Eq. 4 as printed (f_f = mu_v V) lacks the sign: viscous friction opposes the sliding motion,
+    # the velocity's part along the surface (V less its normal part).
+    sliding = ca.vertcat(V[0], V[1], 0) if normal is None else V - normal_speed * normal
+    friction = -c["payload_friction"] * sliding
+    payload_force = payload_force + _along(payload_contact, normal) + friction
     state_dot = ca.vertcat(ca.vec(v), ca.vec(ca.horzcat(*robot_acc)), V, payload_force / c["payload_mass"],
                            omega, payload_torque / c["payload_inertia"], ca.DM.zeros(robots))
     return state_dot, ca.vertcat(*tensions), ca.vertcat(*loads)
 
 
 def mechanical_energy(state: Expr, inputs: Expr, constants: Expr, robots: int) -> Expr:
-    """Kinetic plus potential energy (gravity, tethers, contacts, torsion, engaged spines)."""
+    """Kinetic plus potential energy (gravity, tethers, contacts on the input tangent planes, torsion, spines)."""
     c = _unpack_constants(constants)
     s, u = StateLayout(robots).slices(), InputLayout(robots).slices()
     r = ca.reshape(state[s["r"]], 3, robots)
@@ -292,16 +345,18 @@ def mechanical_energy(state: Expr, inputs: Expr, constants: Expr, robots: int) -
     anchor = ca.reshape(inputs[u["anchor"]], 2, robots)
     nodes = ca.reshape(inputs[u["nodes"]], 2, robots)
     g = gravity_vector(c)
+    surfaces = _surfaces(inputs, robots, True)
 
-    def contact_potential(height):
-        delta = ca.fmax(0, -height)
+    def contact_potential(position, surface):
+        delta = ca.fmax(0, -surface_gap(position, surface)[0])
         return 0.4 * c["contact_stiffness"] * delta**2 * ca.sqrt(delta)
 
     energy = 0.5 * c["payload_mass"] * ca.sumsqr(V) + 0.5 * c["payload_inertia"] * omega**2
-    energy += -c["payload_mass"] * ca.dot(g, R) + contact_potential(R[2]) + 0.5 * c["torsion_stiffness"] * phi**2
+    energy += -c["payload_mass"] * ca.dot(g, R) + contact_potential(R, surfaces[robots])
+    energy += 0.5 * c["torsion_stiffness"] * phi**2
     for i in range(robots):
         energy += 0.5 * c["robot_mass"] * ca.sumsqr(v[:, i]) - c["robot_mass"] * ca.dot(g, r[:, i])
-        energy += contact_potential(r[2, i])
+        energy += contact_potential(r[:, i], surfaces[i])
         length = ca.norm_2(R + rotate(phi, nodes[:, i]) - r[:, i])
         stretch = ca.fmax(0, length - c["tether_rest_length"])
         energy += 0.5 * c["tether_stiffness"] * stretch**2
@@ -322,7 +377,7 @@ UNROLLED_ROBOT_STEPS = 96
 
 
 def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "verlet",
-                        unroll: int | None = None) -> ca.Function:
+                        unroll: int | None = None, terrain: bool = True) -> ca.Function:
     """One control interval: `substeps` fixed steps of `dt` with the inputs held, as one Function.
 
     `verlet` is velocity Verlet (kick-drift-kick, second order and symplectic for the conservative
@@ -334,7 +389,7 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
     loads are those of the last substep's force evaluation (at its end positions, before its slip latch).
     Up to `unroll` steps (default: `UNROLLED_ROBOT_STEPS` robot-steps) the Function is SX, the steps
     unrolled; beyond, MX looping over chunks of `unroll` steps: the same operations in the same order,
-    so the same numbers to the bit.
+    so the same numbers to the bit. terrain False builds the plane-only reference (`system_derivative`).
     """
     if scheme not in SCHEMES:
         raise ValueError(f"integrator scheme {scheme!r}: must be one of {SCHEMES}")
@@ -344,8 +399,8 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
     if chunk < 1:
         raise ValueError(f"unroll = {unroll!r}: must be >= 1")
     if substeps <= chunk:
-        return _unrolled_interval(robots, dt, substeps, scheme)
-    return _looped_interval(robots, dt, substeps, scheme, chunk)
+        return _unrolled_interval(robots, dt, substeps, scheme, terrain)
+    return _looped_interval(robots, dt, substeps, scheme, chunk, terrain)
 
 
 def _interval_symbols(robots: int) -> tuple[ca.SX, ca.SX, ca.SX]:
@@ -353,15 +408,16 @@ def _interval_symbols(robots: int) -> tuple[ca.SX, ca.SX, ca.SX]:
             ca.SX.sym("constants", len(CONSTANT_NAMES)))
 
 
-def _interval_name(robots: int, substeps: int, scheme: str) -> str:
-    return f"step_n{robots}_k{substeps}_{scheme}"
+def _interval_name(robots: int, substeps: int, scheme: str, terrain: bool = True) -> str:
+    return f"step_n{robots}_k{substeps}_{scheme}" + ("" if terrain else "_plane")
 
 
 class _Stepper:
     """The integrator's pieces over generalised coordinates q = (r, R, phi), q' = (v, V, omega)."""
 
-    def __init__(self, robots: int, dt: float, scheme: str, inputs: ca.SX, constants: ca.SX):
+    def __init__(self, robots: int, dt: float, scheme: str, inputs: ca.SX, constants: ca.SX, terrain: bool = True):
         self.robots, self.dt, self.scheme, self.inputs, self.constants = robots, dt, scheme, inputs, constants
+        self.terrain = terrain
         self.slices = StateLayout(robots).slices()
         self.capacity = inputs[InputLayout(robots).slices()["capacity"]]
 
@@ -378,7 +434,7 @@ class _Stepper:
         """(q'', tensions, grip loads) at this state."""
         s = self.slices
         xdot, tensions, loads = system_derivative(self.assemble(q, qd, hold), self.inputs, self.constants,
-                                                  self.robots)
+                                                  self.robots, self.terrain)
         return ca.vertcat(xdot[s["v"]], xdot[s["V"]], xdot[s["omega"]]), tensions, loads
 
     def steps(self, count: int, q, qd, acc, hold, tensions, loads) -> tuple[ca.SX, ...]:
@@ -398,13 +454,13 @@ class _Stepper:
         return q, qd, acc, hold, tensions, loads
 
 
-def _unrolled_interval(robots: int, dt: float, substeps: int, scheme: str) -> ca.Function:
+def _unrolled_interval(robots: int, dt: float, substeps: int, scheme: str, terrain: bool = True) -> ca.Function:
     x, u, c = _interval_symbols(robots)
-    stepper = _Stepper(robots, dt, scheme, u, c)
+    stepper = _Stepper(robots, dt, scheme, u, c, terrain)
     q, qd, hold = stepper.split(x)
     acc, tensions, loads = stepper.acceleration(q, qd, hold)
     q, qd, acc, hold, tensions, loads = stepper.steps(substeps, q, qd, acc, hold, tensions, loads)
-    return ca.Function(_interval_name(robots, substeps, scheme), [x, u, c],
+    return ca.Function(_interval_name(robots, substeps, scheme, terrain), [x, u, c],
                        [stepper.assemble(q, qd, hold), tensions, loads],
                        ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads"])
 
@@ -426,14 +482,15 @@ def _repeated(body: ca.Function, count: int, value: ca.MX) -> ca.MX:
     return value
 
 
-def _looped_interval(robots: int, dt: float, substeps: int, scheme: str, chunk: int) -> ca.Function:
+def _looped_interval(robots: int, dt: float, substeps: int, scheme: str, chunk: int,
+                     terrain: bool = True) -> ca.Function:
     """The interval as loops: a chunk of `chunk` unrolled steps repeated, then one step for the rest.
 
     The loop carries (q, q', q'', hold, tensions, grip loads) with the inputs and constants, so the
     chunk is one Function of one argument and the generated C holds it once.
     """
     x, u, c = _interval_symbols(robots)
-    stepper = _Stepper(robots, dt, scheme, u, c)
+    stepper = _Stepper(robots, dt, scheme, u, c, terrain)
     q, qd, hold = stepper.split(x)
     acc, tensions, loads = stepper.acceleration(q, qd, hold)
     sizes = [q.numel(), q.numel(), q.numel(), robots, robots, robots, u.numel(), c.numel()]
@@ -442,12 +499,12 @@ def _looped_interval(robots: int, dt: float, substeps: int, scheme: str, chunk: 
 
     def carried(count: int) -> ca.Function:
         parts = ca.vertsplit(carry, ends)
-        inner = _Stepper(robots, dt, scheme, parts[6], parts[7])
+        inner = _Stepper(robots, dt, scheme, parts[6], parts[7], terrain)
         moved = inner.steps(count, *parts[:6])
-        return ca.Function(f"{_interval_name(robots, count, scheme)}_carried", [carry],
+        return ca.Function(f"{_interval_name(robots, count, scheme, terrain)}_carried", [carry],
                            [ca.vertcat(*moved, parts[6], parts[7])], {"cse": True})
 
-    start = ca.Function(f"{_interval_name(robots, 0, scheme)}_carry", [x, u, c],
+    start = ca.Function(f"{_interval_name(robots, 0, scheme, terrain)}_carry", [x, u, c],
                         [ca.vertcat(q, qd, acc, hold, tensions, loads, u, c)])
     state, inputs, constants = (ca.MX.sym(name, size) for name, size in
                                 (("state", x.numel()), ("inputs", u.numel()), ("constants", c.numel())))
@@ -455,7 +512,7 @@ def _looped_interval(robots: int, dt: float, substeps: int, scheme: str, chunk: 
     if substeps % chunk:  # the rest one step at a time: a loop too, so the C holds no second chunk
         value = _repeated(carried(1), substeps % chunk, value)
     q, qd, _, hold, tensions, loads, _, _ = ca.vertsplit(value, ends)
-    return ca.Function(_interval_name(robots, substeps, scheme), [state, inputs, constants],
+    return ca.Function(_interval_name(robots, substeps, scheme, terrain), [state, inputs, constants],
                        [stepper.assemble(q, qd, hold), tensions, loads],
                        ["state", "inputs", "constants"], ["state_next", "tensions", "grip_loads"])
 

@@ -49,7 +49,8 @@ class BatchDynamics:
 
     Arrays (views you may read and write between calls; index [system, ...]):
       state (B x state size), inputs (B x input size), constants (B x constants),
-      tensions (B x N), grip_loads (B x N).
+      tensions (B x N), grip_loads (B x N); views of the inputs: thrust, anchor, capacity, nodes and
+      surface (B x (N + 1) x 3, each body's tangent plane c, a, b; zeros are the paper's plane).
     """
 
     def __init__(self, robots: int, batch: int, dt: float, substeps: int, scheme: str = "verlet",
@@ -88,7 +89,9 @@ class BatchDynamics:
         self.anchor = self.inputs[:, inputs["anchor"]].reshape(batch, robots, 2)
         self.capacity = self.inputs[:, inputs["capacity"]]
         self.nodes = self.inputs[:, inputs["nodes"]].reshape(batch, robots, 2)
-        for view in (self.thrust, self.anchor, self.capacity, self.nodes):
+        # Each body's tangent plane (c, a, b): z = c + a x + b y (robots, then the payload); zeros: the plane.
+        self.surface = self.inputs[:, inputs["surface"]].reshape(batch, robots + 1, 3)
+        for view in (self.thrust, self.anchor, self.capacity, self.nodes, self.surface):
             assert np.shares_memory(view, self.inputs)  # writes must reach the bound buffer
 
     def view(self, name: str) -> np.ndarray:

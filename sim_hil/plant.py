@@ -4,6 +4,12 @@
 actuator models (thrust limit and efficiency, grip actuation and release times), advances the
 dynamics by one frame, and returns each robot's `SensorFrame` and the `PlantTruth`. It owns no
 clock and does no I/O: the in-process simulator and the Zenoh plant node both drive it.
+
+The bodies move on the profile's terrain (`craterhaul.terrain.terrain_from_profile`, the slope frame of
+environment.slope_deg): at the start of every frame the plant gives each robot and the payload the
+tangent plane of the relief under it (`BatchDynamics.surface`), and the compiled step puts the Hertz
+contact along that plane's normal and the payload's friction along it (docs/model.md, "Terrain").
+On the plane terrain (relief 0) the surface inputs stay zero and the paper's climbs are unchanged to the bit.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame, comman
 from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration
+from craterhaul.terrain import Terrain, terrain_from_profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.sensors import CONTACT_HEIGHT_M, build_sensor_function
 
@@ -57,9 +64,17 @@ class _Spines:
 class Plant:
     """One system: N robots, one payload, their sensors and actuators (see module docstring)."""
 
-    def __init__(self, profile: Profile, scheme: str = "verlet"):
+    def __init__(self, profile: Profile, scheme: str = "verlet", terrain: Terrain | None = None):
+        """`terrain`: the slope-frame surface to live on (default: the profile's, `terrain_from_profile`)."""
         self.profile = profile
         self.constants = PhysicalConstants.from_profile(profile)
+        self.terrain = terrain_from_profile(profile) if terrain is None else terrain
+        if abs(self.terrain.mean_slope_deg - profile.environment.slope_deg) > 1e-9:
+            raise ValueError(f"terrain {self.terrain.source!r} is tilted {self.terrain.mean_slope_deg:g} deg, "
+                             f"environment.slope_deg is {profile.environment.slope_deg:g}: a slope-frame terrain "
+                             "of the mission's mean plane is needed (terrain.to_slope_frame)")
+        # Relief exactly 0 everywhere: the paper's plane, for which the surface inputs stay zero.
+        self.flat = not np.any(self.terrain.heights)
         self.robots = profile.robots.count
         sim = profile.simulation
         self.dt = 1.0 / sim.physics_rate_hz
@@ -97,6 +112,8 @@ class Plant:
         robots = initial_robot_positions(self.profile)
         d.view("r")[0] = robots
         d.view("R")[0] = [start[0], start[1], -rest_penetration(self.constants.payload_mass, self.constants)]
+        if not self.flat:
+            self._settle_on_surface()
         d.view("hold")[0] = 1.0
         d.anchor[0] = robots[:, :2]
         d.nodes[0] = self.nodes
@@ -105,6 +122,38 @@ class Plant:
             d.capacity[0, i] = self._draw_capacity(self._grip_rng)
 
     # ------------------------------------------------------------------------------------------
+    # The surface under each body
+
+    def _update_surface(self) -> None:
+        """Each body's tangent plane z = c + a x + b y, taken where it is now (robots, then the payload)."""
+        d = self.dynamics
+        x = np.append(d.view("r")[0, :, 0], d.view("R")[0, 0])
+        y = np.append(d.view("r")[0, :, 1], d.view("R")[0, 1])
+        planes = self.terrain.tangent_planes(x, y)
+        surface = d.surface[0]
+        surface[:, 1:] = planes[:, 1:]
+        surface[:, 0] = planes[:, 0] - planes[:, 1] * x - planes[:, 2] * y
+
+    def _settle_on_surface(self) -> None:
+        """Start every body at its static penetration along the local normal (k_c delta^1.5 = m g_n)."""
+        d = self.dynamics
+        self._update_surface()
+        g = self.constants.gravity_vector
+        for body, mass in [*((i, self.constants.robot_mass) for i in range(self.robots)),
+                           (self.robots, self.constants.payload_mass)]:
+            c, a, b = d.surface[0, body]
+            norm = math.sqrt(1 + a * a + b * b)
+            normal_weight = max(0.0, -mass * float(np.dot(g, [-a / norm, -b / norm, 1 / norm])))
+            delta = (normal_weight / self.constants.contact_stiffness) ** (2.0 / 3.0)
+            position = d.view("r")[0, body] if body < self.robots else d.view("R")[0]
+            position[2] = c + a * position[0] + b * position[1] - delta * norm
+
+    def surface_gap(self, robot: int) -> float:
+        """Robot `robot`'s gap to the tangent plane under it, along its normal (m; negative: in contact)."""
+        d = self.dynamics
+        x, y, z = d.view("r")[0, robot].tolist()
+        c, a, b = d.surface[0, robot].tolist()
+        return (z - c - a * x - b * y) / math.sqrt(1 + a * a + b * b)
 
     def _apply_grip(self, robot: int, action: str) -> None:
         spines, d = self.spines[robot], self.dynamics
@@ -116,13 +165,13 @@ class Plant:
         if spines.phase == "engaging" and spines.timer_s >= grip.actuation_time_s:
             # Deployed spines catch at the first touch of the rock, or the attempt times out.
             position = d.view("r")[0, robot]
-            if position[2] <= CONTACT_HEIGHT_M:
+            if self.surface_gap(robot) <= CONTACT_HEIGHT_M:
                 capacity = self._draw_capacity(self._grip_rng)
                 if self._grip_rng.random() < self.profile.faults.grip_fail_probability:
                     capacity = 0.0
                 if capacity > 0:
                     spines.phase = "engaged"
-                    d.anchor[0, robot] = position[:2]
+                    d.anchor[0, robot] = position[:2]  # on the surface: the spines catch where the foot is
                     d.capacity[0, robot] = capacity
                     d.view("hold")[0, robot] = 1.0
                 else:
@@ -149,6 +198,8 @@ class Plant:
             if problem is not None:  # one bad command would spread NaN through the whole team
                 raise ValueError(f"command for robot {command.robot}, frame {command.frame}: {problem}")
             commanded.add(command.robot)
+        if not self.flat:  # the planes for this frame: the grip's touch test and the step use them
+            self._update_surface()
         for command in commands:
             tx, ty, tz = command.thrust
             magnitude = math.sqrt(tx * tx + ty * ty + tz * tz)

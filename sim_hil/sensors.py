@@ -3,7 +3,8 @@
 Each frame the plant reads, per robot: the IMU's specific force (the frame's mean acceleration,
 a strapdown delta-velocity, minus f_g plus bias and noise), the spine load cell, the tether's
 load cell and exit direction, the ranges to the rim beacons, the payload fix (x, y, phi) and the
-foot switch. Written here once and composed with the step function (`sim_hil.batch`), a frame's
+foot switch (closed within CONTACT_HEIGHT_M of the surface's tangent plane under the robot).
+Written here once and composed with the step function (`sim_hil.batch`), a frame's
 sensing is part of the same native call as its physics instead of two dozen numpy calls.
 """
 
@@ -14,9 +15,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from craterhaul.model import InputLayout, StateLayout
+from craterhaul.model import InputLayout, StateLayout, surface_gap
 
-# Spines can catch only when the robot is touching the plane (z is the lowest point's height).
+# Spines can catch only when the robot is touching the surface: its lowest point within this gap of the
+# tangent plane under it, along the plane's normal (`craterhaul.model.surface_gap`).
 CONTACT_HEIGHT_M = 0.005
 
 
@@ -73,6 +75,7 @@ def build_sensor_function(robots: int, beacons: int, frame_period: float) -> ca.
     parameters = ca.SX.sym("parameters", layout.parameter_size)
     noise = ca.SX.sym("noise", layout.noise_columns, robots)
     nodes = inputs[InputLayout(robots).slices()["nodes"]]
+    surface = inputs[InputLayout(robots).slices()["surface"]]
     imu_offset = parameters[0:3 * robots]
     beacon_positions = parameters[3 * robots:3 * robots + 3 * beacons]
     sigma = parameters[3 * robots + 3 * beacons:]
@@ -91,7 +94,7 @@ def build_sensor_function(robots: int, beacons: int, frame_period: float) -> ca.
         direction = towards / ca.fmax(ca.norm_2(towards), 1e-9)
         ranges = [ca.norm_2(beacon_positions[3 * j:3 * j + 3] - r) + n[5 + j] for j in range(beacons)]
         fix = ca.vertcat(R[0], R[1], phi) + n[5 + beacons:8 + beacons]
-        contact = ca.if_else(r[2] <= CONTACT_HEIGHT_M, 1, 0)
+        contact = ca.if_else(surface_gap(r, surface[3 * i:3 * i + 3])[0] <= CONTACT_HEIGHT_M, 1, 0)
         columns.append(ca.vertcat(specific_force, ca.fmax(0, loads[i] + n[3]), ca.fmax(0, tensions[i] + n[4]),
                                   direction, *ranges, fix, contact))
     readings = ca.horzcat(*columns)
