@@ -20,13 +20,18 @@ reaches the bridge's port commands the team.
 
 from __future__ import annotations
 
+import importlib.util
+import ipaddress
 import os
+import re
 import select
+import socket
 import sys
 import threading
 import time
 from collections import Counter
 
+from craterhaul.errors import UserError
 from craterhaul.mavlink.codec import SECURITY_REASONS, MavlinkCodec, SigningKey, signing_timestamp
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported anywhere: MAVLink 2 framing
@@ -34,6 +39,83 @@ BRIDGE_LINK_ID = 2
 MAX_BUFFER = 1 << 16
 LOG_EVERY_S = 10.0  # at most one "rejected" line this often
 UNSIGNED_GCS_ENV = "CRATERHAUL_MAVLINK_UNSIGNED_GCS"
+
+
+RESOLVE_TIMEOUT_S = 3.0  # a host name that takes longer to resolve is refused before anything starts
+# pymavlink's network connection strings (udp is udpin); anything else it opens as a serial port.
+_NETWORK = re.compile(r"^(udpin|udpout|udp|udpbcast|tcp|tcpin):([^:\s]+):([0-9]+)$")
+_SERIAL = re.compile(r"^(/dev/\S+|COM[0-9]+)(,[0-9]+)?$")
+_LISTENING = ("udpin", "udp", "tcpin")
+
+
+def _resolve(host: str, port: int, kind: int, timeout_s: float) -> str | None:
+    """Why `host` does not resolve within `timeout_s` (getaddrinfo has no timeout of its own: a thread
+    asks, we wait for it a bounded time), or None when it does."""
+    if host == "localhost":
+        return None
+    try:
+        ipaddress.ip_address(host)
+        return None
+    except ValueError:
+        pass
+    answer: list[str | None] = []
+
+    def ask() -> None:
+        try:
+            socket.getaddrinfo(host, port, socket.AF_INET, kind)
+            answer.append(None)
+        except (OSError, UnicodeError) as error:
+            answer.append(f"host {host!r} does not resolve ({getattr(error, 'strerror', None) or error})")
+
+    asking = threading.Thread(target=ask, name="mavlink-out-resolve", daemon=True)
+    asking.start()
+    asking.join(timeout_s)
+    return answer[0] if answer else f"host {host!r} did not resolve in {timeout_s:g} s"
+
+
+def _bind_problem(host: str, port: int, kind: int) -> str | None:
+    """Why a listening connection cannot take (host, port) now, or None."""
+    with socket.socket(socket.AF_INET, kind) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as error:
+            return f"cannot listen on {host}:{port} ({(error.strerror or str(error)).lower()})"
+    return None
+
+
+def check_connection(connection: str, flag: str = "--mavlink-out",
+                     resolve_timeout_s: float = RESOLVE_TIMEOUT_S) -> None:
+    """A pymavlink connection string the bridge can open, checked before any process starts; UserError
+    (one line naming `flag` and the value) otherwise: a port outside 1-65535, a host that does not resolve
+    within `resolve_timeout_s`, an address we cannot listen on, a serial port without pyserial or absent."""
+    named = f"{flag} {connection!r}"
+    network = _NETWORK.match(connection)
+    if network is None:
+        if _SERIAL.match(connection):
+            _check_serial(connection, named)
+            return
+        raise UserError(f"{named}: a pymavlink connection string like udpout:127.0.0.1:14550, "
+                        "udpin:0.0.0.0:14550, tcp:HOST:PORT or /dev/ttyUSB0")
+    scheme, host, port_text = network.groups()
+    port = int(port_text)
+    if not 1 <= port <= 65535:
+        raise UserError(f"{named}: port {port_text} must be 1-65535")
+    kind = socket.SOCK_STREAM if scheme.startswith("tcp") else socket.SOCK_DGRAM
+    problem = _resolve(host, port, kind, resolve_timeout_s)
+    if problem is None and scheme in _LISTENING:
+        problem = _bind_problem(host, port, kind)
+    if problem is not None:
+        raise UserError(f"{named}: {problem}")
+
+
+def _check_serial(connection: str, named: str) -> None:
+    if importlib.util.find_spec("serial") is None:
+        raise UserError(f"{named}: a serial link needs pyserial, which is not installed (pip install pyserial); "
+                        "or bridge over the network, e.g. udpout:127.0.0.1:14550")
+    device = connection.split(",", 1)[0]
+    if device.startswith("/dev/") and not os.path.exists(device):
+        raise UserError(f"{named}: no such serial device {device}")
 
 
 def split_frames(buffer: bytearray) -> list[bytes]:

@@ -9,7 +9,6 @@ from craterhaul.bus import DEFAULT_PORT, BusConfig
 from craterhaul.errors import UserError
 
 _ENDPOINT = re.compile(r"^(tcp|udp)/[^:/\s]+:\d{1,5}$")
-_MAVLINK_CONNECTION = re.compile(r"^(udpin|udpout|udp|udpbcast|tcp|tcpin):[^:\s]+:\d{1,5}$|^(/dev/\S+|COM\d+)$")
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +32,8 @@ def bus_config(args: argparse.Namespace, role: str) -> BusConfig:
         for endpoint in getattr(args, flag) or []:
             if not _ENDPOINT.match(endpoint):
                 raise UserError(f"--{flag} {endpoint!r}: must look like tcp/HOST:PORT")
+            if not 1 <= int(endpoint.rsplit(":", 1)[1]) <= 65535:
+                raise UserError(f"--{flag} {endpoint!r}: the port must be 1-65535")
     config = BusConfig.for_process(role, port=args.port, mission=args.mission_key)
     if args.listen is not None:
         config.listen = list(args.listen)
@@ -43,8 +44,9 @@ def bus_config(args: argparse.Namespace, role: str) -> BusConfig:
 
 
 def check_mavlink_out(connection: str) -> None:
-    """`--mavlink-out`: a pymavlink connection string (network or serial), checked before anything starts
-    (pymavlink itself takes any other word for a serial port and fails on a missing module)."""
-    if not _MAVLINK_CONNECTION.match(connection):
-        raise UserError(f"--mavlink-out {connection!r}: a pymavlink connection string like "
-                        "udpout:127.0.0.1:14550, udpin:0.0.0.0:14550, tcp:HOST:PORT or /dev/ttyUSB0")
+    """`--mavlink-out`: a pymavlink connection string (network or serial) the bridge can open, checked
+    before anything starts (ground.bridge.check_connection): port range, host resolution (bounded),
+    a listening address free, serial only with pyserial installed."""
+    from ground.bridge import check_connection
+
+    check_connection(connection, "--mavlink-out")
