@@ -83,6 +83,11 @@ class ReadState:
     skipped: list[Skipped] = field(default_factory=list)
     schemas: dict[int, str] = field(default_factory=dict)
     channels: dict[int, ChannelInfo] = field(default_factory=dict)
+    # The records themselves (schema data, channel metadata), for a copy of the log (`ground/repair.py`).
+    schema_records: dict[int, Schema] = field(default_factory=dict)
+    channel_records: dict[int, Channel] = field(default_factory=dict)
+    # The sink also gets each message's sequence and publish time: sink(channel, log_time, data, sequence, publish).
+    full_messages: bool = False
 
 
 def check_mcap(path: str | Path) -> Path:
@@ -160,7 +165,9 @@ SkipSink = Callable[[Skipped], None]
 def _register(record: Schema | Channel, state: ReadState) -> None:
     if isinstance(record, Schema):
         state.schemas[record.id] = record.name
+        state.schema_records[record.id] = record
     else:
+        state.channel_records[record.id] = record
         state.channels[record.id] = ChannelInfo(record.id, record.topic, state.schemas.get(record.schema_id, ""),
                                                 record.message_encoding)
 
@@ -172,7 +179,7 @@ def _records(buffer: bytes, state: ReadState, sink: MessageSink, base: int, stri
     record ends the run quietly (a salvaged partial chunk).
     """
     unpack_record, unpack_message = _RECORD.unpack_from, _MESSAGE.unpack_from
-    offset, end, count = 0, len(buffer), 0
+    offset, end, count, full = 0, len(buffer), 0, state.full_messages
     while offset + 9 <= end:
         opcode, length = unpack_record(buffer, offset)
         body = offset + 9
@@ -181,8 +188,11 @@ def _records(buffer: bytes, state: ReadState, sink: MessageSink, base: int, stri
                 raise ValueError(f"record at byte {base + offset} runs past its chunk")
             break
         if opcode == OP_MESSAGE:
-            channel, _sequence, log_time, _publish = unpack_message(buffer, body)
-            sink(channel, log_time, buffer[body + 22:body + length])
+            channel, sequence, log_time, publish = unpack_message(buffer, body)
+            if full:
+                sink(channel, log_time, buffer[body + 22:body + length], sequence, publish)
+            else:
+                sink(channel, log_time, buffer[body + 22:body + length])
             count += 1
         elif opcode == OP_SCHEMA:
             _register(Schema.read(_stream(buffer, body, body + length)), state)

@@ -165,14 +165,17 @@ def test_every_message_of_a_sil_run_validates_against_its_channels_schema(tmp_pa
     """A real SIL, with an operator asking for parameters (PARAM_VALUE: a char array and a float) and
     commanding every robot, then every message of run.mcap against its channel's schema."""
     out = tmp_path / "sil"
-    sil = subprocess.Popen([*PYTHON, "sil", str(_short_profile(tmp_path, 25.0)), "--out", str(out), "--quiet"],
+    sil = subprocess.Popen([*PYTHON, "sil", str(_short_profile(tmp_path, 40.0)), "--out", str(out), "--quiet"],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
         while not (out / "bus.json").exists() and sil.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)  # polling a condition with a deadline, not a timed wait
         gcs = [*PYTHON, "gcs", "--from", str(out)]
-        params = subprocess.run([*gcs, "params", "0"], capture_output=True, text=True, timeout=120)
+        while True:  # bus.json comes before the robots are up: ask again until robot 0 answers
+            params = subprocess.run([*gcs, "params", "0"], capture_output=True, text=True, timeout=120)
+            if params.returncode == 0 or sil.poll() is not None or time.monotonic() > deadline:
+                break
         hold = subprocess.run([*gcs, "cmd", "all", "hold"], capture_output=True, text=True, timeout=120)
         output, _ = sil.communicate(timeout=300)
     finally:

@@ -1,9 +1,10 @@
-"""`craterhaul review LOG.mcap [--out DIR] [--channels] [--export TOPIC]`: review a telemetry log.
+"""`craterhaul review LOG.mcap [--out DIR] [--channels] [--export TOPIC] [--repair OUT.mcap]`: review a log.
 
 Prints the summary and the safety invariants; with `--out` also writes review.json and the figures.
 `--channels` and `--export` only list or export (no review). Exit 0 when the whole log was read and
 every invariant held, 1 when one broke, 3 when none broke but part of the log could not be read (cut
 or damaged: the invariants held in what was read), 2 for a bad file or flag (nothing written).
+`--repair OUT.mcap` writes a finalized, indexed copy of a crashed log instead (docs/logs.md).
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--export", metavar="TOPIC", default=None,
                         help="write a channel (or a MAVLink type such as HEARTBEAT) as CSV, to --out or stdout")
     parser.add_argument("--no-plots", action="store_true", help="with --out: review.json only")
+    parser.add_argument("--repair", metavar="OUT.mcap", default=None,
+                        help="write a finalized, indexed copy of a crashed or damaged log (every readable message)")
+    parser.add_argument("--overwrite", action="store_true", help="with --repair: replace an existing OUT.mcap")
 
 
 def _number(value: float | None, unit: str = "", digits: int = 3) -> str:
@@ -38,6 +42,13 @@ def _check_flags(args: argparse.Namespace) -> None:
     """Contradictory or meaningless flag combinations: one line, before anything is read or written."""
     from craterhaul.errors import UserError
 
+    if args.repair is not None:
+        other = [flag for flag, given in (("--channels", args.channels), ("--export", args.export),
+                                          ("--out", args.out), ("--no-plots", args.no_plots)) if given]
+        if other:
+            raise UserError(f"--repair {args.repair}: only copies the log; give {other[0]} in a run of its own")
+    elif args.overwrite:
+        raise UserError("--overwrite: only with --repair OUT.mcap (the review replaces nothing else)")
     if args.channels and args.export:
         raise UserError(f"--channels and --export {args.export}: give one of them (--channels lists the channels, "
                         "--export writes one)")
@@ -74,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
 
     _check_flags(args)
     log = check_mcap(args.log)  # a missing or non-MCAP file fails here, before anything is written
+    if args.repair is not None:
+        return _repair(log, args.repair, args.overwrite)
     if args.channels or args.export:
         return _list_or_export(args, log)
 
@@ -92,6 +105,17 @@ def run(args: argparse.Namespace) -> int:
     if not all(i["held"] for i in invariants.values()):
         return 1
     return 0 if file["complete"] else 3
+
+
+def _repair(log: Path, out: str, overwrite: bool) -> int:
+    from ground.repair import repair_log
+
+    report = repair_log(log, out, overwrite)
+    print(f"saved {report.saved} messages of {report.channels} channels to {report.out} (finalized and indexed)")
+    print(f"  {log}: {report.where_it_broke()}")
+    if report.lost_channels:
+        print(f"  {len(report.lost_channels)} channels whose record was lost are under stand-in topics")
+    return 0
 
 
 def _summary_rows(summary: dict, file: dict) -> list[tuple[str, object]]:
