@@ -1,0 +1,397 @@
+"""Seeded campaigns of missions (issue 16): N variations of one profile, run on a Dask cluster.
+
+Every variation is drawn from the profile's `[campaign]` ranges by a numpy Generator of its own,
+spawned from the campaign's seed (`--seed`, else `campaign.seed`, else `mission.seed`), so the
+same command draws the same runs, and the first k runs of a longer campaign are those of a k-run one.
+A run is the mission with its draw applied: its mission.seed and surface seed, a factor on every
+sensor noise, and its faults, a list of dicts {kind, target, start_s, duration_s, magnitude}.
+
+Faults reach the run through the profile's `faults` key. This build's `faults` is still the
+whole-run [faults] table, so the kinds it can apply act on every robot from the start
+(`grip_fail`: chance an engage catches nothing = magnitude; `thruster_weak`: thrust lost = magnitude);
+target, start and duration are drawn and recorded all the same. Once `faults` is the list of
+`[[faults]]` (kind, target, start, duration or magnitude), the fault dicts are passed as they are.
+
+A run is `run_in_process` (the mission in the worker's process, `craterhaul.app.mission.run_mission`)
+or `run_sil` (a `craterhaul sil` subprocess on a port of its own, stopped at `campaign.wall_limit_s`,
+killed 10 s later, and every process it started gone before the run returns).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import typing
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from craterhaul.profile import Profile, ProfileError, dump_toml, profile_from_dict, profile_to_dict
+
+NO_FAULT = "none"
+# Kinds the whole-run [faults] table applies: its key, and the key's value for a magnitude.
+TABLE_KINDS: dict[str, tuple[str, Callable[[float], float]]] = {
+    "grip_fail": ("grip_fail_probability", lambda magnitude: magnitude),
+    "thruster_weak": ("thrust_efficiency", lambda magnitude: 1.0 - magnitude),
+}
+SENSOR_NOISES = ("imu_noise_m_s2", "beacon_noise_m", "load_cell_noise_n", "tension_noise_n", "payload_fix_noise_m")
+KILL_GRACE_S = 10.0          # a --sil run past its wall limit is stopped (SIGTERM), then killed this much later
+RUN_MARK = "CRATERHAUL_CAMPAIGN_RUN"  # in the environment of every process a --sil run starts
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run's draw."""
+    index: int
+    seed: int
+    surface_seed: int
+    sensor_noise_scale: float
+    faults: tuple[dict, ...]
+
+    @property
+    def kind(self) -> str:
+        """The run's fault kinds joined by '+', or 'none'."""
+        return "+".join(f["kind"] for f in self.faults) or NO_FAULT
+
+
+def campaign_seed(profile: Profile, override: int | None = None) -> int:
+    if override is not None:
+        return override
+    return profile.campaign.seed or profile.mission.seed
+
+
+def draw_runs(profile: Profile, runs: int, seed: int) -> list[RunSpec]:
+    """`runs` variations, run i from the i-th Generator spawned from `seed` (independent of `runs`)."""
+    campaign = profile.campaign
+    targets = campaign.targets or list(range(profile.robots.count))
+    specs = []
+    for index, child in enumerate(np.random.SeedSequence(seed).spawn(runs)):
+        rng = np.random.default_rng(child)
+        mission_seed = int(rng.integers(campaign.seeds[0], campaign.seeds[1], endpoint=True))
+        surface_seed = int(rng.integers(0, 2**32 - 1, endpoint=True))
+        noise = float(rng.uniform(*campaign.sensor_noise_scale))
+        faults = []
+        for _ in range(campaign.faults_per_run):
+            kind = str(campaign.fault_kinds[int(rng.integers(len(campaign.fault_kinds)))])
+            fault = {"kind": kind, "target": int(targets[int(rng.integers(len(targets)))]),
+                     "start_s": round(float(rng.uniform(*campaign.start_s)), 3),
+                     "duration_s": round(float(rng.uniform(*campaign.duration_s)), 3),
+                     "magnitude": round(float(rng.uniform(*campaign.magnitude)), 4)}
+            if kind != NO_FAULT:
+                faults.append(fault)
+        specs.append(RunSpec(index, mission_seed, surface_seed, noise, tuple(faults)))
+    return specs
+
+
+def faults_as_list() -> bool:
+    """True once the profile's `faults` is the list of [[faults]] (the fault model), not the [faults] table."""
+    kind = typing.get_type_hints(Profile)["faults"]
+    return typing.get_origin(kind) is list
+
+
+def run_profile(profile: Profile, spec: RunSpec) -> Profile:
+    """The profile of one run: the draw applied, and checked by the loader as a whole."""
+    data = profile_to_dict(profile)
+    data["mission"]["seed"] = spec.seed
+    data["surface"]["seed"] = spec.surface_seed
+    for key in SENSOR_NOISES:
+        data["sensors"][key] = data["sensors"][key] * spec.sensor_noise_scale
+    if profile.campaign.time_limit_s > 0:
+        data["mission"]["time_limit_s"] = profile.campaign.time_limit_s
+    if faults_as_list():
+        data["faults"] = list(data["faults"]) + [dict(fault) for fault in spec.faults]
+    else:
+        for fault in spec.faults:
+            if fault["kind"] not in TABLE_KINDS:
+                raise ProfileError(f"campaign.fault_kinds: {fault['kind']!r} is not a kind this build applies "
+                                   f"(allowed: {', '.join([NO_FAULT, *TABLE_KINDS])})")
+            key, value = TABLE_KINDS[fault["kind"]]
+            data["faults"][key] = value(fault["magnitude"])
+    return profile_from_dict(data, source=profile.source)
+
+
+def check_campaign(profile: Profile) -> None:
+    """Every kind at both ends of the magnitude and noise ranges makes a profile the loader accepts, or a
+    one-line ProfileError names the campaign key, the kind and the value."""
+    campaign = profile.campaign
+    for kind in dict.fromkeys(campaign.fault_kinds):
+        for magnitude in dict.fromkeys(campaign.magnitude):
+            for noise in dict.fromkeys(campaign.sensor_noise_scale):
+                faults = () if kind == NO_FAULT else ({"kind": kind, "target": (campaign.targets or [0])[0],
+                                                       "start_s": campaign.start_s[0],
+                                                       "duration_s": campaign.duration_s[0],
+                                                       "magnitude": magnitude},)
+                try:
+                    run_profile(profile, RunSpec(0, campaign.seeds[0], 0, noise, faults))
+                except ProfileError as error:
+                    text = str(error)
+                    if text.startswith("campaign."):
+                        raise
+                    raise ProfileError(f"campaign.fault_kinds {kind!r} with campaign.magnitude {magnitude:g} and "
+                                       f"sensor_noise_scale {noise:g}: {text}") from None
+
+
+def describe_faults(faults: Sequence[dict]) -> str:
+    """A run's faults in one CSV cell: kind(target robot, start+duration s, magnitude), joined by ';'."""
+    return ";".join(f"{f['kind']}(robot {f['target']}, {f['start_s']:g}+{f['duration_s']:g} s, {f['magnitude']:g})"
+                    for f in faults) or NO_FAULT
+
+
+# ------------------------------------------------------------------------------------------------
+# Figures of one run
+
+
+def payload_fall_back(payload_positions: np.ndarray, times: np.ndarray, profile: Profile, since_s: float) -> float:
+    """The payload's largest retreat along its climb (start to goal), metres, at or after `since_s`: the
+    highest progress reached so far less the progress then."""
+    positions = np.asarray(payload_positions, dtype=float)
+    if len(positions) == 0:
+        return 0.0
+    start, goal = np.asarray(profile.payload.start[:2]), np.asarray(profile.payload.goal[:2])
+    direction = (goal - start) / max(float(np.linalg.norm(goal - start)), 1e-9)
+    progress = (positions[:, :2] - start) @ direction
+    drop = np.maximum.accumulate(progress) - progress
+    after = np.asarray(times) >= since_s
+    return float(drop[after].max()) if after.any() else 0.0
+
+
+class SlipCounter:
+    """`each_frame` hook of `run_mission`: counts every robot's grip sensing turning to SLIPPING."""
+
+    def __init__(self) -> None:
+        self.slips = 0
+        self._last: dict[int, str] = {}
+
+    def __call__(self, plant, robots) -> None:
+        from craterhaul.modes import GripState
+
+        for robot in robots:
+            state = robot.grip.state
+            if state == GripState.SLIPPING and self._last.get(robot.robot) != GripState.SLIPPING:
+                self.slips += 1
+            self._last[robot.robot] = state
+
+
+def _row(spec: RunSpec, summary: dict, fall_back: float | None, slips: int | None, wall_s: float) -> dict:
+    latency = summary.get("detection_latency_s")
+    return {"run": spec.index, "seed": spec.seed, "surface_seed": spec.surface_seed,
+            "sensor_noise_scale": spec.sensor_noise_scale, "kind": spec.kind, "faults": [dict(f) for f in spec.faults],
+            "end": summary.get("end", ""), "success": bool(summary.get("success", False)),
+            "payload_fall_back_m": fall_back, "detection_latency_s": latency,
+            "max_released_at_once": summary.get("max_released_at_once"),
+            "failed_grips": summary.get("failed_grips"), "slips": slips, "hops": summary.get("hops"),
+            "goal_error_m": summary.get("goal_error_m"), "sim_time_s": summary.get("sim_time_s"),
+            "wall_time_s": wall_s, "error": ""}
+
+
+def run_in_process(profile: Profile, spec: RunSpec) -> dict:
+    """One run in this process (on a Dask worker: the worker's), as a campaign row."""
+    from craterhaul.app.mission import run_mission
+
+    began = time.perf_counter()
+    run = run_profile(profile, spec)
+    slips = SlipCounter()
+    result = run_mission(run, each_frame=slips)
+    since = min((f["start_s"] for f in spec.faults), default=0.0)
+    fall_back = payload_fall_back(result.payload_positions, result.times, run, since)
+    return _row(spec, result.summary, fall_back, slips.slips, time.perf_counter() - began)
+
+
+# ------------------------------------------------------------------------------------------------
+# A run as separate processes
+
+
+def _marked_processes(mark: str) -> list:
+    """Every live process whose environment carries RUN_MARK=mark (children reparented to init included)."""
+    import psutil
+
+    found = []
+    for process in psutil.process_iter():
+        try:
+            if process.environ().get(RUN_MARK) == mark:
+                found.append(process)
+        except (psutil.Error, OSError):
+            continue
+    return found
+
+
+def end_marked_processes(mark: str, deadline_s: float = 20.0) -> int:
+    """SIGKILL every process of one --sil run still alive, then wait (with a deadline) until none is;
+    the number that had to be killed."""
+    import psutil
+
+    left = _marked_processes(mark)
+    for process in left:
+        with_suppressed(process.kill)
+    _, alive = psutil.wait_procs(left, timeout=deadline_s)
+    if alive:
+        raise RuntimeError(f"--sil run {mark}: {len(alive)} process(es) survived SIGKILL for {deadline_s:.0f} s")
+    return len(left)
+
+
+def with_suppressed(action: Callable[[], object]) -> None:
+    import psutil
+
+    try:
+        action()
+    except (psutil.Error, ProcessLookupError):
+        pass
+
+
+def _wait_bounded(process: subprocess.Popen, limit_s: float) -> str:
+    """Wait for the sil process: '' when it ended by itself, else how it was ended (SIGTERM at the
+    limit, SIGKILL of its group 10 s later)."""
+    try:
+        process.wait(limit_s)
+        return ""
+    except subprocess.TimeoutExpired:
+        pass
+    with_suppressed(lambda: process.send_signal(signal.SIGTERM))
+    try:
+        process.wait(KILL_GRACE_S)
+        return f"stopped at the wall limit ({limit_s:g} s)"
+    except subprocess.TimeoutExpired:
+        with_suppressed(lambda: os.killpg(process.pid, signal.SIGKILL))
+        process.wait()
+        return f"killed {KILL_GRACE_S:g} s past the wall limit ({limit_s:g} s)"
+
+
+def run_sil(profile: Profile, spec: RunSpec) -> dict:
+    """One run as `craterhaul sil` processes on a port of its own, as a campaign row."""
+    from craterhaul.app.commands.sil import free_port
+
+    began = time.perf_counter()
+    run = run_profile(profile, spec)
+    mark = uuid.uuid4().hex
+    with tempfile.TemporaryDirectory(prefix="craterhaul-campaign-") as work:
+        path = Path(work) / "profile.toml"
+        path.write_text(dump_toml(profile_to_dict(run)))
+        out = Path(work) / "run"
+        command = [sys.executable, "-m", "craterhaul.app.cli", "sil", str(path), "--out", str(out), "--quiet",
+                   "--port", str(free_port())]
+        with open(Path(work) / "sil.log", "wb") as log:
+            process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                       start_new_session=True, env={**os.environ, RUN_MARK: mark})
+            try:
+                ended = _wait_bounded(process, run.campaign.wall_limit_s)
+            finally:
+                killed = end_marked_processes(mark)
+        summary_path = out / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        tail = (Path(work) / "sil.log").read_text(errors="replace").strip().splitlines()[-1:] or [""]
+    row = _row(spec, summary, _sil_fall_back(summary), None, time.perf_counter() - began)
+    row["exit_code"], row["left_behind_killed"] = process.returncode, killed
+    if ended or not summary:
+        row["error"] = ended or f"no summary (exit {process.returncode}): {tail[0][:200]}"
+        row["end"] = row["end"] or "no summary"
+    return row
+
+
+def _sil_fall_back(summary: dict) -> float | None:
+    at_loss, lowest = summary.get("payload_y_at_loss"), summary.get("payload_lowest_y_after_loss")
+    if isinstance(at_loss, int | float) and isinstance(lowest, int | float):
+        return max(0.0, float(at_loss) - float(lowest))
+    return None
+
+
+# ------------------------------------------------------------------------------------------------
+# The campaign on a cluster
+
+
+def error_row(spec: RunSpec, error: BaseException) -> dict:
+    row = _row(spec, {}, None, None, float("nan"))
+    row["end"], row["error"] = "error", f"{type(error).__name__}: {' '.join(str(error).split())[:300]}"
+    return row
+
+
+def run_campaign(client, profile: Profile, specs: Sequence[RunSpec], sil: bool = False,
+                 progress: Callable[[int, int, dict], None] | None = None) -> list[dict]:
+    """Every run on the client's cluster; rows in run order. A run that raises is a row with its error."""
+    from distributed import as_completed
+
+    runner = run_sil if sil else run_in_process
+    token = uuid.uuid4().hex[:8]
+    futures = {client.submit(runner, profile, spec, key=f"campaign-{token}-run-{spec.index}", pure=False): spec
+               for spec in specs}
+    rows: dict[int, dict] = {}
+    for future in as_completed(futures):
+        spec = futures[future]
+        try:
+            rows[spec.index] = future.result()
+        except Exception as error:  # noqa: BLE001 - a run's bug is that run's row, the campaign goes on
+            rows[spec.index] = error_row(spec, error)
+        future.release()
+        if progress is not None:
+            progress(len(rows), len(specs), rows[spec.index])
+    return [rows[spec.index] for spec in specs]
+
+
+def aggregate(rows: Sequence[dict]) -> dict:
+    """Campaign figures: success rate per fault kind, most released at once, worst fall-back and latency."""
+    kinds: dict[str, dict] = {}
+    for row in rows:
+        for kind in row["kind"].split("+"):
+            entry = kinds.setdefault(kind, {"runs": 0, "succeeded": 0})
+            entry["runs"] += 1
+            entry["succeeded"] += int(row["success"])
+    for entry in kinds.values():
+        entry["success_rate"] = entry["succeeded"] / entry["runs"]
+
+    def most(key: str):
+        values = [row[key] for row in rows if isinstance(row.get(key), int | float) and math.isfinite(row[key])]
+        return max(values) if values else None
+
+    return {"runs": len(rows), "succeeded": sum(int(r["success"]) for r in rows),
+            "errors": sum(1 for r in rows if r["error"]), "by_kind": dict(sorted(kinds.items())),
+            "max_released_at_once": most("max_released_at_once"),
+            "max_payload_fall_back_m": most("payload_fall_back_m"),
+            "max_detection_latency_s": most("detection_latency_s"), "slips": sum(r["slips"] or 0 for r in rows),
+            "failed_grips": sum(r["failed_grips"] or 0 for r in rows)}
+
+
+CSV_FIELDS = ("run", "seed", "faults", "end", "success", "payload_fall_back_m", "detection_latency_s",
+              "max_released_at_once", "failed_grips", "slips", "hops", "goal_error_m", "sim_time_s",
+              "sensor_noise_scale", "surface_seed", "wall_time_s", "error")
+
+
+def csv_text(rows: Sequence[dict]) -> str:
+    """campaign.csv: one row per run; empty cells where a figure does not apply (no fault model yet)."""
+    import csv
+    import io
+
+    def cell(key: str, value):
+        if key == "faults":
+            return describe_faults(value)
+        if value is None:
+            return ""
+        if isinstance(value, bool):
+            return int(value)
+        if isinstance(value, float):
+            return "" if not math.isfinite(value) else f"{value:.6g}" if key != "wall_time_s" else f"{value:.3f}"
+        return value
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(CSV_FIELDS)
+    for row in rows:
+        writer.writerow([cell(key, row.get(key)) for key in CSV_FIELDS])
+    return buffer.getvalue()
+
+
+def spec_dict(spec: RunSpec) -> dict:
+    return dataclasses.asdict(spec)
+
+
+__all__ = ["RunSpec", "aggregate", "campaign_seed", "check_campaign", "csv_text", "describe_faults", "draw_runs",
+           "end_marked_processes", "faults_as_list", "payload_fall_back", "run_campaign", "run_in_process",
+           "run_profile", "run_sil"]
