@@ -52,26 +52,36 @@ def result_name(result: int | None) -> str:
     return Result(result).name if result in set(Result) else str(result)
 
 
+FLOAT32_MAX = 3.4028234663852886e38  # COMMAND_LONG's params and PARAM_SET's value are float32 on the wire
+UINT16_MAX = 65535  # COMMAND_LONG's command
+
+
 def parse_command(name: str, arguments: Sequence[str]) -> tuple[int, tuple[float, ...]]:
-    """(command id, params) from a console command line; ValueError (one line) when it is not one."""
+    """(command id, params) from a console command line; ValueError (one line) when it is not one, or when
+    a value does not fit its MAVLink field (command uint16, params float32)."""
     key = name.lower()
     if key in COMMAND_NAMES:
         command_id, most = COMMAND_NAMES[key]
-    elif key.isdigit():
+    elif key.isascii() and key.isdigit():
         command_id, most = int(key), 7
+        if command_id > UINT16_MAX:
+            raise ValueError(f"command {name!r}: a MAV_CMD id is 0-{UINT16_MAX} (COMMAND_LONG.command is uint16)")
     else:
         raise ValueError(f"unknown command {name!r} (one of {', '.join(COMMAND_NAMES)}, or a MAV_CMD number)")
     if len(arguments) > most:
         raise ValueError(f"{name} takes at most {most} argument(s), got {len(arguments)}")
-    try:
-        params = tuple(float(a) for a in arguments)
-    except ValueError:
-        raise ValueError(f"{name}: arguments must be numbers, got {' '.join(arguments)}") from None
-    if not all(math.isfinite(p) for p in params):
-        raise ValueError(f"{name}: arguments must be finite")
+    params = []
+    for argument in arguments:
+        try:
+            params.append(float(argument))
+        except ValueError:
+            raise ValueError(f"{name}: argument {argument!r} is not a number") from None
+        if not (math.isfinite(params[-1]) and abs(params[-1]) <= FLOAT32_MAX):
+            raise ValueError(f"{name}: argument {argument!r} must be finite and within float32 "
+                             f"(|x| <= {FLOAT32_MAX:.4g})")
     if command_id == Command.HOP_TO and len(params) != 2:
         raise ValueError("hop_to takes X Y (slope frame, metres)")
-    return command_id, params
+    return command_id, tuple(params)
 
 
 @dataclass

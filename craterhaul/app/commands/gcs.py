@@ -28,10 +28,14 @@ import time
 from pathlib import Path
 
 from craterhaul.app.commands._bus_args import add_bus_arguments, bus_config
-from craterhaul.errors import UserError
+from craterhaul.errors import UserError, one_line_errors
 from craterhaul.output import table
 
 JOIN_TIMEOUT_S = 5.0
+MOST_WAIT_S = 3600.0  # --timeout and --seconds: an hour at most, so every wait ends
+MOST_INTERVAL_S = 60.0
+MOST_ROBOTS = 254  # system ids 1..robots (uint8), 255 is the ground station's
+PARAM_NAME_LENGTH = 16  # PARAM_*.param_id is char[16]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     upload = mission_sub.add_parser("upload", help="upload a list of x,y landing points")
     upload.add_argument("robot")
     upload.add_argument("file")
+    one_line_errors(parser, "gcs")
 
 
 def _bus_info(args: argparse.Namespace) -> dict:
@@ -83,17 +88,24 @@ def _bus_info(args: argparse.Namespace) -> dict:
                         "running?)") from None
     except (OSError, ValueError) as error:
         raise UserError(f"--from {args.from_dir}: cannot read bus.json ({error})") from None
-    args.port, args.mission_key = int(info["port"]), str(info["mission_key"])
-    return info
+    try:
+        args.port, args.mission_key = int(info["port"]), str(info["mission_key"])
+        robots, system_id = int(info.get("robots", 3)), int(info.get("ground_system_id", 255))
+        if not isinstance(info.get("key_file", ""), str) or not isinstance(info.get("endpoints", {}), dict):
+            raise TypeError("key_file or endpoints")
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise UserError(f"--from {args.from_dir}: bus.json is not one 'craterhaul sil' wrote ({error!r})") from None
+    if not 1 <= system_id <= 255:
+        raise UserError(f"--from {args.from_dir}: bus.json ground_system_id {system_id} must be 1-255")
+    return info | {"robots": robots, "ground_system_id": system_id}
 
 
 def robots_of(text: str, count: int) -> list[int]:
     if text == "all":
         return list(range(count))
-    try:
-        robot = int(text)
-    except ValueError:
-        raise UserError(f"robot {text!r}: an id 0-{count - 1} or 'all'") from None
+    if not (text.isascii() and text.strip().lstrip("+-").isdigit()):  # int() takes other scripts' digits too
+        raise UserError(f"robot {text!r}: an id 0-{count - 1} or 'all'")
+    robot = int(text)
     if not 0 <= robot < count:
         raise UserError(f"robot {robot}: the team has robots 0-{count - 1}")
     return [robot]
@@ -129,7 +141,42 @@ def read_points(path: str) -> list[tuple[float, float]]:
     bad = next((point for point in points if not all(map(math.isfinite, point))), None)
     if bad is not None:
         raise UserError(f"{path}: point {bad} is not finite")
+    from craterhaul.mavlink.interfaces import HopPoint, hop_to_wire
+
+    if len(points) > 65535:
+        raise UserError(f"{path}: {len(points)} points; a mission holds at most 65535 (MISSION_COUNT is uint16)")
+    for point in points:
+        try:
+            hop_to_wire(HopPoint(*point))
+        except ValueError as error:
+            raise UserError(f"{path}: {error}") from None
     return points
+
+
+def _check_seconds(flag: str, value: float | None, most: float) -> None:
+    if value is not None and not (math.isfinite(value) and 0 < value <= most):
+        raise UserError(f"{flag} {value:g}: must be a number of seconds > 0 and <= {most:g}")
+
+
+def _parameter(args: argparse.Namespace) -> tuple[str | None, float | None]:
+    """`params ROBOT [NAME [VALUE]]`: the name as sent (upper case, ASCII, 16 characters at most) and the
+    value, checked before the bus is joined."""
+    from ground.gcs import FLOAT32_MAX
+
+    if args.name is None:
+        return None, None
+    name = args.name.upper()
+    if not (name.isascii() and name.isprintable() and 0 < len(name) <= PARAM_NAME_LENGTH):
+        raise UserError(f"parameter {args.name!r}: a name of 1-{PARAM_NAME_LENGTH} ASCII characters")
+    if args.value is None:
+        return name, None
+    try:
+        value = float(args.value)
+    except ValueError:
+        raise UserError(f"{name} {args.value!r}: not a number") from None
+    if not (math.isfinite(value) and abs(value) <= FLOAT32_MAX):
+        raise UserError(f"{name} {args.value!r}: must be finite and within float32 (|x| <= {FLOAT32_MAX:.4g})")
+    return name, value
 
 
 def _keygen(args: argparse.Namespace) -> int:
@@ -154,12 +201,15 @@ def run(args: argparse.Namespace) -> int:
 
         print(json.dumps(pymavlink_mode_map(), indent=2))
         return 0
-    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
-        raise UserError(f"--timeout {args.timeout:g}: must be a number of seconds > 0")
+    _check_seconds("--timeout", args.timeout, MOST_WAIT_S)
+    if args.action == "watch":
+        _check_seconds("--seconds", args.seconds, MOST_WAIT_S)
+        _check_seconds("--interval", args.interval, MOST_INTERVAL_S)
     info = _bus_info(args)
     count = args.robots if args.robots is not None else int(info.get("robots", 3))
-    if count < 1:
-        raise UserError(f"--robots {count}: at least 1")
+    if not 1 <= count <= MOST_ROBOTS:
+        raise UserError(f"--robots {count}: must be 1-{MOST_ROBOTS}" + (" (from bus.json)" if args.robots is None
+                                                                         else ""))
     key = None
     key_file = args.key if args.key is not None else info.get("key_file", "")
     if key_file and not args.unsigned:
@@ -179,6 +229,8 @@ def run(args: argparse.Namespace) -> int:
     elif args.action in ("params", "mission"):
         targets = robots_of(args.robot, count)
         points = read_points(args.file) if args.action == "mission" else []
+        if args.action == "params":
+            args.name, args.value = _parameter(args)
     config = bus_config(args, "gcs")
     if info.get("endpoints") and args.connect is None:
         config.join_mesh(info["endpoints"].values())  # the SIL is an explicit mesh: link to each process
@@ -283,7 +335,7 @@ def _params(link, targets: list[int], args) -> int:
                   f"robot {robot}: no answer")
             failed |= not rows
             continue
-        name = args.name.upper()
+        name = args.name  # upper case, checked by _parameter
         link.send(robot, client.request_parameter(name))
         if not link.run_until(lambda c=client, n=name: n in c.params, timeout):
             heard = console.views[robot].heard_s is not None
@@ -292,10 +344,7 @@ def _params(link, targets: list[int], args) -> int:
             failed = True
             continue
         if args.value is not None:
-            try:
-                value = float(args.value)
-            except ValueError:
-                raise UserError(f"{name} {args.value!r}: not a number") from None
+            value = args.value  # a finite float32, checked by _parameter
             before = len(console.views[robot].statustexts)
             client.params.pop(name, None)
             link.send(robot, client.set_parameter(name, value, client.param_types[name]))
