@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from craterhaul.errors import UserError
+
 
 def check_number(name: str, value: object, low: float = 0.0, strict: bool = True, integer: bool = False,
                  error: type[Exception] = ValueError) -> None:
@@ -22,3 +24,14 @@ def check_number(name: str, value: object, low: float = 0.0, strict: bool = True
     if not (isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value)
             and (value > low if strict else value >= low)):
         raise error(f"{name} = {value!r}: must be a finite number {'>' if strict else '>='} {low:g}")
+
+
+SEED_MAX = 2**32 - 1  # every seed of a profile (mission.seed, surface.seed, ...) is a uint32
+
+
+def check_flag_integer(flag: str, value: int | None, low: int, high: int) -> None:
+    """A command-line integer within [low, high]; UserError naming the flag and the value otherwise
+    (None: the flag was not given)."""
+    if value is not None and not low <= value <= high:
+        shown = str(value) if len(str(value)) <= 24 else f"{str(value)[:8]}... ({len(str(value))} digits)"
+        raise UserError(f"{flag} {shown}: must be an integer {low}-{high}")

@@ -6,7 +6,7 @@ import argparse
 
 from craterhaul.app.commands._bus_args import add_bus_arguments, bus_config
 from craterhaul.bus import robot_role
-from craterhaul.errors import UserError
+from craterhaul.errors import UserError, one_line_errors
 from craterhaul.profile import load_profile
 
 
@@ -14,6 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("profile", help="mission profile (TOML)")
     parser.add_argument("--robot", type=int, required=True, help="robot id, 0 to robots.count - 1")
     add_bus_arguments(parser)
+    one_line_errors(parser, "fsw")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from craterhaul.errors import UserError
-from craterhaul.profile import SurfaceSection, load_profile
+from craterhaul.checks import SEED_MAX, check_flag_integer
+from craterhaul.errors import UserError, one_line_errors
+from craterhaul.output import check_output_path, claim_output_dir, write_json
+from craterhaul.profile import ProfileError, SurfaceSection, build_section, load_profile
 
 FIGURE_TIPS_UM = (10.0, 50.0, 100.0)  # the tip radii of the paper's Fig. 3
 
@@ -38,6 +39,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", type=int, help="points per side of the analysed patch (64-2048)")
     parser.add_argument("--landings", type=int, default=1000,
                         help="grip attempts per tip for the percentiles")
+    one_line_errors(parser, "grip")
+
+
+MOST_LANDINGS = 1_000_000
+MOST_TIPS = 16
 
 
 # The option that overrides each [surface] field.
@@ -59,9 +65,15 @@ def _settings(args: argparse.Namespace) -> tuple[SurfaceSection, int, dict[str, 
         surface, seed = SurfaceSection(), 1 + SurfaceSection().seed
     overrides = {name: getattr(args, flag[2:].replace("-", "_")) for name, flag in FLAGS.items()}
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    for name, value in overrides.items():  # the flag within the limits its profile key has
+        try:
+            build_section(SurfaceSection, {name: value}, "surface")
+        except ProfileError as error:
+            raise UserError(str(error).replace(f"surface.{name} = ", f"{FLAGS[name]} ", 1)) from None
     surface = dataclasses.replace(surface, **overrides)
     sources = {f.name: FLAGS[f.name] if f.name in overrides else f"surface.{f.name}"
                for f in dataclasses.fields(SurfaceSection)}
+    check_flag_integer("--seed", args.seed, 0, SEED_MAX)
     if args.seed is not None:
         seed = args.seed
     return surface, seed, sources
@@ -83,13 +95,17 @@ def _check(surface: SurfaceSection, sources: dict[str, str], seed: int, tips: li
         value = getattr(surface, field)
         if not (np.isfinite(value) and value > 0):
             raise UserError(f"{_named(sources, field, value)}: must be a finite number > 0")
-    if not landings > 0:
-        raise UserError(f"--landings {landings!r}: must be > 0")
+    check_flag_integer("--landings", landings, 1, MOST_LANDINGS)
     if surface.material not in MATERIALS:
         raise UserError(f"{_named(sources, 'material', surface.material)}: must be one of "
                         f"{', '.join(MATERIALS)}")
-    if not all(np.isfinite(t) and t > 0 for t in tips):
-        raise UserError(f"--tips-um {tips!r}: every tip radius must be a finite number > 0")
+    if len(tips) > MOST_TIPS:
+        raise UserError(f"--tips-um: {len(tips)} tip radii; at most {MOST_TIPS} at once")
+    for tip in tips:  # within the limits of surface.tip_radius_um
+        try:
+            build_section(SurfaceSection, {"tip_radius_um": tip}, "surface")
+        except ProfileError as error:
+            raise UserError(str(error).replace("surface.tip_radius_um = ", "--tips-um ", 1)) from None
     if not (np.isfinite(surface.friction) and surface.friction >= 0):
         raise UserError(f"{_named(sources, 'friction', surface.friction)}: must be a finite number >= 0")
     if not -90 < surface.load_angle_deg < 90:
@@ -97,8 +113,6 @@ def _check(surface: SurfaceSection, sources: dict[str, str], seed: int, tips: li
                         "must be > -90 and < 90")
     if not (np.isfinite(surface.drag_um) and surface.drag_um >= 0):
         raise UserError(f"{_named(sources, 'drag_um', surface.drag_um)}: must be a finite number >= 0")
-    if seed < 0:
-        raise UserError(f"--seed {seed!r}: must be >= 0")
     if grid is not None and not 64 <= grid <= 2048:
         raise UserError(f"--grid {grid!r}: must be between 64 and 2048")
     spacing = default_spacing_um(surface.correlation_length_um, tips)
@@ -162,12 +176,9 @@ def run(args: argparse.Namespace) -> int:
 
     surface, seed, sources = _settings(args)
     tips = list(args.tips_um) if args.tips_um else sorted({*FIGURE_TIPS_UM, surface.tip_radius_um})
+    check_output_path(args.out)
     spacing = _check(surface, sources, seed, tips, bool(args.tips_um), args.grid, args.landings)
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise UserError(f"--out {args.out}: cannot create ({error.strerror})") from None
+    out = claim_output_dir(args.out, "grip")  # an earlier run here is moved aside, never overwritten
 
     # 512 points a side keep the 100 um tip (40 grid steps of radius at 2.5 um) to about a second.
     grid = args.grid or default_grid_points(surface.correlation_length_um, spacing, surface.drag_um, 512)
@@ -199,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
               "load_angle_deg": surface.load_angle_deg, "drag_um": surface.drag_um, "form": surface.form,
               "hold_threshold_n": surface.hold_threshold_n, "seed": seed, "grid": grid,
               "spacing_um": spacing, "landings": args.landings, "tips": rows}
-    (out / "grip.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    write_json(out / "grip.json", result)
 
     print(f"surface: RMS {surface.rms_um:g} um, correlation {surface.correlation_length_um:g} um, "
           f"{surface.material}, {grid}x{grid} at {spacing:g} um, seed {seed}; "

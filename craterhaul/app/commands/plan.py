@@ -14,8 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from craterhaul.errors import UserError
-from craterhaul.output import write_json
+from craterhaul.checks import SEED_MAX, check_flag_integer
+from craterhaul.errors import UserError, one_line_errors
+from craterhaul.output import check_output_path, claim_output_dir, write_json
 from craterhaul.profile import load_profile
 
 ROBOT_COLOURS = ("tab:red", "tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown",
@@ -28,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algorithm", help="override planner.algorithm (an OMPL geometric planner)")
     parser.add_argument("--seed", type=int, help="override mission.seed")
     parser.add_argument("--no-picture", action="store_true", help="skip plan.png")
+    one_line_errors(parser, "plan")
 
 
 def plan_document(plan: Any, terrain: Any, profile: Any) -> dict[str, Any]:
@@ -119,22 +121,21 @@ def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "", payload_star
 
 
 def run(args: argparse.Namespace) -> int:
-    from ground.planner import plan_from_profile
+    from ground.planner import available_algorithms, plan_from_profile
 
+    check_output_path(args.out)
     profile = load_profile(args.profile)
     if args.algorithm is not None:  # an empty one is checked (and refused), not taken for the default
+        if args.algorithm not in available_algorithms():
+            raise UserError(f"--algorithm {args.algorithm!r}: not an OMPL geometric planner "
+                            f"(e.g. {', '.join(available_algorithms()[:12])}, ...)")
         profile = dataclasses.replace(profile, planner=dataclasses.replace(profile.planner,
                                                                            algorithm=args.algorithm))
+    check_flag_integer("--seed", args.seed, 0, SEED_MAX)
     if args.seed is not None:
-        if args.seed < 0:
-            raise UserError(f"--seed {args.seed}: must be >= 0")
         profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise UserError(f"--out {out}: cannot create directory ({error.strerror})") from None
-    terrain, plan = plan_from_profile(profile)
+    terrain, plan = plan_from_profile(profile)  # a plan that cannot be made is refused before --out is touched
+    out = claim_output_dir(args.out, "plan")
     document = plan_document(plan, terrain, profile)
     write_json(out / "plan.json", document)
     written = [out / "plan.json"]

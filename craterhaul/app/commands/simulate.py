@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from craterhaul.output import prepare_output_directory, table, write_json
+from craterhaul.checks import SEED_MAX, check_flag_integer
+from craterhaul.errors import one_line_errors
+from craterhaul.output import check_output_path, claim_output_dir, table, write_json
 from craterhaul.profile import load_profile, plant_terrain_note
 
 
@@ -14,19 +16,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="directory for summary.json and the figures")
     parser.add_argument("--seed", type=int, default=None, help="override the profile's mission.seed")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    one_line_errors(parser, "simulate")
 
 
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    check_output_path(args.out)
     profile = load_profile(args.profile)  # every check happens before anything is written
+    check_flag_integer("--seed", args.seed, 0, SEED_MAX)
     if args.seed is not None:
-        if args.seed < 0:
-            from craterhaul.errors import UserError
-
-            raise UserError(f"--seed {args.seed}: must be >= 0")
         profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
-    out = prepare_output_directory(args.out)
+    out = claim_output_dir(args.out, "simulate")  # an earlier run here is moved aside, never overwritten
     if (note := plant_terrain_note(profile)) is not None:
         print(note, file=sys.stderr, flush=True)
 
