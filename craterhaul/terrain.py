@@ -12,8 +12,9 @@ The queries, vectorised over arrays of points (x, y in the terrain's frame, metr
     surface_point(x, y)   (..., 3): the point (x, y, d) on the surface
     surface_normal(x, y)  (..., 3): unit outward normal, from the unsmoothed gradient (contact's normal)
     relief_gradient(x, y) (..., 2): (dd/dx, dd/dy), bilinear over the unsmoothed central differences
-    tangent_planes(x, y)  (normal (..., 3), offset (...)): the plane n . r = offset touching the surface
-                          at (x, y, d); a body's gap to the surface is n . r - offset (what the plant uses)
+    tangent_planes(x, y)  (..., 3): (d0, dd/dx, dd/dy) at (x, y): the plane touching the surface there
+    plane_coefficients(x, y)  (c, a, b) of that plane as z = c + a x' + b y', one point, fast (the plant's
+                          per-body input; `craterhaul.model.surface_gap` gives the gap along its normal)
     slope_deg(x, y)       TRUE slope against the horizontal (deg): the angle between the footprint-averaged
                           normal and the true vertical (0, sin theta, cos theta)
     downslope(x, y)       (..., 2): xy components of the unit gravity vector projected on the tangent plane
@@ -33,6 +34,7 @@ crater never needs the whole crater at 5 cm) and files (.npy, .npz, .tif/.tiff v
 
 from __future__ import annotations
 
+import array
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -77,6 +79,7 @@ class Terrain:
     source: str = "array"
     mean_slope_deg: float = 0.0
     _contact_gradient: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _plane_table: array.array | None = field(default=None, repr=False)
     _slope: np.ndarray | None = field(default=None, repr=False)
     _obstacle: np.ndarray | None = field(default=None, repr=False)
     _gradient: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
@@ -162,6 +165,36 @@ class Terrain:
         """
         g = self.relief_gradient(x, y)
         return np.concatenate([self._bilinear(self.filled_heights, x, y)[..., None], g], axis=-1)
+
+    def plane_coefficients(self, x: float, y: float) -> tuple[float, float, float]:
+        """(c, a, b) of the tangent plane z = c + a x' + b y' at one point: `tangent_planes` for a scalar, fast.
+
+        The same bilinear numbers as `tangent_planes` to rounding, about 4 us a point (numpy's calls cost
+        30 us for four); outside the grid, the plane at the nearest edge point. `plane_table` holds the
+        (d, dd/dx, dd/dy) per node that it and the plant's native lookup read.
+        """
+        table = self.plane_table
+        ny, nx = self.heights.shape
+        x_min, x_max, y_min, y_max = self.extent
+        x, y = min(max(x, x_min), x_max), min(max(y, y_min), y_max)  # outside: the edge point's plane
+        fi = min(max((x - x_min) / self.cell_size_m, 0.0), nx - 1.0)
+        fj = min(max((y - y_min) / self.cell_size_m, 0.0), ny - 1.0)
+        i, j = min(int(fi), nx - 2), min(int(fj), ny - 2)
+        u, v = fi - i, fj - j
+        k = 3 * (j * nx + i)
+        row = 3 * nx
+        w00, w10, w01, w11 = (1 - u) * (1 - v), u * (1 - v), (1 - u) * v, u * v
+        d, a, b = (w00 * table[k + m] + w10 * table[k + 3 + m] + w01 * table[k + row + m]
+                   + w11 * table[k + row + 3 + m] for m in range(3))
+        return d - a * x - b * y, a, b
+
+    @property
+    def plane_table(self) -> array.array:
+        """(d, dd/dx, dd/dy) of every node, node (i, j) at 3 (j nx + i): the contact's relief and gradient."""
+        if self._plane_table is None:
+            gx, gy = self.contact_gradient
+            self._plane_table = array.array("d", np.stack([self.filled_heights, gx, gy], -1).ravel())
+        return self._plane_table
 
     def slope_deg(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
         """True slope (deg) against the horizontal at the nearest node; NaN outside the grid."""
@@ -365,7 +398,7 @@ def to_slope_frame(terrain: Terrain, slope_deg: float, pivot_m: tuple[float, flo
         out[:, i] = np.where(gaps, np.nan, column)
     return dataclasses.replace(terrain, heights=out, origin_m=(terrain.origin_m[0], float(rows_m[0])),
                                mean_slope_deg=slope_deg, _slope=None, _obstacle=None, _gradient=None,
-                               _contact_gradient=None)
+                               _contact_gradient=None, _plane_table=None)
 
 
 def square_cells(heights: np.ndarray, cell_size_m: tuple[float, float]) -> tuple[np.ndarray, float]:

@@ -17,11 +17,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 
 from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame, command_problem
-from craterhaul.model import PhysicalConstants
+from craterhaul.model import PhysicalConstants, StateLayout
+from craterhaul.native import compile_function
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration
 from craterhaul.terrain import Terrain, terrain_from_profile
@@ -61,6 +64,29 @@ class _Spines:
     timer_s: float = 0.0
 
 
+@lru_cache(maxsize=16)
+def surface_lookup(robots: int, nx: int, ny: int) -> ca.Function:
+    """(state, grid, table) -> surface inputs ((N + 1) x 3: c, a, b of each body's tangent plane), native.
+
+    grid: the node x then y coordinates (nx + ny); table: `Terrain.plane_table` (d, dd/dx, dd/dy per node).
+    Bilinear (CasADi's linear interpolant), as `Terrain.plane_coefficients`; a body off the grid gets the plane
+    at the nearest edge point. Compiled per grid shape only: the terrain's numbers are arguments.
+    """
+    interpolant = ca.interpolant("relief", "linear", [nx, ny], 3)
+    layout = StateLayout(robots)
+    state, grid, table = ca.MX.sym("state", layout.size), ca.MX.sym("grid", nx + ny), ca.MX.sym("table", 3 * nx * ny)
+    s = layout.slices()
+    bodies = [state[s["r"].start + 3 * i:s["r"].start + 3 * i + 2] for i in range(robots)] + [state[s["R"]][0:2]]
+    planes = []
+    for xy in bodies:
+        x = ca.fmin(ca.fmax(xy[0], grid[0]), grid[nx - 1])
+        y = ca.fmin(ca.fmax(xy[1], grid[nx]), grid[nx + ny - 1])
+        relief = interpolant(ca.vertcat(x, y), grid, table)
+        planes.append(ca.vertcat(relief[0] - relief[1] * x - relief[2] * y, relief[1], relief[2]))
+    return compile_function(ca.Function(f"surface_lookup_n{robots}_{nx}x{ny}", [state, grid, table],
+                                        [ca.vertcat(*planes)], ["state", "grid", "table"], ["surface"]))
+
+
 class Plant:
     """One system: N robots, one payload, their sensors and actuators (see module docstring)."""
 
@@ -93,6 +119,8 @@ class Plant:
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
+        if not self.flat:
+            self._bind_surface_lookup()
         # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, the sigmas.
         layout = self.dynamics.sensor_layout
         self.dynamics.sensor_parameters[0] = layout.parameters(
@@ -125,14 +153,25 @@ class Plant:
     # The surface under each body
 
     def _update_surface(self) -> None:
-        """Each body's tangent plane z = c + a x + b y, taken where it is now (robots, then the payload)."""
-        d = self.dynamics
-        x = np.append(d.view("r")[0, :, 0], d.view("R")[0, 0])
-        y = np.append(d.view("r")[0, :, 1], d.view("R")[0, 1])
-        planes = self.terrain.tangent_planes(x, y)
-        surface = d.surface[0]
-        surface[:, 1:] = planes[:, 1:]
-        surface[:, 0] = planes[:, 0] - planes[:, 1] * x - planes[:, 2] * y
+        """Each body's tangent plane z = c + a x + b y where it is now (robots, then the payload): one native call
+        that reads the state and writes the surface inputs (`surface_lookup`)."""
+        self._lookup_trigger()
+
+    def _bind_surface_lookup(self) -> None:
+        """Bind the native lookup once to the state (read), the terrain's tables and the surface inputs (written)."""
+        d, terrain = self.dynamics, self.terrain
+        ny, nx = terrain.shape
+        xs, ys = terrain.node_coordinates()
+        self._lookup_grid = np.concatenate([xs, ys])
+        self._lookup_table = np.frombuffer(terrain.plane_table, dtype=float)
+        self._lookup = surface_lookup(self.robots, nx, ny)
+        buffer, self._lookup_trigger = self._lookup.buffer()
+        surface = d.inputs[0, d.input_layout.slices()["surface"]]
+        assert surface.flags.c_contiguous and np.shares_memory(surface, d.inputs)
+        for index, array in enumerate((d.state[0], self._lookup_grid, self._lookup_table)):
+            buffer.set_arg(index, memoryview(array))
+        buffer.set_res(0, memoryview(surface))
+        self._lookup_buffer = buffer  # the buffer must outlive its trigger
 
     def _settle_on_surface(self) -> None:
         """Start every body at its static penetration along the local normal (k_c delta^1.5 = m g_n)."""
