@@ -174,19 +174,42 @@ def build_algorithm(profile: Profile, bits: int) -> NSGA2:
                  eliminate_duplicates=True)
 
 
+class ClusterConfigurationFitness(ConfigurationFitness):
+    """The fitness climbs of a population on a Dask cluster's workers instead of a local process pool.
+
+    The batches of one evaluation go out together through the client's concurrent.futures executor; the
+    workers build or load the native climbs themselves (a climb pickles as the path of its shared object,
+    so a machine of the cluster needs the same native cache directory, or builds its own)."""
+
+    def __init__(self, profile: Profile, client, notice: Callable[[str], None] | None = None):
+        super().__init__(profile, workers=1, notice=notice)
+        from craterhaul.app.cluster import cluster_threads
+
+        self.client = client
+        # At least 2, so that every evaluation of more than one batch goes to the cluster.
+        self.workers = max(2, cluster_threads(client))
+
+    def _worker_pool(self):
+        if self._pool is None:
+            self._pool = self.client.get_executor(pure=False)
+        return self._pool
+
+
 def optimize_configuration(profile: Profile, report: Callable[[GenerationRecord], None] | None = None,
                            evaluate: Callable[[np.ndarray], ClimbScores] | None = None,
                            climb_length_m: float | None = None,
-                           notice: Callable[[str], None] | None = None) -> OptimizationResult:
+                           notice: Callable[[str], None] | None = None, client=None) -> OptimizationResult:
     """Run NSGA-II on the profile's climb. `evaluate` replaces the simulated climbs (tests, stand-ins);
-    `notice` hears about long waits (the first run's native compiles)."""
+    `notice` hears about long waits (the first run's native compiles); `client` (a `distributed.Client`)
+    runs the climbs on its cluster instead of optimizer.workers local processes."""
     bits = check_node_angle(profile)
     opt = profile.optimizer
     seed = profile.mission.seed + opt.seed_offset
     began = time.perf_counter()
     fitness_model = None
     if evaluate is None:
-        fitness_model = ConfigurationFitness(profile, notice=notice)
+        fitness_model = (ClusterConfigurationFitness(profile, client, notice=notice) if client is not None
+                         else ConfigurationFitness(profile, notice=notice))
         evaluate = fitness_model.evaluate
         climb_length_m = fitness_model.settings.climb_length_m
     if climb_length_m is None:
@@ -240,6 +263,6 @@ def score_fields() -> list[str]:
     return list(ClimbScores.__dataclass_fields__)
 
 
-__all__ = ["ConfigurationProblem", "OptimizationResult", "GenerationRecord", "RobotCountSampling",
-           "build_algorithm", "check_node_angle", "configuration_profile", "normalised_objectives",
-           "optimize_configuration", "score_fields", "weighted_fitness"]
+__all__ = ["ClusterConfigurationFitness", "ConfigurationProblem", "OptimizationResult", "GenerationRecord",
+           "RobotCountSampling", "build_algorithm", "check_node_angle", "configuration_profile",
+           "normalised_objectives", "optimize_configuration", "score_fields", "weighted_fitness"]

@@ -7,6 +7,7 @@ with the fittest team, ready for `craterhaul simulate`) and DIR/fitness.png (Fig
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import sys
 from pathlib import Path
@@ -25,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--population", type=int, default=None, help="override optimizer.population")
     parser.add_argument("--seed", type=int, default=None, help="override mission.seed (NSGA-II's seed base)")
     parser.add_argument("--workers", type=int, default=None, help="override optimizer.workers")
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help="run the fitness climbs on this Dask scheduler's workers (default: optimizer.workers "
+                             "local processes)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -134,11 +138,24 @@ def run(args: argparse.Namespace) -> int:
     from craterhaul.app.optimizer import check_node_angle
 
     check_node_angle(profile)
-    out = prepare_output_directory(args.out)
-    from craterhaul.app.optimizer import optimize_configuration
+    if args.scheduler is not None:
+        from craterhaul.app.cluster import check_scheduler_address
 
-    report, notice = _progress(args, profile.optimizer.generations)
-    result = optimize_configuration(profile, report=report, notice=notice)
+        check_scheduler_address(args.scheduler)
+        if args.workers is not None:
+            raise UserError(f"--workers {args.workers}: not with --scheduler (its cluster has the workers it was "
+                            "given)")
+    with contextlib.ExitStack() as stack:
+        client = None
+        if args.scheduler is not None:  # connected before --out is made: a refused scheduler writes nothing
+            from craterhaul.app.cluster import dask_client
+
+            client = stack.enter_context(dask_client(args.scheduler))
+        out = prepare_output_directory(args.out)
+        from craterhaul.app.optimizer import optimize_configuration
+
+        report, notice = _progress(args, profile.optimizer.generations)
+        result = optimize_configuration(profile, report=report, notice=notice, client=client)
     entries = _front_entries(result, profile.optimizer.node_angle_deg)
     _write_files(out, profile, result, entries)
     rows = [(e["genotype"], e["robots"], " ".join(f"{a:g}" for a in e["attach_angles_deg"]),
