@@ -31,11 +31,14 @@ from craterhaul.topics import (
     ALIVE,
     COMMAND,
     CONTROL,
+    LOCKSTEP_EVENT,
     LOCKSTEP_LOG,
     MAVLINK_DOWN,
     MAVLINK_UP,
+    PACE,
     ROOT,
     SENSOR,
+    STATS,
     TOPICS,
     TRUTH,
     Topic,
@@ -85,6 +88,16 @@ class Topics:
 
     def truth(self) -> str:
         return self.key(TRUTH)
+
+    def lockstep_event(self) -> str:
+        return self.key(LOCKSTEP_EVENT)
+
+    def pace(self) -> str:
+        return self.key(PACE)
+
+    def stats(self, who: int | str) -> str:
+        """A process's lockstep counters: `stats(i)` robot i's, `stats("plant")` the plant's."""
+        return self.key(STATS, who)
 
     def mavlink_up(self, robot: int | str) -> str:
         return self.key(MAVLINK_UP, robot)
@@ -322,6 +335,31 @@ def control_actions(control: Subscription, wait_s: float = 0.0) -> list[str]:
 def stop_received(control: Subscription, wait_s: float = 0.0) -> bool:
     """Whether a stop came on the control topic (see `control_actions`)."""
     return "stop" in control_actions(control, wait_s)
+
+
+# How many frames the plant may run past the newest frame the ground has judged: enough batches of the
+# lockstep log in flight that the plant seldom waits, few enough that it never runs far past the end.
+PACE_WINDOW_FRAMES = 100
+
+
+def pace_payload(frame: int, last: bool = False) -> bytes:
+    """The ground's pace: the plant may step up to `frame`; `last`: and stop there (the run's last frame)."""
+    return json.dumps({"frame": int(frame), "last": bool(last)}).encode()
+
+
+def pace_updates(pace: Subscription, wait_s: float = 0.0) -> list[tuple[int, bool]]:
+    """Drain a subscription to `Topics.pace`: the (frame, last) limits that came, in order (a malformed one is
+    none). Waits up to `wait_s` for the first."""
+    sample = pace.recv(timeout_s=wait_s) if wait_s > 0 else pace.try_recv()
+    limits = []
+    while sample is not None:
+        try:
+            value = json.loads(payload_of(sample))
+            limits.append((int(value["frame"]), bool(value["last"])))
+        except (ValueError, TypeError, KeyError):
+            pass
+        sample = pace.try_recv()
+    return limits
 
 
 class _Watchdog(threading.Thread):

@@ -62,6 +62,14 @@ TRUTH = Topic("truth", "truth", PlantTruth, "plant", "a live monitor",
 LOCKSTEP_LOG = Topic("lockstep_log", "log/lockstep", LOCKSTEP_BATCH, "plant", "ground",
                      "every sensor, command and truth message as the plant sent and received it, in batches "
                      "of up to 10 frames")
+LOCKSTEP_EVENT = Topic("lockstep_event", "lockstep/event", "lockstep event (JSON)", "plant", "ground",
+                       "the lockstep's own events by frame: the team it steps, a robot gone, back or lost, a state "
+                       "that diverged, the last frame", in_lockstep_log=True)
+PACE = Topic("pace", "pace", "frame limit (JSON)", "ground", "plant",
+             "the last frame the plant may step to (the ground's judged frame and a window; at the end the run's "
+             "last frame)")
+STATS = Topic("stats", f"stats/{ROBOT}", "lockstep counters (JSON)", "plant, robot", "ground",
+              "each process's lockstep counters at its end (`stats/plant` for the plant's)")
 MAVLINK_UP = Topic("mavlink_up", f"mavlink/up/{ROBOT}", MAVLINK_FRAMES, "ground", "robot",
                    "commands and mission upload (also from `craterhaul gcs` and the bridge)")
 MAVLINK_DOWN = Topic("mavlink_down", f"mavlink/down/{ROBOT}", MAVLINK_FRAMES, "robot", "ground, `craterhaul gcs`",
@@ -70,7 +78,8 @@ CONTROL = Topic("control", "control", Control, "ground", "plant, robot", "missio
 ALIVE = Topic("alive", f"alive/{ROLE}", LIVELINESS, "every process", "every process",
               "roles `plant`, `robot/<i>`, `ground`, ...")
 
-TOPICS: tuple[Topic, ...] = (SENSOR, COMMAND, TRUTH, LOCKSTEP_LOG, MAVLINK_UP, MAVLINK_DOWN, CONTROL, ALIVE)
+TOPICS: tuple[Topic, ...] = (SENSOR, COMMAND, TRUTH, LOCKSTEP_LOG, LOCKSTEP_EVENT, PACE, STATS, MAVLINK_UP,
+                             MAVLINK_DOWN, CONTROL, ALIVE)
 
 
 class TopicIndex:

@@ -3,12 +3,16 @@
 Per lockstep frame: receive `RobotInput` (sensors and peers' status) from the plant, step the flight
 software, answer with `RobotOutput`, and send MAVLink telemetry down to the ground. A frame it has
 already answered (a resend) gets the same answer again and is never stepped twice; with a command
-delay the plant keeps several frames in flight, so the last few answers are kept. Liveliness tells
-it when the ground or a peer is gone: then the executive holds.
+delay the plant keeps several frames in flight, so the last few answers are kept. Repeated frames and
+gaps in the frame numbers are counted (`robot-stats`, and `stats/<robot>` for the ground's summary).
+A peer is gone when the plant's frame no longer carries its status (the plant stands in for the radio, so
+every robot sees the same team on the same frame); a lost ground station is seen by liveliness. Either
+way the executive holds.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import threading
@@ -63,8 +67,18 @@ class RobotNode:
         self.seen_peers: set[int] = set()
         self.bad_inputs = FirstFew(f"robot {robot}")  # frames that are no RobotInput, or not ours
         self.heard_at = time.monotonic()
+        self.repeated_frames = 0  # frames that came again (a resend)
+        self.frame_gaps = 0  # frames skipped: a frame numbered above the last one plus one
 
     def run(self) -> int:
+        code = self._fly()
+        stats = {"frames": self.last_frame + 1, "repeated_frames": self.repeated_frames,
+                 "frame_gaps": self.frame_gaps, "bad_inputs": self.bad_inputs.count}
+        print(f"robot-stats {json.dumps(stats)}", file=sys.stderr, flush=True)
+        self.bus.put(self.bus.topics.stats(self.robot), json.dumps(stats).encode())
+        return code
+
+    def _fly(self) -> int:
         """Fly until the ground's stop or a stop signal (0); 1 if the plant is gone or an answer is not finite."""
         self.bus.announce()  # subscribers first: the plant takes our token as "ready"
         self.heard_at = time.monotonic()
@@ -109,9 +123,12 @@ class RobotNode:
                                    f"{last_frame}; dropped")
             return True
         if frame.frame <= last_frame:
+            self.repeated_frames += 1
             if frame.frame in self.answers:
                 self.bus.put(self.reply_key, self.answers[frame.frame])  # a resend: answer again, never step twice
             return True
+        if frame.frame > last_frame + 1:
+            self.frame_gaps += frame.frame - last_frame - 1
         return self._step(frame, message)
 
     def _step(self, frame: SensorFrame, message: RobotInput) -> bool:
@@ -119,7 +136,9 @@ class RobotNode:
         peers = {status.robot: status for status in message.peers if status.robot in self.peer_ids}
         self.seen_peers.update(peers)
         alive_now = self.presence.alive_now
-        alive = [role in alive_now for role in self.roles]
+        # A peer once in the frames is alive while the plant's frame carries it; one never seen yet (the first
+        # frames carry no status) while its token is up.
+        alive = [i in peers if i in self.seen_peers else role in alive_now for i, role in enumerate(self.roles)]
         alive[self.robot] = True
         # A peer that was part of the team and is gone, or a lost ground station: hold.
         links_ok = "ground" in alive_now and all(alive[i] for i in self.seen_peers)

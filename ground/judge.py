@@ -25,7 +25,8 @@ class MissionJudge:
     Fed the same facts in one process and in the SIL ground station: the sim time, the payload's
     in-plane speed, how many robots the plant says are released, and the robots' statuses. The
     mission is complete when every robot is DONE and the payload has then come to rest (or
-    `SETTLE_LIMIT_S` passed); it fails when a robot is SAFE, a robot is lost, or time runs out.
+    `SETTLE_LIMIT_S` passed); it fails when a robot is SAFE, a robot is lost, or time runs out. A robot
+    lost once every robot is DONE does not undo a complete mission (the SIL notes the late loss).
     """
 
     def __init__(self, profile: Profile, frame_period: float):
@@ -53,10 +54,35 @@ class MissionJudge:
         elif Mode.SAFE in modes:
             self.over, self.reason = True, "a robot is SAFE"
         elif robots_lost:
-            self.over, self.reason = True, f"{robots_lost} robot(s) lost"
+            self.over, self.reason = True, "robot lost"
         elif time_s >= self.profile.mission.time_limit_s:
             self.over, self.reason = True, "time limit"
         return self.over
+
+
+# Every way a run ends: summary.json's `end`, the exit code of `craterhaul sil` (and `simulate`), and what
+# it means. README.md and docs/endings.md list the same (tests/test_endings.py checks they agree).
+ENDINGS: dict[str, tuple[str, str]] = {
+    "complete": ("0", "every robot DONE, the payload at rest within the goal tolerance, never two released"),
+    "goal missed": ("1", "every robot DONE, but the payload outside the goal tolerance or two robots released at once"),
+    "time limit": ("1", "mission.time_limit_s of sim time passed"),
+    "a robot is SAFE": ("1", "a robot gave up (repeated failed grips, an abort)"),
+    "robot lost before start": ("1", "a robot left the bus before the start: the mission never starts"),
+    "robot lost": ("1", "a robot was gone longer than sil.robot_lost_after_s; the survivors held for sil.loss_watch_s"),
+    "plant lost": ("1", "the plant left the bus"),
+    "plant silent": ("1", "the plant is on the bus but no frame came for 15 s (broken links)"),
+    "ground lost": ("1", "the ground station died: `sil` writes the summary"),
+    "diverged": ("1", "the plant's state turned non-finite: the run ends at once"),
+    "plan upload failed": ("1", "[mavlink] upload_plan: the plan was not accepted"),
+    "not on the bus": ("1", "a process never joined the bus within 60 s"),
+    "interrupted": ("130 / 143", "SIGINT (Ctrl-C) / SIGTERM to `sil`: every process stops, run.mcap is finished"),
+    "interrupted before the start": ("130 / 143", "as interrupted, before the team was up"),
+}
+
+
+def ending(reason: str, success: bool) -> str:
+    """The `end` of a run the judge ended: its reason, but a complete run that failed missed its goal."""
+    return "goal missed" if reason == "complete" and not success else reason
 
 
 def goal_error_m(profile: Profile, payload_final) -> float:

@@ -1,11 +1,15 @@
 """The ground station process: starts the mission, watches every robot, records everything.
 
 It waits until the plant and every robot are on the bus, records every sample into `run.mcap`,
-sends `start`, and judges the mission from the plant's truth and the robots' status with the same
-`MissionJudge` as the in-process run. A robot whose liveliness token disappears is reported at once
-(with the wall-clock delay) and the mission ends in failure after the team has had time to hold.
-At the end it sends `stop`, writes `summary.json` (the same fields as `simulate`) and exits 0 on
-success, 1 on failure.
+sends `start`, and judges the mission frame by frame from the plant's lockstep log: each truth with the
+robots' statuses the plant applied in the step to it, with the same `MissionJudge` as the in-process run.
+It paces the plant (`pace`: at most `PACE_WINDOW_FRAMES` past the newest frame judged), so its judging is
+never far behind. A robot gone from the bus is reported at once; the plant holds the lockstep for it, and
+says in its log when it is back or lost (`lockstep/event`); a lost robot ends the mission in failure after
+the survivors have held for `sil.loss_watch_s`. At the end it names the run's last frame (the frame
+judged last plus the window), waits for the plant to step exactly to it, sends `stop`, writes
+`summary.json` (the same fields as `simulate`, and the ending: docs/endings.md) and exits 0 on success,
+1 on failure.
 
 MAVLink (issue 5): it decodes every robot's telemetry through a `TeamConsole` (with the mission's
 key when [mavlink] key_file names one). With [mavlink] upload_plan it plans the traverse before the
@@ -16,6 +20,7 @@ passes on) it forwards telemetry to a standard ground station and its commands i
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -27,19 +32,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from craterhaul.bus import (
+    PACE_WINDOW_FRAMES,
     Bus,
     BusConfig,
     Presence,
     Topics,
     freeze_startup_objects,
     install_stop_handlers,
+    pace_payload,
     payload_of,
     robot_role,
 )
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKeyError, signing_key_for
 from craterhaul.mavlink.interfaces import Command, Result
 from craterhaul.messages import (
-    NO_EVENTS_SUFFIX,
     Control,
     MessageError,
     PlantTruth,
@@ -52,18 +58,18 @@ from craterhaul.messages import (
 )
 from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
-from craterhaul.topics import COMMAND, LOCKSTEP_LOG, TRUTH, Topic
+from craterhaul.topics import COMMAND, LOCKSTEP_EVENT, LOCKSTEP_LOG, STATS, TRUTH, Topic
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name
 from ground.ground_client import UploadState
-from ground.judge import MissionJudge, succeeded, summarise
+from ground.judge import ENDINGS, MissionJudge, ending, succeeded, summarise
 from ground.recorder import Recorder, SceneGeometry
 
 if TYPE_CHECKING:
     import zenoh
 
 STARTUP_TIMEOUT_S = 60.0
-# After a robot is lost, how long (sim seconds) the rest of the team is watched holding before the end.
-LOSS_WATCH_S = 5.0
+# After the stop, how long to wait for every process's lockstep counters (they come within milliseconds).
+STATS_WAIT_S = 2.0
 # Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
 # Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
 PLANT_SILENCE_S = 15.0
@@ -75,11 +81,17 @@ class TeamView:
     """What the ground knows, updated by the main loop from the queued samples."""
 
     robots: int
-    statuses: dict[int, object] = field(default_factory=dict)
+    statuses: dict[int, object] = field(default_factory=dict)  # each robot's newest status
     truth: PlantTruth | None = None
-    truths: list[PlantTruth] = field(default_factory=list)
+    # Truths to judge, each with the statuses the plant applied in the step to it and the robots lost by then.
+    truths: list[tuple[PlantTruth, dict[int, RobotStatus], frozenset[int]]] = field(default_factory=list)
     events: list[tuple[float, int, str, str]] = field(default_factory=list)
     new_truth: threading.Event = field(default_factory=threading.Event)
+    lost_at: dict[int, int] = field(default_factory=dict)  # robot -> frame the plant dropped it at
+    lockstep_events: list[dict] = field(default_factory=list)
+    diverged_at: int | None = None
+    plant_end: str = ""  # the plant's `end` event: its log is complete
+    stats: dict[str, dict] = field(default_factory=dict)  # each process's lockstep counters, by `stats/<who>`
 
 
 def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
@@ -116,12 +128,19 @@ class Intake:
     """The samples the ground takes off the bus: queued on Zenoh's threads (`on_sample`), then recorded and
     read into the team's view by the main loop (`drain`). Which topic a key is comes from the table."""
 
-    def __init__(self, topics: Topics, team: int, recorder: Recorder, view: TeamView, console: BusConsole) -> None:
+    def __init__(self, topics: Topics, team: int, recorder: Recorder, view: TeamView, console: BusConsole,
+                 delay: int) -> None:
         self.inbox: deque[tuple[str, bytes, int]] = deque()
         self.recorder, self.view, self.console = recorder, view, console
         self.index = topics.index
         self.log_key = topics.lockstep_log()
         self.answer_robots = topics.answer_robots(team)
+        self.stats_prefix = topics.stats("")
+        self.delay = delay
+        # Each robot's answers read and not yet applied at the newest truth, in frame order (a repeat is skipped).
+        self.pending: dict[int, deque[tuple[int, RobotStatus]]] = {i: deque() for i in range(team)}
+        self.applied: dict[int, RobotStatus] = {}
+        self.applied_frames: dict[int, int] = {}
         self.bad_logs = FirstFew("ground", shown=1)  # lockstep log batches that are not our plant's
         self.bad_messages = FirstFew("ground")  # answers and truths it would judge by that are no such message
 
@@ -157,6 +176,38 @@ class Intake:
         self.recorder.record(key, payload, log_time_ns)
         if topic is COMMAND:
             self._take_answer(key, payload)
+        elif topic is LOCKSTEP_EVENT:
+            self._take_event(payload)
+        elif topic is STATS:
+            try:
+                self.view.stats[key[len(self.stats_prefix):]] = json.loads(payload)
+            except ValueError:
+                self._bad_message(key, "not JSON")
+
+    def _take_event(self, payload: bytes) -> None:
+        """The plant's lockstep events: a robot gone, back or lost, a diverged state, the end of its log."""
+        try:
+            event = json.loads(payload)
+            kind, frame = event["event"], int(event["frame"])
+        except (ValueError, KeyError, TypeError):
+            self._bad_message(self.index.prefix + "lockstep/event", "not a lockstep event")
+            return
+        view = self.view
+        view.lockstep_events.append(event)
+        if kind == "lost":
+            view.lost_at[int(event["robot"])] = frame
+            print(f"ground: LOST robot {event['robot']} at frame {frame}: gone from the bus longer than "
+                  "sil.robot_lost_after_s; the survivors hold", file=sys.stderr, flush=True)
+        elif kind == "back":
+            print(f"ground: robot {event['robot']} back at frame {frame}: the team resumes", file=sys.stderr,
+                  flush=True)
+        elif kind == "gone":
+            print(f"ground: the lockstep holds at frame {frame} for robot {event['robot']}", file=sys.stderr,
+                  flush=True)
+        elif kind == "diverged":
+            view.diverged_at = frame
+        elif kind == "end":
+            view.plant_end = str(event.get("ending", "end"))
 
     def _take_truth(self, key: str, payload: bytes, log_time_ns: int) -> None:
         try:
@@ -166,8 +217,15 @@ class Intake:
             self._bad_message(key, error)
             return
         self.recorder.record(key, payload, log_time_ns, sim_time_s=truth.time_s)
-        self.view.truth = truth
-        self.view.truths.append(truth)
+        # The statuses the plant stepped to this frame with: the answers to frame k - 1 - L (all in its log
+        # before this truth), so every run judges the same frame with the same statuses.
+        due, applied = truth.frame - 1 - self.delay, self.applied
+        for robot, waiting in self.pending.items():
+            while waiting and waiting[0][0] <= due:
+                self.applied_frames[robot], applied[robot] = waiting.popleft()
+        view = self.view
+        view.truth = truth
+        view.truths.append((truth, dict(applied), frozenset(view.lost_at)))
 
     def _take_answer(self, key: str, payload: bytes) -> bool:
         """Judge by one answer; False if it was not a valid answer of the robot whose key it came on."""
@@ -179,7 +237,12 @@ class Intake:
         if (problem := answer_problem(output, self.answer_robots.get(key))) is not None:  # the plant dropped it too
             self._bad_message(key, problem)
             return False
-        self.view.statuses[output.status.robot] = output.status
+        robot, frame = output.status.robot, output.command.frame
+        waiting = self.pending[robot]
+        if frame <= (waiting[-1][0] if waiting else self.applied_frames.get(robot, -1)):
+            return True  # a repeat (a resent frame answered again): read already, events and all
+        waiting.append((frame, output.status))
+        self.view.statuses[robot] = output.status
         for severity, text in output.events:
             self.view.events.append((output.status.time_s, output.status.robot, severity, text))
         return True
@@ -190,75 +253,80 @@ class Intake:
         except ValueError as error:  # not our plant's: say so once, keep the run
             self.bad_logs.report(f"{error}; batch dropped")
             return
-        # Of a batch's answers only the events and each robot's last status matter here (the judge looks
-        # at the statuses once the batch is in): decode those answers with events, and of the ones
-        # without, each robot's newest valid one (since its last valid answer read).
-        unread: dict[str, list[bytes]] = {}
-        topic_of, record = self.index.topic_of, self.recorder.record
+        topic_of = self.index.topic_of
         for key, record_payload, log_time_ns in records:
-            topic = topic_of(key)
-            if topic is not COMMAND:
-                self._take(key, topic, record_payload, log_time_ns)
-                continue
-            record(key, record_payload, log_time_ns)
-            if record_payload.endswith(NO_EVENTS_SUFFIX):
-                unread.setdefault(key, []).append(record_payload)
-            elif self._take_answer(key, record_payload):
-                unread.pop(key, None)
-        for key, payloads in unread.items():
-            for record_payload in reversed(payloads):
-                if self._take_answer(key, record_payload):
-                    break
+            self._take(key, topic_of(key), record_payload, log_time_ns)
 
 
 class LossWatch:
-    """Robots whose liveliness token went before the end: when, and the lines that said so."""
+    """Robots whose liveliness token went before the end (a hang or a crash: the plant decides which by how
+    long it stays gone): when, and the lines that said so."""
 
-    def __init__(self, recorder: Recorder, stop: threading.Event, began: float) -> None:
-        self.recorder, self.stop, self.began = recorder, stop, began
-        self.lost: dict[int, float] = {}
-        self.lost_unix: dict[int, float] = {}
+    def __init__(self, recorder: Recorder, stop: threading.Event, began: float, lost_after_s: float) -> None:
+        self.recorder, self.stop, self.began, self.lost_after_s = recorder, stop, began, lost_after_s
+        self.gone: dict[int, float] = {}  # robot -> when it went (monotonic), while it is gone
+        self.gone_unix: dict[int, float] = {}  # robot -> when it last went (wall clock)
+        self.departures = self.returns = 0
         self.reports: list[str] = []
         self.stop_sent = threading.Event()
 
     def on_presence(self, role: str, alive: bool) -> None:
         # After our stop the robots leave as told, and after a Ctrl-C or SIGTERM they leave with us: no loss.
-        if not alive and role.startswith("robot/") and not self.stop_sent.is_set() and not self.stop.is_set():
-            robot = int(role.split("/")[1])
-            self.lost[robot] = time.monotonic()
-            self.lost_unix[robot] = time.time()
-            message = f"ground: LOST robot {robot} (liveliness gone) at wall {time.monotonic() - self.began:.2f} s"
-            self.reports.append(message)
-            print(message, file=sys.stderr, flush=True)
-            self.recorder.record_json("ground/event", "event", {"type": "object"},
-                                      {"severity": "CRITICAL", "text": f"robot {robot} lost", "wall_s": time.time()})
+        if not role.startswith("robot/") or self.stop_sent.is_set() or self.stop.is_set():
+            return
+        robot = int(role.split("/")[1])
+        if not alive:
+            self.gone[robot] = time.monotonic()
+            self.gone_unix[robot] = time.time()
+            self.departures += 1
+            wall_s = time.monotonic() - self.began
+            self._report(f"ground: robot {robot} gone from the bus (liveliness) at wall {wall_s:.2f} s; the lockstep "
+                         f"holds for it up to {self.lost_after_s:g} s", "WARNING", f"robot {robot} gone")
+        elif robot in self.gone:
+            away = time.monotonic() - self.gone.pop(robot)
+            self.returns += 1
+            self._report(f"ground: robot {robot} back on the bus after {away:.1f} s", "INFO", f"robot {robot} back")
+
+    def _report(self, message: str, severity: str, text: str) -> None:
+        self.reports.append(message)
+        print(message, file=sys.stderr, flush=True)
+        self.recorder.record_json("ground/event", "event", {"type": "object"},
+                                  {"severity": severity, "text": text, "wall_s": time.time()})
 
 
 class Judging:
-    """The mission judged truth by truth with the same `MissionJudge` as in process, and what a loss does:
-    the survivors are watched holding for `LOSS_WATCH_S` of sim time, then the mission ends."""
+    """The mission judged frame by frame with the same `MissionJudge` as in process, and what a loss does:
+    the survivors are watched holding for `sil.loss_watch_s` of sim time after the frame the plant dropped
+    the robot, then the mission ends."""
 
     def __init__(self, profile: Profile) -> None:
         self.team = profile.robots.count
+        self.loss_watch_s = profile.sil.loss_watch_s
         self.judge = MissionJudge(profile, 1.0 / profile.simulation.fsw_rate_hz)
         self.final: PlantTruth | None = None
+        self.judged_frame = -1
         self.loss_time_s: float | None = None
         self.payload_at_loss: float | None = None
         self.lowest_after_loss: float | None = None
+        self.lost_after_complete: set[int] = set()
 
-    def observe(self, truths: list[PlantTruth], statuses: dict[int, RobotStatus], lost: dict[int, float]) -> None:
-        for truth in truths:
+    def observe(self, truths: list[tuple[PlantTruth, dict[int, RobotStatus], frozenset[int]]]) -> None:
+        for truth, statuses, lost in truths:
+            self.judged_frame = truth.frame
+            if lost and self.judge.finished:  # every robot was DONE: a late loss is noted, it fails nothing
+                self.lost_after_complete |= lost
+            lost_in_mission = lost - self.lost_after_complete
             modes = [statuses[i].mode for i in sorted(statuses) if i not in lost]
             speed = float(np.hypot(*truth.payload_velocity[:2]))
             released = sum(1 for i, held in enumerate(truth.hold) if not held and i not in lost)
-            if lost and self.loss_time_s is None:
+            if lost_in_mission and self.loss_time_s is None:
                 self.loss_time_s, self.payload_at_loss = truth.time_s, truth.payload_position[1]
             if self.loss_time_s is not None:
                 y = truth.payload_position[1]
                 self.lowest_after_loss = y if self.lowest_after_loss is None else min(self.lowest_after_loss, y)
-            watched = self.loss_time_s is not None and truth.time_s - self.loss_time_s >= LOSS_WATCH_S
+            watched = self.loss_time_s is not None and truth.time_s - self.loss_time_s >= self.loss_watch_s
             if self.judge.observe(truth.time_s, speed, released, modes if len(modes) == self.team else [],
-                                  len(lost) if watched else 0):
+                                  len(lost_in_mission) if watched else 0):
                 self.final = truth
                 return
 
@@ -286,10 +354,13 @@ class GroundNode:
         self.console = BusConsole(bus, TeamConsole(self.team, signing_key, system_id=profile.mavlink.ground_system_id,
                                                    component_id=GROUND_COMPONENT), subscribe=False)
         self.view = TeamView(self.team)
-        self.intake = Intake(bus.topics, self.team, self.recorder, self.view, self.console)
+        self.intake = Intake(bus.topics, self.team, self.recorder, self.view, self.console,
+                             profile.simulation.command_delay_frames)
         # The lockstep's own traffic comes in the plant's log.
         self.subscriptions = [bus.subscribe_callback(key, self.intake.on_sample) for key in bus.topics.recorded()]
-        self.losses = LossWatch(self.recorder, stop, began)
+        self.losses = LossWatch(self.recorder, stop, began, profile.sil.robot_lost_after_s)
+        self.paced = -1  # the last frame the plant was let step to
+        self.end_message = ""
         self.judging = Judging(profile)
         self.bridge = None
         self.presence: Presence | None = None
@@ -323,16 +394,33 @@ class GroundNode:
         return True
 
     def _wait_for_team(self) -> int | None:
-        """None once the plant and every robot are on the bus; else the exit code, the log finished."""
+        """None once the plant and every robot are on the bus; else the exit code, the log finished. A robot
+        that was up and left again ends the wait at once (`robot lost before start`)."""
         roles = ["plant", *[robot_role(i) for i in range(self.team)]]
-        if self.presence.wait_for(roles, STARTUP_TIMEOUT_S):
-            return None
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while not self.presence.wait_for(roles, 0.2):
+            if self.bus.stop_requested:  # SIGINT or SIGTERM before the team was up: a finished, empty log
+                return self._end_before_start("interrupted before the start", "stopped before the team was up")
+            if self.losses.gone:
+                return self._lost_before_start()
+            if time.monotonic() > deadline:
+                missing = sorted(set(roles) - self.presence.roles())
+                return self._end_before_start("not on the bus", f"not on the bus after {STARTUP_TIMEOUT_S:g} s: "
+                                              f"{', '.join(missing)}")
+        return None
+
+    def _lost_before_start(self) -> int:
+        robots = ", ".join(map(str, sorted(self.losses.gone)))
+        return self._end_before_start("robot lost before start", f"robot {robots} left the bus before the start; "
+                                      "the mission does not start")
+
+    def _end_before_start(self, end: str, message: str) -> int:
+        """A mission that never started: the team told to stop, a finished empty log, a summary saying why."""
+        print(f"ground: {message}", file=sys.stderr, flush=True)
+        self.bus.put(self.bus.topics.control(), encode(Control(action="stop", reason=end, success=False)))
         self.recorder.close()
-        if self.bus.stop_requested:  # SIGINT or SIGTERM before the team was up: a finished, empty log
-            write_json(self.out / "summary.json", {"success": False, "end": "interrupted before the start"})
-            return 1
-        missing = sorted(set(roles) - self.presence.roles())
-        print(f"ground: not on the bus after {STARTUP_TIMEOUT_S:g} s: {', '.join(missing)}", file=sys.stderr)
+        write_json(self.out / "summary.json", {"success": False, "end": end, "end_message": message,
+                                               "robots_lost": sorted(self.losses.gone), "mavlink": self.mavlink_report})
         return 1
 
     def _start(self) -> int | None:
@@ -344,18 +432,17 @@ class GroundNode:
             report = upload_plan(self.profile, self.console, self.out)
             self.mavlink_report["plan_upload"] = report
             if not report["ok"]:
-                print(f"ground: {report.get('error')}", file=sys.stderr, flush=True)
-                bus.put(topics.control(), encode(Control(action="stop", reason="plan upload failed", success=False)))
-                self.recorder.close()
-                write_json(self.out / "summary.json", {"success": False, "end": "plan upload failed",
-                                                       "mavlink": self.mavlink_report})
-                return 1
+                return self._end_before_start("plan upload failed", str(report.get("error")))
             print(f"ground: plan of {report['hops']} hops uploaded and running", file=sys.stderr, flush=True)
+        if self.losses.gone:
+            return self._lost_before_start()
+        self._pace(PACE_WINDOW_FRAMES)
         bus.put(topics.control(), encode(Control(action="start")))
         return None
 
     def _watch(self) -> None:
-        """Judge the truths as they come until the mission is over, the plant is gone, or a stop."""
+        """Judge the truths frame by frame until the mission is over, the plant is gone or diverged, or a stop;
+        pace the plant on the frames judged."""
         view, judging = self.view, self.judging
         last_print = 0.0
         freeze_startup_objects()
@@ -364,39 +451,77 @@ class GroundNode:
             woken = view.new_truth.wait(timeout=0.2)
             view.new_truth.clear()
             self.intake.drain()  # whatever came, woken or not: silence is judged by the truths taken, not by wake-ups
-            if not view.truths:
-                if self._plant_gone(last_truth_at):
-                    break
-                if not woken:
-                    continue
-            else:
+            if view.truths:
                 last_truth_at = time.monotonic()
-            self.console.pump()  # the robots' telemetry and anything the console owes them
-            truths, view.truths = view.truths, []
-            judging.observe(truths, view.statuses, self.losses.lost)
-            if judging.judge.over:
+                self.console.pump()  # the robots' telemetry and anything the console owes them
+                truths, view.truths = view.truths, []
+                judging.observe(truths)
+                if judging.judge.over:
+                    break
+                self._pace(judging.judged_frame + PACE_WINDOW_FRAMES)
+            if view.diverged_at is not None:
+                self._end("diverged", f"the plant's state turned non-finite at frame {view.diverged_at}")
                 break
-            if self.progress and time.monotonic() - last_print > 1.0 and view.truth is not None:
+            if not view.truths and self._plant_gone(last_truth_at):
+                break
+            if self.progress and woken and time.monotonic() - last_print > 1.0 and view.truth is not None:
                 last_print = time.monotonic()
                 self._print_progress()
 
-    def _plant_gone(self, last_truth_at: float) -> bool:
-        """Whether the plant left, or is alive and sent nothing for `PLANT_SILENCE_S` (the reason is judged)."""
+    def _pace(self, frame: int, last: bool = False) -> None:
+        """Let the plant step up to `frame` (`last`: and end there)."""
+        if frame > self.paced or last:
+            self.paced = frame
+            self.bus.put(self.bus.topics.pace(), pace_payload(frame, last))
+
+    def _end(self, end: str, message: str) -> None:
         judge = self.judging.judge
+        judge.over, judge.reason, self.end_message = True, end, message
+        self.judging.final = self.judging.final or self.view.truth
+
+    def _plant_gone(self, last_truth_at: float) -> bool:
+        """Whether the plant left, or is alive and sent nothing for `PLANT_SILENCE_S` (the run then ends)."""
         if not self.presence.alive("plant"):
-            judge.reason = "plant lost"
+            self._end("plant lost", "the plant left the bus")
             return True
         if time.monotonic() - last_truth_at <= PLANT_SILENCE_S:
             return False
-        judge.reason = f"no frames from the plant for {PLANT_SILENCE_S:g} s"
         subscriptions = self.subscriptions
         failed = [s for s in subscriptions if s.errors]
-        print(f"ground: {judge.reason} (it is alive: the bus links are broken; "
+        self._end("plant silent", f"no frames from the plant for {PLANT_SILENCE_S:g} s")
+        print(f"ground: {self.end_message} (it is alive: the bus links are broken; "
               f"{sum(s.received for s in subscriptions)} samples came in all, "
               f"{sum(s.errors for s in failed)} failed in their callback"
               + (f", the last with {failed[-1].last_error!r}" if failed else "") + ")",
               file=sys.stderr, flush=True)
         return True
+
+    def _run_to_the_last_frame(self, last_frame: int) -> None:
+        """Name the run's last frame and record until the plant's log ends there (or the plant is gone, or a
+        stop): two runs of one seed then record the same frames, the trailing ones too."""
+        self._pace(last_frame, last=True)
+        deadline = time.monotonic() + self.profile.sil.robot_lost_after_s + PLANT_SILENCE_S
+        view = self.view
+        while not view.plant_end and not self.stop.is_set() and time.monotonic() < deadline:
+            view.new_truth.wait(timeout=0.1)
+            view.new_truth.clear()
+            self.intake.drain()
+            view.truths.clear()
+            if not self.presence.alive("plant"):
+                break
+        if not view.plant_end:
+            print(f"ground: the plant's log did not reach the last frame {last_frame}", file=sys.stderr, flush=True)
+
+    def _wait_for_stats(self) -> None:
+        """After the stop: each process's lockstep counters (the plant's and each robot's still on the bus)."""
+        deadline = time.monotonic() + STATS_WAIT_S
+        roles = {"plant": "plant", **{str(i): robot_role(i) for i in range(self.team)}}
+        while time.monotonic() < deadline:
+            self.intake.drain()
+            alive = self.presence.roles()
+            if all(who in self.view.stats or role not in alive for who, role in roles.items()):
+                return
+            time.sleep(0.02)  # polling a condition with a deadline: the counters come within milliseconds
 
     def _print_progress(self) -> None:
         statuses = self.view.statuses
@@ -406,18 +531,20 @@ class GroundNode:
               f"modes {' '.join(statuses[i].mode for i in sorted(statuses))}", file=sys.stderr, flush=True)
 
     def _finish(self) -> int:
-        """Send the team its stop, finish run.mcap, write summary.json and print it; the exit code."""
-        judge, final = self.judging.judge, self.judging.final
+        """Run the plant to the last frame, send the team its stop, finish run.mcap, write summary.json and
+        print it; the exit code."""
+        judge, judging = self.judging.judge, self.judging
         if not judge.over:
-            final = self.view.truth
-            judge.reason = judge.reason or "interrupted (SIGINT or SIGTERM)"
+            self._end("interrupted", "stopped by SIGINT or SIGTERM")
+        elif judge.reason in ("complete", "time limit", "a robot is SAFE", "robot lost"):
+            self._run_to_the_last_frame(judging.final.frame + PACE_WINDOW_FRAMES)
+        final = judging.final
         self.losses.stop_sent.set()
-        finished = judge.finished and not self.losses.lost
-        success = final is not None and succeeded(self.profile, final.payload_position, judge.max_released, finished)
+        success = final is not None and succeeded(self.profile, final.payload_position, judge.max_released,
+                                                  judge.finished)
         self.bus.put(self.bus.topics.control(), encode(Control(action="stop", reason=judge.reason, success=success)))
-        time.sleep(0.2)  # let the last samples arrive before the file is finished
-        self.intake.drain()
-        summary = self._summary(final if final is not None else resting_truth(self.profile), finished)
+        self._wait_for_stats()
+        summary = self._summary(final if final is not None else resting_truth(self.profile), judge.finished)
         self.console.pump()
         summary["mavlink"] = self._mavlink_summary()
         self.recorder.record_json("ground/summary", "summary", {"type": "object"}, summary)
@@ -428,22 +555,30 @@ class GroundNode:
 
     def _summary(self, final: PlantTruth, finished: bool) -> dict:
         """summary.json: `simulate`'s fields, and what only a run over the bus has (losses, bad messages)."""
-        judge, judging, losses = self.judging.judge, self.judging, self.losses
-        statuses, events = self.view.statuses, self.view.events
+        judge, judging, losses, view = self.judging.judge, self.judging, self.losses, self.view
+        statuses, events = view.statuses, view.events
         hops = sum(s.hops_done for s in statuses.values())
         summary = summarise(self.profile, final.payload_position, hops, judge.max_released, final.time_s,
                             time.monotonic() - self.began, finished)
-        summary["end"] = judge.reason
-        summary["robots_lost"] = sorted(losses.lost)
+        summary["end"] = ending(judge.reason, summary["success"])
+        summary["end_message"] = self.end_message or ENDINGS[summary["end"]][1]
+        summary["final_frame"] = final.frame
+        summary["robots_lost"] = sorted(set(view.lost_at) - judging.lost_after_complete)
+        summary["robots_lost_after_complete"] = sorted(judging.lost_after_complete)
         summary["final_modes"] = {str(i): statuses[i].mode for i in sorted(statuses)}
         summary["loss_reports"] = losses.reports
-        summary["loss_detected_unix_s"] = {str(robot): t for robot, t in losses.lost_unix.items()}
+        summary["loss_detected_unix_s"] = {str(robot): losses.gone_unix[robot] for robot in sorted(view.lost_at)
+                                           if robot in losses.gone_unix}
         summary["failed_grips"] = int(sum(getattr(s, "failed_grips", 0) for s in statuses.values()))
         summary["seed"] = self.profile.mission.seed
         summary["events_by_severity"] = {level: sum(1 for e in events if e[2] == level)
                                          for level in sorted({e[2] for e in events})}
         summary["payload_y_at_loss"] = judging.payload_at_loss
         summary["payload_lowest_y_after_loss"] = judging.lowest_after_loss
+        summary["lockstep"] = {"plant": view.stats.get("plant"),
+                               "robots": {who: stats for who, stats in sorted(view.stats.items()) if who != "plant"},
+                               "departures": losses.departures, "returns": losses.returns,
+                               "events": [e for e in view.lockstep_events if e["event"] != "team"]}
         summary["lockstep_log_batches_dropped"] = self.intake.bad_logs.count
         summary["bad_messages_not_judged"] = self.intake.bad_messages.count
         return summary

@@ -1,12 +1,15 @@
 """The plant process: the pure `Plant` wrapped in a Zenoh node that steps the world in lockstep.
 
-Per frame k the plant sends every live robot its `RobotInput` (sensors of frame k and the peers'
-status from the answers it last applied) and the `PlantTruth`, then waits until every live robot has
+Per frame k the plant sends every robot of the team its `RobotInput` (sensors of frame k and the peers'
+status from the answers it last applied) and the `PlantTruth`, then waits until every robot has
 answered the frame that is due, and steps with those answers: frame k itself, or with a command delay
 of L frames frame k-L, so that L + 1 frames are in flight (`sim_hil.lockstep`).
 An answer for an older frame is a repeat and is counted and dropped; a robot that stays silent gets
-its frame again (counted as lost), and one whose liveliness token is gone leaves the team: its
-thrusters stop and its spines stay as they are. `--realtime` paces frames to the wall clock.
+its frame again (counted as resent). A robot whose liveliness token goes (a hang or a crash) holds the
+lockstep: the world does not step until it is back (its frames in flight are sent again) or until
+`sil.robot_lost_after_s` has passed; then it is lost, its thrusters stop and its spines stay as they are.
+The plant steps at most to the frame the ground's pace allows, and at the end exactly to the last frame
+the ground names (docs/endings.md). `--realtime` paces frames to the wall clock.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from craterhaul.bus import (
     control_actions,
     freeze_startup_objects,
     install_stop_handlers,
+    pace_updates,
     payload_of,
     robot_role,
     stop_received,
@@ -59,13 +63,19 @@ LOG_EVERY_FRAMES = 10
 LOG_EVERY_S = 0.05
 
 
+# After the lockstep ends, how long the plant waits for the ground's stop before it exits anyway.
+END_WAIT_S = 10.0
+
+
 @dataclass
 class LockstepCounters:
     frames: int = 0
-    repeated_replies: int = 0
-    lost_frames: int = 0
+    repeated_replies: int = 0  # answers to a frame already applied, or a second answer to one in flight
+    lost_frames: int = 0       # frames sent again (to a robot back on the bus, or after a silence)
     robots_lost: int = 0       # robots out of the team at the end
-    departures: int = 0        # times a robot left the team (one that came back counts too)
+    departures: int = 0        # times a robot left the bus (one that came back counts too)
+    returns: int = 0           # times a robot came back before it was lost
+    held_s: float = 0.0        # wall time the lockstep held for robots gone from the bus
 
 
 @dataclass
@@ -130,19 +140,46 @@ class PlantNode:
         self.bad_answers = FirstFew("plant")  # answers that were no RobotOutput, or not their key's robot's
         self.log: LockstepLog | None = None
         self.loop_began = self.last_step_at = 0.0
+        self.pace = bus.subscribe(topics.pace())
+        self.event_key = topics.lockstep_event()
+        self.frame_limit = -1  # the last frame the ground lets us step to
+        self.last_frame: int | None = None  # the run's last frame, once the ground names it
+        self.gone: dict[int, float] = {}  # robots of the team gone from the bus -> when they went
+        self.held_since: float | None = None
+        self.lost_after_s = profile.sil.robot_lost_after_s
+        self.ending = ""  # why the lockstep ended: "last frame", "stop", "ground lost", "diverged"
 
     def run(self) -> int:
+        """0 once the run ended on the ground's last frame or stop; 1 if the ground is gone or the state diverged."""
         self.bus.announce()
         if not self._wait_for_start():
             return 1
         self._join_team()
         self.frames = self.plant.sense_initial()
         self.log = LockstepLog(self.bus)
+        self._event("team", members=self.members)
         self._lockstep()
-        self._put_truth()
+        if self.ending == "last frame":
+            self._answer_frames_in_flight()
+        if self.ending != "diverged":
+            self._put_truth()
+        self._event("end", ending=self.ending)
         self.log.flush()
         self._report()
-        return 0
+        self._wait_for_the_ground()
+        return 1 if self.ending in ("ground lost", "diverged") else 0
+
+    def _event(self, kind: str, **fields: object) -> None:
+        """A lockstep event in the log, stamped with the frame it happened at (that frame's truth is next or
+        was just sent)."""
+        self.log.add(self.event_key, json.dumps({"event": kind, "frame": self.plant.frame, **fields}).encode())
+
+    def _wait_for_the_ground(self) -> None:
+        """Stay on the bus until the ground's stop (it may still be reading the log), or it is gone."""
+        began = time.monotonic()
+        while not self.stop.is_set() and time.monotonic() - began < END_WAIT_S:
+            if stop_received(self.control, wait_s=0.1) or "ground" not in self.presence.alive_now:
+                return
 
     def _wait_for_start(self) -> bool:
         """Wait for the ground's start (it sends it once every robot and the recorder are up); False if
@@ -172,40 +209,64 @@ class PlantNode:
         wall_start = time.monotonic()
         self.loop_began = self.last_step_at = time.perf_counter()
         freeze_startup_objects()
-        time_limit_s = self.profile.mission.time_limit_s
-        while not stop.is_set() and not bus.stop_requested:
-            if plant.time_s >= time_limit_s + plant.frame_period:
-                self._hold_at_the_time_limit()
-                continue
-            if plant.frame not in self.in_flight:
-                self._update_members()
-                self._publish()
-            due = due_frame(plant.frame, self.delay)
-            answers: dict[int, RobotOutput] = {}
-            if due >= 0:
-                answers = self._collect(due)
-                if answers is None:
-                    break
-            self._step(answers)
-            if self.realtime:
-                ahead = wall_start + plant.time_s - time.monotonic()
-                if ahead > 0:
-                    time.sleep(ahead)
+        while not self.ending:
+            if stop.is_set() or bus.stop_requested:
+                self.ending = "stop"
+            elif self.last_frame is not None and plant.frame >= self.last_frame:
+                self.ending = "last frame"
+            elif plant.frame > self.frame_limit:
+                self._wait_for_pace()
+            else:
+                self._one_frame()
+                if self.realtime:
+                    ahead = wall_start + plant.time_s - time.monotonic()
+                    if ahead > 0:
+                        time.sleep(ahead)
 
-    def _hold_at_the_time_limit(self) -> None:
-        # The ground ends the mission at its time limit; a ground behind on a loaded machine must not let
-        # the world run on past it: hold here until its stop comes.
-        self.log.flush()
-        if stop_received(self.control, wait_s=0.1):
+    def _one_frame(self) -> None:
+        plant = self.plant
+        if plant.frame not in self.in_flight:
+            self._publish()
+        due = due_frame(plant.frame, self.delay)
+        answers: dict[int, RobotOutput] = {}
+        if due >= 0:
+            answers = self._collect(due)
+            if answers is None:
+                return
+        self._step(answers)
+        if not np.isfinite(plant.dynamics.state[0]).all():
+            print(f"plant: DIVERGED at frame {plant.frame} (t = {plant.time_s:.2f} s): the state is not finite; "
+                  "ending the run", file=sys.stderr, flush=True)
+            self._event("diverged")
+            self.ending = "diverged"
+
+    def _wait_for_pace(self) -> None:
+        """Wait until the ground lets us step further or names the last frame (its judging is behind)."""
+        self.log.flush()  # the ground judges from the log: it needs every frame so far to pace us on
+        for frame, last in pace_updates(self.pace, wait_s=0.05):
+            self.frame_limit = max(self.frame_limit, frame)
+            if last:
+                self.last_frame = frame
+        if self.plant.frame > self.frame_limit and self.last_frame is None:
+            self._check_the_ground()
+
+    def _check_the_ground(self) -> None:
+        """While waiting: a stop with no last frame (an interrupted run) ends at once, and so does a lost ground."""
+        if self.last_frame is not None:
+            return
+        if stop_received(self.control):
             self.stop.set()
+        elif "ground" not in self.presence.alive_now:
+            print(f"plant: the ground station is gone at frame {self.plant.frame}; stopping", file=sys.stderr,
+                  flush=True)
+            self.ending = "ground lost"
 
-    def _update_members(self) -> None:
-        # Who is alive now: a robot whose token comes back (a link that re-formed) is stepped again.
-        alive_now = self.presence.alive_now
-        members = [i for i in range(self.team) if self.roles[i] in alive_now]
-        self.counters.departures += len(set(self.members) - set(members))
-        self.members = members
-        self.counters.robots_lost = self.team - len(members)
+    def _answer_frames_in_flight(self) -> None:
+        """At the last frame: wait for every answer to the frames still in flight, so that the log holds them
+        all (with a command delay they were sent before the last frame and are never applied)."""
+        for frame in sorted(self.in_flight):
+            if self._collect(frame) is None:
+                return
 
     def _publish(self) -> None:
         """Send each member its frame (sensors and its peers' last status), then the truth."""
@@ -228,25 +289,65 @@ class PlantNode:
             self.bus.put(self.truth_key, truth)
 
     def _collect(self, due: int) -> dict[int, RobotOutput] | None:
-        """Every answer to frame `due` from the robots it went to that are still alive; None on a stop."""
-        stop, replies, presence, roles = self.stop, self.replies, self.presence, self.roles
-        answers = self.in_flight[due].answers
-        # The robots this frame went to and that are still alive (a robot lost mid-frame drops out).
-        expected = set(self.in_flight[due].payloads)
+        """Every answer to frame `due` from the team it went to (a robot lost meanwhile drops out); None on a
+        stop or a lost ground."""
+        replies, entry = self.replies, self.in_flight[due]
+        answers = entry.answers
         waiting_since = time.monotonic()
-        while not stop.is_set() and expected - set(answers):
+        while set(entry.payloads) - set(answers):
             sample = replies.recv(timeout_s=0.05)
             if sample is not None:
                 self._take_answer(sample)
                 continue
-            expected = {i for i in expected if presence.alive(roles[i])}
-            if time.monotonic() - waiting_since > RESEND_AFTER_S:
-                self._resend(expected - set(answers))
+            self._watch_the_team()
+            self._check_the_ground()
+            if self.stop.is_set() or self.ending == "ground lost":
+                return None
+            if not self.gone and time.monotonic() - waiting_since > RESEND_AFTER_S:
+                self._resend(set(entry.payloads) - set(answers))
                 waiting_since = time.monotonic()
-        if stop.is_set():
-            return None
+        self._end_hold()
         self.round_trips.append(time.perf_counter() - self.in_flight.pop(due).sent_at)
         return answers
+
+    def _watch_the_team(self) -> None:
+        """A robot gone from the bus holds the lockstep; back, it gets its frames in flight again; gone longer
+        than `sil.robot_lost_after_s`, it is lost."""
+        alive_now, now, frame = self.presence.alive_now, time.monotonic(), self.plant.frame
+        for i in list(self.members):
+            present = self.roles[i] in alive_now
+            if not present and i not in self.gone:
+                self.gone[i] = now
+                self.held_since = self.held_since or now
+                self.counters.departures += 1
+                self._event("gone", robot=i)
+                print(f"plant: robot {i} gone from the bus at frame {frame}; the lockstep holds for it (up to "
+                      f"{self.lost_after_s:g} s)", file=sys.stderr, flush=True)
+            elif present and i in self.gone:
+                away = now - self.gone.pop(i)
+                self.counters.returns += 1
+                self._event("back", robot=i)
+                print(f"plant: robot {i} back after {away:.1f} s; its frames in flight again, resuming at frame "
+                      f"{frame}", file=sys.stderr, flush=True)
+                self._resend({i})
+            elif not present and now - self.gone[i] > self.lost_after_s:
+                self._lose(i, now - self.gone.pop(i))
+
+    def _lose(self, robot: int, away_s: float) -> None:
+        """The robot leaves the team: no frame waits for it, its thrusters stop, its spines stay as they are."""
+        self.members.remove(robot)
+        self.statuses.pop(robot, None)
+        for sent in self.in_flight.values():
+            sent.payloads.pop(robot, None)
+        self.counters.robots_lost += 1
+        self._event("lost", robot=robot, members=self.members)
+        print(f"plant: robot {robot} LOST at frame {self.plant.frame}: gone {away_s:.1f} s, more than "
+              f"sil.robot_lost_after_s = {self.lost_after_s:g} s", file=sys.stderr, flush=True)
+
+    def _end_hold(self) -> None:
+        if self.held_since is not None and not self.gone:
+            self.counters.held_s += time.monotonic() - self.held_since
+            self.held_since = None
 
     def _resend(self, robots: set[int]) -> None:
         """Every frame in flight these robots have not answered, again (counted as lost)."""
@@ -291,18 +392,22 @@ class PlantNode:
 
     def _report(self) -> None:
         counters, round_trips = self.counters, self.round_trips
-        elapsed = self.last_step_at - self.loop_began  # the stepping only, not a hold at the time limit
+        elapsed = self.last_step_at - self.loop_began  # the stepping only, not the wait for the ground's stop
         stats = {"frames": counters.frames, "wall_s": elapsed, "sim_s": self.plant.time_s,
                  "frames_per_s": counters.frames / elapsed if elapsed > 0 else 0.0,
                  "round_trip_median_us": 1e6 * float(np.median(round_trips)) if round_trips else None,
                  "round_trip_p99_us": 1e6 * float(np.percentile(round_trips, 99)) if round_trips else None,
                  "lost_frames": counters.lost_frames, "repeated_replies": counters.repeated_replies,
                  "bad_answers": self.bad_answers.count,
-                 "robots_lost": counters.robots_lost, "departures": counters.departures}
+                 "robots_lost": counters.robots_lost, "departures": counters.departures,
+                 "returns": counters.returns, "held_s": round(counters.held_s, 3), "ending": self.ending,
+                 "last_frame": self.plant.frame}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
-              f"repeated replies dropped, {self.bad_answers.count} bad answers dropped, "
-              f"{counters.robots_lost} robots lost", file=sys.stderr)
+              f"repeated replies dropped, {self.bad_answers.count} bad answers dropped, {counters.departures} "
+              f"departures, {counters.returns} returns, {counters.robots_lost} robots lost; ended on "
+              f"{self.ending} at frame {self.plant.frame}", file=sys.stderr, flush=True)
+        self.bus.put(self.bus.topics.stats("plant"), json.dumps(stats).encode())  # for the ground's summary
 
 
 def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) -> int:
