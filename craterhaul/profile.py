@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from craterhaul.faults import EVERY_PEER, KIND_NAMES, KINDS, LINK_KINDS, MISMATCH_QUANTITIES, FaultKind
+
 
 class ProfileError(ValueError):
     """A profile that cannot be run: the message is one line naming key, value and what is allowed."""
@@ -110,10 +112,15 @@ def _coerce(path: str, value: Any, kind: Any, meta: dict[str, Any]) -> Any:
     if origin is list:
         (item_kind,) = typing.get_args(kind)
         if not isinstance(value, list):
+            if path == "faults" and isinstance(value, dict):
+                raise ProfileError("[faults]: a table; faults are now [[faults]] entries, each with kind, target, "
+                                   "start_s, duration_s, magnitude (docs/faults.md)")
             raise ProfileError(f"{path} = {shown(value)}: must be a list")
         if meta.get("length") is not None and len(value) != meta["length"]:
             raise ProfileError(f"{path} = {shown(value)}: must have {meta['length']} entries, not {len(value)}")
         item_meta = {**meta, "length": None}
+        if dataclasses.is_dataclass(item_kind):  # an array of tables ([[faults]])
+            return FaultList(build_section(item_kind, v, f"{path}[{i}]") for i, v in enumerate(value))
         return [_coerce(f"{path}[{i}]", v, item_kind, item_meta) for i, v in enumerate(value)]
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -329,10 +336,24 @@ class SensorsSection:
 
 
 @dataclass(frozen=True)
-class FaultsSection:
-    """Faults the plant injects, each drawn from the mission seed."""
-    grip_fail_probability: float = param(0.0, ge=0, le=1, doc="probability that an engage catches nothing")
-    thrust_efficiency: float = param(1.0, gt=0, le=1, doc="fraction of commanded thrust delivered")
+class Fault:
+    """One `[[faults]]` entry: a fault the run applies at its sim time (docs/faults.md, craterhaul.faults)."""
+    kind: str = param(choices=KIND_NAMES, doc="what goes wrong (docs/faults.md lists the kinds)")
+    target: int = param(0, ge=0, le=63, doc="the robot it strikes (below robots.count); for a link, one end")
+    peer: int = param(EVERY_PEER, ge=-1, le=63, doc="a link's other end, a robot; -1: every other robot")
+    start_s: float = param(0.0, ge=0, le=7200, doc="s of sim time it starts (a model mismatch: from the start)")
+    duration_s: float = param(0.0, ge=0, le=7200, doc="s of sim time it lasts; 0: to the end (a kill always)")
+    magnitude: float = param(0.0, ge=0, le=1e6, doc="in the kind's unit (docs/faults.md), e.g. thruster_weak "
+                                                   "0.5: half the thrust")
+    quantity: str = param("payload_mass", choices=MISMATCH_QUANTITIES,
+                          doc="model_mismatch only: what the flight software believes wrong")
+
+
+class FaultList(list):
+    """The profile's `[[faults]]`, a list of `Fault`. The two class values are the whole-run [faults] table's
+    neutral values, read by the plant until it drops them (faults now act per robot and time)."""
+    grip_fail_probability = 0.0
+    thrust_efficiency = 1.0
 
 
 @dataclass(frozen=True)
@@ -492,7 +513,7 @@ class Profile:
     hop: HopSection = param(factory=HopSection)
     simulation: SimulationSection = param(factory=SimulationSection)
     sensors: SensorsSection = param(factory=SensorsSection)
-    faults: FaultsSection = param(factory=FaultsSection)
+    faults: list[Fault] = param(factory=FaultList, doc="[[faults]]: faults applied at their sim time")
     terrain: TerrainSection = param(factory=TerrainSection)
     planner: PlannerSection = param(factory=PlannerSection)
     optimizer: OptimizerSection = param(factory=OptimizerSection)
@@ -531,12 +552,9 @@ def _check_team(profile: Profile) -> None:
                                "(the payload rests on it)")
     _check_tether_stretch(profile)
     weight = robots.mass_kg * env.gravity_m_s2
-    delivered = robots.thrust_max_n * profile.faults.thrust_efficiency
-    if not delivered > weight:
-        efficiency = (f" x faults.thrust_efficiency = {profile.faults.thrust_efficiency!r}"
-                      if profile.faults.thrust_efficiency != 1 else "")
+    if not robots.thrust_max_n > weight:
         raise ProfileError(
-            f"robots.thrust_max_n = {robots.thrust_max_n!r}{efficiency}: must exceed the robot's weight m_r g = "
+            f"robots.thrust_max_n = {robots.thrust_max_n!r}: must exceed the robot's weight m_r g = "
             f"{weight:.4g} N (robots.mass_kg = {robots.mass_kg!r}, environment.gravity_m_s2 = "
             f"{env.gravity_m_s2!r}), or no robot can hop off the slope and up it")
 
@@ -712,6 +730,24 @@ def _check_campaign(profile: Profile) -> None:
                                f"{profile.robots.count}")
 
 
+def _check_faults(profile: Profile) -> None:
+    """Each [[faults]] entry: robots in the team, a link between two of them, a magnitude its kind can mean."""
+    count = profile.robots.count
+    for i, fault in enumerate(profile.faults):
+        info = KINDS[FaultKind(fault.kind)]
+        if fault.target >= count:
+            raise ProfileError(f"faults[{i}].target = {fault.target}: must be below robots.count = {count}")
+        if fault.kind in LINK_KINDS and (fault.peer >= count or fault.peer == fault.target):
+            raise ProfileError(f"faults[{i}].peer = {fault.peer}: a link's other end must be another robot below "
+                               f"robots.count = {count}, or -1 (every other robot)")
+        if fault.magnitude > info.magnitude_max:
+            raise ProfileError(f"faults[{i}].magnitude = {fault.magnitude!r}: must be <= {info.magnitude_max:g} "
+                               f"for {fault.kind} ({info.unit})")
+        if fault.kind == FaultKind.ROBOT_HUNG and fault.duration_s == 0:
+            raise ProfileError(f"faults[{i}].duration_s = 0.0: a robot_hung fault must last > 0 s (robot_killed: "
+                               "for good)")
+
+
 def _check_whole(profile: Profile) -> None:
     """Checks that span sections."""
     _check_team(profile)
@@ -720,6 +756,7 @@ def _check_whole(profile: Profile) -> None:
     _check_stability(profile)
     _check_planning(profile)
     _check_campaign(profile)
+    _check_faults(profile)
 
 
 def profile_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Profile:
@@ -820,11 +857,17 @@ def dump_toml(data: dict[str, Any]) -> str:
         raise TypeError(f"cannot write {v!r} as TOML")
 
     lines: list[str] = []
-    scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    arrays = {k: v for k, v in data.items() if isinstance(v, list) and v and all(isinstance(x, dict) for x in v)}
+    scalars = {k: v for k, v in data.items() if not isinstance(v, dict) and k not in arrays
+               and not (k == "faults" and v == [])}
     for k, v in scalars.items():
         lines.append(f"{k} = {value(v)}")
     for name, table in data.items():
         if isinstance(table, dict):
             lines.append(f"\n[{name}]")
+            lines.extend(f"{k} = {value(v)}" for k, v in table.items() if v is not None)
+    for name, tables in arrays.items():  # arrays of tables last: a [[faults]] entry ends at the next header
+        for table in tables:
+            lines.append(f"\n[[{name}]]")
             lines.extend(f"{k} = {value(v)}" for k, v in table.items() if v is not None)
     return "\n".join(lines).lstrip("\n") + "\n"
