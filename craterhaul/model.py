@@ -263,13 +263,16 @@ def robot_forces(robot_position: Expr, robot_velocity: Expr, thrust: Expr, node_
 
     Eq. 1 writes u = T / m_r added to forces; we read T as the thrust force, so the robot's
     acceleration is (f_t + m_r f_g + f_c + f_grip + T) / m_r. The contact acts along the normal of
-    the tangent plane `surface` = (c, a, b) under the robot (None: the plane z = 0).
+    the tangent plane `surface` = (c, a, b) under the robot (None: the plane z = 0), and the grip's
+    spring (x, y to its anchor) loses its part along that normal: the spines hold along the surface.
     Returns (total force, tether force on the robot, tension, grip load).
     """
     tether, tension = tether_tension(robot_position, robot_velocity, node_position, node_velocity, c)
     gap, normal = surface_gap(robot_position, surface)
     contact = contact_force(gap, _normal_component(robot_velocity, normal), c)
     grip, load = grip_force(robot_position, robot_velocity, anchor, capacity, hold, c)
+    if normal is not None:  # spines pull along the rock; the contact carries the normal part
+        grip = grip - ca.dot(normal, grip) * normal
     total = tether + _along(contact, normal) + grip + thrust
     return total, tether, tension, load
 
