@@ -136,6 +136,11 @@ class RobotNode:
         peers = {status.robot: status for status in message.peers if status.robot in self.peer_ids}
         self.seen_peers.update(peers)
         alive_now = self.presence.alive_now
+        if "ground" not in alive_now:
+            # Back from a hang, each link re-forms on its own: the plant's frame may come before the ground's
+            # token. A ground that is really gone holds the team a moment later.
+            self.presence.wait_for(["ground"], GROUND_TOKEN_WAIT_S)
+            alive_now = self.presence.alive_now
         # A peer once in the frames is alive while the plant's frame carries it; one never seen yet (the first
         # frames carry no status) while its token is up.
         alive = [i in peers if i in self.seen_peers else role in alive_now for i, role in enumerate(self.roles)]

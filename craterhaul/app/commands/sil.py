@@ -2,8 +2,9 @@
 
 Starts the plant, one flight-software process per robot and the ground station, waits for the
 ground station to judge the mission, then stops the rest. Exit 0 on mission success, 1 on failure,
-2 on bad input. Ctrl-C or SIGTERM stops every process within seconds; the ground station still
-finishes run.mcap. Each process's stderr goes to DIR/logs/ROLE.log.
+2 on bad input, 130 on Ctrl-C and 143 on SIGTERM (every ending: docs/endings.md). Ctrl-C or SIGTERM
+stops every process within seconds; the ground station still finishes run.mcap. A ground station that
+dies leaves a summary.json saying so (`end: ground lost`). Each process's stderr goes to DIR/logs/ROLE.log.
 
 DIR/bus.json names the bus (port, mission key, robots, profile, key file) so that
 `craterhaul gcs --from DIR ...` can join the running mission. `--mavlink-out CONNECTION` (a
@@ -259,4 +260,15 @@ def run(args: argparse.Namespace) -> int:
     if refused is not None:
         raise UserError(f"{refused} stopped on bad input: {_last_line(processes.log_of(refused))}")
     code = processes.children["ground"].returncode
-    return code if code in (0, 1, 2) else 1  # the ground said why on the terminal
+    if code in (0, 1, 2):
+        return code  # the ground said why on the terminal and in summary.json
+    return _ground_lost(out, code)
+
+
+def _ground_lost(out: Path, code: int) -> int:
+    """The ground died (killed, or crashed) before it wrote its summary: say so, in one line and in summary.json."""
+    how = f"killed by signal {-code}" if code < 0 else f"exit {code}"
+    message = f"the ground station died ({how}): nothing judged the mission; run.mcap may be unfinished"
+    print(f"craterhaul sil: {message}", file=sys.stderr, flush=True)
+    write_json(out / "summary.json", {"success": False, "end": "ground lost", "end_message": message})
+    return 1

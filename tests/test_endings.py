@@ -1,0 +1,211 @@
+"""How a run ends (issue 16): a hung robot that comes back, every ending's name, message and exit code."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from craterhaul.app.commands.sil import explicit_mesh, free_port
+from craterhaul.messages import PlantTruth, RobotStatus
+from craterhaul.modes import GripState, Mode
+from craterhaul.profile import load_profile
+from ground.judge import ENDINGS
+
+ROOT = Path(__file__).resolve().parents[1]
+PROFILES = ROOT / "mission_profiles"
+PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
+
+
+def _wait_for(condition, what: str, deadline_s: float = 180.0, on_fail=lambda: "") -> None:
+    """Poll a condition (a log line, a process state) until it holds; fail after a generous deadline."""
+    deadline = time.monotonic() + deadline_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"{what}: not within {deadline_s:g} s" + on_fail())
+        time.sleep(0.05)
+
+
+def _log_tails(directory: Path, characters: int = 2000) -> str:
+    return "".join(f"\n--- {log.name}\n{log.read_text(errors='replace')[-characters:]}"
+                   for log in sorted(directory.glob("*.log")))
+
+
+def _text(path: Path) -> str:
+    return path.read_text(errors="replace") if path.exists() else ""
+
+
+def _start(arguments: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([*PYTHON, *arguments], stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL)
+
+
+def _stop_all(processes: dict[str, subprocess.Popen]) -> None:
+    for process in processes.values():
+        if process.poll() is None:
+            process.send_signal(signal.SIGCONT)
+            process.terminate()
+    for process in processes.values():
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+@pytest.mark.slow
+def test_a_robot_hung_for_3_s_mid_climb_the_team_holds_resumes_and_the_mission_succeeds(tmp_path):
+    profile = PROFILES / "climb_up_15deg.toml"
+    port, key = free_port(), f"hang{os.getpid()}"
+    _, mesh = explicit_mesh(["plant", "ground", "robot/0", "robot/1", "robot/2"], port)
+    common = ["--port", str(port), "--mission-key", key]
+    processes = {"plant": _start(["plant", str(profile), *common, *mesh["plant"]], tmp_path / "plant.log")}
+    for robot in range(3):
+        processes[f"robot{robot}"] = _start(["fsw", str(profile), "--robot", str(robot), *common,
+                                             *mesh[f"robot/{robot}"]], tmp_path / f"robot{robot}.log")
+    processes["ground"] = _start(["ground", str(profile), "--out", str(tmp_path / "out"), *common,
+                                  *mesh["ground"]], tmp_path / "ground.log")
+    tails = lambda: _log_tails(tmp_path)  # noqa: E731
+    try:
+        _wait_for(lambda: any(int(h) >= 6 for h in re.findall(r"hops +(\d+)", _text(tmp_path / "ground.log"))),
+                  "the climb under way", on_fail=tails)
+        processes["robot1"].send_signal(signal.SIGSTOP)
+        # The lease drops it from the bus: the plant holds the lockstep for it.
+        _wait_for(lambda: "robot 1 gone from the bus" in _text(tmp_path / "plant.log"), "the plant holding",
+                  on_fail=tails)
+        time.sleep(3.0)  # the scenario: a robot hung for 3 s (not a wait for anything)
+        processes["robot1"].send_signal(signal.SIGCONT)
+        assert processes["ground"].wait(timeout=300) == 0, tails()
+    finally:
+        _stop_all(processes)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["success"] is True and summary["end"] == "complete" and summary["hops"] == 66
+    assert summary["robots_lost"] == []
+    lockstep = summary["lockstep"]
+    plant = lockstep["plant"]
+    assert plant["departures"] == 1 and plant["returns"] == 1 and plant["robots_lost"] == 0
+    # The frame it had not answered went again once it was back (and a copy it got twice is a repeat).
+    assert plant["lost_frames"] >= 1
+    assert plant["repeated_replies"] == lockstep["robots"]["1"]["repeated_frames"]
+    assert all(lockstep["robots"][str(i)]["frame_gaps"] == 0 for i in range(3))
+    assert [e["event"] for e in lockstep["events"]] == ["gone", "back", "end"]
+    assert "robot 1 back at frame" in _text(tmp_path / "ground.log")
+
+
+def _truth(frame: int, payload_speed: float = 0.0) -> PlantTruth:
+    return PlantTruth(frame=frame, time_s=frame * 0.02, robot_positions=[], robot_velocities=[],
+                      payload_position=[3.0, 8.4, 0.0], payload_velocity=[payload_speed, 0.0, 0.0], payload_phi=0.0,
+                      hold=[True, True, True], tensions_n=[], grip_loads_n=[], capacities_n=[])
+
+
+def _statuses(mode: Mode) -> dict[int, RobotStatus]:
+    return {i: RobotStatus(robot=i, time_s=0.0, mode=mode, grip_state=GripState.ENGAGED, position=[0.0, 0.0, 0.0],
+                           position_sigma=[0.1, 0.1, 0.1], hops_done=22) for i in range(3)}
+
+
+def test_a_robot_lost_after_every_robot_was_done_leaves_the_mission_complete():
+    from ground.node import Judging
+
+    profile = load_profile(PROFILES / "climb_up_15deg.toml")
+    judging = Judging(profile)
+    done = _statuses(Mode.DONE)
+    judging.observe([(_truth(k), done, frozenset()) for k in range(10)])
+    assert judging.judge.finished and not judging.judge.over
+    # Robot 1 is lost while the payload settles: noted, and the mission still completes.
+    judging.observe([(_truth(k), {i: s for i, s in done.items() if i != 1}, frozenset({1})) for k in range(10, 200)])
+    assert judging.judge.over and judging.judge.reason == "complete"
+    assert judging.lost_after_complete == {1} and judging.loss_time_s is None
+
+
+def test_a_robot_lost_mid_mission_ends_it_after_the_loss_watch():
+    from ground.node import Judging
+
+    profile = load_profile(PROFILES / "climb_up_15deg.toml")
+    judging = Judging(profile)
+    gripped = _statuses(Mode.GRIPPED)
+    survivors = {i: s for i, s in gripped.items() if i != 1}
+    judging.observe([(_truth(k), gripped, frozenset()) for k in range(10)])
+    judging.observe([(_truth(k), survivors, frozenset({1})) for k in range(10, 1000)])
+    assert judging.judge.over and judging.judge.reason == "robot lost"
+    assert judging.loss_time_s == pytest.approx(10 * 0.02)
+    assert judging.final.time_s - judging.loss_time_s == pytest.approx(profile.sil.loss_watch_s)
+
+
+_ROBOT_THAT_LEAVES = """
+import sys
+from craterhaul.bus import Bus, BusConfig, robot_role
+with Bus(BusConfig.for_process("plant", int(sys.argv[1]), sys.argv[2])) as bus:
+    control = bus.subscribe(bus.topics.control())
+    token = bus.session.liveliness().declare_token(bus.topics.alive(robot_role(2)))
+    presence = bus.presence()
+    assert presence.wait_for(["ground"], 60.0)
+    token.undeclare()  # robot 2 leaves before the team is complete
+    print("left", flush=True)
+    assert control.recv(timeout_s=60.0) is not None  # the ground's stop
+"""
+
+
+def test_a_robot_lost_before_the_start_ends_the_run_at_once(tmp_path):
+    """Not after the 60 s wait for the team: the robot was seen and left, so the ground ends the run."""
+    import ground.node
+    from craterhaul.bus import BusConfig
+
+    port, key = free_port(), f"before{os.getpid()}"
+    team = subprocess.Popen([sys.executable, "-c", _ROBOT_THAT_LEAVES, str(port), key], stdout=subprocess.PIPE,
+                            text=True, cwd=ROOT, stdin=subprocess.DEVNULL)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        result = ground.node.run_ground_node(load_profile(PROFILES / "climb_up_15deg.toml"),
+                                             BusConfig.for_process("ground", port, key), tmp_path, progress=False)
+        assert team.wait(timeout=60) == 0  # it got the ground's stop
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        if team.poll() is None:
+            team.kill()
+            team.wait(timeout=10)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert result == 1 and summary["success"] is False
+    assert summary["end"] == "robot lost before start" and summary["robots_lost"] == [2]
+    assert "robot 2 left the bus before the start" in summary["end_message"]
+
+
+@pytest.mark.slow
+def test_a_killed_ground_station_ends_the_sil_with_a_summary_saying_so(tmp_path):
+    sil = subprocess.Popen([*PYTHON, "sil", str(PROFILES / "climb_up_15deg.toml"), "--out", str(tmp_path), "--quiet"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    try:
+        bus_info = tmp_path / "bus.json"
+        _wait_for(lambda: bus_info.exists() and (tmp_path / "run.mcap").exists()
+                  and (tmp_path / "run.mcap").stat().st_size > 100_000, "the mission under way")
+        ground = subprocess.run(["pgrep", "-f", f"craterhaul.app.cli ground .*--mission-key m{sil.pid}"],
+                                capture_output=True, text=True).stdout.split()
+        assert len(ground) == 1
+        os.kill(int(ground[0]), signal.SIGKILL)
+        out, err = sil.communicate(timeout=120)
+    finally:
+        if sil.poll() is None:
+            sil.kill()
+            sil.wait()
+    assert sil.returncode == 1
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary == {"success": False, "end": "ground lost", "end_message": summary["end_message"]}
+    assert "killed by signal 9" in summary["end_message"] and "the ground station died" in err
+    left = subprocess.run(["pgrep", "-f", f"mission-key m{sil.pid}"], capture_output=True, text=True).stdout.split()
+    assert left == []
+
+
+def test_every_ending_is_listed_in_the_readme_and_docs_with_its_exit_code():
+    readme = (ROOT / "README.md").read_text()
+    endings_doc = (ROOT / "docs" / "endings.md").read_text()
+    for name, (code, _) in ENDINGS.items():
+        row = f"| `{name}` | {code} |"
+        assert row in readme, row
+        assert row in endings_doc, row
