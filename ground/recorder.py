@@ -338,52 +338,72 @@ class LinkCheck:
         return next((reason for reason in grown if reason in LINK_CHECKS), "bad_signature")
 
 
-class Recorder:
-    """Thread-safe MCAP writer: `record(key, payload)` from any Zenoh callback thread."""
+class McapOutput:
+    """Where a Recorder writes by default: an MCAP file, in small zstd chunks, flushed every second."""
 
-    def __init__(self, path: str | Path, mission_root: str, mavlink_codec=None, *,
+    def __init__(self, path: Path) -> None:
+        self._stream = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="craterhaul")
+        self._schemas: dict[str, int] = {}
+        self._last_flush = time.monotonic()
+
+    def channel(self, topic: str, schema_name: str, schema: dict) -> int:
+        """Register a channel (and its schema, once per name); its id for `message`."""
+        if schema_name not in self._schemas:
+            self._schemas[schema_name] = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
+        return self._writer.register_channel(topic=topic, message_encoding="json",
+                                             schema_id=self._schemas[schema_name])
+
+    def message(self, channel: int, data: bytes, log_time_ns: int, sequence: int) -> None:
+        self._writer.add_message(channel_id=channel, log_time=log_time_ns, data=data, publish_time=log_time_ns,
+                                 sequence=sequence)
+        now = time.monotonic()
+        if now - self._last_flush >= FLUSH_EVERY_S:
+            self._stream.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        """Finish the file: the summary and index sections a seeking reader needs."""
+        self._writer.finish()
+        self._stream.close()
+
+
+class Recorder:
+    """Thread-safe recorder of bus samples: `record(key, payload)` from any Zenoh callback thread.
+
+    It decides each channel, its schema and its messages; an output writes them: an MCAP file at `path`
+    (`McapOutput`), or `output=` another with the same three methods (the live view's Foxglove server)."""
+
+    def __init__(self, path: str | Path | None, mission_root: str, mavlink_codec=None, *,
                  scene: SceneGeometry | None = None, scene_rate_hz: float = SCENE_RATE_HZ,
-                 signing_key: Any = NOT_GIVEN):
+                 signing_key: Any = NOT_GIVEN, output: Any = None):
         """`signing_key`: the mission's key (None for an unsigned mission), with which every MAVLink frame is
         judged as the robots judge it (`link_check`); not given, frames are recorded `unchecked`."""
-        self.path = Path(path)
+        self.path = Path(path) if path is not None else None
         self._signing_key = signing_key
         self._link_checks: dict[str, LinkCheck] = {}
         self.scene = scene if scene is not None else SceneGeometry()
         self._scene_period_s = 1.0 / scene_rate_hz if scene_rate_hz > 0 else math.inf
         self._last_scene_s: float | None = None
         self.scene_errors = 0
-        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="craterhaul")
+        self._output = output if output is not None else McapOutput(self.path)
         self._topics = TopicIndex(mission_root)
         self._routes: dict[str, _Route] = {}  # bus key -> how it is recorded, built once per key
         self._codec = mavlink_codec
-        self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence = 0
         self._lock = threading.Lock()
-        self._last_flush = time.monotonic()
         self.messages = 0
         self.closed = False
 
-    def _schema_id(self, name: str, schema: dict) -> int:
-        if name not in self._schemas:
-            self._schemas[name] = self._writer.register_schema(
-                name=name, encoding="jsonschema", data=json.dumps(schema).encode())
-        return self._schemas[name]
-
-    def _channel_id(self, topic: str, schema_name: str, schema: dict) -> int:
-        if topic not in self._channels:
-            self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=self._schema_id(schema_name, schema))
-        return self._channels[topic]
-
     def _write(self, topic: str, schema_name: str, schema: dict, data: bytes, log_time_ns: int) -> None:
-        channel = self._channel_id(topic, schema_name, schema)
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channels[topic] = self._output.channel(topic, schema_name, schema)
         self._sequence += 1
-        self._writer.add_message(channel_id=channel, log_time=log_time_ns, data=data,
-                                 publish_time=log_time_ns, sequence=self._sequence)
+        self._output.message(channel, data, log_time_ns, self._sequence)
         self.messages += 1
 
     def record(self, key: str, payload: bytes, log_time_ns: int | None = None, *,
@@ -407,7 +427,6 @@ class Recorder:
                     self._record_scene(payload, log_time_ns)
             else:
                 self._write(route.channel, "raw", route.schema, raw_json(payload), log_time_ns)
-            self._maybe_flush()
 
     def record_json(self, topic: str, schema_name: str, schema: dict, value: Any) -> None:
         """Record a value the ground station itself produced (events, summaries)."""
@@ -455,20 +474,13 @@ class Recorder:
         for transform in transforms:
             self._write(TRANSFORM_TOPIC, "foxglove.FrameTransform", FRAME_TRANSFORM_SCHEMA, transform, log_time_ns)
 
-    def _maybe_flush(self) -> None:
-        now = time.monotonic()
-        if now - self._last_flush >= FLUSH_EVERY_S:
-            self._stream.flush()
-            self._last_flush = now
-
     def close(self) -> None:
-        """Finish the file: the summary and index sections a seeking reader needs."""
+        """Finish the output (for a file, the summary and index sections a seeking reader needs)."""
         with self._lock:
             if self.closed:
                 return
             self.closed = True
-            self._writer.finish()
-            self._stream.close()
+            self._output.close()
 
 
 RAW_SCHEMA = {"title": "raw", "type": "object", "description": (
