@@ -8,6 +8,8 @@ which makes the tethers' torques vanish, and picks the least-norm non-negative s
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from craterhaul.model import PhysicalConstants
@@ -25,13 +27,17 @@ def rest_penetration(mass: float, constants: PhysicalConstants) -> float:
     return float((normal_weight / constants.contact_stiffness) ** (2.0 / 3.0))
 
 
-def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, active: np.ndarray | None = None
-                          ) -> np.ndarray:
-    """Least-norm non-negative tether stretches e_i that hold the payload still on the slope."""
+def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, active: np.ndarray | None = None,
+                          pull: np.ndarray | None = None) -> np.ndarray:
+    """Least-norm non-negative tether stretches e_i that hold the payload still on the slope.
+
+    pull: gravity along the surface at the payload per unit mass (xy, m/s^2); default the plane's f_g[:2].
+    """
     directions = nodes / np.linalg.norm(nodes, axis=1, keepdims=True)
     if active is not None:
         directions = directions * np.asarray(active, dtype=float)[:, None]
-    load = -constants.payload_mass * constants.gravity_vector[:2] / constants.tether_stiffness
+    gravity = constants.gravity_vector[:2] if pull is None else np.asarray(pull, dtype=float)
+    load = -constants.payload_mass * gravity / constants.tether_stiffness
     regularisation = 1e-6
     matrix = np.vstack([directions.T, np.sqrt(regularisation) * np.eye(len(nodes))])
     target = np.concatenate([load, np.zeros(len(nodes))])
@@ -41,10 +47,11 @@ def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, activ
 
 
 def formation_slots(payload_xy: np.ndarray, nodes: np.ndarray, constants: PhysicalConstants,
-                    stretches: np.ndarray | None = None) -> np.ndarray:
-    """Where each robot grips (N x 2) so that a payload at `payload_xy` (phi = 0) is in equilibrium."""
+                    stretches: np.ndarray | None = None, pull: np.ndarray | None = None) -> np.ndarray:
+    """Where each robot grips (N x 2) so that a payload at `payload_xy` is in equilibrium (nodes as turned by
+    phi; pull as in `equilibrium_stretches`)."""
     if stretches is None:
-        stretches = equilibrium_stretches(nodes, constants)
+        stretches = equilibrium_stretches(nodes, constants, pull=pull)
     directions = nodes / np.linalg.norm(nodes, axis=1, keepdims=True)
     reach = constants.tether_rest_length + stretches
     return np.asarray(payload_xy, dtype=float)[:2] + nodes + reach[:, None] * directions
@@ -60,3 +67,157 @@ def initial_robot_positions(profile) -> np.ndarray:
     slots = formation_slots(np.asarray(profile.payload.start)[:2], nodes, constants)
     height = -rest_penetration(constants.robot_mass, constants)
     return np.column_stack([slots, np.full(len(nodes), height)])
+
+
+# --------------------------------------------------------------------------------------------
+# The payload's equilibrium under given robots, on a plane or on a terrain (the planner's payload)
+
+
+class SurfacePull:
+    """Gravity's pull along a surface on a unit mass (m/s^2, slope-frame xy) and its derivatives, anywhere.
+
+    From `Terrain.downslope` (unit gravity projected on the tangent plane) on the grid's nodes, times g,
+    interpolated bilinearly (so continuous along any path) with a scalar lookup of a few microseconds, which the
+    equilibrium's Newton steps call many times per path point. `plane` gives the paper's constant f_g[:2].
+    """
+
+    def __init__(self, pull_x: np.ndarray, pull_y: np.ndarray, origin_m: tuple[float, float], cell_m: float) -> None:
+        d_x = np.gradient(pull_x, cell_m)  # (d/dy, d/dx)
+        d_y = np.gradient(pull_y, cell_m)
+        table = np.stack([pull_x, pull_y, d_x[1], d_x[0], d_y[1], d_y[0]], axis=-1)
+        self._ny, self._nx = pull_x.shape
+        self._table = table.ravel().tolist()
+        self._origin = (float(origin_m[0]), float(origin_m[1]))
+        self._inverse_cell = 1.0 / cell_m
+
+    @classmethod
+    def of_terrain(cls, terrain, gravity_m_s2: float) -> SurfacePull:
+        xs, ys = terrain.node_coordinates()
+        down = terrain.downslope(*np.meshgrid(xs, ys)) * gravity_m_s2
+        return cls(down[..., 0], down[..., 1], terrain.origin_m, terrain.cell_size_m)
+
+    @classmethod
+    def plane(cls, constants: PhysicalConstants) -> SurfacePull:
+        g = constants.gravity_vector
+        return cls(np.full((2, 2), g[0]), np.full((2, 2), g[1]), (0.0, 0.0), 1e6)
+
+    def at(self, x: float, y: float) -> tuple[float, float, float, float, float, float]:
+        """(pull_x, pull_y, dpull_x/dx, dpull_x/dy, dpull_y/dx, dpull_y/dy) at (x, y); the edge's beyond the grid."""
+        nx, ny = self._nx, self._ny
+        fi = min(max((x - self._origin[0]) * self._inverse_cell, 0.0), nx - 1.0)
+        fj = min(max((y - self._origin[1]) * self._inverse_cell, 0.0), ny - 1.0)
+        i, j = min(int(fi), nx - 2), min(int(fj), ny - 2)
+        u, v = fi - i, fj - j
+        t, k, row = self._table, 6 * (j * nx + i), 6 * nx
+        w00, w10, w01, w11 = (1 - u) * (1 - v), u * (1 - v), (1 - u) * v, u * v
+        return tuple(w00 * t[k + m] + w10 * t[k + 6 + m] + w01 * t[k + row + m] + w11 * t[k + row + 6 + m]
+                     for m in range(6))
+
+
+def _tether_terms(robots, nodes, x: float, y: float, phi: float, stiffness: float, rest: float):
+    """Energy gradient (x, y, phi) and Hessian of the N tethers (eq. 2's springs, slack when short)."""
+    c, s = math.cos(phi), math.sin(phi)
+    gx = gy = gp = 0.0
+    hxx = hxy = hyy = hxp = hyp = hpp = 0.0
+    for (rx, ry), (px, py) in zip(robots, nodes, strict=True):
+        qx, qy = c * px - s * py, s * px + c * py  # A(phi) p_i
+        lx, ly = x + qx - rx, y + qy - ry  # l_i: from the robot to its node
+        length = math.hypot(lx, ly)
+        stretch = length - rest
+        if stretch <= 0.0 or length < 1e-12:
+            continue
+        ux, uy = lx / length, ly / length
+        tx, ty = -qy, qx  # d(A p)/dphi
+        f = stiffness * stretch
+        gx += f * ux
+        gy += f * uy
+        gp += f * (ux * tx + uy * ty)
+        ratio = stretch / length  # K = k (u u^T + (e / |l|) (I - u u^T))
+        kxx = stiffness * (ux * ux + ratio * (1 - ux * ux))
+        kyy = stiffness * (uy * uy + ratio * (1 - uy * uy))
+        kxy = stiffness * (1 - ratio) * ux * uy
+        ktx, kty = kxx * tx + kxy * ty, kxy * tx + kyy * ty
+        hxx += kxx
+        hxy += kxy
+        hyy += kyy
+        hxp += ktx
+        hyp += kty
+        hpp += tx * ktx + ty * kty - f * (ux * qx + uy * qy)
+    return (gx, gy, gp), (hxx, hxy, hyy, hxp, hyp, hpp)
+
+
+def _newton_step(h: tuple[float, ...], g: tuple[float, float, float]) -> tuple[float, float, float]:
+    """-H^-1 g by a 3 x 3 Cholesky in plain floats (numpy's calls cost more than the solve), H shifted
+    by a growing multiple of I until positive, so the step always descends."""
+    hxx, hxy, hyy, hxp, hyp, hpp = h
+    shift = 0.0
+    size = abs(hxx) + abs(hyy) + abs(hpp) + 1e-9
+    for _ in range(60):
+        a, d, f = hxx + shift, hyy + shift, hpp + shift
+        if a > 0:
+            l11 = math.sqrt(a)
+            l21, l31 = hxy / l11, hxp / l11
+            m22 = d - l21 * l21
+            if m22 > 0:
+                l22 = math.sqrt(m22)
+                l32 = (hyp - l31 * l21) / l22
+                m33 = f - l31 * l31 - l32 * l32
+                if m33 > 1e-12 * size:
+                    l33 = math.sqrt(m33)
+                    z1 = -g[0] / l11
+                    z2 = (-g[1] - l21 * z1) / l22
+                    z3 = (-g[2] - l31 * z1 - l32 * z2) / l33
+                    s3 = z3 / l33
+                    s2 = (z2 - l32 * s3) / l22
+                    return (z1 - l21 * s2 - l31 * s3) / l11, s2, s3
+        shift = max(2.0 * shift, 1e-3 * size)
+    return -g[0] / size, -g[1] / size, -g[2] / size
+
+
+def payload_equilibrium(robots_xy, nodes_body: np.ndarray, constants: PhysicalConstants, pull: SurfacePull,
+                        guess: tuple[float, float, float], tolerance_m: float = 1e-9,
+                        iterations: int = 60) -> tuple[float, float, float, bool]:
+    """(x, y, phi, converged): where the payload rests under robots gripped at robots_xy (N x 2, slope frame).
+
+    At rest eq. 4's viscous friction vanishes, so the N tethers (eq. 2 springs from the robots to the rim nodes
+    A(phi) p_i), gravity along the surface (`pull`, on the payload's mass) and the torsion k_r phi balance; the
+    contact carries the rest along the normal. Damped Newton from `guess` (continuation: the previous point of
+    a path), steps at most 0.1 m and 0.1 rad and shifted to a descent direction where the Hessian is not
+    positive, so it follows the stable equilibrium it starts by. Tethers are taken in the slope frame's xy.
+    """
+    x, y, phi = (float(v) for v in guess)
+    nodes = [(float(a), float(b)) for a, b in np.asarray(nodes_body, dtype=float)]
+    robots = [(float(a), float(b)) for a, b in np.asarray(robots_xy, dtype=float)]
+    k, rest, kr, mass = (constants.tether_stiffness, constants.tether_rest_length, constants.torsion_stiffness,
+                         constants.payload_mass)
+    for _ in range(iterations):
+        (gx, gy, gp), (hxx, hxy, hyy, hxp, hyp, hpp) = _tether_terms(robots, nodes, x, y, phi, k, rest)
+        ax, ay, axx, axy, ayx, ayy = pull.at(x, y)
+        gx, gy, gp = gx - mass * ax, gy - mass * ay, gp + kr * phi
+        hxx, hyy, hpp = hxx - mass * axx, hyy - mass * ayy, hpp + kr
+        hxy = hxy - 0.5 * mass * (axy + ayx)
+        step = _newton_step((hxx, hxy, hyy, hxp, hyp, hpp), (gx, gy, gp))
+        scale = min(1.0, 0.1 / max(math.hypot(step[0], step[1]), 1e-300), 0.1 / max(abs(step[2]), 1e-300))
+        x, y, phi = x + scale * step[0], y + scale * step[1], phi + scale * step[2]
+        if scale == 1.0 and math.hypot(step[0], step[1]) < tolerance_m and abs(step[2]) < tolerance_m:
+            return x, y, phi, True
+    return x, y, phi, False
+
+
+def tether_pulls(robots_xy, nodes_body: np.ndarray, constants: PhysicalConstants,
+                 payload: tuple[float, float, float]) -> np.ndarray:
+    """(N x 2): each tether's pull on its robot (eq. 2 without damping, towards its node; zero when slack)."""
+    x, y, phi = payload
+    rotation = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+    ends = np.array([x, y]) + np.asarray(nodes_body, dtype=float) @ rotation.T
+    lines = ends - np.asarray(robots_xy, dtype=float)
+    lengths = np.linalg.norm(lines, axis=1)
+    stretch = np.clip(lengths - constants.tether_rest_length, 0.0, None)
+    return (constants.tether_stiffness * stretch / np.maximum(lengths, 1e-12))[:, None] * lines
+
+
+def rotated_nodes(attach_angles_deg, radius: float, heading_rad: float) -> np.ndarray:
+    """p_i turned by the payload's orientation phi (A(phi) p_i), N x 2."""
+    nodes = node_positions_body(attach_angles_deg, radius)
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    return nodes @ np.array([[c, -s], [s, c]]).T
