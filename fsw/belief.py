@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,3 +116,30 @@ def _point(name: str, values: object, size: int) -> Vector:
     if len(point) != size or not all(math.isfinite(value) for value in point):
         raise ValueError(f"{name} = {values!r}: must be {size} finite numbers")
     return point
+
+
+def beliefs_for_faults(profile: Profile, faults: Sequence[object] | None = None) -> list[RobotBelief] | None:
+    """Each robot's belief under the profile's `model_mismatch` faults (None: no robot's belief is wrong).
+
+    A mismatch on `quantity` of its target robot: a physical constant believed (1 + magnitude) times the
+    plant's (payload_mass 0.2: the payload believed 20% heavier), or the beacons or its own start believed
+    magnitude metres further along x than they are. It holds from the start (docs/faults.md)."""
+    from craterhaul.faults import MISMATCH_FACTORS, FaultKind
+
+    faults = list(profile.faults if faults is None else faults)
+    mismatches = [fault for fault in faults if fault.kind == FaultKind.MODEL_MISMATCH]
+    if not mismatches:
+        return None
+    beliefs = [RobotBelief.from_profile(profile, robot) for robot in range(profile.robots.count)]
+    for fault in mismatches:
+        belief = beliefs[fault.target]
+        if fault.quantity in MISMATCH_FACTORS:
+            belief = belief.mismatched(**{MISMATCH_FACTORS[fault.quantity]: 1.0 + fault.magnitude})
+        elif fault.quantity == "beacons":
+            belief = dataclasses.replace(belief, beacons=tuple((x + fault.magnitude, y, z)
+                                                               for x, y, z in belief.beacons))
+        else:  # start_position
+            x, y, z = belief.start_position
+            belief = dataclasses.replace(belief, start_position=(x + fault.magnitude, y, z))
+        beliefs[fault.target] = belief
+    return beliefs

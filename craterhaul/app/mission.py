@@ -7,10 +7,19 @@ their statuses travel with the next frame. `run_mission` returns a `MissionResul
 and the time histories. `beliefs=` gives each robot its own model of the world (`fsw.belief`), and
 `each_frame(plant, robots)` runs after every plant step, where the SIL's robots serve their uplink:
 tests send operator requests (`RobotFlightSoftware.request_hop`) and read the plant's truth there.
+
+The profile's `[[faults]]` act at their sim time (docs/faults.md): the plant's through `sim_hil.faults.PlantFaults`,
+the links' through `sim_hil.faults.StatusForwarding`, a model mismatch through the beliefs
+(`fsw.belief.beliefs_for_faults`), and a robot killed or hung here, as the SIL's supervisor does it: the robot
+stops answering (thrusters off, spines as they are, its status no longer reaching its peers), a hung one
+answers again at its fault's end. Its peers see the gap as the SIL's robots do (a peer once heard and now
+missing: links not ok, HOLD). Gone longer than `sil.robot_lost_after_s` of sim time it is lost, and the
+mission ends `sil.loss_watch_s` later. The summary adds each outage's detection (every live peer holding).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -18,15 +27,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.messages import RobotStatus
+from craterhaul.faults import answering
+from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
 from craterhaul.modes import Mode
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
-from fsw.belief import RobotBelief
+from fsw.belief import RobotBelief, beliefs_for_faults
 from fsw.flight_software import RobotFlightSoftware
 from ground.judge import MissionJudge, final_modes, summarise
-from sim_hil.lockstep import CommandDelayLine
+from sim_hil.faults import PlantFaults, StatusForwarding
+from sim_hil.lockstep import CommandDelayLine, idle_command
 from sim_hil.plant import Plant
+
+# Modes in which a robot that lost sight of a peer is holding (it never leaves its grip while it stays).
+HOLDING = (Mode.HOLD, Mode.SAFE, Mode.DONE)
 
 
 @dataclass
@@ -56,32 +70,100 @@ def make_flight_software(profile: Profile, beliefs: Sequence[RobotBelief] | None
 FrameHook = Callable[[Plant, list[RobotFlightSoftware]], None]
 
 
+class FaultedTeam:
+    """The robots as the supervisor and the links see them: who answers, what each hears, who is lost."""
+
+    def __init__(self, profile: Profile, robots: list[RobotFlightSoftware]):
+        self.profile, self.robots = profile, robots
+        self.faults = list(profile.faults)
+        self.forwarding = StatusForwarding(profile)
+        self.seen: list[set[int]] = [set() for _ in robots]
+        self.gone_since: dict[int, float] = {}    # robot -> sim time it stopped answering
+        self.lost_at: dict[int, float] = {}       # robot -> sim time it was declared lost
+        self.outages: list[dict] = []              # each stop of a robot: when, and when the team held
+        self.events: list[tuple[float, int, str, str]] = []
+
+    def step(self, frames: list[SensorFrame], statuses: dict[int, RobotStatus]):
+        """Every answering robot steps on its frame and the statuses its links let through."""
+        time_s = frames[0].time_s
+        views = self.forwarding.deliver(time_s, statuses, [robot.robot for robot in self.robots])
+        commands: list[ActuatorCommand] = []
+        new_statuses: dict[int, RobotStatus] = {}
+        for robot, frame in zip(self.robots, frames, strict=True):
+            if not self._answering(robot.robot, time_s):
+                commands.append(idle_command(robot.robot, frame.frame))  # thrusters off, spines as they are
+                continue
+            peers = {i: status for i, status in views[robot.robot].items() if i != robot.robot}
+            self.seen[robot.robot].update(peers)
+            alive = [i in peers if i in self.seen[robot.robot] else True for i in range(len(self.robots))]
+            alive[robot.robot] = True
+            command, status = robot.step(frame, peers, links_ok=all(alive), alive=alive)
+            commands.append(command)
+            new_statuses[robot.robot] = status
+            self.events.extend((frame.time_s, robot.robot, severity, text) for severity, text in robot.take_events())
+        self._watch(time_s)
+        return commands, new_statuses
+
+    def _answering(self, robot: int, time_s: float) -> bool:
+        if robot in self.lost_at:
+            return False
+        if answering(self.faults, robot, time_s):
+            if self.gone_since.pop(robot, None) is not None:
+                self.events.append((time_s, robot, "INFO", f"robot {robot}: answering again"))
+            return True
+        if robot not in self.gone_since:
+            self.gone_since[robot] = time_s
+            self.outages.append({"robot": robot, "since_s": time_s, "detected_s": None})
+            self.events.append((time_s, robot, "WARNING", f"robot {robot}: stopped answering (fault)"))
+        elif time_s - self.gone_since[robot] > self.profile.sil.robot_lost_after_s:
+            self.lost_at[robot] = time_s
+            self.events.append((time_s, robot, "CRITICAL", f"robot {robot}: LOST after "
+                                f"sil.robot_lost_after_s = {self.profile.sil.robot_lost_after_s:g} s"))
+            return False
+        return False
+
+    def _watch(self, time_s: float) -> None:
+        """An outage is detected once every robot still answering holds."""
+        live = [r for r in self.robots if r.robot not in self.gone_since and r.robot not in self.lost_at]
+        for outage in self.outages:
+            if outage["detected_s"] is None and all(r.mode in HOLDING for r in live):
+                outage["detected_s"] = time_s
+
+    def robots_lost(self, time_s: float) -> int:
+        """Robots lost at least `sil.loss_watch_s` ago: the survivors have been watched holding that long."""
+        return sum(1 for at in self.lost_at.values() if time_s - at >= self.profile.sil.loss_watch_s)
+
+    def fault_summary(self) -> dict:
+        latencies = [o["detected_s"] - o["since_s"] for o in self.outages if o["detected_s"] is not None]
+        undetected = any(o["detected_s"] is None for o in self.outages)
+        return {"faults": [dataclasses.asdict(f) for f in self.faults], "outages": self.outages,
+                "robots_lost": len(self.lost_at),
+                "detection_latency_s": None if not self.outages or undetected else max(latencies),
+                "status_drops": self.forwarding.dropped}
+
+
 def run_mission(profile: Profile, progress: Callable[[float, int, list[float], list[Mode]], None] | None = None,
                 record_every: int = 10, *, beliefs: Sequence[RobotBelief] | None = None,
                 each_frame: FrameHook | None = None) -> MissionResult:
     """The mission in lockstep; `progress(sim time, hops, payload position, modes)` every 500 frames;
-    `beliefs`: one per robot (default: the profile's); `each_frame(plant, robots)` after every plant step."""
+    `beliefs`: one per robot (default: the profile's, or its model mismatches); `each_frame(plant, robots)`
+    after every plant step."""
     began = time.perf_counter()
     plant = Plant(profile)
+    beliefs = beliefs if beliefs is not None else beliefs_for_faults(profile)
     # Called with the profile alone when no beliefs are given: tests replace make_flight_software so.
     robots = make_flight_software(profile) if beliefs is None else make_flight_software(profile, beliefs)
+    team, plant_faults = FaultedTeam(profile, robots), PlantFaults(profile)
     frames = plant.sense_initial()
     statuses: dict[int, RobotStatus] = {}
     judge = MissionJudge(profile, plant.frame_period)
     delay_line = CommandDelayLine(len(robots), profile.simulation.command_delay_frames)
     times, robot_positions, payload_positions, phis, holds, tensions, modes = [], [], [], [], [], [], []
-    events: list[tuple[float, int, str, str]] = []
     frame_index = 0
     while True:
-        commands, new_statuses = [], {}
-        for robot, frame in zip(robots, frames, strict=True):
-            command, status = robot.step(frame, statuses)
-            commands.append(command)
-            new_statuses[robot.robot] = status
-            for severity, text in robot.take_events():
-                events.append((frame.time_s, robot.robot, severity, text))
+        commands, new_statuses = team.step(frames, statuses)
         due_commands, statuses = delay_line.push(commands, new_statuses)
-        frames = plant.step(due_commands)
+        frames = plant_faults.step(plant, due_commands)
         if each_frame is not None:
             each_frame(plant, robots)
         if frame_index % record_every == 0:
@@ -92,14 +174,14 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
             phis.append(truth.payload_phi)
             holds.append(truth.hold)
             tensions.append(truth.tensions_n)
-            modes.append([s.mode for s in new_statuses.values()])
+            modes.append([r.mode for r in robots])
         if progress is not None and frame_index % 500 == 0:
             progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position,
                      [Mode(r.mode) for r in robots])
         frame_index += 1
         payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
         if judge.observe(plant.time_s, math.hypot(payload_vx, payload_vy), plant.released_count,
-                         [r.mode for r in robots]):
+                         [r.mode for r in robots], robots_lost=team.robots_lost(plant.time_s)):
             break
     truth = plant.truth()
     summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), judge.max_released,
@@ -110,6 +192,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     solve_times = [t for r in robots for t in r.hop_solve_times]
     summary["hop_solve_ms_median"] = float(np.median(solve_times) * 1e3) if solve_times else None
     summary["seed"] = profile.mission.seed
+    summary.update(team.fault_summary())
     return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
                          payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
-                         hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=events)
+                         hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)

@@ -1,0 +1,155 @@
+"""The plant's and the bus's faults (issue 16): a pure wrapper round `Plant.step`, and the peers' statuses
+as the faulted links forward them.
+
+`PlantFaults.step(plant, commands)` is `plant.step(commands)` with the profile's `[[faults]]` that act at
+that sim time: commands in are faulted first (thruster weak, stuck off), the grip's capacity is cut where
+a fault says (a slip), and the sensor frames out are faulted (beacon bias and dropout, IMU bias step,
+load cell stuck). A fault acts on the frames whose sim time lies in its window (`craterhaul.faults`): the
+commands of the frame that starts at t, the sensors of the frame that ends at t. Random draws (a grip that
+fails, a dropped status) come from a generator of their own seeded from mission.seed, so a run with faults
+is reproducible and one without draws nothing.
+
+`StatusForwarding.deliver(time_s, statuses)` gives each robot the peers' statuses its links let through:
+the in-process runner calls it each frame, and the SIL plant node would call it where it forwards them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+
+from craterhaul.faults import FaultKind, FaultLike, active, of_kind, on_link
+from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
+from craterhaul.profile import Profile
+
+# Salt of the faults' own random stream (mission.seed is the root of every draw of a run).
+FAULT_STREAM = 0xFA17
+
+
+def fault_rng(profile: Profile, stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([profile.mission.seed, FAULT_STREAM, stream]))
+
+
+class PlantFaults:
+    """The plant-side faults of one run (see the module docstring); stateless for a run without them."""
+
+    def __init__(self, profile: Profile, faults: Sequence[FaultLike] | None = None):
+        self.faults = list(profile.faults if faults is None else faults)
+        self._rng = fault_rng(profile, 0)
+        self._stuck_load: dict[int, float] = {}      # load_cell_stuck: the reading it repeats, by robot
+        self._capacity_set: dict[int, float] = {}    # grip faults: the capacity this wrapper last wrote
+        self.slips_caused = 0
+
+    def step(self, plant, commands: list[ActuatorCommand]) -> list[SensorFrame]:
+        """`plant.step` with the faults acting at its sim time."""
+        self.before_step(plant)
+        frames = plant.step(self.commands(commands, plant.time_s))
+        return self.frames(frames, plant.time_s)
+
+    def commands(self, commands: list[ActuatorCommand], time_s: float) -> list[ActuatorCommand]:
+        """The commands the actuators carry out: a weak thruster scales its thrust, a stuck one gives none."""
+        out = []
+        for command in commands:
+            scale = 1.0
+            for fault in active(self.faults, time_s, target=command.robot):
+                if fault.kind == FaultKind.THRUSTER_WEAK:
+                    scale *= 1.0 - fault.magnitude
+                elif fault.kind == FaultKind.THRUSTER_STUCK_OFF:
+                    scale = 0.0
+            if scale != 1.0:
+                command = dataclasses.replace(command, thrust=[value * scale for value in command.thrust])
+            out.append(command)
+        return out
+
+    def before_step(self, plant) -> None:
+        """Grip faults on the plant's capacities (`plant.dynamics.capacity`): a drop cuts the grip the robot
+        holds (and each new one while it lasts) to (1 - magnitude); a grip fail empties a grip just caught."""
+        capacity = plant.dynamics.capacity[0]
+        for fault in of_kind(self.faults, FaultKind.GRIP_CAPACITY_DROP, FaultKind.GRIP_FAIL):
+            robot = fault.target
+            if not active([fault], plant.time_s):
+                continue
+            now = float(capacity[robot])
+            if self._capacity_set.get(robot) == now:
+                continue  # the grip this wrapper already cut
+            if fault.kind == FaultKind.GRIP_FAIL and robot not in self._capacity_set:
+                self._capacity_set[robot] = now  # the grip held at the start is not one caught meanwhile
+                continue
+            if fault.kind == FaultKind.GRIP_CAPACITY_DROP:
+                capacity[robot] = now * (1.0 - fault.magnitude)
+            elif self._rng.random() < fault.magnitude:  # grip_fail: a new grip (its capacity freshly drawn)
+                capacity[robot] = 0.0
+            self._capacity_set[robot] = float(capacity[robot])
+
+    def frames(self, frames: list[SensorFrame], time_s: float) -> list[SensorFrame]:
+        """The frames the robots read: biased or missing ranges, a biased IMU, a load cell stuck."""
+        out = []
+        for frame in frames:
+            changes: dict[str, object] = {}
+            for fault in active(self.faults, time_s, target=frame.robot):
+                ranges = changes.get("beacon_ranges", frame.beacon_ranges)
+                if fault.kind == FaultKind.BEACON_BIAS and ranges is not None:
+                    changes["beacon_ranges"] = [value + fault.magnitude for value in ranges]
+                elif fault.kind == FaultKind.BEACON_DROPOUT:
+                    changes["beacon_ranges"] = None
+                elif fault.kind == FaultKind.IMU_BIAS:
+                    force = list(changes.get("imu_specific_force", frame.imu_specific_force))
+                    force[0] += fault.magnitude
+                    changes["imu_specific_force"] = force
+                elif fault.kind == FaultKind.LOAD_CELL_STUCK:
+                    changes["spine_load_n"] = self._stuck_load.setdefault(frame.robot, frame.spine_load_n)
+            out.append(dataclasses.replace(frame, **changes) if changes else frame)
+        return out
+
+
+class StatusForwarding:
+    """The peers' statuses each robot receives, through links that may be dropped, late or cut."""
+
+    def __init__(self, profile: Profile, faults: Sequence[FaultLike] | None = None):
+        faults = list(profile.faults if faults is None else faults)
+        self.links = of_kind(faults, FaultKind.LINK_DROPPED, FaultKind.LINK_DELAYED, FaultKind.LINK_PARTITIONED)
+        self.frame_period = 1.0 / profile.simulation.fsw_rate_hz
+        self._rng = fault_rng(profile, 1)
+        longest = max((f.magnitude for f in self.links if f.kind == FaultKind.LINK_DELAYED), default=0.0)
+        self._history: deque[dict[int, RobotStatus]] = deque(maxlen=int(round(longest / self.frame_period)) + 1)
+        self.dropped = 0
+
+    def deliver(self, time_s: float, statuses: dict[int, RobotStatus], robots: Sequence[int]) -> dict[int, dict]:
+        """Each receiver's view of `statuses` (the team's newest, by robot) at sim time `time_s`."""
+        self._history.append(dict(statuses))
+        if not self.links:
+            return {receiver: statuses for receiver in robots}
+        acting = active(self.links, time_s)
+        views = {}
+        for receiver in robots:
+            view = {}
+            for sender, status in statuses.items():
+                got = self._through(acting, sender, receiver, status)
+                if got is not None:
+                    view[sender] = got
+            views[receiver] = view
+        return views
+
+    def _through(self, acting: list[FaultLike], sender: int, receiver: int, status: RobotStatus):
+        """What of `sender`'s newest status reaches `receiver` (None: nothing this frame)."""
+        if sender == receiver:
+            return status
+        for fault in acting:
+            if not on_link(fault, sender, receiver):
+                continue
+            if fault.kind == FaultKind.LINK_PARTITIONED:
+                return None
+            if fault.kind == FaultKind.LINK_DROPPED and self._rng.random() < fault.magnitude:
+                self.dropped += 1
+                return None
+            if fault.kind == FaultKind.LINK_DELAYED:
+                back = int(round(fault.magnitude / self.frame_period))
+                if back >= len(self._history):
+                    return None  # nothing sent that long ago has arrived yet
+                status = self._history[-1 - back].get(sender)
+                if status is None:
+                    return None
+        return status
