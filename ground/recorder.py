@@ -338,6 +338,11 @@ class LinkCheck:
         return next((reason for reason in grown if reason in LINK_CHECKS), "bad_signature")
 
 
+def schema_data(schema: dict) -> bytes:
+    """A channel's JSON schema as the recorder writes it (the live view sends the same bytes)."""
+    return json.dumps(schema).encode()
+
+
 class McapOutput:
     """Where a Recorder writes by default: an MCAP file, in small zstd chunks, flushed every second."""
 
@@ -352,7 +357,7 @@ class McapOutput:
         """Register a channel (and its schema, once per name); its id for `message`."""
         if schema_name not in self._schemas:
             self._schemas[schema_name] = self._writer.register_schema(
-                name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
+                name=schema_name, encoding="jsonschema", data=schema_data(schema))
         return self._writer.register_channel(topic=topic, message_encoding="json",
                                              schema_id=self._schemas[schema_name])
 

@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, str] = {
     "ground": "run the ground station process",
     "gcs": "operator console for robots on the bus",
     "review": "review a telemetry log (MCAP)",
+    "live": "serve a running mission live in Foxglove (its WebSocket protocol)",
     "campaign": "seeded variations of a mission on a Dask cluster (campaign.json, .csv, figures)",
 }
 
