@@ -385,21 +385,25 @@ class CampaignSection:
 
 @dataclass(frozen=True)
 class TerrainSection:
-    """Terrain for the planner (section VIII). The plant's dynamics stay on the [environment] plane
-    (docs/model.md): `plant_terrain_note` says so when a profile names another terrain."""
+    """The one terrain of the mission (craterhaul.terrain.terrain_from_profile): the plant's contact, the planner's
+    obstacles (section VIII). Given in a map frame with +y up-slope, it is used as relief over the mean plane of
+    [environment] slope_deg (the slope frame; docs/model.md, "Terrain")."""
     # Not named `source`: build_section reserves that name (Profile.source) and skips it.
     model: str = param("plane", choices=("plane", "synthetic_crater", "file"),
                        doc="'plane' (from [environment]), 'synthetic_crater', or 'file'")
-    file: str = param("", doc="height map or mesh (.npy, .npz, .tif, .obj, ascii .ply), relative to "
-                              "the profile; model = 'file'")
+    file: str = param("", doc="height map or mesh (.npy, .npz, GeoTIFF .tif/.tiff, .obj, ascii .ply), map frame "
+                              "(z up, +y up-slope), relative to the profile; model = 'file'")
     seed: int = param(0, ge=0, le=2**32 - 1, doc="seed of the synthetic terrain (added to mission.seed)")
     cell_size_m: float = param(0.05, ge=0.001, le=100, doc="m, grid cell: of the patch, of a .npy, of a mesh's "
-                                                              f"raster; at most {MAX_TERRAIN_CELLS_PER_SIDE} a side")
+                                                              "raster (a .npz's or GeoTIFF's own cells win, "
+                                                              "resampled square); at most "
+                                                              f"{MAX_TERRAIN_CELLS_PER_SIDE} a side")
     patch_center_m: list[float] = param(factory=lambda: [0.0, -300.0], length=2, ge=-1e5, le=1e5,
                                         doc="m, synthetic crater: patch centre in the crater frame; "
                                             "the patch's y axis points up-slope")
     patch_size_m: list[float] = param(factory=lambda: [16.0, 16.0], length=2, ge=1, le=1e4,
-                                      doc="m, synthetic crater: patch size")
+                                      doc="m, synthetic crater: patch size along the mean plane (the slope "
+                                          "frame, through the wall at the patch centre)")
     slope_limit_deg: float = param(35.0, gt=0, lt=90, doc="deg, steeper cells are obstacles")
     max_step_m: float = param(0.3, gt=0, le=100, doc="m, a larger height change within one hop is an obstacle")
     step_span_m: float = param(0.5, gt=0, le=100, doc="m, the hop length over which the step is measured")
