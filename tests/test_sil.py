@@ -16,6 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from craterhaul.app.commands.sil import explicit_mesh, free_port, free_ports
+from craterhaul.bus import PACE_WINDOW_FRAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ROOT / "mission_profiles"
@@ -119,21 +120,28 @@ def test_with_a_command_delay_the_sil_reproduces_the_in_process_run_exactly(tmp_
     assert stats["lost_frames"] == 0 and stats["repeated_replies"] == 0
 
 
-def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path):
-    profile = _short_profile(tmp_path, time_limit_s="12.0")
-    runs = []
+@pytest.mark.parametrize("delay", [0, 1])
+def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path, delay):
+    """The run ends on the frame the ground names (the frame it judged the end at plus the pace window), so
+    the trailing frames are the same too: every lockstep channel byte for byte, the same counts."""
+    profile = _short_profile(tmp_path, time_limit_s="12.0", command_delay_frames=str(delay))
+    runs, summaries = [], []
     for name in ("a", "b"):
         result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / name), "--quiet"],
                                 capture_output=True, text=True, timeout=300)
         assert result.returncode == 1, result.stdout + result.stderr  # the time limit ends it: a failure
         runs.append(_channel_payloads(tmp_path / name / "run.mcap", ("sensor/", "command/", "truth")))
+        summaries.append(json.loads((tmp_path / name / "summary.json").read_text()))
     first, second = runs
     assert set(first) == set(second) and len(first) == 7
+    assert {topic: len(payloads) for topic, payloads in first.items()} == {
+        topic: len(payloads) for topic, payloads in second.items()}
     for topic in first:
-        # The ground stops the plant at the time limit; the last few frames may or may not be in.
-        common = min(len(first[topic]), len(second[topic]))
-        assert common > 400
-        assert first[topic][:common] == second[topic][:common], topic
+        assert len(first[topic]) > 600
+        assert first[topic] == second[topic], topic
+    assert summaries[0]["end"] == summaries[1]["end"] == "time limit"
+    assert summaries[0]["final_frame"] == summaries[1]["final_frame"] == 600
+    assert summaries[0]["lockstep"]["plant"]["last_frame"] == 600 + PACE_WINDOW_FRAMES
 
 
 def _start(arguments: list[str], log: Path) -> subprocess.Popen:
@@ -225,7 +233,8 @@ def test_a_plant_that_is_alive_but_sends_no_frames_ends_the_run_in_failure(tmp_p
         team.wait(timeout=10)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert result == 1 and summary["success"] is False
-    assert summary["end"] == "no frames from the plant for 1 s"  # not the 60 s wait for the team: no hang
+    assert summary["end"] == "plant silent"  # not the 60 s wait for the team: no hang
+    assert summary["end_message"] == "no frames from the plant for 1 s"
 
 
 @pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
