@@ -63,7 +63,8 @@ class MissionJudge:
 # Every way a run ends: summary.json's `end`, the exit code of `craterhaul sil` (and `simulate`), and what
 # it means. README.md and docs/endings.md list the same (tests/test_endings.py checks they agree).
 ENDINGS: dict[str, tuple[str, str]] = {
-    "complete": ("0", "every robot DONE, the payload at rest within the goal tolerance, never two released"),
+    "complete": ("0", "every robot DONE, the payload at rest within the goal tolerance, never two released (a robot "
+                      "lost after that is noted in robots_lost_after_complete)"),
     "goal missed": ("1", "every robot DONE, but the payload outside the goal tolerance or two robots released at once"),
     "time limit": ("1", "mission.time_limit_s of sim time passed"),
     "a robot is SAFE": ("1", "a robot gave up (repeated failed grips, an abort)"),
