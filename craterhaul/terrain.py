@@ -15,6 +15,8 @@ The queries, vectorised over arrays of points (x, y in the terrain's frame, metr
     tangent_planes(x, y)  (..., 3): (d0, dd/dx, dd/dy) at (x, y): the plane touching the surface there
     plane_coefficients(x, y)  (c, a, b) of that plane as z = c + a x' + b y', one point, fast (the plant's
                           per-body input; `craterhaul.model.surface_gap` gives the gap along its normal)
+    resting_height(x, y, mass, gravity_vector, contact_stiffness)  z of a body at rest there (static Hertz
+                          penetration along the local normal): where bodies start
     slope_deg(x, y)       TRUE slope against the horizontal (deg): the angle between the footprint-averaged
                           normal and the true vertical (0, sin theta, cos theta)
     downslope(x, y)       (..., 2): xy components of the unit gravity vector projected on the tangent plane
@@ -187,6 +189,17 @@ class Terrain:
         d, a, b = (w00 * table[k + m] + w10 * table[k + 3 + m] + w01 * table[k + row + m]
                    + w11 * table[k + row + 3 + m] for m in range(3))
         return d - a * x - b * y, a, b
+
+    def resting_height(self, x: float, y: float, mass: float, gravity_vector: np.ndarray,
+                       contact_stiffness: float) -> float:
+        """z of a body of `mass` at rest on the surface at (x, y): its static Hertz penetration along the local
+        normal, k_c delta^1.5 = m g_n (g_n: gravity's part into the surface). Where the plant starts its bodies
+        and the flight software should start its estimate; on the plane, -(m g cos theta / k_c)^(2/3)."""
+        c, a, b = self.plane_coefficients(x, y)
+        norm = math.sqrt(1 + a * a + b * b)
+        into = -mass * float(np.dot(gravity_vector, [-a / norm, -b / norm, 1 / norm]))
+        delta = (max(0.0, into) / contact_stiffness) ** (2.0 / 3.0)
+        return c + a * x + b * y - delta * norm
 
     @property
     def plane_table(self) -> array.array:

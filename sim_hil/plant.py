@@ -175,17 +175,12 @@ class Plant:
 
     def _settle_on_surface(self) -> None:
         """Start every body at its static penetration along the local normal (k_c delta^1.5 = m g_n)."""
-        d = self.dynamics
+        d, c = self.dynamics, self.constants
+        bodies = [*((d.view("r")[0, i], c.robot_mass) for i in range(self.robots)), (d.view("R")[0], c.payload_mass)]
+        for position, mass in bodies:
+            position[2] = self.terrain.resting_height(position[0], position[1], mass, c.gravity_vector,
+                                                      c.contact_stiffness)
         self._update_surface()
-        g = self.constants.gravity_vector
-        for body, mass in [*((i, self.constants.robot_mass) for i in range(self.robots)),
-                           (self.robots, self.constants.payload_mass)]:
-            c, a, b = d.surface[0, body]
-            norm = math.sqrt(1 + a * a + b * b)
-            normal_weight = max(0.0, -mass * float(np.dot(g, [-a / norm, -b / norm, 1 / norm])))
-            delta = (normal_weight / self.constants.contact_stiffness) ** (2.0 / 3.0)
-            position = d.view("r")[0, body] if body < self.robots else d.view("R")[0]
-            position[2] = c + a * position[0] + b * position[1] - delta * norm
 
     def surface_gap(self, robot: int) -> float:
         """Robot `robot`'s gap to the tangent plane under it, along its normal (m; negative: in contact)."""
