@@ -209,3 +209,74 @@ def test_every_ending_is_listed_in_the_readme_and_docs_with_its_exit_code():
         row = f"| `{name}` | {code} |"
         assert row in readme, row
         assert row in endings_doc, row
+
+
+def _team_that_answers(port: int, key: str, ready, events: list[dict]) -> None:
+    """Stands in for the ground and three idle robots on one session: starts the plant, answers its frames,
+    and stops it once its log says how the lockstep ended."""
+    from craterhaul.bus import PACE_WINDOW_FRAMES, Bus, BusConfig, pace_payload, payload_of, robot_role
+    from craterhaul.messages import (
+        ActuatorCommand,
+        Control,
+        RobotInput,
+        RobotOutput,
+        decode,
+        encode,
+        unpack_records,
+    )
+
+    with Bus(BusConfig.for_process("ground", port, key)) as bus:
+        topics = bus.topics
+        sensors = bus.subscribe(topics.sensor("*"))
+        log = bus.subscribe(topics.lockstep_log())
+        tokens = [bus.session.liveliness().declare_token(topics.alive(robot_role(i))) for i in range(3)]
+        assert bus.presence().wait_for(["plant"], 60.0)
+        bus.wait_for_subscribers([topics.control(), topics.pace()], timeout_s=60.0)
+        bus.put(topics.pace(), pace_payload(PACE_WINDOW_FRAMES))
+        bus.put(topics.control(), encode(Control(action="start")))
+        ready.set()
+        while not any(e["event"] == "end" for e in events):
+            if (sample := sensors.recv(timeout_s=0.05)) is not None:
+                frame = decode(RobotInput, payload_of(sample)).sensors
+                status = _statuses(Mode.GRIPPED)[frame.robot]
+                status.time_s = frame.time_s
+                answer = RobotOutput(command=ActuatorCommand(robot=frame.robot, frame=frame.frame, thrust=[0.0] * 3),
+                                     status=status, events=[])
+                bus.put(topics.command(frame.robot), encode(answer))
+            while (batch := log.try_recv()) is not None:
+                events += [json.loads(p) for k, p, _ in unpack_records(payload_of(batch)) if k.endswith("/event")]
+        bus.put(topics.control(), encode(Control(action="stop", reason="diverged")))
+        del tokens
+
+
+def test_a_plant_whose_state_turns_non_finite_ends_the_run_at_once(monkeypatch):
+    """The node checks the state after every step: at the first non-finite one it logs `diverged`, sends no
+    truth with NaN in it (JSON has none) and exits 1."""
+    import threading
+
+    import sim_hil.node
+    from craterhaul.bus import Bus, BusConfig
+    from sim_hil.plant import Plant
+
+    profile = load_profile(PROFILES / "climb_up_15deg.toml")
+    plant = Plant(profile)
+    step = plant.step
+
+    def step_that_diverges(commands):
+        frames = step(commands)
+        if plant.frame == 5:
+            plant.dynamics.state[0, 0] = float("nan")
+        return frames
+
+    monkeypatch.setattr(plant, "step", step_that_diverges)
+    port, key = free_port(), f"diverge{os.getpid()}"
+    ready, events = threading.Event(), []
+    team = threading.Thread(target=_team_that_answers, args=(port, key, ready, events), daemon=True)
+    with Bus(BusConfig.for_process("plant", port, key), announce=False) as bus:
+        team.start()
+        node = sim_hil.node.PlantNode(profile, plant, bus, threading.Event(), realtime=False)
+        assert node.run() == 1
+    team.join(timeout=60)
+    assert not team.is_alive()
+    assert [(e["event"], e["frame"]) for e in events] == [("team", 0), ("diverged", 5), ("end", 5)]
+    assert node.ending == "diverged" and node.counters.frames == 5
