@@ -23,6 +23,14 @@ from scipy import ndimage
 
 from craterhaul.checks import check_number
 from craterhaul.errors import UserError
+from craterhaul.model import PhysicalConstants
+from craterhaul.statics import (
+    SurfacePull,
+    equilibrium_formation,
+    node_positions_body,
+    payload_equilibrium,
+    tether_pulls,
+)
 from craterhaul.terrain import Terrain
 
 if TYPE_CHECKING:
@@ -77,6 +85,9 @@ class PlannerSettings:
     seed: int = 1
     payload_proxy: bool = True
     payload_swing_m: float = 0.2
+    # A landing is accepted when the robot's thrust can hold it against its tether and gravity along the
+    # surface with this share of robots.thrust_max_n (the rest is the margin that arrests the hop).
+    landing_hold_fraction: float = 0.8
 
     def __post_init__(self) -> None:
         # Up front: out of range, these give OMPL errors, misleading failures or silently bad plans.
@@ -85,18 +96,20 @@ class PlannerSettings:
             _check(name, getattr(self, name))
         for name in ("min_spacing_m", "payload_swing_m"):
             _check(name, getattr(self, name), strict=False)
+        _check("landing_hold_fraction", self.landing_hold_fraction)
         _check("payload_retries", self.payload_retries, integer=True)
         _check("seed", self.seed, integer=True)
 
 
 @dataclass(frozen=True)
 class PayloadModel:
-    """A disk payload towed behind the team centroid: quasi-static, with the paper's viscous
-    friction (eq. 4, f_f = mu_v V), so it always slides taut and hangs down-slope, lagging a little
-    against the team's motion.
+    """The payload and its tethers as the planner sees them: a disk resting in static equilibrium under the
+    robots' tethers (eq. 2 springs to its rim nodes at attach_angles_deg), gravity along the surface and its
+    torsion spring (`craterhaul.statics.payload_equilibrium`); viscous friction (eq. 4) vanishes at rest.
 
-    offset_m is the tether reach from the robots' centroid to the payload centre (the formation's
-    centroid offset); team_speed_m_s the team's mean advance (hop length over a gait round).
+    offset_m is the centroid-to-payload distance of the formation, used only by the proxy map; team_speed_m_s
+    is kept for callers of the towed model it replaced. robot_mass_kg and thrust_max_n decide which landings a
+    robot can hold.
     """
 
     radius_m: float = 1.0
@@ -105,12 +118,29 @@ class PayloadModel:
     gravity_m_s2: float = 3.71
     friction_n_s_m: float = 20.0
     team_speed_m_s: float = 0.07
+    tether_stiffness_n_m: float = 20.0
+    rest_length_m: float = 1.0
+    attach_angles_deg: tuple[float, ...] = (60.0, 90.0, 120.0)
+    torsion_stiffness_n_m_rad: float = 2.0
+    robot_mass_kg: float = 1.0
+    thrust_max_n: float = 12.0
 
     def __post_init__(self) -> None:
-        _check("radius_m", self.radius_m)
-        _check("mass_kg", self.mass_kg)
-        for name in ("offset_m", "gravity_m_s2", "friction_n_s_m", "team_speed_m_s"):
+        for name in ("radius_m", "mass_kg", "tether_stiffness_n_m", "robot_mass_kg", "thrust_max_n"):
+            _check(name, getattr(self, name))
+        for name in ("offset_m", "gravity_m_s2", "friction_n_s_m", "team_speed_m_s", "rest_length_m",
+                     "torsion_stiffness_n_m_rad"):
             _check(name, getattr(self, name), strict=False)
+        _points("attach_angles_deg", self.attach_angles_deg, (-1,))
+
+    def constants(self) -> PhysicalConstants:
+        """The kernel's constants for the statics (the dynamic ones, unused at rest, set to harmless values)."""
+        return PhysicalConstants(
+            robot_mass=self.robot_mass_kg, payload_mass=self.mass_kg, payload_inertia=1.0,
+            tether_stiffness=self.tether_stiffness_n_m, tether_damping=0.0, tether_rest_length=self.rest_length_m,
+            contact_stiffness=1.0, contact_damping=0.0, payload_friction=self.friction_n_s_m,
+            torsion_stiffness=self.torsion_stiffness_n_m_rad, torsion_damping=0.0, gravity=self.gravity_m_s2,
+            slope=0.0, grip_sigmoid_k=1.0, anchor_stiffness=1.0, anchor_damping=0.0)
 
 
 @dataclass
@@ -132,6 +162,17 @@ class TeamPlan:
     # along the local gradient (docs/planning.md, "Payload at the endpoints").
     payload_start_miss_m: float | None = None
     payload_goal_miss_m: float | None = None
+    payload_heading_deg: np.ndarray | None = None  # (K,): the payload's (and formation's) orientation phi
+    payload_max_jump_m: float = 0.0  # largest distance between consecutive payload points
+    landing_hold_n: float = 0.0  # the largest thrust a landing needs to hold (tether plus gravity along the surface)
+    thrust_limit_n: float = 0.0  # what the plan allowed: landing_hold_fraction x thrust_max_n
+
+    @property
+    def turn_deg(self) -> float:
+        """The formation's turn from start to goal (deg)."""
+        if self.payload_heading_deg is None:
+            return 0.0
+        return float(self.payload_heading_deg[-1] - self.payload_heading_deg[0])
 
     @property
     def robot_count(self) -> int:
@@ -454,34 +495,59 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
 # Payload (lazy check) and hops
 
 
-def follow_payload(terrain: Terrain, team_path: np.ndarray, payload: PayloadModel,
-                   start_m: tuple[float, float] | None = None) -> np.ndarray:
-    """Run the towed payload behind the team centroid; returns its centre at every path state.
+class PayloadStatics:
+    """The payload at rest on one terrain: equilibria under a team configuration (by continuation along a
+    path), the formations that put it where wanted, and the thrust a landing needs to hold."""
 
-    Quasi-static balance at the payload: the tether pull (towards the centroid, at offset_m) holds
-    gravity along the slope, M g sin(theta) down the local gradient, and viscous drag mu_v v against
-    the motion (along the trail from the centroid back to the payload). Viscous friction has no
-    static part, so the tether is always taut.
-    """
-    centroid = team_path.mean(axis=1)
-    drag = payload.friction_n_s_m * payload.team_speed_m_s
-    weight = payload.mass_kg * payload.gravity_m_s2
-    p = np.asarray(start_m, dtype=float) if start_m is not None else None
-    out = np.empty_like(centroid)
-    for k, c in enumerate(centroid):
-        where = c if p is None else p
-        down = terrain.downslope(where[0], where[1])  # -grad z: magnitude tan(theta)
-        tan_slope = float(np.hypot(*down))
-        gravity = (weight * tan_slope / math.sqrt(1 + tan_slope ** 2) / tan_slope * down
-                   if tan_slope > 1e-12 else np.zeros(2))
-        trail = np.zeros(2) if p is None else p - c
-        distance = float(np.hypot(*trail))
-        force = gravity + (drag * trail / distance if distance > 1e-12 else 0.0)
-        norm = float(np.hypot(*force))
-        direction = force / norm if norm > 1e-12 else np.array([0.0, -1.0])
-        p = c + payload.offset_m * direction
-        out[k] = p
-    return out
+    def __init__(self, terrain: Terrain, payload: PayloadModel) -> None:
+        self.payload = payload
+        self.constants = payload.constants()
+        self.pull = SurfacePull.of_terrain(terrain, payload.gravity_m_s2)
+        self.nodes = node_positions_body(list(payload.attach_angles_deg), payload.radius_m)
+
+    def rest(self, config: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, bool]:
+        """(x, y, phi) where the payload rests under `config` (N x 2), from `guess`; and whether it converged."""
+        x, y, phi, ok = payload_equilibrium(config, self.nodes, self.constants, self.pull, tuple(guess))
+        return np.array([x, y, phi]), ok
+
+    def guess(self, config: np.ndarray, near_m: tuple[float, float] | None = None) -> np.ndarray:
+        """A starting point for `rest`: near_m (else the centroid less the formation's offset along the pull),
+        with the orientation that best turns the rim nodes towards their robots."""
+        centroid = config.mean(axis=0)
+        if near_m is None:
+            ax, ay = self.pull.at(float(centroid[0]), float(centroid[1]))[:2]
+            norm = math.hypot(ax, ay)
+            down = np.array([ax, ay]) / norm if norm > 1e-12 else np.array([0.0, -1.0])
+            near_m = tuple(centroid + self.payload.offset_m * down)
+        bearings = np.arctan2(config[:, 1] - near_m[1], config[:, 0] - near_m[0])
+        turn = bearings - np.radians(self.payload.attach_angles_deg)
+        return np.array([near_m[0], near_m[1], math.atan2(np.sin(turn).sum(), np.cos(turn).sum())])
+
+    def formation(self, payload_xy: tuple[float, float]) -> tuple[np.ndarray, float]:
+        """Robots (N x 2) and heading (rad) that rest the payload at payload_xy."""
+        return equilibrium_formation(payload_xy, list(self.payload.attach_angles_deg), self.payload.radius_m,
+                                     self.constants, self.pull)
+
+    def path(self, team_path: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int | None]:
+        """The payload's rest (K x 3) at every state of team_path by continuation from `first` (the start's rest),
+        and the index of the first state where the equilibrium did not converge (None)."""
+        out = np.empty((len(team_path), 3))
+        state, failed = np.asarray(first, dtype=float), None
+        for k, config in enumerate(team_path):
+            state, ok = self.rest(config, state)
+            if not ok and failed is None:
+                failed = k
+            out[k] = state
+        return out, failed
+
+    def hold_need(self, config: np.ndarray, robot: int, state: np.ndarray) -> float:
+        """Thrust (N) that robot needs to hold at its landing: its tether's pull with the payload at rest
+        (`state`) plus its own weight along the surface. The payload settles within mu_v / (N k_t) (0.3 s
+        for the paper's team) of a 1.5 s hop, so at landing it rests where the new configuration puts it."""
+        pull = tether_pulls(config, self.nodes, self.constants, tuple(state))[robot]
+        x, y = float(config[robot, 0]), float(config[robot, 1])
+        ax, ay = self.pull.at(x, y)[:2]
+        return math.hypot(pull[0] + self.payload.robot_mass_kg * ax, pull[1] + self.payload.robot_mass_kg * ay)
 
 
 def payload_collision(space: TeamSpace, payload_path: np.ndarray, payload: PayloadModel) -> int | None:
@@ -493,54 +559,91 @@ def payload_collision(space: TeamSpace, payload_path: np.ndarray, payload: Paylo
     return int(hits[0]) if hits.size else None
 
 
-def discretise_hops(space: TeamSpace, team_path: np.ndarray,
-                    max_hop_m: float) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+class LandingNotHeld(Exception):
+    """A landing the robot's thrust cannot hold even one checking step ahead (internal: plan_team re-plans)."""
+
+    def __init__(self, robot: int, point: np.ndarray, need_n: float, limit_n: float, payload_xy: np.ndarray):
+        super().__init__(f"robot {robot}'s landing at ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N to "
+                         f"hold against its tether and gravity, over the {limit_n:.1f} N allowed "
+                         "(planner landing_hold_fraction x robots.thrust_max_n)")
+        self.payload_xy = payload_xy
+
+
+@dataclass
+class _Hops:
+    landings: list[list[np.ndarray]]
+    order: list[tuple[int, int]]
+    worst_need_n: float = 0.0
+
+
+def discretise_hops(space: TeamSpace, team_path: np.ndarray, max_hop_m: float,
+                    statics: PayloadStatics | None = None, first_rest: np.ndarray | None = None,
+                    limit_n: float = math.inf) -> tuple[list[np.ndarray], list[tuple[int, int]], float]:
     """Cut the team path into rounds where each robot hops at most max_hop_m, one robot at a time.
 
     A round takes the team from path state c to the farthest state e that keeps every robot's hop
-    within max_hop_m and every intermediate configuration (some robots at e, the rest at c) on free
-    ground and within the separation bounds; the robots go leader-first or trailer-first, whichever
-    keeps the team together.
+    within max_hop_m, every intermediate configuration (some robots at e, the rest at c) on free
+    ground and within the separation bounds, and (with `statics`) every landing within `limit_n` of thrust
+    against its tether, the payload resting where each configuration puts it; the robots go leader-first or
+    trailer-first, whichever holds. Returns landings, hop order and the largest thrust a landing needs.
+    Raises LandingNotHeld where even one checking step cannot be held.
     """
     n = team_path.shape[1]
-    landings: list[list[np.ndarray]] = [[team_path[0, r]] for r in range(n)]
-    order: list[tuple[int, int]] = []
+    hops = _Hops([[team_path[0, r]] for r in range(n)], [])
+    state = None if statics is None else np.asarray(first_rest, dtype=float)
     c, last = 0, len(team_path) - 1
     while c < last:
         travel = np.linalg.norm(team_path[c + 1:] - team_path[c], axis=2)  # (K - c - 1, N)
         too_far = np.flatnonzero((travel > max_hop_m).any(axis=1))
-        e = c + (int(too_far[0]) if too_far.size else last - c)
-        e = max(e, c + 1)
+        e = max(c + (int(too_far[0]) if too_far.size else last - c), c + 1)
         while True:
-            sequence = _round_order(space, team_path[c], team_path[e])
-            if sequence is not None or e == c + 1:
+            found = _round_order(space, team_path[c], team_path[e], statics, state, limit_n)
+            if not isinstance(found, tuple) and found is not None and e == c + 1:
+                raise found  # one checking step that cannot be held: plan_team re-plans around it
+            if isinstance(found, tuple) or e == c + 1:
                 break
             e = c + max(1, (e - c) // 2)
-        if sequence is None:
-            sequence = list(range(n))  # one checking step apart: within the planner's margin
-        for r in sequence:
-            if np.linalg.norm(team_path[e, r] - landings[r][-1]) > 1e-9:
-                landings[r].append(team_path[e, r])
-                order.append((r, len(landings[r]) - 1))
+        if found is None:  # one checking step apart: within the planner's separation margin
+            sequence, rests = list(range(n)), [state] * n
+        else:
+            sequence, rests = found
+        for r, rest in zip(sequence, rests, strict=True):
+            if np.linalg.norm(team_path[e, r] - hops.landings[r][-1]) > 1e-9:
+                hops.landings[r].append(team_path[e, r])
+                hops.order.append((r, len(hops.landings[r]) - 1))
+                if statics is not None:
+                    config = np.array([hops.landings[i][-1] for i in range(n)])
+                    hops.worst_need_n = max(hops.worst_need_n, statics.hold_need(config, r, rest))
+        state = rests[-1] if statics is not None else None
         c = e
-    return [np.array(points) for points in landings], order
+    return [np.array(points) for points in hops.landings], hops.order, hops.worst_need_n
 
 
-def _round_order(space: TeamSpace, here: np.ndarray, there: np.ndarray) -> list[int] | None:
+def _round_order(space: TeamSpace, here: np.ndarray, there: np.ndarray, statics: PayloadStatics | None,
+                 state: np.ndarray | None, limit_n: float):
+    """(robot order, payload rest after each landing) of a round that holds, else None (separation or
+    ground) or the LandingNotHeld of the last order tried (thrust)."""
     n = len(here)
     direction = (there - here).mean(axis=0)
     progress = here @ direction
+    result = None
     for sequence in (list(np.argsort(-progress)), list(np.argsort(progress))):
-        config = here.copy()
-        ok = True
-        for r in sequence[:-1]:
+        config, rests, rest, ok = here.copy(), [], state, True
+        for position, r in enumerate(sequence):
             config[r] = there[r]
-            if not (space.robots_free(config) and space.separation_ok(config)):
+            if position < n - 1 and not (space.robots_free(config) and space.separation_ok(config)):
                 ok = False
                 break
+            if statics is not None:
+                rest, _ = statics.rest(config, rest)
+                need = statics.hold_need(config, int(r), rest)
+                if need > limit_n:
+                    result, ok = LandingNotHeld(int(r), there[r], need, limit_n, rest[:2]), False
+                    break
+            rests.append(rest)
         if ok:
-            return [int(r) for r in sequence]
-    return None if n > 1 else [0]
+            return [int(r) for r in sequence], rests
+    return result
 
 
 # --------------------------------------------------------------------------------------------
@@ -551,73 +654,139 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
               payload: PayloadModel | None = None,
               payload_start_m: tuple[float, float] | None = None,
               payload_goal_m: tuple[float, float] | None = None) -> TeamPlan:
-    """Plan the team from start to goal ((N, 2) robot positions) and the payload behind it.
+    """Plan the team from start to goal ((N, 2) robot positions) with the payload resting under it.
 
-    Raises UserError for a start or goal that is off the map, on an obstacle or breaks the
-    separation bounds, and PlanningFailed when no path is found within the time limit or the
-    payload still collides after payload_retries re-plans.
+    payload_start_m / payload_goal_m: where the payload should rest at the ends (the misses are reported) and
+    where its equilibrium is sought from. Raises UserError for a start or goal that is off the map, on an
+    obstacle, breaks the separation bounds or rests the payload on an obstacle or over the map's edge (all
+    before any search), and PlanningFailed when no acceptable plan is found: no team path, or the payload
+    colliding, jumping or a landing that cannot be held after payload_retries re-plans, or the time limit.
     """
     payload = payload or PayloadModel()
     start, goal = _points("start", start, (-1, 2)), _points("goal", goal, (-1, 2))
     if goal.shape != start.shape or len(start) == 0:
         raise PlannerInputError(f"start {start.shape} and goal {goal.shape}: both must be N x 2 robot positions")
-    if payload_start_m is not None:
-        payload_start_m = tuple(_points("payload_start_m", payload_start_m, (2,)))
-    if payload_goal_m is not None:
-        payload_goal_m = tuple(_points("payload_goal_m", payload_goal_m, (2,)))
-    n = len(start)
-    space = TeamSpace(terrain, n, settings, payload)
-    for what, config in (("start", start), ("goal", goal)):
+    if len(payload.attach_angles_deg) != len(start):
+        raise PlannerInputError(f"attach_angles_deg = {list(payload.attach_angles_deg)}: one per robot "
+                                f"({len(start)})")
+    wanted = [None if given is None else tuple(_points(name, given, (2,)))
+              for name, given in (("payload_start_m", payload_start_m), ("payload_goal_m", payload_goal_m))]
+    space = TeamSpace(terrain, len(start), settings, payload)
+    statics = PayloadStatics(terrain, payload)
+    rests = []
+    for what, config, near in (("start", start, wanted[0]), ("goal", goal, wanted[1])):
         if not bool(space.valid(config)):
             raise UserError(space.explain_invalid(config, what))
+        rests.append(_endpoint_rest(space, statics, config, near, what))
     cut = space.disconnection(start, goal)
     if cut is not None:
         raise PlanningFailed(cut)
-    began = time.perf_counter()
-    deadline = began + settings.time_limit_s
-    attempts = 0
-    timings: dict[str, float] = {}
-    collisions = 0
-    while True:
-        attempts += 1
-        left = deadline - time.perf_counter()
-        if left <= 0:
-            raise PlanningFailed(f"payload still collides after {attempts - 1} plans within "
-                                 f"{settings.time_limit_s:g} s")
-        # A re-plan around blocked regions gets a share of the time: if the last region cut the way
-        # off, it is dropped and the rest of the time goes to a fresh seed without it.
-        budget = min(left, 0.2 * settings.time_limit_s) if space.blocked_regions else left
-        team_path, name = _solve_ompl(space, start, goal, settings, budget, settings.seed + attempts - 1,
-                                      timings)
-        if team_path is None and space.blocked_regions and deadline - time.perf_counter() > 0:
-            space.unblock_last()
-            continue
-        if team_path is None:
-            blocked = (f" with {len(space.blocked_regions)} payload regions blocked"
-                       if space.blocked_regions else "")
-            raise PlanningFailed(f"no path for the team within {settings.time_limit_s:g} s "
-                                 f"({settings.algorithm}{blocked}): goal unreachable or too tight")
-        team_path[0], team_path[-1] = start, goal
-        payload_path = follow_payload(terrain, team_path, payload, payload_start_m)
-        hit = payload_collision(space, payload_path, payload)
-        if hit is None:
-            break
-        collisions += 1
-        if collisions > settings.payload_retries:
-            px, py = payload_path[hit]
-            raise PlanningFailed(f"payload collides at ({px:.2f}, {py:.2f}) after {attempts} plans "
-                                 f"(planner.payload_retries = {settings.payload_retries})")
-        if hit == 0:
-            raise PlanningFailed(f"payload at the start ({payload_path[0, 0]:.2f}, {payload_path[0, 1]:.2f}) "
-                                 "overlaps an obstacle or the map's edge")
-        space.block_payload_region(payload_path[hit], [start.mean(axis=0), goal.mean(axis=0)])
-    landings, order = discretise_hops(space, team_path, settings.max_hop_m)
-    misses = [None if given is None else float(np.hypot(*(point - np.asarray(given))))
-              for given, point in ((payload_start_m, payload_path[0]), (payload_goal_m, payload_path[-1]))]
-    return TeamPlan(team_path=team_path, landings=landings, hop_order=order, payload_path=payload_path,
-                    planner=name, planning_time_s=time.perf_counter() - began, attempts=attempts,
-                    max_hop_m=settings.max_hop_m, blocked_regions=list(space.blocked_regions),
-                    timings=timings, payload_start_miss_m=misses[0], payload_goal_miss_m=misses[1])
+    search = _Search(space, statics, settings, start, goal, rests[0])
+    team_path, payload_states, hops = search.run()
+    misses = [None if given is None else float(np.hypot(*(point[:2] - np.asarray(given))))
+              for given, point in zip(wanted, (payload_states[0], payload_states[-1]), strict=True)]
+    return TeamPlan(team_path=team_path, landings=hops[0], hop_order=hops[1], payload_path=payload_states[:, :2],
+                    planner=search.name, planning_time_s=time.perf_counter() - search.began,
+                    attempts=search.attempts, max_hop_m=settings.max_hop_m,
+                    blocked_regions=list(space.blocked_regions), timings=search.timings,
+                    payload_start_miss_m=misses[0], payload_goal_miss_m=misses[1],
+                    payload_heading_deg=np.degrees(payload_states[:, 2]),
+                    payload_max_jump_m=_largest_jump(payload_states), landing_hold_n=hops[2],
+                    thrust_limit_n=search.limit_n)
+
+
+def _largest_jump(states: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(states[:, :2], axis=0), axis=1).max()) if len(states) > 1 else 0.0
+
+
+def _endpoint_rest(space: TeamSpace, statics: PayloadStatics, config: np.ndarray,
+                   near: tuple[float, float] | None, what: str) -> np.ndarray:
+    """The payload's rest under an endpoint formation, refused (UserError) where it is off the map or on an
+    obstacle: checked before any search."""
+    rest, ok = statics.rest(config, statics.guess(config, near))
+    x, y = float(rest[0]), float(rest[1])
+    if not ok:
+        raise UserError(f"{what}: the payload finds no rest under the {what} formation near ({x:.2f}, {y:.2f})")
+    hit = payload_collision(space, rest[None, :2], statics.payload)
+    if hit is not None:
+        raise UserError(f"{what}: the payload resting at ({x:.2f}, {y:.2f}) under the {what} formation overlaps "
+                        f"an obstacle or the map's edge (radius {statics.payload.radius_m:g} m)")
+    return rest
+
+
+class _Search:
+    """The planning loop: search a team path, rest the payload along it, cut it into hops the robots can
+    hold; where the payload collides, jumps or a landing cannot be held, block that region and search again."""
+
+    def __init__(self, space: TeamSpace, statics: PayloadStatics, settings: PlannerSettings, start: np.ndarray,
+                 goal: np.ndarray, first_rest: np.ndarray) -> None:
+        self.space, self.statics, self.settings = space, statics, settings
+        self.start, self.goal, self.first_rest = start, goal, first_rest
+        self.limit_n = settings.landing_hold_fraction * statics.payload.thrust_max_n
+        self.began = time.perf_counter()
+        self.deadline = self.began + settings.time_limit_s
+        self.attempts, self.paths_found, self.troubles = 0, 0, 0
+        self.timings: dict[str, float] = {}
+        self.name = settings.algorithm
+        self.last_trouble = ""
+
+    def run(self):
+        s = self.settings
+        while True:
+            self.attempts += 1
+            left = self.deadline - time.perf_counter()
+            if left <= 0:
+                raise PlanningFailed(self._summary(f"out of time ({s.time_limit_s:g} s)"))
+            # A re-plan around blocked regions gets a share of the time: if the last region cut the way
+            # off, it is dropped and the rest of the time goes to a fresh seed without it.
+            budget = min(left, 0.2 * s.time_limit_s) if self.space.blocked_regions else left
+            team_path, self.name = _solve_ompl(self.space, self.start, self.goal, s, budget,
+                                               s.seed + self.attempts - 1, self.timings)
+            if team_path is None:
+                if self.space.blocked_regions and self.deadline - time.perf_counter() > 0:
+                    self.space.unblock_last()
+                    continue
+                if self.paths_found == 0:
+                    raise PlanningFailed(f"no path for the team within {s.time_limit_s:g} s ({s.algorithm}): "
+                                         "goal unreachable or too tight")
+                raise PlanningFailed(self._summary("no path for the team around the blocked regions"))
+            self.paths_found += 1
+            team_path[0], team_path[-1] = self.start, self.goal
+            found = self._check(team_path)
+            if len(found) == 2:
+                where, self.last_trouble = found
+                self.troubles += 1
+                if self.troubles > s.payload_retries:
+                    raise PlanningFailed(self._summary(f"planner.payload_retries = {s.payload_retries} used up"))
+                self.space.block_payload_region(where, [self.start.mean(axis=0), self.goal.mean(axis=0)])
+                continue
+            return found
+
+    def _check(self, team_path: np.ndarray):
+        """(team path, payload states, hops) when the plan is acceptable, else (where, what went wrong)."""
+        states, failed = self.statics.path(team_path, self.first_rest)
+        if failed is not None:
+            x, y = states[failed, :2]
+            return states[failed, :2], f"the payload found no rest at ({x:.2f}, {y:.2f})"
+        hit = payload_collision(self.space, states[:, :2], self.statics.payload)
+        if hit is not None:
+            return states[hit, :2], f"the payload collided at ({states[hit, 0]:.2f}, {states[hit, 1]:.2f})"
+        jumps = np.linalg.norm(np.diff(states[:, :2], axis=0), axis=1)
+        if len(jumps) and jumps.max() >= self.settings.max_hop_m:
+            k = int(np.argmax(jumps))
+            return states[k, :2], (f"the payload jumped {jumps[k]:.2f} m at ({states[k, 0]:.2f}, "
+                                       f"{states[k, 1]:.2f}), not below the hop length {self.settings.max_hop_m:g} m")
+        try:
+            hops = discretise_hops(self.space, team_path, self.settings.max_hop_m, self.statics, self.first_rest,
+                                   self.limit_n)
+        except LandingNotHeld as trouble:
+            return trouble.payload_xy, str(trouble)
+        return team_path, states, hops
+
+    def _summary(self, why: str) -> str:
+        troubles = f"; last: {self.last_trouble}" if self.last_trouble else ""
+        return (f"{why}: the team found {self.paths_found} path(s) in {self.attempts} search(es), "
+                f"{self.troubles} rejected{troubles}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -634,10 +803,10 @@ def settings_from_profile(profile: Profile) -> PlannerSettings:
                            payload_proxy=p.payload_proxy)
 
 
-def team_endpoints(profile: Profile) -> tuple[np.ndarray, np.ndarray]:
-    """Start and goal robot positions: planner.start_m / goal_m, or the formation above the payload."""
-    reach = profile.payload.radius_m + profile.tether.rest_length_m
-    angles = profile.robots.attach_angles_deg
+def team_endpoints(profile: Profile, terrain: Terrain | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Start and goal robot positions: planner.start_m / goal_m, or the formations that rest the payload at
+    payload.start / goal on the terrain (turned to face the local pull; the plane's `formation_slots` there)."""
+    statics = None
     out = []
     for key, payload_key in (("start_m", "start"), ("goal_m", "goal")):
         given = getattr(profile.planner, key)
@@ -646,9 +815,13 @@ def team_endpoints(profile: Profile) -> tuple[np.ndarray, np.ndarray]:
                 raise UserError(f"planner.{key} = {given!r}: needs {profile.robots.count} [x, y] pairs "
                                 "(robots.count)")
             out.append(np.array(given, dtype=float))
-        else:
-            x, y, _ = getattr(profile.payload, payload_key)
-            out.append(formation((x, y), reach, angles))
+            continue
+        if statics is None:
+            from craterhaul.terrain import terrain_from_profile
+
+            statics = PayloadStatics(terrain if terrain is not None else terrain_from_profile(profile),
+                                     payload_from_profile(profile))
+        out.append(statics.formation(tuple(getattr(profile.payload, payload_key)[:2]))[0])
     return out[0], out[1]
 
 
@@ -659,17 +832,20 @@ def payload_from_profile(profile: Profile) -> PayloadModel:
     return PayloadModel(radius_m=profile.payload.radius_m,
                         offset_m=payload_offset(reach, profile.robots.attach_angles_deg),
                         mass_kg=profile.payload.mass_kg, gravity_m_s2=profile.environment.gravity_m_s2,
-                        friction_n_s_m=profile.payload.friction_n_s_m, team_speed_m_s=speed)
+                        friction_n_s_m=profile.payload.friction_n_s_m, team_speed_m_s=speed,
+                        tether_stiffness_n_m=profile.tether.stiffness_n_m, rest_length_m=profile.tether.rest_length_m,
+                        attach_angles_deg=tuple(profile.robots.attach_angles_deg),
+                        torsion_stiffness_n_m_rad=profile.payload.torsion_stiffness_n_m_rad,
+                        robot_mass_kg=profile.robots.mass_kg,
+                        thrust_max_n=profile.robots.thrust_max_n)
 
 
 def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:
-    """Build the terrain and plan the profile's traverse."""
+    """Build the terrain and plan the profile's traverse: the payload rests at payload.start and goal."""
     from craterhaul.terrain import terrain_from_profile
 
     terrain = terrain_from_profile(profile)
-    start, goal = team_endpoints(profile)
-    payload_start = None if profile.planner.start_m else tuple(profile.payload.start[:2])
-    payload_goal = None if profile.planner.goal_m else tuple(profile.payload.goal[:2])
+    start, goal = team_endpoints(profile, terrain)
     plan = plan_team(terrain, start, goal, settings_from_profile(profile), payload_from_profile(profile),
-                     payload_start, payload_goal)
+                     tuple(profile.payload.start[:2]), tuple(profile.payload.goal[:2]))
     return terrain, plan
