@@ -71,7 +71,7 @@ def _refusal(path: Path, data: str | bytes) -> str:
 
 
 def _numeric_keys(data: dict) -> list[tuple[str, str]]:
-    return [(section, key) for section, table in data.items() for key, value in table.items()
+    return [(section, key) for section, table in data.items() if isinstance(table, dict) for key, value in table.items()
             if (isinstance(value, int | float) and not isinstance(value, bool))
             or (isinstance(value, list) and value and not isinstance(value[0], str))]
 
@@ -264,6 +264,8 @@ def test_docs_list_every_key_with_its_current_bounds() -> None:
     rows = {line.split("|")[1].strip(" `"): line for line in (ROOT / "docs" / "profile.md").read_text().splitlines()
             if line.startswith("| `")}
     for section, kind in typing.get_type_hints(Profile).items():
+        if typing.get_origin(kind) is list:  # an array of tables: [[faults]] entries
+            section, kind = f"{section}[]", typing.get_args(kind)[0]
         if not dataclasses.is_dataclass(kind):
             continue
         for f in dataclasses.fields(kind):
@@ -342,10 +344,17 @@ def profile_mutants(draw) -> bytes:
     inserted or appended."""
     data = copy.deepcopy(SHIPPED_DATA[draw(st.sampled_from(sorted(SHIPPED_DATA)))])
     for _ in range(draw(st.integers(1, 3))):
-        operation = draw(st.sampled_from(["value"] * 6 + ["delete key", "delete section", "unknown key"]))
-        section = draw(st.sampled_from(sorted(data))) if data else None
-        if section is None:
+        operation = draw(st.sampled_from(["value"] * 6 + ["delete key", "delete section", "unknown key", "fault"]))
+        if operation == "fault":  # a [[faults]] entry, sensible or not
+            data["faults"] = [*data.get("faults", []), {
+                "kind": draw(st.sampled_from(["thruster_weak", "robot_killed", "link_delayed", "grip_fail", "bogus"])),
+                "target": draw(st.integers(-2, 70)), "start_s": draw(_new_value(1.0)),
+                "duration_s": draw(_new_value(2.0)), "magnitude": draw(_new_value(0.5))}]
+            continue
+        tables = sorted(name for name, table in data.items() if isinstance(table, dict))
+        if not tables:
             break
+        section = draw(st.sampled_from(tables))
         table = data[section]
         if operation == "delete section":
             del data[section]
@@ -435,7 +444,7 @@ def test_profile_mutants_load_or_are_refused_in_one_line_and_the_accepted_run_fi
 
 
 # The sections the plant's dynamics and sensors read: their numbers drawn anywhere inside their own bounds.
-PLANT_SECTIONS = ("environment", "payload", "robots", "tether", "contact", "grip", "faults", "sensors")
+PLANT_SECTIONS = ("environment", "payload", "robots", "tether", "contact", "grip", "sensors")
 
 
 @st.composite
