@@ -75,7 +75,7 @@ def _mavlink_schema_of(cls: type) -> dict:
     for name, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True):
         properties[name] = _mavlink_field_schema(kind, lengths[name])
     return {"title": f"mavlink.{cls.msgname}", "type": "object", "properties": properties,
-            "required": list(properties)}
+            "required": list(properties), "additionalProperties": False}
 
 
 def mavlink_schema(message: Any) -> dict:

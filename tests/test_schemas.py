@@ -101,9 +101,12 @@ def test_the_schema_rejects_what_the_wire_cannot_carry():
     good = {"mavpackettype": "PARAM_VALUE", "sysid": 1, "compid": 1, "signed": False, "link_check": "no_key",
             "param_id": "GRIP_N", "param_value": 1.5, "param_type": 9, "param_count": 3, "param_index": 0}
     jsonschema.validate(good, schema)
-    for field, value in [("param_type", 256), ("param_value", "1.5"), ("param_id", ["G"]), ("link_check", "ok")]:
+    for field, value in [("param_type", 256), ("param_value", "1.5"), ("param_id", ["G"]), ("link_check", "ok"),
+                         ("param_extra", 1)]:
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate({**good, field: value}, schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({name: value for name, value in good.items() if name != "param_index"}, schema)
 
 
 def _command(codec: MavlinkCodec) -> bytes:
