@@ -14,7 +14,8 @@ the links' through `sim_hil.faults.StatusForwarding`, a model mismatch through t
 stops answering (thrusters off, spines as they are, its status no longer reaching its peers), a hung one
 answers again at its fault's end. Its peers see the gap as the SIL's robots do (a peer once heard and now
 missing: links not ok, HOLD). Gone longer than `sil.robot_lost_after_s` of sim time it is lost, and the
-mission ends `sil.loss_watch_s` later. The summary adds each outage's detection (every live peer holding).
+mission ends `sil.loss_watch_s` later. The summary adds each outage's detection (every live peer saw it
+missing) and hold (every one holding).
 """
 
 from __future__ import annotations
@@ -97,6 +98,8 @@ class FaultedTeam:
             self.seen[robot.robot].update(peers)
             alive = [i in peers if i in self.seen[robot.robot] else True for i in range(len(self.robots))]
             alive[robot.robot] = True
+            if not all(alive):
+                self._noticed(robot.robot)
             command, status = robot.step(frame, peers, links_ok=all(alive), alive=alive)
             commands.append(command)
             new_statuses[robot.robot] = status
@@ -113,7 +116,8 @@ class FaultedTeam:
             return True
         if robot not in self.gone_since:
             self.gone_since[robot] = time_s
-            self.outages.append({"robot": robot, "since_s": time_s, "detected_s": None})
+            self.outages.append({"robot": robot, "since_s": time_s, "detected_s": None, "held_s": None,
+                                 "noticed_by": set()})
             self.events.append((time_s, robot, "WARNING", f"robot {robot}: stopped answering (fault)"))
         elif time_s - self.gone_since[robot] > self.profile.sil.robot_lost_after_s:
             self.lost_at[robot] = time_s
@@ -122,24 +126,36 @@ class FaultedTeam:
             return False
         return False
 
-    def _watch(self, time_s: float) -> None:
-        """An outage is detected once every robot still answering holds."""
-        live = [r for r in self.robots if r.robot not in self.gone_since and r.robot not in self.lost_at]
+    def _noticed(self, robot: int) -> None:
         for outage in self.outages:
-            if outage["detected_s"] is None and all(r.mode in HOLDING for r in live):
+            if outage["detected_s"] is None:
+                outage["noticed_by"].add(robot)
+
+    def _watch(self, time_s: float) -> None:
+        """An outage is detected once every robot still answering has stepped with its links not ok (it saw
+        the peer missing), and held once every one of them holds (one in flight lands first)."""
+        live = [r.robot for r in self.robots if r.robot not in self.gone_since and r.robot not in self.lost_at]
+        for outage in self.outages:
+            if outage["detected_s"] is None and outage["noticed_by"] >= set(live):
                 outage["detected_s"] = time_s
+            if outage["held_s"] is None and all(self.robots[i].mode in HOLDING for i in live):
+                outage["held_s"] = time_s
 
     def robots_lost(self, time_s: float) -> int:
         """Robots lost at least `sil.loss_watch_s` ago: the survivors have been watched holding that long."""
         return sum(1 for at in self.lost_at.values() if time_s - at >= self.profile.sil.loss_watch_s)
 
     def fault_summary(self) -> dict:
-        latencies = [o["detected_s"] - o["since_s"] for o in self.outages if o["detected_s"] is not None]
-        undetected = any(o["detected_s"] is None for o in self.outages)
-        return {"faults": [dataclasses.asdict(f) for f in self.faults], "outages": self.outages,
-                "robots_lost": len(self.lost_at),
-                "detection_latency_s": None if not self.outages or undetected else max(latencies),
-                "status_drops": self.forwarding.dropped}
+        outages = [{key: value for key, value in o.items() if key != "noticed_by"} for o in self.outages]
+        return {"faults": [dataclasses.asdict(f) for f in self.faults], "outages": outages,
+                "robots_lost": len(self.lost_at), "detection_latency_s": self._worst("detected_s"),
+                "hold_latency_s": self._worst("held_s"), "status_drops": self.forwarding.dropped}
+
+    def _worst(self, key: str) -> float | None:
+        """The longest time from an outage to `key` (None: no outage, or one never reached it)."""
+        if not self.outages or any(o[key] is None for o in self.outages):
+            return None
+        return max(o[key] - o["since_s"] for o in self.outages)
 
 
 def run_mission(profile: Profile, progress: Callable[[float, int, list[float], list[Mode]], None] | None = None,

@@ -30,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
     out = claim_output_dir(args.out, "simulate")  # an earlier run here is moved aside, never overwritten
     if (note := plant_terrain_note(profile)) is not None:
         print(note, file=sys.stderr, flush=True)
+    if (note := fault_note(profile)) is not None:
+        print(note, file=sys.stderr, flush=True)
 
     from craterhaul.app.mission import run_mission
     from craterhaul.app.plots import plot_robot_heights, plot_snapshots
@@ -54,7 +56,29 @@ def run(args: argparse.Namespace) -> int:
             ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
             ("failed grips", summary["failed_grips"]), ("most released at once", summary["max_released_at_once"]),
             ("sim time (s)", f"{summary['sim_time_s']:.1f}"), ("wall time (s)", f"{summary['wall_time_s']:.2f}"),
+            ("robots lost", summary["robots_lost"]),
+            ("loss detected after (s)", _seconds(summary["detection_latency_s"])),
+            ("team held after (s)", _seconds(summary["hold_latency_s"])),
             ("end", summary["end"]), ("result", "SUCCESS" if summary["success"] else "FAILURE")]
     print(table(["", name], rows))
     print(f"wrote {out / 'summary.json'}, {out / 'snapshots.png'}, {out / 'robot_y.png'}")
     return 0 if summary["success"] else 1
+
+
+def fault_note(profile) -> str | None:
+    """The line `simulate` prints for a profile with faults: every kind acts in one process, and a process
+    kill or hang is a robot that stops answering (no process gets a signal: `sil` sends those)."""
+    if not profile.faults:
+        return None
+    from craterhaul.faults import FaultKind
+
+    kinds = sorted({fault.kind for fault in profile.faults})
+    processes = [kind for kind in kinds if kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)]
+    line = f"faults: {len(profile.faults)} applied at their sim time in one process ({', '.join(kinds)})"
+    if processes:
+        line += f"; {' and '.join(processes)} as a robot that stops answering, not a signal to a process (sil)"
+    return line
+
+
+def _seconds(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
