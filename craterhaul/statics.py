@@ -86,15 +86,25 @@ class SurfacePull:
         d_y = np.gradient(pull_y, cell_m)
         table = np.stack([pull_x, pull_y, d_x[1], d_x[0], d_y[1], d_y[0]], axis=-1)
         self._ny, self._nx = pull_x.shape
+        self.pull_x, self.pull_y = pull_x, pull_y  # on the nodes
         self._table = table.ravel().tolist()
         self._origin = (float(origin_m[0]), float(origin_m[1]))
         self._inverse_cell = 1.0 / cell_m
 
     @classmethod
-    def of_terrain(cls, terrain, gravity_m_s2: float) -> SurfacePull:
+    def of_terrain(cls, terrain, gravity_m_s2: float, footprint_m: float = 0.0) -> SurfacePull:
+        """footprint_m > 0: the pull averaged over a body that rests on that much ground (a Gaussian of
+        sigma footprint_m / 2), so a 2 m disk does not feel 0.3 m ridges; a plane's pull is unchanged."""
         xs, ys = terrain.node_coordinates()
         down = terrain.downslope(*np.meshgrid(xs, ys)) * gravity_m_s2
-        return cls(down[..., 0], down[..., 1], terrain.origin_m, terrain.cell_size_m)
+        pull_x, pull_y = down[..., 0], down[..., 1]
+        if footprint_m > 0:
+            from scipy import ndimage
+
+            sigma = 0.5 * footprint_m / terrain.cell_size_m
+            pull_x = ndimage.gaussian_filter(pull_x, sigma, mode="nearest")
+            pull_y = ndimage.gaussian_filter(pull_y, sigma, mode="nearest")
+        return cls(pull_x, pull_y, terrain.origin_m, terrain.cell_size_m)
 
     @classmethod
     def plane(cls, constants: PhysicalConstants) -> SurfacePull:
@@ -221,3 +231,30 @@ def rotated_nodes(attach_angles_deg, radius: float, heading_rad: float) -> np.nd
     nodes = node_positions_body(attach_angles_deg, radius)
     c, s = math.cos(heading_rad), math.sin(heading_rad)
     return nodes @ np.array([[c, -s], [s, c]]).T
+
+
+def equilibrium_formation(payload_xy, attach_angles_deg, radius: float, constants: PhysicalConstants,
+                          pull: SurfacePull) -> tuple[np.ndarray, float]:
+    """(robots N x 2, heading phi rad): where the team grips so the payload rests at payload_xy on a surface.
+
+    The formation is turned so its tethers face the local pull (the mean attach angle against gravity along
+    the surface: heading 0 on the paper's plane, exactly `formation_slots` there), each robot radially out
+    from its node with the least-norm stretches, then shifted until the equilibrium (torsion and the pull's
+    change included) sits at payload_xy, to a micrometre.
+    """
+    x, y = (float(v) for v in np.asarray(payload_xy, dtype=float)[:2])
+    angles = np.radians(np.asarray(attach_angles_deg, dtype=float))
+    ax, ay = pull.at(x, y)[:2]
+    heading = math.atan2(-ay, -ax) - math.atan2(float(np.sin(angles).sum()), float(np.cos(angles).sum()))
+    heading = math.remainder(heading, math.tau)
+    if abs(heading) < 1e-12:
+        heading = 0.0  # the plane's formation to the bit, not turned by the rounding of a mean angle
+    body = node_positions_body(attach_angles_deg, radius)
+    robots = formation_slots(np.array([x, y]), rotated_nodes(attach_angles_deg, radius, heading), constants,
+                             pull=np.array([ax, ay]))
+    for _ in range(6):
+        ex, ey, _, _ = payload_equilibrium(robots, body, constants, pull, (x, y, heading))
+        if math.hypot(x - ex, y - ey) < 1e-6:
+            break
+        robots = robots + np.array([x - ex, y - ey])
+    return robots, heading

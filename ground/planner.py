@@ -87,7 +87,7 @@ class PlannerSettings:
     payload_swing_m: float = 0.2
     # A landing is accepted when the robot's thrust can hold it against its tether and gravity along the
     # surface with this share of robots.thrust_max_n (the rest is the margin that arrests the hop).
-    landing_hold_fraction: float = 0.8
+    landing_hold_fraction: float = 0.9
 
     def __post_init__(self) -> None:
         # Up front: out of range, these give OMPL errors, misleading failures or silently bad plans.
@@ -199,7 +199,7 @@ class TeamSpace:
     separation bounds, and blocked centroid disks from payload re-plans."""
 
     def __init__(self, terrain: Terrain, robots: int, settings: PlannerSettings,
-                 payload: PayloadModel | None = None) -> None:
+                 payload: PayloadModel | None = None, pull: SurfacePull | None = None) -> None:
         self.terrain = terrain
         self.robots = robots
         self.settings = settings
@@ -226,11 +226,19 @@ class TeamSpace:
         if payload is not None:
             xs, ys = terrain.node_coordinates()
             gx, gy = np.meshgrid(xs, ys)
-            down = terrain.downslope(gx, gy)
+            if pull is None:
+                down = terrain.downslope(gx, gy) * payload.gravity_m_s2
+            else:
+                down = np.stack([pull.pull_x, pull.pull_y], axis=-1)
             norm = np.hypot(down[..., 0], down[..., 1])
             unit = np.where(norm[..., None] > 1e-9, down / np.maximum(norm, 1e-12)[..., None], [0.0, -1.0])
-            self._rest_x = gx + payload.offset_m * unit[..., 0]
-            self._rest_y = gy + payload.offset_m * unit[..., 1]
+            # The formation's offset plus the tethers' stretch under the pull (shared by their components
+            # along it): where the resting payload sits below a centroid.
+            angles = np.radians(payload.attach_angles_deg)
+            share = max(float(np.cos(angles - angles.mean()).sum()), 1.0)
+            offset = payload.offset_m + payload.mass_kg * norm / (payload.tether_stiffness_n_m * share)
+            self._rest_x = gx + offset * unit[..., 0]
+            self._rest_y = gy + offset * unit[..., 1]
             j, i = terrain.nearest_index(self._rest_x, self._rest_y)
             self._rest_clearance = np.where(terrain.contains(self._rest_x, self._rest_y),
                                             self.clearance_m[j, i], -1.0)
@@ -502,7 +510,8 @@ class PayloadStatics:
     def __init__(self, terrain: Terrain, payload: PayloadModel) -> None:
         self.payload = payload
         self.constants = payload.constants()
-        self.pull = SurfacePull.of_terrain(terrain, payload.gravity_m_s2)
+        # The disk rests on the ground under it: its pull is averaged over its radius (docs/planning.md).
+        self.pull = SurfacePull.of_terrain(terrain, payload.gravity_m_s2, payload.radius_m)
         self.nodes = node_positions_body(list(payload.attach_angles_deg), payload.radius_m)
 
     def rest(self, config: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -671,8 +680,8 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
                                 f"({len(start)})")
     wanted = [None if given is None else tuple(_points(name, given, (2,)))
               for name, given in (("payload_start_m", payload_start_m), ("payload_goal_m", payload_goal_m))]
-    space = TeamSpace(terrain, len(start), settings, payload)
     statics = PayloadStatics(terrain, payload)
+    space = TeamSpace(terrain, len(start), settings, payload, statics.pull)
     rests = []
     for what, config, near in (("start", start, wanted[0]), ("goal", goal, wanted[1])):
         if not bool(space.valid(config)):

@@ -8,6 +8,7 @@ path), and prints a short table.
 from __future__ import annotations
 
 import argparse
+import sys
 import dataclasses
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,14 @@ def plan_document(plan: Any, terrain: Any, profile: Any) -> dict[str, Any]:
         # How far the modelled payload path starts and ends from payload.start and goal (docs/planning.md).
         "payload_start_miss_m": _rounded(plan.payload_start_miss_m),
         "payload_goal_miss_m": _rounded(plan.payload_goal_miss_m),
+        # The payload's orientation (deg) along the path, the formation's turn, its largest jump between
+        # consecutive points, and the most thrust a landing needs against the limit the plan kept to.
+        "payload_heading_deg": np.round(plan.payload_heading_deg, 3).tolist()
+        if plan.payload_heading_deg is not None else None,
+        "turn_deg": round(plan.turn_deg, 3),
+        "payload_max_jump_m": round(plan.payload_max_jump_m, 4),
+        "landing_hold_n": round(plan.landing_hold_n, 3),
+        "thrust_limit_n": round(plan.thrust_limit_n, 3),
         "payload_radius_m": profile.payload.radius_m,
         "blocked_regions": [list(region) for region in plan.blocked_regions],
         "terrain": {
@@ -121,7 +130,7 @@ def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "", payload_star
 
 
 def run(args: argparse.Namespace) -> int:
-    from ground.planner import available_algorithms, plan_from_profile
+    from ground.planner import PlanningFailed, available_algorithms, plan_from_profile
 
     check_output_path(args.out)
     profile = load_profile(args.profile)
@@ -134,7 +143,11 @@ def run(args: argparse.Namespace) -> int:
     check_flag_integer("--seed", args.seed, 0, SEED_MAX)
     if args.seed is not None:
         profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
-    terrain, plan = plan_from_profile(profile)  # a plan that cannot be made is refused before --out is touched
+    try:
+        terrain, plan = plan_from_profile(profile)  # a plan that cannot be made is refused before --out is touched
+    except PlanningFailed as failure:  # no plan (exit 1) is not bad input (exit 2)
+        print(f"no plan: {failure}", file=sys.stderr)
+        return 1
     out = claim_output_dir(args.out, "plan")
     document = plan_document(plan, terrain, profile)
     write_json(out / "plan.json", document)
