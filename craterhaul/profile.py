@@ -364,9 +364,9 @@ class CampaignSection:
                                                  "overrides it")
     seeds: list[int] = param(factory=lambda: [1, 1_000_000], length=2, ge=0, le=2**32 - 1,
                              doc="[low, high] of each run's mission.seed")
-    fault_kinds: list[str] = param(factory=lambda: ["none", "grip_fail", "thruster_weak"],
-                                   doc="kinds each fault is drawn from, uniformly ('none': no fault); "
-                                       "docs/campaign.md lists the kinds")
+    fault_kinds: list[str] = param(factory=lambda: ["none", *KIND_NAMES],
+                                   doc="kinds each fault is drawn from, uniformly ('none': no fault; default: "
+                                       "'none' and every kind of docs/faults.md)")
     faults_per_run: int = param(1, ge=0, le=8, doc="faults drawn for each run")
     targets: list[int] = param(factory=list, ge=0, le=63, doc="robots a fault may strike (each below "
                                                                "robots.count); empty: every robot")
