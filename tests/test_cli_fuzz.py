@@ -7,7 +7,8 @@ would start the mission, the planner, the bus, ... raises `ReachedTheRun`. The p
 0, 1 or 2 or the run was reached (never another exception, never a hang); exit 2 says why in one line on
 stderr and writes nothing. Also here, the findings of issue 17 one by one (gcs, --mavlink-out, --out).
 
-`CRATERHAUL_CLI_FUZZ_EXAMPLES=N` runs N argument lists per subcommand (the default keeps the file short).
+`CRATERHAUL_CLI_FUZZ_EXAMPLES=N` runs N argument lists per subcommand (the default keeps the file short);
+`CRATERHAUL_CLI_FUZZ_COMMANDS="sil review"` fuzzes those subcommands instead.
 """
 
 from __future__ import annotations
@@ -210,7 +211,7 @@ def _check_one(argv: list[str], folder: Path, capsys) -> None:
 
 
 # The subcommands whose flags the fuzzer covers; what another's command still does is in docs/cli.md.
-FUZZED = ["simulate", "plan", "grip", "ground", "fsw", "plant", "gcs"]
+FUZZED = os.environ.get("CRATERHAUL_CLI_FUZZ_COMMANDS", "simulate plan grip ground fsw plant gcs").split()
 
 
 @pytest.mark.parametrize("name", FUZZED)
