@@ -252,9 +252,20 @@ def equilibrium_formation(payload_xy, attach_angles_deg, radius: float, constant
     body = node_positions_body(attach_angles_deg, radius)
     robots = formation_slots(np.array([x, y]), rotated_nodes(attach_angles_deg, radius, heading), constants,
                              pull=np.array([ax, ay]))
-    for _ in range(6):
-        ex, ey, _, _ = payload_equilibrium(robots, body, constants, pull, (x, y, heading))
-        if math.hypot(x - ex, y - ey) < 1e-6:
+    def miss(team: np.ndarray) -> np.ndarray:
+        ex, ey, _, _ = payload_equilibrium(team, body, constants, pull, (x, y, heading))
+        return np.array([x - ex, y - ey])
+
+    # Newton on the team's translation (where the pull turns fast, shifting by the miss alone overshoots).
+    for _ in range(20):
+        here = miss(robots)
+        if math.hypot(*here) < 1e-6:
             break
-        robots = robots + np.array([x - ex, y - ey])
+        delta = 1e-4
+        jacobian = np.column_stack([(here - miss(robots + step)) / delta for step in ((delta, 0.0), (0.0, delta))])
+        try:
+            shift = np.linalg.solve(jacobian, here)
+        except np.linalg.LinAlgError:
+            shift = here
+        robots = robots + shift * min(1.0, 0.3 / max(float(np.hypot(*shift)), 1e-300))
     return robots, heading

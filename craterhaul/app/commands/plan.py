@@ -8,8 +8,8 @@ path), and prints a short table.
 from __future__ import annotations
 
 import argparse
-import sys
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any
 
