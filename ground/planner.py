@@ -13,6 +13,7 @@ cut into hops no longer than max_hop_m, one robot moving at a time.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -636,7 +637,10 @@ def _round_order(space: TeamSpace, here: np.ndarray, there: np.ndarray, statics:
     direction = (there - here).mean(axis=0)
     progress = here @ direction
     result = None
-    for sequence in (list(np.argsort(-progress)), list(np.argsort(progress))):
+    orders = [list(np.argsort(-progress)), list(np.argsort(progress))]
+    if statics is not None and n <= 4:  # the others too: which tether takes the load depends on who moved first
+        orders += [list(p) for p in itertools.permutations(range(n)) if list(p) not in orders]
+    for sequence in orders:
         config, rests, rest, ok = here.copy(), [], state, True
         for position, r in enumerate(sequence):
             config[r] = there[r]
