@@ -52,6 +52,13 @@ _LOST = re.compile(r"robot (\d+) lost")
 # The ground records its own commands from its subscription to the bus, and a robot's answer comes in
 # on another link: an ACK may be logged up to a few milliseconds before the command it answers.
 EARLY_ACK_WINDOW_NS = 100_000_000
+# The recorder's link_check verdicts of frames a robot acts on ("unchecked": a log from before the verdict).
+ACCEPTED_LINK_CHECKS = frozenset({"valid", "no_key", "unchecked"})
+
+
+def _link_robot(topic: str) -> int:
+    """The robot of a mavlink/up/<i>/... or mavlink/down/<i>/... channel."""
+    return int(topic.split("/")[2])
 
 # Every figure `review_plots.plot_review` can write, by file name (a rerun removes the ones it did not write).
 FIGURES = ("robot_heights.png", "payload_path.png", "tether_tensions.png", "grip_timeline.png",
@@ -218,6 +225,8 @@ class LogReview:
         self.final_acks: Counter[str] = Counter()
         self.per_command: dict[int, Counter[str]] = defaultdict(Counter)  # command id -> sent, results
         self.in_progress_acks = 0
+        self.uplink_rejected: Counter[str] = Counter()  # commands the recorder found forged, by verdict
+        self.uplink_ignored = 0  # commands to another system than the link's robot
         self.ack_latencies_s: list[float] = []
         self.mission_summary: dict[str, Any] | None = None
         self.control: list[tuple[int, str]] = []
@@ -274,7 +283,7 @@ class LogReview:
             if parts[1] == "up" and kind in ("COMMAND_LONG", "COMMAND_INT"):
                 return self._mavlink_command, info.topic
             if parts[1] == "down" and kind == "COMMAND_ACK":
-                return self._mavlink_ack, None
+                return self._mavlink_ack, info.topic
             if parts[1] == "down" and kind == "STATUSTEXT":
                 return self._statustext, None
             return None
@@ -380,7 +389,19 @@ class LogReview:
 
     def _mavlink_command(self, topic: str, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
-        book = self.acks[(message["target_system"], message["command"])]
+        robot = _link_robot(topic)
+        # The recorder's verdict on the frame's signature (docs/logs.md): a robot drops what fails it, so a
+        # forgery expects no answer. Logs older than the verdict ("unchecked") are judged as before.
+        verdict = message.get("link_check", "unchecked")
+        if verdict not in ACCEPTED_LINK_CHECKS:
+            self.uplink_rejected[verdict] += 1
+            return
+        # A robot answers a command to itself or to every system (target 0, a broadcast sent on every link);
+        # one to another system it ignores.
+        if message["target_system"] not in (0, robot + 1):
+            self.uplink_ignored += 1
+            return
+        book = self.acks[(robot + 1, message["command"])]
         if message.get("confirmation", 0):
             book.resends += 1  # a resend may draw a repeated answer; it is not a new command
             return
@@ -396,13 +417,14 @@ class LogReview:
             return
         book.open.append(_Command(self.sim_now, log_time_ns, topic))
 
-    def _mavlink_ack(self, _: None, log_time_ns: int, data: bytes) -> None:
+    def _mavlink_ack(self, topic: str, log_time_ns: int, data: bytes) -> None:
         message = orjson.loads(data)
         result = message["result"]
         if result == IN_PROGRESS:
             self.in_progress_acks += 1
             return
-        system, command_id = message["sysid"], message["command"]
+        # Matched by the link it came down, as commands are by the link they went up.
+        system, command_id = _link_robot(topic) + 1, message["command"]
         self.final_acks[MAV_RESULTS.get(result, str(result))] += 1
         self.per_command[command_id][MAV_RESULTS.get(result, str(result))] += 1
         book = self.acks[(system, command_id)]
@@ -511,6 +533,7 @@ class LogReview:
             "final_modes": {str(i): self.robots[i].mode for i in robots if i in self.robots and self.robots[i].mode},
             "commands": {"sent": self.commands, "final_acks": dict(self.final_acks),
                          "in_progress_acks": self.in_progress_acks,
+                         "uplink_rejected": dict(self.uplink_rejected), "uplink_ignored": self.uplink_ignored,
                          "unanswered": sum(not c.across_gap for b in self.acks.values() for c in b.open),
                          "not_judged": sum(c.across_gap for b in self.acks.values() for c in b.open),
                          "by_command_id": {str(c): dict(n) for c, n in sorted(self.per_command.items())},

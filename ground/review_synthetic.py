@@ -75,6 +75,7 @@ class _Options:
     telemetry: bool
     operator_hops: dict[int, int]  # robot -> frame of its operator hop's release
     grip_lag: int
+    command_fields: dict[tuple[int, int], dict[str, Any]]  # (frame, robot) -> fields of that COMMAND_LONG
 
 
 @dataclass
@@ -243,7 +244,8 @@ class _MissionWriter:
         for robot, command_id, confirmation in scheduled:
             _mavlink(self.channels, "up", robot, "COMMAND_LONG",
                      {"target_system": robot + 1, "target_component": 1, "command": command_id,
-                      "confirmation": confirmation, **{f"param{k}": 0.0 for k in range(1, 8)}, "sysid": 255},
+                      "confirmation": confirmation, **{f"param{k}": 0.0 for k in range(1, 8)}, "sysid": 255,
+                      **options.command_fields.get((frame, robot), {})},
                      state.log_ns + 4000)
         for robot, command_id, result in options.ack_at.get(frame, []):
             _mavlink(self.channels, "down", robot, "COMMAND_ACK",
@@ -269,6 +271,7 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
               commands: Iterable[tuple[int, int, int, int]] = (), acks: Iterable[tuple[int, int, int, int]] = (),
               command_every: int = 0, telemetry: bool = True, summary: bool = True,
               operator_hops: Iterable[tuple[int, int]] = (), release_grip_lag: int = 0,
+              command_fields: dict[tuple[int, int], dict[str, Any]] | None = None,
               chunk_size: int = 64 * 1024, compression: CompressionType = CompressionType.ZSTD) -> int:
     """Write a mission of `frames` lockstep frames; returns the number of messages.
 
@@ -286,10 +289,12 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
       (an operator's HOP_TO), then engages; one per robot.
     release_grip_lag: for this many frames from each release the releasing robot stays RELEASING with its grip
       still reading ENGAGED (the truth shows it released), as a real robot's grip sensing does.
+    command_fields: {(frame, robot): {...}} fields that override that frame's COMMAND_LONG on that robot's link
+      (a broadcast's target_system 0, the recorder's link_check verdict).
     """
     options = _Options(robots, hop_frames, release_frames, overrides or {}, set(double_release), set(skip_truth),
                        set(skip_sensor), set(late), lag, _by_frame(commands), _by_frame(acks), command_every,
-                       telemetry, dict(operator_hops), release_grip_lag)
+                       telemetry, dict(operator_hops), release_grip_lag, command_fields or {})
     with open(path, "wb") as stream:
         writer = Writer(stream, chunk_size=chunk_size, compression=compression)
         writer.start(profile="", library="craterhaul-synthetic")

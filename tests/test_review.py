@@ -184,6 +184,19 @@ def test_a_crafted_log_breaks_exactly_the_invariant_it_was_made_to(case, tmp_pat
 
 HELD = {
     "nominal": {},
+    # A broadcast (target 0) goes up every robot's link, and each robot answers it once on its own.
+    "a broadcast answered by every robot": {
+        "commands": [(200, robot, 400, 0) for robot in range(3)],
+        "acks": [(202, robot, 400, 0) for robot in range(3)],
+        "command_fields": {(200, robot): {"target_system": 0} for robot in range(3)}},
+    # Forgeries the robots dropped (the recorder's link_check says so) expect no answer.
+    "forged commands that no robot answered": {
+        "commands": [(200, 0, 400, 0), (210, 1, 400, 0), (220, 2, 400, 0)],
+        "command_fields": {(200, 0): {"link_check": "unsigned"}, (210, 1): {"link_check": "bad_signature"},
+                           (220, 2): {"link_check": "replay"}}},
+    # A command addressed to robot 2 that reached robot 0's link: robot 0 ignores it.
+    "a command to another system on a link": {"commands": [(200, 0, 400, 0)],
+                                              "command_fields": {(200, 0): {"target_system": 3}}},
     "a resend answered again": {"commands": [(200, 1, 400, 0), (201, 1, 400, 1)],
                                 "acks": [(202, 1, 400, 0), (203, 1, 400, 0)]},
     "in progress, then final": {"commands": [(200, 1, 400, 0)], "acks": [(202, 1, 400, 5), (260, 1, 400, 0)]},
@@ -705,3 +718,20 @@ def test_the_grip_timeline_legend_covers_neither_the_title_nor_the_bars(tmp_path
     assert not legend.overlaps(axis.title.get_window_extent(renderer))
     assert not legend.overlaps(axis.get_window_extent(renderer))
     plt.close(figure)
+
+
+def test_forged_and_stray_uplink_commands_are_counted_not_awaited(tmp_path):
+    write_log(tmp_path / "log.mcap", 400, commands=[(200, 0, 400, 0), (210, 1, 400, 0), (220, 2, 400, 0)],
+              command_fields={(200, 0): {"link_check": "unsigned"}, (210, 1): {"link_check": "unsigned"},
+                              (220, 2): {"target_system": 1}})
+    commands = review_log(tmp_path / "log.mcap").summary()["commands"]
+    assert commands["uplink_rejected"] == {"unsigned": 2} and commands["uplink_ignored"] == 1
+    assert commands["sent"] == 0 and commands["unanswered"] == 0
+
+
+def test_a_valid_command_without_its_answer_still_breaks(tmp_path):
+    # The verdict only spares forgeries: a command that passed the signature check must be answered.
+    write_log(tmp_path / "log.mcap", 400, commands=[(200, 1, 400, 0)],
+              command_fields={(200, 1): {"link_check": "valid"}})
+    report = review_log(tmp_path / "log.mcap").invariant_report()
+    assert not report["command_acks"]["held"] and "never got" in report["command_acks"]["detail"]
