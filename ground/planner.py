@@ -223,6 +223,7 @@ class TeamSpace:
         # towed-payload check still runs on every solution.
         self.payload_blocked: np.ndarray | None = None
         self.payload_radius_m = payload.radius_m if payload is not None else 0.0
+        self.tether_reach_m = math.inf
         self._undo: list[np.ndarray] = []
         if payload is not None:
             xs, ys = terrain.node_coordinates()
@@ -240,6 +241,11 @@ class TeamSpace:
             offset = payload.offset_m + payload.mass_kg * norm / (payload.tether_stiffness_n_m * share)
             self._rest_x = gx + offset * unit[..., 0]
             self._rest_y = gy + offset * unit[..., 1]
+            # A steer, not a proof (the landing check is exact): robots farther than this from where the
+            # payload rests pull their tethers harder than their thrust can hold at a landing.
+            hold = settings.landing_hold_fraction * payload.thrust_max_n - payload.robot_mass_kg * float(norm.max())
+            self.tether_reach_m = (payload.radius_m + payload.rest_length_m
+                                   + max(hold, 0.0) / payload.tether_stiffness_n_m + settings.payload_swing_m)
             j, i = terrain.nearest_index(self._rest_x, self._rest_y)
             self._rest_clearance = np.where(terrain.contains(self._rest_x, self._rest_y),
                                             self.clearance_m[j, i], -1.0)
@@ -352,6 +358,9 @@ class TeamSpace:
         indices = range(2 * n)
         proxy = (np.ascontiguousarray(self.payload_blocked, dtype=np.uint8).tobytes()
                  if self.payload_blocked is not None else None)
+        reach2 = self.tether_reach_m ** 2 if proxy is not None and math.isfinite(self.tether_reach_m) else -1.0
+        rest_x = self._rest_x.ravel().tolist() if reach2 > 0 else []
+        rest_y = self._rest_y.ravel().tolist() if reach2 > 0 else []
 
         def is_valid(state) -> bool:
             v = [state[k] for k in indices]
@@ -376,6 +385,12 @@ class TeamSpace:
                 j = min(max(int((cy - y0) * inv + 0.5), 0), ny - 1)
                 if proxy[j * nx + i]:
                     return False
+                if reach2 > 0:
+                    px, py = rest_x[j * nx + i], rest_y[j * nx + i]
+                    for r in range(n):
+                        dx, dy = v[2 * r] - px, v[2 * r + 1] - py
+                        if dx * dx + dy * dy > reach2:
+                            return False
             return True
 
         return is_valid
