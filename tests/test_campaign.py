@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -27,7 +28,8 @@ from craterhaul.app.campaign import (
 )
 from craterhaul.app.cli import main
 from craterhaul.app.commands.sil import free_port
-from craterhaul.profile import dump_toml, load_profile, profile_from_dict, profile_to_dict
+from craterhaul.faults import MISMATCH_QUANTITIES
+from craterhaul.profile import Fault, ProfileError, dump_toml, load_profile, profile_from_dict, profile_to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIMB = ROOT / "mission_profiles" / "climb_up_15deg.toml"
@@ -89,15 +91,20 @@ def carrying(name: str) -> list[psutil.Process]:
 
 def test_draws_are_reproducible_within_the_ranges_and_a_prefix_of_a_longer_campaign(tmp_path):
     profile = load_profile(short_campaign(tmp_path, seeds=[10, 20], magnitude=[0.2, 0.3], faults_per_run=2,
-                                          targets=[1, 2], sensor_noise_scale=[0.5, 2.0]))
+                                          targets=[1, 2], sensor_noise_scale=[0.5, 2.0],
+                                          fault_kinds=["none", "thruster_weak", "link_dropped", "model_mismatch"]))
     runs = draw_runs(profile, 200, seed=5)
     assert runs == draw_runs(profile, 200, seed=5)
     assert runs[:7] == draw_runs(profile, 7, seed=5)
     assert runs != draw_runs(profile, 200, seed=6)
     assert all(10 <= r.seed <= 20 and 0.5 <= r.sensor_noise_scale <= 2.0 for r in runs)
     faults = [f for r in runs for f in r.faults]
-    assert {f["kind"] for f in faults} == {"grip_fail", "thruster_weak"}  # 'none' draws add no fault
+    assert {f["kind"] for f in faults} == {"thruster_weak", "link_dropped", "model_mismatch"}  # 'none' adds none
     assert {f["target"] for f in faults} == {1, 2}
+    links = [f for f in faults if f["kind"] == "link_dropped"]
+    assert {f["peer"] for f in links} == {-1, 0, 1, 2} and all(f["peer"] != f["target"] for f in links)
+    assert {f["quantity"] for f in faults if f["kind"] == "model_mismatch"} == set(MISMATCH_QUANTITIES)
+    assert all(("peer" in f) == (f["kind"] == "link_dropped") for f in faults)
     assert all(0.0 <= f["start_s"] <= 3.0 and 0.2 <= f["magnitude"] <= 0.3 for f in faults)
     assert {len(r.faults) for r in runs} == {0, 1, 2}
 
@@ -110,8 +117,12 @@ def test_a_run_profile_carries_its_draw(tmp_path):
     run = run_profile(profile, spec)
     assert (run.mission.seed, run.surface.seed, run.mission.time_limit_s) == (77, 5, 6.0)
     assert run.sensors.beacon_noise_m == pytest.approx(2.0 * profile.sensors.beacon_noise_m)
-    if hasattr(run.faults, "thrust_efficiency"):  # the whole-run [faults] table of this build
-        assert run.faults.thrust_efficiency == pytest.approx(0.75)
+    assert run.faults == [Fault(kind="thruster_weak", target=0, start_s=1.0, duration_s=1.0, magnitude=0.25)]
+    # The loader checks a drawn fault as any [[faults]] entry: a hang of no duration is refused.
+    hung = dataclasses.replace(spec, faults=({"kind": "robot_hung", "target": 0, "start_s": 1.0, "duration_s": 0.0,
+                                              "magnitude": 0.0},))
+    with pytest.raises(ProfileError, match="robot_hung fault must last"):
+        run_profile(profile, hung)
 
 
 def test_fall_back_is_the_largest_retreat_along_the_climb_after_the_fault():
@@ -146,7 +157,8 @@ def test_bad_flags_are_refused_in_one_line(tmp_path, capsys, flags, message):
 
 @pytest.mark.parametrize("campaign, message", [
     ({"seeds": [5, 1]}, "campaign.seeds = [5, 1]: must be [low, high]"),
-    ({"fault_kinds": ["no_such_fault"]}, "no_such_fault"),
+    ({"fault_kinds": ["none", "no_such_fault"]}, "campaign.fault_kinds[1] = 'no_such_fault': not a fault kind"),
+    ({"fault_kinds": ["robot_hung"], "duration_s": [0.0, 2.0]}, "campaign.fault_kinds 'robot_hung' with"),
     ({"fault_kinds": []}, "campaign.fault_kinds = []"),
     ({"targets": [3]}, "campaign.targets[0] = 3: must be below robots.count = 3"),
     ({"magnitude": [0.5, 1.5], "fault_kinds": ["grip_fail"]}, "campaign.fault_kinds 'grip_fail' with"),
@@ -220,7 +232,7 @@ def loopback_cluster():
 
 
 def test_a_campaign_on_a_loopback_cluster_equals_the_local_one_and_repeats(tmp_path, loopback_cluster, capsys):
-    profile = short_campaign(tmp_path)
+    profile = short_campaign(tmp_path, fault_kinds=["none", "thruster_weak", "link_partitioned", "robot_hung"])
     remote, again, local = tmp_path / "remote", tmp_path / "again", tmp_path / "local"
     assert main(["campaign", str(profile), "--runs", "4", "--out", str(remote), "--scheduler", loopback_cluster,
                  "--seed", "9", "--quiet"]) == 0
@@ -229,7 +241,7 @@ def test_a_campaign_on_a_loopback_cluster_equals_the_local_one_and_repeats(tmp_p
     rows = rows_of(remote)
     assert [int(r["run"]) for r in rows] == [0, 1, 2, 3]
     assert [int(r["seed"]) for r in rows] == [s.seed for s in draw_runs(load_profile(profile), 4, 9)]
-    assert all(r["end"] == "time limit" and r["error"] == "" and float(r["sim_time_s"]) >= 6.0 for r in rows)
+    assert all(r["end"] not in ("", "error") and r["error"] == "" and float(r["sim_time_s"]) > 0 for r in rows), rows
     assert all(int(r["max_released_at_once"]) <= 1 and r["payload_fall_back_m"] != "" for r in rows)
     for name in ("success_by_fault.png", "fall_back.png", "detection_latency_cdf.png"):
         assert (remote / name).stat().st_size > 0
@@ -264,7 +276,7 @@ def test_optimize_on_the_loopback_cluster_finds_the_local_front(tmp_path, loopba
 
 @pytest.mark.slow
 def test_sil_runs_leave_no_process_and_a_run_past_its_wall_limit_is_stopped(tmp_path, capsys):
-    profile = short_campaign(tmp_path)
+    profile = short_campaign(tmp_path, fault_kinds=["none", "thruster_weak"])
     out = tmp_path / "sil"
     assert main(["campaign", str(profile), "--runs", "2", "--out", str(out), "--sil", "--workers", "2",
                  "--quiet"]) == 0

@@ -6,11 +6,10 @@ same command draws the same runs, and the first k runs of a longer campaign are 
 A run is the mission with its draw applied: its mission.seed and surface seed, a factor on every
 sensor noise, and its faults, a list of dicts {kind, target, start_s, duration_s, magnitude}.
 
-Faults reach the run through the profile's `faults` key. This build's `faults` is still the
-whole-run [faults] table, so the kinds it can apply act on every robot from the start
-(`grip_fail`: chance an engage catches nothing = magnitude; `thruster_weak`: thrust lost = magnitude);
-target, start and duration are drawn and recorded all the same. Once `faults` is the list of
-`[[faults]]` (kind, target, start, duration or magnitude), the fault dicts are passed as they are.
+Faults reach the run as the profile's `[[faults]]` entries (`craterhaul.faults`, docs/faults.md): each
+run's drawn faults are added to the profile's own. A link fault's peer is drawn among the other robots
+or every other robot (-1); a model mismatch's quantity among `MISMATCH_QUANTITIES`; one magnitude range
+serves every kind, in the kind's own unit.
 
 A run is `run_in_process` (the mission in the worker's process, `craterhaul.app.mission.run_mission`)
 or `run_sil` (a `craterhaul sil` subprocess on a port of its own, stopped at `campaign.wall_limit_s`,
@@ -28,7 +27,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import typing
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,14 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from craterhaul.faults import EVERY_PEER, KIND_NAMES, LINK_KINDS, MISMATCH_QUANTITIES, FaultKind
 from craterhaul.profile import Profile, ProfileError, dump_toml, profile_from_dict, profile_to_dict
 
 NO_FAULT = "none"
-# Kinds the whole-run [faults] table applies: its key, and the key's value for a magnitude.
-TABLE_KINDS: dict[str, tuple[str, Callable[[float], float]]] = {
-    "grip_fail": ("grip_fail_probability", lambda magnitude: magnitude),
-    "thruster_weak": ("thrust_efficiency", lambda magnitude: 1.0 - magnitude),
-}
 SENSOR_NOISES = ("imu_noise_m_s2", "beacon_noise_m", "load_cell_noise_n", "tension_noise_n", "payload_fix_noise_m")
 KILL_GRACE_S = 10.0          # a --sil run past its wall limit is stopped (SIGTERM), then killed this much later
 RUN_MARK = "CRATERHAUL_CAMPAIGN_RUN"  # in the environment of every process a --sil run starts
@@ -82,21 +76,32 @@ def draw_runs(profile: Profile, runs: int, seed: int) -> list[RunSpec]:
         noise = float(rng.uniform(*campaign.sensor_noise_scale))
         faults = []
         for _ in range(campaign.faults_per_run):
-            kind = str(campaign.fault_kinds[int(rng.integers(len(campaign.fault_kinds)))])
-            fault = {"kind": kind, "target": int(targets[int(rng.integers(len(targets)))]),
-                     "start_s": round(float(rng.uniform(*campaign.start_s)), 3),
-                     "duration_s": round(float(rng.uniform(*campaign.duration_s)), 3),
-                     "magnitude": round(float(rng.uniform(*campaign.magnitude)), 4)}
-            if kind != NO_FAULT:
+            fault = _draw_fault(rng, campaign, targets, profile.robots.count)
+            if fault is not None:
                 faults.append(fault)
         specs.append(RunSpec(index, mission_seed, surface_seed, noise, tuple(faults)))
     return specs
 
 
-def faults_as_list() -> bool:
-    """True once the profile's `faults` is the list of [[faults]] (the fault model), not the [faults] table."""
-    kind = typing.get_type_hints(Profile)["faults"]
-    return typing.get_origin(kind) is list
+def _draw_fault(rng: np.random.Generator, campaign, targets: list[int], robots: int) -> dict | None:
+    """One fault (None for 'none'); every field is drawn whatever the kind, so one kind's draw never shifts
+    the next's."""
+    kind = str(campaign.fault_kinds[int(rng.integers(len(campaign.fault_kinds)))])
+    target = int(targets[int(rng.integers(len(targets)))])
+    start = round(float(rng.uniform(*campaign.start_s)), 3)
+    duration = round(float(rng.uniform(*campaign.duration_s)), 3)
+    magnitude = round(float(rng.uniform(*campaign.magnitude)), 4)
+    peers = [EVERY_PEER, *[robot for robot in range(robots) if robot != target]]
+    peer = int(peers[int(rng.integers(len(peers)))])
+    quantity = str(MISMATCH_QUANTITIES[int(rng.integers(len(MISMATCH_QUANTITIES)))])
+    if kind == NO_FAULT:
+        return None
+    fault = {"kind": kind, "target": target, "start_s": start, "duration_s": duration, "magnitude": magnitude}
+    if kind in LINK_KINDS:
+        fault["peer"] = peer
+    if kind == FaultKind.MODEL_MISMATCH:
+        fault["quantity"] = quantity
+    return fault
 
 
 def run_profile(profile: Profile, spec: RunSpec) -> Profile:
@@ -108,15 +113,7 @@ def run_profile(profile: Profile, spec: RunSpec) -> Profile:
         data["sensors"][key] = data["sensors"][key] * spec.sensor_noise_scale
     if profile.campaign.time_limit_s > 0:
         data["mission"]["time_limit_s"] = profile.campaign.time_limit_s
-    if faults_as_list():
-        data["faults"] = list(data["faults"]) + [dict(fault) for fault in spec.faults]
-    else:
-        for fault in spec.faults:
-            if fault["kind"] not in TABLE_KINDS:
-                raise ProfileError(f"campaign.fault_kinds: {fault['kind']!r} is not a kind this build applies "
-                                   f"(allowed: {', '.join([NO_FAULT, *TABLE_KINDS])})")
-            key, value = TABLE_KINDS[fault["kind"]]
-            data["faults"][key] = value(fault["magnitude"])
+    data["faults"] = [*data["faults"], *(dict(fault) for fault in spec.faults)]
     return profile_from_dict(data, source=profile.source)
 
 
@@ -124,11 +121,16 @@ def check_campaign(profile: Profile) -> None:
     """Every kind at both ends of the magnitude and noise ranges makes a profile the loader accepts, or a
     one-line ProfileError names the campaign key, the kind and the value."""
     campaign = profile.campaign
+    for i, kind in enumerate(campaign.fault_kinds):
+        if kind not in (NO_FAULT, *KIND_NAMES):
+            raise ProfileError(f"campaign.fault_kinds[{i}] = {kind!r}: not a fault kind (allowed: "
+                               f"{', '.join((NO_FAULT, *KIND_NAMES))})")
+    peer = EVERY_PEER
     for kind in dict.fromkeys(campaign.fault_kinds):
         for magnitude in dict.fromkeys(campaign.magnitude):
             for noise in dict.fromkeys(campaign.sensor_noise_scale):
                 faults = () if kind == NO_FAULT else ({"kind": kind, "target": (campaign.targets or [0])[0],
-                                                       "start_s": campaign.start_s[0],
+                                                       "peer": peer, "start_s": campaign.start_s[0],
                                                        "duration_s": campaign.duration_s[0],
                                                        "magnitude": magnitude},)
                 try:
@@ -143,8 +145,13 @@ def check_campaign(profile: Profile) -> None:
 
 def describe_faults(faults: Sequence[dict]) -> str:
     """A run's faults in one CSV cell: kind(target robot, start+duration s, magnitude), joined by ';'."""
-    return ";".join(f"{f['kind']}(robot {f['target']}, {f['start_s']:g}+{f['duration_s']:g} s, {f['magnitude']:g})"
-                    for f in faults) or NO_FAULT
+    def one(fault: dict) -> str:
+        robots = f"robot {fault['target']}" + (f"-{fault['peer']}" if "peer" in fault else "")
+        about = f", {fault['quantity']}" if "quantity" in fault else ""
+        timing = f"{fault['start_s']:g}+{fault['duration_s']:g} s"
+        return f"{fault['kind']}({robots}, {timing}, {fault['magnitude']:g}{about})"
+
+    return ";".join(one(fault) for fault in faults) or NO_FAULT
 
 
 # ------------------------------------------------------------------------------------------------
@@ -393,5 +400,5 @@ def spec_dict(spec: RunSpec) -> dict:
 
 
 __all__ = ["RunSpec", "aggregate", "campaign_seed", "check_campaign", "csv_text", "describe_faults", "draw_runs",
-           "end_marked_processes", "faults_as_list", "payload_fall_back", "run_campaign", "run_in_process",
+           "end_marked_processes", "payload_fall_back", "run_campaign", "run_in_process",
            "run_profile", "run_sil"]

@@ -113,7 +113,7 @@ def _write(out: Path, profile: Profile, meta: dict, rows: list[dict], figures: d
 
 def run(args: argparse.Namespace) -> int:
     profile = _checked(args)
-    from craterhaul.app.campaign import campaign_seed, draw_runs, faults_as_list, run_campaign
+    from craterhaul.app.campaign import campaign_seed, draw_runs, run_campaign
     from craterhaul.app.cluster import cluster_threads, dask_client
 
     seed = campaign_seed(profile, args.seed)
@@ -134,7 +134,6 @@ def run(args: argparse.Namespace) -> int:
     meta = {"profile": profile.mission.name, "source": profile.source, "seed": seed, "run_count": args.runs,
             "runner": "sil" if args.sil else "in-process", "scheduler": args.scheduler or "local",
             "worker_threads": threads, "wall_time_s": time.perf_counter() - began,
-            "fault_model": "[[faults]] list" if faults_as_list() else "[faults] table: whole run, every robot",
             "campaign": dataclasses.asdict(profile.campaign)}
     written = _write(out, profile, meta, rows, figures)
     table_rows = [(kind, entry["runs"], entry["succeeded"], f"{100 * entry['success_rate']:.0f}%")
