@@ -303,7 +303,9 @@ class PlantNode:
             self._check_the_ground()
             if self.stop.is_set() or self.ending == "ground lost":
                 return None
-            if not self.gone and time.monotonic() - waiting_since > RESEND_AFTER_S:
+            if self.gone:  # a hold: the silence that counts starts when the team is back (and resent to)
+                waiting_since = time.monotonic()
+            elif time.monotonic() - waiting_since > RESEND_AFTER_S:
                 self._resend(set(entry.payloads) - set(answers))
                 waiting_since = time.monotonic()
         self._end_hold()

@@ -91,12 +91,33 @@ def test_a_robot_hung_for_3_s_mid_climb_the_team_holds_resumes_and_the_mission_s
     lockstep = summary["lockstep"]
     plant = lockstep["plant"]
     assert plant["departures"] == 1 and plant["returns"] == 1 and plant["robots_lost"] == 0
-    # The frame it had not answered went again once it was back (and a copy it got twice is a repeat).
-    assert plant["lost_frames"] >= 1
-    assert plant["repeated_replies"] == lockstep["robots"]["1"]["repeated_frames"]
-    assert all(lockstep["robots"][str(i)]["frame_gaps"] == 0 for i in range(3))
+    # The frame it had not answered went again once it was back, once (a copy it got twice is a repeat).
+    assert plant["lost_frames"] == 1
+    robots = lockstep["robots"]
+    assert all(robots[str(i)]["frame_gaps"] == 0 and robots[str(i)]["frames"] == plant["last_frame"] for i in range(3))
+    assert robots["0"]["repeated_frames"] == robots["2"]["repeated_frames"] == 0
     assert [e["event"] for e in lockstep["events"]] == ["gone", "back", "end"]
     assert "robot 1 back at frame" in _text(tmp_path / "ground.log")
+    # The world froze while it was gone: the run records what a run without the hang records, byte for byte.
+    calm = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / "calm"), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert calm.returncode == 0, calm.stdout + calm.stderr
+    hung = _lockstep_payloads(tmp_path / "out" / "run.mcap")
+    assert hung == _lockstep_payloads(tmp_path / "calm" / "run.mcap") and len(hung) == 7
+
+
+def _lockstep_payloads(path: Path) -> dict[str, list[bytes]]:
+    """Each lockstep channel's payloads in order, a resent frame and its repeated answer counted once."""
+    from mcap.reader import make_reader
+
+    payloads: dict[str, list[bytes]] = {}
+    with open(path, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            if channel.topic.startswith(("sensor/", "command/", "truth")):
+                sequence = payloads.setdefault(channel.topic, [])
+                if not sequence or sequence[-1] != message.data:
+                    sequence.append(message.data)
+    return payloads
 
 
 def _truth(frame: int, payload_speed: float = 0.0) -> PlantTruth:
