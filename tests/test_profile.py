@@ -23,6 +23,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from craterhaul.app.cli import main
+from craterhaul.errors import UserError
 from craterhaul.messages import ActuatorCommand
 from craterhaul.profile import (
     MAX_PHYSICS_STEPS_PER_FRAME,
@@ -414,7 +415,10 @@ OUTCOMES: Counter = Counter()
 
 
 def check_mutant(raw: bytes, directory: Path, run_every: int = 1) -> str:
-    """Load one mutant: 'refused' (one line), 'accepted' (and run if built), or an AssertionError."""
+    """Load one mutant: 'refused' (one line), 'accepted' (and run if built), or an AssertionError.
+
+    A synthetic crater is built with the plant, and its own check (a patch that folds over the mean
+    plane) is a one-line UserError then, not at load: counted apart (docs/profile.md)."""
     path = directory / "mutant.toml"
     path.write_bytes(raw)
     try:
@@ -429,7 +433,12 @@ def check_mutant(raw: bytes, directory: Path, run_every: int = 1) -> str:
                  len(profile.sensors.beacons))
     if structure not in BUILT or OUTCOMES["accepted"] % run_every:
         return "accepted"
-    assert first_frames_finite(profile), raw.decode(errors="replace")
+    try:
+        finite = first_frames_finite(profile)
+    except UserError as error:  # the terrain model's own check (a patch folding over the plane), one line
+        assert "\n" not in str(error), str(error)
+        return "accepted, refused by the plant's terrain"
+    assert finite, raw.decode(errors="replace")
     return "accepted and ran"
 
 
