@@ -59,7 +59,8 @@ RUN_MARKER = ".craterhaul-run.json"
 RUN_OUTPUT_NAMES = frozenset({
     "summary.json", "run.mcap", "bus.json", "logs", "plan.json", "plan.png", "snapshots.png", "robot_y.png",
     "grip.json", "fig3_grip.png", "pareto.json", "pareto.csv", "fitness.png", "review.json", "tether_tensions.png",
-    "estimator_error.png", "grip_timeline.png", "payload_path.png", "robot_heights.png"})
+    "estimator_error.png", "grip_timeline.png", "payload_path.png", "robot_heights.png", "best.toml",
+    "campaign.csv"})
 
 
 def _process_start(pid: int) -> str | None:
