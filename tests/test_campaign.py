@@ -284,6 +284,7 @@ def test_sil_runs_leave_no_process_and_a_run_past_its_wall_limit_is_stopped(tmp_
     assert all(r["end"] == "time limit" and r["error"] == "" for r in rows), rows
     runs = json.loads((out / "campaign.json").read_text())["runs"]
     assert all(r["exit_code"] in (0, 1) and r["left_behind_killed"] == 0 for r in runs)
+    assert len({r["port"] for r in runs}) == 2 and all(isinstance(r["port"], int) for r in runs)  # a port each
     assert [int(r["seed"]) for r in rows] == [s.seed for s in draw_runs(load_profile(profile), 2, 1)]
     # A run with a wall limit far below its length is stopped at the limit and leaves nothing behind.
     long_run = profile_to_dict(load_profile(profile))

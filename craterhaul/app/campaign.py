@@ -274,9 +274,7 @@ def _wait_bounded(process: subprocess.Popen, limit_s: float) -> str:
 
 
 def run_sil(profile: Profile, spec: RunSpec) -> dict:
-    """One run as `craterhaul sil` processes on a port of its own, as a campaign row."""
-    from craterhaul.app.commands.sil import free_port
-
+    """One run as `craterhaul sil` processes on ports of its own (sil takes free ones), as a campaign row."""
     began = time.perf_counter()
     run = run_profile(profile, spec)
     mark = uuid.uuid4().hex
@@ -284,8 +282,7 @@ def run_sil(profile: Profile, spec: RunSpec) -> dict:
         path = Path(work) / "profile.toml"
         path.write_text(dump_toml(profile_to_dict(run)))
         out = Path(work) / "run"
-        command = [sys.executable, "-m", "craterhaul.app.cli", "sil", str(path), "--out", str(out), "--quiet",
-                   "--port", str(free_port())]
+        command = [sys.executable, "-m", "craterhaul.app.cli", "sil", str(path), "--out", str(out), "--quiet"]
         with open(Path(work) / "sil.log", "wb") as log:
             process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                        start_new_session=True, env={**os.environ, RUN_MARK: mark})
@@ -295,9 +292,10 @@ def run_sil(profile: Profile, spec: RunSpec) -> dict:
                 killed = end_marked_processes(mark)
         summary_path = out / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        bus = json.loads((out / "bus.json").read_text()) if (out / "bus.json").exists() else {}
         tail = (Path(work) / "sil.log").read_text(errors="replace").strip().splitlines()[-1:] or [""]
     row = _row(spec, summary, _sil_fall_back(summary), None, time.perf_counter() - began)
-    row["exit_code"], row["left_behind_killed"] = process.returncode, killed
+    row["exit_code"], row["left_behind_killed"], row["port"] = process.returncode, killed, bus.get("port")
     if ended or not summary:
         row["error"] = ended or f"no summary (exit {process.returncode}): {tail[0][:200]}"
         row["end"] = row["end"] or "no summary"
