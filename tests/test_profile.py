@@ -317,7 +317,17 @@ def test_the_installed_command_prints_no_traceback(tmp_path) -> None:
 # ------------------------------------------------------------------------------------------------
 # Fuzzing: mutants of the shipped profiles either load or are refused in one line; the accepted run
 
-SHIPPED_DATA = {path.stem: profile_to_dict(load_profile(path)) for path in SHIPPED}
+
+
+def _shipped_data(path: Path) -> dict:
+    """The profile's tables, a terrain file named by its absolute path (mutants are written elsewhere)."""
+    data = profile_to_dict(load_profile(path))
+    if data["terrain"]["file"]:
+        data["terrain"]["file"] = str((path.parent / data["terrain"]["file"]).resolve())
+    return data
+
+
+SHIPPED_DATA = {path.stem: _shipped_data(path) for path in SHIPPED}
 ODD_VALUES = [1e308, -1e308, 1e-300, 5e-324, 0, 0.0, -1, -1.0, 10**400, -(10**400), 2**63, 2**64,
               float("nan"), float("inf"), float("-inf"), True, False, "x", "", [], [1.0], [[0.0, 0.0, 0.0]] * 3]
 
