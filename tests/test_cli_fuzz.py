@@ -250,6 +250,8 @@ GCS = ["gcs", "--robots", "3"]
      "host 'no.such.host.invalid' d"),  # does not resolve, or did not within the bound
     (["ground", str(PROFILE), "--out", "out", "--listen", "tcp/127.0.0.1:99999"], "the port must be 1-65535"),
     (["simulate", str(PROFILE), "--out", ""], "--out '': an empty path"),
+    (["sil", str(PROFILE), "--out", ""], "--out '': an empty path"),  # sil's --out "" wrote into the cwd
+    (["sil", str(PROFILE), "--out", "out", "--mavlink-out", "udpout:127.0.0.1:0"], "port 0 must be 1-65535"),
     (["simulate", str(PROFILE), "--out", "afile"], "--out 'afile': is a file, not a directory"),
     (["simulate", str(PROFILE), "--out", "out", "--seed", "4294967296"], "--seed 4294967296: must be an integer"),
     (["plan", str(PROFILE), "--out", "out", "--algorithm", "NoSuchPlanner"], "--algorithm 'NoSuchPlanner': not an"),
