@@ -563,8 +563,11 @@ class GroundNode:
         summary["end"] = ending(judge.reason, summary["success"])
         summary["end_message"] = self.end_message or ENDINGS[summary["end"]][1]
         summary["final_frame"] = final.frame
-        summary["robots_lost"] = sorted(set(view.lost_at) - judging.lost_after_complete)
-        summary["robots_lost_after_complete"] = sorted(judging.lost_after_complete)
+        # Lost once every robot was DONE (while the payload settled, or on the way to the last frame): noted only.
+        late = {robot for robot, frame in view.lost_at.items() if frame > final.frame} if finished else set()
+        after_complete = judging.lost_after_complete | late
+        summary["robots_lost"] = sorted(set(view.lost_at) - after_complete)
+        summary["robots_lost_after_complete"] = sorted(after_complete)
         summary["final_modes"] = {str(i): statuses[i].mode for i in sorted(statuses)}
         summary["loss_reports"] = losses.reports
         summary["loss_detected_unix_s"] = {str(robot): losses.gone_unix[robot] for robot in sorted(view.lost_at)
