@@ -225,6 +225,7 @@ class TeamSpace:
         self.payload_radius_m = payload.radius_m if payload is not None else 0.0
         self.tether_reach_m = math.inf
         self._undo: list[np.ndarray] = []
+        self._endpoints_free: list[np.ndarray] = []
         if payload is not None:
             xs, ys = terrain.node_coordinates()
             gx, gy = np.meshgrid(xs, ys)
@@ -258,7 +259,22 @@ class TeamSpace:
         blocked = self._rest_clearance < self.payload_radius_m + allowance
         if not s.payload_proxy:
             blocked &= self._extra_clearance > 0  # only where a lazy re-plan asked for it
+        for free in self._endpoints_free:
+            blocked &= ~free
         self.payload_blocked = blocked
+
+    def admit_endpoints(self, configs: list[np.ndarray]) -> None:
+        """Endpoints whose exact rest is clear (checked by the caller) stay admissible for the search: the proxy
+        map is cleared within 0.5 m of their centroids and the tether reach widened to hold their robots."""
+        xs, ys = self.terrain.node_coordinates()
+        gx, gy = np.meshgrid(xs, ys)
+        for config in configs:
+            c = config.mean(axis=0)
+            self._endpoints_free.append(np.hypot(gx - c[0], gy - c[1]) <= 0.5)
+            j, i = self.terrain.nearest_index(c[0], c[1])
+            rest = np.array([self._rest_x[j, i], self._rest_y[j, i]])
+            self.tether_reach_m = max(self.tether_reach_m, float(np.linalg.norm(config - rest, axis=1).max()) + 0.05)
+        self._update_payload_map()
 
     def block_payload_region(self, hit_m: np.ndarray, keep_free: list[np.ndarray]) -> None:
         """Plan again with the region around a payload collision blocked: centroid nodes whose payload
@@ -576,10 +592,13 @@ class PayloadStatics:
 
 
 def payload_collision(space: TeamSpace, payload_path: np.ndarray, payload: PayloadModel) -> int | None:
-    """Index of the first payload position that overlaps an obstacle or leaves the map, else None."""
+    """Index of the first payload position whose disk overlaps an obstacle or the map's edge, else None."""
     t = space.terrain
     j, i = t.nearest_index(payload_path[:, 0], payload_path[:, 1])
-    bad = (space.clearance_m[j, i] < payload.radius_m) | ~t.contains(payload_path[:, 0], payload_path[:, 1])
+    x0, x1, y0, y1 = t.extent
+    x, y = payload_path[:, 0], payload_path[:, 1]
+    to_edge = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))  # the disk stays on the map
+    bad = (space.clearance_m[j, i] < payload.radius_m) | (to_edge < payload.radius_m)
     hits = np.flatnonzero(bad)
     return int(hits[0]) if hits.size else None
 
@@ -702,10 +721,18 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
     statics = PayloadStatics(terrain, payload)
     space = TeamSpace(terrain, len(start), settings, payload, statics.pull)
     rests = []
+    limit_n = settings.landing_hold_fraction * payload.thrust_max_n
     for what, config, near in (("start", start, wanted[0]), ("goal", goal, wanted[1])):
-        if not bool(space.valid(config)):
+        if not bool(space.robots_free(config) and space.separation_ok(config)):
             raise UserError(space.explain_invalid(config, what))
         rests.append(_endpoint_rest(space, statics, config, near, what))
+        for robot in range(len(config)):
+            need = statics.hold_need(config, robot, rests[-1])
+            if need > limit_n:
+                raise PlanningFailed(f"{what}: robot {robot} needs {need:.1f} N to hold at its {what} against its "
+                                     f"tether and gravity, over the {limit_n:.1f} N allowed (planner "
+                                     "landing_hold_fraction x robots.thrust_max_n)")
+    space.admit_endpoints([start, goal])
     cut = space.disconnection(start, goal)
     if cut is not None:
         raise PlanningFailed(cut)

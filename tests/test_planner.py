@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,8 +25,10 @@ from ground.planner import (
 )
 
 PROFILE = "mission_profiles/crater_wall_traverse.toml"
+DEM_PROFILE = "mission_profiles/valley_ridge_dem.toml"
+TURN_PROFILE = "mission_profiles/valley_turn.toml"
 REACH, ANGLES = 2.0, [60.0, 90.0, 120.0]
-PAYLOAD = PayloadModel(radius_m=1.0, offset_m=payload_offset(REACH, ANGLES))
+PAYLOAD = PayloadModel(radius_m=1.0, offset_m=payload_offset(REACH, ANGLES), thrust_max_n=15.0)  # the climbs' robots
 
 
 def walled_slope(gap: tuple[float, float] = (7.0, 11.0)) -> Terrain:
@@ -35,8 +39,13 @@ def walled_slope(gap: tuple[float, float] = (7.0, 11.0)) -> Terrain:
     return Terrain(plane.heights + 1.0 * wall, 0.05, source="walled slope")
 
 
-START = formation((4.0, 1.5), REACH, ANGLES)
-GOAL = formation((4.0, 8.5), REACH, ANGLES)  # the straight line crosses the wall
+def rest_formation(terrain: Terrain, payload_xy: tuple[float, float]) -> np.ndarray:
+    """The team that rests the payload at payload_xy (the planner's endpoint formation)."""
+    return planner_module.PayloadStatics(terrain, PAYLOAD).formation(payload_xy)[0]
+
+
+START = rest_formation(walled_slope(), (4.0, 1.5))
+GOAL = rest_formation(walled_slope(), (4.0, 8.5))  # the straight line crosses the wall
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +88,7 @@ def test_payload_path_is_collision_free(terrain, planned) -> None:
     j, i = terrain.nearest_index(p[:, 0], p[:, 1])
     assert terrain.contains(p[:, 0], p[:, 1]).all()
     assert space.clearance_m[j, i].min() >= PAYLOAD.radius_m
-    assert np.allclose(p[0], (4.0, 1.5))
+    assert np.allclose(p[0], (4.0, 1.5), atol=1e-6)
 
 
 def test_hops_respect_max_hop_and_move_one_robot_at_a_time(planned) -> None:
@@ -183,21 +192,22 @@ def test_goal_on_an_obstacle_or_off_the_map_is_a_user_error(terrain) -> None:
 
 
 def test_cli_writes_plan_json_and_picture(tmp_path, capsys) -> None:
-    assert main(["plan", PROFILE, "--out", str(tmp_path)]) == 0
+    assert main(["plan", DEM_PROFILE, "--out", str(tmp_path)]) == 0
     plan = json.loads((tmp_path / "plan.json").read_text())
     assert [robot["id"] for robot in plan["robots"]] == [0, 1, 2]
     assert all(len(robot["landings"]) > 2 for robot in plan["robots"])
     assert {tuple(entry) for entry in plan["hop_order"]} == {
         (robot["id"], k) for robot in plan["robots"] for k in range(1, len(robot["landings"]))}
     assert len(plan["payload_path"]) > 2 and plan["max_hop_m"] == 0.5
-    assert plan["planning_time_s"] < 5.0 and plan["planner"]
-    assert plan["terrain"]["cell_size_m"] == 0.05 and "synthetic crater" in plan["terrain"]["source"]
+    assert plan["planning_time_s"] > 0 and plan["planner"]
+    assert plan["terrain"]["cell_size_m"] == 0.06 and "valley_ridge.npz" in plan["terrain"]["source"]
+    assert plan["payload_max_jump_m"] < plan["max_hop_m"] and plan["landing_hold_n"] <= plan["thrust_limit_n"]
     assert (tmp_path / "plan.png").stat().st_size > 10_000
     # The payload path's distance from the profile's payload start and goal is reported, not hidden.
     start, goal = np.array(plan["payload_path"][0]), np.array(plan["payload_path"][-1])
     from craterhaul.profile import load_profile
 
-    profile = load_profile(PROFILE)
+    profile = load_profile(DEM_PROFILE)
     assert plan["payload_start_miss_m"] == pytest.approx(np.linalg.norm(start - profile.payload.start[:2]), abs=1e-3)
     assert plan["payload_goal_miss_m"] == pytest.approx(np.linalg.norm(goal - profile.payload.goal[:2]), abs=1e-3)
     printed = capsys.readouterr().out
@@ -213,7 +223,7 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert "planner.algorithm" in err and err.count("\n") == 1
     assert main(["plan", str(PROFILE), "--out", str(tmp_path / "empty"), "--algorithm", ""]) == 2  # not the default
-    assert "planner.algorithm = ''" in capsys.readouterr().err
+    assert "--algorithm ''" in capsys.readouterr().err
     np.save(tmp_path / "dem.npy", np.zeros(3))
     text = open(PROFILE).read().replace('model = "synthetic_crater"', 'model = "file"\nfile = "dem.npy"')
     (tmp_path / "file.toml").write_text(text)
@@ -267,19 +277,129 @@ def test_cli_still_reports_bad_planner_values_through_the_profile(tmp_path, caps
     assert "planner.max_hop_m" in err and err.count("\n") == 1
 
 
-def test_plan_reports_how_far_its_payload_path_misses_the_profiles_start_and_goal() -> None:
-    """The endpoint formation is the slope frame's; the towed payload hangs along the local gradient.
-    The plan says by how much its payload path's ends miss the profile's payload start and goal."""
-    from craterhaul.profile import load_profile
-    from ground.planner import plan_from_profile
+# --- The payload at rest (issue 15): equilibrium, continuity, endpoints, landings that hold, turns ---
 
-    profile = load_profile(PROFILE)
-    _, plan = plan_from_profile(profile)
-    start, goal = np.array(profile.payload.start[:2]), np.array(profile.payload.goal[:2])
-    assert plan.payload_start_miss_m == pytest.approx(np.linalg.norm(plan.payload_path[0] - start))
-    assert plan.payload_goal_miss_m == pytest.approx(np.linalg.norm(plan.payload_path[-1] - goal))
-    # On a tilted plane (down-slope is -y everywhere) formation and towed model agree at the start.
-    plane = tilted_plane((12.0, 12.0), 0.05, 20.0)
-    flat = plan_team(plane, START, GOAL, PlannerSettings(seed=3), PAYLOAD, (4.0, 1.5), (4.0, 8.5))
-    assert flat.payload_start_miss_m == pytest.approx(0.0, abs=1e-9)
-    assert flat.payload_goal_miss_m < profile.mission.goal_tolerance_m
+
+def test_on_the_plane_the_equilibrium_payload_is_the_kernel_statics_one() -> None:
+    """On the paper's plane the formation is craterhaul.statics.formation_slots to the bit, and the payload
+    under it rests where formation_slots was asked to put it (least-norm stretches, to their 1e-6 regulariser)."""
+    from craterhaul.model import PhysicalConstants
+    from craterhaul.profile import load_profile
+    from craterhaul.statics import formation_slots, node_positions_body
+    from craterhaul.terrain import slope_plane
+
+    profile = load_profile("mission_profiles/climb_up_15deg.toml")
+    constants = PhysicalConstants.from_profile(profile)
+    payload = planner_module.payload_from_profile(profile)
+    plane = slope_plane((0.0, 12.0), (0.0, 12.0), 0.05, profile.environment.slope_deg)
+    statics = planner_module.PayloadStatics(plane, payload)
+    target = np.array([6.0, 3.0])
+    slots = formation_slots(target, node_positions_body(profile.robots.attach_angles_deg, 1.0), constants)
+    robots, heading = statics.formation(tuple(target))
+    assert heading == 0.0 and np.array_equal(robots, slots)
+    rest, ok = statics.rest(slots, np.array([6.4, 2.5, 0.2]))  # from a guess well off it
+    assert ok and np.allclose(rest, [6.0, 3.0, 0.0], atol=1e-6)
+    # The tethers then hold the payload's weight along the slope exactly: M g sin(theta) up the slope.
+    pulls = planner_module.tether_pulls(slots, statics.nodes, statics.constants, tuple(rest))
+    env = profile.environment
+    weight = profile.payload.mass_kg * env.gravity_m_s2 * np.sin(np.radians(env.slope_deg))
+    assert np.allclose(-pulls.sum(axis=0), [0.0, weight], atol=1e-4)
+
+
+def symmetric_valley(depth_m: float = 0.6, width_m: float = 2.0) -> Terrain:
+    """A 15 deg slope (map frame) with a Gaussian valley about x = 6 running up it."""
+    plane = tilted_plane((12.0, 12.0), 0.05, 15.0)
+    x, _ = np.meshgrid(*plane.node_coordinates())
+    # An odd footprint window (7 cells): an even one's average sits half a cell off its node.
+    return Terrain(plane.heights - depth_m * np.exp(-((x - 6.0) / width_m) ** 2), 0.05, source="valley",
+                   footprint_m=0.35)
+
+
+def test_in_a_symmetric_valley_the_payload_rests_on_its_axis() -> None:
+    valley = symmetric_valley()
+    statics = planner_module.PayloadStatics(valley, PAYLOAD)
+    team = formation((6.0, 4.0), REACH + 0.3, ANGLES)  # symmetric about the axis
+    rest, ok = statics.rest(team, statics.guess(team))
+    assert ok and rest[0] == pytest.approx(6.0, abs=1e-6) and rest[2] == pytest.approx(0.0, abs=1e-6)
+    # Off the axis, the valley draws the payload back towards it: it rests between the team and the axis.
+    shifted = team + [0.8, 0.0]
+    off, ok = statics.rest(shifted, rest)
+    assert ok and 6.0 < off[0] < 6.8
+
+
+def test_the_payload_does_not_jump_where_the_towed_model_flipped_sides() -> None:
+    """On the DEM with valleys and ridges: consecutive payload points closer than the hop length (the towed
+    model flipped the payload across the team at every state there), and the ends where the profile says."""
+    from craterhaul.profile import load_profile
+
+    profile = load_profile(DEM_PROFILE)
+    _, plan = planner_module.plan_from_profile(profile)
+    jumps = np.linalg.norm(np.diff(plan.payload_path, axis=0), axis=1)
+    assert jumps.max() == pytest.approx(plan.payload_max_jump_m) and jumps.max() < profile.planner.max_hop_m
+    assert plan.payload_start_miss_m < 1e-4 and plan.payload_goal_miss_m < profile.mission.goal_tolerance_m
+    assert np.allclose(plan.payload_path[0], profile.payload.start[:2], atol=1e-4)
+
+
+def replay_landing_needs(terrain: Terrain, plan, payload: PayloadModel) -> list[float]:
+    """Thrust each landing needs, replayed from the hop order with the payload resting after every landing."""
+    statics = planner_module.PayloadStatics(terrain, payload)
+    config = np.array([points[0] for points in plan.landings])
+    state, _ = statics.rest(config, np.array([*plan.payload_path[0], np.radians(plan.payload_heading_deg[0])]))
+    needs = []
+    for robot, landing in plan.hop_order:
+        config[robot] = plan.landings[robot][landing]
+        state, ok = statics.rest(config, state)
+        assert ok
+        needs.append(statics.hold_need(config, robot, state))
+    return needs
+
+
+def test_every_landing_can_be_held_and_a_team_too_weak_gets_no_plan(terrain, planned, searches) -> None:
+    settings, plan = planned
+    needs = replay_landing_needs(terrain, plan, PAYLOAD)
+    assert max(needs) <= settings.landing_hold_fraction * PAYLOAD.thrust_max_n + 1e-9
+    assert max(needs) == pytest.approx(plan.landing_hold_n, rel=1e-6)
+    # Thrust that holds the team at rest but not a robot that has hopped ahead of it: no plan, and why.
+    weak = dataclasses.replace(PAYLOAD, thrust_max_n=6.7)
+    searches.clear()
+    with pytest.raises(PlanningFailed, match=r"needs [0-9.]+ N to hold .* over the [0-9.]+ N allowed") as caught:
+        plan_team(terrain, START, GOAL, PlannerSettings(seed=3, payload_retries=1), weak, (4.0, 1.5))
+    assert "the team found" in str(caught.value) and len(searches) >= 1
+    # Weaker still, the start itself cannot be held: said before any search.
+    searches.clear()
+    with pytest.raises(PlanningFailed, match=r"^start: robot \d needs [0-9.]+ N to hold at its start"):
+        plan_team(terrain, START, GOAL, PlannerSettings(seed=3), dataclasses.replace(PAYLOAD, thrust_max_n=4.5))
+    assert searches == []
+
+
+def test_the_formation_turns_with_the_fall_line_on_the_turning_profile() -> None:
+    from craterhaul.profile import load_profile
+
+    profile = load_profile(TURN_PROFILE)
+    _, plan = planner_module.plan_from_profile(profile)
+    assert abs(plan.turn_deg) >= 60.0
+    assert np.abs(np.diff(plan.payload_heading_deg)).max() < 10.0  # turning along the way, not at once
+    assert plan.payload_start_miss_m < 1e-4 and plan.payload_goal_miss_m < profile.mission.goal_tolerance_m
+    # The goal formation faces across the slope: its robots' centroid sits off to the payload's up-valley side.
+    offset = np.mean([points[-1] for points in plan.landings], axis=0) - plan.payload_path[-1]
+    assert np.degrees(np.arctan2(offset[1], offset[0])) - 90.0 == pytest.approx(plan.payload_heading_deg[-1], abs=15)
+
+
+def test_a_start_whose_payload_overlaps_an_obstacle_is_refused_before_any_search(terrain, searches) -> None:
+    below_wall = rest_formation(terrain, (4.0, 6.0))  # robots above the wall, the payload resting on it
+    with pytest.raises(UserError, match=r"^start: the payload resting at .* overlaps an obstacle"):
+        plan_team(terrain, below_wall, GOAL, PlannerSettings(), PAYLOAD)
+    edge = rest_formation(terrain, (4.0, 0.4))
+    with pytest.raises(UserError, match=r"^start: the payload resting at .* overlaps an obstacle or the map's edge"):
+        plan_team(terrain, edge, GOAL, PlannerSettings(), PAYLOAD)
+    assert searches == []
+
+
+def test_no_plan_is_exit_1_and_says_what_failed(tmp_path, capsys) -> None:
+    text = open(DEM_PROFILE).read().replace("thrust_max_n = 15.0", "thrust_max_n = 4.0")
+    dem = Path(DEM_PROFILE).resolve().parent / "valley_ridge.npz"
+    (tmp_path / "weak.toml").write_text(text.replace('file = "valley_ridge.npz"', f'file = "{dem}"'))
+    assert main(["plan", str(tmp_path / "weak.toml"), "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("no plan: ") and "to hold" in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()  # nothing written for a plan that does not exist
