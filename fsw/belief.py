@@ -9,6 +9,10 @@ a robot whose model is wrong, e.g. a payload 20% heavier than it thinks:
 
     belief = RobotBelief.from_profile(profile, 0).mismatched(payload_mass=1.2)
 
+The ground it believes it climbs on is `terrain`: the profile's terrain (`craterhaul.terrain.terrain_from_profile`,
+the slope frame), its own object (built once per profile in a process and shared read-only by that process's
+robots), or None for the plane z = 0 of the paper (where every height below is 0.0, as before terrain existed).
+
 Mission settings (the goal, the gait's step, the hop's duration and solver, the tunables) are not
 beliefs: they come from the profile as they are.
 """
@@ -18,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,6 +30,7 @@ from craterhaul.checks import check_number
 from craterhaul.model import CONSTANT_NAMES, PhysicalConstants
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions, node_positions_body
+from craterhaul.terrain import Terrain, terrain_from_profile
 
 Vector = tuple[float, ...]
 
@@ -45,6 +50,7 @@ class RobotBelief:
     imu_noise_m_s2: float                  # accelerometer white noise per sample (one sigma)
     imu_bias_m_s2: float                   # accelerometer bias (one sigma)
     beacon_noise_m: float                  # range noise (one sigma)
+    terrain: Terrain | None = field(default=None, compare=False, repr=False)  # the ground; None: the plane
 
     def __post_init__(self) -> None:
         # Built by hand or by overrides: check here, since a bad value only shows later as a NaN estimate.
@@ -105,6 +111,36 @@ class RobotBelief:
     @property
     def robots(self) -> int:
         return len(self.attach_nodes)
+
+    def surface_height(self, x: float, y: float) -> float:
+        """The believed relief d at (x, y): 0.0 on the plane (and off the map, where nothing better is known)."""
+        if self.terrain is None:
+            return 0.0
+        height = float(self.terrain.height(x, y))
+        return height if math.isfinite(height) else 0.0
+
+    def landing_height(self, x: float, y: float) -> float:
+        """z where the robot comes to rest at (x, y): on a terrain its resting height (`Terrain.resting_height`,
+        on the surface less its Hertz penetration); on the plane 0.0, the paper's hop target."""
+        if self.terrain is None:
+            return 0.0
+        c = self.constants
+        height = self.terrain.resting_height(x, y, c.robot_mass, c.gravity_vector, c.contact_stiffness)
+        return height if math.isfinite(height) else 0.0
+
+
+_TERRAINS: dict[tuple, Terrain] = {}
+
+
+def believed_terrain(profile: Profile) -> Terrain | None:
+    """The profile's terrain as the robots believe it (None for the plane), built once per profile here."""
+    if profile.terrain.model == "plane":
+        return None
+    key = (profile.source, repr(profile.terrain), repr(profile.environment), profile.mission.seed)
+    if key not in _TERRAINS:
+        _TERRAINS.clear()  # one mission's terrain at a time: a campaign's runs would pile them up
+        _TERRAINS[key] = terrain_from_profile(profile)
+    return _TERRAINS[key]
 
 
 def _point(name: str, values: object, size: int) -> Vector:

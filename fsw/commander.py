@@ -143,10 +143,10 @@ class Commander:
         estimator = self.navigation.estimator
         start = estimator.position
         if self.manual_hop:
-            target = self.manual_target.copy()
+            target = self.navigation.landing_point(self.manual_target[0], self.manual_target[1])
         else:
             landing = self.gait.landing(self.robot, self.hops_done + 1)
-            target = np.array([landing[0], landing[1], 0.0])
+            target = self.navigation.landing_point(landing[0], landing[1])
         try:
             self.controller.plan_hop(now, start, target, self.navigation.node_position())
         except HopInfeasible as error:

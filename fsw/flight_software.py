@@ -72,7 +72,7 @@ class RobotFlightSoftware:
         self.navigation = Navigation(belief, self.dt)
         self.controller = HopController(belief.constants, hop_optimizer or HopOptimizer(
             belief.constants, belief.thrust_max_n, hop.duration_s, hop.intervals, hop.clearance_m,
-            solver=hop.solver), belief.grip_actuation_s)
+            solver=hop.solver, terrain=belief.terrain), belief.grip_actuation_s)
         gait = Gait(belief.payload_start, profile.payload.goal, hop.step_m, belief.nodes, belief.constants)
         # Peers' statuses come with the frames, L + 1 frames old (the lockstep's command delay L).
         self.commander = Commander(robot, gait, self.navigation, self.controller, settle_s=hop.settle_s,

@@ -5,6 +5,14 @@
          r(0) = r_0, r(tau) = r_tau, r'(0) = r'(tau) = 0,  |T| <= T_max,
          z(t) >= clearance * 4 t (tau - t) / tau^2   (so the hop leaves the ground)
 
+Over a terrain (`HopOptimizer(terrain=...)`, the robot's belief of the ground) the floor is the ground
+itself: the relief d(x, y) sampled at the K+1 points of the straight line from start to target enters the
+NLP as parameters, and z_k >= d_k + clearance * 4 t (tau - t) / tau^2; the target is where the flight
+software lands (its resting height). Before any solve, the landing is checked to be holdable: the eq. 2
+tether pull at the target plus the robot's weight, along the surface, within |T| <= T_max, or the hop is
+infeasible with that reason (instead of a landing the thrusters cannot hold). On the plane (no terrain)
+the NLP is the paper's, unchanged.
+
 The tether force is `craterhaul.model.tether_tension`, the same expression the plant integrates, but
 with the constants the robot believes (`fsw.belief.RobotBelief`), which may differ from the plant's;
 the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
@@ -33,6 +41,7 @@ from numpy.typing import ArrayLike
 from craterhaul.checks import check_number
 from craterhaul.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
 from craterhaul.native import shared_library
+from craterhaul.terrain import Terrain
 
 # Rounding of the tether's slack/taut switch for the solvers (metres of stretch); the plant is exact.
 TETHER_SMOOTHING_M = 0.005
@@ -130,9 +139,11 @@ class HopOptimizer:
     """Eq. 9 for one robot; build once, call `solve` for every hop."""
 
     def __init__(self, constants: PhysicalConstants, thrust_max: float, duration: float, intervals: int = 30,
-                 clearance: float = 0.1, tether: bool = True, native: bool = True, solver: str = "fatrop"):
+                 clearance: float = 0.1, tether: bool = True, native: bool = True, solver: str = "fatrop",
+                 terrain: Terrain | None = None):
         """`native`: build the NLP as native code in the background (cached per machine) and switch to it.
-        `solver`: "fatrop" (IPOPT as its fallback) or "ipopt" alone."""
+        `solver`: "fatrop" (IPOPT as its fallback) or "ipopt" alone. `terrain`: the ground the robot believes
+        (slope frame), its relief the hop's floor; None: the plane z = 0."""
         if solver not in SOLVERS:
             raise ValueError(f"hop solver {solver!r}: must be one of {SOLVERS}")
         # Checked up front: a zero, negative or NaN value here does not fail, it makes the solver spin.
@@ -144,9 +155,12 @@ class HopOptimizer:
         intervals = int(intervals)
         self.constants, self.thrust_max, self.duration = constants, thrust_max, duration
         self.intervals, self.clearance, self.tether, self.solver = intervals, clearance, tether, solver
+        self.terrain = terrain
         self._previous: dict[str, np.ndarray] | None = None
+        self._constants_dict = {name: float(value) for name, value in zip(CONSTANT_NAMES, constants.as_vector(),
+                                                                           strict=True)}
         # Robots of one team share the same problem structure: build its solvers once per process.
-        key = (constants, thrust_max, duration, intervals, clearance, tether, solver)
+        key = (constants, thrust_max, duration, intervals, clearance, tether, solver, terrain is not None)
         with _SOLVERS_LOCK:
             if key not in _SOLVERS:
                 _SOLVERS[key] = self._build()
@@ -176,10 +190,15 @@ class HopOptimizer:
         K = self.intervals
         h = self.duration / K
         start, target = ca.SX.sym("start", 3), ca.SX.sym("target", 3)
-        params = ca.vertcat(start, target, node)
         times = np.linspace(0, self.duration, K + 1)
         floor = self.clearance * 4 * times * (self.duration - times) / self.duration**2
-        lowest = ca.fmin(start[2], target[2])
+        if self.terrain is None:  # the plane: the floor rises from the lower of start and target
+            params = ca.vertcat(start, target, node)
+            ground = [ca.fmin(start[2], target[2])] * (K + 1)
+        else:  # the relief under the straight line, sampled by `solve`
+            relief = ca.SX.sym("relief", K + 1)
+            params = ca.vertcat(start, target, node, relief)
+            ground = [relief[k] for k in range(K + 1)]
         states = [ca.SX.sym(f"x{k}", 6) for k in range(K + 1)]
         thrusts = [ca.SX.sym(f"T{k}", 3) for k in range(K)]
         ends = [ca.SX.sym(f"v{k}", 6) for k in range(K)]
@@ -205,7 +224,7 @@ class HopOptimizer:
             if k == 0:
                 count += add(states[0] - ca.vertcat(start, 0, 0, 0), 0, 0)
             else:
-                count += add(states[k][2] - floor[k] - lowest, 0, np.inf)
+                count += add(states[k][2] - floor[k] - ground[k], 0, np.inf)
             # Scaled thrust bound (|T/T_max|^2 <= 1): tens of iterations when active, not hundreds.
             count += add(ca.sumsqr(thrusts[k] / self.thrust_max), -np.inf, 1)
             path_counts.append(count)
@@ -223,9 +242,43 @@ class HopOptimizer:
             solvers.fatrop = ca.nlpsol("hop", "fatrop", nlp, options)
         return solvers
 
-    def _initial_guess(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def relief_along(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The believed relief d at the K+1 points of the straight line from start to target (the NLP's floor);
+        HopInfeasible when the line leaves the terrain's map."""
+        fractions = self._times / self.duration
+        xy = start[None, :2] + fractions[:, None] * (target - start)[None, :2]
+        relief = np.asarray(self.terrain.height(xy[:, 0], xy[:, 1]), dtype=float)
+        if not np.isfinite(relief).all():
+            raise HopInfeasible(f"hop from {np.round(start, 3).tolist()} to {np.round(target, 3).tolist()}: "
+                                "the line leaves the terrain's map (or crosses cells with no data)")
+        return relief
+
+    def landing_hold_need(self, target: np.ndarray, node: np.ndarray) -> tuple[float, float]:
+        """(thrust needed to hold at the target, tether tension there): the eq. 2 pull of the tether to `node`
+        at rest plus the robot's weight, along the surface (the normal part the rock takes)."""
+        c = self.constants
+        force, tension = tether_tension(ca.DM(target), ca.DM.zeros(3), ca.DM(node), ca.DM.zeros(3),
+                                        self._constants_dict)
+        pull = np.asarray(force).ravel() * float(self.tether) + c.robot_mass * c.gravity_vector
+        normal = np.array([0.0, 0.0, 1.0]) if self.terrain is None else \
+            np.asarray(self.terrain.surface_normal(target[0], target[1]), dtype=float).ravel()
+        along = pull - np.dot(pull, normal) * normal
+        return float(np.linalg.norm(along)), float(tension) * float(self.tether)
+
+    def check_landing_hold(self, target: np.ndarray, node: np.ndarray) -> None:
+        """HopInfeasible (the reason named) when the thrust cannot hold the robot at the target while it grips."""
+        need, tension = self.landing_hold_need(target, node)
+        if need > self.thrust_max:
+            raise HopInfeasible(
+                f"landing at {np.round(target[:2], 3).tolist()} cannot be held: the tether pulls {tension:.2f} N "
+                f"there, and with the weight along the surface holding needs {need:.2f} N > |T|max = "
+                f"{self.thrust_max:g} N")
+
+    def _initial_guess(self, start: np.ndarray, target: np.ndarray, relief: np.ndarray | None = None) -> np.ndarray:
         fractions = self._times / self.duration
         path = start[None, :] + fractions[:, None] * (target - start)[None, :]
+        if relief is not None:  # over the ground, not through it
+            path[:, 2] = np.maximum(path[:, 2], relief)
         path[:, 2] += self.clearance * 4 * fractions * (1 - fractions)
         velocity = np.gradient(path, self._times, axis=0)
         states = np.hstack([path, velocity])
@@ -256,12 +309,15 @@ class HopOptimizer:
         """
         start, target, node = (_position(name, value) for name, value in
                                (("start", start), ("target", target), ("node", node)))
-        if target[2] < -TARGET_DEPTH_TOLERANCE_M:
-            raise HopInputError(f"target = {target.tolist()}: z is {-target[2]:g} m below the surface "
+        relief = None if self.terrain is None else self.relief_along(start, target)
+        surface = 0.0 if relief is None else relief[-1]
+        if target[2] < surface - TARGET_DEPTH_TOLERANCE_M:
+            raise HopInputError(f"target = {target.tolist()}: z is {surface - target[2]:g} m below the surface "
                                 f"(at most {TARGET_DEPTH_TOLERANCE_M:g} m allowed)")
-        params = np.concatenate([start, target, node])
+        self.check_landing_hold(target, node)
+        params = np.concatenate([start, target, node] + ([] if relief is None else [relief]))
         solvers = self._solvers
-        guess = {"x0": self._initial_guess(start, target)}
+        guess = {"x0": self._initial_guess(start, target, relief)}
         if self.solver == "fatrop":
             attempts = [("fatrop", lambda: solvers.fatrop, guess), ("ipopt", lambda: solvers.ipopt(False), guess)]
         else:

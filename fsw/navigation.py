@@ -34,6 +34,7 @@ class Navigation:
         self.grip = GripSensing(belief.constants.robot_mass, gravity)
         self.payload_fix = np.array(list(belief.payload_start[:2]) + [0.0])  # [x, y, phi]
         self._node = belief.attach_nodes[belief.robot]
+        self.belief = belief
 
     def step(self, frame: SensorFrame, *, grounded: bool, engage_commanded: bool, thrust: np.ndarray) -> GripState:
         """Sense one frame. `grounded`: the commander's mode keeps the robot on its spines;
@@ -43,8 +44,12 @@ class Navigation:
             estimator.hold_still()
         else:
             estimator.predict(frame.imu_specific_force)
-            if frame.contact:
-                estimator.update_contact_height()
+            if frame.contact:  # on the ground: at its resting height where the estimate is (the plane: 0)
+                if self.belief.terrain is None:
+                    estimator.update_contact_height()
+                else:
+                    x, y = estimator.ekf.x[0], estimator.ekf.x[1]
+                    estimator.update_contact_height(self.belief.landing_height(x, y))
         if frame.beacon_ranges is not None:
             estimator.update_ranges(frame.beacon_ranges)
         if frame.payload_fix is not None:
@@ -56,7 +61,13 @@ class Navigation:
                                 contact=frame.contact)
 
     def node_position(self) -> np.ndarray:
-        """Where this robot's tether node is, as the payload fix places it: [x, y, 0]."""
+        """Where this robot's tether node is, as the payload fix places it: [x, y, z], z the believed ground
+        under the payload's centre (0 on the plane)."""
         x, y, phi = self.payload_fix
         px, py = self._node
-        return np.array([x + np.cos(phi) * px - np.sin(phi) * py, y + np.sin(phi) * px + np.cos(phi) * py, 0.0])
+        return np.array([x + np.cos(phi) * px - np.sin(phi) * py, y + np.sin(phi) * px + np.cos(phi) * py,
+                         self.belief.surface_height(x, y)])
+
+    def landing_point(self, x: float, y: float) -> np.ndarray:
+        """Where a hop to (x, y) ends: on the ground the robot believes, at its resting height there."""
+        return np.array([x, y, self.belief.landing_height(x, y)])

@@ -7,6 +7,9 @@ their statuses travel with the next frame. `run_mission` returns a `MissionResul
 and the time histories. `beliefs=` gives each robot its own model of the world (`fsw.belief`), and
 `each_frame(plant, robots)` runs after every plant step, where the SIL's robots serve their uplink:
 tests send operator requests (`RobotFlightSoftware.request_hop`) and read the plant's truth there.
+With `[mavlink] upload_plan` the team flies the ground's plan as in the SIL: planned before the start by the
+one function the SIL's ground uploads from (`ground.routes.team_missions`), each robot's mission rebuilt into
+its route as on RUN_PLAN.
 
 The profile's `[[faults]]` act at their sim time (docs/faults.md): the plant's through `sim_hil.faults.PlantFaults`,
 the links' through `sim_hil.faults.StatusForwarding`, a model mismatch through the beliefs
@@ -35,7 +38,9 @@ from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
 from fsw.belief import RobotBelief, beliefs_for_faults
 from fsw.flight_software import RobotFlightSoftware
+from fsw.link import route_from_mission
 from ground.judge import MissionJudge, final_modes, summarise
+from ground.routes import TeamMissions, team_missions
 from sim_hil.faults import PlantFaults, StatusForwarding
 from sim_hil.lockstep import CommandDelayLine, idle_command
 from sim_hil.plant import Plant
@@ -66,6 +71,16 @@ def make_flight_software(profile: Profile, beliefs: Sequence[RobotBelief] | None
         return [RobotFlightSoftware(profile, i, belief=beliefs[i]) for i in range(count)]
     starts = initial_robot_positions(profile)
     return [RobotFlightSoftware(profile, i, starts[i]) for i in range(count)]
+
+
+def fly_the_plan(robots: list[RobotFlightSoftware], missions: TeamMissions) -> None:
+    """Each robot flies its mission from the team plan, rebuilt as the SIL's robots rebuild the uploaded one
+    on RUN_PLAN (`fsw.link.FlightCommandSink`: `route_from_mission` from its estimate, then the plan runs)."""
+    for robot in robots:
+        points, params = missions.missions[robot.robot]
+        start = [float(v) for v in robot.estimator.position[:2]]
+        robot.load_route(route_from_mission(robot.gait.robots, robot.robot, start, points, params))
+        robot.operator_hold(False)
 
 
 FrameHook = Callable[[Plant, list[RobotFlightSoftware]], None]
@@ -169,6 +184,9 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     beliefs = beliefs if beliefs is not None else beliefs_for_faults(profile)
     # Called with the profile alone when no beliefs are given: tests replace make_flight_software so.
     robots = make_flight_software(profile) if beliefs is None else make_flight_software(profile, beliefs)
+    plan = team_missions(profile) if profile.mavlink.upload_plan else None  # as the SIL's ground, before the start
+    if plan is not None:
+        fly_the_plan(robots, plan)
     team, plant_faults = FaultedTeam(profile, robots), PlantFaults(profile)
     frames = plant.sense_initial()
     statuses: dict[int, RobotStatus] = {}
@@ -209,6 +227,9 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     summary["hop_solve_ms_median"] = float(np.median(solve_times) * 1e3) if solve_times else None
     summary["seed"] = profile.mission.seed
     summary.update(team.fault_summary())
+    if plan is not None:
+        summary["plan"] = {"hops": len(plan.hop_order), "planner": plan.planner,
+                           "turn_deg": round(plan.plan.turn_deg, 3)}
     return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
                          payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
                          hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)
