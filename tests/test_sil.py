@@ -197,6 +197,14 @@ def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp
     assert summary["payload_y_at_loss"] - summary["payload_lowest_y_after_loss"] < 0.5
     # The survivors went to HOLD: gripped, no hop.
     assert summary["final_modes"]["0"] == "HOLD" and summary["final_modes"]["2"] == "HOLD"
+    # The lockstep held for it, then lost it; the plant stopped on the frame the ground named, not minutes on.
+    lockstep = summary["lockstep"]
+    assert [e["event"] for e in lockstep["events"]] == ["gone", "lost", "end"] and summary["end"] == "robot lost"
+    lost_frame = lockstep["events"][1]["frame"]
+    # Judged from the first frame stepped without it, for sil.loss_watch_s (5 s: 250 frames, give or take the
+    # rounding of the sim time).
+    assert abs(summary["final_frame"] - (lost_frame + 1) - 250) <= 1
+    assert lockstep["plant"]["last_frame"] == summary["final_frame"] + PACE_WINDOW_FRAMES
 
 
 _SILENT_TEAM = """
