@@ -1,18 +1,21 @@
-"""Bench the team planner (issue 6): medians over random feasible start/goal pairs on crater wall.
+"""Bench the team planner (issues 6 and 15): random start/goal queries over each terrain profile.
 
-Target: the default planner on a 16 m x 16 m patch of crater wall at 5 cm cells with three robots,
-median under 0.5 s over 50 random feasible pairs, every one solved within 5 s. LBKPIECE1 (the
-paper's planner) and RRTConnect are measured beside it on the same pairs, and a 1,024 m^2 patch and
-six robots show how the time grows. A pair is feasible when both formations are valid (robots off
-obstacles, separation bounds met, hanging payload clear) and each robot's goal is connected to its
-start in the free map; the planner is not consulted, so hard pairs stay in.
+For every terrain profile (the crater traverse, the DEM with valleys and ridges, the turning valley), QUERIES
+random payload start/goal pairs: each end's formation is the one that rests the payload there
+(`PayloadStatics.formation`), and a pair is kept when a user's query would pass the checks made before any
+search (robots on free ground, the payload's rest clear of obstacles and the map's edge, every robot able to
+hold at rest, goal connected to start). The planner is not consulted, so hard pairs stay in. Per profile:
+success rate, median and p90 time of the whole plan_team call, the largest payload jump between consecutive
+path points (must stay below the hop length), the payload's endpoint error against the asked start and goal,
+the largest landing thrust against its limit, and the largest formation turn.
 
-    .venv/bin/python bench/bench_planner.py [--queries 50] [--algorithms BKPIECE1,LBKPIECE1,RRTConnect]
+    .venv/bin/python bench/bench_planner.py [--queries 20] [--profiles a.toml,b.toml] [--algorithm NAME]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import statistics
@@ -22,140 +25,114 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from craterhaul.errors import UserError  # noqa: E402
-from craterhaul.terrain import CraterParameters, Terrain, crater_patch  # noqa: E402
+from craterhaul.profile import load_profile  # noqa: E402
+from craterhaul.terrain import terrain_from_profile  # noqa: E402
 from ground.planner import (  # noqa: E402
-    DEFAULT_ALGORITHM,
-    PAPER_ALGORITHM,
-    PayloadModel,
-    PlannerSettings,
+    PayloadStatics,
+    PlanningFailed,
     TeamSpace,
-    formation,
-    payload_offset,
+    payload_collision,
+    payload_from_profile,
     plan_team,
+    settings_from_profile,
 )
 
-PATCH_CENTER = (18.0, -296.0)  # the crater_wall_traverse patch (mission seed 7)
-TERRAIN_SEED = 7
-REACH = 2.0  # payload radius 1 m + tether rest length 1 m
-RETRIES = int(os.environ.get("BENCH_RETRIES", "8"))
+PROFILES = ["mission_profiles/crater_wall_traverse.toml", "mission_profiles/valley_ridge_dem.toml",
+            "mission_profiles/valley_turn.toml"]
 
 
-def attach_angles(robots: int) -> list[float]:
-    """Tether nodes spread over the payload's upper rim (60-120 deg for three, 40-140 for six)."""
-    if robots == 3:
-        return [60.0, 90.0, 120.0]
-    return list(np.linspace(40.0, 140.0, robots))
-
-
-def feasible_pairs(terrain: Terrain, robots: int, count: int, seed: int,
-                   settings: PlannerSettings, payload: PayloadModel) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Random start/goal formations that pass the checks a user's query must pass (seeded)."""
+def random_queries(profile, terrain, count: int, seed: int) -> list[tuple[tuple, tuple, np.ndarray, np.ndarray]]:
+    """(payload start, payload goal, start formation, goal formation) pairs that pass the pre-search checks."""
     rng = np.random.default_rng(seed)
-    space = TeamSpace(terrain, robots, settings, payload)
-    angles = attach_angles(robots)
+    payload, settings = payload_from_profile(profile), settings_from_profile(profile)
+    statics = PayloadStatics(terrain, payload)
+    space = TeamSpace(terrain, profile.robots.count, settings, payload, statics.pull)
+    limit = settings.landing_hold_fraction * payload.thrust_max_n
     x0, x1, y0, y1 = terrain.extent
-    pairs: list[tuple[np.ndarray, np.ndarray]] = []
-    tries = 0
-    while len(pairs) < count:
+    queries, tries = [], 0
+    while len(queries) < count:
         tries += 1
-        if tries > 200 * count:
-            raise RuntimeError("cannot draw feasible pairs on this terrain")
-        centres = rng.uniform([x0 + 1.5, y0 + 1.2], [x1 - 1.5, y1 - 3.0], size=(2, 2))
-        if np.linalg.norm(centres[1] - centres[0]) < 0.4 * (x1 - x0):
-            continue  # keep the queries long: across a good part of the patch
-        start, goal = (formation(tuple(c), REACH, angles) for c in centres)
-        if not (space.valid(start) and space.valid(goal)):
-            continue
-        j, i = terrain.nearest_index(centres[:, 0], centres[:, 1])
-        if (space.clearance_m[j, i] < payload.radius_m).any():
-            continue
-        if space.disconnection(start, goal) is not None:
-            continue
-        pairs.append((start, goal))
-    return pairs
+        if tries > 400 * count:
+            raise RuntimeError(f"{profile.source}: cannot draw {count} feasible queries")
+        ends = rng.uniform([x0 + 1.2, y0 + 1.2], [x1 - 1.2, y1 - 3.6], size=(2, 2))
+        if np.linalg.norm(ends[1] - ends[0]) < 0.4 * (x1 - x0):
+            continue  # long queries: across a good part of the patch
+        teams, ok = [], True
+        for end in ends:
+            team, _ = statics.formation(tuple(end))
+            rest, converged = statics.rest(team, statics.guess(team, tuple(end)))
+            ok = (converged and bool(space.robots_free(team) and space.separation_ok(team))
+                  and payload_collision(space, rest[None, :2], payload) is None
+                  and max(statics.hold_need(team, r, rest) for r in range(len(team))) <= limit)
+            if not ok:
+                break
+            teams.append(team)
+        if ok and space.disconnection(teams[0], teams[1]) is None:
+            queries.append((tuple(ends[0]), tuple(ends[1]), teams[0], teams[1]))
+    return queries
 
 
-def run_case(terrain: Terrain, robots: int, queries: int, algorithms: list[str],
-             seed: int) -> dict[str, tuple[int, int, float]]:
-    """Plan every pair with every algorithm; print and return {name: (solved, pairs, median s)}."""
-    angles = attach_angles(robots)
-    payload = PayloadModel(radius_m=1.0, offset_m=payload_offset(REACH, angles))
-    base = PlannerSettings(time_limit_s=5.0)
-    pairs = feasible_pairs(terrain, robots, queries, seed, base, payload)
-    area = (terrain.extent[1] - terrain.extent[0]) * (terrain.extent[3] - terrain.extent[2])
-    print(f"\n{area:.0f} m^2 at {terrain.cell_size_m * 100:g} cm ({terrain.shape[1]} x {terrain.shape[0]} "
-          f"nodes, {terrain.obstacle_fraction():.0%} obstacles), {robots} robots ({2 * robots}-D), "
-          f"{queries} pairs")
-    print(f"{'planner':<12} {'solved':>7} {'median s':>9} {'p90 s':>7} {'max s':>7} {'mean plans':>10} "
-          f"{'median hops':>11}")
-    results: dict[str, tuple[int, int, float]] = {}
-    for name in algorithms:
-        times, plans, hops, failures = [], [], [], []
-        for k, (start, goal) in enumerate(pairs):
-            settings = PlannerSettings(algorithm=name, time_limit_s=5.0, payload_retries=RETRIES,
-                                       seed=seed + k)
-            began = time.perf_counter()
-            try:
-                plan = plan_team(terrain, start, goal, settings, payload,
-                                 tuple(formation_centre(start, angles)))
-            except UserError as error:
-                times.append(time.perf_counter() - began)
-                failures.append(str(error))
-                continue
+def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> dict:
+    profile = load_profile(ROOT / path)
+    terrain = terrain_from_profile(profile)
+    settings = settings_from_profile(profile)
+    if algorithm:
+        settings = dataclasses.replace(settings, algorithm=algorithm)
+    payload = payload_from_profile(profile)
+    pairs = random_queries(profile, terrain, queries, seed)
+    times, jumps, errors, holds, turns, failures = [], [], [], [], [], []
+    for k, (payload_start, payload_goal, start, goal) in enumerate(pairs):
+        began = time.perf_counter()
+        try:
+            plan = plan_team(terrain, start, goal, dataclasses.replace(settings, seed=seed + k), payload,
+                             payload_start, payload_goal)
+        except (PlanningFailed, UserError) as error:
             times.append(time.perf_counter() - began)
-            plans.append(plan.attempts)
-            hops.append(len(plan.hop_order))
-        solved = len(plans)
-        p90 = float(np.percentile(times, 90))
-        print(f"{name:<12} {solved:>3}/{len(pairs):<3} {statistics.median(times):>9.3f} {p90:>7.3f} "
-              f"{max(times):>7.3f} {statistics.mean(plans) if plans else float('nan'):>10.2f} "
-              f"{statistics.median(hops) if hops else 0:>11.0f}")
-        for reason in sorted(set(failures))[:3]:
-            print(f"{'':<12} failed: {reason}")
-        results[name] = (solved, len(pairs), statistics.median(times))
-    return results
-
-
-def formation_centre(team: np.ndarray, angles: list[float]) -> np.ndarray:
-    """The payload centre a formation was built around (inverse of `formation`)."""
-    a = np.radians(angles)
-    return team.mean(axis=0) - REACH * np.array([np.cos(a).mean(), np.sin(a).mean()])
+            failures.append(str(error))
+            continue
+        times.append(time.perf_counter() - began)
+        jumps.append(plan.payload_max_jump_m)
+        errors.append(max(plan.payload_start_miss_m, plan.payload_goal_miss_m))
+        holds.append(plan.landing_hold_n)
+        turns.append(abs(plan.turn_deg))
+    area = (terrain.extent[1] - terrain.extent[0]) * (terrain.extent[3] - terrain.extent[2])
+    solved = len(jumps)
+    row = {"profile": Path(path).stem, "area_m2": area, "solved": solved, "queries": len(pairs),
+           "median_s": statistics.median(times), "p90_s": float(np.percentile(times, 90)),
+           "max_jump_m": max(jumps, default=float("nan")), "hop_m": settings.max_hop_m,
+           "max_endpoint_error_m": max(errors, default=float("nan")), "max_hold_n": max(holds, default=float("nan")),
+           "limit_n": settings.landing_hold_fraction * payload.thrust_max_n, "max_turn_deg": max(turns, default=0.0),
+           "failures": failures}
+    return row
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--queries", type=int, default=50)
-    parser.add_argument("--growth-queries", type=int, default=20, help="pairs for the larger cases")
-    parser.add_argument("--algorithms", default=",".join(dict.fromkeys([DEFAULT_ALGORITHM, PAPER_ALGORITHM,
-                                                                        "BKPIECE1", "RRTConnect"])))
+    parser.add_argument("--queries", type=int, default=20)
+    parser.add_argument("--profiles", default=",".join(PROFILES))
+    parser.add_argument("--algorithm", help="override planner.algorithm")
     parser.add_argument("--seed", type=int, default=100)
     args = parser.parse_args()
-    algorithms = args.algorithms.split(",")
     import ompl
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{platform.system()} {platform.release()}; Python {platform.python_version()}, "
-          f"numpy {np.__version__}, ompl {getattr(ompl, '__version__', '2.x')}")
-    print(f"default planner {DEFAULT_ALGORITHM}; time limit 5 s; times are whole plan_team calls "
-          "(search, simplification, payload check and re-plans, hop cutting)")
-    params = CraterParameters()
-    small = crater_patch(params, TERRAIN_SEED, PATCH_CENTER, (16.0, 16.0), 0.05)
-    large = crater_patch(params, TERRAIN_SEED, PATCH_CENTER, (32.0, 32.0), 0.05)
-    target = run_case(small, 3, args.queries, algorithms, args.seed)
-    growth = [run_case(large, 3, args.growth_queries, algorithms, args.seed),
-              run_case(small, 6, args.growth_queries, algorithms, args.seed),
-              run_case(large, 6, args.growth_queries, algorithms, args.seed)]
-    # The default: every target pair solved within 5 s and median under 0.5 s; among those, the most
-    # growth pairs solved, then the lowest target median.
-    meeting = [n for n, (solved, pairs, median) in target.items() if solved == pairs and median < 0.5]
-    if meeting:
-        best = max(meeting, key=lambda n: (sum(g[n][0] for g in growth), -target[n][2]))
-        print(f"\nmeets the target: {', '.join(meeting)}; best: {best} (default now {DEFAULT_ALGORITHM})")
-    else:
-        print("\nno planner meets the target")
+          f"numpy {np.__version__}, ompl {getattr(ompl, '__version__', '2.x')}; load {os.getloadavg()[0]:.1f}")
+    print("times are whole plan_team calls (search, simplification, payload equilibria, hop cutting with the "
+          "landing check, re-plans); each profile's own [planner] settings")
+    print(f"\n{'profile':<22} {'m^2':>5} {'solved':>7} {'median s':>9} {'p90 s':>7} {'max jump m':>10} {'hop m':>6} "
+          f"{'end err m':>10} {'hold N':>7} {'limit N':>7} {'turn deg':>8}")
+    for path in args.profiles.split(","):
+        r = run_profile(path, args.queries, args.seed, args.algorithm)
+        print(f"{r['profile']:<22} {r['area_m2']:>5.0f} {r['solved']:>3}/{r['queries']:<3} {r['median_s']:>9.3f} "
+              f"{r['p90_s']:>7.3f} {r['max_jump_m']:>10.3f} {r['hop_m']:>6g} {r['max_endpoint_error_m']:>10.2e} "
+              f"{r['max_hold_n']:>7.2f} {r['limit_n']:>7.2f} {r['max_turn_deg']:>8.1f}", flush=True)
+        for reason in sorted(set(r["failures"]))[:4]:
+            print(f"{'':<22} failed: {reason}")
     return 0
 
 
