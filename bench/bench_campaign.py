@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -48,7 +49,10 @@ def throughput(profile: Profile, workers: int, runs: int) -> float:
         rows = run_campaign(client, profile, specs)
         elapsed = time.perf_counter() - began
     errors = sum(1 for row in rows if row["error"])
-    print(f"  {workers} worker(s): {runs} runs in {elapsed:.1f} s = {runs / elapsed:.3f} runs/s"
+    cpu = sum(row.get("cpu_time_s") or 0.0 for row in rows)
+    print(f"  {workers} worker(s): {runs} runs in {elapsed:.1f} s = {runs / elapsed:.3f} runs/s; the runs' CPU "
+          f"{cpu:.1f} s ({cpu / runs:.2f} s a run, {cpu / elapsed:.2f} cores busy), longest run "
+          f"{max(row['wall_time_s'] for row in rows):.1f} s, load average {os.getloadavg()[0]:.1f}"
           f"{f', {errors} with an error' if errors else ''}", flush=True)
     return runs / elapsed
 
@@ -61,6 +65,8 @@ def whole_campaign(profile_path: str, runs: int) -> None:
         elapsed = time.perf_counter() - began
         summary = json.loads((out / "campaign.json").read_text())
     figures = summary["figures"]
+    cpu = sum(row.get("cpu_time_s") or 0.0 for row in summary["runs"])
+    print(f"  the runs' CPU {cpu:.0f} s ({cpu / runs:.2f} s a run), load average {os.getloadavg()[0]:.1f} at the end")
     print(f"{runs}-run in-process campaign of {summary['profile']} on {summary['worker_threads']} local workers: "
           f"{elapsed:.1f} s wall ({elapsed / 60:.2f} min), exit {code}, target < 300 s")
     print(f"  succeeded {figures['succeeded']}/{figures['runs']}, errors {figures['errors']}, most released at once "
