@@ -88,7 +88,8 @@ class RobotBelief:
             attach_nodes=node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m),
             beacons=profile.sensors.beacons, thrust_max_n=profile.robots.thrust_max_n,
             grip_actuation_s=profile.grip.actuation_time_s, imu_noise_m_s2=profile.sensors.imu_noise_m_s2,
-            imu_bias_m_s2=profile.sensors.imu_bias_m_s2, beacon_noise_m=profile.sensors.beacon_noise_m)
+            imu_bias_m_s2=profile.sensors.imu_bias_m_s2, beacon_noise_m=profile.sensors.beacon_noise_m,
+            terrain=believed_terrain(profile))
         values.update(overrides)
         return cls(**values)
 
