@@ -209,9 +209,11 @@ def surface_gap(position: Expr, surface: Expr | None) -> tuple[Expr, Expr | None
     if surface is None:
         return position[2], None
     slope_x, slope_y = surface[1], surface[2]
-    norm = ca.sqrt(1 + slope_x * slope_x + slope_y * slope_y)
-    gap = (position[2] - surface[0] - slope_x * position[0] - slope_y * position[1]) / norm
-    return gap, ca.vertcat(-slope_x / norm, -slope_y / norm, 1 / norm)
+    # 1 / norm depends on the inputs only: in a step function common-subexpression elimination computes it
+    # once a frame, and each substep multiplies.
+    inverse = 1 / ca.sqrt(1 + slope_x * slope_x + slope_y * slope_y)
+    gap = (position[2] - surface[0] - slope_x * position[0] - slope_y * position[1]) * inverse
+    return gap, ca.vertcat(-slope_x * inverse, -slope_y * inverse, inverse)
 
 
 def _along(magnitude: Expr, normal: Expr | None) -> Expr:
@@ -271,9 +273,11 @@ def robot_forces(robot_position: Expr, robot_velocity: Expr, thrust: Expr, node_
     gap, normal = surface_gap(robot_position, surface)
     contact = contact_force(gap, _normal_component(robot_velocity, normal), c)
     grip, load = grip_force(robot_position, robot_velocity, anchor, capacity, hold, c)
-    if normal is not None:  # spines pull along the rock; the contact carries the normal part
-        grip = grip - ca.dot(normal, grip) * normal
-    total = tether + _along(contact, normal) + grip + thrust
+    if normal is None:
+        return tether + _along(contact, normal) + grip + thrust, tether, tension, load
+    # Spines pull along the rock: the grip's part along the normal is taken out (the contact carries it),
+    # folded into the one normal term. With a zero surface (normal +z, grip's z 0) the same numbers as above.
+    total = tether + (contact - (normal[0] * grip[0] + normal[1] * grip[1])) * normal + grip + thrust
     return total, tether, tension, load
 
 

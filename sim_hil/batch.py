@@ -14,13 +14,49 @@ import numpy as np
 
 from craterhaul.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
 from craterhaul.native import compile_function
+from craterhaul.terrain import Terrain
 from sim_hil.sensors import SensorLayout, build_sensor_function
+
+
+def surface_lookup_function(robots: int, nx: int, ny: int) -> ca.Function:
+    """(state, grid, table) -> surface ((N + 1) x 3: c, a, b of each body's tangent plane z = c + a x + b y).
+
+    grid: the node x then y coordinates (nx + ny); table: `Terrain.plane_table` (d, dd/dx, dd/dy per node).
+    Bilinear (CasADi's linear interpolant), as `Terrain.plane_coefficients`; a body off the grid gets the
+    plane at the nearest edge point. The terrain's numbers are arguments: only the grid's shape is built in.
+    """
+    interpolant = ca.interpolant("relief", "linear", [nx, ny], 3)
+    layout = StateLayout(robots)
+    state, grid, table = ca.MX.sym("state", layout.size), ca.MX.sym("grid", nx + ny), ca.MX.sym("table", 3 * nx * ny)
+    s = layout.slices()
+    bodies = [state[s["r"].start + 3 * i:s["r"].start + 3 * i + 2] for i in range(robots)] + [state[s["R"]][0:2]]
+    planes = []
+    for xy in bodies:
+        x = ca.fmin(ca.fmax(xy[0], grid[0]), grid[nx - 1])
+        y = ca.fmin(ca.fmax(xy[1], grid[nx]), grid[nx + ny - 1])
+        relief = interpolant(ca.vertcat(x, y), grid, table)
+        planes.append(ca.vertcat(relief[0] - relief[1] * x - relief[2] * y, relief[1], relief[2]))
+    return ca.Function(f"surface_lookup_n{robots}_{nx}x{ny}", [state, grid, table], [ca.vertcat(*planes)],
+                       ["state", "grid", "table"], ["surface"])
+
+
+def _with_surface_lookup(single: ca.Function, robots: int, nx: int, ny: int) -> ca.Function:
+    """`single` whose surface inputs come from the lookup at the frame's start state; the planes used are an output."""
+    arguments = single.mx_in()
+    grid, table = ca.MX.sym("grid", nx + ny), ca.MX.sym("table", 3 * nx * ny)
+    planes = surface_lookup_function(robots, nx, ny)(arguments[0], grid, table)
+    start = InputLayout(robots).slices()["surface"].start
+    inputs = ca.vertcat(arguments[1][:start], planes)
+    outputs = single.call([arguments[0], inputs, *arguments[2:]])
+    return ca.Function(f"{single.name()}_on_{nx}x{ny}", [*arguments, grid, table], [*outputs, planes],
+                       [*single.name_in(), "grid", "table"], [*single.name_out(), "surface"])
 
 
 @lru_cache(maxsize=64)
 def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int,
-                   beacons: int | None = None) -> ca.Function:
-    single = build_step_function(robots, dt, substeps, scheme)
+                   beacons: int | None = None, terrain: bool = True,
+                   surface_shape: tuple[int, int] | None = None) -> ca.Function:
+    single = build_step_function(robots, dt, substeps, scheme, terrain=terrain)
     # An unrolled interval (SX) is inlined with the sensors into one expression; a looped one (MX) is called.
     arguments = single.sx_in() if single.is_a("SXFunction") else single.mx_in()
     outputs = single.call(arguments)
@@ -36,6 +72,10 @@ def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: in
         names_in, names_out = [*names_in, "parameters", "noise"], [*names_out, "readings"]
         name = f"{name}_{sense.name()}"
     single = ca.Function(name, arguments, outputs, names_in, names_out, {"cse": True})
+    if surface_shape is not None:
+        if batch != 1:
+            raise ValueError(f"a surface lookup steps one system, not a batch of {batch}")
+        single = _with_surface_lookup(single, robots, *surface_shape)
     if batch == 1:
         return compile_function(single)
     # The generated C loops over the systems calling one copy of the single-system code.
@@ -54,13 +94,19 @@ class BatchDynamics:
     """
 
     def __init__(self, robots: int, batch: int, dt: float, substeps: int, scheme: str = "verlet",
-                 beacons: int | None = None):
+                 beacons: int | None = None, terrain: bool = True, surface: Terrain | None = None):
         """`beacons`: sense too, with this many beacons; adds sensor_parameters (B x P), noise and
-        readings (B x N x columns, see `SensorLayout`): fill noise before `advance`, read readings after."""
+        readings (B x N x columns, see `SensorLayout`): fill noise before `advance`, read readings after.
+        `terrain` False: the paper's plane only, the surface inputs unread (what the plant runs on a plane
+        terrain: the same numbers as zero surface inputs, in 5.1 instead of 6.2 us a 3-robot frame).
+        `surface` (batch 1): each advance first takes every body's tangent plane on this slope-frame terrain
+        where it is (`surface_lookup_function`, in the same native call); `surface` is then those planes, an
+        output, and the inputs' surface part is not read."""
         self.robots, self.batch, self.dt, self.substeps = robots, batch, dt, substeps
         self.layout = StateLayout(robots)
         self.input_layout = InputLayout(robots)
-        self._function = _step_function(robots, dt, substeps, scheme, batch, beacons)
+        shape = None if surface is None else surface.shape[::-1]  # (nx, ny)
+        self._function = _step_function(robots, dt, substeps, scheme, batch, beacons, terrain, shape)
         # (B x n) C-order arrays are (n x B) column-major buffers: what CasADi expects.
         self.state = np.zeros((batch, self.layout.size))
         self._state_next = np.zeros_like(self.state)
@@ -78,6 +124,13 @@ class BatchDynamics:
             self.readings = np.zeros((batch, robots, sensing.reading_columns))
             arguments += [self.sensor_parameters, self.noise]
             results.append(self.readings)
+        if surface is not None:
+            # Bound to the terrain's own table (no copy); the planes used land in surface_used.
+            self._surface_grid = np.concatenate(surface.node_coordinates())
+            self._surface_table = np.frombuffer(surface.plane_table, dtype=float)
+            self.surface_used = np.zeros((batch, robots + 1, 3))
+            arguments += [self._surface_grid, self._surface_table]
+            results.append(self.surface_used)
         for index, array in enumerate(arguments):
             self._buffer.set_arg(index, memoryview(array.reshape(-1)))
         for index, array in enumerate(results):
@@ -93,6 +146,8 @@ class BatchDynamics:
         self.surface = self.inputs[:, inputs["surface"]].reshape(batch, robots + 1, 3)
         for view in (self.thrust, self.anchor, self.capacity, self.nodes, self.surface):
             assert np.shares_memory(view, self.inputs)  # writes must reach the bound buffer
+        if surface is not None:
+            self.surface = self.surface_used
 
     def view(self, name: str) -> np.ndarray:
         """A view of one part of the state: r, v (B x N x 3), R, V (B x 3), phi, omega, hold (B x ...)."""

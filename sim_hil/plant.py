@@ -7,9 +7,11 @@ clock and does no I/O: the in-process simulator and the Zenoh plant node both dr
 
 The bodies move on the profile's terrain (`craterhaul.terrain.terrain_from_profile`, the slope frame of
 environment.slope_deg): at the start of every frame the plant gives each robot and the payload the
-tangent plane of the relief under it (`BatchDynamics.surface`), and the compiled step puts the Hertz
+tangent plane of the relief under it (a lookup in the same native call as the step, `BatchDynamics(surface=)`),
+and the compiled step puts the Hertz
 contact along that plane's normal and the payload's friction along it (docs/model.md, "Terrain").
-On the plane terrain (relief 0) the surface inputs stay zero and the paper's climbs are unchanged to the bit.
+On the plane terrain (relief 0) the plant steps the paper's plane-only step (`terrain=False`), the surface inputs
+stay zero, and the paper's climbs are unchanged to the bit.
 """
 
 from __future__ import annotations
@@ -17,14 +19,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
 
-import casadi as ca
 import numpy as np
 
 from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame, command_problem
-from craterhaul.model import PhysicalConstants, StateLayout
-from craterhaul.native import compile_function
+from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration
 from craterhaul.terrain import Terrain, terrain_from_profile
@@ -64,29 +63,6 @@ class _Spines:
     timer_s: float = 0.0
 
 
-@lru_cache(maxsize=16)
-def surface_lookup(robots: int, nx: int, ny: int) -> ca.Function:
-    """(state, grid, table) -> surface inputs ((N + 1) x 3: c, a, b of each body's tangent plane), native.
-
-    grid: the node x then y coordinates (nx + ny); table: `Terrain.plane_table` (d, dd/dx, dd/dy per node).
-    Bilinear (CasADi's linear interpolant), as `Terrain.plane_coefficients`; a body off the grid gets the plane
-    at the nearest edge point. Compiled per grid shape only: the terrain's numbers are arguments.
-    """
-    interpolant = ca.interpolant("relief", "linear", [nx, ny], 3)
-    layout = StateLayout(robots)
-    state, grid, table = ca.MX.sym("state", layout.size), ca.MX.sym("grid", nx + ny), ca.MX.sym("table", 3 * nx * ny)
-    s = layout.slices()
-    bodies = [state[s["r"].start + 3 * i:s["r"].start + 3 * i + 2] for i in range(robots)] + [state[s["R"]][0:2]]
-    planes = []
-    for xy in bodies:
-        x = ca.fmin(ca.fmax(xy[0], grid[0]), grid[nx - 1])
-        y = ca.fmin(ca.fmax(xy[1], grid[nx]), grid[nx + ny - 1])
-        relief = interpolant(ca.vertcat(x, y), grid, table)
-        planes.append(ca.vertcat(relief[0] - relief[1] * x - relief[2] * y, relief[1], relief[2]))
-    return compile_function(ca.Function(f"surface_lookup_n{robots}_{nx}x{ny}", [state, grid, table],
-                                        [ca.vertcat(*planes)], ["state", "grid", "table"], ["surface"]))
-
-
 class Plant:
     """One system: N robots, one payload, their sensors and actuators (see module docstring)."""
 
@@ -109,7 +85,9 @@ class Plant:
         sensors = profile.sensors
         self._beacons = np.asarray(sensors.beacons, dtype=float)
         # The sensor models run inside the dynamics' native call (sim_hil.sensors).
-        self.dynamics = BatchDynamics(self.robots, 1, self.dt, self.substeps, scheme, beacons=len(self._beacons))
+        # On the plane the step is the paper's (surface inputs unread, as fast as before the terrain came in).
+        self.dynamics = BatchDynamics(self.robots, 1, self.dt, self.substeps, scheme, beacons=len(self._beacons),
+                                      terrain=not self.flat, surface=None if self.flat else self.terrain)
         self.nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
         sensor_seed, grip_seed = np.random.SeedSequence(profile.mission.seed).spawn(2)
         self._sensor_rng = np.random.default_rng(sensor_seed)
@@ -119,8 +97,6 @@ class Plant:
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
-        if not self.flat:
-            self._bind_surface_lookup()
         # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, the sigmas.
         layout = self.dynamics.sensor_layout
         self.dynamics.sensor_parameters[0] = layout.parameters(
@@ -152,38 +128,18 @@ class Plant:
     # ------------------------------------------------------------------------------------------
     # The surface under each body
 
-    def _update_surface(self) -> None:
-        """Each body's tangent plane z = c + a x + b y where it is now (robots, then the payload): one native call
-        that reads the state and writes the surface inputs (`surface_lookup`)."""
-        self._lookup_trigger()
-
-    def _bind_surface_lookup(self) -> None:
-        """Bind the native lookup once to the state (read), the terrain's tables and the surface inputs (written)."""
-        d, terrain = self.dynamics, self.terrain
-        ny, nx = terrain.shape
-        xs, ys = terrain.node_coordinates()
-        self._lookup_grid = np.concatenate([xs, ys])
-        self._lookup_table = np.frombuffer(terrain.plane_table, dtype=float)
-        self._lookup = surface_lookup(self.robots, nx, ny)
-        buffer, self._lookup_trigger = self._lookup.buffer()
-        surface = d.inputs[0, d.input_layout.slices()["surface"]]
-        assert surface.flags.c_contiguous and np.shares_memory(surface, d.inputs)
-        for index, array in enumerate((d.state[0], self._lookup_grid, self._lookup_table)):
-            buffer.set_arg(index, memoryview(array))
-        buffer.set_res(0, memoryview(surface))
-        self._lookup_buffer = buffer  # the buffer must outlive its trigger
-
     def _settle_on_surface(self) -> None:
         """Start every body at its static penetration along the local normal (k_c delta^1.5 = m g_n)."""
         d, c = self.dynamics, self.constants
         bodies = [*((d.view("r")[0, i], c.robot_mass) for i in range(self.robots)), (d.view("R")[0], c.payload_mass)]
-        for position, mass in bodies:
+        for body, (position, mass) in enumerate(bodies):
             position[2] = self.terrain.resting_height(position[0], position[1], mass, c.gravity_vector,
                                                       c.contact_stiffness)
-        self._update_surface()
+            d.surface[0, body] = self.terrain.plane_coefficients(position[0], position[1])
 
     def surface_gap(self, robot: int) -> float:
-        """Robot `robot`'s gap to the tangent plane under it, along its normal (m; negative: in contact)."""
+        """Robot `robot`'s gap along the normal to the tangent plane the last frame used under it (taken where
+        the robot was at that frame's start; m, negative: in contact). What the grip's touch test reads."""
         d = self.dynamics
         x, y, z = d.view("r")[0, robot].tolist()
         c, a, b = d.surface[0, robot].tolist()
@@ -232,8 +188,6 @@ class Plant:
             if problem is not None:  # one bad command would spread NaN through the whole team
                 raise ValueError(f"command for robot {command.robot}, frame {command.frame}: {problem}")
             commanded.add(command.robot)
-        if not self.flat:  # the planes for this frame: the grip's touch test and the step use them
-            self._update_surface()
         for command in commands:
             tx, ty, tz = command.thrust
             magnitude = math.sqrt(tx * tx + ty * ty + tz * tz)
@@ -292,6 +246,7 @@ class Plant:
         self._sensor_rng.standard_normal(out=d.noise[0])
         sense = build_sensor_function(self.robots, len(self._beacons), self.frame_period)
         state = d.state[0]
+        d.inputs[0, d.input_layout.slices()["surface"]] = d.surface[0].ravel()  # the foot switch's planes
         readings = sense(state, state, d.inputs[0], d.tensions[0], d.grip_loads[0], d.sensor_parameters[0],
                          d.noise[0].T)
         return self._frames(np.asarray(readings).T)
