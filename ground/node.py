@@ -484,7 +484,9 @@ class GroundNode:
         if not self.presence.alive("plant"):
             self._end("plant lost", "the plant left the bus")
             return True
-        if time.monotonic() - last_truth_at <= PLANT_SILENCE_S:
+        # While a robot is gone the plant holds the lockstep (no frames) for up to sil.robot_lost_after_s.
+        holding_s = self.profile.sil.robot_lost_after_s if self.losses.gone else 0.0
+        if time.monotonic() - last_truth_at <= PLANT_SILENCE_S + holding_s:
             return False
         subscriptions = self.subscriptions
         failed = [s for s in subscriptions if s.errors]

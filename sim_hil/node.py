@@ -323,6 +323,7 @@ class PlantNode:
                 self.held_since = self.held_since or now
                 self.counters.departures += 1
                 self._event("gone", robot=i)
+                self.log.flush()  # the ground hears of the hold now, not when it ends
                 print(f"plant: robot {i} gone from the bus at frame {frame}; the lockstep holds for it (up to "
                       f"{self.lost_after_s:g} s)", file=sys.stderr, flush=True)
             elif present and i in self.gone:
@@ -343,6 +344,7 @@ class PlantNode:
             sent.payloads.pop(robot, None)
         self.counters.robots_lost += 1
         self._event("lost", robot=robot, members=self.members)
+        self.log.flush()
         print(f"plant: robot {robot} LOST at frame {self.plant.frame}: gone {away_s:.1f} s, more than "
               f"sil.robot_lost_after_s = {self.lost_after_s:g} s", file=sys.stderr, flush=True)
 
