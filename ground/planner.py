@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+import weakref
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -213,8 +214,12 @@ class TeamSpace:
             self.robot_blocked = ndimage.binary_dilation(terrain.obstacle_map, structure=disk)
         else:
             self.robot_blocked = terrain.obstacle_map.copy()
-        # Payload clearance: metres from each node to the nearest obstacle node (uninflated).
-        self.clearance_m = ndimage.distance_transform_edt(~terrain.obstacle_map) * cell
+        # Payload clearance: metres from each node to the nearest obstacle node (uninflated) or the map's edge.
+        # A disk there must stay on the map too: the edge counts as an obstacle.
+        xs, ys = terrain.node_coordinates()
+        x0, x1, y0, y1 = terrain.extent
+        to_edge = np.minimum(np.minimum(xs - x0, x1 - xs)[None, :], np.minimum(ys - y0, y1 - ys)[:, None])
+        self.clearance_m = np.minimum(ndimage.distance_transform_edt(~terrain.obstacle_map) * cell, to_edge)
         self.blocked_regions: list[tuple[float, float, float]] = []
         # Payload proxy: where would the payload hang if the team centroid stood at each node? Its
         # rest point lies offset_m straight down-slope. A centroid node is blocked when that point is
@@ -535,6 +540,20 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
 # Payload (lazy check) and hops
 
 
+_PULL_CACHE: list = []  # [(weakref to a terrain, gravity, footprint, SurfacePull)]: queries on one terrain share it
+
+
+def _surface_pull(terrain: Terrain, gravity_m_s2: float, footprint_m: float) -> SurfacePull:
+    """The disk rests on the ground under it: its pull is averaged over its radius (docs/planning.md). The
+    table costs about 0.1 s on a crater patch, so the last terrain's is kept (the terrain is not changed)."""
+    for ref, g, f, pull in _PULL_CACHE:
+        if ref() is terrain and g == gravity_m_s2 and f == footprint_m:
+            return pull
+    pull = SurfacePull.of_terrain(terrain, gravity_m_s2, footprint_m)
+    _PULL_CACHE[:] = [(weakref.ref(terrain), gravity_m_s2, footprint_m, pull)]
+    return pull
+
+
 class PayloadStatics:
     """The payload at rest on one terrain: equilibria under a team configuration (by continuation along a
     path), the formations that put it where wanted, and the thrust a landing needs to hold."""
@@ -542,8 +561,7 @@ class PayloadStatics:
     def __init__(self, terrain: Terrain, payload: PayloadModel) -> None:
         self.payload = payload
         self.constants = payload.constants()
-        # The disk rests on the ground under it: its pull is averaged over its radius (docs/planning.md).
-        self.pull = SurfacePull.of_terrain(terrain, payload.gravity_m_s2, payload.radius_m)
+        self.pull = _surface_pull(terrain, payload.gravity_m_s2, payload.radius_m)
         self.nodes = node_positions_body(list(payload.attach_angles_deg), payload.radius_m)
 
     def rest(self, config: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, bool]:
