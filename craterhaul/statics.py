@@ -57,14 +57,22 @@ def formation_slots(payload_xy: np.ndarray, nodes: np.ndarray, constants: Physic
     return np.asarray(payload_xy, dtype=float)[:2] + nodes + reach[:, None] * directions
 
 
-def initial_robot_positions(profile) -> np.ndarray:
+def initial_robot_positions(profile, terrain=None) -> np.ndarray:
     """Where every robot starts (N x 3): gripped at its slot around the payload's start, resting on the plane.
 
-    The plant places the robots here and each robot's flight software starts its estimate here.
+    The plant places the robots here and each robot's flight software starts its estimate here. With a
+    (slope-frame) terrain, the slots are `equilibrium_formation`'s, the planner's start formation (the pull
+    averaged over the payload's disk); z stays the plane's rest penetration (the plant seats bodies on the
+    local normal). On a plane terrain they are the plane's slots to the bit.
     """
     constants = PhysicalConstants.from_profile(profile)
     nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
-    slots = formation_slots(np.asarray(profile.payload.start)[:2], nodes, constants)
+    if terrain is None:
+        slots = formation_slots(np.asarray(profile.payload.start)[:2], nodes, constants)
+    else:
+        pull = SurfacePull.of_terrain(terrain, constants.gravity, profile.payload.radius_m)
+        slots, _ = equilibrium_formation(np.asarray(profile.payload.start)[:2], profile.robots.attach_angles_deg,
+                                         profile.payload.radius_m, constants, pull)
     height = -rest_penetration(constants.robot_mass, constants)
     return np.column_stack([slots, np.full(len(nodes), height)])
 

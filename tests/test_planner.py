@@ -403,3 +403,16 @@ def test_no_plan_is_exit_1_and_says_what_failed(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert err.startswith("no plan: ") and "to hold" in err and err.count("\n") == 1
     assert not (tmp_path / "out").exists()  # nothing written for a plan that does not exist
+
+
+def test_the_plants_start_on_a_terrain_is_the_planners_and_on_the_plane_unchanged() -> None:
+    from craterhaul.profile import load_profile
+    from craterhaul.statics import initial_robot_positions
+    from craterhaul.terrain import terrain_from_profile
+
+    paper = load_profile("mission_profiles/climb_up_15deg.toml")
+    assert np.array_equal(initial_robot_positions(paper, terrain_from_profile(paper)), initial_robot_positions(paper))
+    profile = load_profile(TURN_PROFILE)
+    terrain = terrain_from_profile(profile)
+    start, _ = planner_module.team_endpoints(profile, terrain)
+    assert np.array_equal(initial_robot_positions(profile, terrain)[:, :2], start)
