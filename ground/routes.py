@@ -6,15 +6,26 @@ item's param1 its slot in the team's hop order, param2 the team's total hops). T
 these missions and sends RUN_PLAN; the in-process run (`craterhaul.app.mission`) hands the same missions
 to each robot's flight software through the same rebuild (`fsw.link.route_from_mission`), so both
 drivers fly the same hops in the same order.
+
+The plan starts from its own start formation (the one that rests the payload at payload.start on the
+terrain), while the robots start where the plant places them (`craterhaul.statics.initial_robot_positions`,
+the plane's formation slots). A robot farther than `FORMATION_TOLERANCE_M` from its plan start first hops
+there (in the order of the plan's first round), so the route begins where the plan does.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from craterhaul.mavlink.interfaces import HopPoint
 from craterhaul.profile import Profile
+from craterhaul.statics import initial_robot_positions
 from ground.gcs import plan_items
+
+# A robot this close to its plan's start formation (m) flies the plan from where it is.
+FORMATION_TOLERANCE_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -39,4 +50,19 @@ def team_missions(profile: Profile) -> TeamMissions:
     _, plan = plan_from_profile(profile)
     landings = [[list(map(float, point)) for point in points] for points in plan.landings]
     hop_order = [[int(robot), int(index)] for robot, index in plan.hop_order]
+    landings, hop_order = from_the_robots_start(initial_robot_positions(profile)[:, :2], landings, hop_order)
     return TeamMissions(landings, hop_order, plan.planner, plan_items(landings, hop_order), plan)
+
+
+def from_the_robots_start(starts: np.ndarray, landings: list[list[list[float]]],
+                          hop_order: list[list[int]]) -> tuple[list[list[list[float]]], list[list[int]]]:
+    """The plan with a first hop to its start formation for each robot that starts elsewhere (see the module)."""
+    first_round = list(dict.fromkeys(robot for robot, _ in hop_order))
+    moving = [robot for robot in first_round
+              if np.hypot(*(np.asarray(landings[robot][0]) - starts[robot])) > FORMATION_TOLERANCE_M]
+    if not moving:
+        return landings, hop_order
+    landings = [[[float(v) for v in starts[robot]], *points] if robot in moving else points
+                for robot, points in enumerate(landings)]
+    shifted = [[robot, index + 1 if robot in moving else index] for robot, index in hop_order]
+    return landings, [[robot, 1] for robot in moving] + shifted

@@ -7,6 +7,7 @@ import pytest
 
 from craterhaul.model import PhysicalConstants
 from craterhaul.profile import profile_from_dict
+from craterhaul.terrain import Terrain
 from fsw.hop import HopInfeasible, HopOptimizer, analytic_minimum_effort
 
 CONSTANTS = PhysicalConstants.from_profile(profile_from_dict({}))
@@ -210,3 +211,64 @@ def test_flight_software_goes_safe_on_a_nan_estimate_instead_of_raising():
     assert software.commander.plan_hop(now=1.0) is False  # a failed hop, not an exception out of step
     assert software.plan is None
     assert any(severity == "CRITICAL" and "start = [nan" in text for severity, text in software.events)
+
+
+# --------------------------------------------------------------------------------------------
+# Hops over a terrain (the robot's belief of the ground)
+
+
+def _hill_terrain(peak_m: float = 0.3) -> Terrain:
+    """A Gaussian hill (sigma 0.2 m) of `peak_m` at (0, 0.5), on a 2 m x 2 m grid of 2 cm cells."""
+    xs = np.arange(-1.0, 1.0 + 1e-9, 0.02)
+    ys = np.arange(-0.5, 1.5 + 1e-9, 0.02)
+    x, y = np.meshgrid(xs, ys)
+    heights = peak_m * np.exp(-(x**2 + (y - 0.5) ** 2) / (2 * 0.2**2))
+    return Terrain(heights, 0.02, origin_m=(-1.0, -0.5), source="hill")
+
+
+def test_a_hop_over_a_hill_clears_the_ground_along_its_line_and_ends_at_its_target():
+    terrain = _hill_terrain()
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=30.0, duration=1.5, intervals=20, clearance=0.1, tether=False,
+                             native=False, terrain=terrain)
+    start, target = np.array([0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    plan = optimizer.solve(start, target, [0, 0, 0])
+    times = plan.times
+    floor = 0.1 * 4 * times * (1.5 - times) / 1.5**2
+    relief = terrain.height(np.zeros_like(times), times / 1.5)  # the straight line's relief, as the NLP sees it
+    assert np.all(plan.states[1:-1, 2] >= relief[1:-1] + floor[1:-1] - 1e-6)
+    # Over the hill's top (0.3 m at mid-hop) the robot is at least the clearance above it: the plane's hop is not.
+    assert plan.states[len(times) // 2, 2] >= 0.3 + 0.1 - 1e-6
+    np.testing.assert_allclose(plan.states[-1, :3], target, atol=1e-6)
+    np.testing.assert_allclose(plan.states[-1, 3:], 0.0, atol=1e-6)
+    plane = HopOptimizer(CONSTANTS, thrust_max=30.0, duration=1.5, intervals=20, clearance=0.1, tether=False,
+                         native=False).solve(start, target, [0, 0, 0])
+    assert plane.states[len(times) // 2, 2] < 0.3
+
+
+def test_over_a_flat_terrain_the_hop_is_the_planes():
+    flat = Terrain(np.zeros((11, 11)), 0.5, origin_m=(0.0, 0.0), source="flat")
+    start, target, node = np.array([4.04, 3.80, 0.0]), np.array([4.05, 4.09, 0.0]), np.array([3.5, 2.87, 0.0])
+    hops = [HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1, native=False,
+                         terrain=terrain).solve(start, target, node) for terrain in (None, flat)]
+    np.testing.assert_allclose(hops[1].states, hops[0].states, atol=1e-7)
+    np.testing.assert_allclose(hops[1].thrust, hops[0].thrust, atol=1e-6)
+
+
+def test_a_landing_the_thrust_cannot_hold_against_the_tether_is_infeasible_with_its_reason():
+    # Robot at the origin, its node 1.8 m up the slope: eq. 2 gives k (1.8 - l0) up-slope, the weight m g sin(theta)
+    # down it; holding needs the difference, along the surface.
+    c = CONSTANTS
+    need = c.tether_stiffness * (1.8 - c.tether_rest_length) - c.robot_mass * c.gravity * np.sin(c.slope)
+    optimizer = HopOptimizer(c, thrust_max=need * 0.99, duration=1.5, intervals=10, clearance=0.1, native=False)
+    assert optimizer.landing_hold_need(np.zeros(3), np.array([0.0, 1.8, 0.0]))[0] == pytest.approx(need, rel=1e-9)
+    with pytest.raises(HopInfeasible, match=r"landing at \[0\.0, 0\.0\] cannot be held: the tether pulls"):
+        optimizer.solve([0.0, -0.3, 0.0], [0.0, 0.0, 0.0], [0.0, 1.8, 0.0])
+    held = HopOptimizer(c, thrust_max=need * 1.01, duration=1.5, intervals=10, clearance=0.1, native=False)
+    held.check_landing_hold(np.zeros(3), np.array([0.0, 1.8, 0.0]))  # within the limit: no error
+
+
+def test_a_hop_whose_line_leaves_the_terrain_map_is_infeasible():
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=30.0, duration=1.5, intervals=10, clearance=0.1, tether=False,
+                             native=False, terrain=_hill_terrain())
+    with pytest.raises(HopInfeasible, match="leaves the terrain's map"):
+        optimizer.solve([0.0, 1.2, 0.0], [0.0, 1.8, 0.0], [0, 0, 0])
