@@ -84,17 +84,19 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
         settings = dataclasses.replace(settings, algorithm=algorithm)
     payload = payload_from_profile(profile)
     pairs = random_queries(profile, terrain, queries, seed)
-    times, jumps, errors, holds, turns, failures = [], [], [], [], [], []
+    times, cpu, jumps, errors, holds, turns, failures = [], [], [], [], [], [], []
     for k, (payload_start, payload_goal, start, goal) in enumerate(pairs):
-        began = time.perf_counter()
+        began, began_cpu = time.perf_counter(), time.process_time()
         try:
             plan = plan_team(terrain, start, goal, dataclasses.replace(settings, seed=seed + k), payload,
                              payload_start, payload_goal)
         except (PlanningFailed, UserError) as error:
             times.append(time.perf_counter() - began)
+            cpu.append(time.process_time() - began_cpu)
             failures.append(str(error))
             continue
         times.append(time.perf_counter() - began)
+        cpu.append(time.process_time() - began_cpu)
         jumps.append(plan.payload_max_jump_m)
         errors.append(max(plan.payload_start_miss_m, plan.payload_goal_miss_m))
         holds.append(plan.landing_hold_n)
@@ -103,6 +105,7 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
     solved = len(jumps)
     row = {"profile": Path(path).stem, "area_m2": area, "solved": solved, "queries": len(pairs),
            "median_s": statistics.median(times), "p90_s": float(np.percentile(times, 90)),
+           "median_cpu_s": statistics.median(cpu),
            "max_jump_m": max(jumps, default=float("nan")), "hop_m": settings.max_hop_m,
            "max_endpoint_error_m": max(errors, default=float("nan")), "max_hold_n": max(holds, default=float("nan")),
            "limit_n": settings.landing_hold_fraction * payload.thrust_max_n, "max_turn_deg": max(turns, default=0.0),
@@ -122,14 +125,17 @@ def main() -> int:
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"{platform.system()} {platform.release()}; Python {platform.python_version()}, "
           f"numpy {np.__version__}, ompl {getattr(ompl, '__version__', '2.x')}; load {os.getloadavg()[0]:.1f}")
-    print("times are whole plan_team calls (search, simplification, payload equilibria, hop cutting with the "
-          "landing check, re-plans); each profile's own [planner] settings")
-    print(f"\n{'profile':<22} {'m^2':>5} {'solved':>7} {'median s':>9} {'p90 s':>7} {'max jump m':>10} {'hop m':>6} "
-          f"{'end err m':>10} {'hold N':>7} {'limit N':>7} {'turn deg':>8}")
+    print("times are whole plan_team calls (wall; 'cpu' is this process's CPU time, what a busy machine does not "
+          "inflate)")
+    print("each call: search, simplification, payload equilibria, hop cutting with the landing check, re-plans; "
+          "each profile's own [planner] settings")
+    print(f"\n{'profile':<22} {'m^2':>5} {'solved':>7} {'median s':>9} {'p90 s':>7} {'cpu med s':>9} "
+          f"{'max jump m':>10} {'hop m':>6} {'end err m':>10} {'hold N':>7} {'limit N':>7} {'turn deg':>8}")
     for path in args.profiles.split(","):
         r = run_profile(path, args.queries, args.seed, args.algorithm)
         print(f"{r['profile']:<22} {r['area_m2']:>5.0f} {r['solved']:>3}/{r['queries']:<3} {r['median_s']:>9.3f} "
-              f"{r['p90_s']:>7.3f} {r['max_jump_m']:>10.3f} {r['hop_m']:>6g} {r['max_endpoint_error_m']:>10.2e} "
+              f"{r['p90_s']:>7.3f} {r['median_cpu_s']:>9.3f} {r['max_jump_m']:>10.3f} {r['hop_m']:>6g} "
+              f"{r['max_endpoint_error_m']:>10.2e} "
               f"{r['max_hold_n']:>7.2f} {r['limit_n']:>7.2f} {r['max_turn_deg']:>8.1f}", flush=True)
         for reason in sorted(set(r["failures"]))[:4]:
             print(f"{'':<22} failed: {reason}")

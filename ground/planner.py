@@ -1,14 +1,16 @@
 """Path planning for the tethered team over terrain with OMPL (paper section VIII).
 
 The state is every robot's (x, y) in the slope frame: a 2N-D real vector space (the paper's 6-D for
-three robots). The payload is not in the state: once a team path is found, a quasi-static towed
-payload is run behind the team centroid and checked against the obstacle map (the paper's lazy
-check); where it collides, the team centroid is kept out of that region and the team re-planned.
+three robots). The payload is not in the state: once a team path is found, the payload's static equilibrium
+under the team is followed along it (craterhaul.statics, by continuation) and checked (the paper's lazy
+check): its disk clear of obstacles and the map's edge, no jump as long as a hop, every landing held by the
+robot's thrust; where a check fails, that region is blocked for the team centroid and the team re-planned.
 Separation bounds (the paper's ||p0 - p1|| < p/2, ||p1 - p2|| < p/2, generalised to consecutive
 robots within max_separation_m and every pair at least min_spacing_m apart) are inequalities, so
 they live in the validity checker: OMPL's constrained spaces model equalities only (see
 docs/planning.md). KPIECE-family planners get the team centroid as their projection. A solved path is
-cut into hops no longer than max_hop_m, one robot moving at a time.
+cut into hops no longer than max_hop_m, one robot moving at a time. The endpoint formations rest the payload
+where asked, turned to face the local pull, so the formation turns along the route as the fall line does.
 """
 
 from __future__ import annotations
@@ -160,8 +162,8 @@ class TeamPlan:
     blocked_regions: list[tuple[float, float, float]] = field(default_factory=list)  # payload (x, y, r)
     timings: dict[str, float] = field(default_factory=dict)  # solve_s, simplify_s over all attempts
     # How far the modelled payload path's first and last points lie from the payload's given start and
-    # goal (None where not given): the endpoint formation is the slope frame's, the towed payload hangs
-    # along the local gradient (docs/planning.md, "Payload at the endpoints").
+    # goal (None where not given): a micrometre or so for the profile's endpoint formations (docs/planning.md,
+    # "Payload at rest").
     payload_start_miss_m: float | None = None
     payload_goal_miss_m: float | None = None
     payload_heading_deg: np.ndarray | None = None  # (K,): the payload's (and formation's) orientation phi
@@ -225,7 +227,7 @@ class TeamSpace:
         # rest point lies offset_m straight down-slope. A centroid node is blocked when that point is
         # within the payload radius (plus a swing allowance, plus any extra clearance that re-plans
         # demanded near a collision) of an obstacle, or off the map. One lookup per state; the full
-        # towed-payload check still runs on every solution.
+        # equilibrium check still runs on every solution.
         self.payload_blocked: np.ndarray | None = None
         self.payload_radius_m = payload.radius_m if payload is not None else 0.0
         self.tether_reach_m = math.inf
@@ -537,7 +539,7 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
 
 
 # --------------------------------------------------------------------------------------------
-# Payload (lazy check) and hops
+# Payload at rest (the lazy check) and hops
 
 
 _PULL_CACHE: list = []  # [(weakref to a terrain, gravity, footprint, SurfacePull)]: queries on one terrain share it
