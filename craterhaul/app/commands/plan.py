@@ -165,7 +165,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r:>5} {len(points):>8} {length:>8.2f} {hops.max():>13.3f}")
     if plan.payload_start_miss_m is not None and plan.payload_goal_miss_m is not None:
         print(f"payload path starts {plan.payload_start_miss_m:.2f} m from payload.start and ends "
-              f"{plan.payload_goal_miss_m:.2f} m from its goal (docs/planning.md, payload at the endpoints)")
+              f"{plan.payload_goal_miss_m:.2f} m from its goal (docs/planning.md, payload at rest)")
+    print(f"payload at rest along the path: largest jump {plan.payload_max_jump_m:.3f} m (hop {plan.max_hop_m:g} m), "
+          f"turn {plan.turn_deg:.1f} deg; landings need at most {plan.landing_hold_n:.1f} N of the "
+          f"{plan.thrust_limit_n:.1f} N allowed")
     print(f"payload path {len(plan.payload_path)} points; hops {len(plan.hop_order)}; "
           f"wrote {' and '.join(map(str, written))}")
     return 0
