@@ -16,6 +16,10 @@ Invariants (each held or broken, with the first break's sim time and message):
                       per target system and command id in order; a resend (confirmation > 0) may be
                       answered once more
   frame_counters      truth.frame and each robot's sensor frame count up by one, never skip or repeat
+  terrain             no robot or payload truth sample on an obstacle cell of the mission's terrain, or deeper
+                      below its surface than the contact allows (`ground.review_terrain`); the terrain is
+                      rebuilt from the profile the log carries (`ground/profile`) or the caller gives. Without
+                      either it is not judged (counted in `not_judged`), never held by default
 
 A part of the log the reader had to skip (a damaged chunk) is not judged across: the frame counters
 restart after it, a command open before it or an ACK after it that has no command open may have its
@@ -41,6 +45,7 @@ import orjson
 
 from craterhaul.modes import AIRBORNE, GripState
 from ground.review_reader import ChannelInfo, ReadState, Skipped, channel_info, read_messages
+from ground.review_terrain import PROFILE_TOPIC, TerrainCheck, TerrainJudgement, profile_from_record
 
 IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS: not a final answer
 MAV_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -69,6 +74,7 @@ INVARIANTS = {
     "release_interlock": "a robot releases only when all others are engaged and on their spines by mode",
     "command_acks": "every command got exactly one final ACK",
     "frame_counters": "frame counters never skip in lockstep (truth, sensor per robot)",
+    "terrain": "no robot or payload sample on an obstacle cell or deeper below the surface than contact allows",
 }
 
 
@@ -185,8 +191,13 @@ class RobotTrack:
 class LogReview:
     """Accumulates one pass over a log; `finish()` computes the figures."""
 
-    def __init__(self, keep_series: bool = True):
+    def __init__(self, keep_series: bool = True, profile: Any = None):
+        """`profile`: the mission's `Profile`, whose terrain the truth is judged on (default: the one the log
+        carries on ground/profile)."""
         self.keep_series = keep_series
+        self.profile = profile
+        self.profile_from = "given" if profile is not None else None
+        self.terrain: TerrainJudgement | None = None
         self.state: ReadState | None = None
         self.invariants = {name: Invariant(name, text) for name, text in INVARIANTS.items()}
         self.counts: Counter[int] = Counter()  # filled from the per-id list in finish()
@@ -287,7 +298,8 @@ class LogReview:
             if parts[1] == "down" and kind == "STATUSTEXT":
                 return self._statustext, None
             return None
-        handlers = {"ground/summary": self._summary, "ground/event": self._ground_event, "control": self._control}
+        handlers = {"ground/summary": self._summary, "ground/event": self._ground_event, "control": self._control,
+                    PROFILE_TOPIC: self._profile}
         return (handlers[info.topic], None) if info.topic in handlers else None
 
     # -- handlers ------------------------------------------------------------------------------------
@@ -454,6 +466,16 @@ class LogReview:
     def _summary(self, _: None, log_time_ns: int, data: bytes) -> None:
         self.mission_summary = orjson.loads(data)
 
+    def _profile(self, _: None, log_time_ns: int, data: bytes) -> None:
+        if self.profile_from == "given":
+            return  # the caller's profile wins: it is given to judge a log whose record is wrong or missing
+        try:
+            self.profile = profile_from_record(orjson.loads(data))
+        except Exception as error:  # noqa: BLE001 - a profile this version cannot read leaves the terrain unjudged
+            self.profile_from = f"unreadable ({type(error).__name__}: {str(error)[:120]})"
+            return
+        self.profile_from = "log"
+
     def _ground_event(self, _: None, log_time_ns: int, data: bytes) -> None:
         event = orjson.loads(data)
         severity, text = str(event.get("severity", "INFO")), str(event.get("text", ""))
@@ -473,6 +495,7 @@ class LogReview:
     def finish(self) -> None:
         for track in self.robots.values():
             track.sort_reports()
+        self._check_terrain()
         for robot, time_s, frame in self.release_commands:
             self._check_interlock(robot, time_s, frame)
         for channel in self.first_ns:
@@ -492,6 +515,23 @@ class LogReview:
                         f"{detail} has no final COMMAND_ACK in what could be read: it may be in the part lost")
                 else:
                     self.invariants["command_acks"].broken(command.time_s, f"{detail} never got a final COMMAND_ACK")
+
+    def _check_terrain(self) -> None:
+        """The terrain invariant over the whole truth series, once the log is read."""
+        invariant = self.invariants["terrain"]
+        if self.profile is None:
+            why = "the log carries no profile (ground/profile)" if self.profile_from is None else \
+                f"the log's profile is {self.profile_from}"
+            invariant.unjudged(f"{why}: the terrain is not known, give the profile to judge it")
+            return
+        positions, payload = self.matrix("truth_positions"), self.matrix("truth_payload")
+        if positions.ndim != 3 or payload.ndim != 2 or not len(positions) or positions.shape[2] != 3:
+            return
+        self.terrain = TerrainCheck(self.profile).judge(np.asarray(self.truth_times), positions, payload)
+        first = self.terrain.first_break
+        if first is not None:
+            invariant.broken(first.time_s, first.detail())
+            invariant.breaks = first.samples  # every body sample that breaks it
 
     def summary(self) -> dict[str, Any]:
         state = self.state
@@ -544,6 +584,7 @@ class LogReview:
             "highest_tether_tension": highest_tension,
             "payload_theta_deg": ({"max": float(theta.max()), "mean": float(theta.mean())} if theta.size else None),
             "robots_lost": sorted(self.lost),
+            "terrain": None if self.terrain is None else {**self.terrain.as_dict(), "profile": self.profile_from},
             "mission_result": result,
             "parse_errors": self.parse_errors,
             "first_parse_error": self.first_parse_error,
@@ -691,9 +732,10 @@ def _matrix(rows: list) -> np.ndarray:
         return np.array([list(r) + [math.nan] * (width - len(r)) for r in rows], dtype=float)
 
 
-def review_log(path: str | Path, keep_series: bool = True) -> LogReview:
-    """Read the whole (readable part of the) log once and compute everything."""
-    review = LogReview(keep_series=keep_series)
+def review_log(path: str | Path, keep_series: bool = True, profile: Any = None) -> LogReview:
+    """Read the whole (readable part of the) log once and compute everything; `profile`: judge the terrain
+    invariant on this profile's terrain rather than the one the log carries."""
+    review = LogReview(keep_series=keep_series, profile=profile)
     review.state = ReadState(size_bytes=0)
     # The review keeps hundreds of thousands of small lists (acyclic); the cyclic collector would
     # rescan them again and again as they pile up (a third of the time). Off while reading.

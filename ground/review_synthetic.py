@@ -8,22 +8,35 @@ the `craterhaul.modes` words (a robot's turn: RELEASING, then THRUSTING while re
 the MAVLink telemetry carries them as the robots send them (`mode_to_wire`, `GripState.wire`). As on a real
 robot, a releasing robot's grip may still read ENGAGED for a few frames (`release_grip_lag`), and an
 operator hop (`operator_hops`) releases a robot off its turn, as a HOP_TO does.
+
+With a `profile` the log carries it (`ground/profile`, as the ground records it) and the team lives on its
+terrain: the payload goes in a straight line from payload.start to payload.goal over the frames, the robots
+2 m up-slope of it, each body at its static Hertz penetration on the surface (a released robot 0.1 m above
+it), so the terrain invariant judges where that line goes (`sunk` pushes a robot into the ground). With
+`relief=False` the bodies rest on the mean plane instead, ignoring the relief: the truth of the old plane plant
+under a crater profile, which flew the straight gait through the cliff band and reported SUCCESS.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import orjson
 from mcap.writer import CompressionType, Writer
 
 from craterhaul.mavlink.interfaces import mode_to_wire
 from craterhaul.messages import PlantTruth, RobotInput, RobotOutput, json_schema
 from craterhaul.modes import GripState, Mode
+from craterhaul.profile import Profile
+from craterhaul.terrain import Terrain, terrain_from_profile
+from ground.review_terrain import PROFILE_TOPIC, profile_record
 
 DT_S = 0.02  # 50 Hz lockstep, as the profiles' fsw_rate_hz
 WALL_PER_SIM = 1 / 12  # the SIL runs about 12 times faster than real time here
@@ -76,6 +89,10 @@ class _Options:
     operator_hops: dict[int, int]  # robot -> frame of its operator hop's release
     grip_lag: int
     command_fields: dict[tuple[int, int], dict[str, Any]]  # (frame, robot) -> fields of that COMMAND_LONG
+    frames: int = 0
+    profile: Profile | None = None
+    sunk: tuple[int, int, float] | None = None  # (robot, from frame, metres) pushed into the ground
+    relief: bool = True  # bodies on the terrain's relief (False: on its mean plane, as the old plane plant)
 
 
 @dataclass
@@ -112,6 +129,13 @@ class _MissionWriter:
         self.hops = [0] * robots
         self.held_back: list[tuple[str, dict, int]] = []
         self.lagging: deque[tuple[int, tuple[str, dict, int]]] = deque()  # (frame to write it in, record)
+        self.terrain: Terrain | None = None
+        if options.profile is not None:
+            self.terrain = terrain_from_profile(options.profile)
+            # The plant's surface: the relief, or the mean plane the old plant simulated under every profile.
+            self.surface = self.terrain if options.relief else dataclasses.replace(
+                self.terrain, heights=np.zeros_like(self.terrain.heights), source="mean plane")
+            channels.write(PROFILE_TOPIC, "profile", {"type": "object"}, profile_record(options.profile), START_NS)
 
     def frame(self, frame: int) -> None:
         state = self._advance(frame)
@@ -144,7 +168,33 @@ class _MissionWriter:
             state.grip_states[0] = state.grip_states[1] = GripState.RELEASED
         state.positions = [[p[0], p[1] - descent - (0.15 if state.released[i] else 0.0), p[2]]
                            for i, p in enumerate(self.base)]
+        if self.terrain is not None:
+            self._on_terrain(state)
+        sunk = options.sunk
+        if sunk is not None and frame >= sunk[1]:
+            state.positions[sunk[0]][2] -= sunk[2]
         return state
+
+    def _on_terrain(self, state: _Frame) -> None:
+        """The bodies along the profile's start-to-goal line, each resting on the terrain's surface."""
+        profile, terrain = self.options.profile, self.surface
+        assert profile is not None and terrain is not None
+        share = state.frame / max(1, self.options.frames - 1)
+        start, goal = profile.payload.start, profile.payload.goal
+        x, y = (start[k] + share * (goal[k] - start[k]) for k in range(2))
+        theta = math.radians(profile.environment.slope_deg)
+        gravity = profile.environment.gravity_m_s2 * np.array([0.0, -math.sin(theta), -math.cos(theta)])
+        stiffness = profile.contact.stiffness_n_m15
+
+        def resting(bx: float, by: float, mass: float) -> float:
+            return terrain.resting_height(bx, by, mass, gravity, stiffness)
+
+        state.payload = [x, y, resting(x, y, profile.payload.mass_kg)]
+        count = self.options.robots
+        for i in range(count):
+            rx, ry = x + 1.0 * (i - (count - 1) / 2), y + 2.0
+            lift = 0.1 if state.released[i] else 0.0
+            state.positions[i] = [rx, ry, resting(rx, ry, profile.robots.mass_kg) + lift]
 
     def _hop(self, state: _Frame, robot: int, step: int) -> bool:
         """Robot `robot` at frame `step` of a hop (0: the release); True at its landing (grip engaged)."""
@@ -272,6 +322,7 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
               command_every: int = 0, telemetry: bool = True, summary: bool = True,
               operator_hops: Iterable[tuple[int, int]] = (), release_grip_lag: int = 0,
               command_fields: dict[tuple[int, int], dict[str, Any]] | None = None,
+              profile: Profile | None = None, sunk: tuple[int, int, float] | None = None, relief: bool = True,
               chunk_size: int = 64 * 1024, compression: CompressionType = CompressionType.ZSTD) -> int:
     """Write a mission of `frames` lockstep frames; returns the number of messages.
 
@@ -291,10 +342,15 @@ def write_log(path: str | Path, frames: int, robots: int = 3, *, hop_frames: int
       still reading ENGAGED (the truth shows it released), as a real robot's grip sensing does.
     command_fields: {(frame, robot): {...}} fields that override that frame's COMMAND_LONG on that robot's link
       (a broadcast's target_system 0, the recorder's link_check verdict).
+    profile: the mission's profile, recorded on ground/profile; the team walks its terrain from payload.start
+      to payload.goal (module docstring).
+    sunk: (robot, frame, metres): from that frame on the robot's truth is that far below where it would be.
+    relief: False puts the bodies on the terrain's mean plane (the old plane plant's truth).
     """
     options = _Options(robots, hop_frames, release_frames, overrides or {}, set(double_release), set(skip_truth),
                        set(skip_sensor), set(late), lag, _by_frame(commands), _by_frame(acks), command_every,
-                       telemetry, dict(operator_hops), release_grip_lag, command_fields or {})
+                       telemetry, dict(operator_hops), release_grip_lag, command_fields or {}, frames, profile, sunk,
+                       relief)
     with open(path, "wb") as stream:
         writer = Writer(stream, chunk_size=chunk_size, compression=compression)
         writer.start(profile="", library="craterhaul-synthetic")

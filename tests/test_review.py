@@ -67,7 +67,8 @@ def test_review_of_a_real_sil_log(sil_log, tmp_path, capsys):
     assert file["complete"] and file["messages_read"] == statistics.message_count
     summary = report["summary"]
     assert summary["robots"] == 3 and sum(summary["hops"].values()) >= 2
-    assert 20.0 < summary["duration"]["sim_s"] <= 25.5 and summary["duration"]["wall_s"] > 0
+    # The plant's last truths may come up to 2 s of sim time after the 25 s the ground judged the end at.
+    assert 20.0 < summary["duration"]["sim_s"] <= 27.5 and summary["duration"]["wall_s"] > 0
     assert 0 < summary["lowest_grip_margin"]["n"] < 40.0  # capacity 40 N, and the spines carry load
     assert 0 < summary["highest_tether_tension"]["n"] < 30.0
     assert 0 <= summary["payload_theta_deg"]["mean"] <= summary["payload_theta_deg"]["max"] < 45
@@ -735,3 +736,141 @@ def test_a_valid_command_without_its_answer_still_breaks(tmp_path):
               command_fields={(200, 1): {"link_check": "valid"}})
     report = review_log(tmp_path / "log.mcap").invariant_report()
     assert not report["command_acks"]["held"] and "never got" in report["command_acks"]["detail"]
+
+
+# -- the terrain invariant ------------------------------------------------------------------------------------
+
+CRATER = ROOT / "mission_profiles" / "crater_wall_traverse.toml"
+
+
+def test_the_contact_bound_is_the_hertz_penetration_at_three_weights_or_a_one_metre_a_second_landing():
+    from ground.review_terrain import contact_bound_m
+
+    mass, g, k = 10.0, 3.71, 1.0e5
+    loaded = contact_bound_m(mass, g, k)
+    assert k * loaded ** 1.5 == pytest.approx(3 * mass * g, rel=1e-12)
+    landed = contact_bound_m(1.0, 1.62, k, 1.0)  # 1 kg landing at 1 m/s: 2/5 k delta^2.5 = 1/2 m v^2
+    assert 0.4 * k * landed ** 2.5 == pytest.approx(0.5, rel=1e-12)
+    assert landed == pytest.approx(0.01093, abs=1e-5) and contact_bound_m(1.0, 1.62, k) < landed
+
+
+def test_a_body_resting_where_the_plant_puts_it_reads_its_static_penetration():
+    import math
+
+    import numpy as np
+
+    from craterhaul.profile import load_profile
+    from ground.review_terrain import TerrainCheck
+
+    profile = load_profile(CRATER)
+    check = TerrainCheck(profile)
+    terrain, theta = check.terrain, math.radians(profile.environment.slope_deg)
+    gravity = profile.environment.gravity_m_s2 * np.array([0.0, -math.sin(theta), -math.cos(theta)])
+    points = [(x, y) for x in (2.0, 7.5, 13.0) for y in (1.0, 9.0, 12.5)]
+    bodies = np.array([[x, y, terrain.resting_height(x, y, 10.0, gravity, 1.0e5)] for x, y in points])
+    normals = terrain.surface_normal(bodies[:, 0], bodies[:, 1])
+    static = (10.0 * np.maximum(0.0, -(normals @ gravity)) / 1.0e5) ** (2 / 3)
+    np.testing.assert_allclose(check.penetration_m(bodies), static, rtol=1e-9)
+
+
+def test_a_log_through_the_cliff_band_breaks_the_terrain_invariant_with_time_body_and_place(tmp_path, capsys):
+    from craterhaul.profile import load_profile
+
+    write_log(tmp_path / "log.mcap", 1500, profile=load_profile(CRATER))  # its summary says SUCCESS
+    code, out, _ = _review([str(tmp_path / "log.mcap")], capsys)
+    assert code == 1 and "SUCCESS" in out
+    terrain = review_log(tmp_path / "log.mcap").invariant_report()["terrain"]
+    assert terrain["held"] is False and terrain["first_break_time_s"] == pytest.approx(2.96)
+    assert terrain["detail"].startswith("robot 2 at (10.90, 4.48) m, t = 2.960 s: on an obstacle cell (slope")
+    assert terrain["breaks"] > 100
+
+
+def test_a_robot_5_cm_inside_the_ground_breaks_it(tmp_path):
+    from craterhaul.profile import load_profile
+
+    climb = load_profile(ROOT / "mission_profiles" / "climb_up_15deg.toml")
+    write_log(tmp_path / "log.mcap", 400, profile=climb, sunk=(1, 250, 0.05))
+    terrain = review_log(tmp_path / "log.mcap").invariant_report()["terrain"]
+    assert terrain["held"] is False and terrain["first_break_time_s"] == pytest.approx(250 * DT_S)
+    assert "robot 1" in terrain["detail"] and "50.6 mm below the surface" in terrain["detail"]
+    assert "10.9 mm its contact allows" in terrain["detail"]
+    write_log(tmp_path / "calm.mcap", 400, profile=climb)
+    assert review_log(tmp_path / "calm.mcap").invariant_report()["terrain"]["held"] is True
+
+
+def test_a_crater_log_clear_of_obstacles_holds_it(tmp_path):
+    import dataclasses
+
+    from craterhaul.profile import load_profile
+
+    crater = load_profile(CRATER)
+    across = dataclasses.replace(crater, payload=dataclasses.replace(crater.payload, goal=[14.0, 1.6, 0.0]))
+    write_log(tmp_path / "log.mcap", 600, profile=across)
+    review = review_log(tmp_path / "log.mcap")
+    assert review.invariant_report()["terrain"]["held"] is True
+    terrain = review.summary()["terrain"]
+    assert terrain["profile"] == "log" and terrain["obstacle_samples"] == terrain["too_deep_samples"] == 0
+    assert 0 < terrain["deepest_payload_m"] < terrain["payload_bound_m"]
+
+
+def test_a_log_without_a_profile_leaves_the_terrain_unjudged_and_a_given_profile_judges_it(sil_log):
+    from craterhaul.profile import load_profile
+
+    unjudged = review_log(sil_log).invariant_report()["terrain"]
+    assert unjudged["held"] is True and unjudged["not_judged"] == 1 and "no profile" in unjudged["not_judged_detail"]
+    # The real SIL climb down on its plane: every sample within the contact's bound.
+    review = review_log(sil_log, profile=load_profile(ROOT / "mission_profiles" / "climb_down_15deg.toml"))
+    assert review.invariant_report()["terrain"] == {**unjudged, "not_judged": 0, "not_judged_detail": ""}
+    terrain = review.summary()["terrain"]
+    assert terrain["profile"] == "given" and 0 < terrain["deepest_robot_m"] < terrain["robot_bound_m"]
+
+
+def test_the_old_plane_plants_crater_traverse_breaks_it(tmp_path, capsys):
+    """The old behaviour: the plant simulated the mean plane under the crater, the straight gait went through
+    the cliff band and the ground reported SUCCESS. That truth (the bodies on the mean plane along the straight
+    line) breaks the invariant, and the review exits 1 though the summary says SUCCESS."""
+    from craterhaul.profile import load_profile
+
+    write_log(tmp_path / "log.mcap", 1500, profile=load_profile(CRATER), relief=False)
+    code, out, _ = _review([str(tmp_path / "log.mcap")], capsys)
+    assert code == 1 and "SUCCESS" in out and "terrain" in out
+    terrain = review_log(tmp_path / "log.mcap").summary()["terrain"]
+    assert terrain["too_deep_samples"] > 0 and terrain["deepest_robot_m"] > 0.1  # the relief is metres
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_the_crater_traverse_flown_straight_cannot_succeed_with_the_invariant_held():
+    """The crater traverse without a plan flies the straight gait at the cliff band: the real plant and
+    flight software in one process, every frame's truth fed to the same invariant. Either it breaks (and the
+    run stops there), or the run ends without SUCCESS before the band: SUCCESS through the band is impossible."""
+    import numpy as np
+
+    from craterhaul.app.mission import run_mission
+    from craterhaul.profile import load_profile
+    from ground.review_terrain import TerrainCheck
+
+    crater = load_profile(CRATER)
+    assert not crater.mavlink.upload_plan  # the straight gait
+    check = TerrainCheck(crater)
+    times, robots, payload = [], [], []
+
+    def each_frame(plant, _robots) -> None:
+        truth = plant.truth()
+        times.append(truth.time_s)
+        robots.append(truth.robot_positions)
+        payload.append(truth.payload_position)
+        if len(times) % 250 == 0 and check.judge(np.array(times[-250:]), np.array(robots[-250:]),
+                                                 np.array(payload[-250:])).first_break is not None:
+            raise _Stop  # no need to fly the rest: the break is what is judged
+
+    try:
+        result = run_mission(crater, each_frame=each_frame)
+    except _Stop:
+        first = check.judge(np.array(times), np.array(robots), np.array(payload)).first_break
+        assert first is not None
+        return
+    assert not result.summary["success"], result.summary
+    assert check.judge(np.array(times), np.array(robots), np.array(payload)).first_break is None
