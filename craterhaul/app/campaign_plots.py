@@ -30,17 +30,20 @@ def plot_success_by_kind(by_kind: dict, title: str, path: str | Path) -> None:
     """Bars of the success rate per fault kind, each labelled with succeeded / runs."""
     kinds = list(by_kind)
     rates = [100.0 * by_kind[k]["success_rate"] for k in kinds]
-    figure, axis = plt.subplots(figsize=(max(5.0, 1.2 * len(kinds) + 2), 4))
+    figure, axis = plt.subplots(figsize=(max(5.0, 0.8 * len(kinds) + 2), 4.5))
     bars = axis.bar(kinds, rates, color="tab:blue", label="runs that succeeded")
     for bar, kind in zip(bars, kinds, strict=True):
         axis.annotate(f"{by_kind[kind]['succeeded']}/{by_kind[kind]['runs']}", (bar.get_x() + bar.get_width() / 2,
                       bar.get_height()), ha="center", va="bottom", fontsize=8)
     axis.set_ylim(0, 110)
+    axis.tick_params(axis="x", labelrotation=30)
+    for label in axis.get_xticklabels():
+        label.set_horizontalalignment("right")
     axis.set_xlabel("fault kind")
     axis.set_ylabel("success rate (%)")
     axis.set_title(title)
     axis.grid(alpha=0.3, axis="y")
-    axis.legend(loc="lower right", fontsize=8)
+    axis.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # outside: bars reach 100%
     save_figure(figure, path)
     plt.close(figure)
 
