@@ -110,14 +110,22 @@ def _no_line_break(text: str) -> bool:
 NO_BREAKS = VALUES.filter(_no_line_break)
 
 
+# A valid line of each command: half the lines are one of these with a flag or two added, so that the
+# checks near valid input (one bad value among good ones) are reached, and good lines reach their run.
+VALID = {"simulate": [str(PROFILE), "--out", "out"], "plan": [str(PROFILE), "--out", "out"], "grip": ["--out", "out"],
+         "ground": [str(PROFILE), "--out", "out"], "fsw": [str(PROFILE), "--robot", "0"], "plant": [str(PROFILE)],
+         "gcs": ["--robots", "3", "status"], "sil": [str(PROFILE), "--out", "out"],
+         "optimize": [str(PROFILE), "--out", "out"], "review": ["afile"]}
+
+
 @st.composite
 def argument_lists(draw, name: str) -> list[str]:
     options = _options(name)
     values = VALUES if name == "gcs" else NO_BREAKS
     tokens: list[str] = [name]
-    positional = draw(st.sampled_from([[str(PROFILE)], [], [draw(values)]]))
-    tokens += positional
-    for _ in range(draw(st.integers(0, 6))):
+    near_valid = name in VALID and draw(st.booleans())
+    tokens += VALID[name] if near_valid else draw(st.sampled_from([[str(PROFILE)], [], [draw(values)]]))
+    for _ in range(draw(st.integers(0, 2 if near_valid else 6))):
         kind = draw(st.integers(0, 9))
         if kind <= 5:  # a known flag with a value (or none, when it is the last)
             tokens.append(draw(st.sampled_from(options)))
@@ -155,7 +163,7 @@ def _on_alarm(_signum, _frame):
     raise Hang()
 
 
-def run_cli(argv: list[str], capsys=None) -> tuple[int | str, str]:
+def run_cli(argv: list[str]) -> tuple[int | str, str]:
     """`craterhaul ARGV` in this process: (exit code, or "run" where it reached its run; stderr).
 
     Output goes to strings: a real stderr writes what it cannot encode with backslashes (its errors are
@@ -199,9 +207,9 @@ def stopped_at_the_run(monkeypatch, tmp_path):
     return tmp_path
 
 
-def _check_one(argv: list[str], folder: Path, capsys) -> None:
+def _check_one(argv: list[str], folder: Path) -> None:
     before = _snapshot(folder)
-    code, stderr = run_cli(argv, capsys)
+    code, stderr = run_cli(argv)
     event(f"exit {code}")
     assert code in (0, 1, 2, "run"), f"craterhaul {argv!r}: exit {code!r}\n{stderr}"
     if code == 2:
@@ -215,16 +223,11 @@ FUZZED = os.environ.get("CRATERHAUL_CLI_FUZZ_COMMANDS", "simulate plan grip grou
 
 
 @pytest.mark.parametrize("name", FUZZED)
-def test_no_flag_of_any_command_gives_a_traceback_a_hang_or_a_write_on_refusal(name, stopped_at_the_run, capsys):
-    folder = stopped_at_the_run
-
-    @settings(max_examples=EXAMPLES, deadline=None, database=None,
-              suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-    @given(argv=argument_lists(name))
-    def fuzz(argv):
-        _check_one(argv, folder, capsys)
-
-    fuzz()
+@settings(max_examples=EXAMPLES, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=st.data())
+def test_no_flag_of_any_command_gives_a_traceback_a_hang_or_a_write_on_refusal(name, stopped_at_the_run, data):
+    _check_one(data.draw(argument_lists(name), label="argv"), stopped_at_the_run)
 
 
 # -- the issue's findings, each by itself ----------------------------------------------------------------
@@ -262,13 +265,13 @@ GCS = ["gcs", "--robots", "3"]
     (["simulate", str(PROFILE), "--out", "out", "--bogus", "a\nb"], "unrecognized arguments: --bogus a\\nb"),
 ])
 def test_each_bad_flag_of_the_issue_is_one_line_naming_it_exit_2_and_nothing_written(argv, message,
-                                                                                      stopped_at_the_run, capsys):
+                                                                                      stopped_at_the_run):
     folder = stopped_at_the_run
     (folder / "badbus").mkdir()
     (folder / "badbus" / "bus.json").write_text(json.dumps({"port": "x"}))
     (folder / "far.csv").write_text("x,y\n1e6,0\n")
     before = _snapshot(folder)
-    code, stderr = run_cli(argv, capsys)
+    code, stderr = run_cli(argv)
     assert code == 2, stderr
     (line,) = terminal_lines(stderr)
     assert line.startswith(f"craterhaul {argv[0]}: ") and message in line, line
@@ -299,13 +302,13 @@ def test_a_mavlink_out_that_cannot_listen_or_resolve_is_refused_before_anything_
         check_connection("udpin:127.0.0.1:0")
 
 
-def test_a_new_run_into_an_old_runs_out_moves_the_old_one_aside_first(stopped_at_the_run, capsys):
+def test_a_new_run_into_an_old_runs_out_moves_the_old_one_aside_first(stopped_at_the_run):
     folder = stopped_at_the_run
     out = folder / "out"
     out.mkdir()
     (out / "run.mcap").write_bytes(b"\x89MCAP0\r\n" + b"x" * 4096)
     (out / "summary.json").write_text('{"success": true}')
-    code, stderr = run_cli(["simulate", str(PROFILE), "--out", "out", "--quiet"], capsys)
+    code, stderr = run_cli(["simulate", str(PROFILE), "--out", "out", "--quiet"])
     assert code == "run"
     (aside,) = folder.glob("out.previous-*")
     assert (aside / "run.mcap").stat().st_size == 4096 + 8 and (aside / "summary.json").exists()
