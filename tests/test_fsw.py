@@ -11,6 +11,7 @@ from craterhaul.modes import GripState, Mode
 from craterhaul.profile import profile_from_dict
 from fsw.belief import RobotBelief
 from fsw.controller import RAMP_MARGIN_S, THRUST_RAMP_S, HopController
+from fsw.flight_software import RobotFlightSoftware
 from fsw.grip_sensing import ENGAGED, RELEASED, SLIPPING, GripSensing
 from sim_hil.plant import Plant
 
@@ -149,3 +150,29 @@ def test_the_controller_holds_against_tether_and_slope_then_ramps_the_thrust_off
     assert finite and controller.impulse_used_n_s == pytest.approx(0.02 * np.linalg.norm(0.75 * holding))
     assert controller.ramp_off(ramp_start + THRUST_RAMP_S, frame) == 1.0
     np.testing.assert_allclose(controller.thrust, 0.0, atol=1e-12)
+
+
+def test_a_robot_believes_the_profiles_terrain_and_lands_at_its_resting_height_there():
+    from pathlib import Path
+
+    from craterhaul.profile import load_profile
+    from craterhaul.terrain import terrain_from_profile
+    from fsw.navigation import Navigation
+
+    plane = RobotBelief.from_profile(PROFILE, 0)
+    assert plane.terrain is None and plane.landing_height(1.0, 2.0) == 0.0 and plane.surface_height(1.0, 2.0) == 0.0
+    profile = load_profile(Path(__file__).resolve().parents[1] / "mission_profiles" / "valley_turn.toml")
+    beliefs = [RobotBelief.from_profile(profile, robot) for robot in range(2)]
+    assert beliefs[0].terrain is beliefs[1].terrain  # built once per profile in a process, shared read-only
+    truth, c = terrain_from_profile(profile), beliefs[0].constants
+    x, y = 9.3, 6.1
+    expected = truth.resting_height(x, y, c.robot_mass, c.gravity_vector, c.contact_stiffness)
+    assert beliefs[0].landing_height(x, y) == pytest.approx(expected, abs=1e-12)
+    assert expected < float(truth.height(x, y)) < expected + 0.01  # on the surface less its penetration
+    navigation = Navigation(beliefs[0], 0.02)
+    np.testing.assert_allclose(navigation.landing_point(x, y), [x, y, expected], atol=1e-12)
+    fix_x, fix_y, _ = navigation.payload_fix
+    assert navigation.node_position()[2] == pytest.approx(float(truth.height(fix_x, fix_y)), abs=1e-12)
+    # The hop optimizer flies over that ground.
+    software = RobotFlightSoftware(profile, 0)
+    assert software.hop_optimizer.terrain is beliefs[0].terrain
