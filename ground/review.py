@@ -198,6 +198,7 @@ class LogReview:
         self.profile = profile
         self.profile_from = "given" if profile is not None else None
         self.terrain: TerrainJudgement | None = None
+        self.terrain_model: Any = None  # the Terrain the truth was judged on (the figures draw it)
         self.state: ReadState | None = None
         self.invariants = {name: Invariant(name, text) for name, text in INVARIANTS.items()}
         self.counts: Counter[int] = Counter()  # filled from the per-id list in finish()
@@ -527,7 +528,9 @@ class LogReview:
         positions, payload = self.matrix("truth_positions"), self.matrix("truth_payload")
         if positions.ndim != 3 or payload.ndim != 2 or not len(positions) or positions.shape[2] != 3:
             return
-        self.terrain = TerrainCheck(self.profile).judge(np.asarray(self.truth_times), positions, payload)
+        check = TerrainCheck(self.profile)
+        self.terrain_model = check.terrain
+        self.terrain = check.judge(np.asarray(self.truth_times), positions, payload)
         first = self.terrain.first_break
         if first is not None:
             invariant.broken(first.time_s, first.detail())

@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from craterhaul.app.mission import run_mission
     from craterhaul.app.plots import plot_robot_heights, plot_snapshots
     from craterhaul.statics import node_positions_body
+    from craterhaul.terrain import terrain_from_profile
     from ground.judge import progress_line
 
     def progress(sim_time: float, hops: int, payload, modes) -> None:
@@ -47,10 +48,12 @@ def run(args: argparse.Namespace) -> int:
     write_json(out / "summary.json", summary)
     nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
     name = profile.mission.name
+    # The terrain under the paths (drawn only when it is not the plane).
     plot_snapshots(result.times, result.robot_positions, result.payload_positions, result.payload_phi, nodes,
-                   profile.payload.radius_m, profile.payload.goal, f"{name}: snapshots", out / "snapshots.png")
+                   profile.payload.radius_m, profile.payload.goal, f"{name}: snapshots", out / "snapshots.png",
+                   terrain=terrain_from_profile(profile))
     plot_robot_heights(result.times, result.robot_positions, result.payload_positions,
-                       f"{name}: robot y positions", out / "robot_y.png")
+                       f"{name}: robot y positions", out / "robot_y.png", goal=profile.payload.goal)
     rows = [("payload final", f"[{summary['payload_final'][0]:.3f}, {summary['payload_final'][1]:.3f}]"),
             ("goal", f"[{summary['goal'][0]:.3f}, {summary['goal'][1]:.3f}]"),
             ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
