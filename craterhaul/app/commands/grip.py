@@ -128,6 +128,16 @@ def _check(surface: SurfaceSection, sources: dict[str, str], seed: int, tips: li
 
 def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dict[float, Any],
             surface: SurfaceSection) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = grip_figure(heights, spacing_um, engagements, surface)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def grip_figure(heights: np.ndarray, spacing_um: float, engagements: dict[float, Any], surface: SurfaceSection):
+    """The rough surface (a colour map, with its colour bar) and the tips' traced profiles along its busiest
+    section, every mark in a legend and lengths in µm and mm (the caller saves and closes it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -135,9 +145,9 @@ def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dic
 
     ny, nx = heights.shape
     extent_mm = [0, nx * spacing_um / 1000, 0, ny * spacing_um / 1000]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8), gridspec_kw={"width_ratios": [1, 1.6]})
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.6]})
     contour = left.contourf(heights, levels=16, cmap="terrain", extent=extent_mm, origin="lower")
-    fig.colorbar(contour, ax=left, label="height (um)")
+    fig.colorbar(contour, ax=left, label="height (µm)")
     # Show the section (a row, along the load) and window of about eight correlation lengths that
     # hold the most grip points, so the dots of Fig. 3 are visible even when grip points are rare.
     width = min(nx, max(64, int(8 * surface.correlation_length_um / spacing_um)))
@@ -146,11 +156,12 @@ def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dic
                               for r in hits])
     row, start = np.unravel_index(int(np.argmax(window_counts)), window_counts.shape)
     columns = (start + np.arange(width)) % nx
-    left.axhline(extent_mm[3] * row / ny, color="k", lw=0.8, ls="--")
+    left.axhline(extent_mm[3] * row / ny, color="k", lw=0.8, ls="--", label="section (along the load)")
     left.plot([start * spacing_um / 1000, (start + width) * spacing_um / 1000],
-              [extent_mm[3] * row / ny] * 2, color="r", lw=2)
+              [extent_mm[3] * row / ny] * 2, color="r", lw=2, label="window drawn on the right")
     left.set(xlabel="x, loading direction (mm)", ylabel="y (mm)", aspect="equal",
-             title=f"RMS {surface.rms_um:g} um, correlation {surface.correlation_length_um:g} um")
+             title=f"RMS {surface.rms_um:g} µm, correlation {surface.correlation_length_um:g} µm")
+    left.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
     x_um = (start + np.arange(width)) * spacing_um
     right.plot(x_um, heights[row, columns], color="k", lw=1.2, label="surface")
     for (radius, engagement), colour in zip(engagements.items(), ("tab:red", "tab:blue", "tab:green"),
@@ -158,15 +169,15 @@ def _figure(path: Path, heights: np.ndarray, spacing_um: float, engagements: dic
         traced = engagement.traced_um[row, columns]
         grips = engagement.grippable[row, columns]
         right.plot(x_um, traced, color=colour, lw=1,
-                   label=f"traced, r_s = {radius:g} um ({engagement.grippable_fraction:.2%} grippable)")
+                   label=f"tip centre, r_s = {radius:g} µm ({engagement.grippable_fraction:.2%} grippable)")
         right.plot(x_um[grips], traced[grips], "o", color=colour, ms=4)
     psi_min_deg = np.degrees(engagement.psi_min_rad)
-    right.set(xlabel="x along the section, loading direction (um)", ylabel="height (um)",
-              title=f"tip-centre profiles; dots: psi >= psi_min = {psi_min_deg:.0f} deg")
+    right.plot([], [], "o", color="0.4", ms=4, label=f"grip point: ψ ≥ ψ_min = {psi_min_deg:.0f}°")
+    right.set(xlabel="x along the section, loading direction (µm)", ylabel="height (µm)",
+              title="tip-centre profiles along the section")
     right.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def run(args: argparse.Namespace) -> int:
