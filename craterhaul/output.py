@@ -73,6 +73,8 @@ def _process_start(pid: int) -> str | None:
 
 
 def _alive(pid: int, start: str | None) -> bool:
+    if pid <= 0:  # 0 and negative pids name process groups, not a run
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -139,7 +141,7 @@ def claim_output_dir(path: str | Path, command: str, flag: str = "--out") -> Pat
     if folder.is_dir():
         marker = _read_marker(folder)
         pid = marker.get("pid") if marker is not None else None
-        if isinstance(pid, int) and pid != os.getpid() and _alive(pid, marker.get("process_start")):
+        if type(pid) is int and pid != os.getpid() and _alive(pid, marker.get("process_start")):
             if pid == os.getppid():
                 return folder  # our parent's run: we write into it
             raise UserError(f"{flag} {folder}: a live run is writing it ({marker.get('command', '?')}, pid {pid}); "
