@@ -206,7 +206,9 @@ class Terrain:
         """(d, dd/dx, dd/dy) of every node, node (i, j) at 3 (j nx + i): the contact's relief and gradient."""
         if self._plane_table is None:
             gx, gy = self.contact_gradient
-            self._plane_table = array.array("d", np.stack([self.filled_heights, gx, gy], -1).ravel())
+            table = array.array("d")
+            table.frombytes(np.stack([self.filled_heights, gx, gy], -1).astype(float).tobytes())  # a copy, not a loop
+            self._plane_table = table
         return self._plane_table
 
     def slope_deg(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
@@ -867,7 +869,41 @@ def terrain_from_profile(profile: Profile) -> Terrain:
     'plane': relief 0 over environment.extent_*_m. 'synthetic_crater': the patch (size along the mean
     plane) through the wall's surface at its centre. 'file': the DEM or mesh in its map frame (+y up-slope),
     rotated about x through its origin node's height (the slope frame's y starts at origin_m's y).
+    The result is cached per process by what it depends on (a file by its path, size and time): one Terrain
+    shared by every caller, to be read, not changed.
     """
+    key = (repr(profile.terrain), profile.environment.slope_deg, tuple(profile.environment.extent_x_m),
+           tuple(profile.environment.extent_y_m), profile.mission.seed, _file_stamp(profile))
+    if key not in _TERRAINS:
+        if len(_TERRAINS) >= 8:
+            _TERRAINS.pop(next(iter(_TERRAINS)))
+        _TERRAINS[key] = _build_terrain(profile)
+    return _TERRAINS[key]
+
+
+_TERRAINS: dict[tuple, Terrain] = {}
+
+
+def _terrain_path(profile: Profile) -> Path:
+    path = Path(profile.terrain.file)
+    if not path.is_absolute() and profile.source not in ("<defaults>", "<dict>"):
+        beside = Path(profile.source).parent / path
+        path = beside if beside.exists() else path
+    return path
+
+
+def _file_stamp(profile: Profile) -> tuple:
+    if profile.terrain.model != "file" or not profile.terrain.file:
+        return ()
+    path = _terrain_path(profile)
+    try:
+        stat = path.stat()
+    except OSError:
+        return (str(path),)
+    return (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+def _build_terrain(profile: Profile) -> Terrain:
     section, env = profile.terrain, profile.environment
     limits = dict(slope_limit_deg=section.slope_limit_deg, max_step_m=section.max_step_m,
                   step_span_m=section.step_span_m, footprint_m=section.footprint_m)
@@ -888,11 +924,7 @@ def terrain_from_profile(profile: Profile) -> Terrain:
                                         section.cell_size_m, env.slope_deg, **limits)
     if not section.file:
         raise UserError("terrain.file is empty: model = 'file' needs a height-map or mesh path")
-    path = Path(section.file)
-    if not path.is_absolute() and profile.source not in ("<defaults>", "<dict>"):
-        beside = Path(profile.source).parent / path
-        path = beside if beside.exists() else path
-    return file_in_slope_frame(load_height_map(path, section.cell_size_m, **limits), env.slope_deg)
+    return file_in_slope_frame(load_height_map(_terrain_path(profile), section.cell_size_m, **limits), env.slope_deg)
 
 
 def file_in_slope_frame(terrain: Terrain, slope_deg: float) -> Terrain:
