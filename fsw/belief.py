@@ -29,7 +29,7 @@ import numpy as np
 from craterhaul.checks import check_number
 from craterhaul.model import CONSTANT_NAMES, PhysicalConstants
 from craterhaul.profile import Profile
-from craterhaul.statics import initial_robot_positions, node_positions_body
+from craterhaul.statics import SurfacePull, initial_robot_positions, node_positions_body
 from craterhaul.terrain import Terrain, terrain_from_profile
 
 Vector = tuple[float, ...]
@@ -113,6 +113,23 @@ class RobotBelief:
     def robots(self) -> int:
         return len(self.attach_nodes)
 
+    @property
+    def payload_pull(self) -> SurfacePull | None:
+        """Gravity's pull along the believed terrain on the payload (averaged over its disk, as the planner's),
+        built once per terrain; None on the plane."""
+        if self.terrain is None:
+            return None
+        key = (id(self.terrain), self.constants.gravity, self.attach_radius_m)
+        if _PULLS.get("key") != key:
+            _PULLS.update(key=key, pull=SurfacePull.of_terrain(self.terrain, self.constants.gravity,
+                                                                self.attach_radius_m))
+        return _PULLS["pull"]
+
+    @property
+    def attach_radius_m(self) -> float:
+        """The payload's radius, as the believed attach nodes on its rim give it."""
+        return float(np.hypot(*self.attach_nodes[0]))
+
     def surface_height(self, x: float, y: float) -> float:
         """The believed relief d at (x, y): 0.0 on the plane (and off the map, where nothing better is known)."""
         if self.terrain is None:
@@ -131,6 +148,7 @@ class RobotBelief:
 
 
 _TERRAINS: dict[tuple, Terrain] = {}
+_PULLS: dict[str, object] = {}  # the newest believed terrain's payload pull (one mission at a time)
 
 
 def believed_terrain(profile: Profile) -> Terrain | None:

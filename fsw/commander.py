@@ -147,8 +147,10 @@ class Commander:
         else:
             landing = self.gait.landing(self.robot, self.hops_done + 1)
             target = self.navigation.landing_point(landing[0], landing[1])
+        peers = {i: status.position for i, status in self.peers.items() if i != self.robot}
         try:
-            self.controller.plan_hop(now, start, target, self.navigation.node_position())
+            self.controller.plan_hop(now, start, target, self.navigation.node_position(),
+                                     self.navigation.node_at_landing(target, peers))
         except HopInfeasible as error:
             self._event("CRITICAL", f"robot {self.robot}: {error}")
             return False

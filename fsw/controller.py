@@ -44,12 +44,14 @@ class HopController:
         self.hop_solve_times: list[float] = []
         self.impulse_used_n_s = 0.0  # integral of |T| dt: the fuel spent
 
-    def plan_hop(self, now: float, start: np.ndarray, target: np.ndarray, node: np.ndarray) -> None:
-        """Solve eq. 9 from `start` to `target` (the tether to `node`); the hop starts at `now`.
-        Raises `HopInfeasible` (and keeps no plan) when there is none."""
+    def plan_hop(self, now: float, start: np.ndarray, target: np.ndarray, node: np.ndarray,
+                 landing_node: np.ndarray | None = None) -> None:
+        """Solve eq. 9 from `start` to `target` (the tether to `node`; at landing to `landing_node`, if the
+        payload will have moved); the hop starts at `now`. Raises `HopInfeasible` (and keeps no plan) when
+        there is none."""
         self.target = target
         self.plan = None
-        self.plan = self.hop_optimizer.solve(start, target, node)
+        self.plan = self.hop_optimizer.solve(start, target, node, landing_node=landing_node)
         self.hop_solve_times.append(self.plan.solve_time_s)
         self.plan_started_s = now
 

@@ -300,8 +300,11 @@ class HopOptimizer:
         guess[size * K:size * K + 3] += shift[-1]
         return guess
 
-    def solve(self, start: ArrayLike, target: ArrayLike, node: ArrayLike, warm: bool = True) -> HopPlan:
+    def solve(self, start: ArrayLike, target: ArrayLike, node: ArrayLike, warm: bool = True,
+              landing_node: ArrayLike | None = None) -> HopPlan:
         """The minimum-effort hop from `start` to `target` with the tether to `node` (all 3-vectors).
+        The landing's hold is checked against the tether to `landing_node` (default `node`): where the node
+        will be at touchdown if the payload moves meanwhile.
 
         fatrop always starts from the straight-line guess: from it, it was faster over a whole climb
         than warm-started (whose worst cases took 40 iterations) and found hops of less effort (warm
@@ -314,7 +317,7 @@ class HopOptimizer:
         if target[2] < surface - TARGET_DEPTH_TOLERANCE_M:
             raise HopInputError(f"target = {target.tolist()}: z is {surface - target[2]:g} m below the surface "
                                 f"(at most {TARGET_DEPTH_TOLERANCE_M:g} m allowed)")
-        self.check_landing_hold(target, node)
+        self.check_landing_hold(target, node if landing_node is None else _position("landing_node", landing_node))
         params = np.concatenate([start, target, node] + ([] if relief is None else [relief]))
         solvers = self._solvers
         guess = {"x0": self._initial_guess(start, target, relief)}

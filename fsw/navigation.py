@@ -14,6 +14,7 @@ import numpy as np
 
 from craterhaul.messages import SensorFrame
 from craterhaul.modes import GripState
+from craterhaul.statics import payload_equilibrium
 from fsw.belief import RobotBelief
 from fsw.estimator import PositionEstimator
 from fsw.grip_sensing import ENGAGED, GripSensing
@@ -35,6 +36,8 @@ class Navigation:
         self.payload_fix = np.array(list(belief.payload_start[:2]) + [0.0])  # [x, y, phi]
         self._node = belief.attach_nodes[belief.robot]
         self.belief = belief
+        self._frame_key: tuple[int, int] | None = None  # the local surface frame's cell (terrain only)
+        self._frame = np.eye(3)
 
     def step(self, frame: SensorFrame, *, grounded: bool, engage_commanded: bool, thrust: np.ndarray) -> GripState:
         """Sense one frame. `grounded`: the commander's mode keeps the robot on its spines;
@@ -55,10 +58,29 @@ class Navigation:
         if frame.payload_fix is not None:
             fix = np.asarray(frame.payload_fix, dtype=float)
             self.payload_fix += PAYLOAD_FIX_GAIN * (fix - self.payload_fix)
+        direction = frame.tether_direction
+        if self.belief.terrain is not None:  # the spines bear the load along the local surface, not the mean plane
+            rotation = self._surface_frame(estimator.ekf.x[0], estimator.ekf.x[1])
+            direction = rotation @ np.asarray(direction, dtype=float)
+            thrust = rotation @ np.asarray(thrust, dtype=float)
         return self.grip.update(engage_commanded=engage_commanded, spine_load=frame.spine_load_n,
-                                tension=frame.tether_tension_n, direction=frame.tether_direction,
+                                tension=frame.tether_tension_n, direction=direction,
                                 thrust=thrust, speed=math.hypot(estimator.ekf.x[3], estimator.ekf.x[4]),
                                 contact=frame.contact)
+
+    def _surface_frame(self, x: float, y: float) -> np.ndarray:
+        """Rows: two tangents and the normal of the believed surface at (x, y), so that the grip sensing's in-plane
+        load (x, y of a vector in this frame) is the load along the local surface. The gravity it uses is turned
+        with it. Kept while the estimate stays within a centimetre (a new normal costs a terrain query)."""
+        key = (round(x * 100), round(y * 100))
+        if key != self._frame_key:
+            normal = np.asarray(self.belief.terrain.surface_normal(x, y), dtype=float).ravel()
+            tangent = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
+            tangent /= np.linalg.norm(tangent)
+            self._frame = np.vstack([tangent, np.cross(normal, tangent), normal])
+            self._frame_key = key
+            self.grip.gravity = self._frame @ self.belief.constants.gravity_vector
+        return self._frame
 
     def node_position(self) -> np.ndarray:
         """Where this robot's tether node is, as the payload fix places it: [x, y, z], z the believed ground
@@ -67,6 +89,24 @@ class Navigation:
         px, py = self._node
         return np.array([x + np.cos(phi) * px - np.sin(phi) * py, y + np.sin(phi) * px + np.cos(phi) * py,
                          self.belief.surface_height(x, y)])
+
+    def node_at_landing(self, target_xy, peer_positions: dict[int, list[float]]) -> np.ndarray | None:
+        """Where this robot's tether node will be once it has landed at target_xy: the payload at rest under the
+        team (its peers where they report, itself at the target) on the believed terrain, from the payload fix
+        (`craterhaul.statics.payload_equilibrium`; it settles in a fraction of a hop). None on the plane, when a
+        peer is not heard from, or when the equilibrium does not converge: the node where it is now stands."""
+        belief = self.belief
+        if belief.terrain is None or len(peer_positions) != belief.robots - 1:
+            return None
+        robots = [list(target_xy[:2]) if i == belief.robot else list(peer_positions[i][:2])
+                  for i in range(belief.robots)]
+        x, y, phi, converged = payload_equilibrium(robots, belief.nodes, belief.constants, belief.payload_pull,
+                                                   tuple(float(v) for v in self.payload_fix))
+        if not converged:
+            return None
+        px, py = self._node
+        return np.array([x + np.cos(phi) * px - np.sin(phi) * py, y + np.sin(phi) * px + np.cos(phi) * py,
+                         belief.surface_height(x, y)])
 
     def landing_point(self, x: float, y: float) -> np.ndarray:
         """Where a hop to (x, y) ends: on the ground the robot believes, at its resting height there."""
