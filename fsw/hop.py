@@ -195,10 +195,15 @@ class HopOptimizer:
         if self.terrain is None:  # the plane: the floor rises from the lower of start and target
             params = ca.vertcat(start, target, node)
             ground = [ca.fmin(start[2], target[2])] * (K + 1)
-        else:  # the relief under the straight line, sampled by `solve`
-            relief = ca.SX.sym("relief", K + 1)
-            params = ca.vertcat(start, target, node, relief)
+            nodes = [node] * (2 * K + 1)
+        else:  # the relief under the straight line, sampled by `solve`; the node moves to where it rests at landing
+            relief, node_end = ca.SX.sym("relief", K + 1), ca.SX.sym("node_end", 3)
+            params = ca.vertcat(start, target, node, relief, node_end)
             ground = [relief[k] for k in range(K + 1)]
+            # The payload follows as the hop's tether tightens: a smoothstep from the node now to the node at
+            # landing, at every collocation point (interval ends and midpoints).
+            fractions = np.linspace(0.0, 1.0, 2 * K + 1)
+            nodes = [node + float(3 * f**2 - 2 * f**3) * (node_end - node) for f in fractions]
         states = [ca.SX.sym(f"x{k}", 6) for k in range(K + 1)]
         thrusts = [ca.SX.sym(f"T{k}", 3) for k in range(K)]
         ends = [ca.SX.sym(f"v{k}", 6) for k in range(K)]
@@ -218,9 +223,10 @@ class HopOptimizer:
             if stagewise:
                 add(states[k + 1] - ends[k], 0, 0)  # the stage's dynamics, first (what fatrop expects)
             left, right = states[k], ends[k] if stagewise else states[k + 1]
-            f_left, f_right = ode(left, thrusts[k], node), ode(right, thrusts[k], node)
+            node_left, node_middle, node_right = nodes[2 * k], nodes[2 * k + 1], nodes[2 * k + 2]
+            f_left, f_right = ode(left, thrusts[k], node_left), ode(right, thrusts[k], node_right)
             middle = 0.5 * (left + right) + h / 8 * (f_left - f_right)
-            count = add(right - left - h / 6 * (f_left + 4 * ode(middle, thrusts[k], node) + f_right), 0, 0)
+            count = add(right - left - h / 6 * (f_left + 4 * ode(middle, thrusts[k], node_middle) + f_right), 0, 0)
             if k == 0:
                 count += add(states[0] - ca.vertcat(start, 0, 0, 0), 0, 0)
             else:
@@ -317,8 +323,9 @@ class HopOptimizer:
         if target[2] < surface - TARGET_DEPTH_TOLERANCE_M:
             raise HopInputError(f"target = {target.tolist()}: z is {surface - target[2]:g} m below the surface "
                                 f"(at most {TARGET_DEPTH_TOLERANCE_M:g} m allowed)")
-        self.check_landing_hold(target, node if landing_node is None else _position("landing_node", landing_node))
-        params = np.concatenate([start, target, node] + ([] if relief is None else [relief]))
+        landing_node = node if landing_node is None else _position("landing_node", landing_node)
+        self.check_landing_hold(target, landing_node)
+        params = np.concatenate([start, target, node] + ([] if relief is None else [relief, landing_node]))
         solvers = self._solvers
         guess = {"x0": self._initial_guess(start, target, relief)}
         if self.solver == "fatrop":
