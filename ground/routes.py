@@ -50,19 +50,23 @@ def team_missions(profile: Profile) -> TeamMissions:
     _, plan = plan_from_profile(profile)
     landings = [[list(map(float, point)) for point in points] for points in plan.landings]
     hop_order = [[int(robot), int(index)] for robot, index in plan.hop_order]
-    landings, hop_order = from_the_robots_start(initial_robot_positions(profile)[:, :2], landings, hop_order)
+    landings, hop_order = from_the_robots_start(initial_robot_positions(profile)[:, :2], landings, hop_order,
+                                                profile.planner.max_hop_m)
     return TeamMissions(landings, hop_order, plan.planner, plan_items(landings, hop_order), plan)
 
 
-def from_the_robots_start(starts: np.ndarray, landings: list[list[list[float]]],
-                          hop_order: list[list[int]]) -> tuple[list[list[list[float]]], list[list[int]]]:
-    """The plan with a first hop to its start formation for each robot that starts elsewhere (see the module)."""
+def from_the_robots_start(starts: np.ndarray, landings: list[list[list[float]]], hop_order: list[list[int]],
+                          max_hop_m: float = np.inf) -> tuple[list[list[list[float]]], list[list[int]]]:
+    """The plan with hops to its start formation first for each robot that starts elsewhere (see the module): in
+    rounds of one hop per such robot (the plan's first-round order), each at most `max_hop_m` long."""
     first_round = list(dict.fromkeys(robot for robot, _ in hop_order))
-    moving = [robot for robot in first_round
-              if np.hypot(*(np.asarray(landings[robot][0]) - starts[robot])) > FORMATION_TOLERANCE_M]
+    gaps = {robot: float(np.hypot(*(np.asarray(landings[robot][0]) - starts[robot]))) for robot in first_round}
+    moving = [robot for robot in first_round if gaps[robot] > FORMATION_TOLERANCE_M]
     if not moving:
         return landings, hop_order
-    landings = [[[float(v) for v in starts[robot]], *points] if robot in moving else points
-                for robot, points in enumerate(landings)]
-    shifted = [[robot, index + 1 if robot in moving else index] for robot, index in hop_order]
-    return landings, [[robot, 1] for robot in moving] + shifted
+    steps = max(1, *(int(np.ceil(gaps[robot] / max_hop_m - 1e-9)) for robot in moving))
+    added = {robot: [[float(v) for v in starts[robot] + (np.asarray(landings[robot][0]) - starts[robot]) * k / steps]
+                     for k in range(steps)] for robot in moving}
+    landings = [[*added[robot], *points] if robot in moving else points for robot, points in enumerate(landings)]
+    shifted = [[robot, index + steps if robot in moving else index] for robot, index in hop_order]
+    return landings, [[robot, k] for k in range(1, steps + 1) for robot in moving] + shifted

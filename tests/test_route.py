@@ -42,6 +42,10 @@ def test_a_robot_away_from_the_plans_start_formation_hops_there_first_in_the_fir
     landings, order = from_the_robots_start(starts, LANDINGS, HOP_ORDER)
     assert order == [[2, 1]] + [[robot, index + (robot == 2)] for robot, index in HOP_ORDER]
     assert landings[2] == [[2.0, -0.5], *LANDINGS[2]] and landings[:2] == LANDINGS[:2]
+    # In hops of at most max_hop_m: 0.5 m in two rounds of 0.25 m, robot 2 the only one moving.
+    landings, order = from_the_robots_start(starts, LANDINGS, HOP_ORDER, max_hop_m=0.3)
+    assert order[:2] == [[2, 1], [2, 2]] and order[2:] == [[r, i + 2 * (r == 2)] for r, i in HOP_ORDER]
+    np.testing.assert_allclose(landings[2][:3], [[2.0, -0.5], [2.0, -0.25], [2.0, 0.0]])
     near = starts.copy()
     near[2] = [2.0, -FORMATION_TOLERANCE_M * 0.9]
     assert from_the_robots_start(near, LANDINGS, HOP_ORDER) == (LANDINGS, HOP_ORDER)
@@ -76,15 +80,16 @@ class TerrainWatch:
 
 
 @pytest.mark.slow
-def test_simulate_flies_the_plan_over_the_turning_valley_to_the_goal_without_a_terrain_break():
+@pytest.mark.parametrize("name, turn_deg", [("valley_turn", 60.0), ("crater_wall_traverse", 0.0)])
+def test_simulate_flies_the_plan_to_the_goal_without_a_terrain_break(name, turn_deg):
     from craterhaul.app.mission import run_mission
 
-    profile = _with_the_plan("valley_turn")
+    profile = _with_the_plan(name)
     watch = TerrainWatch(profile)
     result = run_mission(profile, each_frame=watch)
     summary = result.summary
     assert summary["success"], summary["end"]
     assert summary["goal_error_m"] <= profile.mission.goal_tolerance_m
-    assert abs(summary["plan"]["turn_deg"]) >= 60.0  # the formation turned with the route
+    assert abs(summary["plan"]["turn_deg"]) >= turn_deg  # valley_turn: the formation turned with the route
     assert summary["hops"] == summary["plan"]["hops"]
     assert watch.breaks == [], f"first terrain break: {watch.breaks[0]} (deepest {watch.deepest_m:.4f} m)"
