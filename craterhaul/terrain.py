@@ -15,6 +15,7 @@ The queries, vectorised over arrays of points (x, y in the terrain's frame, metr
     tangent_planes(x, y)  (..., 3): (d0, dd/dx, dd/dy) at (x, y): the plane touching the surface there
     plane_coefficients(x, y)  (c, a, b) of that plane as z = c + a x' + b y', one point, fast (the plant's
                           per-body input; `craterhaul.model.surface_gap` gives the gap along its normal)
+    normal_at(x, y)       surface_normal for one point as plain floats, fast (per-tick callers)
     resting_height(x, y, mass, gravity_vector, contact_stiffness)  z of a body at rest there (static Hertz
                           penetration along the local normal): where bodies start
     slope_deg(x, y)       TRUE slope against the horizontal (deg): the angle between the footprint-averaged
@@ -189,6 +190,12 @@ class Terrain:
         d, a, b = (w00 * table[k + m] + w10 * table[k + 3 + m] + w01 * table[k + row + m]
                    + w11 * table[k + row + 3 + m] for m in range(3))
         return d - a * x - b * y, a, b
+
+    def normal_at(self, x: float, y: float) -> tuple[float, float, float]:
+        """`surface_normal` at one point as plain floats, fast: about 20 times the numpy call's speed for one point."""
+        _, a, b = self.plane_coefficients(x, y)
+        inverse = 1.0 / math.sqrt(1.0 + a * a + b * b)
+        return -a * inverse, -b * inverse, inverse
 
     def resting_height(self, x: float, y: float, mass: float, gravity_vector: np.ndarray,
                        contact_stiffness: float) -> float:

@@ -263,3 +263,18 @@ def test_a_mesh_file_in_the_slope_frame(tmp_path) -> None:
     valid = ~np.isnan(terrain.heights)
     assert valid.mean() > 0.9 and np.abs(terrain.heights[valid]).max() < 1e-5
     assert terrain.extent[3] == pytest.approx(3.0 / math.cos(math.radians(20.0)), abs=0.1)  # longer along the slope
+
+
+def test_scalar_queries_match_the_vectorised_ones() -> None:
+    terrain = terrain_from_profile(load_profile(PROFILE))
+    rng = np.random.default_rng(2)
+    for x, y in zip(rng.uniform(-1, 17, 50), rng.uniform(-1, 17, 50), strict=True):
+        inside = 0 <= x <= 16 and 0 <= y <= 16
+        np.testing.assert_allclose(terrain.normal_at(x, y), terrain.surface_normal(x, y), atol=1e-12)
+        d0, a, b = terrain.tangent_planes(x, y)
+        c, a2, b2 = terrain.plane_coefficients(x, y)
+        assert (a2, b2) == pytest.approx((a, b), abs=1e-12)
+        xc, yc = min(max(x, 0.0), 16.0), min(max(y, 0.0), 16.0)  # off the grid: the edge point's plane
+        assert c + a2 * xc + b2 * yc == pytest.approx(d0, abs=1e-12)
+        if inside:
+            assert d0 == pytest.approx(float(terrain.height(x, y)), abs=1e-12)
