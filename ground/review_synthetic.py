@@ -19,7 +19,6 @@ under a crater profile, which flew the straight gait through the cliff band and 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import deque
 from collections.abc import Iterable
@@ -132,9 +131,12 @@ class _MissionWriter:
         self.terrain: Terrain | None = None
         if options.profile is not None:
             self.terrain = terrain_from_profile(options.profile)
-            # The plant's surface: the relief, or the mean plane the old plant simulated under every profile.
-            self.surface = self.terrain if options.relief else dataclasses.replace(
-                self.terrain, heights=np.zeros_like(self.terrain.heights), source="mean plane")
+            # The plant's surface: the relief, or the mean plane the old plant simulated under every profile
+            # (a new grid: dataclasses.replace would carry the relief's cached contact table along).
+            terrain = self.terrain
+            self.surface = terrain if options.relief else Terrain(
+                np.zeros_like(terrain.heights), terrain.cell_size_m, terrain.origin_m,
+                mean_slope_deg=terrain.mean_slope_deg, source="mean plane")
             channels.write(PROFILE_TOPIC, "profile", {"type": "object"}, profile_record(options.profile), START_NS)
 
     def frame(self, frame: int) -> None:
