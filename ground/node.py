@@ -360,6 +360,7 @@ class GroundNode:
         self.subscriptions = [bus.subscribe_callback(key, self.intake.on_sample) for key in bus.topics.recorded()]
         self.losses = LossWatch(self.recorder, stop, began, profile.sil.robot_lost_after_s)
         self.paced = -1  # the last frame the plant was let step to
+        self.plant_gone_since: float | None = None
         self.end_message = ""
         self.judging = Judging(profile)
         self.bridge = None
@@ -479,11 +480,24 @@ class GroundNode:
         judge.over, judge.reason, self.end_message = True, end, message
         self.judging.final = self.judging.final or self.view.truth
 
+    def _plant_away(self) -> bool:
+        """Whether the plant has been gone from the bus longer than `sil.robot_lost_after_s` (a link lost to
+        CPU starvation re-forms within that; a plant that died does not)."""
+        if self.presence.alive("plant"):
+            self.plant_gone_since = None
+            return False
+        if self.plant_gone_since is None:
+            self.plant_gone_since = time.monotonic()
+            print("ground: the plant is gone from the bus; waiting for it", file=sys.stderr, flush=True)
+        return time.monotonic() - self.plant_gone_since > self.profile.sil.robot_lost_after_s
+
     def _plant_gone(self, last_truth_at: float) -> bool:
         """Whether the plant left, or is alive and sent nothing for `PLANT_SILENCE_S` (the run then ends)."""
-        if not self.presence.alive("plant"):
+        if self._plant_away():
             self._end("plant lost", "the plant left the bus")
             return True
+        if not self.presence.alive("plant"):
+            return False
         # While a robot is gone the plant holds the lockstep (no frames) for up to sil.robot_lost_after_s.
         holding_s = self.profile.sil.robot_lost_after_s if self.losses.gone else 0.0
         if time.monotonic() - last_truth_at <= PLANT_SILENCE_S + holding_s:
@@ -509,7 +523,7 @@ class GroundNode:
             view.new_truth.clear()
             self.intake.drain()
             view.truths.clear()
-            if not self.presence.alive("plant"):
+            if self._plant_away():
                 break
         if not view.plant_end:
             print(f"ground: the plant's log did not reach the last frame {last_frame}", file=sys.stderr, flush=True)

@@ -146,6 +146,7 @@ class PlantNode:
         self.last_frame: int | None = None  # the run's last frame, once the ground names it
         self.gone: dict[int, float] = {}  # robots of the team gone from the bus -> when they went
         self.held_since: float | None = None
+        self.ground_gone_since: float | None = None
         self.lost_after_s = profile.sil.robot_lost_after_s
         self.ending = ""  # why the lockstep ended: "last frame", "stop", "ground lost", "diverged"
 
@@ -251,13 +252,20 @@ class PlantNode:
             self._check_the_ground()
 
     def _check_the_ground(self) -> None:
-        """While waiting: a stop with no last frame (an interrupted run) ends at once, and so does a lost ground."""
+        """While waiting: a stop with no last frame (an interrupted run) ends at once; a ground gone from the bus
+        for longer than `sil.robot_lost_after_s` too (under CPU starvation every link can drop and re-form)."""
         if self.last_frame is not None:
             return
         if stop_received(self.control):
             self.stop.set()
-        elif "ground" not in self.presence.alive_now:
-            print(f"plant: the ground station is gone at frame {self.plant.frame}; stopping", file=sys.stderr,
+        elif "ground" in self.presence.alive_now:
+            self.ground_gone_since = None
+        elif self.ground_gone_since is None:
+            self.ground_gone_since = time.monotonic()
+            print(f"plant: the ground station is gone from the bus at frame {self.plant.frame}; waiting up to "
+                  f"{self.lost_after_s:g} s", file=sys.stderr, flush=True)
+        elif time.monotonic() - self.ground_gone_since > self.lost_after_s:
+            print(f"plant: the ground station is lost at frame {self.plant.frame}; stopping", file=sys.stderr,
                   flush=True)
             self.ending = "ground lost"
 
