@@ -73,10 +73,14 @@ def test_ipopt_warm_start_gives_a_valid_hop_as_good_as_cold():
 
 
 def test_infeasible_hop_is_reported_not_returned():
-    # fatrop fails, then IPOPT (the fallback) says why.
-    optimizer = HopOptimizer(CONSTANTS, thrust_max=0.5, duration=1.0, intervals=20, clearance=0.1, native=False)
+    # fatrop fails, then IPOPT (the fallback) says why. The landing itself could be held (its node up-slope, the
+    # tether balancing the weight along the slope there), so the hop is what is infeasible, not the landing.
+    c = CONSTANTS
+    optimizer = HopOptimizer(c, thrust_max=0.5, duration=1.0, intervals=20, clearance=0.1, native=False)
+    node = [0.0, 3.0 + c.tether_rest_length + c.robot_mass * c.gravity * np.sin(c.slope) / c.tether_stiffness, 0.0]
+    assert optimizer.landing_hold_need(np.array([0.0, 3.0, 0.0]), np.array(node))[0] < 1e-9
     with pytest.raises(HopInfeasible, match=r"\|T\| <= 0.5 N: IPOPT says"):
-        optimizer.solve([0.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, -0.5, 0.0], warm=False)
+        optimizer.solve([0.0, 0.0, 0.0], [0.0, 3.0, 0.0], node, warm=False)
 
 
 @pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
