@@ -85,19 +85,16 @@ def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "", payload_star
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import LightSource
     from matplotlib.patches import Circle
 
+    from craterhaul.app.plots import draw_terrain, relief_colour_bar
+
     x0, x1, y0, y1 = terrain.extent
-    extent = (x0, x1, y0, y1)
+    fig, ax = plt.subplots(figsize=(8.8, 8))
+    # The same terrain picture as every other figure of a terrain run: relief with its colour bar, obstacles hatched.
+    image, obstacle_entry = draw_terrain(ax, terrain)
+    relief_colour_bar(fig, image, ax)
     heights = np.where(np.isnan(terrain.heights), np.nanmin(terrain.heights), terrain.heights)
-    shade = LightSource(azdeg=315, altdeg=40).shade(heights, cmap=plt.get_cmap("gist_earth"),
-                                                    vert_exag=1.0, dx=terrain.cell_size_m,
-                                                    dy=terrain.cell_size_m, blend_mode="soft")
-    fig, ax = plt.subplots(figsize=(8, 8))
-    ax.imshow(shade, origin="lower", extent=extent)
-    obstacles = np.ma.masked_where(~terrain.obstacle_map, terrain.obstacle_map)
-    ax.imshow(obstacles, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.2, alpha=0.6)
     levels = np.linspace(np.nanmin(heights), np.nanmax(heights), 16)
     ax.contour(*terrain.node_coordinates(), heights, levels=levels, colors="k", linewidths=0.3, alpha=0.5)
     for bx, by, br in plan.blocked_regions:
@@ -109,8 +106,8 @@ def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "", payload_star
         ax.plot(plan.team_path[:, r, 0], plan.team_path[:, r, 1], color=colour, lw=1.2, label=f"robot {r}")
         ax.plot(plan.landings[r][:, 0], plan.landings[r][:, 1], "o", color=colour, ms=3.0)
     start, goal = plan.team_path[0], plan.team_path[-1]
-    ax.plot(start[:, 0], start[:, 1], "s", mfc="none", mec="white", ms=8, label="start")
-    ax.plot(goal[:, 0], goal[:, 1], "*", color="yellow", mec="k", ms=12, label="goal")
+    ax.plot(start[:, 0], start[:, 1], "s", mfc="none", mec="white", ms=8, label="robots' start formation")
+    ax.plot(goal[:, 0], goal[:, 1], "*", color="yellow", mec="k", ms=12, label="robots' goal formation")
     if payload_start is not None:
         ax.plot(*payload_start[:2], "o", mfc="none", mec="white", mew=2.0, ms=11, label="payload start")
     if payload_goal is not None:
@@ -120,10 +117,12 @@ def draw_plan(terrain: Any, plan: Any, path: Path, title: str = "", payload_star
     ax.set_aspect("equal")
     ax.set_xlabel("x across slope (m)")
     ax.set_ylabel("y up-slope (m)")
-    ax.set_title(title or f"{plan.planner}: {plan.planning_time_s:.2f} s, hops <= {plan.max_hop_m:g} m "
-                 f"(grey: slope > {terrain.slope_limit_deg:g} deg or step > {terrain.max_step_m:g} m)",
-                 fontsize=9)
-    ax.legend(loc="lower right", fontsize=8, framealpha=0.7)
+    ax.set_title(title or f"{plan.planner}: {plan.planning_time_s:.2f} s, hops ≤ {plan.max_hop_m:g} m", fontsize=9)
+    handles, _ = ax.get_legend_handles_labels()
+    if plan.blocked_regions:
+        handles.append(Circle((0, 0), 1, fill=False, ls=":", color="k", label="payload region blocked on re-plan"))
+    ax.legend(handles=[*handles, obstacle_entry], loc="upper left", bbox_to_anchor=(0.0, -0.08), ncol=3,
+              fontsize=8, framealpha=0.9, facecolor="0.7")  # grey: the white payload marks show
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
