@@ -325,7 +325,11 @@ class HopOptimizer:
                                 f"(at most {TARGET_DEPTH_TOLERANCE_M:g} m allowed)")
         landing_node = node if landing_node is None else _position("landing_node", landing_node)
         self.check_landing_hold(target, landing_node)
-        params = np.concatenate([start, target, node] + ([] if relief is None else [relief, landing_node]))
+        if relief is None:
+            parameter_sets = [np.concatenate([start, target, node])]
+        else:  # the node held where it is first (the paper's model); moving to its landing place if that fails
+            parameter_sets = [np.concatenate([start, target, node, relief, end]) for end in
+                              ([node] if np.array_equal(landing_node, node) else [node, landing_node])]
         solvers = self._solvers
         guess = {"x0": self._initial_guess(start, target, relief)}
         if self.solver == "fatrop":
@@ -337,10 +341,13 @@ class HopOptimizer:
                     "x0": self._shifted_previous(start, target), "lam_g0": self._previous["lam_g"],
                     "lam_x0": self._previous["lam_x"]}))
         began = time.perf_counter()
-        for name, solver_of, arguments in attempts:
-            solver = solver_of()
-            result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
-            stats, used = solver.stats(), name
+        for params in parameter_sets:
+            for name, solver_of, arguments in attempts:
+                solver = solver_of()
+                result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
+                stats, used = solver.stats(), name
+                if stats["success"]:
+                    break
             if stats["success"]:
                 break
         elapsed = time.perf_counter() - began
