@@ -874,3 +874,25 @@ def test_the_crater_traverse_flown_straight_cannot_succeed_with_the_invariant_he
         return
     assert not result.summary["success"], result.summary
     assert check.judge(np.array(times), np.array(robots), np.array(payload)).first_break is None
+
+
+def test_review_takes_the_profile_to_judge_the_terrain_on(tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 300)
+    # Without a profile the log (which carries none) leaves the terrain unjudged; with one it is judged.
+    code, out, _ = _review([str(tmp_path / "log.mcap"), "--out", str(tmp_path / "plain")], capsys)
+    plain = json.loads((tmp_path / "plain" / "review.json").read_text())
+    profile = Path(__file__).resolve().parents[1] / "mission_profiles" / "climb_up_15deg.toml"
+    code, out, _ = _review([str(tmp_path / "log.mcap"), "--profile", str(profile), "--out", str(tmp_path / "judged")],
+                           capsys)
+    judged = json.loads((tmp_path / "judged" / "review.json").read_text())
+    assert plain["invariants"]["terrain"]["not_judged"] == 1
+    assert "give the profile" in plain["invariants"]["terrain"]["not_judged_detail"]
+    assert judged["invariants"]["terrain"]["not_judged"] == 0 and judged["invariants"]["terrain"]["held"]
+
+
+def test_review_refuses_a_bad_profile_before_writing(tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 50)
+    (tmp_path / "bad.toml").write_text("[mission]\nname = 3\n")
+    code, _, err = _review([str(tmp_path / "log.mcap"), "--profile", str(tmp_path / "bad.toml"),
+                            "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and not (tmp_path / "out").exists()

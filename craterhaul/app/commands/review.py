@@ -13,6 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from craterhaul.profile import load_profile
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="MCAP log (the ground's run.mcap)")
@@ -21,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--export", metavar="TOPIC", default=None,
                         help="write a channel (or a MAVLink type such as HEARTBEAT) as CSV, to --out or stdout")
     parser.add_argument("--no-plots", action="store_true", help="with --out: review.json only")
+    parser.add_argument("--profile", metavar="PROFILE.toml", default=None,
+                        help="judge the terrain invariant on this profile's terrain (for a log that does not carry "
+                             "its profile, or to check a run against another map)")
     parser.add_argument("--repair", metavar="OUT.mcap", default=None,
                         help="write a finalized, indexed copy of a crashed or damaged log (every readable message)")
     parser.add_argument("--overwrite", action="store_true", help="with --repair: replace an existing OUT.mcap")
@@ -57,6 +62,8 @@ def _check_flags(args: argparse.Namespace) -> None:
                         "figures)")
     if args.channels and args.out:
         raise UserError(f"--out {args.out}: --channels only prints its table, it writes no file")
+    if args.profile is not None and (args.repair is not None or args.channels or args.export):
+        raise UserError(f"--profile {args.profile}: only for the review (it judges the terrain invariant)")
     if args.no_plots and not args.out:
         raise UserError("--no-plots: only with --out (without --out the review writes no figures anyway)")
 
@@ -92,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
 
     from ground.review import review_log
 
-    review = review_log(log)
+    # A bad profile is refused here, in one line, before the log is read or anything is written.
+    profile = load_profile(args.profile) if args.profile is not None else None
+    review = review_log(log, profile=profile)
     if not review.checked:
         raise nothing_read(log, review.state)
     # The output directory only once the log is known to be worth it: a bad file leaves nothing behind.
