@@ -21,7 +21,8 @@ def one_line_errors(parser: argparse.ArgumentParser, command: str) -> None:
     without the usage text (`craterhaul CMD: argument --seed: invalid int value: 'x'`), and exit 2."""
 
     def error(message: str) -> NoReturn:
-        print(f"craterhaul {command}: {one_line(message)} (see craterhaul {command} --help)", file=sys.stderr)
+        name = f"craterhaul {command}" if command else "craterhaul"
+        print(f"{name}: {one_line(message)} (see {name} --help)", file=sys.stderr)
         sys.exit(2)
 
     parser.error = error  # type: ignore[method-assign]

@@ -316,7 +316,6 @@ def test_a_new_run_into_an_old_runs_out_moves_the_old_one_aside_first(stopped_at
     assert f"--out out held an earlier run: moved it to {aside}" in stderr
 
 
-@pytest.mark.xfail(strict=True, reason="cli.py prints a ProfileError as it is: needs one_line(str(error)) there")
 def test_a_profile_path_with_a_line_break_is_one_line(stopped_at_the_run):
     code, stderr = run_cli(["simulate", "a\nb.toml", "--out", "out"])
     assert code == 2 and len(terminal_lines(stderr)) == 1, stderr

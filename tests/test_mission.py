@@ -98,7 +98,8 @@ def test_an_unknown_flag_shows_the_usage_of_its_own_command(tmp_path):
     result = _craterhaul("sil", str(ROOT / "mission_profiles" / "climb_up_15deg.toml"), "--out", str(tmp_path / "out"),
                          "--bogus")
     assert result.returncode == 2
-    assert "usage: craterhaul sil" in result.stderr and "unrecognized arguments: --bogus" in result.stderr
+    # One line naming the command and the flag, and where its usage is (not the usage text itself).
+    assert result.stderr.strip() == "craterhaul sil: unrecognized arguments: --bogus (see craterhaul sil --help)"
     assert not (tmp_path / "out").exists()
 
 

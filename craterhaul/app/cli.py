@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-from craterhaul.errors import UserError
+from craterhaul.errors import UserError, one_line, one_line_errors
 from craterhaul.profile import ProfileError
 
 SUBCOMMANDS: dict[str, str] = {
@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="craterhaul", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    one_line_errors(parser, "")  # before the subcommands exist: each gets its own name below
     chosen = next((a for a in argv if not a.startswith("-")), None)
     chosen_parser = parser
     for name, help_text in SUBCOMMANDS.items():
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             module.add_arguments(command_parser)
             command_parser.set_defaults(handler=module.run)
+            one_line_errors(command_parser, name)  # a bad flag: one line naming it, exit 2, for every command
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # with the usage of the command they were given to, not the top level's
         chosen_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.handler(args) or 0)
     except (ProfileError, UserError) as error:
-        print(f"craterhaul {args.command}: {error}", file=sys.stderr)
+        print(f"craterhaul {args.command}: {one_line(str(error))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"craterhaul {args.command}: interrupted", file=sys.stderr)
