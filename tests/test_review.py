@@ -691,14 +691,15 @@ def test_a_rerun_removes_the_figures_of_an_earlier_review_and_nothing_else(tmp_p
     (out_dir / "notes.png").write_bytes(b"the user's")
     (out_dir / FIGURES[0]).unlink()
     (out_dir / FIGURES[0]).mkdir()  # a directory by a figure's name is not the review's to remove
-    write_log(tmp_path / "log.mcap", 300)
-    code, out, _ = _review([str(tmp_path / "log.mcap"), "--no-plots", "--out", str(out_dir)], capsys)
+    # The review written beside the run's own log (out/run/run.mcap): a rerun replaces the last review there.
+    write_log(out_dir / "run.mcap", 300)
+    code, out, _ = _review([str(out_dir / "run.mcap"), "--no-plots", "--out", str(out_dir)], capsys)
     assert code == 0
-    assert sorted(p.name for p in out_dir.iterdir()) == sorted([FIGURES[0], "notes.png", "review.json"])
+    assert sorted(p.name for p in out_dir.iterdir()) == sorted([FIGURES[0], "notes.png", "review.json", "run.mcap"])
     assert f"removed {', '.join(FIGURES[1:])} of an earlier review" in out
     (out_dir / FIGURES[0]).rmdir()
-    code, out, _ = _review([str(tmp_path / "log.mcap"), "--out", str(out_dir)], capsys)
-    written = {p.name for p in out_dir.iterdir()} - {"notes.png", "review.json"}
+    code, out, _ = _review([str(out_dir / "run.mcap"), "--out", str(out_dir)], capsys)
+    written = {p.name for p in out_dir.iterdir()} - {"notes.png", "review.json", "run.mcap"}
     assert code == 0 and written == set(FIGURES) and "removed" not in out  # every figure drawn anew
 
 
@@ -896,3 +897,14 @@ def test_review_refuses_a_bad_profile_before_writing(tmp_path, capsys):
     code, _, err = _review([str(tmp_path / "log.mcap"), "--profile", str(tmp_path / "bad.toml"),
                             "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_a_review_into_a_folder_of_its_own_moves_an_earlier_review_aside(tmp_path, capsys):
+    write_log(tmp_path / "log.mcap", 300)
+    out_dir = tmp_path / "reviews"
+    assert _review([str(tmp_path / "log.mcap"), "--no-plots", "--out", str(out_dir)], capsys)[0] == 0
+    first = (out_dir / "review.json").read_bytes()
+    code, _, err = _review([str(tmp_path / "log.mcap"), "--no-plots", "--out", str(out_dir)], capsys)
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("reviews.previous-")]
+    assert code == 0 and len(aside) == 1 and (aside[0] / "review.json").read_bytes() == first
+    assert "moved it to" in err

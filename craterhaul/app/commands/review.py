@@ -68,6 +68,16 @@ def _check_flags(args: argparse.Namespace) -> None:
         raise UserError("--no-plots: only with --out (without --out the review writes no figures anyway)")
 
 
+def _review_output(out: str, log: Path) -> Path:
+    """The review's folder: the run's own (beside its run.mcap, where a new review replaces the last), or a
+    folder of its own, where an earlier run's files are moved aside first (craterhaul.output.claim_output_dir)."""
+    from craterhaul.output import claim_output_dir, prepare_output_directory
+
+    if Path(out).resolve() == log.resolve().parent:
+        return prepare_output_directory(out)
+    return claim_output_dir(out, "review")
+
+
 def _invariant_detail(invariant: dict) -> str:
     parts = [f"{invariant['detail']} ({invariant['breaks']} breaks)"] if invariant["held"] is False else []
     if invariant["not_judged"]:
@@ -87,7 +97,6 @@ def _file_row(file: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from craterhaul.output import prepare_output_directory
     from ground.review_reader import check_mcap, nothing_read
 
     _check_flags(args)
@@ -105,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     if not review.checked:
         raise nothing_read(log, review.state)
     # The output directory only once the log is known to be worth it: a bad file leaves nothing behind.
-    out = prepare_output_directory(args.out) if args.out else None
+    out = _review_output(args.out, log) if args.out else None
     summary, invariants, file = review.summary(), review.invariant_report(), review.file_report()
     _print_review(log, summary, invariants, file)
     if out is not None:
