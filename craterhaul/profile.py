@@ -350,10 +350,7 @@ class Fault:
 
 
 class FaultList(list):
-    """The profile's `[[faults]]`, a list of `Fault`. The two class values are the whole-run [faults] table's
-    neutral values, read by the plant until it drops them (faults now act per robot and time)."""
-    grip_fail_probability = 0.0
-    thrust_efficiency = 1.0
+    """The profile's `[[faults]]`, a list of `Fault` (applied per robot and sim time: docs/faults.md)."""
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,8 @@ def valley_ridge(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     meander = 0.6 * np.sin(y / 3.0)
     z = y * np.tan(np.radians(20.0))
     z -= 0.45 * np.exp(-(((x - 4.0 - meander) / 1.5) ** 2))  # valley on the left
-    z += 0.25 * np.exp(-(((x - 8.0 + 0.5 * meander) / 1.7) ** 2))  # ridge (sharper ones fold the payload over: docs/planning.md)
+    # a ridge (sharper ones fold the payload over: docs/planning.md)
+    z += 0.25 * np.exp(-(((x - 8.0 + 0.5 * meander) / 1.7) ** 2))
     z -= 0.45 * np.exp(-(((x - 12.0 + meander) / 1.6) ** 2))  # valley on the right
     z -= 0.15 * np.tanh((y - 8.0) / 0.8)  # a shallow bench across the slope
     return z + roughness(x, y, 3)

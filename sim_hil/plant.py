@@ -1,7 +1,7 @@
 """The plant: the world one robot team lives in, stepped one flight-software frame at a time.
 
 `Plant.step(commands)` takes every robot's `ActuatorCommand` for the current frame, applies the
-actuator models (thrust limit and efficiency, grip actuation and release times), advances the
+actuator models (thrust limit, grip actuation and release times), advances the
 dynamics by one frame, and returns each robot's `SensorFrame` and the `PlantTruth`. It owns no
 clock and does no I/O: the in-process simulator and the Zenoh plant node both drive it.
 
@@ -156,9 +156,7 @@ class Plant:
             # Deployed spines catch at the first touch of the rock, or the attempt times out.
             position = d.view("r")[0, robot]
             if self.surface_gap(robot) <= CONTACT_HEIGHT_M:
-                capacity = self._draw_capacity(self._grip_rng)
-                if self._grip_rng.random() < self.profile.faults.grip_fail_probability:
-                    capacity = 0.0
+                capacity = self._draw_capacity(self._grip_rng)  # faults act on it from outside (sim_hil/faults.py)
                 if capacity > 0:
                     spines.phase = "engaged"
                     d.anchor[0, robot] = position[:2]  # on the surface: the spines catch where the foot is
@@ -181,7 +179,6 @@ class Plant:
         """Advance one frame with these commands (one per robot, any order); `truth()` on demand."""
         d = self.dynamics
         limit = self.profile.robots.thrust_max_n
-        efficiency = self.profile.faults.thrust_efficiency
         commanded: set[int] = set()
         for command in commands:  # all checked before any is applied: a bad one changes nothing
             problem = _command_problem(command, len(self.spines), commanded)
@@ -191,7 +188,7 @@ class Plant:
         for command in commands:
             tx, ty, tz = command.thrust
             magnitude = math.sqrt(tx * tx + ty * ty + tz * tz)
-            scale = efficiency * (limit / magnitude if magnitude > limit else 1.0)
+            scale = limit / magnitude if magnitude > limit else 1.0  # weak thrusters: sim_hil/faults.py
             d.thrust[0, command.robot] = (tx * scale, ty * scale, tz * scale)
             if command.grip != "keep" or self.spines[command.robot].phase in ("engaging", "releasing"):
                 self._apply_grip(command.robot, command.grip)
