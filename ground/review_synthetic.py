@@ -282,7 +282,7 @@ class _MissionWriter:
             if frame % 50 == 7:
                 wire = mode_to_wire(state.modes[robot])
                 _mavlink(self.channels, "down", robot, "HEARTBEAT",
-                         {"type": 10, "autopilot": 0, "base_mode": 133, "custom_mode": int(wire.custom_mode),
+                         {"type": 0, "autopilot": 0, "base_mode": 133, "custom_mode": int(wire.custom_mode),
                           "system_status": int(wire.system_status), "mavlink_version": 3, "sysid": robot + 1},
                          log_ns)
 
