@@ -402,13 +402,18 @@ class GroundNode:
         while not self.presence.wait_for(roles, 0.2):
             if self.bus.stop_requested:  # SIGINT or SIGTERM before the team was up: a finished, empty log
                 return self._end_before_start("interrupted before the start", "stopped before the team was up")
-            if self.losses.gone:
+            if self._gone_too_long():
                 return self._lost_before_start()
             if time.monotonic() > deadline:
                 missing = sorted(set(roles) - self.presence.roles())
                 return self._end_before_start("not on the bus", f"not on the bus after {STARTUP_TIMEOUT_S:g} s: "
                                               f"{', '.join(missing)}")
         return None
+
+    def _gone_too_long(self) -> bool:
+        """A robot that joined and has been gone longer than `sil.robot_lost_after_s` (a blip under load is not)."""
+        now, limit = time.monotonic(), self.profile.sil.robot_lost_after_s
+        return any(now - since > limit for since in self.losses.gone.values())
 
     def _lost_before_start(self) -> int:
         robots = ", ".join(map(str, sorted(self.losses.gone)))
@@ -435,7 +440,7 @@ class GroundNode:
             if not report["ok"]:
                 return self._end_before_start("plan upload failed", str(report.get("error")))
             print(f"ground: plan of {report['hops']} hops uploaded and running", file=sys.stderr, flush=True)
-        if self.losses.gone:
+        if self._gone_too_long():
             return self._lost_before_start()
         self._pace(PACE_WINDOW_FRAMES)
         bus.put(topics.control(), encode(Control(action="start")))

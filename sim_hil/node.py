@@ -188,6 +188,9 @@ class PlantNode:
         began = time.monotonic()
         while not self.stop.is_set():
             actions = control_actions(self.control, wait_s=0.2)
+            if "stop" in actions and "start" not in actions:
+                print("plant: the ground station ended the mission before the start", file=sys.stderr, flush=True)
+                return False
             if "start" in actions:
                 if "stop" in actions[actions.index("start"):]:
                     self.stop.set()

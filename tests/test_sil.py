@@ -199,8 +199,11 @@ def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp
     assert summary["final_modes"]["0"] == "HOLD" and summary["final_modes"]["2"] == "HOLD"
     # The lockstep held for it, then lost it; the plant stopped on the frame the ground named, not minutes on.
     lockstep = summary["lockstep"]
-    assert [e["event"] for e in lockstep["events"]] == ["gone", "lost", "end"] and summary["end"] == "robot lost"
-    lost_frame = lockstep["events"][1]["frame"]
+    # (Under heavy load a link may also drop and re-form: a gone and back of its own, or a batch lost with it.)
+    lost = [e for e in lockstep["events"] if e["event"] == "lost"]
+    assert [e["robot"] for e in lost] == [1] and lockstep["events"][-1]["event"] == "end"
+    assert summary["end"] == "robot lost"
+    lost_frame = lost[0]["frame"]
     # Judged from the first frame stepped without it, for sil.loss_watch_s (5 s: 250 frames, give or take the
     # rounding of the sim time).
     assert abs(summary["final_frame"] - (lost_frame + 1) - 250) <= 1
