@@ -59,7 +59,9 @@ class Navigation:
             fix = np.asarray(frame.payload_fix, dtype=float)
             self.payload_fix += PAYLOAD_FIX_GAIN * (fix - self.payload_fix)
         direction = frame.tether_direction
-        if self.belief.terrain is not None:  # the spines bear the load along the local surface, not the mean plane
+        # The spines bear the load along the local surface, not the mean plane (judged only while they engage or
+        # hold: released, only the load cell's reading counts).
+        if self.belief.terrain is not None and engage_commanded:
             rotation = self._surface_frame(estimator.ekf.x[0], estimator.ekf.x[1])
             direction = rotation @ np.asarray(direction, dtype=float)
             thrust = rotation @ np.asarray(thrust, dtype=float)
@@ -74,10 +76,12 @@ class Navigation:
         with it. Kept while the estimate stays within a centimetre (a new normal costs a terrain query)."""
         key = (round(x * 100), round(y * 100))
         if key != self._frame_key:
-            normal = np.asarray(self.belief.terrain.surface_normal(x, y), dtype=float).ravel()
-            tangent = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
-            tangent /= np.linalg.norm(tangent)
-            self._frame = np.vstack([tangent, np.cross(normal, tangent), normal])
+            nx, ny, nz = self.belief.terrain.normal_at(x, y)
+            tx, ty, tz = 1.0 - nx * nx, -nx * ny, -nx * nz  # x less its normal part, then normalised
+            size = math.sqrt(tx * tx + ty * ty + tz * tz)
+            tx, ty, tz = tx / size, ty / size, tz / size
+            self._frame = np.array([[tx, ty, tz], [ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx],
+                                    [nx, ny, nz]])
             self._frame_key = key
             self.grip.gravity = self._frame @ self.belief.constants.gravity_vector
         return self._frame
