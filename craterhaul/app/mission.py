@@ -184,7 +184,9 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     beliefs = beliefs if beliefs is not None else beliefs_for_faults(profile)
     # Called with the profile alone when no beliefs are given: tests replace make_flight_software so.
     robots = make_flight_software(profile) if beliefs is None else make_flight_software(profile, beliefs)
+    planning_began = time.perf_counter()
     plan = team_missions(profile) if profile.mavlink.upload_plan else None  # as the SIL's ground, before the start
+    planning_s = time.perf_counter() - planning_began
     if plan is not None:
         fly_the_plan(robots, plan)
     team, plant_faults = FaultedTeam(profile, robots), PlantFaults(profile)
@@ -229,7 +231,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     summary.update(team.fault_summary())
     if plan is not None:
         summary["plan"] = {"hops": len(plan.hop_order), "planner": plan.planner,
-                           "turn_deg": round(plan.plan.turn_deg, 3)}
+                           "turn_deg": round(plan.plan.turn_deg, 3), "planning_s": round(planning_s, 3)}
     return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
                          payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
                          hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)
