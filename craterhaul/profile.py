@@ -769,15 +769,6 @@ def profile_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Profile:
     return profile
 
 
-def plant_terrain_note(profile: Profile) -> str | None:
-    """The line a mission run prints when the profile's terrain is not the plane the plant simulates."""
-    if profile.terrain.model == "plane":
-        return None
-    return (f"note: the plant simulates the [environment] plane ({profile.environment.slope_deg:g} deg), not "
-            f"terrain.model = {profile.terrain.model!r}: its obstacles are the planner's (craterhaul plan, "
-            "[mavlink] upload_plan), and a climb without a plan goes straight through them")
-
-
 def _read_text(path: Path) -> str:
     """The file as text: at most MAX_PROFILE_BYTES of UTF-8 (a device or a huge file is never read whole)."""
     try:

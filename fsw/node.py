@@ -29,7 +29,6 @@ from craterhaul.bus import (
 )
 from craterhaul.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
 from craterhaul.messages import MessageError, RobotInput, RobotOutput, RobotStatus, SensorFrame, decode, encode
-from craterhaul.modes import GripState
 from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
@@ -170,9 +169,9 @@ class RobotNode:
 
     def _send_telemetry(self, frame: SensorFrame, peers: dict[int, RobotStatus], alive: list[bool],
                         events: list[tuple[str, str]]) -> None:
-        not_engaged = [i for i in peers if alive[i] and peers[i].grip_state != GripState.ENGAGED]
-        reason = f"robot {not_engaged[0]} is {peers[not_engaged[0]].grip_state}" if not_engaged else ""
-        snapshot = self.link.snapshot(not not_engaged, reason, frame, events)
+        # The team rule itself (grip state, mode and age of every live peer: docs/interlock.md), not grips alone.
+        reason = self.fsw.interlock_reason()
+        snapshot = self.link.snapshot(not reason, reason, frame, events)
         telemetry = self.link.telemetry(frame.time_s, snapshot)
         if telemetry:
             self.bus.put(self.down_key, b"".join(telemetry))  # one sample may carry several frames

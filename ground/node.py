@@ -59,10 +59,11 @@ from craterhaul.messages import (
 from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
 from craterhaul.topics import COMMAND, LOCKSTEP_EVENT, LOCKSTEP_LOG, STATS, TRUTH, Topic
-from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, plan_items, result_name
+from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, result_name
 from ground.ground_client import UploadState
 from ground.judge import ENDINGS, MissionJudge, ending, succeeded, summarise
 from ground.recorder import Recorder, SceneGeometry
+from ground.review_terrain import PROFILE_TOPIC, profile_record
 
 if TYPE_CHECKING:
     import zenoh
@@ -96,20 +97,18 @@ class TeamView:
 
 def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
     """Plan the traverse, upload each robot's landings, send RUN_PLAN to all; what happened, as JSON."""
-    from ground.planner import plan_from_profile
+    from ground.routes import team_missions  # the one "profile -> each robot's route", as simulate flies it
 
     began = time.monotonic()
     try:
-        _, plan = plan_from_profile(profile)
+        team = team_missions(profile)
     except Exception as error:  # noqa: BLE001 - any planning failure ends the mission with its reason
         return {"ok": False, "error": f"planning failed: {error}"}
     planning_s = time.monotonic() - began
-    landings = [[list(map(float, point)) for point in points] for points in plan.landings]
-    hop_order = [[int(robot), int(index)] for robot, index in plan.hop_order]
-    write_json(out / "plan.json", {"landings": landings, "hop_order": hop_order, "planner": plan.planner})
-    missions = plan_items(landings, hop_order)
+    write_json(out / "plan.json", team.plan_json())
+    missions = team.missions
     uploads = console.upload(missions, PLAN_UPLOAD_TIMEOUT_S)
-    report = {"ok": False, "hops": len(hop_order), "planning_s": round(planning_s, 3),
+    report = {"ok": False, "hops": len(team.hop_order), "planning_s": round(planning_s, 3),
               "upload_s": round(time.monotonic() - began - planning_s, 3),
               "uploads": {str(robot): (state.value if state else "none") for robot, state in uploads.items()}}
     if not all(state is UploadState.ACCEPTED for state in uploads.values()):
@@ -347,8 +346,11 @@ class GroundNode:
         self.team = profile.robots.count
         self.began = began
         # Opened once the bus is: a bus that will not open must not replace the last run's log.
+        # With the mission's key every MAVLink frame gets the robots' verdict (link_check: docs/logs.md).
         self.recorder = Recorder(out / "run.mcap", bus.topics.root, MavlinkCodec(255, 190),
-                                 scene=SceneGeometry.from_profile(profile))
+                                 scene=SceneGeometry.from_profile(profile), signing_key=signing_key)
+        # The profile rides in the log, so the review can judge the terrain the run was on.
+        self.recorder.record_json(PROFILE_TOPIC, "profile", {"type": "object"}, profile_record(profile))
         install_stop_handlers(bus)
         self.signing_key = signing_key
         self.console = BusConsole(bus, TeamConsole(self.team, signing_key, system_id=profile.mavlink.ground_system_id,

@@ -108,13 +108,14 @@ def test_missing_profile_file_is_one_line(tmp_path):
     assert result.returncode == 2 and "no such profile file" in result.stderr
 
 
-def test_a_run_on_a_terrain_the_plant_does_not_simulate_says_so(tmp_path):
+def test_a_terrain_run_plans_and_flies_on_the_profiles_terrain(tmp_path):
+    # The plant simulates the crater's relief now (no note that it is a plane), and with [mavlink] upload_plan
+    # the in-process run plans the traverse first, as the SIL's ground does.
     text = (ROOT / "mission_profiles" / "crater_wall_traverse.toml").read_text()
     short = tmp_path / "short.toml"
     short.write_text(text.replace("time_limit_s = ", "time_limit_s = 2.0 # ", 1))
     result = _craterhaul("simulate", str(short), "--out", str(tmp_path / "out"), "--quiet")
-    assert "note: the plant simulates the [environment] plane" in result.stderr
-    assert "terrain.model = 'synthetic_crater'" in result.stderr
-    plain = _craterhaul("simulate", str(ROOT / "mission_profiles" / "climb_up_15deg.toml"), "--out",
-                        str(tmp_path / "plain"), "--quiet")
-    assert "note:" not in plain.stderr
+    assert result.returncode in (0, 1), result.stderr
+    assert "plane" not in result.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["plan"]["hops"] > 0

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mavlink-out", default=None, metavar="CONNECTION",
                         help="bridge to a standard ground station, a pymavlink connection string "
                              "(e.g. udpout:127.0.0.1:14550)")
+    parser.add_argument("--mavlink-unsigned-gcs", action="store_true",
+                        help="on a signed mission, take the outside ground station's commands unsigned and sign them "
+                             "at the bridge (anyone who can reach its port then commands the team)")
     add_bus_arguments(parser)
     one_line_errors(parser, "ground")
 
@@ -44,6 +47,10 @@ def run(args: argparse.Namespace) -> int:
         out = prepare_output_directory(args.out)
     else:  # on its own (a multi-machine mission): an earlier run here is moved aside, never overwritten
         out = claim_output_dir(args.out, "ground")
+    if args.mavlink_unsigned_gcs:
+        from ground.bridge import UNSIGNED_GCS_ENV
+
+        os.environ[UNSIGNED_GCS_ENV] = "1"  # the bridge's explicit opt-out; it warns when it opens
     from ground.node import run_ground_node
 
     return run_ground_node(profile, config, out, progress=not args.quiet, mavlink_out=args.mavlink_out)

@@ -27,8 +27,8 @@ from pathlib import Path
 
 from craterhaul.app.commands._bus_args import check_mavlink_out
 from craterhaul.errors import UserError
-from craterhaul.output import prepare_output_directory, write_json
-from craterhaul.profile import Profile, load_profile, plant_terrain_note
+from craterhaul.output import check_output_path, claim_output_dir, write_json
+from craterhaul.profile import Profile, load_profile
 
 STOP_GRACE_S = 4.0
 
@@ -42,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mavlink-out", default="", metavar="CONNECTION",
                         help="bridge MAVLink to a ground station: a pymavlink connection string, "
                              "e.g. udpout:127.0.0.1:14550")
+    parser.add_argument("--mavlink-unsigned-gcs", action="store_true",
+                        help="with --mavlink-out on a signed mission: take the outside station's commands unsigned "
+                             "(the bridge signs them; anyone who can reach its port then commands the team)")
+    parser.add_argument("--foxglove", type=int, default=None, metavar="PORT",
+                        help="serve the run live to Foxglove (its WebSocket protocol) on 127.0.0.1:PORT")
 
 
 def free_port() -> int:
@@ -119,6 +124,7 @@ def explicit_mesh(roles: list[str], plant_port: int) -> tuple[dict[str, str], di
 
 def _checked_profile(args: argparse.Namespace) -> tuple[Path, Profile]:
     """The profile, with everything every process would refuse checked before any starts."""
+    check_output_path(args.out)
     profile_path = Path(args.profile)
     profile = load_profile(profile_path)  # bad input stops here, before anything starts
     if args.mavlink_out:
@@ -132,6 +138,10 @@ def _checked_profile(args: argparse.Namespace) -> tuple[Path, Profile]:
             raise UserError(str(error)) from None
     if args.port:
         _check_port_free(args.port)
+    if args.foxglove is not None:
+        _check_port_free(args.foxglove)
+    if args.mavlink_unsigned_gcs and not args.mavlink_out:
+        raise UserError("--mavlink-unsigned-gcs: only with --mavlink-out (there is no bridge without it)")
     return profile_path, profile
 
 
@@ -222,8 +232,11 @@ def _run_team(processes: Processes, profile_path: Path, robot_roles: list[str], 
     processes.start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
     for robot, role in enumerate(robot_roles):
         processes.start(role, ["fsw", str(profile_path), "--robot", str(robot)])
+    if args.foxglove is not None:
+        processes.start("live", ["live", str(profile_path), "--foxglove", str(args.foxglove)])
     processes.start("ground", ["ground", str(profile_path), "--out", str(out), *(["--quiet"] if args.quiet else []),
-                               *(["--mavlink-out", args.mavlink_out] if args.mavlink_out else [])], to_terminal=True)
+                               *(["--mavlink-out", args.mavlink_out] if args.mavlink_out else []),
+                               *(["--mavlink-unsigned-gcs"] if args.mavlink_unsigned_gcs else [])], to_terminal=True)
     ground = processes.children["ground"]
     refused = None
     while ground.poll() is None and signals.received is None and refused is None:
@@ -236,9 +249,11 @@ def _run_team(processes: Processes, profile_path: Path, robot_roles: list[str], 
 
 def run(args: argparse.Namespace) -> int:
     profile_path, profile = _checked_profile(args)
-    out = prepare_output_directory(args.out)
-    if (note := plant_terrain_note(profile)) is not None:
-        print(note, file=sys.stderr, flush=True)
+    out = claim_output_dir(args.out, "sil")  # an earlier run there is moved aside and said so, never cut
+    if profile.faults:  # the multi-process run does not apply them yet: say so rather than seem to
+        print(f"craterhaul sil: note: the profile's {len(profile.faults)} [[faults]] are applied by `craterhaul "
+              "simulate` and in-process campaigns; this multi-process run applies none of them (docs/faults.md)",
+              file=sys.stderr, flush=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     port = args.port or free_port()
@@ -246,7 +261,8 @@ def run(args: argparse.Namespace) -> int:
     from craterhaul.bus import robot_role  # the role names the nodes announce themselves by
 
     robot_roles = [robot_role(robot) for robot in range(profile.robots.count)]
-    endpoints, mesh = explicit_mesh(["plant", "ground", *robot_roles], port)
+    endpoints, mesh = explicit_mesh(["plant", "ground", *robot_roles, *(["live"] if args.foxglove is not None else [])],
+                                    port)
     _write_bus_info(out, profile_path, profile, port, mission_key, endpoints, args.mavlink_out)
     processes = Processes(logs, ["--port", str(port), "--mission-key", mission_key], mesh)
     signals = StopSignals()

@@ -8,7 +8,7 @@ import sys
 from craterhaul.checks import SEED_MAX, check_flag_integer
 from craterhaul.errors import one_line_errors
 from craterhaul.output import check_output_path, claim_output_dir, table, write_json
-from craterhaul.profile import load_profile, plant_terrain_note
+from craterhaul.profile import load_profile
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,8 +28,6 @@ def run(args: argparse.Namespace) -> int:
     if args.seed is not None:
         profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
     out = claim_output_dir(args.out, "simulate")  # an earlier run here is moved aside, never overwritten
-    if (note := plant_terrain_note(profile)) is not None:
-        print(note, file=sys.stderr, flush=True)
     if (note := fault_note(profile)) is not None:
         print(note, file=sys.stderr, flush=True)
 
