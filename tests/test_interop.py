@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from craterhaul.mavlink.codec import BAD_SIGNATURE, REPLAY, UNSIGNED, MavlinkCodec, SigningKey, signing_timestamp
 from craterhaul.mavlink.interfaces import Command, CustomMode, HopPoint, Result
@@ -311,3 +313,46 @@ def test_unsigned_gcs_is_an_explicit_opt_out_with_a_warning(monkeypatch, capsys)
     bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{_free_udp_port()}", 1, KEY)
     bridge.close()
     assert bridge.gate.unsigned_gcs and "WARNING: --mavlink-unsigned-gcs" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# The gate under fuzzing: whatever reaches the bridge's port, nothing unsigned or forged goes up
+
+
+def _signed_frames() -> list[bytes]:
+    peer = _peer(KEY)
+    dialect = peer.dialect
+    commands = [_command(peer, target, command)
+                for target in (0, 1, 2, 3) for command in (Command.HOLD, Command.RESUME)]
+    return commands + [
+        peer.encode(dialect.MAVLink_mission_count_message(1, 1, 0, 0)),
+        peer.encode(dialect.MAVLink_param_set_message(2, 1, b"HOP_ATTEMPTS", 7.0, 9)),
+    ]
+
+
+_SIGNED = _signed_frames()
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.data())
+def test_fuzzed_datagrams_on_a_signed_mission_never_raise_and_never_go_up_unsigned(data):
+    gate = UplinkGate(3, KEY, WALL)
+    base = bytearray(data.draw(st.sampled_from(_SIGNED)))
+    kind = data.draw(st.sampled_from(["flip", "cut", "random", "strip_signature"]))
+    if kind == "flip":  # a byte changed anywhere: header, payload, CRC or signature
+        for _ in range(data.draw(st.integers(1, 4))):
+            index = data.draw(st.integers(0, len(base) - 1))
+            base[index] ^= data.draw(st.integers(1, 255))
+    elif kind == "cut":
+        base = base[:data.draw(st.integers(0, len(base) - 1))]
+    elif kind == "random":
+        base = bytearray(data.draw(st.binary(max_size=300)))
+    else:  # the same frame with its signature cut off and the signed flag cleared: an unsigned forgery
+        base = base[:-13]
+        base[2] &= ~0x01
+    robots, forwarded = gate.admit(bytes(base), WALL)
+    assert gate.counts["frames_up"] == len(robots)  # counted per robot it goes up to
+    if robots:  # only a frame whose signature still checks with the mission key goes up, unchanged
+        assert forwarded == bytes(base) and kind == "flip"
+        receiver = MavlinkCodec(1, 1, KEY, initial_timestamp=signing_timestamp(WALL - 10.0))
+        assert receiver.decode(forwarded), "a frame went up that a keyed robot would reject"
