@@ -252,9 +252,9 @@ def test_a_mission_commanded_by_hand_in_realtime(tmp_path):
         held = _gcs(out, "cmd", "all", "hold")
         assert held.returncode == 0, held.stdout + held.stderr
         assert held.stdout.count("HOLD ACCEPTED") == 3
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 120  # a hang guard: a robot mid-hop lands first, slowly on a busy machine
         rows = _status(out)
-        while not all(row["mode"] == "HOLD" for row in rows):  # a robot mid-hop lands first
+        while not all(row["mode"] == "HOLD" for row in rows):
             assert time.monotonic() < deadline, rows
             rows = _status(out)
         x, y, _ = rows[0]["position"]
@@ -387,7 +387,9 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
                 client.setup_signing(key.secret, sign_outgoing=True)
                 client.mav.command_long_send(2, 1, int(Command.HOLD), 0, 0, 0, 0, 0, 0, 0, 0)
                 sent_at = time.monotonic()
-            if sent_at is not None and time.monotonic() - sent_at > 3.0:
+            # Once the HOLD's answer is in, a little longer for any answer the ABORT should never get; on a
+            # starved machine the answer may take long (the loop's 90 s deadline is the hang guard).
+            if sent_at is not None and acks and time.monotonic() - sent_at > 3.0:
                 break
     finally:
         _stop(sil)
