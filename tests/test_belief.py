@@ -104,7 +104,9 @@ def test_a_team_that_believes_the_payload_heavier_still_climbs_and_leaves_it_up_
 def test_a_team_that_believes_its_thrusters_too_weak_goes_safe_naming_the_limit(monkeypatch):
     result = _climb(monkeypatch, SHORT_CLIMB, {"thrust_max_n": 0.5})
     assert result.summary["end"] == "a robot is SAFE" and result.summary["hops"] == 0
-    assert any(severity == "CRITICAL" and "|T| <= 0.5 N" in text for _, _, severity, text in result.events)
+    # Named by the landing-hold check before any solve, or by the eq. 9 thrust bound if the landing holds.
+    assert any(severity == "CRITICAL" and ("|T|max = 0.5 N" in text or "|T| <= 0.5 N" in text)
+               for _, _, severity, text in result.events)
 
 
 def test_a_belief_names_what_is_wrong_with_it():

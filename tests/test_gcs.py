@@ -36,11 +36,23 @@ PROFILES = ROOT / "mission_profiles"
 PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 
 
+def _without_mavlink(lines: list[str]) -> list[str]:
+    """A profile's lines without its [mavlink] table (up to the next table)."""
+    kept, inside = [], False
+    for line in lines:
+        if line.strip().startswith("["):
+            inside = line.strip() == "[mavlink]"
+        if not inside:
+            kept.append(line)
+    return kept
+
+
 def _profile(tmp_path: Path, source: str, name: str, mavlink: str, **mission: str) -> Path:
     """A copy of a shipped profile with [mission] keys replaced and a [mavlink] section added."""
     lines = (PROFILES / source).read_text().splitlines()
     lines = [f"{line.split('=')[0].strip()} = {mission[line.split('=')[0].strip()]}"
              if line.split("=")[0].strip() in mission else line for line in lines]
+    lines = _without_mavlink(lines)  # the test's own [mavlink] replaces the profile's
     path = tmp_path / f"{name}.toml"
     path.write_text("\n".join(lines) + f"\n\n[mavlink]\n{mavlink}\n")
     return path

@@ -340,7 +340,7 @@ def test_cli_rejects_bad_input_with_exit_2(tmp_path, capsys, bad: list[str]) -> 
     (["--drag-um", "nan"], "--drag-um nan:"),
     (["--friction", "inf"], "--friction inf:"),
     (["--load-angle-deg", "120"], "--load-angle-deg 120.0: must be > -90 and < 90"),
-    (["--correlation-um", "0.01"], "--correlation-um 0.01)"),  # blamed --tips-um, which was not given
+    (["--correlation-um", "0.01"], "--correlation-um 0.01:"),  # once blamed --tips-um, which was not given
     (["--tips-um", "1", "100"], "--tips-um [1.0, 100.0]:"),
 ])
 def test_cli_names_the_flag_in_one_line_and_writes_nothing(tmp_path, capsys, bad: list[str],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import struct
@@ -555,6 +556,7 @@ def plan_log(tmp_path_factory) -> Path:
     lines = (ROOT / "mission_profiles" / "crater_wall_traverse.toml").read_text().splitlines()
     first = next(i for i, line in enumerate(lines) if line.split("=")[0].strip() == "time_limit_s")
     lines[first] = "time_limit_s = 20.0"
+    lines = [line for line in lines if line.strip() != "[mavlink]" and not line.startswith("upload_plan")]
     profile = directory / "crater.toml"
     profile.write_text("\n".join(lines) + '\n\n[mavlink]\nkey_file = "mission.key"\nupload_plan = true\n')
     result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(directory), "--quiet"],
@@ -817,11 +819,12 @@ def test_a_crater_log_clear_of_obstacles_holds_it(tmp_path):
 def test_a_log_without_a_profile_leaves_the_terrain_unjudged_and_a_given_profile_judges_it(sil_log):
     from craterhaul.profile import load_profile
 
-    unjudged = review_log(sil_log).invariant_report()["terrain"]
-    assert unjudged["held"] is True and unjudged["not_judged"] == 1 and "no profile" in unjudged["not_judged_detail"]
-    # The real SIL climb down on its plane: every sample within the contact's bound.
+    # The ground records the run's profile now: the real SIL climb down is judged on its own plane, every
+    # sample within the contact's bound, and a profile given by hand judges it the same.
+    carried = review_log(sil_log).invariant_report()["terrain"]
+    assert carried["held"] is True and carried["not_judged"] == 0
     review = review_log(sil_log, profile=load_profile(ROOT / "mission_profiles" / "climb_down_15deg.toml"))
-    assert review.invariant_report()["terrain"] == {**unjudged, "not_judged": 0, "not_judged_detail": ""}
+    assert review.invariant_report()["terrain"] == carried
     terrain = review.summary()["terrain"]
     assert terrain["profile"] == "given" and 0 < terrain["deepest_robot_m"] < terrain["robot_bound_m"]
 
@@ -854,7 +857,8 @@ def test_the_crater_traverse_flown_straight_cannot_succeed_with_the_invariant_he
     from ground.review_terrain import TerrainCheck
 
     crater = load_profile(CRATER)
-    assert not crater.mavlink.upload_plan  # the straight gait
+    # The straight gait: the shipped profile flies its plan, so the plan is switched off here.
+    crater = dataclasses.replace(crater, mavlink=dataclasses.replace(crater.mavlink, upload_plan=False))
     check = TerrainCheck(crater)
     times, robots, payload = [], [], []
 

@@ -165,10 +165,11 @@ def _short_profile(tmp_path: Path, time_limit_s: float) -> Path:
 
 @pytest.mark.slow
 def test_every_message_of_a_sil_run_validates_against_its_channels_schema(tmp_path):
-    """A real SIL, with an operator asking for parameters (PARAM_VALUE: a char array and a float) and
+    """A real SIL (150 s of sim: on a fast machine 40 s ended before the console had found the robots), with
+    an operator asking for parameters (PARAM_VALUE: a char array and a float) and
     commanding every robot, then every message of run.mcap against its channel's schema."""
     out = tmp_path / "sil"
-    sil = subprocess.Popen([*PYTHON, "sil", str(_short_profile(tmp_path, 40.0)), "--out", str(out), "--quiet"],
+    sil = subprocess.Popen([*PYTHON, "sil", str(_short_profile(tmp_path, 150.0)), "--out", str(out), "--quiet"],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120

@@ -405,7 +405,8 @@ def test_a_process_that_stops_on_bad_input_ends_the_sil_at_once_naming_it(tmp_pa
 
     monkeypatch.setattr(sil, "explicit_mesh", mesh_with_a_taken_port)
     args = argparse.Namespace(profile=str(PROFILES / "climb_up_15deg.toml"), out=str(tmp_path / "out"),
-                              realtime=False, port=0, quiet=True, mavlink_out="")
+                              realtime=False, port=0, quiet=True, mavlink_out="", mavlink_unsigned_gcs=False,
+                              foxglove=None)
     try:
         expected = f"robot/1 stopped on bad input: .*{taken_endpoint}: address already in use"
         with pytest.raises(UserError, match=expected):
