@@ -43,6 +43,20 @@ def _command_problem(command: ActuatorCommand, robots: int, commanded: set[int])
     return command_problem(command)
 
 
+def check_world(profile: Profile) -> None:
+    """Refuse what the plant would refuse of the profile's world, before a run writes anything: a terrain
+    that folds over the mean plane (`terrain_from_profile` names where) and a grip surface of a material
+    the grip model does not know. The profile loader cannot check these (it sits below the models)."""
+    terrain_from_profile(profile)  # cached: the plant built later takes the same object
+    if profile.grip.use_surface:
+        from craterhaul.errors import UserError
+        from sim_hil.grip.materials import MATERIALS
+
+        if profile.surface.material not in MATERIALS:
+            raise UserError(f"surface.material = {profile.surface.material!r}: must be one of "
+                            f"{', '.join(MATERIALS)}")
+
+
 def capacity_source(profile: Profile) -> Callable[[np.random.Generator], float]:
     """How each grip attempt's capacity f_load is drawn: the surface model, or the profile's constant."""
     if profile.grip.use_surface:

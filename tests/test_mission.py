@@ -119,3 +119,15 @@ def test_a_terrain_run_plans_and_flies_on_the_profiles_terrain(tmp_path):
     assert "plane" not in result.stderr
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["plan"]["hops"] > 0
+
+
+@pytest.mark.parametrize("command", ["simulate", "sil"])
+def test_an_unknown_surface_material_is_refused_before_out_exists(tmp_path, command):
+    # The grip model checks the material; the loader sits below it, so the command asks before --out is made.
+    text = (ROOT / "mission_profiles" / "climb_up_15deg_basalt.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('material = "basalt"', 'material = "basallt"', 1))
+    assert 'material = "basallt"' in bad.read_text()
+    result = _craterhaul(command, str(bad), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and "surface.material = 'basallt': must be one of" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from craterhaul.errors import UserError
-from craterhaul.output import prepare_output_directory, save_figure, table, write_atomically, write_json
+from craterhaul.output import claim_output_dir, save_figure, table, write_atomically, write_json
 from craterhaul.profile import Profile, ProfileError, dump_toml, load_profile, profile_from_dict, profile_to_dict
 
 
@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
             from craterhaul.app.cluster import dask_client
 
             client = stack.enter_context(dask_client(args.scheduler))
-        out = prepare_output_directory(args.out)
+        out = claim_output_dir(args.out, "optimize")  # an earlier run there is moved aside and said so
         from craterhaul.app.optimizer import optimize_configuration
 
         report, notice = _progress(args, profile.optimizer.generations)

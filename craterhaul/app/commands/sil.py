@@ -136,6 +136,9 @@ def _checked_profile(args: argparse.Namespace) -> tuple[Path, Profile]:
             signing_key_for(profile)
         except SigningKeyError as error:
             raise UserError(str(error)) from None
+    from sim_hil.plant import check_world
+
+    check_world(profile)  # the plant would refuse these after every process had started
     if args.port:
         _check_port_free(args.port)
     if args.foxglove is not None:

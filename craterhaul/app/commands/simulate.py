@@ -27,6 +27,9 @@ def run(args: argparse.Namespace) -> int:
     check_flag_integer("--seed", args.seed, 0, SEED_MAX)
     if args.seed is not None:
         profile = dataclasses.replace(profile, mission=dataclasses.replace(profile.mission, seed=args.seed))
+    from sim_hil.plant import check_world
+
+    check_world(profile)  # a folding terrain or an unknown surface material: refused before --out exists
     out = claim_output_dir(args.out, "simulate")  # an earlier run here is moved aside, never overwritten
     if (note := fault_note(profile)) is not None:
         print(note, file=sys.stderr, flush=True)
