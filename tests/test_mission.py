@@ -131,3 +131,25 @@ def test_an_unknown_surface_material_is_refused_before_out_exists(tmp_path, comm
     result = _craterhaul(command, str(bad), "--out", str(tmp_path / "out"))
     assert result.returncode == 2 and "surface.material = 'basallt': must be one of" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_a_plant_state_that_turns_non_finite_ends_the_run_at_once_as_diverged(tmp_path, monkeypatch):
+    import orjson
+
+    from craterhaul.app import mission
+    from craterhaul.app.cli import main
+
+    real = mission.run_mission
+
+    def poisoned(profile, **kwargs):
+        def each_frame(plant, robots) -> None:
+            if plant.time_s > 0.5:
+                plant.dynamics.state[0][0] = float("nan")  # as a blown-up integration would leave it
+        return real(profile, each_frame=each_frame, **kwargs)
+
+    monkeypatch.setattr(mission, "run_mission", poisoned)
+    code = main(["simulate", str(ROOT / "mission_profiles" / "climb_up_15deg.toml"), "--out", str(tmp_path / "o"),
+                 "--quiet"])
+    summary = orjson.loads((tmp_path / "o" / "summary.json").read_bytes())  # valid JSON: no NaN in it
+    assert code == 1 and summary["end"] == "diverged" and summary["success"] is False
+    assert summary["sim_time_s"] < 1.0 and "frame" in summary["end_message"]

@@ -39,7 +39,7 @@ from craterhaul.statics import initial_robot_positions
 from fsw.belief import RobotBelief, beliefs_for_faults
 from fsw.flight_software import RobotFlightSoftware
 from fsw.link import route_from_mission
-from ground.judge import MissionJudge, final_modes, summarise
+from ground.judge import ENDINGS, MissionJudge, ending, final_modes, summarise
 from ground.routes import TeamMissions, team_missions
 from sim_hil.faults import PlantFaults, StatusForwarding
 from sim_hil.lockstep import CommandDelayLine, idle_command
@@ -215,6 +215,9 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
             progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position,
                      [Mode(r.mode) for r in robots])
         frame_index += 1
+        if not np.isfinite(plant.dynamics.state[0]).all():  # the SIL's plant ends the same way (docs/endings.md)
+            return _diverged(profile, plant, robots, frame_index, began, times, robot_positions, payload_positions,
+                             phis, holds, tensions, modes, team)
         payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
         if judge.observe(plant.time_s, math.hypot(payload_vx, payload_vy), plant.released_count,
                          [r.mode for r in robots], robots_lost=team.robots_lost(plant.time_s)):
@@ -222,7 +225,8 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     truth = plant.truth()
     summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), judge.max_released,
                         truth.time_s, time.perf_counter() - began, judge.finished)
-    summary["end"] = judge.reason
+    summary["end"] = ending(judge.reason, summary["success"])  # the SIL's names for the same endings
+    summary["end_message"] = ENDINGS[summary["end"]][1] if summary["end"] in ENDINGS else ""
     summary["failed_grips"] = int(sum(r.failed_grips for r in robots))
     summary["final_modes"] = final_modes({r.robot: r.mode for r in robots})  # as the SIL's summary.json
     solve_times = [t for r in robots for t in r.hop_solve_times]
@@ -232,6 +236,20 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     if plan is not None:
         summary["plan"] = {"hops": len(plan.hop_order), "planner": plan.planner,
                            "turn_deg": round(plan.plan.turn_deg, 3), "planning_s": round(planning_s, 3)}
+    return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
+                         payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
+                         hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)
+
+
+def _diverged(profile: Profile, plant, robots, frames: int, began: float, times, robot_positions, payload_positions,
+              phis, holds, tensions, modes, team) -> MissionResult:
+    """The run's end when the plant's state turned non-finite: a summary that is valid JSON (no NaN), the
+    frame it happened at, and the series recorded up to it."""
+    message = f"{ENDINGS['diverged'][1]} (frame {frames}, t = {plant.time_s:.3f} s)"
+    summary = {"profile": profile.mission.name, "success": False, "end": "diverged", "end_message": message,
+               "sim_time_s": float(plant.time_s), "wall_time_s": time.perf_counter() - began,
+               "hops": int(sum(r.hops_done for r in robots)), "seed": profile.mission.seed,
+               "final_modes": final_modes({r.robot: r.mode for r in robots})}
     return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
                          payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
                          hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)

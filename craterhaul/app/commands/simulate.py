@@ -47,6 +47,9 @@ def run(args: argparse.Namespace) -> int:
     result = run_mission(profile, progress=progress)
     summary = result.summary
     write_json(out / "summary.json", summary)
+    if summary["end"] == "diverged":  # nothing to draw past a non-finite state: the summary says where
+        print(f"craterhaul simulate: {summary['end_message']}; wrote {out / 'summary.json'}", file=sys.stderr)
+        return 1
     nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
     name = profile.mission.name
     # The terrain under the paths (drawn only when it is not the plane).
