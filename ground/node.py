@@ -366,6 +366,7 @@ class GroundNode:
         self.end_message = ""
         self.judging = Judging(profile)
         self.bridge = None
+        self.unsigned_gcs: bool | None = None  # --mavlink-unsigned-gcs (None: the bridge's environment variable)
         self.presence: Presence | None = None
         self.mavlink_report: dict = {"signed": signing_key is not None}
 
@@ -389,7 +390,7 @@ class GroundNode:
 
         try:
             self.bridge = MavlinkBridge(self.bus, mavlink_out, self.team, self.signing_key,
-                                        self.profile.mavlink.ground_system_id)
+                                        self.profile.mavlink.ground_system_id, unsigned_gcs=self.unsigned_gcs)
         except Exception as error:  # noqa: BLE001 - a bad connection string: one line, no mission
             print(f"ground: --mavlink-out {mavlink_out}: {error}", file=sys.stderr)
             return False
@@ -632,7 +633,7 @@ class GroundNode:
 
 
 def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bool = True,
-                    mavlink_out: str | None = None) -> int:
+                    mavlink_out: str | None = None, mavlink_unsigned_gcs: bool | None = None) -> int:
     stop = install_stop_handlers()
     try:
         signing_key = signing_key_for(profile, warn=lambda text: print(f"ground: {text}", file=sys.stderr,
@@ -642,4 +643,6 @@ def run_ground_node(profile: Profile, config: BusConfig, out: Path, progress: bo
         return 2
     began = time.monotonic()
     with Bus(config, announce=False) as bus:
-        return GroundNode(profile, bus, out, signing_key, stop, began, progress).run(mavlink_out)
+        node = GroundNode(profile, bus, out, signing_key, stop, began, progress)
+        node.unsigned_gcs = mavlink_unsigned_gcs
+        return node.run(mavlink_out)

@@ -47,10 +47,9 @@ def run(args: argparse.Namespace) -> int:
         out = prepare_output_directory(args.out)
     else:  # on its own (a multi-machine mission): an earlier run here is moved aside, never overwritten
         out = claim_output_dir(args.out, "ground")
-    if args.mavlink_unsigned_gcs:
-        from ground.bridge import UNSIGNED_GCS_ENV
-
-        os.environ[UNSIGNED_GCS_ENV] = "1"  # the bridge's explicit opt-out; it warns when it opens
     from ground.node import run_ground_node
 
-    return run_ground_node(profile, config, out, progress=not args.quiet, mavlink_out=args.mavlink_out)
+    # --mavlink-unsigned-gcs: the bridge's explicit opt-out (it warns when it opens); otherwise None lets the
+    # bridge read its environment variable, as before.
+    return run_ground_node(profile, config, out, progress=not args.quiet, mavlink_out=args.mavlink_out,
+                           mavlink_unsigned_gcs=True if args.mavlink_unsigned_gcs else None)
