@@ -199,7 +199,7 @@ def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_pa
         while not (out / "bus.json").exists():
             assert sil.poll() is None and time.monotonic() < deadline
             time.sleep(0.05)  # polling a condition with a deadline
-        time.sleep(0.05)
+        # bus.json is written atomically (write_json): once it exists it is whole, no settling sleep
         bus = json.loads((out / "bus.json").read_text())
         mesh = [part for endpoint in bus["endpoints"].values() for part in ("--connect", endpoint)]
         live = subprocess.Popen([*PYTHON, "live", str(profile), "--foxglove", "0", "--port", str(bus["port"]),
