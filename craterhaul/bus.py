@@ -39,6 +39,8 @@ from craterhaul.topics import (
     ROOT,
     SENSOR,
     STATS,
+    SUPERVISOR_DONE,
+    SUPERVISOR_REQUEST,
     TOPICS,
     TRUTH,
     Topic,
@@ -107,6 +109,12 @@ class Topics:
 
     def control(self) -> str:
         return self.key(CONTROL)
+
+    def supervisor_request(self) -> str:
+        return self.key(SUPERVISOR_REQUEST)
+
+    def supervisor_done(self) -> str:
+        return self.key(SUPERVISOR_DONE)
 
     def alive(self, role: str) -> str:
         """Liveliness token of one process (role like 'plant', 'robot/0', 'ground')."""
@@ -656,8 +664,13 @@ class Bus:
                 return
             self.closed = True
         self.stop_requested = True
-        if self._watchdog_thread is not None:
-            self._watchdog_thread.stop()
+        watchdog = self._watchdog_thread
+        if watchdog is not None:
+            watchdog.stop()
+            # It may be inside Zenoh (a wake's put, the GIL released): left running into the interpreter's
+            # finalization it aborts the process ("FATAL: exception not rethrown"). It stops within a scan.
+            if watchdog is not threading.current_thread():
+                watchdog.join(timeout=1.0)
         for subscription in self._subscriptions:
             subscription.close()
         for other in self._others:
