@@ -16,6 +16,7 @@ imports nothing of the project, so the profile can take its kind names from here
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -131,3 +132,27 @@ def earliest_start(faults: Iterable[FaultLike], *kinds: FaultKind | str) -> floa
     """The first start among faults of these kinds (any kind when none is named), or None."""
     starts = [fault.start_s for fault in faults if not kinds or fault.kind in kinds]
     return min(starts) if starts else None
+
+
+def outage_action(faults: Iterable[FaultLike], robot: int, time_s: float) -> str | None:
+    """What the supervisor does to `robot`'s process at `time_s`: "kill", "hang", or None (it answers)."""
+    if active(faults, time_s, FaultKind.ROBOT_KILLED, robot):
+        return "kill"
+    if active(faults, time_s, FaultKind.ROBOT_HUNG, robot):
+        return "hang"
+    return None
+
+
+# A robot's event the first frame a peer it had heard is missing from its frames: the ground times each
+# outage's detection by these (every live robot has said it), in the SIL as in one process.
+_PEER_SILENT = re.compile(r"^robot (\d+): peer (\d+) silent\b")
+
+
+def peer_silent_text(robot: int, peer: int) -> str:
+    return f"robot {robot}: peer {peer} silent, links not ok"
+
+
+def silent_peer(text: str) -> tuple[int, int] | None:
+    """(robot, peer) of a `peer_silent_text` event, or None for any other text."""
+    match = _PEER_SILENT.match(text)
+    return (int(match.group(1)), int(match.group(2))) if match else None

@@ -31,6 +31,8 @@ class Mode(StrEnum):
 
 
 AIRBORNE = frozenset({Mode.RELEASING, Mode.THRUSTING, Mode.GRIP_ATTEMPT})
+# Modes in which a robot that lost sight of a peer is holding: it never leaves its grip while it stays.
+HOLDING = frozenset({Mode.HOLD, Mode.SAFE, Mode.DONE})
 
 
 class GripState(StrEnum):

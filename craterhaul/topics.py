@@ -75,11 +75,18 @@ MAVLINK_UP = Topic("mavlink_up", f"mavlink/up/{ROBOT}", MAVLINK_FRAMES, "ground"
 MAVLINK_DOWN = Topic("mavlink_down", f"mavlink/down/{ROBOT}", MAVLINK_FRAMES, "robot", "ground, `craterhaul gcs`",
                      "telemetry, acknowledgements, status texts")
 CONTROL = Topic("control", "control", Control, "ground", "plant, robot", "mission start and stop")
+SUPERVISOR_REQUEST = Topic("supervisor_request", "supervisor/request", "supervisor request (JSON)", "plant",
+                            "supervisor (`craterhaul sil`)",
+                            "a scheduled fault on a robot's process at a frame: kill, hang or resume it "
+                            "(docs/faults.md)")
+SUPERVISOR_DONE = Topic("supervisor_done", "supervisor/done", "supervisor answer (JSON)",
+                        "supervisor (`craterhaul sil`)", "plant",
+                        "the request carried out (or why not); the plant steps on only after it")
 ALIVE = Topic("alive", f"alive/{ROLE}", LIVELINESS, "every process", "every process",
               "roles `plant`, `robot/<i>`, `ground`, ...")
 
 TOPICS: tuple[Topic, ...] = (SENSOR, COMMAND, TRUTH, LOCKSTEP_LOG, LOCKSTEP_EVENT, PACE, STATS, MAVLINK_UP,
-                             MAVLINK_DOWN, CONTROL, ALIVE)
+                             MAVLINK_DOWN, CONTROL, SUPERVISOR_REQUEST, SUPERVISOR_DONE, ALIVE)
 
 
 class TopicIndex:
