@@ -27,11 +27,13 @@ from craterhaul.bus import (
     robot_role,
     stop_received,
 )
+from craterhaul.faults import peer_silent_text
 from craterhaul.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
 from craterhaul.messages import MessageError, RobotInput, RobotOutput, RobotStatus, SensorFrame, decode, encode
 from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
+from fsw.belief import beliefs_for_faults
 from fsw.flight_software import RobotFlightSoftware
 from fsw.link import RobotLink, telemetry_rates
 
@@ -55,6 +57,10 @@ class RobotNode:
         self.team = team = profile.robots.count
         self.roles = [robot_role(i) for i in range(team)]
         self.peer_ids = set(range(team)) - {robot}
+        # The furthest a frame may lie ahead of our last: the frames in flight, and a scheduled outage of ours
+        # (a hang) as long as the plant keeps a robot in the team.
+        self.max_frame_jump = KEPT_ANSWERS + int(profile.sil.robot_lost_after_s * profile.simulation.fsw_rate_hz) + 2
+        self.silent_peers: set[int] = set()  # peers heard once and missing from the last frame
         topics = bus.topics
         self.presence = bus.presence()
         self.inputs = bus.subscribe(topics.sensor(robot))
@@ -116,7 +122,7 @@ class RobotNode:
             self.bad_inputs.report(f"{self.inputs.key}: {error}; dropped")
             return True
         frame, last_frame = message.sensors, self.last_frame
-        if frame.robot != self.robot or (last_frame >= 0 and frame.frame > last_frame + KEPT_ANSWERS):
+        if frame.robot != self.robot or (last_frame >= 0 and frame.frame > last_frame + self.max_frame_jump):
             # Not a frame our plant would send us (another robot's, or far ahead of the lockstep).
             self.bad_inputs.report(f"{self.inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
                                    f"{last_frame}; dropped")
@@ -147,7 +153,7 @@ class RobotNode:
         # A peer that was part of the team and is gone, or a lost ground station: hold.
         links_ok = "ground" in alive_now and all(alive[i] for i in self.seen_peers)
         command, status = self.fsw.step(frame, peers, links_ok=links_ok, alive=alive)
-        events = self.fsw.take_events()
+        events = self.fsw.take_events() + self._peers_gone_silent(alive)
         self.last_frame = frame.frame
         if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
             # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
@@ -166,6 +172,13 @@ class RobotNode:
         if events or self.link.endpoint.telemetry_due(frame.time_s):
             self._send_telemetry(frame, peers, alive, events)
         return True
+
+    def _peers_gone_silent(self, alive: list[bool]) -> list[tuple[str, str]]:
+        """An event the first frame each peer once heard is missing (the ground times detection by these)."""
+        silent = {i for i in self.seen_peers if not alive[i]}
+        events = [("WARNING", peer_silent_text(self.robot, i)) for i in sorted(silent - self.silent_peers)]
+        self.silent_peers = silent
+        return events
 
     def _send_telemetry(self, frame: SensorFrame, peers: dict[int, RobotStatus], alive: list[bool],
                         events: list[tuple[str, str]]) -> None:
@@ -188,7 +201,9 @@ def run_robot_node(profile: Profile, robot: int, config: BusConfig, signing_key=
             return 2
     if signing_key is not None:  # the fingerprint only: the key itself is never logged
         print(f"robot {robot}: commands must be signed (key {signing_key.fingerprint()})", file=sys.stderr)
-    fsw = RobotFlightSoftware(profile, robot, initial_robot_positions(profile)[robot])
+    beliefs = beliefs_for_faults(profile)  # a model_mismatch fault: this robot believes the world wrong
+    fsw = (RobotFlightSoftware(profile, robot, initial_robot_positions(profile)[robot]) if beliefs is None
+           else RobotFlightSoftware(profile, robot, belief=beliefs[robot]))
     link = RobotLink(fsw, signing_key, start_timestamp=signing_timestamp(time.time()),
                      rates=telemetry_rates(profile))
     with Bus(config, announce=False) as bus:

@@ -20,6 +20,7 @@ passes on) it forwards telemetry to a standard ground station and its commands i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import threading
@@ -62,6 +63,7 @@ from craterhaul.topics import COMMAND, LOCKSTEP_EVENT, LOCKSTEP_LOG, STATS, TRUT
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, result_name
 from ground.ground_client import UploadState
 from ground.judge import ENDINGS, MissionJudge, ending, succeeded, summarise
+from ground.outages import OutageWatch
 from ground.recorder import Recorder, SceneGeometry
 from ground.review_terrain import PROFILE_TOPIC, profile_record
 
@@ -93,6 +95,10 @@ class TeamView:
     diverged_at: int | None = None
     plant_end: str = ""  # the plant's `end` event: its log is complete
     stats: dict[str, dict] = field(default_factory=dict)  # each process's lockstep counters, by `stats/<who>`
+    outages: OutageWatch | None = None  # the scheduled kills and hangs, timed (set with the team's size)
+
+    def __post_init__(self) -> None:
+        self.outages = OutageWatch(self.robots)
 
 
 def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
@@ -142,6 +148,8 @@ class Intake:
         self.applied_frames: dict[int, int] = {}
         self.bad_logs = FirstFew("ground", shown=1)  # lockstep log batches that are not our plant's
         self.bad_messages = FirstFew("ground")  # answers and truths it would judge by that are no such message
+        self.last_truth_frame = -1
+        self.truths_missed = 0  # frames whose truth never reached us (a lockstep batch lost on the way)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
@@ -193,6 +201,10 @@ class Intake:
             return
         view = self.view
         view.lockstep_events.append(event)
+        try:
+            view.outages.on_lockstep_event(event)
+        except (ValueError, KeyError, TypeError):
+            self._bad_message(self.index.prefix + "lockstep/event", "an outage event without its fields")
         if kind == "lost":
             view.lost_at[int(event["robot"])] = frame
             print(f"ground: LOST robot {event['robot']} at frame {frame}: gone from the bus longer than "
@@ -216,6 +228,11 @@ class Intake:
             self._bad_message(key, error)
             return
         self.recorder.record(key, payload, log_time_ns, sim_time_s=truth.time_s)
+        if truth.frame > self.last_truth_frame + 1:
+            self.truths_missed += truth.frame - self.last_truth_frame - 1
+            print(f"ground: WARNING: truths of frames {self.last_truth_frame + 1}-{truth.frame - 1} never came (a "
+                  "lockstep batch lost); judged without them", file=sys.stderr, flush=True)
+        self.last_truth_frame = max(self.last_truth_frame, truth.frame)
         # The statuses the plant stepped to this frame with: the answers to frame k - 1 - L (all in its log
         # before this truth), so every run judges the same frame with the same statuses.
         due, applied = truth.frame - 1 - self.delay, self.applied
@@ -244,6 +261,7 @@ class Intake:
         self.view.statuses[robot] = output.status
         for severity, text in output.events:
             self.view.events.append((output.status.time_s, output.status.robot, severity, text))
+            self.view.outages.on_robot_event(output.status.time_s, output.status.robot, str(text))
         return True
 
     def _take_batch(self, payload: bytes) -> None:
@@ -464,6 +482,8 @@ class GroundNode:
                 last_truth_at = time.monotonic()
                 self.console.pump()  # the robots' telemetry and anything the console owes them
                 truths, view.truths = view.truths, []
+                for _truth, statuses, lost in truths:
+                    view.outages.on_truth(statuses, lost)
                 judging.observe(truths)
                 if judging.judge.over:
                     break
@@ -606,7 +626,12 @@ class GroundNode:
                                "robots": {who: stats for who, stats in sorted(view.stats.items()) if who != "plant"},
                                "departures": losses.departures, "returns": losses.returns,
                                "events": [e for e in view.lockstep_events if e["event"] != "team"]}
+        summary["faults"] = [dataclasses.asdict(fault) for fault in self.profile.faults]
+        summary.update(view.outages.summary())  # detection and hold latency, as in one process
+        plant_stats = view.stats.get("plant") or {}
+        summary["status_drops"] = plant_stats.get("status_drops")
         summary["lockstep_log_batches_dropped"] = self.intake.bad_logs.count
+        summary["truths_missed"] = self.intake.truths_missed
         summary["bad_messages_not_judged"] = self.intake.bad_messages.count
         return summary
 

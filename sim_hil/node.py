@@ -10,6 +10,15 @@ lockstep: the world does not step until it is back (its frames in flight are sen
 `sil.robot_lost_after_s` has passed; then it is lost, its thrusters stop and its spines stay as they are.
 The plant steps at most to the frame the ground's pace allows, and at the end exactly to the last frame
 the ground names (docs/endings.md). `--realtime` paces frames to the wall clock.
+
+The profile's `[[faults]]` act at their sim time, as in one process (docs/faults.md): the plant's and the
+links' through `sim_hil.faults` (`PlantFaults` round each step, `StatusForwarding` on the peers' statuses
+each frame carries), and a robot killed or hung by the schedule: from the frame its fault starts the robot
+gets no frames and idles (its answers to the frames it had are waited for first), and with `--supervised`
+the supervisor (`craterhaul sil`) is asked to SIGKILL or SIGSTOP its process before the lockstep goes on,
+and to SIGCONT it at the fault's end, when the robot gets frames again. Out longer than
+`sil.robot_lost_after_s` of sim time, it is lost. Nothing of this depends on the wall clock, so same-seed
+runs stay identical.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ from craterhaul.bus import (
     robot_role,
     stop_received,
 )
+from craterhaul.faults import outage_action
 from craterhaul.messages import (
     MessageError,
     RobotInput,
@@ -46,6 +56,7 @@ from craterhaul.messages import (
 )
 from craterhaul.output import FirstFew
 from craterhaul.profile import Profile
+from sim_hil.faults import PlantFaults, StatusForwarding
 from sim_hil.lockstep import due_frame, idle_command
 from sim_hil.plant import Plant
 
@@ -65,6 +76,8 @@ LOG_EVERY_S = 0.05
 
 # After the lockstep ends, how long the plant waits for the ground's stop before it exits anyway.
 END_WAIT_S = 10.0
+# How long the plant waits for the supervisor to carry out a scheduled kill, hang or resume.
+SUPERVISOR_WAIT_S = 10.0
 
 
 @dataclass
@@ -76,6 +89,7 @@ class LockstepCounters:
     departures: int = 0        # times a robot left the bus (one that came back counts too)
     returns: int = 0           # times a robot came back before it was lost
     held_s: float = 0.0        # wall time the lockstep held for robots gone from the bus
+    outages: int = 0           # scheduled kills and hangs begun
 
 
 @dataclass
@@ -114,11 +128,58 @@ class LockstepLog:
         self._frames, self._sent_at = 0, time.monotonic()
 
 
+class SupervisorLink:
+    """The plant's side of the supervisor channel: a scheduled kill, hang or resume of a robot's process, asked
+    for and waited on (the lockstep does not step on until the process is as the schedule says)."""
+
+    def __init__(self, bus: Bus, stop: threading.Event, supervised: bool) -> None:
+        self.bus, self.stop, self.supervised = bus, stop, supervised
+        self.key = bus.topics.supervisor_request()
+        self.done = bus.subscribe(bus.topics.supervisor_done()) if supervised else None
+        self.requests = 0
+        self.failures: list[str] = []
+
+    def ask(self, action: str, robot: int, frame: int) -> None:
+        """Ask for `action` on `robot`'s process and wait for it to be done. Unsupervised (a plant started by
+        hand) the outage is the lockstep's alone: the robot's process keeps running, it just gets no frames."""
+        if not self.supervised:
+            if not self.requests:
+                print("plant: no supervisor (--supervised not given): a scheduled kill or hang only stops the robot's "
+                      "frames; its process keeps running", file=sys.stderr, flush=True)
+            self.requests += 1
+            return
+        self.requests += 1
+        request_id = self.requests
+        self.bus.put(self.key, json.dumps({"id": request_id, "action": action, "robot": robot,
+                                           "frame": frame}).encode())
+        deadline = time.monotonic() + SUPERVISOR_WAIT_S
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            sample = self.done.recv(timeout_s=0.05)
+            if sample is None:
+                continue
+            try:
+                answer = json.loads(payload_of(sample))
+                if int(answer["id"]) != request_id:
+                    continue
+            except (ValueError, KeyError, TypeError):
+                continue
+            if not answer.get("ok", False):
+                self._failed(f"{action} robot {robot}: {answer.get('detail', 'refused')}")
+            return
+        if not self.stop.is_set():
+            self._failed(f"{action} robot {robot}: no answer from the supervisor in {SUPERVISOR_WAIT_S:g} s")
+
+    def _failed(self, text: str) -> None:
+        self.failures.append(text)
+        print(f"plant: supervisor: {text}; the lockstep goes on by the schedule", file=sys.stderr, flush=True)
+
+
 class PlantNode:
     """The plant on an open bus: waits for the ground's start, then steps the world in lockstep with the
     live robots until a stop (the time limit's hold included), and reports its lockstep statistics."""
 
-    def __init__(self, profile: Profile, plant: Plant, bus: Bus, stop: threading.Event, realtime: bool) -> None:
+    def __init__(self, profile: Profile, plant: Plant, bus: Bus, stop: threading.Event, realtime: bool,
+                 supervised: bool = False) -> None:
         self.profile, self.plant, self.bus, self.stop, self.realtime = profile, plant, bus, stop, realtime
         self.team = team = profile.robots.count
         self.roles = [robot_role(i) for i in range(team)]
@@ -149,6 +210,10 @@ class PlantNode:
         self.ground_gone_since: float | None = None
         self.lost_after_s = profile.sil.robot_lost_after_s
         self.ending = ""  # why the lockstep ended: "last frame", "stop", "ground lost", "diverged"
+        self.faults = list(profile.faults)
+        self.plant_faults, self.forwarding = PlantFaults(profile), StatusForwarding(profile)
+        self.supervisor = SupervisorLink(bus, stop, supervised)
+        self.outage: dict[int, tuple[str, float]] = {}  # robot out by the schedule -> (action, sim time since)
 
     def run(self) -> int:
         """0 once the run ended on the ground's last frame or stop; 1 if the ground is gone or the state diverged."""
@@ -202,7 +267,7 @@ class PlantNode:
 
     def _join_team(self) -> None:
         # The ground starts us once it sees the whole team; our own view may lag by a few ms.
-        self.presence.wait_for(self.roles, timeout_s=10.0)
+        self.presence.wait_for([*self.roles, *(["supervisor"] if self.supervisor.supervised else [])], timeout_s=10.0)
         self.members = [i for i in range(self.team) if self.presence.alive(self.roles[i])]
         if len(self.members) < self.team:
             print(f"plant: starting without robots {sorted(set(range(self.team)) - set(self.members))}",
@@ -280,11 +345,18 @@ class PlantNode:
                 return
 
     def _publish(self) -> None:
-        """Send each member its frame (sensors and its peers' last status), then the truth."""
+        """Send each member that answers by the schedule its frame (sensors and the peers' statuses its links
+        let through), then the truth."""
+        self._follow_the_schedule()
         payloads = {}
-        statuses, members, frames, log, bus = self.statuses, self.members, self.frames, self.log, self.bus
+        members, frames, log, bus = self.members, self.frames, self.log, self.bus
+        # Every robot's view, lost ones included, as in one process (the link faults' draws stay the same).
+        views = self.forwarding.deliver(self.plant.time_s, self.statuses, range(self.team))
         for i in members:
-            peers = [statuses[j] for j in members if j != i and j in statuses]
+            if i in self.outage:
+                continue
+            view = views[i]
+            peers = [view[j] for j in members if j != i and j in view]
             payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
             bus.put(self.sensor_keys[i], payloads[i])
             log.add(self.sensor_keys[i], payloads[i])
@@ -292,6 +364,41 @@ class PlantNode:
         # The truth is logged while the robots think: it is off the lockstep's critical path.
         self._put_truth()
         log.frame_done()
+
+    def _follow_the_schedule(self) -> None:
+        """Begin and end the scheduled outages (robot killed or hung) at this frame's sim time, as the
+        in-process supervisor does (`craterhaul.app.mission.FaultedTeam`); one out too long is lost."""
+        time_s, frame = self.plant.time_s, self.plant.frame
+        for i in list(self.members):
+            action = outage_action(self.faults, i, time_s)
+            if action is not None and i not in self.outage:
+                self._answers_of(i)  # it answers every frame it had before it stops, as in one process
+                if i not in self.members or self.stop.is_set():
+                    continue  # lost meanwhile (gone from the bus too long), or a stop
+                self.outage[i] = (action, time_s)
+                self.counters.outages += 1
+                self._event("outage", robot=i, action=action, time_s=time_s)
+                self.log.flush()
+                print(f"plant: robot {i} {'killed' if action == 'kill' else 'hung'} by the profile's faults at frame "
+                      f"{frame} (t = {time_s:.2f} s)", file=sys.stderr, flush=True)
+                self.supervisor.ask(action, i, frame)
+            elif action is None and i in self.outage:
+                was, since = self.outage.pop(i)
+                if was == "hang":
+                    self.supervisor.ask("resume", i, frame)
+                self._event("resumed", robot=i, time_s=time_s, away_s=time_s - since)
+                print(f"plant: robot {i} answers again at frame {frame} (t = {time_s:.2f} s)", file=sys.stderr,
+                      flush=True)
+            elif action is not None and time_s - self.outage[i][1] > self.lost_after_s:
+                was, since = self.outage.pop(i)
+                if was == "hang":
+                    self.supervisor.ask("resume", i, frame)  # let its process run (to its stop), out of the team
+                self._lose(i, time_s - since, "s of sim time")
+
+    def _answers_of(self, robot: int) -> None:
+        """Wait until `robot` has answered every frame in flight it was sent."""
+        self._await(lambda: {robot} if any(robot in sent.payloads and robot not in sent.answers
+                                           for sent in self.in_flight.values()) else set())
 
     def _put_truth(self) -> None:
         truth = encode(self.plant.truth())
@@ -302,10 +409,17 @@ class PlantNode:
     def _collect(self, due: int) -> dict[int, RobotOutput] | None:
         """Every answer to frame `due` from the team it went to (a robot lost meanwhile drops out); None on a
         stop or a lost ground."""
-        replies, entry = self.replies, self.in_flight[due]
-        answers = entry.answers
+        entry = self.in_flight[due]
+        if not self._await(lambda: set(entry.payloads) - set(entry.answers)):
+            return None
+        self.round_trips.append(time.perf_counter() - self.in_flight.pop(due).sent_at)
+        return entry.answers
+
+    def _await(self, missing) -> bool:
+        """Take answers until `missing()` (the robots still owed) is empty; False on a stop or a lost ground."""
+        replies = self.replies
         waiting_since = time.monotonic()
-        while set(entry.payloads) - set(answers):
+        while owed := missing():
             sample = replies.recv(timeout_s=0.05)
             if sample is not None:
                 self._take_answer(sample)
@@ -313,21 +427,22 @@ class PlantNode:
             self._watch_the_team()
             self._check_the_ground()
             if self.stop.is_set() or self.ending == "ground lost":
-                return None
+                return False
             if self.gone:  # a hold: the silence that counts starts when the team is back (and resent to)
                 waiting_since = time.monotonic()
             elif time.monotonic() - waiting_since > RESEND_AFTER_S:
-                self._resend(set(entry.payloads) - set(answers))
+                self._resend(owed)
                 waiting_since = time.monotonic()
         self._end_hold()
-        self.round_trips.append(time.perf_counter() - self.in_flight.pop(due).sent_at)
-        return answers
+        return True
 
     def _watch_the_team(self) -> None:
         """A robot gone from the bus holds the lockstep; back, it gets its frames in flight again; gone longer
         than `sil.robot_lost_after_s`, it is lost."""
         alive_now, now, frame = self.presence.alive_now, time.monotonic(), self.plant.frame
         for i in list(self.members):
+            if i in self.outage:
+                continue  # killed or hung by the schedule: no frame waits for it
             present = self.roles[i] in alive_now
             if not present and i not in self.gone:
                 self.gone[i] = now
@@ -347,7 +462,7 @@ class PlantNode:
             elif not present and now - self.gone[i] > self.lost_after_s:
                 self._lose(i, now - self.gone.pop(i))
 
-    def _lose(self, robot: int, away_s: float) -> None:
+    def _lose(self, robot: int, away_s: float, unit: str = "s") -> None:
         """The robot leaves the team: no frame waits for it, its thrusters stop, its spines stay as they are."""
         self.members.remove(robot)
         self.statuses.pop(robot, None)
@@ -356,7 +471,7 @@ class PlantNode:
         self.counters.robots_lost += 1
         self._event("lost", robot=robot, members=self.members)
         self.log.flush()
-        print(f"plant: robot {robot} LOST at frame {self.plant.frame}: gone {away_s:.1f} s, more than "
+        print(f"plant: robot {robot} LOST at frame {self.plant.frame}: gone {away_s:.1f} {unit}, more than "
               f"sil.robot_lost_after_s = {self.lost_after_s:g} s", file=sys.stderr, flush=True)
 
     def _end_hold(self) -> None:
@@ -393,13 +508,11 @@ class PlantNode:
 
     def _step(self, answers: dict[int, RobotOutput]) -> None:
         """Step the world with these answers (a robot without one idles), and look for the ground's stop."""
-        statuses = self.statuses
-        for i, output in answers.items():
-            statuses[i] = output.status
-        for i in set(statuses) - set(self.members):
-            del statuses[i]
+        # The next frame carries the statuses of these answers only (in robot order): a robot that did not
+        # answer (out by the schedule, or lost) is missing from it, and its peers see it so.
+        self.statuses = {i: answers[i].status for i in sorted(answers) if i in self.members}
         commands = [answers[i].command if i in answers else self.idle[i] for i in range(self.team)]
-        self.frames = self.plant.step(commands)
+        self.frames = self.plant_faults.step(self.plant, commands)
         self.counters.frames += 1
         self.last_step_at = time.perf_counter()
         if stop_received(self.control):
@@ -416,7 +529,9 @@ class PlantNode:
                  "bad_answers": self.bad_answers.count,
                  "robots_lost": counters.robots_lost, "departures": counters.departures,
                  "returns": counters.returns, "held_s": round(counters.held_s, 3), "ending": self.ending,
-                 "last_frame": self.plant.frame}
+                 "last_frame": self.plant.frame, "outages": counters.outages,
+                 "status_drops": self.forwarding.dropped, "slips_caused": self.plant_faults.slips_caused,
+                 "supervisor_failures": self.supervisor.failures}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
               f"repeated replies dropped, {self.bad_answers.count} bad answers dropped, {counters.departures} "
@@ -425,9 +540,9 @@ class PlantNode:
         self.bus.put(self.bus.topics.stats("plant"), json.dumps(stats).encode())  # for the ground's summary
 
 
-def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False) -> int:
+def run_plant_node(profile: Profile, config: BusConfig, realtime: bool = False, supervised: bool = False) -> int:
     stop = install_stop_handlers()
     plant = Plant(profile)
     with Bus(config, announce=False) as bus:
         install_stop_handlers(bus)
-        return PlantNode(profile, plant, bus, stop, realtime).run()
+        return PlantNode(profile, plant, bus, stop, realtime, supervised).run()

@@ -257,7 +257,7 @@ def test_a_robot_killed_mid_climb_the_survivors_hold_and_the_loss_is_detected_wi
     watch = Watch()
     result = run_mission(profile, each_frame=watch)
     summary = result.summary
-    assert summary["end"] == "robot lost" and summary["robots_lost"] == 1 and not summary["success"]
+    assert summary["end"] == "robot lost" and summary["robots_lost"] == [1] and not summary["success"]
     assert 0 < summary["detection_latency_s"] <= 1.0 and summary["hold_latency_s"] <= 1.0
     detected = summary["outages"][0]["held_s"]
     after = [(hold, modes, thrust) for t, hold, modes, thrust in
@@ -290,7 +290,7 @@ def test_a_robot_hung_three_seconds_mid_climb_the_team_holds_resumes_and_succeed
     result = run_mission(profile, each_frame=watch)
     summary = result.summary
     assert summary["success"], summary
-    assert summary["robots_lost"] == 0 and summary["detection_latency_s"] <= 1.0
+    assert summary["robots_lost"] == [] and summary["detection_latency_s"] <= 1.0
     held = [modes for t, modes in zip(watch.times, watch.modes, strict=True)
             if summary["outages"][0]["held_s"] < t < MID_CLIMB_S + 3.0]
     assert held and all(modes[0] == Mode.HOLD and modes[2] == Mode.HOLD for modes in held)

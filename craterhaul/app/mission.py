@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.faults import answering
+from craterhaul.faults import answering, outage_action
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
-from craterhaul.modes import Mode
+from craterhaul.modes import HOLDING, Mode
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
 from fsw.belief import RobotBelief, beliefs_for_faults
@@ -44,9 +44,6 @@ from ground.routes import TeamMissions, team_missions
 from sim_hil.faults import PlantFaults, StatusForwarding
 from sim_hil.lockstep import CommandDelayLine, idle_command
 from sim_hil.plant import Plant
-
-# Modes in which a robot that lost sight of a peer is holding (it never leaves its grip while it stays).
-HOLDING = (Mode.HOLD, Mode.SAFE, Mode.DONE)
 
 
 @dataclass
@@ -127,11 +124,13 @@ class FaultedTeam:
             return False
         if answering(self.faults, robot, time_s):
             if self.gone_since.pop(robot, None) is not None:
+                next(o for o in reversed(self.outages) if o["robot"] == robot)["back_s"] = time_s
                 self.events.append((time_s, robot, "INFO", f"robot {robot}: answering again"))
             return True
         if robot not in self.gone_since:
             self.gone_since[robot] = time_s
-            self.outages.append({"robot": robot, "since_s": time_s, "detected_s": None, "held_s": None,
+            self.outages.append({"robot": robot, "action": outage_action(self.faults, robot, time_s),
+                                 "since_s": time_s, "detected_s": None, "held_s": None, "back_s": None,
                                  "noticed_by": set()})
             self.events.append((time_s, robot, "WARNING", f"robot {robot}: stopped answering (fault)"))
         elif time_s - self.gone_since[robot] > self.profile.sil.robot_lost_after_s:
@@ -163,7 +162,7 @@ class FaultedTeam:
     def fault_summary(self) -> dict:
         outages = [{key: value for key, value in o.items() if key != "noticed_by"} for o in self.outages]
         return {"faults": [dataclasses.asdict(f) for f in self.faults], "outages": outages,
-                "robots_lost": len(self.lost_at), "detection_latency_s": self._worst("detected_s"),
+                "robots_lost": sorted(self.lost_at), "detection_latency_s": self._worst("detected_s"),
                 "hold_latency_s": self._worst("held_s"), "status_drops": self.forwarding.dropped}
 
     def _worst(self, key: str) -> float | None:

@@ -12,6 +12,9 @@ from craterhaul.profile import load_profile
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("profile", help="mission profile (TOML)")
     parser.add_argument("--realtime", action="store_true", help="pace frames to the wall clock")
+    parser.add_argument("--supervised", action="store_true",
+                        help="a supervisor (`craterhaul sil`) on the bus carries out the profile's robot_killed and "
+                             "robot_hung faults on the robots' processes; the plant waits for it at the start")
     add_bus_arguments(parser)
     one_line_errors(parser, "plant")
 
@@ -21,4 +24,4 @@ def run(args: argparse.Namespace) -> int:
     config = bus_config(args, "plant")
     from sim_hil.node import run_plant_node
 
-    return run_plant_node(profile, config, realtime=args.realtime)
+    return run_plant_node(profile, config, realtime=args.realtime, supervised=args.supervised)

@@ -6,6 +6,11 @@ ground station to judge the mission, then stops the rest. Exit 0 on mission succ
 stops every process within seconds; the ground station still finishes run.mcap. A ground station that
 dies leaves a summary.json saying so (`end: ground lost`). Each process's stderr goes to DIR/logs/ROLE.log.
 
+The profile's `[[faults]]` are applied at their sim time (docs/faults.md): the plant applies its own and the
+links', and for a `robot_killed` or `robot_hung` fault this process is the supervisor: the plant asks it (on
+`supervisor/request`) at the fault's frame, and it SIGKILLs the robot's process, or SIGSTOPs it and SIGCONTs
+it at the fault's end, before the lockstep goes on.
+
 DIR/bus.json names the bus (port, mission key, robots, profile, key file) so that
 `craterhaul gcs --from DIR ...` can join the running mission. `--mavlink-out CONNECTION` (a
 pymavlink connection string, e.g. udpout:127.0.0.1:14550) bridges the robots' MAVLink to a standard
@@ -31,6 +36,8 @@ from craterhaul.output import check_output_path, claim_output_dir, write_json
 from craterhaul.profile import Profile, load_profile
 
 STOP_GRACE_S = 4.0
+# The fault kinds this process carries out on the robots' processes, as the plant asks.
+PROCESS_FAULTS = ("robot_killed", "robot_hung")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -228,11 +235,74 @@ class Processes:
             log.close()
 
 
+class Supervisor:
+    """The plant's scheduled kills and hangs of robots' processes, carried out: SIGKILL, SIGSTOP, SIGCONT.
+
+    It joins the bus as role `supervisor`, linked to the plant alone (a link to the ground forming mid-run once
+    cost the ground a lockstep batch); each request it answers
+    on `supervisor/done` once the signal is sent (the plant steps on only then, so the process stops at the
+    same frame in every run)."""
+
+    def __init__(self, processes: Processes, mission_key: str, endpoints: dict[str, str]) -> None:
+        from craterhaul.bus import Bus, BusConfig
+
+        self.processes = processes
+        config = BusConfig(role="supervisor", mission=mission_key, listen=[],
+                           connect=[endpoints["plant"]], gossip=False)
+        self.bus = Bus(config)
+        self.requests = self.bus.subscribe(self.bus.topics.supervisor_request())
+        self.done_key = self.bus.topics.supervisor_done()
+        self.stopped: set[str] = set()
+
+    def serve(self, wait_s: float) -> None:
+        """Carry out the requests that come within `wait_s`."""
+        import json
+
+        from craterhaul.bus import payload_of, robot_role
+
+        sample = self.requests.recv(timeout_s=wait_s)
+        while sample is not None:
+            try:
+                request = json.loads(payload_of(sample))
+                action, role = str(request["action"]), robot_role(int(request["robot"]))
+                ok, detail = self._carry_out(action, role)
+                answer = {"id": request["id"], "ok": ok, "detail": detail}
+            except (ValueError, KeyError, TypeError) as error:
+                answer = {"id": None, "ok": False, "detail": f"not a supervisor request ({error})"}
+            print(f"craterhaul sil: supervisor: {answer['detail']}", file=sys.stderr, flush=True)
+            self.bus.put(self.done_key, json.dumps(answer).encode())
+            sample = self.requests.try_recv()
+
+    def _carry_out(self, action: str, role: str) -> tuple[bool, str]:
+        child = self.processes.children.get(role)
+        if child is None or child.poll() is not None:
+            return False, f"{action} {role}: no such process running"
+        signals = {"kill": signal.SIGKILL, "hang": signal.SIGSTOP, "resume": signal.SIGCONT}
+        if action not in signals:
+            return False, f"{action} {role}: unknown action"
+        child.send_signal(signals[action])
+        if action == "kill":
+            child.wait()
+        (self.stopped.add if action == "hang" else self.stopped.discard)(role)
+        return True, f"{action} {role} (pid {child.pid}) done"
+
+    def close(self) -> None:
+        """Let every process it stopped run again (so that it can stop), then leave the bus."""
+        for role in sorted(self.stopped):
+            child = self.processes.children[role]
+            if child.poll() is None:
+                child.send_signal(signal.SIGCONT)
+        self.stopped.clear()
+        self.bus.close()
+
+
 def _run_team(processes: Processes, profile_path: Path, robot_roles: list[str], args: argparse.Namespace, out: Path,
-              signals: StopSignals) -> str | None:
+              signals: StopSignals, supervisor: Supervisor | None) -> str | None:
     """Start the plant, the robots and the ground, and wait for the ground to judge the mission (it sees any
-    other process go through liveliness); the role of a process that stopped on bad input, if one did."""
-    processes.start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else [])])
+    other process go through liveliness), carrying out the supervisor's part meanwhile; the role of a process
+    that stopped on bad input, if one did."""
+    processes.start("plant", ["plant", str(profile_path), *(["--realtime"] if args.realtime else []),
+                              *(["--supervised"] if supervisor is not None else [])])
     for robot, role in enumerate(robot_roles):
         processes.start(role, ["fsw", str(profile_path), "--robot", str(robot)])
     if args.foxglove is not None:
@@ -244,7 +314,10 @@ def _run_team(processes: Processes, profile_path: Path, robot_roles: list[str], 
     refused = None
     while ground.poll() is None and signals.received is None and refused is None:
         refused = processes.refused()
-        time.sleep(0.05)
+        if supervisor is not None:
+            supervisor.serve(0.05)
+        else:
+            time.sleep(0.05)
     if signals.received is not None:
         print("craterhaul sil: stopping every process", file=sys.stderr, flush=True)
     return refused
@@ -253,10 +326,6 @@ def _run_team(processes: Processes, profile_path: Path, robot_roles: list[str], 
 def run(args: argparse.Namespace) -> int:
     profile_path, profile = _checked_profile(args)
     out = claim_output_dir(args.out, "sil")  # an earlier run there is moved aside and said so, never cut
-    if profile.faults:  # the multi-process run does not apply them yet: say so rather than seem to
-        print(f"craterhaul sil: note: the profile's {len(profile.faults)} [[faults]] are applied by `craterhaul "
-              "simulate` and in-process campaigns; this multi-process run applies none of them (docs/faults.md)",
-              file=sys.stderr, flush=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     port = args.port or free_port()
@@ -269,9 +338,14 @@ def run(args: argparse.Namespace) -> int:
     _write_bus_info(out, profile_path, profile, port, mission_key, endpoints, args.mavlink_out)
     processes = Processes(logs, ["--port", str(port), "--mission-key", mission_key], mesh)
     signals = StopSignals()
+    supervisor = None
     try:
-        refused = _run_team(processes, profile_path, robot_roles, args, out, signals)
+        if any(fault.kind in PROCESS_FAULTS for fault in profile.faults):
+            supervisor = Supervisor(processes, mission_key, endpoints)
+        refused = _run_team(processes, profile_path, robot_roles, args, out, signals, supervisor)
     finally:
+        if supervisor is not None:
+            supervisor.close()
         processes.stop()
         signals.restore()
     if signals.received is not None:

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
             ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
             ("failed grips", summary["failed_grips"]), ("most released at once", summary["max_released_at_once"]),
             ("sim time (s)", f"{summary['sim_time_s']:.1f}"), ("wall time (s)", f"{summary['wall_time_s']:.2f}"),
-            ("robots lost", summary["robots_lost"]),
+            ("robots lost", ", ".join(map(str, summary["robots_lost"])) or "none"),
             ("loss detected after (s)", _seconds(summary["detection_latency_s"])),
             ("team held after (s)", _seconds(summary["hold_latency_s"])),
             ("end", summary["end"]), ("result", "SUCCESS" if summary["success"] else "FAILURE")]
