@@ -433,6 +433,8 @@ class PlantNode:
             elif time.monotonic() - waiting_since > RESEND_AFTER_S:
                 self._resend(owed)
                 waiting_since = time.monotonic()
+        if self.gone:  # answers can come before a timeout lets the watch see the robot back: look now
+            self._watch_the_team()
         self._end_hold()
         return True
 
