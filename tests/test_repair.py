@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import collections
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,23 +14,13 @@ from mcap.reader import NonSeekingReader, make_reader
 from craterhaul.app.cli import main
 from ground.repair import REPAIR_METADATA, repair_log
 
-ROOT = Path(__file__).resolve().parents[1]
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
-
 
 @pytest.fixture(scope="module")
-def real_log(tmp_path_factory) -> Path:
-    """run.mcap of a real, short SIL (ended by its time limit)."""
-    directory = tmp_path_factory.mktemp("sil")
-    text = (ROOT / "mission_profiles" / "climb_up_15deg.toml").read_text()
-    lines = ["time_limit_s = 6.0" if line.split("=")[0].strip() == "time_limit_s" else line
-             for line in text.splitlines()]
-    profile = directory / "short.toml"
-    profile.write_text("\n".join(lines) + "\n")
-    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(directory / "run"), "--quiet"],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 1, result.stdout + result.stderr  # the time limit ends it
-    return directory / "run" / "run.mcap"
+def real_log(short_climb_runs) -> Path:
+    """run.mcap of a real, short SIL (the climb up ended by a 12 s time limit: the session's shared run)."""
+    run = short_climb_runs(0)
+    assert run.result.returncode == 1, run.result.stdout + run.result.stderr  # the time limit ends it
+    return run.mcap
 
 
 def _default_reader(path: Path) -> list[tuple[str, int, bytes]]:

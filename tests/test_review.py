@@ -7,12 +7,11 @@ import dataclasses
 import io
 import json
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import orjson
 import pytest
+from conftest import profile_copy, run_sil
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -24,20 +23,14 @@ from ground.review_export import flatten
 from ground.review_synthetic import DT_S, write_log
 
 ROOT = Path(__file__).resolve().parents[1]
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 
 
 @pytest.fixture(scope="module")
 def sil_log(tmp_path_factory) -> Path:
     """One short real SIL run (the climb down, stopped by a 25 s time limit) shared by the tests."""
     directory = tmp_path_factory.mktemp("sil")
-    text = (ROOT / "mission_profiles" / "climb_down_15deg.toml").read_text()
-    text = text.replace("time_limit_s = 900.0", "time_limit_s = 25.0")
-    assert "time_limit_s = 25.0" in text
-    profile = directory / "short.toml"
-    profile.write_text(text)
-    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(directory), "--quiet"],
-                            capture_output=True, text=True, timeout=240)
+    profile = profile_copy(directory, "climb_down_15deg.toml", time_limit_s="25.0")
+    result = run_sil(profile, directory, timeout=240)
     assert result.returncode in (0, 1), result.stdout + result.stderr  # 1: the time limit ends it
     return directory / "run.mcap"
 
@@ -547,22 +540,12 @@ def test_plot_decimation_keeps_a_one_sample_spike():
 
 
 @pytest.fixture(scope="module")
-def plan_log(tmp_path_factory) -> Path:
-    """A short SIL run on the crater profile with plan upload: real COMMAND_LONGs (RUN_PLAN) and ACKs."""
-    from craterhaul.mavlink.codec import write_signing_key
-
-    directory = tmp_path_factory.mktemp("plan")
-    write_signing_key(directory / "mission.key")
-    lines = (ROOT / "mission_profiles" / "crater_wall_traverse.toml").read_text().splitlines()
-    first = next(i for i, line in enumerate(lines) if line.split("=")[0].strip() == "time_limit_s")
-    lines[first] = "time_limit_s = 20.0"
-    lines = [line for line in lines if line.strip() != "[mavlink]" and not line.startswith("upload_plan")]
-    profile = directory / "crater.toml"
-    profile.write_text("\n".join(lines) + '\n\n[mavlink]\nkey_file = "mission.key"\nupload_plan = true\n')
-    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(directory), "--quiet"],
-                            capture_output=True, text=True, timeout=240)
+def plan_log(crater_plan_run) -> Path:
+    """A short SIL run on the crater profile with plan upload: real COMMAND_LONGs (RUN_PLAN) and ACKs (the
+    session's shared run, cut to 40 s of sim time)."""
+    result = crater_plan_run.result
     assert result.returncode in (0, 1), result.stdout + result.stderr
-    return directory / "run.mcap"
+    return crater_plan_run.mcap
 
 
 def test_real_commands_are_matched_to_their_acks(plan_log):
