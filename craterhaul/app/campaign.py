@@ -41,6 +41,8 @@ NO_FAULT = "none"
 SENSOR_NOISES = ("imu_noise_m_s2", "beacon_noise_m", "load_cell_noise_n", "tension_noise_n", "payload_fix_noise_m")
 KILL_GRACE_S = 10.0          # a --sil run past its wall limit is stopped (SIGTERM), then killed this much later
 RUN_MARK = "CRATERHAUL_CAMPAIGN_RUN"  # in the environment of every process a --sil run starts
+CAMPAIGN_MARK = "CRATERHAUL_CAMPAIGN"  # in the environment of the campaign's workers and of every process they start
+STOP_GRACE_S = 6.0  # a campaign stopped: its sil runs get SIGTERM (they stop their processes), SIGKILL after this
 
 
 @dataclass(frozen=True)
@@ -220,14 +222,14 @@ def run_in_process(profile: Profile, spec: RunSpec) -> dict:
 # A run as separate processes
 
 
-def _marked_processes(mark: str) -> list:
-    """Every live process whose environment carries RUN_MARK=mark (children reparented to init included)."""
+def _marked_processes(mark: str, variable: str = RUN_MARK) -> list:
+    """Every live process whose environment carries variable=mark (children reparented to init included)."""
     import psutil
 
-    found = []
+    found, own = [], os.getpid()
     for process in psutil.process_iter():
         try:
-            if process.environ().get(RUN_MARK) == mark:
+            if process.pid != own and process.environ().get(variable) == mark:
                 found.append(process)
         except (psutil.Error, OSError):
             continue
@@ -246,6 +248,31 @@ def end_marked_processes(mark: str, deadline_s: float = 20.0) -> int:
     if alive:
         raise RuntimeError(f"--sil run {mark}: {len(alive)} process(es) survived SIGKILL for {deadline_s:.0f} s")
     return len(left)
+
+
+def stop_campaign_processes(mark: str, grace_s: float = STOP_GRACE_S) -> int:
+    """A stopped campaign: SIGTERM every `craterhaul sil` its runs started (each stops its own processes and
+    finishes its log), then SIGKILL whatever of the campaign is left after `grace_s`; how many were left."""
+    import psutil
+
+    runs = [p for p in _marked_processes(mark, CAMPAIGN_MARK) if _is_sil(p)]
+    for process in runs:
+        with_suppressed(process.terminate)
+    psutil.wait_procs(runs, timeout=grace_s)
+    left = _marked_processes(mark, CAMPAIGN_MARK)
+    for process in left:
+        with_suppressed(process.kill)
+    psutil.wait_procs(left, timeout=grace_s)
+    return len(left)
+
+
+def _is_sil(process) -> bool:
+    import psutil
+
+    try:
+        return "sil" in process.cmdline()[3:4]  # python -m craterhaul.app.cli sil ...
+    except (psutil.Error, OSError):
+        return False
 
 
 def with_suppressed(action: Callable[[], object]) -> None:

@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import signal
 import sys
 import time
+import uuid
 from pathlib import Path
 
 from craterhaul.errors import UserError
@@ -76,10 +79,12 @@ class ProgressBar:
 
     def __init__(self, total: int, quiet: bool):
         self.total, self.quiet, self.began, self.succeeded = total, quiet, time.perf_counter(), 0
+        self.rows: list[dict] = []  # every row so far (what a stopped campaign still writes)
         self.terminal = sys.stderr.isatty()
         self.every = max(1, total // 20)
 
     def __call__(self, done: int, total: int, row: dict) -> None:
+        self.rows.append(row)
         self.succeeded += int(row["success"])
         if self.quiet or not (self.terminal or done % self.every == 0 or done == total):
             return
@@ -111,6 +116,47 @@ def _write(out: Path, profile: Profile, meta: dict, rows: list[dict], figures: d
     return [out / "campaign.json", out / "campaign.csv", *paths]
 
 
+class _StopOnSignal:
+    """SIGTERM as Ctrl-C: either one ends the campaign through the same path (its processes ended, its rows so
+    far written)."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        if self.received is None:
+            self.received = signum
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _stopped(signum: int, mark: str, out: Path | None, profile: Profile, seed: int, args: argparse.Namespace,
+             progress: ProgressBar, began: float, threads: int) -> int:
+    """A campaign stopped by SIGINT or SIGTERM: every process of its runs ended, the runs done so far written
+    (campaign.json says it was stopped); exit 130 or 143."""
+    from craterhaul.app.campaign import csv_text, stop_campaign_processes
+
+    name = signal.Signals(signum).name
+    print(f"\ncampaign: {name}: stopping every run's processes", file=sys.stderr, flush=True)
+    left = stop_campaign_processes(mark)
+    rows = sorted(progress.rows, key=lambda row: row["run"])
+    if out is not None:
+        meta = {"profile": profile.mission.name, "source": profile.source, "seed": seed, "run_count": args.runs,
+                "runner": "sil" if args.sil else "in-process", "scheduler": args.scheduler or "local",
+                "worker_threads": threads, "wall_time_s": time.perf_counter() - began, "stopped_by": name,
+                "runs_done": len(rows), "campaign": dataclasses.asdict(profile.campaign)}
+        write_json(out / "campaign.json", {**meta, "runs": rows})
+        write_atomically(out / "campaign.csv", csv_text(rows))
+    wrote = "" if out is None else f"; wrote {out / 'campaign.json'} and campaign.csv"
+    print(f"campaign: stopped by {name} after {len(rows)} of {args.runs} runs ({left} process(es) had to be "
+          f"killed){wrote}", file=sys.stderr, flush=True)
+    return 130 if signum == signal.SIGINT else 143
+
+
 def run(args: argparse.Namespace) -> int:
     profile = _checked(args)
     from craterhaul.app.campaign import campaign_seed, draw_runs, run_campaign
@@ -120,14 +166,24 @@ def run(args: argparse.Namespace) -> int:
     specs = draw_runs(profile, args.runs, seed)
     workers = args.workers if args.workers is not None else (1 if args.sil else None)
     began = time.perf_counter()
-    with dask_client(args.scheduler, workers) as client:
-        out = prepare_output_directory(args.out)  # once the cluster stands: a refused --scheduler writes nothing
-        threads = cluster_threads(client)
-        if not args.quiet:
-            print(f"campaign of {args.runs} {'--sil' if args.sil else 'in-process'} runs of {profile.mission.name} "
-                  f"(seed {seed}) on {threads} worker thread(s) ({args.scheduler or 'local cluster'})",
-                  file=sys.stderr, flush=True)
-        rows = run_campaign(client, profile, specs, sil=args.sil, progress=ProgressBar(args.runs, args.quiet))
+    from craterhaul.app.campaign import CAMPAIGN_MARK
+
+    mark = os.environ[CAMPAIGN_MARK] = uuid.uuid4().hex  # the local workers and every process they start carry it
+    progress, out, threads = ProgressBar(args.runs, args.quiet), None, 0
+    stop = _StopOnSignal()
+    try:
+        with dask_client(args.scheduler, workers) as client:
+            out = prepare_output_directory(args.out)  # once the cluster stands: a refused --scheduler writes nothing
+            threads = cluster_threads(client)
+            if not args.quiet:
+                print(f"campaign of {args.runs} {'--sil' if args.sil else 'in-process'} runs of "
+                      f"{profile.mission.name} (seed {seed}) on {threads} worker thread(s) "
+                      f"({args.scheduler or 'local cluster'})", file=sys.stderr, flush=True)
+            rows = run_campaign(client, profile, specs, sil=args.sil, progress=progress)
+    except KeyboardInterrupt:
+        return _stopped(stop.received or signal.SIGINT, mark, out, profile, seed, args, progress, began, threads)
+    finally:
+        stop.restore()
     from craterhaul.app.campaign import aggregate
 
     figures = aggregate(rows)
