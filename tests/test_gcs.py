@@ -9,9 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,6 +17,8 @@ import pytest
 from mcap.reader import make_reader
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
+
+from conftest import PROFILES, PYTHON, free_udp_port, profile_copy  # noqa: E402
 
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, write_signing_key  # noqa: E402
 from craterhaul.mavlink.interfaces import Command, HopPoint, Result  # noqa: E402
@@ -30,33 +30,6 @@ from fsw.flight_software import RobotFlightSoftware  # noqa: E402
 from fsw.link import RobotLink, UploadedRoute, route_from_mission  # noqa: E402
 from ground.gcs import BusConsole, TeamConsole, parse_command, plan_items  # noqa: E402
 from ground.ground_client import CommandState, GroundClient, UploadState  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-PROFILES = ROOT / "mission_profiles"
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
-
-
-def _without_mavlink(lines: list[str]) -> list[str]:
-    """A profile's lines without its [mavlink] table (up to the next table)."""
-    kept, inside = [], False
-    for line in lines:
-        if line.strip().startswith("["):
-            inside = line.strip() == "[mavlink]"
-        if not inside:
-            kept.append(line)
-    return kept
-
-
-def _profile(tmp_path: Path, source: str, name: str, mavlink: str, **mission: str) -> Path:
-    """A copy of a shipped profile with [mission] keys replaced and a [mavlink] section added."""
-    lines = (PROFILES / source).read_text().splitlines()
-    lines = [f"{line.split('=')[0].strip()} = {mission[line.split('=')[0].strip()]}"
-             if line.split("=")[0].strip() in mission else line for line in lines]
-    lines = _without_mavlink(lines)  # the test's own [mavlink] replaces the profile's
-    path = tmp_path / f"{name}.toml"
-    path.write_text("\n".join(lines) + f"\n\n[mavlink]\n{mavlink}\n")
-    return path
-
 
 # ------------------------------------------------------------------------------------------------
 # Without processes
@@ -248,7 +221,7 @@ def test_a_mission_commanded_by_hand_in_realtime(tmp_path):
     """HOLD, an operator HOP_TO, RESUME, a refused RELEASE, and unsigned/forged commands counted and ignored."""
     write_signing_key(tmp_path / "mission.key")
     write_signing_key(tmp_path / "other.key")
-    profile = _profile(tmp_path, "climb_up_15deg.toml", "hand", 'key_file = "mission.key"', time_limit_s="300.0")
+    profile = profile_copy(tmp_path, name="hand", mavlink='key_file = "mission.key"', time_limit_s="300.0")
     out = tmp_path / "run"
     sil = _start_sil(profile, out, "--realtime")
     try:
@@ -295,7 +268,7 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     """One console on the bus sends every kind of command; each gets one final ACK, even after waiting."""
     from craterhaul.bus import Bus, BusConfig
 
-    profile = _profile(tmp_path, "climb_up_15deg.toml", "once", "", time_limit_s="300.0")
+    profile = profile_copy(tmp_path, name="once", mavlink="", time_limit_s="300.0")
     out = tmp_path / "run"
     sil = _start_sil(profile, out)
     try:
@@ -365,19 +338,13 @@ def test_every_command_is_answered_exactly_once(tmp_path):
     assert f"/sensor/1: frame {10**9} for robot 0 after frame" in robot_log
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
     from pymavlink import mavutil
 
     key = write_signing_key(tmp_path / "mission.key")
-    profile = _profile(tmp_path, "climb_up_15deg.toml", "bridge", 'key_file = "mission.key"', time_limit_s="300.0")
-    port = _free_udp_port()
+    profile = profile_copy(tmp_path, name="bridge", mavlink='key_file = "mission.key"', time_limit_s="300.0")
+    port = free_udp_port()
     client = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=190)
     out = tmp_path / "run"
     sil = _start_sil(profile, out, "--mavlink-out", f"udpout:127.0.0.1:{port}")
@@ -413,15 +380,11 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_ground_uploads_its_plan_and_the_robots_fly_it(tmp_path):
-    write_signing_key(tmp_path / "mission.key")
-    profile = _profile(tmp_path, "crater_wall_traverse.toml", "crater",
-                       'key_file = "mission.key"\nupload_plan = true', time_limit_s="40.0")
-    out = tmp_path / "run"
-    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(out), "--quiet"], capture_output=True,
-                            text=True, timeout=300)
+def test_the_ground_uploads_its_plan_and_the_robots_fly_it(crater_plan_run):
+    """The crater traverse, signed, with plan upload, cut to 40 s of sim time (the session's shared run)."""
+    result, out = crater_plan_run.result, crater_plan_run.out
     assert result.returncode == 1, result.stdout + result.stderr  # the short time limit ends it
-    summary = json.loads((out / "summary.json").read_text())
+    summary = crater_plan_run.summary
     modes = {*summary["final_modes"].values(), *(robot["mode"] for robot in summary["mavlink"]["robots"].values())}
     assert modes <= set(Mode), modes  # one vocabulary in summary.json: the executive's modes, not MAVLink's
     report = summary["mavlink"]["plan_upload"]
@@ -430,7 +393,7 @@ def test_the_ground_uploads_its_plan_and_the_robots_fly_it(tmp_path):
     assert summary["hops"] >= 6 and summary["failed_grips"] == 0
     plan = json.loads((out / "plan.json").read_text())
     flown = []
-    with open(out / "run.mcap", "rb") as stream:
+    with open(crater_plan_run.mcap, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages(log_time_order=True):
             if channel.topic.startswith("command/"):
                 flown += [text for _, text in json.loads(message.data)["events"] if " to [" in text]
