@@ -23,6 +23,7 @@ Constants (`PhysicalConstants`): masses, tether, contact, grip and payload terms
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -105,10 +106,13 @@ class PhysicalConstants:
         return dataclasses.replace(self, tether_damping=0.0, contact_damping=0.0, payload_friction=0.0,
                                    torsion_damping=0.0, anchor_damping=0.0)
 
-    @property
+    @functools.cached_property
     def gravity_vector(self) -> np.ndarray:
-        """f_g = [0, -g sin(theta), -g cos(theta)]."""
-        return np.array([0.0, -self.gravity * np.sin(self.slope), -self.gravity * np.cos(self.slope)])
+        """f_g = [0, -g sin(theta), -g cos(theta)]; computed once (the flight software reads it every tick) and
+        read-only, since every caller shares it."""
+        vector = np.array([0.0, -self.gravity * np.sin(self.slope), -self.gravity * np.cos(self.slope)])
+        vector.flags.writeable = False
+        return vector
 
 
 CONSTANT_NAMES = tuple(f.name for f in dataclasses.fields(PhysicalConstants))

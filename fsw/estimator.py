@@ -58,6 +58,16 @@ def _range_update_function(beacons: int) -> ca.Function:
     return compile_function(function)
 
 
+# The velocity rows of P while the spines hold: no velocity, no cross terms, a variance of 1e-6 (m/s)^2.
+HELD_VELOCITY_ROWS = np.hstack([np.zeros((3, 3)), 1e-6 * np.eye(3)])
+HELD_VELOCITY_ROWS.flags.writeable = False
+# The foot switch's measurement row (the height z) and the identity, built once.
+HEIGHT_ROW = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+HEIGHT_ROW.flags.writeable = False
+IDENTITY_6 = np.eye(6)
+IDENTITY_6.flags.writeable = False
+
+
 class PositionEstimator:
     """EKF on x = [r (3), v (3)]; `estimate` and `sigma` are what the executive may use."""
 
@@ -92,7 +102,12 @@ class PositionEstimator:
             self._update_buffer.set_res(index, memoryview(array.reshape(-1)))
 
     def predict(self, specific_force) -> None:
-        self.ekf.predict(u=np.asarray(specific_force, dtype=float) + self.gravity)
+        """filterpy's `ExtendedKalmanFilter.predict` with u = specific force + f_g: the same products in the same
+        order, without the copies of the prior it keeps (nothing here reads them; this runs every tick in flight)."""
+        ekf = self.ekf
+        u = np.asarray(specific_force, dtype=float) + self.gravity
+        ekf.x = np.dot(ekf.F, ekf.x) + np.dot(ekf.B, u)
+        ekf.P = np.dot(ekf.F, ekf.P).dot(ekf.F.T) + ekf.Q
 
     def _range_model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """h(x) and H evaluated (for checks against filterpy's update; the filter itself runs them native)."""
@@ -134,22 +149,21 @@ class PositionEstimator:
         """
         ekf = self.ekf
         ekf.x[3:] = 0.0
-        ekf.P[3:, :] = 0.0
-        ekf.P[:, 3:] = 0.0
-        ekf.P[3, 3] = ekf.P[4, 4] = ekf.P[5, 5] = 1e-6
-        floor = compliance**2
+        P = ekf.P
+        P[3:] = HELD_VELOCITY_ROWS  # every tick on the spines for every robot: two slice writes, not five
+        P[:3, 3:] = 0.0
+        walk, floor = position_walk**2, compliance**2
         for axis in range(3):
-            ekf.P[axis, axis] = max(ekf.P[axis, axis] + position_walk**2, floor)
+            P[axis, axis] = max(P[axis, axis] + walk, floor)
 
     def update_contact_height(self, height: float = 0.0, sigma: float = 0.003) -> None:
         """The foot switch says the robot touches the plane: its height is known (a pseudo-measurement)."""
         ekf = self.ekf
-        h = np.zeros((1, 6))
-        h[0, 2] = 1.0
+        h = HEIGHT_ROW
         s = h @ ekf.P @ h.T + sigma**2
         gain = ekf.P @ h.T / s
         ekf.x = ekf.x + (gain * (height - ekf.x[2])).ravel()
-        ekf.P = (np.eye(6) - gain @ h) @ ekf.P
+        ekf.P = (IDENTITY_6 - gain @ h) @ ekf.P
 
     @property
     def position(self) -> np.ndarray:

@@ -27,18 +27,28 @@ class GripSensing:
     def __init__(self, robot_mass: float, gravity_vector, *, confirm_ticks: int = 5, slip_speed: float = 0.05,
                  bearing_ratio: float = 0.6):
         self.robot_mass = robot_mass
-        self.gravity = np.asarray(gravity_vector, dtype=float)
+        self.gravity = gravity_vector
         self.confirm_ticks, self.slip_speed, self.bearing_ratio = confirm_ticks, slip_speed, bearing_ratio
         self.state: GripState = ENGAGED
         self._evidence = 0
         self.expected_load = 0.0
         self.margin = 0.0
 
+    @property
+    def gravity(self) -> np.ndarray:
+        """The gravity the robot feels, in the frame its loads are judged in (navigation turns it on a terrain)."""
+        return self._gravity
+
+    @gravity.setter
+    def gravity(self, gravity_vector) -> None:
+        self._gravity = np.asarray(gravity_vector, dtype=float)
+        # The weight's in-plane part as plain floats, once per gravity: the load is judged every tick.
+        self._weight_x, self._weight_y = (self.robot_mass * self._gravity[:2]).tolist()
+
     def expected_spine_load(self, tension: float, direction, thrust) -> float:
         """The tangential load the spines must bear if they hold: tether + weight + thrust, in-plane."""
-        weight_x, weight_y = self.robot_mass * self.gravity[0], self.robot_mass * self.gravity[1]
-        # Plain floats: this runs every tick for every robot.
-        return math.hypot(tension * direction[0] + weight_x + thrust[0], tension * direction[1] + weight_y + thrust[1])
+        return math.hypot(tension * direction[0] + self._weight_x + thrust[0],
+                          tension * direction[1] + self._weight_y + thrust[1])
 
     def update(self, *, engage_commanded: bool, spine_load: float, tension: float, direction, thrust,
                speed: float, contact: bool) -> GripState:

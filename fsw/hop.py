@@ -32,6 +32,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import casadi as ca
@@ -108,7 +109,9 @@ class _Solvers:
 
     Interpreted solvers are ready at once; the chosen solver's native build replaces them when a
     background build finishes (outside the linear algebra a solve is mostly Hessian evaluations,
-    which native code does several times faster). IPOPT, when only the fallback, is built on first use.
+    which native code does several times faster). IPOPT, when only the fallback, is built on first use,
+    and goes native in the background from then on (a failing fallback runs its 300 iterations: on the
+    crater traverse these were a third of the run). Native and interpreted give the same iterates to the bit.
     """
 
     nlp: dict
@@ -121,6 +124,7 @@ class _Solvers:
     ipopt_warm: ca.Function | None = None
     native: bool = False
     builder: threading.Thread | None = None
+    fallback_builder: threading.Thread | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def ipopt(self, warm: bool) -> ca.Function:
@@ -128,6 +132,10 @@ class _Solvers:
             if self.ipopt_cold is None:
                 self.ipopt_cold = ca.nlpsol("hop_ipopt", "ipopt", self.nlp, IPOPT_OPTIONS)
                 self.ipopt_warm = ca.nlpsol("hop_ipopt_warm", "ipopt", self.nlp, IPOPT_WARM_OPTIONS)
+                if self.fatrop is not None and self.builder is not None:  # fatrop's fallback, native wanted
+                    self.fallback_builder = threading.Thread(target=_ipopt_native, args=(self,), daemon=True,
+                                                             name="hop-ipopt-build")
+                    self.fallback_builder.start()
             return self.ipopt_warm if warm else self.ipopt_cold
 
 
@@ -157,8 +165,6 @@ class HopOptimizer:
         self.intervals, self.clearance, self.tether, self.solver = intervals, clearance, tether, solver
         self.terrain = terrain
         self._previous: dict[str, np.ndarray] | None = None
-        self._constants_dict = {name: float(value) for name, value in zip(CONSTANT_NAMES, constants.as_vector(),
-                                                                           strict=True)}
         # Robots of one team share the same problem structure: build its solvers once per process.
         key = (constants, thrust_max, duration, intervals, clearance, tether, solver, terrain is not None)
         with _SOLVERS_LOCK:
@@ -263,8 +269,7 @@ class HopOptimizer:
         """(thrust needed to hold at the target, tether tension there): the eq. 2 pull of the tether to `node`
         at rest plus the robot's weight, along the surface (the normal part the rock takes)."""
         c = self.constants
-        force, tension = tether_tension(ca.DM(target), ca.DM.zeros(3), ca.DM(node), ca.DM.zeros(3),
-                                        self._constants_dict)
+        force, tension = _resting_tether(c)(target, node)
         pull = np.asarray(force).ravel() * float(self.tether) + c.robot_mass * c.gravity_vector
         normal = np.array([0.0, 0.0, 1.0]) if self.terrain is None else \
             np.asarray(self.terrain.surface_normal(target[0], target[1]), dtype=float).ravel()
@@ -370,6 +375,16 @@ class HopOptimizer:
                        iterations=int(stats["iter_count"]), solve_time_s=elapsed, solver=used)
 
 
+@lru_cache(maxsize=8)
+def _resting_tether(constants: PhysicalConstants) -> ca.Function:
+    """(robot position, node) -> (force on the robot, tension) of eq. 2 at rest, the exact law with these
+    constants: built once, a call costs microseconds where evaluating the expression on numbers cost 0.4 ms."""
+    robot, node = ca.SX.sym("robot", 3), ca.SX.sym("node", 3)
+    c = {name: float(value) for name, value in zip(CONSTANT_NAMES, constants.as_vector(), strict=True)}
+    force, tension = tether_tension(robot, ca.SX.zeros(3), node, ca.SX.zeros(3), c)
+    return ca.Function("resting_tether", [robot, node], [force, tension])
+
+
 def _position(name: str, value) -> np.ndarray:
     """`value` as a finite 3-vector, or a HopInputError naming it (a few numpy calls: solve's hot path)."""
     try:
@@ -390,8 +405,9 @@ def wait_for_native(timeout_s: float = 120.0) -> bool:
     compilation per problem structure, during which hops are solved interpreted."""
     deadline = time.monotonic() + timeout_s
     for solvers in list(_SOLVERS.values()):
-        if solvers.builder is not None:
-            solvers.builder.join(max(0.0, deadline - time.monotonic()))
+        for builder in (solvers.builder, solvers.fallback_builder):
+            if builder is not None:
+                builder.join(max(0.0, deadline - time.monotonic()))
     return all(solvers.native for solvers in _SOLVERS.values() if solvers.builder is not None)
 
 
@@ -399,21 +415,35 @@ def _go_native(solvers: _Solvers, solver: str) -> None:
     """Build (or load from the cache) the chosen solver's native NLP and swap it in; on any failure stay
     interpreted. fatrop cannot detect the stages of compiled functions: its options give the dimensions."""
     try:
-        interpreted = solvers.fatrop if solver == "fatrop" else solvers.ipopt(False)
-        library = shared_library(f"hop_nlp_{solver}", lambda path: _write_nlp_source(interpreted, path),
-                                 optimisation="-O1")
-        if library is None:
-            return
         if solver == "fatrop":
+            interpreted = solvers.fatrop
+            library = shared_library("hop_nlp_fatrop", lambda path: _write_nlp_source(interpreted, path),
+                                     optimisation="-O1")
+            if library is None:
+                return
             solvers.fatrop = ca.nlpsol("hop", "fatrop", str(library), solvers.fatrop_options)
+            solvers.native = True
         else:
-            cold = ca.nlpsol("hop_ipopt", "ipopt", str(library), IPOPT_OPTIONS)
-            warm = ca.nlpsol("hop_ipopt_warm", "ipopt", str(library), IPOPT_WARM_OPTIONS)
-            with solvers.lock:
-                solvers.ipopt_cold, solvers.ipopt_warm = cold, warm
-        solvers.native = True
+            solvers.native = _ipopt_native(solvers)
     except Exception:  # noqa: BLE001 - a failed build only costs speed
         return
+
+
+def _ipopt_native(solvers: _Solvers) -> bool:
+    """IPOPT's pair (cold, warm) on the native NLP, swapped in; False (interpreted kept) when it cannot be built."""
+    try:
+        interpreted = solvers.ipopt(False)
+        library = shared_library("hop_nlp_ipopt", lambda path: _write_nlp_source(interpreted, path),
+                                 optimisation="-O1")
+        if library is None:
+            return False
+        cold = ca.nlpsol("hop_ipopt", "ipopt", str(library), IPOPT_OPTIONS)
+        warm = ca.nlpsol("hop_ipopt_warm", "ipopt", str(library), IPOPT_WARM_OPTIONS)
+        with solvers.lock:
+            solvers.ipopt_cold, solvers.ipopt_warm = cold, warm
+        return True
+    except Exception:  # noqa: BLE001 - a failed build only costs speed
+        return False
 
 
 def _write_nlp_source(solver: ca.Function, path: Path) -> None:

@@ -16,6 +16,7 @@ from craterhaul.messages import SensorFrame
 from craterhaul.modes import GripState
 from craterhaul.statics import payload_equilibrium
 from fsw.belief import RobotBelief
+from fsw.controller import NO_THRUST
 from fsw.estimator import PositionEstimator
 from fsw.grip_sensing import ENGAGED, GripSensing
 
@@ -51,7 +52,7 @@ class Navigation:
                 if self.belief.terrain is None:
                     estimator.update_contact_height()
                 else:
-                    x, y = estimator.ekf.x[0], estimator.ekf.x[1]
+                    x, y = estimator.ekf.x[:2].tolist()  # plain floats: cheaper terrain arithmetic
                     estimator.update_contact_height(self.belief.landing_height(x, y))
         if frame.beacon_ranges is not None:
             estimator.update_ranges(frame.beacon_ranges)
@@ -62,9 +63,10 @@ class Navigation:
         # The spines bear the load along the local surface, not the mean plane (judged only while they engage or
         # hold: released, only the load cell's reading counts).
         if self.belief.terrain is not None and engage_commanded:
-            rotation = self._surface_frame(estimator.ekf.x[0], estimator.ekf.x[1])
+            rotation = self._surface_frame(*estimator.ekf.x[:2].tolist())
             direction = rotation @ np.asarray(direction, dtype=float)
-            thrust = rotation @ np.asarray(thrust, dtype=float)
+            if thrust is not NO_THRUST:  # gripped, most ticks: no thrust to turn
+                thrust = rotation @ np.asarray(thrust, dtype=float)
         return self.grip.update(engage_commanded=engage_commanded, spine_load=frame.spine_load_n,
                                 tension=frame.tether_tension_n, direction=direction,
                                 thrust=thrust, speed=math.hypot(estimator.ekf.x[3], estimator.ekf.x[4]),
