@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -17,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import PYTHON, ROOT, free_udp_port
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -28,8 +28,6 @@ from fsw.flight_software import RobotFlightSoftware
 from fsw.link import RobotLink
 from ground.bridge import BRIDGE_LINK_ID, MavlinkBridge, UplinkGate
 
-ROOT = Path(__file__).resolve().parents[1]
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 KEY = SigningKey(bytes(range(7, 39)))
 OTHER_KEY = SigningKey(bytes(range(70, 102)))
 WALL = 1_800_000_000.0  # a fixed wall time for the pure gate
@@ -215,17 +213,11 @@ print(json.dumps(out))
 '''
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_mavutil_drives_the_robots_through_the_signed_bridge_as_mavproxy_does(tmp_path):
     team = InMemoryTeam(KEY)
     team.links[0].endpoint._set_mission((HopPoint(1.0, 2.0),))  # a plan the garbled MISSION_COUNT must not clear
-    port = _free_udp_port()
+    port = free_udp_port()
     (tmp_path / "client.py").write_text(CLIENT)
     environment = {**os.environ, "MAVLINK20": "1"}
     client = subprocess.Popen([sys.executable, str(tmp_path / "client.py"), str(port), KEY.secret.hex(),
@@ -306,11 +298,11 @@ def test_unsigned_gcs_is_an_explicit_opt_out_with_a_warning(monkeypatch, capsys)
     from ground.bridge import UNSIGNED_GCS_ENV
 
     team = InMemoryTeam(KEY, robots=1)
-    bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{_free_udp_port()}", 1, KEY)
+    bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{free_udp_port()}", 1, KEY)
     bridge.close()
     assert not bridge.gate.unsigned_gcs and "WARNING" not in capsys.readouterr().err  # the default checks
     monkeypatch.setenv(UNSIGNED_GCS_ENV, "1")  # how `sil` reaches the bridge until it passes the flag
-    bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{_free_udp_port()}", 1, KEY)
+    bridge = MavlinkBridge(team, f"udpout:127.0.0.1:{free_udp_port()}", 1, KEY)
     bridge.close()
     assert bridge.gate.unsigned_gcs and "WARNING: --mavlink-unsigned-gcs" in capsys.readouterr().err
 

@@ -9,13 +9,13 @@ import re
 import signal
 import struct
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import jsonschema
 import pytest
 import websockets
+from conftest import PYTHON, ROOT, profile_copy, wait_for
 from mcap.reader import make_reader
 
 from craterhaul.mavlink.codec import MavlinkCodec
@@ -24,8 +24,6 @@ from craterhaul.messages import PlantTruth, encode
 from ground.live import FoxgloveOutput, LiveFeed, start_foxglove_server
 from ground.recorder import Recorder, SceneGeometry
 
-ROOT = Path(__file__).resolve().parents[1]
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 # What the Foxglove app offers: the protocol's old name and its new one. foxglove-sdk 0.30 takes only the new
 # one (a client offering foxglove.websocket.v1 alone gets HTTP 400); the messages are the same.
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
@@ -179,26 +177,15 @@ def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "0-65535" in bad.stderr
 
 
-def _short_profile(tmp_path: Path) -> Path:
-    text = (ROOT / "mission_profiles" / "climb_up_15deg.toml").read_text()
-    lines = ["time_limit_s = 60.0" if line.split("=")[0].strip() == "time_limit_s" else line
-             for line in text.splitlines()]
-    path = tmp_path / "short.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 @pytest.mark.slow
 def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_path):
-    profile, out = _short_profile(tmp_path), tmp_path / "sil"
+    profile, out = profile_copy(tmp_path, time_limit_s="60.0"), tmp_path / "sil"
     sil = subprocess.Popen([*PYTHON, "sil", str(profile), "--out", str(out), "--quiet"], stdin=subprocess.DEVNULL,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     live = None
     try:
-        deadline = time.monotonic() + DEADLINE_S
-        while not (out / "bus.json").exists():
-            assert sil.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)  # polling a condition with a deadline
+        wait_for(lambda: (out / "bus.json").exists() or sil.poll() is not None, "bus.json", DEADLINE_S)
+        assert sil.poll() is None
         # bus.json is written atomically (write_json): once it exists it is whole, no settling sleep
         bus = json.loads((out / "bus.json").read_text())
         mesh = [part for endpoint in bus["endpoints"].values() for part in ("--connect", endpoint)]

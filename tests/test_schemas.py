@@ -5,21 +5,20 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import jsonschema
 import pytest
+from conftest import PROFILES, PYTHON, wait_for
 from mcap.reader import make_reader
 
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, signing_timestamp
 from craterhaul.mavlink.dialect import load_dialect
 from ground.recorder import NOT_GIVEN, Recorder, mavlink_schema
 
-ROOT = Path(__file__).resolve().parents[1]
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
 KEY = SigningKey(bytes(range(32)))
 OTHER_KEY = SigningKey(bytes(range(1, 33)))
 DIALECT = load_dialect()
@@ -154,38 +153,33 @@ def test_raw_payloads_and_the_grounds_own_values_are_valid_json_under_their_sche
     assert summary == {"goal_error_m": None, "3": "x"}
 
 
-def _short_profile(tmp_path: Path, time_limit_s: float) -> Path:
-    text = (ROOT / "mission_profiles" / "climb_up_15deg.toml").read_text()
-    lines = [f"time_limit_s = {time_limit_s}" if line.split("=")[0].strip() == "time_limit_s" else line
-             for line in text.splitlines()]
-    path = tmp_path / "short.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 @pytest.mark.slow
 def test_every_message_of_a_sil_run_validates_against_its_channels_schema(tmp_path):
-    """A real SIL (150 s of sim: on a fast machine 40 s ended before the console had found the robots), with
-    an operator asking for parameters (PARAM_VALUE: a char array and a float) and
-    commanding every robot, then every message of run.mcap against its channel's schema."""
+    """A real SIL with an operator asking for parameters (PARAM_VALUE: a char array and a float) and
+    commanding every robot, then every message of run.mcap against its channel's schema. In real time, stopped
+    (SIGINT) once the operator is done: as fast as it goes, a time limit either ended the run before the
+    console had found the robots (40 s of sim on a fast machine) or ran on long after (150 s)."""
     out = tmp_path / "sil"
-    sil = subprocess.Popen([*PYTHON, "sil", str(_short_profile(tmp_path, 150.0)), "--out", str(out), "--quiet"],
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    sil = subprocess.Popen([*PYTHON, "sil", str(PROFILES / "climb_up_15deg.toml"), "--out", str(out), "--quiet",
+                            "--realtime"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
+        wait_for(lambda: (out / "bus.json").exists() or sil.poll() is not None, "bus.json", 120)
         deadline = time.monotonic() + 120
-        while not (out / "bus.json").exists() and sil.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)  # polling a condition with a deadline, not a timed wait
         gcs = [*PYTHON, "gcs", "--from", str(out)]
         while True:  # bus.json comes before the robots are up: ask again until robot 0 answers
             params = subprocess.run([*gcs, "params", "0"], capture_output=True, text=True, timeout=120)
             if params.returncode == 0 or sil.poll() is not None or time.monotonic() > deadline:
                 break
         hold = subprocess.run([*gcs, "cmd", "all", "hold"], capture_output=True, text=True, timeout=120)
-        output, _ = sil.communicate(timeout=300)
+        running = sil.poll() is None
+        if running:
+            sil.send_signal(signal.SIGINT)
+        output, _ = sil.communicate(timeout=120)
     finally:
         if sil.poll() is None:
             sil.kill()
             sil.wait()
+    assert running, output.decode(errors="replace")  # still on when the operator was done
     assert params.returncode == 0, params.stdout + params.stderr
     assert hold.returncode == 0, hold.stdout + hold.stderr
     messages = _messages(out / "run.mcap")
