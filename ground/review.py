@@ -15,7 +15,9 @@ Invariants (each held or broken, with the first break's sim time and message):
   command_acks        every command got exactly one final COMMAND_ACK (result != IN_PROGRESS), matched
                       per target system and command id in order; a resend (confirmation > 0) may be
                       answered once more
-  frame_counters      truth.frame and each robot's sensor frame count up by one, never skip or repeat
+  frame_counters      truth.frame and each robot's sensor frame count up by one, never skip or repeat (but
+                      across a scheduled outage of that robot, a `[[faults]]` kill or hang the plant's
+                      lockstep/event log names: the frames it was not sent)
   terrain             no robot or payload truth sample on an obstacle cell of the mission's terrain, or deeper
                       below its surface than the contact allows (`ground.review_terrain`); the terrain is
                       rebuilt from the profile the log carries (`ground/profile`) or the caller gives. Without
@@ -244,6 +246,8 @@ class LogReview:
         self.control: list[tuple[int, str]] = []
         # Parts of the log the reader skipped: (what, sim time before it, truth samples read before it)
         self.gaps: list[tuple[Skipped, float | None, int]] = []
+        # The plant's scheduled outages (a robot killed or hung by the profile's faults), from lockstep/event.
+        self.outages: list[dict[str, Any]] = []
 
     # -- dispatch ----------------------------------------------------------------------------------
 
@@ -300,7 +304,7 @@ class LogReview:
                 return self._statustext, None
             return None
         handlers = {"ground/summary": self._summary, "ground/event": self._ground_event, "control": self._control,
-                    PROFILE_TOPIC: self._profile}
+                    PROFILE_TOPIC: self._profile, "lockstep/event": self._lockstep_event}
         return (handlers[info.topic], None) if info.topic in handlers else None
 
     # -- handlers ------------------------------------------------------------------------------------
@@ -340,7 +344,7 @@ class LogReview:
             frame = orjson.loads(data)["sensors"]["frame"]
         track = self.robots[robot]
         last = track.last_sensor_frame
-        if last is not None and frame != last + 1:
+        if last is not None and frame != last + 1 and not self._outage_between(robot, last, frame):
             time_s = orjson.loads(data)["sensors"]["time_s"]
             self.invariants["frame_counters"].broken(
                 time_s, f"robot {robot} sensor frame {frame} followed frame {last} at t = {time_s:.3f} s"
@@ -477,6 +481,23 @@ class LogReview:
             return
         self.profile_from = "log"
 
+    def _lockstep_event(self, _: None, log_time_ns: int, data: bytes) -> None:
+        event = orjson.loads(data)
+        kind = event.get("event")
+        if kind == "outage":
+            self.outages.append({"robot": int(event["robot"]), "action": str(event.get("action", "")),
+                                 "since_s": float(event["time_s"]), "since_frame": int(event["frame"]),
+                                 "back_s": None, "back_frame": None})
+        elif kind == "resumed":
+            for outage in self.outages:
+                if outage["robot"] == int(event["robot"]) and outage["back_frame"] is None:
+                    outage["back_s"], outage["back_frame"] = float(event["time_s"]), int(event["frame"])
+
+    def _outage_between(self, robot: int, last: int, frame: int) -> bool:
+        """Whether the frames between `last` and `frame` are a scheduled outage's: the robot got none of them."""
+        return any(o["robot"] == robot and o["since_frame"] == last + 1 and o["back_frame"] == frame
+                   for o in self.outages)
+
     def _ground_event(self, _: None, log_time_ns: int, data: bytes) -> None:
         event = orjson.loads(data)
         severity, text = str(event.get("severity", "INFO")), str(event.get("text", ""))
@@ -571,6 +592,7 @@ class LogReview:
             "hops": {str(i): self.robots[i].hops for i in robots if i in self.robots},
             "failed_grips": {str(i): self.robots[i].failed_grips for i in robots if i in self.robots},
             "slips": {str(i): self.robots[i].slips for i in robots if i in self.robots},
+            "scheduled_outages": [dict(outage) for outage in self.outages],
             "releases_commanded": {str(i): self.robots[i].releases for i in robots if i in self.robots},
             # as summary.json's final_modes: each robot's last status's Mode word
             "final_modes": {str(i): self.robots[i].mode for i in robots if i in self.robots and self.robots[i].mode},

@@ -133,6 +133,13 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
     assert compared >= 600
     for key in ("hops", "detection_latency_s", "hold_latency_s", "robots_lost", "status_drops"):
         assert summary[key] == in_process.summary[key], key
+    # The review knows the outage from the plant's log: the frames robot 1 was not sent break no counter.
+    from ground.review import review_log
+
+    review = review_log(directory / "a" / "run.mcap", keep_series=False)
+    assert review.invariants["frame_counters"].held and review.invariants["single_release"].held
+    assert [(o["robot"], o["action"], o["since_s"], o["back_s"]) for o in review.summary()["scheduled_outages"]] == [
+        (1, "hang", 5.0, 8.0)]
     # The hung robot counts the frames it missed; after it, every robot answers again.
     robot_log = (directory / "a" / "logs" / "robot_1.log").read_text()
     stats = json.loads(next(line for line in robot_log.splitlines() if line.startswith("robot-stats "))[12:])

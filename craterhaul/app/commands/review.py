@@ -156,6 +156,10 @@ def _summary_rows(summary: dict, file: dict) -> list[tuple[str, object]]:
         ("hops per robot", _per_robot(summary["hops"])),
         ("failed grips per robot", _per_robot(summary["failed_grips"])),
         ("slips per robot", _per_robot(summary["slips"])),
+        ("scheduled outages ([[faults]])", "; ".join(
+            f"robot {o['robot']} {o['action']} at {o['since_s']:.2f} s" +
+            ("" if o["back_s"] is None else f", back at {o['back_s']:.2f} s")
+            for o in summary.get("scheduled_outages", [])) or "none"),
         ("final mode per robot", _per_robot(summary["final_modes"])),
         ("commands / final ACKs", f"{commands['sent']} sent, ACKs: {_counts(commands['final_acks'])}, {unanswered}"),
         ("events by severity", _counts(summary["events_by_severity"])),
