@@ -10,13 +10,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
+from conftest import wait_for
 
 from craterhaul.app.campaign import (
     RUN_MARK,
@@ -54,14 +54,6 @@ def without_wall_times(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in rows]
 
 
-def wait_until(condition, deadline_s: float, what: str) -> None:
-    end = time.monotonic() + deadline_s
-    while not condition():
-        if time.monotonic() > end:
-            raise AssertionError(f"not within {deadline_s:.0f} s: {what}")
-        time.sleep(0.05)
-
-
 def marked(name: str, mark: str) -> list[psutil.Process]:
     found = []
     for process in psutil.process_iter():
@@ -73,12 +65,15 @@ def marked(name: str, mark: str) -> list[psutil.Process]:
     return found
 
 
-def carrying(name: str) -> list[psutil.Process]:
-    """Live processes with `name` in their environment (whatever its value)."""
+def carrying(name: str, test_mark: str) -> list[psutil.Process]:
+    """Live processes with `name` in their environment (whatever its value) that this test started (they
+    carry its TEST_MARK): another campaign on the machine is not this test's to judge."""
     found = []
     for process in psutil.process_iter():
         try:
-            if name in process.environ() and process.status() != psutil.STATUS_ZOMBIE:
+            environment = process.environ()
+            if name in environment and environment.get(TEST_MARK) == test_mark \
+                    and process.status() != psutil.STATUS_ZOMBIE:
                 found.append(process)
         except (psutil.Error, OSError):
             continue
@@ -186,7 +181,11 @@ def test_an_out_holding_a_campaign_is_refused_untouched(tmp_path, capsys):
     assert (out / "campaign.csv").read_text() == "earlier\n"
 
 
-def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(tmp_path, capsys):
+def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    from craterhaul.app import cluster
+
+    # Nothing listens on the port: how long the client tries (20 s in the product) is not what is tested here.
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 3.0)
     out = tmp_path / "out"
     code = main(["campaign", str(CLIMB), "--runs", "1", "--out", str(out),
                  "--scheduler", f"tcp://127.0.0.1:{free_port()}"])
@@ -199,10 +198,11 @@ def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(tmp_path, capsy
 # A real cluster: a scheduler and two workers as processes on loopback
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def loopback_cluster():
-    """`dask scheduler` and `dask worker --nworkers 2 --nthreads 1` from the venv; every process they
-    started is gone after the test (checked with a deadline)."""
+    """`dask scheduler` and `dask worker --nworkers 2 --nthreads 1` from the venv, shared by the module's
+    cluster tests (each campaign on it is its own: a second one on the same cluster is part of the check);
+    every process they started is gone after the module (checked with a deadline)."""
     from distributed import Client
 
     port, mark = free_port(), uuid.uuid4().hex
@@ -228,7 +228,7 @@ def loopback_cluster():
             except subprocess.TimeoutExpired:
                 os.killpg(process.pid, signal.SIGKILL)
                 process.wait(30)
-        wait_until(lambda: not marked(TEST_MARK, mark), 60, "every scheduler and worker process ended")
+        wait_for(lambda: not marked(TEST_MARK, mark), "every scheduler and worker process ended", 60)
 
 
 def test_a_campaign_on_a_loopback_cluster_equals_the_local_one_and_repeats(tmp_path, loopback_cluster, capsys):
@@ -275,7 +275,9 @@ def test_optimize_on_the_loopback_cluster_finds_the_local_front(tmp_path, loopba
 
 
 @pytest.mark.slow
-def test_sil_runs_leave_no_process_and_a_run_past_its_wall_limit_is_stopped(tmp_path, capsys):
+def test_sil_runs_leave_no_process_and_a_run_past_its_wall_limit_is_stopped(tmp_path, capsys, monkeypatch):
+    mark = uuid.uuid4().hex
+    monkeypatch.setenv(TEST_MARK, mark)  # inherited by the workers and every process of their runs
     profile = short_campaign(tmp_path, fault_kinds=["none", "thruster_weak"])
     out = tmp_path / "sil"
     assert main(["campaign", str(profile), "--runs", "2", "--out", str(out), "--sil", "--workers", "2",
@@ -292,5 +294,5 @@ def test_sil_runs_leave_no_process_and_a_run_past_its_wall_limit_is_stopped(tmp_
     stopped = run_sil(profile_from_dict(long_run), draw_runs(profile_from_dict(long_run), 1, 1)[0])
     assert stopped["error"].startswith(("stopped at the wall limit", "killed 10 s past")), stopped
     assert stopped["success"] is False and stopped["left_behind_killed"] >= 0
-    assert not carrying(RUN_MARK)  # no process of any --sil run is left
+    assert not carrying(RUN_MARK, mark)  # no process of any of its --sil runs is left
     capsys.readouterr()
