@@ -8,6 +8,7 @@ measures the bare floor with the same robot count and frames in flight
 
 Run: .venv/bin/python bench/bench_sil.py [--sim-seconds 60]
      .venv/bin/python bench/bench_sil.py --robots 3 --delays 0 --baseline /path/to/old/checkout  (before/after)
+     .venv/bin/python bench/bench_sil.py --terrain crater_wall_traverse  (terrain against the plane climb, issue 15)
 """
 
 from __future__ import annotations
@@ -41,9 +42,10 @@ def cli_of(tree: Path) -> list[str]:
     return [sys.executable, "-m", module]
 
 
-def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0, tree: Path = ROOT) -> dict:
-    """One `craterhaul sil` run of the tree's own climb_up_15deg profile, changed for the bench."""
-    data = tomllib.loads((tree / "mission_profiles" / "climb_up_15deg.toml").read_text())
+def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0, tree: Path = ROOT,
+            profile_name: str = "climb_up_15deg") -> dict:
+    """One `craterhaul sil` run of one of the tree's own profiles (climb_up_15deg), changed for the bench."""
+    data = tomllib.loads((tree / "mission_profiles" / f"{profile_name}.toml").read_text())
     data["simulation"]["fsw_rate_hz"] = 100.0
     data["simulation"]["command_delay_frames"] = delay
     data["mission"]["time_limit_s"] = sim_seconds
@@ -51,7 +53,7 @@ def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0, tree
     data["robots"]["count"] = robots
     if robots != 3:
         data["robots"]["attach_angles_deg"] = [float(a) for a in np.linspace(40.0, 140.0, robots)]
-    tag = "ours" if tree == ROOT else "baseline"
+    tag = ("ours" if tree == ROOT else "baseline") + f"_{profile_name}"
     profile = workdir / f"bench_{robots}_{delay}_{tag}.toml"
     profile.write_text(dump_toml(data))
     out = workdir / f"out_{robots}_{delay}_{tag}"
@@ -86,6 +88,25 @@ def compare(baseline: Path, robots: int, delay: int, sim_seconds: float, pairs: 
           f"ratio {np.median(ours) / np.median(theirs):.3f}")
 
 
+def compare_terrain(terrain_profile: str, sim_seconds: float, pairs: int) -> None:
+    """The SIL on a terrain profile against the plane climb, 3 robots, same rates and sim time, alternated in
+    one call: the terrain's cost per frame (contact on the local normal, the hop over the terrain)."""
+    plane, terrain = [], []
+    with tempfile.TemporaryDirectory() as scratch:
+        for pair in range(pairs):
+            order = (("climb_up_15deg", plane), (terrain_profile, terrain))
+            for name, rates in order if pair % 2 == 0 else order[::-1]:
+                stats = sil_run(3, sim_seconds, Path(scratch), 0, ROOT, name)
+                clean = not (stats["robots_lost"] or stats["departures"])
+                if clean:
+                    rates.append(stats["frames_per_s"])
+                print(f"pair {pair + 1}: {name:24s} {stats['frames_per_s']:,.0f} frames/s"
+                      f"{'' if clean else ' (robots left the team: not counted)'}", flush=True)
+    print(f"3 robots, 100 Hz, {sim_seconds:g} s of sim, {pairs} alternated pairs: {terrain_profile} median "
+          f"{np.median(terrain):,.0f} frames/s, climb_up_15deg (plane) median {np.median(plane):,.0f}; "
+          f"ratio {np.median(terrain) / np.median(plane):.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sim-seconds", type=float, default=60.0)
@@ -94,9 +115,14 @@ def main() -> None:
                         help="simulation.command_delay_frames to run (1 keeps two frames in flight)")
     parser.add_argument("--baseline", type=Path, help="another checkout (e.g. a git worktree of an older commit) "
                         "to alternate with this tree, for a before/after ratio in one call")
-    parser.add_argument("--pairs", type=int, default=5, help="with --baseline: alternated pairs of runs")
+    parser.add_argument("--pairs", type=int, default=5, help="with --baseline or --terrain: alternated pairs of runs")
+    parser.add_argument("--terrain", metavar="PROFILE", help="a terrain profile of mission_profiles/ (its stem) to "
+                        "alternate with the plane climb, for the terrain's frames/s ratio in one call")
     args = parser.parse_args()
     print(f"machine: {machine_description()}")
+    if args.terrain:
+        compare_terrain(args.terrain, args.sim_seconds, args.pairs)
+        return
     if args.baseline:
         for robots in args.robots:
             for delay in args.delays:
