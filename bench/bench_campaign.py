@@ -57,9 +57,9 @@ def throughput(profile: Profile, workers: int, runs: int) -> float:
     return runs / elapsed
 
 
-def whole_campaign(profile_path: str, runs: int) -> None:
+def whole_campaign(profile_path: str, runs: int, keep: Path | None = None) -> None:
     with tempfile.TemporaryDirectory(prefix="bench-campaign-") as work:
-        out = Path(work) / "out"
+        out = keep if keep is not None else Path(work) / "out"
         began = time.perf_counter()
         code = craterhaul(["campaign", profile_path, "--runs", str(runs), "--out", str(out), "--quiet"])
         elapsed = time.perf_counter() - began
@@ -89,6 +89,8 @@ def main() -> int:
     parser.add_argument("--campaign-runs", type=int, default=200)
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--skip-campaign", action="store_true")
+    parser.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                        help="keep the whole campaign's outputs (campaign.json, .csv, figures) in DIR (new)")
     args = parser.parse_args()
     profile = load_profile(args.profile)
     print(f"machine: {machine_description()}")
@@ -104,7 +106,7 @@ def main() -> int:
         print(f"throughput median: 1 worker {one:.3f} runs/s, 2 workers {two:.3f} runs/s, ratio {two / one:.2f} "
               "(target >= 1.7)", flush=True)
     if not args.skip_campaign:
-        whole_campaign(args.profile, args.campaign_runs)
+        whole_campaign(args.profile, args.campaign_runs, args.keep)
     return 0
 
 
