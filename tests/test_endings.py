@@ -9,120 +9,58 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
+from conftest import PROFILES, PYTHON, ROOT, lockstep_payloads, log_tails, start_team, stop_all, text_of, wait_for
 
-from craterhaul.app.commands.sil import explicit_mesh, free_port
+from craterhaul.app.commands.sil import free_port
 from craterhaul.messages import PlantTruth, RobotStatus
 from craterhaul.modes import GripState, Mode
 from craterhaul.profile import load_profile
 from ground.judge import ENDINGS
 
-ROOT = Path(__file__).resolve().parents[1]
-PROFILES = ROOT / "mission_profiles"
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
-
-
-def _wait_for(condition, what: str, deadline_s: float = 180.0, on_fail=lambda: "") -> None:
-    """Poll a condition (a log line, a process state) until it holds; fail after a generous deadline."""
-    deadline = time.monotonic() + deadline_s
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f"{what}: not within {deadline_s:g} s" + on_fail())
-        time.sleep(0.05)
-
-
-def _log_tails(directory: Path, characters: int = 2000) -> str:
-    return "".join(f"\n--- {log.name}\n{log.read_text(errors='replace')[-characters:]}"
-                   for log in sorted(directory.glob("*.log")))
-
-
-def _text(path: Path) -> str:
-    return path.read_text(errors="replace") if path.exists() else ""
-
-
-def _start(arguments: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen([*PYTHON, *arguments], stdout=open(log, "wb"), stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL)
-
-
-def _stop_all(processes: dict[str, subprocess.Popen]) -> None:
-    for process in processes.values():
-        if process.poll() is None:
-            process.send_signal(signal.SIGCONT)
-            process.terminate()
-    for process in processes.values():
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
 
 @pytest.mark.slow
-def test_a_robot_hung_for_3_s_mid_climb_the_team_holds_resumes_and_the_mission_succeeds(tmp_path):
-    profile = PROFILES / "climb_up_15deg.toml"
-    port, key = free_port(), f"hang{os.getpid()}"
-    _, mesh = explicit_mesh(["plant", "ground", "robot/0", "robot/1", "robot/2"], port)
-    common = ["--port", str(port), "--mission-key", key]
-    processes = {"plant": _start(["plant", str(profile), *common, *mesh["plant"]], tmp_path / "plant.log")}
-    for robot in range(3):
-        processes[f"robot{robot}"] = _start(["fsw", str(profile), "--robot", str(robot), *common,
-                                             *mesh[f"robot/{robot}"]], tmp_path / f"robot{robot}.log")
-    processes["ground"] = _start(["ground", str(profile), "--out", str(tmp_path / "out"), *common,
-                                  *mesh["ground"]], tmp_path / "ground.log")
-    tails = lambda: _log_tails(tmp_path)  # noqa: E731
+def test_a_robot_hung_for_3_s_mid_descent_the_team_holds_resumes_and_the_mission_succeeds(tmp_path,
+                                                                                         full_descent_run):
+    profile = full_descent_run.profile  # the paper's climb down, whole; its calm run is the session's shared one
+    processes = start_team(profile, tmp_path, f"hang{os.getpid()}", tmp_path / "out")
+    tails = lambda: log_tails(tmp_path)  # noqa: E731
     try:
-        _wait_for(lambda: any(int(h) >= 6 for h in re.findall(r"hops +(\d+)", _text(tmp_path / "ground.log"))),
-                  "the climb under way", on_fail=tails)
+        wait_for(lambda: any(int(h) >= 6 for h in re.findall(r"hops +(\d+)", text_of(tmp_path / "ground.log"))),
+                 "the climb under way", on_fail=tails)
         processes["robot1"].send_signal(signal.SIGSTOP)
         # The lease drops it from the bus: the plant holds the lockstep for it.
-        _wait_for(lambda: "robot 1 gone from the bus" in _text(tmp_path / "plant.log"), "the plant holding",
-                  on_fail=tails)
+        wait_for(lambda: "robot 1 gone from the bus" in text_of(tmp_path / "plant.log"), "the plant holding",
+                 on_fail=tails)
         time.sleep(3.0)  # the scenario: a robot hung for 3 s (not a wait for anything)
         processes["robot1"].send_signal(signal.SIGCONT)
         assert processes["ground"].wait(timeout=300) == 0, tails()
     finally:
-        _stop_all(processes)
+        stop_all(processes.values())
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["success"] is True and summary["end"] == "complete" and summary["hops"] == 66
+    assert summary["success"] is True and summary["end"] == "complete" and summary["hops"] == 42
     assert summary["robots_lost"] == []
     lockstep = summary["lockstep"]
     plant = lockstep["plant"]
     # (Under heavy load another link may drop and re-form too: more departures, each one back.)
     assert plant["departures"] >= 1 and plant["robots_lost"] == 0
     # Known gap (seen once in four suite runs, 2026-12-17): the lockstep resumed with no "back" line and
-    # `returns` 0, so a return can go uncounted; the run itself was right (66 hops, nobody lost). Until the
+    # `returns` 0, so a return can go uncounted; the run itself was right (every hop, nobody lost). Until the
     # plant's watch is mended, only that it never counts more returns than departures.
     assert plant["returns"] <= plant["departures"]
     # The frame it had not answered went again once it was back (a copy it got twice is a repeat).
     assert plant["lost_frames"] >= 1
     robots = lockstep["robots"]
-    assert all(robots[str(i)]["frame_gaps"] == 0 and robots[str(i)]["frames"] == plant["last_frame"] for i in range(3))
+    assert all(robots[str(i)]["frames"] == plant["last_frame"] and robots[str(i)]["frame_gaps"] == 0 for i in range(3))
     robot_1 = [e["event"] for e in lockstep["events"] if e.get("robot") == 1]
     assert robot_1[:2] == ["gone", "back"] and "lost" not in robot_1 and lockstep["events"][-1]["event"] == "end"
-    assert "robot 1 back at frame" in _text(tmp_path / "ground.log")
+    assert "robot 1 back at frame" in text_of(tmp_path / "ground.log")
     # The world froze while it was gone: the run records what a run without the hang records, byte for byte.
-    calm = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / "calm"), "--quiet"],
-                          capture_output=True, text=True, timeout=300)
+    calm = full_descent_run.result
     assert calm.returncode == 0, calm.stdout + calm.stderr
-    hung = _lockstep_payloads(tmp_path / "out" / "run.mcap")
-    assert hung == _lockstep_payloads(tmp_path / "calm" / "run.mcap") and len(hung) == 7
-
-
-def _lockstep_payloads(path: Path) -> dict[str, list[bytes]]:
-    """Each lockstep channel's payloads in order, a resent frame and its repeated answer counted once."""
-    from mcap.reader import make_reader
-
-    payloads: dict[str, list[bytes]] = {}
-    with open(path, "rb") as stream:
-        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-            if channel.topic.startswith(("sensor/", "command/", "truth")):
-                sequence = payloads.setdefault(channel.topic, [])
-                if not sequence or sequence[-1] != message.data:
-                    sequence.append(message.data)
-    return payloads
+    hung = lockstep_payloads(tmp_path / "out" / "run.mcap")
+    assert hung == lockstep_payloads(full_descent_run.mcap) and len(hung) == 7
 
 
 def _truth(frame: int, payload_speed: float = 0.0) -> PlantTruth:
@@ -209,7 +147,7 @@ def test_a_killed_ground_station_ends_the_sil_with_a_summary_saying_so(tmp_path)
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
     try:
         bus_info = tmp_path / "bus.json"
-        _wait_for(lambda: bus_info.exists() and (tmp_path / "run.mcap").exists()
+        wait_for(lambda: bus_info.exists() and (tmp_path / "run.mcap").exists()
                   and (tmp_path / "run.mcap").stat().st_size > 100_000, "the mission under way")
         ground = subprocess.run(["pgrep", "-f", f"craterhaul.app.cli ground .*--mission-key m{sil.pid}"],
                                 capture_output=True, text=True).stdout.split()

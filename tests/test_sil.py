@@ -8,50 +8,35 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from conftest import (
+    PROFILES,
+    PYTHON,
+    ROOT,
+    lockstep_payloads,
+    log_tails,
+    profile_copy,
+    run_sil,
+    start_cli,
+    start_team,
+    stop_all,
+    text_of,
+    wait_for,
+)
 from mcap.reader import make_reader
 
-from craterhaul.app.commands.sil import explicit_mesh, free_port, free_ports
+from craterhaul.app.commands.sil import free_port, free_ports
 from craterhaul.bus import PACE_WINDOW_FRAMES
 
-ROOT = Path(__file__).resolve().parents[1]
-PROFILES = ROOT / "mission_profiles"
-PYTHON = [sys.executable, "-m", "craterhaul.app.cli"]
-
 pytestmark = pytest.mark.slow
-
-
-def _short_profile(tmp_path: Path, name: str = "short", **overrides: str) -> Path:
-    """The climb-up profile with some lines replaced (key = value within its section)."""
-    text = (PROFILES / "climb_up_15deg.toml").read_text()
-    for key, value in overrides.items():
-        lines = text.splitlines()
-        lines = [f"{key} = {value}" if line.split("=")[0].strip() == key else line for line in lines]
-        text = "\n".join(lines) + "\n"
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text)
-    return path
 
 
 def _ours_running(mission_key: str) -> list[str]:
     result = subprocess.run(["pgrep", "-af", f"mission-key {mission_key}"], capture_output=True, text=True)
     return [line for line in result.stdout.splitlines() if "pgrep" not in line]
-
-
-def _channel_payloads(path: Path, prefixes: tuple[str, ...]) -> dict[str, list[bytes]]:
-    payloads: dict[str, list[bytes]] = {}
-    with open(path, "rb") as stream:
-        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-            if channel.topic.startswith(prefixes):
-                sequence = payloads.setdefault(channel.topic, [])
-                # A resent frame and its repeated answer are the lockstep protocol at work, not a difference.
-                if not sequence or sequence[-1] != message.data:
-                    sequence.append(message.data)
-    return payloads
 
 
 def _messages_so_far(path: Path) -> int:
@@ -68,40 +53,37 @@ def _messages_so_far(path: Path) -> int:
     return count
 
 
-def test_sil_climb_matches_the_in_process_run(tmp_path):
-    profile = PROFILES / "climb_down_15deg.toml"
+def test_sil_climb_matches_the_in_process_run(tmp_path, full_descent_run):
+    profile = full_descent_run.profile
     simulated = subprocess.run([*PYTHON, "simulate", str(profile), "--out", str(tmp_path / "sim"), "--quiet"],
                                capture_output=True, text=True, timeout=300)
     assert simulated.returncode == 0, simulated.stderr
-    sil = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / "sil"), "--quiet"],
-                         capture_output=True, text=True, timeout=600)
+    sil = full_descent_run.result
     assert sil.returncode == 0, sil.stdout + sil.stderr
     in_process = json.loads((tmp_path / "sim" / "summary.json").read_text())
-    multi = json.loads((tmp_path / "sil" / "summary.json").read_text())
+    multi = full_descent_run.summary
     assert multi["success"] and in_process["success"]
     assert multi["hops"] == in_process["hops"]
     distance = sum((a - b) ** 2 for a, b in zip(multi["payload_final"], in_process["payload_final"], strict=True))
     assert distance**0.5 < 0.05
-    with open(tmp_path / "sil" / "run.mcap", "rb") as stream:
+    with open(full_descent_run.mcap, "rb") as stream:
         summary = make_reader(stream).get_summary()
     topics = {channel.topic for channel in summary.channels.values()}
     assert {"truth", "sensor/0", "command/2", "mavlink/down/0/HEARTBEAT", "mavlink/down/1/LOCAL_POSITION_NED"} <= topics
     assert all(summary.schemas[c.schema_id].encoding == "jsonschema" for c in summary.channels.values())
 
 
-def test_with_a_command_delay_the_sil_reproduces_the_in_process_run_exactly(tmp_path):
+def test_with_a_command_delay_the_sil_reproduces_the_in_process_run_exactly(short_climb_runs):
     """Two frames in flight in the SIL, one delay line in process: the same world, to the bit."""
     from craterhaul.app.mission import run_mission
     from craterhaul.profile import load_profile
 
-    profile = _short_profile(tmp_path, time_limit_s="12.0", command_delay_frames="1")
-    assert load_profile(profile).simulation.command_delay_frames == 1
-    in_process = run_mission(load_profile(profile), record_every=10)
-    result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / "sil"), "--quiet"],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 1, result.stdout + result.stderr  # the time limit ends it
+    run = short_climb_runs(1)
+    assert load_profile(run.profile).simulation.command_delay_frames == 1
+    in_process = run_mission(load_profile(run.profile), record_every=10)
+    assert run.result.returncode == 1, run.result.stdout + run.result.stderr  # the time limit ends it
     truths = {}
-    with open(tmp_path / "sil" / "run.mcap", "rb") as stream:
+    with open(run.mcap, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
             if channel.topic == "truth":
                 truth = json.loads(message.data)
@@ -115,23 +97,23 @@ def test_with_a_command_delay_the_sil_reproduces_the_in_process_run_exactly(tmp_
             assert truths[frame]["robot_positions"] == robots.tolist(), frame
             compared += 1
     assert compared >= 55
-    plant_log = (tmp_path / "sil" / "logs" / "plant.log").read_text()
+    plant_log = (run.out / "logs" / "plant.log").read_text()
     stats = json.loads(next(line for line in plant_log.splitlines() if line.startswith("plant-stats "))[12:])
     assert stats["lost_frames"] == 0 and stats["repeated_replies"] == 0
 
 
 @pytest.mark.parametrize("delay", [0, 1])
-def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path, delay):
+def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path, short_climb_runs, delay):
     """The run ends on the frame the ground names (the frame it judged the end at plus the pace window), so
-    the trailing frames are the same too: every lockstep channel byte for byte, the same counts."""
-    profile = _short_profile(tmp_path, time_limit_s="12.0", command_delay_frames=str(delay))
+    the trailing frames are the same too: every lockstep channel byte for byte, the same counts. The first
+    run is the session's shared one (other tests read it too), the second this test's own."""
+    shared = short_climb_runs(delay)
+    again = run_sil(shared.profile, tmp_path / "again")
     runs, summaries = [], []
-    for name in ("a", "b"):
-        result = subprocess.run([*PYTHON, "sil", str(profile), "--out", str(tmp_path / name), "--quiet"],
-                                capture_output=True, text=True, timeout=300)
+    for result, out in ((shared.result, shared.out), (again, tmp_path / "again")):
         assert result.returncode == 1, result.stdout + result.stderr  # the time limit ends it: a failure
-        runs.append(_channel_payloads(tmp_path / name / "run.mcap", ("sensor/", "command/", "truth")))
-        summaries.append(json.loads((tmp_path / name / "summary.json").read_text()))
+        runs.append(lockstep_payloads(out / "run.mcap"))
+        summaries.append(json.loads((out / "summary.json").read_text()))
     first, second = runs
     assert set(first) == set(second) and len(first) == 7
     assert {topic: len(payloads) for topic, payloads in first.items()} == {
@@ -144,52 +126,20 @@ def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path
     assert summaries[0]["lockstep"]["plant"]["last_frame"] == 600 + PACE_WINDOW_FRAMES
 
 
-def _start(arguments: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen([*PYTHON, *arguments], stdout=open(log, "wb"), stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL)
-
-
-def _log_tails(directory: Path, characters: int = 1500) -> str:
-    return "".join(f"\n--- {log.name}\n{log.read_text(errors='replace')[-characters:]}"
-                   for log in sorted(directory.glob("*.log")))
-
-
 @pytest.mark.parametrize("delay", [0, 1])
 def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp_path, delay):
     # With a command delay the plant has two frames in flight when the robot dies.
-    profile = _short_profile(tmp_path, command_delay_frames=str(delay))
-    port, key = free_port(), f"kill{os.getpid()}_{delay}"
-    # Linked the way `craterhaul sil` links its processes (gossip mode has tests of its own in test_bus).
-    _, mesh = explicit_mesh(["plant", "ground", "robot/0", "robot/1", "robot/2"], port)
-    common = ["--port", str(port), "--mission-key", key]
-    processes = {"plant": _start(["plant", str(profile), *common, *mesh["plant"]], tmp_path / "plant.log")}
-    for robot in range(3):
-        processes[f"robot{robot}"] = _start(["fsw", str(profile), "--robot", str(robot), *common,
-                                             *mesh[f"robot/{robot}"]], tmp_path / f"robot{robot}.log")
-    processes["ground"] = _start(["ground", str(profile), "--out", str(tmp_path / "out"), *common,
-                                  *mesh["ground"]], tmp_path / "ground.log")
+    profile = profile_copy(tmp_path, command_delay_frames=str(delay))
+    processes = start_team(profile, tmp_path, f"kill{os.getpid()}_{delay}", tmp_path / "out")
     try:
         # Wait for the climb to be under way (hops reported on the ground's progress line).
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            log = (tmp_path / "ground.log").read_text(errors="replace")
-            if any(int(hops) >= 4 for hops in re.findall(r"hops +(\d+)", log)):
-                break
-            time.sleep(0.2)
-        else:
-            pytest.fail("the climb did not start:" + _log_tails(tmp_path))
+        wait_for(lambda: any(int(hops) >= 4 for hops in re.findall(r"hops +(\d+)", text_of(tmp_path / "ground.log"))),
+                 "the climb under way", 120, lambda: log_tails(tmp_path), every_s=0.2)
         killed_at = time.time()
         processes["robot1"].send_signal(signal.SIGKILL)
         assert processes["ground"].wait(timeout=120) == 1
     finally:
-        for process in processes.values():
-            if process.poll() is None:
-                process.terminate()
-        for process in processes.values():
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_all(processes.values())
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["success"] is False and summary["robots_lost"] == [1]
     # Seen after the kill (how soon, in sim time, is issue 16's campaign figure, not a stopwatch here).
@@ -324,9 +274,9 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
         robot_ports = [7500 + robot for robot in range(3)]  # each robot has a namespace of its own
         ground_at = f"tcp/10.231.0.1:{ground_port}"
         plant_listen = [a for robot in range(3) for a in ("--listen", f"tcp/10.231.{robot}.1:{port}")]
-        processes.append(_start(["plant", str(profile), "--port", str(port), "--mission-key", key, "--no-gossip",
+        processes.append(start_cli(["plant", str(profile), "--port", str(port), "--mission-key", key, "--no-gossip",
                                  *plant_listen], tmp_path / "plant.log"))
-        ground = _start(["ground", str(profile), "--out", str(tmp_path / "out"), "--mission-key", key, "--no-gossip",
+        ground = start_cli(["ground", str(profile), "--out", str(tmp_path / "out"), "--mission-key", key, "--no-gossip",
                          "--listen", ground_at, "--connect", f"tcp/10.231.0.1:{port}"], tmp_path / "ground.log")
         processes.append(ground)
         for robot in range(3):
@@ -337,7 +287,7 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
                        *links]
             processes.append(subprocess.Popen(command, stdout=open(tmp_path / f"robot{robot}.log", "wb"),
                                               stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
-        assert ground.wait(timeout=600) == 0, _log_tails(tmp_path)
+        assert ground.wait(timeout=600) == 0, log_tails(tmp_path)
         summary = json.loads((tmp_path / "out" / "summary.json").read_text())
         assert summary["success"] and summary["max_released_at_once"] == 1
     finally:
