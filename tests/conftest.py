@@ -207,5 +207,33 @@ def crater_plan_run(sil_runs) -> SilRun:
     return sil_runs.get("crater_plan", make)
 
 
+# The shared runs' fixtures, most particular first (each of the others asks for sil_runs).
+SHARED_RUNS = ("short_climb_runs", "full_descent_run", "crater_plan_run", "sil_runs")
+
+
+def _shared_setup(item) -> str | None:
+    """The costly setup a test shares with others: the shared SIL run it reads (by its fixture's name), or its
+    module, if it uses a fixture made once per module; None if it shares none."""
+    names = set(getattr(item, "fixturenames", ()))
+    for name in SHARED_RUNS:
+        if name in names:
+            return name
+    definitions = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    if any(getattr(d, "scope", None) == "module" for defs in definitions.values() for d in defs):
+        return item.nodeid.split("::")[0]
+    return None
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """A test that reads a shared SIL run is a multi-process test, however quick its own part: slow. With
+    pytest-xdist (`--dist loadgroup`), the tests that share a setup run on one worker, so it is made once."""
+    for item in items:
+        shared = _shared_setup(item)
+        if shared in SHARED_RUNS:
+            item.add_marker(pytest.mark.slow)
+        if shared is not None:
+            item.add_marker(pytest.mark.xdist_group(shared))
+
+
 def pytest_report_header(config) -> str:
     return f"CPUs {os.cpu_count()}, load average {', '.join(f'{x:.2f}' for x in os.getloadavg())}"

@@ -273,6 +273,7 @@ def test_callback_exceptions_are_caught_and_counted() -> None:
         assert recorder.errors == 3 and isinstance(recorder.last_error, ValueError)
 
 
+@pytest.mark.slow  # processes of their own on the bus
 def test_two_processes_exchange_messages_in_order_robot_started_first() -> None:
     port, name = free_port(), mission()
     child = spawn(ECHO_ROBOT, port, name)  # before the plant listens: its connect must retry
@@ -297,6 +298,7 @@ def test_two_processes_exchange_messages_in_order_robot_started_first() -> None:
         reap(child)
 
 
+@pytest.mark.slow  # processes of their own on the bus
 def test_robot_and_ground_talk_directly_through_the_plants_gossip() -> None:
     """Peers do not route for each other: robot <-> ground works only because both listen too."""
     port, name = free_port(), mission()
@@ -318,7 +320,8 @@ def test_robot_and_ground_talk_directly_through_the_plants_gossip() -> None:
         reap(plant)
 
 
-def test_presence_sees_a_sigkilled_peer_leave_within_one_second() -> None:
+@pytest.mark.slow  # processes of their own on the bus
+def test_presence_sees_a_sigkilled_peer_leave() -> None:
     port, name = free_port(), mission()
     with open_bus(BusConfig.for_process("plant", port, name)) as bus:
         changes: list[tuple[str, bool]] = []
@@ -336,6 +339,7 @@ def test_presence_sees_a_sigkilled_peer_leave_within_one_second() -> None:
             reap(child)
 
 
+@pytest.mark.slow  # processes of their own on the bus
 def test_presence_drops_a_hung_peer_after_the_lease() -> None:
     port, name = free_port(), mission()
     with open_bus(BusConfig.for_process("plant", port, name)) as bus:
@@ -384,6 +388,7 @@ CRASHING = """
 """
 
 
+@pytest.mark.slow  # processes of their own on the bus
 @pytest.mark.parametrize("wait", ["forever", "bounded"])
 def test_a_subscribing_process_exits_promptly_on_sigterm(wait: str) -> None:
     port, name = free_port(), mission()
@@ -400,6 +405,7 @@ def test_a_subscribing_process_exits_promptly_on_sigterm(wait: str) -> None:
             reap(child)
 
 
+@pytest.mark.slow  # processes of their own on the bus
 def test_a_crashing_process_with_a_callback_subscriber_still_exits() -> None:
     port, name = free_port(), mission()
     child = spawn(CRASHING, port, name)
@@ -430,6 +436,7 @@ TRUTH_MONITOR = """
 """
 
 
+@pytest.mark.slow  # processes of their own on the bus
 def test_has_subscribers_follows_a_monitor_joining_and_leaving() -> None:
     port, name = free_port(), mission()
     with open_bus(BusConfig.for_process("plant", port, name)) as bus:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import orjson
 import pytest
-from conftest import profile_copy, run_sil
+from conftest import profile_copy
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -26,13 +26,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def sil_log(tmp_path_factory) -> Path:
+def sil_log(sil_runs) -> Path:
     """One short real SIL run (the climb down, stopped by a 25 s time limit) shared by the tests."""
-    directory = tmp_path_factory.mktemp("sil")
-    profile = profile_copy(directory, "climb_down_15deg.toml", time_limit_s="25.0")
-    result = run_sil(profile, directory, timeout=240)
-    assert result.returncode in (0, 1), result.stdout + result.stderr  # 1: the time limit ends it
-    return directory / "run.mcap"
+    run = sil_runs.get("descent_25s", lambda directory: profile_copy(directory, "climb_down_15deg.toml",
+                                                                      time_limit_s="25.0"), timeout=240)
+    assert run.result.returncode in (0, 1), run.result.stdout + run.result.stderr  # 1: the time limit ends it
+    return run.mcap
 
 
 def _review(args: list[str], capsys) -> tuple[int, str, str]:
