@@ -17,9 +17,12 @@ plant's constants: by default the profile's values, but a belief may differ from
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
+from craterhaul.model import PhysicalConstants
 from craterhaul.modes import AIRBORNE, Mode
 from craterhaul.profile import Profile
 from fsw.belief import RobotBelief
@@ -70,9 +73,12 @@ class RobotFlightSoftware:
         hop = profile.hop
         self.dt = 1.0 / profile.simulation.fsw_rate_hz
         self.navigation = Navigation(belief, self.dt)
+        # Constants believed otherwise than the profile's (a model-mismatch fault) make a hop NLP of their own: it is
+        # solved interpreted, since compiling a structure one run uses costs 15-30 s of a core, more than it saves.
+        native = belief.constants == PhysicalConstants.from_profile(profile)
         self.controller = HopController(belief.constants, hop_optimizer or HopOptimizer(
             belief.constants, belief.thrust_max_n, hop.duration_s, hop.intervals, hop.clearance_m,
-            solver=hop.solver, terrain=belief.terrain), belief.grip_actuation_s)
+            solver=hop.solver, terrain=belief.terrain, native=native), belief.grip_actuation_s)
         gait = Gait(belief.payload_start, profile.payload.goal, hop.step_m, belief.nodes, belief.constants)
         # Peers' statuses come with the frames, L + 1 frames old (the lockstep's command delay L).
         self.commander = Commander(robot, gait, self.navigation, self.controller, settle_s=hop.settle_s,
@@ -152,9 +158,15 @@ class RobotFlightSoftware:
         ekf = self.navigation.estimator.ekf
         status = RobotStatus(robot=self.robot, time_s=now, mode=commander.mode, grip_state=grip_state,
                              hops_done=commander.hops_done, position=ekf.x[:3].tolist(),
-                             position_sigma=np.sqrt(ekf.P.diagonal()[:3]).tolist(),
+                             position_sigma=_position_sigmas(ekf.P),
                              failed_grips=commander.failed_grips, hold_reason=commander.hold_reason)
         return command, status
 
     def take_events(self) -> list[tuple[str, str]]:
         return self.commander.take_events()
+
+
+def _position_sigmas(covariance: np.ndarray) -> list[float]:
+    """The position's one-sigma per axis, as plain floats (NaN for a variance a diverging filter made negative,
+    as numpy's square root gives): one numpy call a tick instead of three."""
+    return [math.sqrt(variance) if variance >= 0.0 else math.nan for variance in covariance.diagonal()[:3].tolist()]

@@ -68,7 +68,8 @@ class Gait:
         return True
 
     def finished(self, hops_done: list[int]) -> bool:
-        return all(count >= self.rounds for count in hops_done)
+        rounds = self.rounds  # read once: this runs every tick a robot waits on its spines
+        return all(count >= rounds for count in hops_done)
 
 
 class PlannedRoute:

@@ -170,12 +170,12 @@ class HopOptimizer:
         with _SOLVERS_LOCK:
             if key not in _SOLVERS:
                 _SOLVERS[key] = self._build()
-                if native:
-                    builder = threading.Thread(target=_go_native, args=(_SOLVERS[key], solver), daemon=True,
-                                               name="hop-nlp-build")
-                    _SOLVERS[key].builder = builder
-                    builder.start()
-        self._solvers = _SOLVERS[key]
+            solvers = _SOLVERS[key]
+            if native and solvers.builder is None:  # (one built for a robot that wanted none may go native later)
+                solvers.builder = threading.Thread(target=_go_native, args=(solvers, solver), daemon=True,
+                                                   name="hop-nlp-build")
+                solvers.builder.start()
+        self._solvers = solvers
         self._lbg, self._ubg, self._times = self._solvers.lbg, self._solvers.ubg, self._solvers.times
 
     def _build(self) -> _Solvers:

@@ -111,6 +111,7 @@ class Plant:
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
+        self._noise = self.dynamics.noise[0]  # the view the native step reads its draws from
         # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, the sigmas.
         layout = self.dynamics.sensor_layout
         self.dynamics.sensor_parameters[0] = layout.parameters(
@@ -207,7 +208,7 @@ class Plant:
             if command.grip != "keep" or self.spines[command.robot].phase in ("engaging", "releasing"):
                 self._apply_grip(command.robot, command.grip)
         # All of a frame's sensor noise in one draw; the native step scales it per column.
-        self._sensor_rng.standard_normal(out=d.noise[0])
+        self._sensor_rng.standard_normal(out=self._noise)
         d.advance()
         hold = d.state[0, self._hold_slice]
         for robot, spines in enumerate(self.spines):
