@@ -57,6 +57,7 @@ from craterhaul.messages import (
     encode,
     unpack_records,
 )
+from craterhaul.modes import GripState
 from craterhaul.output import FirstFew, table, write_json
 from craterhaul.profile import Profile
 from craterhaul.topics import COMMAND, LOCKSTEP_EVENT, LOCKSTEP_LOG, STATS, TRUTH, Topic
@@ -96,6 +97,7 @@ class TeamView:
     plant_end: str = ""  # the plant's `end` event: its log is complete
     stats: dict[str, dict] = field(default_factory=dict)  # each process's lockstep counters, by `stats/<who>`
     outages: OutageWatch | None = None  # the scheduled kills and hangs, timed (set with the team's size)
+    slips: int = 0  # times a robot's grip sensing turned SLIPPING
 
     def __post_init__(self) -> None:
         self.outages = OutageWatch(self.robots)
@@ -258,6 +260,10 @@ class Intake:
         if frame <= (waiting[-1][0] if waiting else self.applied_frames.get(robot, -1)):
             return True  # a repeat (a resent frame answered again): read already, events and all
         waiting.append((frame, output.status))
+        previous = self.view.statuses.get(robot)
+        if output.status.grip_state == GripState.SLIPPING and (previous is None
+                                                               or previous.grip_state != GripState.SLIPPING):
+            self.view.slips += 1  # as the in-process campaign counts them (its grip sensing turning SLIPPING)
         self.view.statuses[robot] = output.status
         for severity, text in output.events:
             self.view.events.append((output.status.time_s, output.status.robot, severity, text))
@@ -630,6 +636,7 @@ class GroundNode:
         summary.update(view.outages.summary())  # detection and hold latency, as in one process
         plant_stats = view.stats.get("plant") or {}
         summary["status_drops"] = plant_stats.get("status_drops")
+        summary["slips"] = view.slips
         summary["lockstep_log_batches_dropped"] = self.intake.bad_logs.count
         summary["truths_missed"] = self.intake.truths_missed
         summary["bad_messages_not_judged"] = self.intake.bad_messages.count

@@ -43,6 +43,13 @@ target = 0
 start_s = 1.0
 duration_s = 9.0
 magnitude = 0.05
+
+[[faults]]
+kind = "grip_capacity_drop"
+target = 2
+start_s = 3.0
+duration_s = 0.5
+magnitude = 0.99
 """
 
 KILLED_AND_DROPPED = """
@@ -98,7 +105,7 @@ def _truths(path: Path) -> dict[int, dict]:
 
 @pytest.fixture(scope="module")
 def hung_runs(tmp_path_factory):
-    """Robot 1 hung 5-8 s, a late link and a biased beacon; two SIL runs and the in-process run."""
+    """Robot 1 hung 5-8 s, a late link, a biased beacon and a slip; two SIL runs and the in-process run."""
     directory = tmp_path_factory.mktemp("hung")
     profile = _profile(directory, "hung", HUNG_AND_DELAYED, time_limit_s="14.0", command_delay_frames="1")
     runs = {name: _sil(profile, directory / name) for name in ("a", "b")}
@@ -119,7 +126,10 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
     assert 0 < summary["detection_latency_s"] <= 1.0 and summary["hold_latency_s"] <= 1.0
     assert summary["robots_lost"] == [] and summary["end"] == "time limit" and summary["truths_missed"] == 0
 
-    in_process = run_mission(profile, record_every=1)
+    from craterhaul.app.campaign import SlipCounter
+
+    slips = SlipCounter()
+    in_process = run_mission(profile, record_every=1, each_frame=slips)
     # The same world, frame by frame, to the bit: the faults acted on the same frames in both drivers.
     truths = _truths(directory / "a" / "run.mcap")
     compared = 0
@@ -133,6 +143,7 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
     assert compared >= 600
     for key in ("hops", "detection_latency_s", "hold_latency_s", "robots_lost", "status_drops"):
         assert summary[key] == in_process.summary[key], key
+    assert summary["slips"] == slips.slips >= 1  # robot 2's grip cut to 1% at 3 s: it slipped in both
     # The review knows the outage from the plant's log: the frames robot 1 was not sent break no counter.
     from ground.review import review_log
 

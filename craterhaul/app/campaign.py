@@ -323,7 +323,7 @@ def run_sil(profile: Profile, spec: RunSpec) -> dict:
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         bus = json.loads((out / "bus.json").read_text()) if (out / "bus.json").exists() else {}
         tail = (Path(work) / "sil.log").read_text(errors="replace").strip().splitlines()[-1:] or [""]
-    row = _row(spec, summary, _sil_fall_back(summary), None, time.perf_counter() - began)
+    row = _row(spec, summary, _sil_fall_back(summary), summary.get("slips"), time.perf_counter() - began)
     row["exit_code"], row["left_behind_killed"], row["port"] = process.returncode, killed, bus.get("port")
     if ended or not summary:
         row["error"] = ended or f"no summary (exit {process.returncode}): {tail[0][:200]}"
