@@ -152,6 +152,21 @@ def peer_silent_text(robot: int, peer: int) -> str:
     return f"robot {robot}: peer {peer} silent, links not ok"
 
 
+class SilentPeers:
+    """The peers one robot had heard and misses now: `update` gives the events of those newly missing (the
+    SIL's robot node and the in-process runner say them the same way)."""
+
+    def __init__(self, robot: int) -> None:
+        self.robot = robot
+        self.silent: set[int] = set()
+
+    def update(self, seen: Iterable[int], alive: list[bool]) -> list[tuple[str, str]]:
+        silent = {i for i in seen if not alive[i]}
+        events = [("WARNING", peer_silent_text(self.robot, i)) for i in sorted(silent - self.silent)]
+        self.silent = silent
+        return events
+
+
 def silent_peer(text: str) -> tuple[int, int] | None:
     """(robot, peer) of a `peer_silent_text` event, or None for any other text."""
     match = _PEER_SILENT.match(text)

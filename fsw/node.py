@@ -27,7 +27,7 @@ from craterhaul.bus import (
     robot_role,
     stop_received,
 )
-from craterhaul.faults import peer_silent_text
+from craterhaul.faults import SilentPeers
 from craterhaul.mavlink.codec import SigningKeyError, signing_key_for, signing_timestamp
 from craterhaul.messages import MessageError, RobotInput, RobotOutput, RobotStatus, SensorFrame, decode, encode
 from craterhaul.output import FirstFew
@@ -60,7 +60,7 @@ class RobotNode:
         # The furthest a frame may lie ahead of our last: the frames in flight, and a scheduled outage of ours
         # (a hang) as long as the plant keeps a robot in the team.
         self.max_frame_jump = KEPT_ANSWERS + int(profile.sil.robot_lost_after_s * profile.simulation.fsw_rate_hz) + 2
-        self.silent_peers: set[int] = set()  # peers heard once and missing from the last frame
+        self.silent_peers = SilentPeers(robot)  # peers heard once and missing from the last frame
         topics = bus.topics
         self.presence = bus.presence()
         self.inputs = bus.subscribe(topics.sensor(robot))
@@ -153,7 +153,8 @@ class RobotNode:
         # A peer that was part of the team and is gone, or a lost ground station: hold.
         links_ok = "ground" in alive_now and all(alive[i] for i in self.seen_peers)
         command, status = self.fsw.step(frame, peers, links_ok=links_ok, alive=alive)
-        events = self.fsw.take_events() + self._peers_gone_silent(alive)
+        # The first frame a peer heard before is missing, an event: the ground times detection by these.
+        events = self.fsw.take_events() + self.silent_peers.update(self.seen_peers, alive)
         self.last_frame = frame.frame
         if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
             # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
@@ -172,13 +173,6 @@ class RobotNode:
         if events or self.link.endpoint.telemetry_due(frame.time_s):
             self._send_telemetry(frame, peers, alive, events)
         return True
-
-    def _peers_gone_silent(self, alive: list[bool]) -> list[tuple[str, str]]:
-        """An event the first frame each peer once heard is missing (the ground times detection by these)."""
-        silent = {i for i in self.seen_peers if not alive[i]}
-        events = [("WARNING", peer_silent_text(self.robot, i)) for i in sorted(silent - self.silent_peers)]
-        self.silent_peers = silent
-        return events
 
     def _send_telemetry(self, frame: SensorFrame, peers: dict[int, RobotStatus], alive: list[bool],
                         events: list[tuple[str, str]]) -> None:

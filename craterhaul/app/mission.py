@@ -31,15 +31,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.faults import answering, outage_action
+from craterhaul.faults import SilentPeers, answering, outage_action
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
-from craterhaul.modes import HOLDING, Mode
+from craterhaul.modes import Mode
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions
 from fsw.belief import RobotBelief, beliefs_for_faults
 from fsw.flight_software import RobotFlightSoftware
 from fsw.link import route_from_mission
 from ground.judge import ENDINGS, MissionJudge, ending, final_modes, summarise
+from ground.outages import OutageWatch
 from ground.routes import TeamMissions, team_missions
 from sim_hil.faults import PlantFaults, StatusForwarding
 from sim_hil.lockstep import CommandDelayLine, idle_command
@@ -91,9 +92,10 @@ class FaultedTeam:
         self.faults = list(profile.faults)
         self.forwarding = StatusForwarding(profile)
         self.seen: list[set[int]] = [set() for _ in robots]
+        self.silent = [SilentPeers(robot.robot) for robot in robots]
         self.gone_since: dict[int, float] = {}    # robot -> sim time it stopped answering
         self.lost_at: dict[int, float] = {}       # robot -> sim time it was declared lost
-        self.outages: list[dict] = []              # each stop of a robot: when, and when the team held
+        self.outages = OutageWatch(len(robots))   # each stop of a robot: when it was seen and held (as the SIL's)
         self.events: list[tuple[float, int, str, str]] = []
 
     def step(self, frames: list[SensorFrame], statuses: dict[int, RobotStatus]):
@@ -110,13 +112,14 @@ class FaultedTeam:
             self.seen[robot.robot].update(peers)
             alive = [i in peers if i in self.seen[robot.robot] else True for i in range(len(self.robots))]
             alive[robot.robot] = True
-            if not all(alive):
-                self._noticed(robot.robot)
             command, status = robot.step(frame, peers, links_ok=all(alive), alive=alive)
             commands.append(command)
             new_statuses[robot.robot] = status
-            self.events.extend((frame.time_s, robot.robot, severity, text) for severity, text in robot.take_events())
-        self._watch(time_s)
+            events = robot.take_events() + self.silent[robot.robot].update(self.seen[robot.robot], alive)
+            for severity, text in events:
+                self.events.append((time_s, robot.robot, severity, text))
+                self.outages.on_robot_event(time_s, robot.robot, text)
+        self.outages.on_truth(new_statuses, self.lost_at)
         return commands, new_statuses
 
     def _answering(self, robot: int, time_s: float) -> bool:
@@ -124,52 +127,29 @@ class FaultedTeam:
             return False
         if answering(self.faults, robot, time_s):
             if self.gone_since.pop(robot, None) is not None:
-                next(o for o in reversed(self.outages) if o["robot"] == robot)["back_s"] = time_s
+                self.outages.on_lockstep_event({"event": "resumed", "robot": robot, "time_s": time_s})
                 self.events.append((time_s, robot, "INFO", f"robot {robot}: answering again"))
             return True
         if robot not in self.gone_since:
             self.gone_since[robot] = time_s
-            self.outages.append({"robot": robot, "action": outage_action(self.faults, robot, time_s),
-                                 "since_s": time_s, "detected_s": None, "held_s": None, "back_s": None,
-                                 "noticed_by": set()})
+            self.outages.on_lockstep_event({"event": "outage", "robot": robot, "time_s": time_s,
+                                            "action": outage_action(self.faults, robot, time_s)})
             self.events.append((time_s, robot, "WARNING", f"robot {robot}: stopped answering (fault)"))
         elif time_s - self.gone_since[robot] > self.profile.sil.robot_lost_after_s:
             self.lost_at[robot] = time_s
+            self.outages.on_lockstep_event({"event": "lost", "robot": robot})
             self.events.append((time_s, robot, "CRITICAL", f"robot {robot}: LOST after "
                                 f"sil.robot_lost_after_s = {self.profile.sil.robot_lost_after_s:g} s"))
             return False
         return False
-
-    def _noticed(self, robot: int) -> None:
-        for outage in self.outages:
-            if outage["detected_s"] is None:
-                outage["noticed_by"].add(robot)
-
-    def _watch(self, time_s: float) -> None:
-        """An outage is detected once every robot still answering has stepped with its links not ok (it saw
-        the peer missing), and held once every one of them holds (one in flight lands first)."""
-        live = [r.robot for r in self.robots if r.robot not in self.gone_since and r.robot not in self.lost_at]
-        for outage in self.outages:
-            if outage["detected_s"] is None and outage["noticed_by"] >= set(live):
-                outage["detected_s"] = time_s
-            if outage["held_s"] is None and all(self.robots[i].mode in HOLDING for i in live):
-                outage["held_s"] = time_s
 
     def robots_lost(self, time_s: float) -> int:
         """Robots lost at least `sil.loss_watch_s` ago: the survivors have been watched holding that long."""
         return sum(1 for at in self.lost_at.values() if time_s - at >= self.profile.sil.loss_watch_s)
 
     def fault_summary(self) -> dict:
-        outages = [{key: value for key, value in o.items() if key != "noticed_by"} for o in self.outages]
-        return {"faults": [dataclasses.asdict(f) for f in self.faults], "outages": outages,
-                "robots_lost": sorted(self.lost_at), "detection_latency_s": self._worst("detected_s"),
-                "hold_latency_s": self._worst("held_s"), "status_drops": self.forwarding.dropped}
-
-    def _worst(self, key: str) -> float | None:
-        """The longest time from an outage to `key` (None: no outage, or one never reached it)."""
-        if not self.outages or any(o[key] is None for o in self.outages):
-            return None
-        return max(o[key] - o["since_s"] for o in self.outages)
+        return {"faults": [dataclasses.asdict(f) for f in self.faults], **self.outages.summary(),
+                "robots_lost": sorted(self.lost_at), "status_drops": self.forwarding.dropped}
 
 
 def run_mission(profile: Profile, progress: Callable[[float, int, list[float], list[Mode]], None] | None = None,
