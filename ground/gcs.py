@@ -21,6 +21,8 @@ from craterhaul.mavlink.interfaces import (
     HopPhase,
     HopPoint,
     Result,
+    hop_from_wire,
+    hop_to_wire,
     mode_from_wire,
     ned_to_slope,
 )
@@ -307,13 +309,15 @@ class BusConsole:
 
 def plan_items(landings, hop_order) -> dict[int, tuple[list[HopPoint], list[tuple[float, float]]]]:
     """Each robot's mission from a team plan: its landings after the start, each item's param1 the
-    hop's index in the team's hop order and param2 the team's total hops (see fsw/link.py)."""
+    hop's index in the team's hop order and param2 the team's total hops (see fsw/link.py). Each landing is
+    the point the MISSION_ITEM_INT carries (0.1 mm steps), so a run in one process flies what the SIL's robots
+    receive over the wire."""
     total = len(hop_order)
     missions: dict[int, tuple[list[HopPoint], list[tuple[float, float]]]] = {
         robot: ([], []) for robot in range(len(landings))}
     for slot, (robot, index) in enumerate(hop_order):
         x, y = landings[robot][index][:2]
         points, params = missions[int(robot)]
-        points.append(HopPoint(float(x), float(y)))
+        points.append(hop_from_wire(*hop_to_wire(HopPoint(float(x), float(y)))))
         params.append((float(slot), float(total)))
     return missions
