@@ -132,15 +132,7 @@ class RobotMavlinkEndpoint:
         self.mav = codec.mav
         self.params = params
         self.command_sink = command_sink
-        rates = dict(DEFAULT_TELEMETRY_RATES_HZ if telemetry_rates is None else telemetry_rates)
-        unknown = set(rates) - set(MessageId)
-        if unknown:
-            raise ValueError(f"telemetry_rates: cannot stream message ids {sorted(unknown)}")
-        self._default_interval_s = {int(i): (1.0 / hz if hz > 0 else None) for i, hz in rates.items()}
-        self._default_interval_s.setdefault(MessageId.HEARTBEAT, 1.0)
-        self._interval_s: dict[int, float | None] = dict(self._default_interval_s)
-        self._next_due_s: dict[int, float] = {}
-        self._earliest_due_s = -1.0  # min of _next_due_s over the enabled streams (-1: never sent, due)
+        self._set_default_rates(DEFAULT_TELEMETRY_RATES_HZ if telemetry_rates is None else telemetry_rates)
         self.resend_window_s = resend_window_s
         self.mission_item_timeout_s = mission_item_timeout_s
         self.mission_retries = mission_retries
@@ -171,8 +163,25 @@ class RobotMavlinkEndpoint:
         self._statustext_sent_s: dict[str, float] = {}  # text -> when last sent (rate limit)
         self._now_s = 0.0  # the latest time handed in: STATUSTEXT's rate limit reads it
         self._home_m: tuple[float, float, float] | None = None
+        self._handlers, self._builders = self._dispatch_tables()
+
+    def _set_default_rates(self, rates_hz: Mapping[int, float]) -> None:
+        """Each stream's interval from its rate (0: off); HEARTBEAT at 1 Hz unless given."""
+        rates = dict(rates_hz)
+        unknown = set(rates) - set(MessageId)
+        if unknown:
+            raise ValueError(f"telemetry_rates: cannot stream message ids {sorted(unknown)}")
+        self._default_interval_s = {int(i): (1.0 / hz if hz > 0 else None) for i, hz in rates.items()}
+        self._default_interval_s.setdefault(MessageId.HEARTBEAT, 1.0)
+        self._interval_s: dict[int, float | None] = dict(self._default_interval_s)
+        self._next_due_s: dict[int, float] = {}
+        self._earliest_due_s = -1.0  # min of _next_due_s over the enabled streams (-1: never sent, due)
+
+    def _dispatch_tables(self) -> tuple[dict[int, Callable[[Any, float, list[bytes]], None]],
+                                        dict[int, Callable[[TelemetrySnapshot, int], Any]]]:
+        """The handler of each message id received, and the builder of each telemetry stream."""
         d = self.dialect
-        self._handlers: dict[int, Callable[[Any, float, list[bytes]], None]] = {
+        handlers = {
             d.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
             d.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
             d.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
@@ -187,7 +196,7 @@ class RobotMavlinkEndpoint:
             d.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
             d.MAVLINK_MSG_ID_MISSION_ACK: self._on_mission_ack,
         }
-        self._builders: dict[int, Callable[[TelemetrySnapshot, int], Any]] = {
+        builders = {
             MessageId.HEARTBEAT: self._heartbeat,
             MessageId.SYS_STATUS: self._sys_status,
             MessageId.LOCAL_POSITION_NED: self._local_position,
@@ -196,6 +205,7 @@ class RobotMavlinkEndpoint:
             MessageId.HOP_PROGRESS: self._hop_progress,
             MessageId.PAYLOAD_ESTIMATE: self._payload_estimate,
         }
+        return handlers, builders
 
     # ------------------------------------------------------------------------------------------------------
     # receiving
