@@ -7,7 +7,11 @@ search (robots on free ground, the payload's rest clear of obstacles and the map
 hold at rest, goal connected to start). The planner is not consulted, so hard pairs stay in. Per profile:
 success rate, median and p90 time of the whole plan_team call, the largest payload jump between consecutive
 path points (must stay below the hop length), the payload's endpoint error against the asked start and goal,
-the largest landing thrust against its limit, and the largest formation turn.
+the largest landing thrust against its limit, the largest formation turn, and the steps of the search budget
+(planner.search_budget: evaluations of OMPL's termination condition) the solved plans spent, median and largest.
+Then, per profile: the steps its own traverse needs, and the steps per CPU second of a hopeless search (the
+profile's query with a wall closing the patch, the pre-search checks bypassed), which is what the budget costs
+a query that cannot be solved.
 
     .venv/bin/python bench/bench_planner.py [--queries 20] [--profiles a.toml,b.toml] [--algorithm NAME]
 """
@@ -30,15 +34,18 @@ sys.path.insert(0, str(ROOT))
 
 from craterhaul.errors import UserError  # noqa: E402
 from craterhaul.profile import load_profile  # noqa: E402
-from craterhaul.terrain import terrain_from_profile  # noqa: E402
+from craterhaul.terrain import Terrain, terrain_from_profile  # noqa: E402
 from ground.planner import (  # noqa: E402
     PayloadStatics,
     PlanningFailed,
     TeamSpace,
+    _solve_ompl,
     payload_collision,
     payload_from_profile,
+    plan_from_profile,
     plan_team,
     settings_from_profile,
+    team_endpoints,
 )
 
 PROFILES = ["mission_profiles/crater_wall_traverse.toml", "mission_profiles/valley_ridge_dem.toml",
@@ -84,7 +91,7 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
         settings = dataclasses.replace(settings, algorithm=algorithm)
     payload = payload_from_profile(profile)
     pairs = random_queries(profile, terrain, queries, seed)
-    times, cpu, jumps, errors, holds, turns, failures = [], [], [], [], [], [], []
+    times, cpu, jumps, errors, holds, turns, failures, steps = [], [], [], [], [], [], [], []
     for k, (payload_start, payload_goal, start, goal) in enumerate(pairs):
         began, began_cpu = time.perf_counter(), time.process_time()
         try:
@@ -101,6 +108,7 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
         errors.append(max(plan.payload_start_miss_m, plan.payload_goal_miss_m))
         holds.append(plan.landing_hold_n)
         turns.append(abs(plan.turn_deg))
+        steps.append(sum(plan.steps.values()))
     area = (terrain.extent[1] - terrain.extent[0]) * (terrain.extent[3] - terrain.extent[2])
     solved = len(jumps)
     row = {"profile": Path(path).stem, "area_m2": area, "solved": solved, "queries": len(pairs),
@@ -109,8 +117,35 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
            "max_jump_m": max(jumps, default=float("nan")), "hop_m": settings.max_hop_m,
            "max_endpoint_error_m": max(errors, default=float("nan")), "max_hold_n": max(holds, default=float("nan")),
            "limit_n": settings.landing_hold_fraction * payload.thrust_max_n, "max_turn_deg": max(turns, default=0.0),
-           "failures": failures}
+           "failures": failures, "median_steps": statistics.median(steps) if steps else 0,
+           "max_steps": max(steps, default=0)}
     return row
+
+
+def own_plan_steps(path: str) -> tuple[dict[str, int], int, float]:
+    """The steps (search, simplification), attempts and CPU seconds of the profile's own traverse."""
+    began = time.process_time()
+    _, plan = plan_from_profile(load_profile(ROOT / path))
+    return plan.steps, plan.attempts, time.process_time() - began
+
+
+def hopeless_rate(path: str, budget: int) -> tuple[int, float]:
+    """Steps and CPU seconds a search spends on the profile's query with a 3 m wall closing the patch half-way
+    up: `_solve_ompl` directly, since plan_team's disconnection check would refuse it before any search."""
+    profile = load_profile(ROOT / path)
+    terrain = terrain_from_profile(profile)
+    _, ys = terrain.node_coordinates()
+    wall_y = 0.5 * (profile.payload.start[1] + profile.payload.goal[1]) + 1.8  # the robots' side of the payload
+    wall = np.broadcast_to((np.abs(ys - wall_y) < 0.3)[:, None], terrain.shape)
+    closed = Terrain(terrain.heights + 3.0 * wall, terrain.cell_size_m, origin_m=terrain.origin_m, source="closed")
+    start, goal = team_endpoints(profile, terrain)
+    settings, payload = settings_from_profile(profile), payload_from_profile(profile)
+    space = TeamSpace(closed, profile.robots.count, settings, payload, PayloadStatics(closed, payload).pull)
+    space.admit_endpoints([start, goal])
+    began = time.process_time()
+    solved = _solve_ompl(space, start, goal, settings, budget, settings.seed, {})
+    assert solved.path is None, f"{path}: the closed patch was crossed"
+    return solved.steps, time.process_time() - began
 
 
 def main() -> int:
@@ -119,6 +154,7 @@ def main() -> int:
     parser.add_argument("--profiles", default=",".join(PROFILES))
     parser.add_argument("--algorithm", help="override planner.algorithm")
     parser.add_argument("--seed", type=int, default=100)
+    parser.add_argument("--no-hopeless", action="store_true", help="skip the hopeless searches (a budget each)")
     args = parser.parse_args()
     import ompl
 
@@ -130,15 +166,28 @@ def main() -> int:
     print("each call: search, simplification, payload equilibria, hop cutting with the landing check, re-plans; "
           "each profile's own [planner] settings")
     print(f"\n{'profile':<22} {'m^2':>5} {'solved':>7} {'median s':>9} {'p90 s':>7} {'cpu med s':>9} "
-          f"{'max jump m':>10} {'hop m':>6} {'end err m':>10} {'hold N':>7} {'limit N':>7} {'turn deg':>8}")
+          f"{'max jump m':>10} {'hop m':>6} {'end err m':>10} {'hold N':>7} {'limit N':>7} {'turn deg':>8} "
+          f"{'steps med':>9} {'steps max':>9}")
     for path in args.profiles.split(","):
         r = run_profile(path, args.queries, args.seed, args.algorithm)
         print(f"{r['profile']:<22} {r['area_m2']:>5.0f} {r['solved']:>3}/{r['queries']:<3} {r['median_s']:>9.3f} "
               f"{r['p90_s']:>7.3f} {r['median_cpu_s']:>9.3f} {r['max_jump_m']:>10.3f} {r['hop_m']:>6g} "
               f"{r['max_endpoint_error_m']:>10.2e} "
-              f"{r['max_hold_n']:>7.2f} {r['limit_n']:>7.2f} {r['max_turn_deg']:>8.1f}", flush=True)
+              f"{r['max_hold_n']:>7.2f} {r['limit_n']:>7.2f} {r['max_turn_deg']:>8.1f} "
+              f"{r['median_steps']:>9.0f} {r['max_steps']:>9}", flush=True)
         for reason in sorted(set(r["failures"]))[:4]:
             print(f"{'':<22} failed: {reason}")
+    print("\nsteps of the search budget (planner.search_budget) for each profile's own traverse, and a hopeless search")
+    for path in args.profiles.split(","):
+        steps, attempts, cpu_s = own_plan_steps(path)
+        line = (f"{Path(path).stem:<22} own plan: {steps.get('solve', 0)} search + {steps.get('simplify', 0)} "
+                f"simplify steps in {attempts} attempt(s), {cpu_s:.2f} s CPU")
+        if not args.no_hopeless:
+            budget = load_profile(ROOT / path).planner.search_budget
+            spent, hopeless_cpu_s = hopeless_rate(path, budget)
+            line += (f"; hopeless: {spent} steps (the budget) in {hopeless_cpu_s:.2f} s CPU, "
+                     f"{spent / hopeless_cpu_s:.0f} steps/s")
+        print(line, flush=True)
     return 0
 
 

@@ -11,6 +11,8 @@ they live in the validity checker: OMPL's constrained spaces model equalities on
 docs/planning.md). KPIECE-family planners get the team centroid as their projection. A solved path is
 cut into hops no longer than max_hop_m, one robot moving at a time. The endpoint formations rest the payload
 where asked, turned to face the local pull, so the formation turns along the route as the fall line does.
+Every search and simplification is bounded by a count of steps (`SearchBudget`), not by the clock, so a profile
+and seed give the same plan on a quiet machine and a busy one; time_limit_s is only a wall-clock guard.
 """
 
 from __future__ import annotations
@@ -43,6 +45,12 @@ if TYPE_CHECKING:
 # Chosen by bench/bench_planner.py (docs/benchmarks.md): fastest median with every query solved.
 DEFAULT_ALGORITHM = "BKPIECE1"
 PAPER_ALGORITHM = "LBKPIECE1"
+# Steps of search for the whole plan (docs/planning.md, "Search budget"): the shipped profiles' plans need at
+# most about 2,000; a hopeless search spends this in about the 5 s of CPU the old wall-clock limit gave it.
+DEFAULT_SEARCH_BUDGET = 50_000
+# A re-plan around blocked regions gets this share of the budget; a simplification this share of its search's.
+REPLAN_SHARE = 0.2
+SIMPLIFY_SHARE = 0.25
 
 
 class PlanningFailed(UserError):
@@ -77,7 +85,8 @@ class PlannerSettings:
     """How to plan; mirrors the profile's [planner] section (robot_radius_m from [robots])."""
 
     algorithm: str = DEFAULT_ALGORITHM
-    time_limit_s: float = 5.0
+    time_limit_s: float = 5.0  # the wall-clock guard only; search_budget decides what is found
+    search_budget: int = DEFAULT_SEARCH_BUDGET
     range_m: float = 1.0
     projection_cell_m: float = 0.5
     max_separation_m: float = 2.5
@@ -102,6 +111,7 @@ class PlannerSettings:
             _check(name, getattr(self, name), strict=False)
         _check("landing_hold_fraction", self.landing_hold_fraction)
         _check("payload_retries", self.payload_retries, integer=True)
+        _check("search_budget", self.search_budget, low=1, integer=True)
         _check("seed", self.seed, integer=True)
 
 
@@ -161,6 +171,8 @@ class TeamPlan:
     max_hop_m: float
     blocked_regions: list[tuple[float, float, float]] = field(default_factory=list)  # payload (x, y, r)
     timings: dict[str, float] = field(default_factory=dict)  # solve_s, simplify_s over all attempts
+    # Steps of the search budget spent over all attempts: "solve" (planner iterations), "simplify".
+    steps: dict[str, int] = field(default_factory=dict)
     # How far the modelled payload path's first and last points lie from the payload's given start and
     # goal (None where not given): a micrometre or so for the profile's endpoint formations (docs/planning.md,
     # "Payload at rest").
@@ -457,9 +469,45 @@ def available_algorithms() -> list[str]:
                   and issubclass(getattr(og, name), ob.Planner) and name[0].isupper())
 
 
+class SearchBudget:
+    """OMPL's termination condition as a count: `steps` evaluations answer "go on", then "stop".
+
+    OMPL evaluates a condition made without a period inline, once per planner iteration (and per simplifier
+    pass), so a seeded search spends the same steps and finds the same path however busy the machine is. The
+    wall clock is only a guard (`guard_deadline`, a time.perf_counter() value): `guard_hit` says it, not the
+    budget, ended the search.
+    """
+
+    def __init__(self, steps: int, guard_deadline: float = math.inf) -> None:
+        self.steps, self.guard_deadline = steps, guard_deadline
+        self.used = 0
+        self.guard_hit = False
+
+    def __call__(self) -> bool:
+        if self.used >= self.steps:
+            return True
+        if time.perf_counter() > self.guard_deadline:
+            self.guard_hit = True
+            return True
+        self.used += 1
+        return False
+
+
+@dataclass
+class _Solved:
+    """What one OMPL search gave: the dense path (K, N, 2) or None, the planner's name, the steps spent and
+    whether the wall-clock guard (not the budget) stopped it."""
+
+    path: np.ndarray | None
+    name: str
+    steps: int
+    guard_hit: bool
+
+
 def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings: PlannerSettings,
-                time_limit_s: float, seed: int, timings: dict[str, float]) -> tuple[np.ndarray | None, str]:
-    """Plan in the 2N-D team space; returns the dense path (K, N, 2) of checked states, or None.
+                budget_steps: int, seed: int, timings: dict[str, float], guard_deadline: float = math.inf,
+                counts: dict[str, int] | None = None) -> _Solved:
+    """Plan in the 2N-D team space within budget_steps (search and simplification together).
 
     Every OMPL object lives and dies inside this function (module globals leak at exit).
     """
@@ -521,21 +569,25 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
     for k, value in enumerate(goal.ravel()):
         g[k] = float(value)
     ss.setStartAndGoalStates(s, g, 1e-9)
+    counts = counts if counts is not None else {}
     began = time.perf_counter()
-    ss.solve(time_limit_s)
-    if not ss.haveExactSolutionPath():
-        return None, planner.getName()
-    path = ss.getSolutionPath()
+    search = SearchBudget(budget_steps, guard_deadline)
+    ss.solve(ob.PlannerTerminationCondition(search))  # no period: evaluated inline, so deterministic
     solved = time.perf_counter()
-    left = time_limit_s - (solved - began)
-    if settings.simplify and left > 0:
-        simplifier = og.PathSimplifier(si)
-        simplifier.simplify(path, min(left, 0.25 * time_limit_s))
     timings["solve_s"] = timings.get("solve_s", 0.0) + solved - began
+    counts["solve"] = counts.get("solve", 0) + search.used
+    if not ss.haveExactSolutionPath():
+        return _Solved(None, planner.getName(), search.used, search.guard_hit)
+    path = ss.getSolutionPath()
+    left = budget_steps - search.used
+    simplify = SearchBudget(min(left, int(SIMPLIFY_SHARE * budget_steps)), guard_deadline)
+    if settings.simplify and simplify.steps > 0:
+        og.PathSimplifier(si).simplify(path, ob.PlannerTerminationCondition(simplify))
     timings["simplify_s"] = timings.get("simplify_s", 0.0) + time.perf_counter() - solved
+    counts["simplify"] = counts.get("simplify", 0) + simplify.used
     path.interpolate()  # to the checking resolution: exactly the states the checker has seen
     states = np.array([[state[k] for k in range(dim)] for state in path.getStates()])
-    return states.reshape(-1, n, 2), planner.getName()
+    return _Solved(states.reshape(-1, n, 2), planner.getName(), search.used + simplify.used, simplify.guard_hit)
 
 
 # --------------------------------------------------------------------------------------------
@@ -763,7 +815,7 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
     return TeamPlan(team_path=team_path, landings=hops[0], hop_order=hops[1], payload_path=payload_states[:, :2],
                     planner=search.name, planning_time_s=time.perf_counter() - search.began,
                     attempts=search.attempts, max_hop_m=settings.max_hop_m,
-                    blocked_regions=list(space.blocked_regions), timings=search.timings,
+                    blocked_regions=list(space.blocked_regions), timings=search.timings, steps=search.steps,
                     payload_start_miss_m=misses[0], payload_goal_miss_m=misses[1],
                     payload_heading_deg=np.degrees(payload_states[:, 2]),
                     payload_max_jump_m=_largest_jump(payload_states), landing_hold_n=hops[2],
@@ -799,9 +851,11 @@ class _Search:
         self.start, self.goal, self.first_rest = start, goal, first_rest
         self.limit_n = settings.landing_hold_fraction * statics.payload.thrust_max_n
         self.began = time.perf_counter()
-        self.deadline = self.began + settings.time_limit_s
+        self.guard_deadline = self.began + settings.time_limit_s  # the wall-clock guard, not the budget
+        self.steps_left = settings.search_budget
         self.attempts, self.paths_found, self.troubles = 0, 0, 0
         self.timings: dict[str, float] = {}
+        self.steps: dict[str, int] = {}
         self.name = settings.algorithm
         self.last_trouble = ""
 
@@ -809,21 +863,28 @@ class _Search:
         s = self.settings
         while True:
             self.attempts += 1
-            left = self.deadline - time.perf_counter()
-            if left <= 0:
-                raise PlanningFailed(self._summary(f"out of time ({s.time_limit_s:g} s)"))
-            # A re-plan around blocked regions gets a share of the time: if the last region cut the way
-            # off, it is dropped and the rest of the time goes to a fresh seed without it.
-            budget = min(left, 0.2 * s.time_limit_s) if self.space.blocked_regions else left
-            team_path, self.name = _solve_ompl(self.space, self.start, self.goal, s, budget,
-                                               s.seed + self.attempts - 1, self.timings)
+            if self.steps_left <= 0:
+                raise PlanningFailed(self._summary(f"planner.search_budget = {s.search_budget} steps used up"))
+            # A re-plan around blocked regions gets a share of the budget: if the last region cut the way
+            # off, it is dropped and the rest of the budget goes to a fresh seed without it.
+            share = min(self.steps_left, max(1, int(REPLAN_SHARE * s.search_budget))) if self.space.blocked_regions \
+                else self.steps_left
+            solved = _solve_ompl(self.space, self.start, self.goal, s, share, s.seed + self.attempts - 1,
+                                 self.timings, self.guard_deadline, self.steps)
+            self.steps_left -= solved.steps
+            self.name = solved.name
+            if solved.guard_hit:
+                raise PlanningFailed(self._summary(f"stopped by the wall-clock guard planner.time_limit_s = "
+                                                   f"{s.time_limit_s:g} s before planner.search_budget = "
+                                                   f"{s.search_budget} steps ran out (machine too slow or busy)"))
+            team_path = solved.path
             if team_path is None:
-                if self.space.blocked_regions and self.deadline - time.perf_counter() > 0:
+                if self.space.blocked_regions and self.steps_left > 0:
                     self.space.unblock_last()
                     continue
                 if self.paths_found == 0:
-                    raise PlanningFailed(f"no path for the team within {s.time_limit_s:g} s ({s.algorithm}): "
-                                         "goal unreachable or too tight")
+                    raise PlanningFailed(f"no path for the team within planner.search_budget = {s.search_budget} "
+                                         f"steps ({s.algorithm}): goal unreachable or too tight")
                 raise PlanningFailed(self._summary("no path for the team around the blocked regions"))
             self.paths_found += 1
             team_path[0], team_path[-1] = self.start, self.goal
@@ -870,7 +931,8 @@ class _Search:
 
 def settings_from_profile(profile: Profile) -> PlannerSettings:
     p = profile.planner
-    return PlannerSettings(algorithm=p.algorithm, time_limit_s=p.time_limit_s, range_m=p.range_m,
+    return PlannerSettings(algorithm=p.algorithm, time_limit_s=p.time_limit_s, search_budget=p.search_budget,
+                           range_m=p.range_m,
                            projection_cell_m=p.projection_cell_m, max_separation_m=p.max_separation_m,
                            min_spacing_m=p.min_spacing_m, max_hop_m=p.max_hop_m,
                            payload_retries=p.payload_retries, simplify=p.simplify,
