@@ -8,7 +8,7 @@ in-process builds included, the native disk cache warm), waits for the hop NLP's
 alternate old, new, old, new, ... in one call, so both see the same load; the ratios compare them.
 Every run's hops and final payload position are printed, so a speed-up that changes results shows.
 
-Usage: bench_inprocess.py [PROFILE ...] [--runs N] [--rounds N] [--before TREE]
+Usage: bench_inprocess.py [PROFILE ...] [--runs N] [--rounds N] [--before TREE] [--after TREE]
 (default profiles: climb_up_15deg, crater_wall_traverse)
 """
 
@@ -81,6 +81,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3, help="warm runs in each worker process")
     parser.add_argument("--rounds", type=int, default=3, help="worker processes per tree and profile")
     parser.add_argument("--before", type=Path, default=None, help="a worktree of the old code, alternated")
+    parser.add_argument("--after", type=Path, default=None, help="a worktree of the new code (default: this tree)")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
@@ -90,7 +91,8 @@ def main() -> None:
     from machine import machine_description
 
     print(machine_description(), flush=True)
-    trees = [("before", args.before.resolve()), ("after", ROOT)] if args.before else [("now", ROOT)]
+    after = args.after.resolve() if args.after else ROOT
+    trees = [("before", args.before.resolve()), ("after", after)] if args.before else [("now", after)]
     for profile in args.profiles:
         print(f"{profile}: {args.rounds} rounds of 1 first + {args.runs} warm runs a process", flush=True)
         rows: dict[str, list[dict]] = {label: [] for label, _ in trees}

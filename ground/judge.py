@@ -14,6 +14,8 @@ import numpy as np
 from craterhaul.modes import Mode
 from craterhaul.profile import Profile
 
+# The members as module names: read every frame, and a global is read faster than an enum class attribute.
+DONE, SAFE = Mode.DONE, Mode.SAFE
 # After the last hop the payload is watched until it rests (or this long) before it is measured.
 SETTLE_LIMIT_S = 30.0
 REST_SPEED_M_S = 0.005
@@ -43,7 +45,7 @@ class MissionJudge:
                 robots_lost: int = 0) -> bool:
         """Take one frame's facts; True once the mission is over (then see `finished`, `reason`)."""
         self.max_released = max(self.max_released, released)
-        if not self.finished and modes and all(mode == Mode.DONE for mode in modes):
+        if not self.finished and modes and all(mode == DONE for mode in modes):
             self.finished = True
             self._settle_until_s = time_s + SETTLE_LIMIT_S
         if self.finished:
@@ -51,7 +53,7 @@ class MissionJudge:
             self._still_frames = self._still_frames + 1 if payload_speed < REST_SPEED_M_S else 0
             if self._still_frames * self.frame_period >= 1.0 or time_s >= self._settle_until_s:
                 self.over, self.reason = True, "complete"
-        elif Mode.SAFE in modes:
+        elif SAFE in modes:
             self.over, self.reason = True, "a robot is SAFE"
         elif robots_lost:
             self.over, self.reason = True, "robot lost"
