@@ -94,7 +94,12 @@ def test_a_cut_log_repaired_is_read_by_make_reader_with_every_message_up_to_the_
 
 def test_a_flipped_byte_loses_one_chunk_and_the_rest_is_kept(real_log, tmp_path):
     data = bytearray(real_log.read_bytes())
-    middle = len(data) // 2
+    # In the middle of the chunk nearest the log's middle: the log's own middle byte fell in a message index
+    # between two chunks for about one log in seven, and nothing was lost.
+    with open(real_log, "rb") as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    chunk = min(chunks, key=lambda index: abs(index.chunk_start_offset - len(data) // 2))
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
     data[middle] ^= 0xFF
     damaged = tmp_path / "flipped.mcap"
     damaged.write_bytes(bytes(data))
