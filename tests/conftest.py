@@ -224,15 +224,20 @@ def _shared_setup(item) -> str | None:
     return None
 
 
-def pytest_collection_modifyitems(items) -> None:
+@pytest.hookimpl(tryfirst=True)  # before `-m` selects on the marks
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """A test that reads a shared SIL run is a multi-process test, however quick its own part: slow. With
-    pytest-xdist (`--dist loadgroup`), the tests that share a setup run on one worker, so it is made once."""
+    pytest-xdist (`--dist loadgroup`), the tests that share a setup run on one worker, so it is made once.
+    The files that hold slow tests go first (each file's tests together and in order), so that the two
+    workers do not end on one long test each in turn while the other waits."""
     for item in items:
         shared = _shared_setup(item)
         if shared in SHARED_RUNS:
             item.add_marker(pytest.mark.slow)
         if shared is not None:
             item.add_marker(pytest.mark.xdist_group(shared))
+    slow_files = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.nodeid.split("::")[0] not in slow_files)
 
 
 def pytest_report_header(config) -> str:

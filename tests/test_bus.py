@@ -461,6 +461,7 @@ def test_has_subscribers_follows_a_monitor_joining_and_leaving() -> None:
             reap(child)
 
 
+@pytest.mark.slow  # a CLI process per case
 def test_a_port_in_use_or_a_bad_address_is_one_line_and_exit_2(tmp_path) -> None:
     profile = REPO / "mission_profiles" / "climb_up_15deg.toml"
     with socket.socket() as taken:

@@ -155,6 +155,7 @@ def test_generated_module_lives_in_the_cache_not_the_repo():
     assert dialect_module.load_dialect() is d  # cached per process
 
 
+@pytest.mark.slow  # four processes generating at once
 def test_concurrent_generation_in_fresh_cache(tmp_path):
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
     code = "from craterhaul.mavlink.dialect import load_dialect; print(load_dialect().__file__)"

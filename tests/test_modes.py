@@ -129,6 +129,7 @@ def test_gcs_status_shows_the_robots_mode_word():
     assert console.status_rows(now)[0][1] == "?"  # robot 0 was never heard
 
 
+@pytest.mark.slow  # a whole climb in a process of its own
 def test_the_progress_lines_and_summary_json_of_simulate_say_mode_words(tmp_path):
     lines = (ROOT / "mission_profiles" / "climb_up_15deg.toml").read_text().splitlines()
     lines = ["time_limit_s = 12.0" if line.startswith("time_limit_s") else line for line in lines]

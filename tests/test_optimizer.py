@@ -461,6 +461,7 @@ def vartheta_bound_deg(profile) -> float:
 FUEL_RATIO_BOUNDS = (0.8, 1.02)
 
 
+@pytest.mark.slow  # whole in-process climbs to compare with
 def test_fitness_agrees_with_simulate_within_the_physical_bounds(monkeypatch):
     """Four teams (three above the payload, one alone) climb the short profile to its goal both ways."""
     teams = [[60.0, 90.0, 120.0], [90.0], [30.0, 90.0, 150.0], [60.0, 120.0]]
