@@ -427,9 +427,10 @@ class PlannerSection:
     """OMPL planning of the team's hops. Owned by the planning work (issue 6)."""
     algorithm: str = param("BKPIECE1", doc="an OMPL geometric planner by name (paper: LBKPIECE1)")
     time_limit_s: float = param(5.0, gt=0, le=3600, doc="s, planning time limit, over all payload re-plans")
-    search_budget: int = param(50_000, ge=1, le=100_000_000,
-                               doc="steps of search over all payload re-plans (one per planner iteration or "
-                                   "simplifier pass; docs/planning.md): what is found, the same on any machine")
+    search_budget: int = param(3_000_000, ge=1, le=10_000_000_000,
+                               doc="steps of search over all payload re-plans (a planner iteration or simplifier "
+                                   "pass 1, a validity check 4; docs/planning.md): decides what is found, the same "
+                                   "on any machine")
     range_m: float = param(1.0, gt=0, le=1e3, doc="m, the planner's longest motion in the 2N-D team space")
     projection_cell_m: float = param(0.5, ge=0.01, le=1e3, doc="m, KPIECE cell size of the team-centroid projection")
     max_separation_m: float = param(2.5, gt=0, le=1e3, doc="m, p/2: consecutive robots stay within this distance")

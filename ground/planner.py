@@ -45,9 +45,14 @@ if TYPE_CHECKING:
 # Chosen by bench/bench_planner.py (docs/benchmarks.md): fastest median with every query solved.
 DEFAULT_ALGORITHM = "BKPIECE1"
 PAPER_ALGORITHM = "LBKPIECE1"
-# Steps of search for the whole plan (docs/planning.md, "Search budget"): the shipped profiles' plans need at
-# most about 2,000; a hopeless search spends this in about the 5 s of CPU the old wall-clock limit gave it.
-DEFAULT_SEARCH_BUDGET = 50_000
+# Steps of search for the whole plan (docs/planning.md, "Search budget"): the shipped profiles' own plans need at
+# most 0.3 million and the bench's queries ... ; a hopeless search spends this in about the 5 s of CPU that the old
+# wall-clock limit gave it (0.6-0.8 million steps per CPU second for BKPIECE1, LBKPIECE1 and RRTConnect).
+DEFAULT_SEARCH_BUDGET = 3_000_000
+# A validity check counts this many steps of the budget: it costs about 4 times the CPU of an evaluation of the
+# termination condition (5 us against 1.3 us, bench_planner's hopeless searches), so that a budget buys about the
+# same CPU time from planners that check every motion (BKPIECE1, RRTConnect) and from lazy ones (LBKPIECE1).
+CHECK_STEPS = 4
 # A re-plan around blocked regions gets this share of the budget; a simplification this share of its search's.
 REPLAN_SHARE = 0.2
 SIMPLIFY_SHARE = 0.25
@@ -85,7 +90,9 @@ class PlannerSettings:
     """How to plan; mirrors the profile's [planner] section (robot_radius_m from [robots])."""
 
     algorithm: str = DEFAULT_ALGORITHM
-    time_limit_s: float = 5.0  # the wall-clock guard only; search_budget decides what is found
+    # The wall-clock guard only (search_budget decides what is found): generous, so that a busy machine does not
+    # end a search the budget would finish (a profile gives its own, planner.time_limit_s).
+    time_limit_s: float = 60.0
     search_budget: int = DEFAULT_SEARCH_BUDGET
     range_m: float = 1.0
     projection_cell_m: float = 0.5
@@ -379,8 +386,9 @@ class TeamSpace:
         return (f"{what}: the payload hanging below the team centroid would overlap an obstacle or leave "
                 "the map")
 
-    def make_checker(self, margin_m: float):
-        """A fast per-state Python checker for OMPL (plain lists and bytes: ~microseconds a call)."""
+    def make_checker(self, margin_m: float, counter: list[int] | None = None):
+        """A fast per-state Python checker for OMPL (plain lists and bytes: ~microseconds a call); each call adds
+        one to counter[0] (the search budget's count of checks)."""
         t, s, n = self.terrain, self.settings, self.robots
         ny, nx = t.shape
         blocked = np.ascontiguousarray(self.robot_blocked, dtype=np.uint8).tobytes()
@@ -396,8 +404,10 @@ class TeamSpace:
         reach2 = self.tether_reach_m ** 2 if proxy is not None and math.isfinite(self.tether_reach_m) else -1.0
         rest_x = self._rest_x.ravel().tolist() if reach2 > 0 else []
         rest_y = self._rest_y.ravel().tolist() if reach2 > 0 else []
+        counter = counter if counter is not None else [0]
 
         def is_valid(state) -> bool:
+            counter[0] += 1
             v = [state[k] for k in indices]
             for r in range(n):
                 i = int((v[2 * r] - x0) * inv + 0.5)
@@ -435,7 +445,7 @@ class TeamSpace:
         centroid map), or None.
 
         Necessary, not sufficient: it turns an obviously unreachable goal into an instant failure
-        instead of a search that runs out its time limit.
+        instead of a search that runs out its budget.
         """
         t = self.terrain
         labels, _ = ndimage.label(~self.robot_blocked)
@@ -470,18 +480,24 @@ def available_algorithms() -> list[str]:
 
 
 class SearchBudget:
-    """OMPL's termination condition as a count: `steps` evaluations answer "go on", then "stop".
+    """OMPL's termination condition as a count of work: "stop" once `steps` are spent, where every evaluation that
+    answered "go on" is a step and every validity check (counted in `checks[0]` by the checker) CHECK_STEPS.
 
     OMPL evaluates a condition made without a period inline, once per planner iteration (and per simplifier
-    pass), so a seeded search spends the same steps and finds the same path however busy the machine is. The
-    wall clock is only a guard (`guard_deadline`, a time.perf_counter() value): `guard_hit` says it, not the
-    budget, ended the search.
+    pass), and a seeded search makes the same checks, so it spends the same steps and finds the same path however
+    busy the machine is. The wall clock is only a guard (`guard_deadline`, a time.perf_counter() value):
+    `guard_hit` says it, not the budget, ended the search.
     """
 
-    def __init__(self, steps: int, guard_deadline: float = math.inf) -> None:
-        self.steps, self.guard_deadline = steps, guard_deadline
-        self.used = 0
+    def __init__(self, steps: int, checks: list[int], guard_deadline: float = math.inf) -> None:
+        self.steps, self.checks, self.guard_deadline = steps, checks, guard_deadline
+        self.checks_before = checks[0]
+        self.evaluations = 0
         self.guard_hit = False
+
+    @property
+    def used(self) -> int:
+        return self.evaluations + CHECK_STEPS * (self.checks[0] - self.checks_before)
 
     def __call__(self) -> bool:
         if self.used >= self.steps:
@@ -489,7 +505,7 @@ class SearchBudget:
         if time.perf_counter() > self.guard_deadline:
             self.guard_hit = True
             return True
-        self.used += 1
+        self.evaluations += 1
         return False
 
 
@@ -544,7 +560,8 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
     # nothing is stepped over. A step of a robot radius needs 6 times fewer checks than half a cell.
     step = min(max(settings.robot_radius_m, 0.5 * t.cell_size_m), 0.5 * settings.max_hop_m)
     margin = step
-    si.setStateValidityChecker(space.make_checker(margin))
+    checks = [0]  # every validity check, counted for the budget
+    si.setStateValidityChecker(space.make_checker(margin, checks))
     si.setStateValidityCheckingResolution(step / state_space.getMaximumExtent())
     si.setup()
 
@@ -571,7 +588,7 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
     ss.setStartAndGoalStates(s, g, 1e-9)
     counts = counts if counts is not None else {}
     began = time.perf_counter()
-    search = SearchBudget(budget_steps, guard_deadline)
+    search = SearchBudget(budget_steps, checks, guard_deadline)
     ss.solve(ob.PlannerTerminationCondition(search))  # no period: evaluated inline, so deterministic
     solved = time.perf_counter()
     timings["solve_s"] = timings.get("solve_s", 0.0) + solved - began
@@ -580,7 +597,7 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
         return _Solved(None, planner.getName(), search.used, search.guard_hit)
     path = ss.getSolutionPath()
     left = budget_steps - search.used
-    simplify = SearchBudget(min(left, int(SIMPLIFY_SHARE * budget_steps)), guard_deadline)
+    simplify = SearchBudget(min(left, int(SIMPLIFY_SHARE * budget_steps)), checks, guard_deadline)
     if settings.simplify and simplify.steps > 0:
         og.PathSimplifier(si).simplify(path, ob.PlannerTerminationCondition(simplify))
     timings["simplify_s"] = timings.get("simplify_s", 0.0) + time.perf_counter() - solved
@@ -779,7 +796,8 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
     where its equilibrium is sought from. Raises UserError for a start or goal that is off the map, on an
     obstacle, breaks the separation bounds or rests the payload on an obstacle or over the map's edge (all
     before any search), and PlanningFailed when no acceptable plan is found: no team path, or the payload
-    colliding, jumping or a landing that cannot be held after payload_retries re-plans, or the time limit.
+    colliding, jumping or a landing that cannot be held after payload_retries re-plans, or the search budget
+    used up (or the wall-clock guard time_limit_s reached first, said apart).
     """
     payload = payload or PayloadModel()
     start, goal = _points("start", start, (-1, 2)), _points("goal", goal, (-1, 2))

@@ -46,8 +46,8 @@ def slowed(monkeypatch) -> list[int]:
     calls: list[int] = []
     make_checker = planner_module.TeamSpace.make_checker
 
-    def slow_checker(self, margin_m):
-        check = make_checker(self, margin_m)
+    def slow_checker(self, *args):
+        check = make_checker(self, *args)
 
         def slow(state) -> bool:
             calls.append(1)
@@ -84,9 +84,9 @@ def test_a_slowed_run_plans_the_same_even_on_a_budget_just_large_enough(query, q
 
 
 def test_a_budget_too_small_is_no_plan_naming_the_budget(query, quiet) -> None:
-    needed = quiet.steps["solve"]
-    with pytest.raises(PlanningFailed, match=f"planner.search_budget = {needed - 1} steps") as caught:
-        plan(query, search_budget=needed - 1)
+    half = quiet.steps["solve"] // 2  # the same search, stopped half-way to the path it found
+    with pytest.raises(PlanningFailed, match=f"planner.search_budget = {half} steps") as caught:
+        plan(query, search_budget=half)
     assert "\n" not in str(caught.value)
 
 
