@@ -7,13 +7,20 @@ function buffer, so one control interval of a whole population is a single C cal
 
 from __future__ import annotations
 
+import hashlib
+import os
+import sys
 from functools import lru_cache
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+import craterhaul.model
+import craterhaul.native
+import sim_hil.sensors
 from craterhaul.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
-from craterhaul.native import compile_function
+from craterhaul.native import cache_directory, compile_function, shared_library
 from craterhaul.terrain import Terrain
 from sim_hil.sensors import SensorLayout, build_sensor_function
 
@@ -52,10 +59,62 @@ def _with_surface_lookup(single: ca.Function, robots: int, nx: int, ny: int) -> 
                        [*single.name_in(), "grid", "table"], [*single.name_out(), "surface"])
 
 
+def _recipe(*arguments: object) -> str:
+    """What a step function is made of: the arguments it is built from, CasADi's version and the source of every
+    module that writes or compiles it. Two builds from one recipe give the same function."""
+    digest = hashlib.sha256(repr((arguments, ca.__version__)).encode())
+    for module in (craterhaul.model, sim_hil.sensors, craterhaul.native, sys.modules[__name__]):
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _recipe_file(recipe: str) -> Path:
+    return cache_directory() / f"step_recipe_{recipe}.txt"
+
+
+def _known_step_function(recipe: str) -> ca.Function | None:
+    """The native library built before from this recipe, loaded without building its expression again (that
+    costs 0.6 s of a process's start on the plane, 1.3 s on a terrain); None when there is none."""
+    try:
+        name, library = _recipe_file(recipe).read_text().split()
+        path = cache_directory() / library
+        return ca.external(name, str(path)) if path.exists() else None
+    except (OSError, ValueError, RuntimeError):  # no record, a torn one, a library that does not load
+        return None
+
+
+def _native_step_function(function: ca.Function, recipe: str) -> ca.Function:
+    """`compile_function(function)`, its library recorded under `recipe` for the next process."""
+    def write(path: Path) -> None:  # as compile_function writes it: the same source, the same cached library
+        generator = ca.CodeGenerator(path.name, {"with_header": False})
+        generator.add(function)
+        generator.generate(str(path.parent) + os.sep)
+
+    library = shared_library(function.name(), write)
+    if library is None:
+        return compile_function(function)  # no compiler, or a failed build: interpreted, as it says
+    record = _recipe_file(recipe)
+    partial = record.with_suffix(f".{os.getpid()}.tmp")
+    partial.write_text(f"{function.name()} {library.name}\n")
+    os.replace(partial, record)  # atomic: a reader never sees half a record
+    return ca.external(function.name(), str(library))
+
+
 @lru_cache(maxsize=64)
 def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int,
                    beacons: int | None = None, terrain: bool = True,
                    surface_shape: tuple[int, int] | None = None) -> ca.Function:
+    recipe = _recipe(robots, dt, substeps, scheme, batch, beacons, terrain, surface_shape)
+    known = _known_step_function(recipe)
+    if known is not None:
+        return known
+    return _native_step_function(_build_step_function(robots, dt, substeps, scheme, batch, beacons, terrain,
+                                                      surface_shape), recipe)
+
+
+def _build_step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int, beacons: int | None,
+                         terrain: bool, surface_shape: tuple[int, int] | None) -> ca.Function:
+    """The step (and sensing, and surface lookup) as one CasADi function, before it is compiled."""
     single = build_step_function(robots, dt, substeps, scheme, terrain=terrain)
     # An unrolled interval (SX) is inlined with the sensors into one expression; a looped one (MX) is called.
     arguments = single.sx_in() if single.is_a("SXFunction") else single.mx_in()
@@ -77,11 +136,11 @@ def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: in
             raise ValueError(f"a surface lookup steps one system, not a batch of {batch}")
         single = _with_surface_lookup(single, robots, *surface_shape)
     if batch == 1:
-        return compile_function(single)
+        return single
     # The generated C loops over the systems calling one copy of the single-system code.
     mapped = single.map(batch)
     arguments = mapped.mx_in()
-    return compile_function(ca.Function(f"{single.name()}_b{batch}", arguments, mapped.call(arguments)))
+    return ca.Function(f"{single.name()}_b{batch}", arguments, mapped.call(arguments))
 
 
 class BatchDynamics:

@@ -136,3 +136,22 @@ def test_the_native_ipopt_fallback_gives_the_interpreted_iterates_to_the_bit():
     assert native.stats()["iter_count"] == interpreted.stats()["iter_count"]
     for name in ("x", "f", "lam_g", "lam_x"):
         assert np.asarray(got[name]).tolist() == np.asarray(expected[name]).tolist()
+
+
+def test_a_step_function_loaded_by_its_recipe_is_the_one_built_from_scratch():
+    from sim_hil import batch
+
+    sim = PROFILE.simulation
+    substeps = int(round(sim.physics_rate_hz / sim.fsw_rate_hz))
+    arguments = (3, 1.0 / sim.physics_rate_hz, substeps, "verlet", 1, len(PROFILE.sensors.beacons), False, None)
+    assert batch._recipe(*arguments) != batch._recipe(*arguments[:2], substeps + 1, *arguments[3:])
+    built = batch.compile_function(batch._build_step_function(*arguments))
+    batch._step_function(*arguments)  # records the recipe on a machine that had none
+    known = batch._known_step_function(batch._recipe(*arguments))
+    if known is None:
+        pytest.skip("no native step library (no compiler?)")
+    rng = np.random.default_rng(11)
+    inputs = [rng.normal(0.0, 1.0, built.size_in(i)) for i in range(built.n_in())]
+    inputs[2] = np.abs(inputs[2]) + 0.5  # the physical constants: positive
+    for expected, got in zip(built(*inputs), known(*inputs), strict=True):
+        assert np.asarray(got).tolist() == np.asarray(expected).tolist()
