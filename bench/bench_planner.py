@@ -8,7 +8,8 @@ hold at rest, goal connected to start). The planner is not consulted, so hard pa
 success rate, median and p90 time of the whole plan_team call, the largest payload jump between consecutive
 path points (must stay below the hop length), the payload's endpoint error against the asked start and goal,
 the largest landing thrust against its limit, the largest formation turn, and the steps of the search budget
-(planner.search_budget: evaluations of OMPL's termination condition) the solved plans spent, median and largest.
+(planner.search_budget: an evaluation of OMPL's termination condition 1, a validity check 4) the solved plans
+spent, median and largest.
 Then, per profile: the steps its own traverse needs, and the steps per CPU second of a hopeless search (the
 profile's query with a wall closing the patch, the pre-search checks bypassed), which is what the budget costs
 a query that cannot be solved.

@@ -45,12 +45,12 @@ if TYPE_CHECKING:
 # Chosen by bench/bench_planner.py (docs/benchmarks.md): fastest median with every query solved.
 DEFAULT_ALGORITHM = "BKPIECE1"
 PAPER_ALGORITHM = "LBKPIECE1"
-# Steps of search for the whole plan (docs/planning.md, "Search budget"): the shipped profiles' own plans need at
-# most 0.3 million and the bench's queries ... ; a hopeless search spends this in about the 5 s of CPU that the old
-# wall-clock limit gave it (0.6-0.8 million steps per CPU second for BKPIECE1, LBKPIECE1 and RRTConnect).
-DEFAULT_SEARCH_BUDGET = 3_000_000
+# Steps of search for the whole plan (docs/planning.md, "Search budget"): the shipped profiles' plans and the
+# bench's queries need at most about 0.3 million; a hopeless search spends this in about the 5 s of CPU that the
+# old wall-clock limit gave it (0.4-0.65 million steps per CPU second, bench_planner.py and the test slope).
+DEFAULT_SEARCH_BUDGET = 2_500_000
 # A validity check counts this many steps of the budget: it costs about 4 times the CPU of an evaluation of the
-# termination condition (5 us against 1.3 us, bench_planner's hopeless searches), so that a budget buys about the
+# termination condition (5 us against 1.3 us, hopeless searches on the test slope), so that a budget buys about the
 # same CPU time from planners that check every motion (BKPIECE1, RRTConnect) and from lazy ones (LBKPIECE1).
 CHECK_STEPS = 4
 # A re-plan around blocked regions gets this share of the budget; a simplification this share of its search's.
@@ -892,9 +892,10 @@ class _Search:
             self.steps_left -= solved.steps
             self.name = solved.name
             if solved.guard_hit:
-                raise PlanningFailed(self._summary(f"stopped by the wall-clock guard planner.time_limit_s = "
-                                                   f"{s.time_limit_s:g} s before planner.search_budget = "
-                                                   f"{s.search_budget} steps ran out (machine too slow or busy)"))
+                raise PlanningFailed(self._summary(
+                    f"no path for the team accepted before the wall-clock guard planner.time_limit_s = "
+                    f"{s.time_limit_s:g} s (machine too slow or busy; planner.search_budget = {s.search_budget} "
+                    "steps not used up)"))
             team_path = solved.path
             if team_path is None:
                 if self.space.blocked_regions and self.steps_left > 0:
