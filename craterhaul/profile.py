@@ -426,7 +426,8 @@ class TerrainSection:
 class PlannerSection:
     """OMPL planning of the team's hops. Owned by the planning work (issue 6)."""
     algorithm: str = param("BKPIECE1", doc="an OMPL geometric planner by name (paper: LBKPIECE1)")
-    time_limit_s: float = param(5.0, gt=0, le=3600, doc="s, planning time limit, over all payload re-plans")
+    time_limit_s: float = param(60.0, gt=0, le=3600, doc="s of wall time, a guard only (planner.search_budget "
+                                "decides what is found): a search still running then ends, over all re-plans")
     search_budget: int = param(2_500_000, ge=1, le=10_000_000_000,
                                doc="steps of search over all payload re-plans (a planner iteration or simplifier "
                                    "pass 1, a validity check 4; docs/planning.md): decides what is found, the same "

@@ -100,7 +100,7 @@ def test_the_wall_clock_guard_is_named_apart_from_the_budget(query, monkeypatch)
 
 
 def test_cli_budget_too_small_exits_1_with_one_line(tmp_path, capsys) -> None:
-    text = TURN_PROFILE.read_text().replace("time_limit_s = 5.0", "time_limit_s = 5.0\nsearch_budget = 50", 1)
+    text = TURN_PROFILE.read_text().replace("[planner]\n", "[planner]\nsearch_budget = 50\n", 1)
     dem = TURN_PROFILE.resolve().parent / "broad_valley.npz"
     assert "search_budget = 50" in text
     (tmp_path / "tight.toml").write_text(text.replace('file = "broad_valley.npz"', f'file = "{dem}"'))
