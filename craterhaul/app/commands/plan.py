@@ -39,6 +39,9 @@ def plan_document(plan: Any, terrain: Any, profile: Any) -> dict[str, Any]:
         "profile": profile.source,
         "planner": plan.planner,
         "planning_time_s": round(plan.planning_time_s, 6),
+        # What the search spent of planner.search_budget: the same on any machine, unlike the time.
+        "search_steps": dict(plan.steps),
+        "search_budget": profile.planner.search_budget,
         "attempts": plan.attempts,
         "max_hop_m": plan.max_hop_m,
         "max_separation_m": profile.planner.max_separation_m,
@@ -155,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
         draw_plan(terrain, plan, out / "plan.png", payload_start=profile.payload.start,
                   payload_goal=profile.payload.goal)
         written.append(out / "plan.png")
-    print(f"planner {plan.planner}: {plan.planning_time_s:.3f} s, {plan.attempts} plan(s), "
+    print(f"planner {plan.planner}: {plan.planning_time_s:.3f} s, {sum(plan.steps.values()):,} of "
+          f"{profile.planner.search_budget:,} search steps, {plan.attempts} plan(s), "
           f"terrain {terrain.source} ({terrain.obstacle_fraction():.0%} obstacles)")
     print(f"{'robot':>5} {'landings':>8} {'path m':>8} {'longest hop m':>13}")
     for r, points in enumerate(plan.landings):
