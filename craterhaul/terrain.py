@@ -45,7 +45,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import ndimage
 
 from craterhaul.errors import UserError
 
@@ -248,6 +247,8 @@ class Terrain:
             # average is exact up to the edges, where smoothing heights would bend the plane.
             window = max(1, int(round(self.footprint_m / self.cell_size_m)))
             if window > 1:
+                from scipy import ndimage  # here, not at the top: 0.4 s of every process's start on a plane
+
                 gx = ndimage.uniform_filter(gx, window, mode="nearest")
                 gy = ndimage.uniform_filter(gy, window, mode="nearest")
             self._gradient = (gx, gy)
@@ -433,6 +434,8 @@ def square_cells(heights: np.ndarray, cell_size_m: tuple[float, float]) -> tuple
     cols = int(math.floor((nx - 1) * dx / cell + 1e-9)) + 1
     rows = int(math.floor((ny - 1) * dy / cell + 1e-9)) + 1
     jj, ii = np.meshgrid(np.arange(rows) * cell / dy, np.arange(cols) * cell / dx, indexing="ij")
+    from scipy import ndimage  # as in Terrain.gradient
+
     return ndimage.map_coordinates(heights, [jj, ii], order=1, mode="nearest"), cell
 
 

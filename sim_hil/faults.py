@@ -45,6 +45,8 @@ class PlantFaults:
 
     def step(self, plant, commands: list[ActuatorCommand]) -> list[SensorFrame]:
         """`plant.step` with the faults acting at its sim time."""
+        if not self.faults:
+            return plant.step(commands)  # a run without faults: nothing to wrap (3% of a run in one process)
         self.before_step(plant)
         frames = plant.step(self.commands(commands, plant.time_s))
         return self.frames(frames, plant.time_s)
@@ -119,9 +121,9 @@ class StatusForwarding:
 
     def deliver(self, time_s: float, statuses: dict[int, RobotStatus], robots: Sequence[int]) -> dict[int, dict]:
         """Each receiver's view of `statuses` (the team's newest, by robot) at sim time `time_s`."""
-        self._history.append(dict(statuses))
         if not self.links:
             return {receiver: statuses for receiver in robots}
+        self._history.append(dict(statuses))  # only a late link reads it
         acting = active(self.links, time_s)
         views = {}
         for receiver in robots:

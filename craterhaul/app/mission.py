@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.faults import SilentPeers, answering, outage_action
+from craterhaul.faults import FaultKind, SilentPeers, answering, outage_action
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
 from craterhaul.modes import Mode
 from craterhaul.profile import Profile
@@ -90,6 +90,8 @@ class FaultedTeam:
     def __init__(self, profile: Profile, robots: list[RobotFlightSoftware]):
         self.profile, self.robots = profile, robots
         self.faults = list(profile.faults)
+        # The robots a kill or hang may strike: only they are asked of the schedule each frame.
+        self.may_stop = {f.target for f in self.faults if f.kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)}
         self.forwarding = StatusForwarding(profile)
         self.seen: list[set[int]] = [set() for _ in robots]
         self.silent = [SilentPeers(robot.robot) for robot in robots]
@@ -104,8 +106,9 @@ class FaultedTeam:
         views = self.forwarding.deliver(time_s, statuses, [robot.robot for robot in self.robots])
         commands: list[ActuatorCommand] = []
         new_statuses: dict[int, RobotStatus] = {}
+        may_stop = self.may_stop
         for robot, frame in zip(self.robots, frames, strict=True):
-            if not self._answering(robot.robot, time_s):
+            if robot.robot in may_stop and not self._answering(robot.robot, time_s):
                 commands.append(idle_command(robot.robot, frame.frame))  # thrusters off, spines as they are
                 continue
             peers = {i: status for i, status in views[robot.robot].items() if i != robot.robot}
@@ -181,6 +184,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
         frames = plant_faults.step(plant, due_commands)
         if each_frame is not None:
             each_frame(plant, robots)
+        team_modes = [r.mode for r in robots]
         if frame_index % record_every == 0:
             truth = plant.truth()
             times.append(truth.time_s)
@@ -189,17 +193,20 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
             phis.append(truth.payload_phi)
             holds.append(truth.hold)
             tensions.append(truth.tensions_n)
-            modes.append([r.mode for r in robots])
+            modes.append(team_modes)
         if progress is not None and frame_index % 500 == 0:
             progress(plant.time_s, sum(r.hops_done for r in robots), plant.truth().payload_position,
                      [Mode(r.mode) for r in robots])
         frame_index += 1
-        if not np.isfinite(plant.dynamics.state[0]).all():  # the SIL's plant ends the same way (docs/endings.md)
+        # A state turned non-finite ends the run, as the SIL's plant does (docs/endings.md). One sum is finite
+        # whenever every value is (a sum that overflows only costs the full look).
+        state = plant.dynamics.state[0]
+        if not math.isfinite(float(state.sum())) and not np.isfinite(state).all():
             return _diverged(profile, plant, robots, frame_index, began, times, robot_positions, payload_positions,
                              phis, holds, tensions, modes, team)
         payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
         if judge.observe(plant.time_s, math.hypot(payload_vx, payload_vy), plant.released_count,
-                         [r.mode for r in robots], robots_lost=team.robots_lost(plant.time_s)):
+                         team_modes, robots_lost=team.robots_lost(plant.time_s)):
             break
     truth = plant.truth()
     summary = summarise(profile, truth.payload_position, sum(r.hops_done for r in robots), judge.max_released,
