@@ -17,6 +17,7 @@ def _craterhaul(*args: str, cwd: Path | None = None) -> subprocess.CompletedProc
                           cwd=cwd or ROOT, timeout=300)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["climb_up_15deg", "climb_down_15deg"])
 def test_paper_climb_reaches_goal_one_robot_released_at_a_time(name, tmp_path):
     result = _craterhaul("simulate", str(ROOT / "mission_profiles" / f"{name}.toml"), "--out", str(tmp_path),
@@ -108,6 +109,7 @@ def test_missing_profile_file_is_one_line(tmp_path):
     assert result.returncode == 2 and "no such profile file" in result.stderr
 
 
+@pytest.mark.slow
 def test_a_terrain_run_plans_and_flies_on_the_profiles_terrain(tmp_path):
     # The plant simulates the crater's relief now (no note that it is a plane), and with [mavlink] upload_plan
     # the in-process run plans the traverse first, as the SIL's ground does.
