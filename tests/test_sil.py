@@ -291,14 +291,7 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
         summary = json.loads((tmp_path / "out" / "summary.json").read_text())
         assert summary["success"] and summary["max_released_at_once"] == 1
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.terminate()
-        for process in processes:
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_all(processes)
         for ns in namespaces:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         for link in links:
