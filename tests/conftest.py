@@ -111,15 +111,16 @@ def run_sil(profile: Path, out: Path, *extra: str, timeout: float = 300) -> subp
                           text=True, timeout=timeout, stdin=subprocess.DEVNULL)
 
 
-def lockstep_payloads(path: Path) -> dict[str, list[bytes]]:
-    """Each lockstep channel's payloads (sensor/, command/, truth) in file order, a resent frame and its
-    repeated answer counted once: that is the lockstep protocol at work, not a difference."""
+def lockstep_payloads(path: Path, prefixes: tuple[str, ...] = ("sensor/", "command/", "truth")
+                      ) -> dict[str, list[bytes]]:
+    """Each lockstep channel's payloads (sensor/, command/, truth, or the channels of `prefixes`) in file order,
+    a resent frame and its repeated answer counted once: that is the lockstep protocol at work, not a difference."""
     from mcap.reader import make_reader
 
     payloads: dict[str, list[bytes]] = {}
     with open(path, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-            if channel.topic.startswith(("sensor/", "command/", "truth")):
+            if channel.topic.startswith(prefixes):
                 sequence = payloads.setdefault(channel.topic, [])
                 if not sequence or sequence[-1] != message.data:
                     sequence.append(message.data)

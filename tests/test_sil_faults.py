@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import lockstep_payloads
 from mcap.reader import make_reader
 
 from craterhaul.app.mission import run_mission
@@ -85,17 +86,6 @@ def _sil(profile: Path, out: Path) -> subprocess.CompletedProcess:
                           text=True, timeout=600, stdin=subprocess.DEVNULL)
 
 
-def _payloads(path: Path, prefixes: tuple[str, ...]) -> dict[str, list[bytes]]:
-    payloads: dict[str, list[bytes]] = {}
-    with open(path, "rb") as stream:
-        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-            if channel.topic.startswith(prefixes):
-                sequence = payloads.setdefault(channel.topic, [])
-                if not sequence or sequence[-1] != message.data:  # a resend and its repeated answer
-                    sequence.append(message.data)
-    return payloads
-
-
 def _truths(path: Path) -> dict[int, dict]:
     with open(path, "rb") as stream:
         return {truth["frame"]: truth for truth in (json.loads(m.data) for _, c, m in
@@ -160,8 +150,8 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
 def test_same_seed_sil_runs_with_faults_record_identical_lockstep_payloads(hung_runs):
     directory, _, runs = hung_runs
     assert [run.returncode for run in runs.values()] == [1, 1]
-    first, second = (_payloads(directory / name / "run.mcap", ("sensor/", "command/", "truth", "lockstep/event"))
-                     for name in ("a", "b"))
+    channels = ("sensor/", "command/", "truth", "lockstep/event")
+    first, second = (lockstep_payloads(directory / name / "run.mcap", channels) for name in ("a", "b"))
     assert set(first) == set(second) and len(first) == 8
     for topic in first:
         assert first[topic] == second[topic], topic
