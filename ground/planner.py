@@ -520,19 +520,11 @@ class _Solved:
     guard_hit: bool
 
 
-def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings: PlannerSettings,
-                budget_steps: int, seed: int, timings: dict[str, float], guard_deadline: float = math.inf,
-                counts: dict[str, int] | None = None) -> _Solved:
-    """Plan in the 2N-D team space within budget_steps (search and simplification together).
-
-    Every OMPL object lives and dies inside this function (module globals leak at exit).
-    """
+def _team_space_information(space: TeamSpace, settings: PlannerSettings):
+    """OMPL's 2N-D team state space (bounded by the patch, projected on the team centroid) and its
+    SpaceInformation with the team's validity checker; `checks` counts the checks for the budget."""
     from ompl import base as ob
-    from ompl import geometric as og
-    from ompl import util as ou
 
-    ou.setLogLevel(ou.LogLevel.LOG_NONE)  # OMPL's own chatter (and a harmless re-seed notice) off
-    ou.RNG.setSeed(seed + 1)  # 0 is ignored by OMPL; every later RNG derives from this seed
     t, n = space.terrain, space.robots
     dim = 2 * n
     x_min, x_max, y_min, y_max = t.extent
@@ -564,6 +556,24 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
     si.setStateValidityChecker(space.make_checker(margin, checks))
     si.setStateValidityCheckingResolution(step / state_space.getMaximumExtent())
     si.setup()
+    return state_space, si, projection, checks
+
+
+def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings: PlannerSettings,
+                budget_steps: int, seed: int, timings: dict[str, float], guard_deadline: float = math.inf,
+                counts: dict[str, int] | None = None) -> _Solved:
+    """Plan in the 2N-D team space within budget_steps (search and simplification together).
+
+    Every OMPL object lives and dies inside this function (module globals leak at exit).
+    """
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)  # OMPL's own chatter (and a harmless re-seed notice) off
+    ou.RNG.setSeed(seed + 1)  # 0 is ignored by OMPL; every later RNG derives from this seed
+    n, dim = space.robots, 2 * space.robots
+    state_space, si, projection, checks = _team_space_information(space, settings)
 
     try:
         planner_class = getattr(og, settings.algorithm)
