@@ -17,7 +17,8 @@ Invariants (each held or broken, with the first break's sim time and message):
                       answered once more
   frame_counters      truth.frame and each robot's sensor frame count up by one, never skip or repeat (but
                       across a scheduled outage of that robot, a `[[faults]]` kill or hang the plant's
-                      lockstep/event log names: the frames it was not sent)
+                      lockstep/event log names: the frames it was not sent; a sensor frame sent again,
+                      the plant's resend of a frame in flight, is counted in resent_frames, not a break)
   terrain             no robot or payload truth sample on an obstacle cell of the mission's terrain, or deeper
                       below its surface than the contact allows (`ground.review_terrain`); the terrain is
                       rebuilt from the profile the log carries (`ground/profile`) or the caller gives. Without
@@ -153,6 +154,7 @@ class RobotTrack:
     releases: int = 0
     mode: str = ""  # its latest status's Mode word, as it wrote it
     last_sensor_frame: int | None = None
+    resent_frames: int = 0  # sensor frames that came again (the plant's resend of a frame in flight)
     # The newest frame it had reported (-1: none) each time a part of the log was lost: its reports
     # for the frames after that one, up to its first report after the loss, may be in the lost part.
     frames_at_gaps: set[int] = field(default_factory=set)
@@ -344,6 +346,9 @@ class LogReview:
             frame = orjson.loads(data)["sensors"]["frame"]
         track = self.robots[robot]
         last = track.last_sensor_frame
+        if last is not None and frame <= last:
+            track.resent_frames += 1  # a frame in flight sent again (the plant's resend): the protocol, no break
+            return
         if last is not None and frame != last + 1 and not self._outage_between(robot, last, frame):
             time_s = orjson.loads(data)["sensors"]["time_s"]
             self.invariants["frame_counters"].broken(
@@ -593,6 +598,7 @@ class LogReview:
             "failed_grips": {str(i): self.robots[i].failed_grips for i in robots if i in self.robots},
             "slips": {str(i): self.robots[i].slips for i in robots if i in self.robots},
             "scheduled_outages": [dict(outage) for outage in self.outages],
+            "resent_frames": {str(i): self.robots[i].resent_frames for i in robots if i in self.robots},
             "releases_commanded": {str(i): self.robots[i].releases for i in robots if i in self.robots},
             # as summary.json's final_modes: each robot's last status's Mode word
             "final_modes": {str(i): self.robots[i].mode for i in robots if i in self.robots and self.robots[i].mode},

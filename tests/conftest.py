@@ -114,16 +114,17 @@ def run_sil(profile: Path, out: Path, *extra: str, timeout: float = 300) -> subp
 def lockstep_payloads(path: Path, prefixes: tuple[str, ...] = ("sensor/", "command/", "truth")
                       ) -> dict[str, list[bytes]]:
     """Each lockstep channel's payloads (sensor/, command/, truth, or the channels of `prefixes`) in file order,
-    a resent frame and its repeated answer counted once: that is the lockstep protocol at work, not a difference."""
+    each payload at its first appearance only: a resent frame and its repeated answer (the same bytes, sent
+    again after a silence, possibly after the next frame) are the lockstep protocol at work, not a difference."""
     from mcap.reader import make_reader
 
     payloads: dict[str, list[bytes]] = {}
+    seen: set[tuple[str, bytes]] = set()
     with open(path, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-            if channel.topic.startswith(prefixes):
-                sequence = payloads.setdefault(channel.topic, [])
-                if not sequence or sequence[-1] != message.data:
-                    sequence.append(message.data)
+            if channel.topic.startswith(prefixes) and (channel.topic, message.data) not in seen:
+                seen.add((channel.topic, message.data))
+                payloads.setdefault(channel.topic, []).append(message.data)
     return payloads
 
 
