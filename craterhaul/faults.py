@@ -143,18 +143,23 @@ def outage_action(faults: Iterable[FaultLike], robot: int, time_s: float) -> str
     return None
 
 
-# A robot's event the first frame a peer it had heard is missing from its frames: the ground times each
-# outage's detection by these (every live robot has said it), in the SIL as in one process.
-_PEER_SILENT = re.compile(r"^robot (\d+): peer (\d+) silent\b")
+# A robot's events the first frame a peer it had heard is missing from its frames, and the first frame it is
+# heard again: the ground times each outage's detection by these (every live robot has said the peer is
+# silent, or was silent on it already), in the SIL as in one process.
+_PEER_EVENT = re.compile(r"^robot (\d+): peer (\d+) (silent|heard again)\b")
 
 
 def peer_silent_text(robot: int, peer: int) -> str:
     return f"robot {robot}: peer {peer} silent, links not ok"
 
 
+def peer_heard_text(robot: int, peer: int) -> str:
+    return f"robot {robot}: peer {peer} heard again"
+
+
 class SilentPeers:
-    """The peers one robot had heard and misses now: `update` gives the events of those newly missing (the
-    SIL's robot node and the in-process runner say them the same way)."""
+    """The peers one robot had heard and misses now: `update` gives the events of those newly missing and of
+    those heard again (the SIL's robot node and the in-process runner say them the same way)."""
 
     def __init__(self, robot: int) -> None:
         self.robot = robot
@@ -163,11 +168,12 @@ class SilentPeers:
     def update(self, seen: Iterable[int], alive: list[bool]) -> list[tuple[str, str]]:
         silent = {i for i in seen if not alive[i]}
         events = [("WARNING", peer_silent_text(self.robot, i)) for i in sorted(silent - self.silent)]
+        events += [("INFO", peer_heard_text(self.robot, i)) for i in sorted(self.silent - silent)]
         self.silent = silent
         return events
 
 
-def silent_peer(text: str) -> tuple[int, int] | None:
-    """(robot, peer) of a `peer_silent_text` event, or None for any other text."""
-    match = _PEER_SILENT.match(text)
-    return (int(match.group(1)), int(match.group(2))) if match else None
+def peer_event(text: str) -> tuple[int, int, bool] | None:
+    """(robot, peer, silent) of a `peer_silent_text` (True) or `peer_heard_text` (False) event, else None."""
+    match = _PEER_EVENT.match(text)
+    return (int(match.group(1)), int(match.group(2)), match.group(3) == "silent") if match else None

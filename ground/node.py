@@ -613,11 +613,14 @@ class GroundNode:
         summary["end"] = ending(judge.reason, summary["success"])
         summary["end_message"] = self.end_message or ENDINGS[summary["end"]][1]
         summary["final_frame"] = final.frame
+        # A loss the plant decided at the judged last frame or later came after the end: in one process the run
+        # stops before the robots step on that frame (the trailing frames to the named last frame count nothing).
+        after_end = {robot for robot, frame in view.lost_at.items() if frame >= final.frame}
         # Lost once every robot was DONE (while the payload settled, or on the way to the last frame): noted only.
-        late = {robot for robot, frame in view.lost_at.items() if frame > final.frame} if finished else set()
-        after_complete = judging.lost_after_complete | late
-        summary["robots_lost"] = sorted(set(view.lost_at) - after_complete)
+        after_complete = judging.lost_after_complete | (after_end if finished else set())
+        summary["robots_lost"] = sorted(set(view.lost_at) - after_complete - after_end)
         summary["robots_lost_after_complete"] = sorted(after_complete)
+        summary["robots_lost_after_end"] = sorted(after_end - after_complete)
         summary["final_modes"] = {str(i): statuses[i].mode for i in sorted(statuses)}
         summary["loss_reports"] = losses.reports
         summary["loss_detected_unix_s"] = {str(robot): losses.gone_unix[robot] for robot in sorted(view.lost_at)

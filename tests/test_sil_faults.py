@@ -57,14 +57,20 @@ KILLED_AND_DROPPED = """
 [[faults]]
 kind = "robot_killed"
 target = 0
-start_s = 4.0
+start_s = 3.5
+
+[[faults]]
+kind = "robot_hung"
+target = 2
+start_s = 3.0
+duration_s = 20.0
 
 [[faults]]
 kind = "link_dropped"
 target = 2
 peer = 1
 start_s = 1.0
-duration_s = 6.0
+duration_s = 4.0
 magnitude = 0.3
 """
 
@@ -157,13 +163,20 @@ def test_same_seed_sil_runs_with_faults_record_identical_lockstep_payloads(hung_
         assert first[topic] == second[topic], topic
 
 
-def test_a_robot_killed_by_the_schedule_is_lost_as_in_one_process_and_no_process_is_left(tmp_path):
+def test_robots_killed_or_hung_past_the_limit_are_lost_as_in_one_process_and_no_process_is_left(tmp_path):
+    """Robot 0 killed at 3.5 s, robot 2 hung from 3 s for 20 s (past sil.robot_lost_after_s = 2 s: lost while
+    hung at 5.02 s, then continued by the supervisor so that it can stop), a link dropping statuses meanwhile;
+    robot 0 is lost at 5.52 s, and the mission ends sil.loss_watch_s after the first loss. (The link's drops
+    end before the mission does: the SIL's plant counts the statuses it drops on every frame it steps, the
+    trailing frames to the ground's named last frame too.)"""
     profile = _profile(tmp_path, "killed", KILLED_AND_DROPPED, sil="robot_lost_after_s = 2.0\nloss_watch_s = 1.0",
                        time_limit_s="30.0")
     result = _sil(profile, tmp_path / "sil")
     assert result.returncode == 1, result.stdout + result.stderr
     killed = re.search(r"supervisor: kill robot/0 \(pid (\d+)\) done", result.stderr)
     assert killed, result.stderr
+    assert re.search(r"supervisor: hang robot/2 \(pid \d+\) done", result.stderr), result.stderr
+    assert re.search(r"supervisor: resume robot/2 \(pid \d+\) done", result.stderr), result.stderr
     with pytest.raises(ProcessLookupError):
         os.kill(int(killed.group(1)), 0)
     mission_key = json.loads((tmp_path / "sil" / "bus.json").read_text())["mission_key"]
@@ -172,7 +185,7 @@ def test_a_robot_killed_by_the_schedule_is_lost_as_in_one_process_and_no_process
     summary = json.loads((tmp_path / "sil" / "summary.json").read_text())
     in_process = run_mission(load_profile(profile)).summary
     assert summary["end"] == in_process["end"] == "robot lost"
-    assert summary["robots_lost"] == in_process["robots_lost"] == [0]
+    assert summary["robots_lost"] == in_process["robots_lost"] == [0, 2] and summary["robots_lost_after_end"] == []
     for key in ("hops", "payload_final", "detection_latency_s", "hold_latency_s", "status_drops", "sim_time_s"):
         assert summary[key] == in_process[key], key
     assert summary["status_drops"] > 0  # the dropped link drew and dropped statuses, the same ones

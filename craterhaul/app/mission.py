@@ -91,7 +91,8 @@ class FaultedTeam:
         self.profile, self.robots = profile, robots
         self.faults = list(profile.faults)
         # The robots a kill or hang may strike: only they are asked of the schedule each frame.
-        self.may_stop = {f.target for f in self.faults if f.kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)}
+        self.may_stop = tuple(sorted({f.target for f in self.faults
+                                      if f.kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)}))
         self.forwarding = StatusForwarding(profile)
         self.seen: list[set[int]] = [set() for _ in robots]
         self.silent = [SilentPeers(robot.robot) for robot in robots]
@@ -106,9 +107,10 @@ class FaultedTeam:
         views = self.forwarding.deliver(time_s, statuses, [robot.robot for robot in self.robots])
         commands: list[ActuatorCommand] = []
         new_statuses: dict[int, RobotStatus] = {}
-        may_stop = self.may_stop
+        # Who answers this frame is settled first, as the SIL's plant settles it before it sends the frame.
+        stopped = {robot for robot in self.may_stop if not self._answering(robot, time_s)}
         for robot, frame in zip(self.robots, frames, strict=True):
-            if robot.robot in may_stop and not self._answering(robot.robot, time_s):
+            if robot.robot in stopped:
                 commands.append(idle_command(robot.robot, frame.frame))  # thrusters off, spines as they are
                 continue
             peers = {i: status for i, status in views[robot.robot].items() if i != robot.robot}
