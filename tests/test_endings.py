@@ -45,12 +45,10 @@ def test_a_robot_hung_for_3_s_mid_descent_the_team_holds_resumes_and_the_mission
     plant = lockstep["plant"]
     # (Under heavy load another link may drop and re-form too: more departures, each one back.)
     assert plant["departures"] >= 1 and plant["robots_lost"] == 0
-    # Known gap (seen once in four suite runs, 2026-12-17): the lockstep resumed with no "back" line and
-    # `returns` 0, so a return can go uncounted; the run itself was right (every hop, nobody lost). Until the
-    # plant's watch is mended, only that it never counts more returns than departures.
-    assert plant["returns"] <= plant["departures"]
-    # The frame it had not answered went again once it was back (a copy it got twice is a repeat).
-    assert plant["lost_frames"] >= 1
+    # Every departure came back (the plant looks at the team again once the answers are in: 9c02866).
+    assert plant["returns"] == plant["departures"]
+    # Whether a frame had to go again depends on when the stop fell (a robot that had answered its frame owes
+    # none), so no count of resends is asserted: the byte-for-byte equality below shows nothing was lost.
     robots = lockstep["robots"]
     assert all(robots[str(i)]["frames"] == plant["last_frame"] and robots[str(i)]["frame_gaps"] == 0 for i in range(3))
     robot_1 = [e["event"] for e in lockstep["events"] if e.get("robot") == 1]
