@@ -70,19 +70,28 @@ def sil_run(robots: int, sim_seconds: float, workdir: Path, delay: int = 0, tree
     raise RuntimeError(f"no plant statistics in {out / 'logs' / 'plant.log'}")
 
 
+def alternated(sides: dict[str, object], pairs: int, run) -> dict[str, list[float]]:
+    """frames/s of `run(side)` for each side, the sides alternated pair by pair in one call (the machine's
+    speed drifts within minutes); a run where robots left the team is printed and not counted."""
+    rates: dict[str, list[float]] = {label: [] for label in sides}
+    labels = list(sides)
+    for pair in range(pairs):
+        for label in labels if pair % 2 == 0 else labels[::-1]:
+            stats = run(sides[label])
+            clean = not (stats["robots_lost"] or stats["departures"])
+            if clean:
+                rates[label].append(stats["frames_per_s"])
+            print(f"pair {pair + 1}: {label:24s} {stats['frames_per_s']:,.0f} frames/s"
+                  f"{'' if clean else ' (robots left the team: not counted)'}", flush=True)
+    return rates
+
+
 def compare(baseline: Path, robots: int, delay: int, sim_seconds: float, pairs: int) -> None:
-    """This tree against `baseline`, alternated in one call (the machine's speed drifts within minutes)."""
-    ours, theirs = [], []
+    """This tree against `baseline`, alternated in one call."""
     with tempfile.TemporaryDirectory() as scratch:
-        for pair in range(pairs):
-            for tree, rates in ((ROOT, ours), (baseline, theirs)) if pair % 2 == 0 else \
-                    ((baseline, theirs), (ROOT, ours)):
-                stats = sil_run(robots, sim_seconds, Path(scratch), delay, tree)
-                clean = not (stats["robots_lost"] or stats["departures"])
-                if clean:
-                    rates.append(stats["frames_per_s"])
-                print(f"pair {pair + 1}: {'ours    ' if tree == ROOT else 'baseline'} {stats['frames_per_s']:,.0f} "
-                      f"frames/s{'' if clean else ' (robots left the team: not counted)'}", flush=True)
+        rates = alternated({"ours": ROOT, "baseline": baseline}, pairs,
+                           lambda tree: sil_run(robots, sim_seconds, Path(scratch), delay, tree))
+    ours, theirs = rates["ours"], rates["baseline"]
     print(f"{robots} robots, command delay {delay}, {sim_seconds:g} s of sim, {pairs} alternated pairs: "
           f"ours median {np.median(ours):,.0f} frames/s, baseline ({baseline}) median {np.median(theirs):,.0f}; "
           f"ratio {np.median(ours) / np.median(theirs):.3f}")
@@ -91,17 +100,10 @@ def compare(baseline: Path, robots: int, delay: int, sim_seconds: float, pairs: 
 def compare_terrain(terrain_profile: str, sim_seconds: float, pairs: int) -> None:
     """The SIL on a terrain profile against the plane climb, 3 robots, same rates and sim time, alternated in
     one call: the terrain's cost per frame (contact on the local normal, the hop over the terrain)."""
-    plane, terrain = [], []
     with tempfile.TemporaryDirectory() as scratch:
-        for pair in range(pairs):
-            order = (("climb_up_15deg", plane), (terrain_profile, terrain))
-            for name, rates in order if pair % 2 == 0 else order[::-1]:
-                stats = sil_run(3, sim_seconds, Path(scratch), 0, ROOT, name)
-                clean = not (stats["robots_lost"] or stats["departures"])
-                if clean:
-                    rates.append(stats["frames_per_s"])
-                print(f"pair {pair + 1}: {name:24s} {stats['frames_per_s']:,.0f} frames/s"
-                      f"{'' if clean else ' (robots left the team: not counted)'}", flush=True)
+        rates = alternated({"climb_up_15deg": "climb_up_15deg", terrain_profile: terrain_profile}, pairs,
+                           lambda name: sil_run(3, sim_seconds, Path(scratch), 0, ROOT, name))
+    plane, terrain = rates["climb_up_15deg"], rates[terrain_profile]
     print(f"3 robots, 100 Hz, {sim_seconds:g} s of sim, {pairs} alternated pairs: {terrain_profile} median "
           f"{np.median(terrain):,.0f} frames/s, climb_up_15deg (plane) median {np.median(plane):,.0f}; "
           f"ratio {np.median(terrain) / np.median(plane):.3f}")
