@@ -179,9 +179,11 @@ def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
 
 @pytest.mark.slow
 def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_path):
-    profile, out = profile_copy(tmp_path, time_limit_s="60.0"), tmp_path / "sil"
-    sil = subprocess.Popen([*PYTHON, "sil", str(profile), "--out", str(out), "--quiet"], stdin=subprocess.DEVNULL,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # Paced to the wall clock, so the mission outlasts the viewer's start on a busy machine (run as fast as it can
+    # go under two CPU hogs, it had ended and taken the stream down before two HEARTBEATs came); stopped below.
+    profile, out = profile_copy(tmp_path, time_limit_s="120.0"), tmp_path / "sil"
+    sil = subprocess.Popen([*PYTHON, "sil", str(profile), "--out", str(out), "--quiet", "--realtime"],
+                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     live = None
     try:
         wait_for(lambda: (out / "bus.json").exists() or sil.poll() is not None, "bus.json", DEADLINE_S)
