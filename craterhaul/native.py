@@ -184,9 +184,11 @@ def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path |
     return library
 
 
-def compile_function(function: ca.Function) -> ca.Function:
+def compile_function(function: ca.Function, recipe: str | None = None) -> ca.Function:
     """A native build of `function` (same signature), or `function` itself (interpreted) where no compiler is
-    or the build failed or passed its bounds."""
+    or the build failed or passed its bounds. With a `recipe` (a digest of everything the function is built
+    from), the library is recorded under it, so a later process loads it with `compiled_by_recipe` without
+    building the expression again."""
     name = function.name()
 
     def write(path: Path) -> None:
@@ -197,6 +199,30 @@ def compile_function(function: ca.Function) -> ca.Function:
     library = shared_library(name, write)
     if library is None:
         return function
+    if recipe is not None:
+        record = _recipe_file(recipe)
+        partial = record.with_suffix(f".{os.getpid()}.tmp")
+        partial.write_text(f"{name} {library.name}\n")
+        os.replace(partial, record)  # atomic: a reader never sees half a record
+    return _load(name, library)
+
+
+def compiled_by_recipe(recipe: str) -> ca.Function | None:
+    """The native function `compile_function` built before under `recipe`, loaded without building its
+    expression again; None when there is none (no record, a torn one, a library gone or not loading)."""
+    try:
+        name, library = _recipe_file(recipe).read_text().split()
+        path = cache_directory() / library
+        return _load(name, path) if path.exists() else None
+    except (OSError, ValueError, RuntimeError):
+        return None
+
+
+def _recipe_file(recipe: str) -> Path:
+    return cache_directory() / f"recipe_{recipe}.txt"
+
+
+def _load(name: str, library: Path) -> ca.Function:
     key = str(library)
     if key not in _loaded:
         _loaded[key] = ca.external(name, key)

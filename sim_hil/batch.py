@@ -8,7 +8,6 @@ function buffer, so one control interval of a whole population is a single C cal
 from __future__ import annotations
 
 import hashlib
-import os
 import sys
 from functools import lru_cache
 from pathlib import Path
@@ -20,7 +19,7 @@ import craterhaul.model
 import craterhaul.native
 import sim_hil.sensors
 from craterhaul.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
-from craterhaul.native import cache_directory, compile_function, shared_library
+from craterhaul.native import compile_function, compiled_by_recipe
 from craterhaul.terrain import Terrain
 from sim_hil.sensors import SensorLayout, build_sensor_function
 
@@ -68,48 +67,18 @@ def _recipe(*arguments: object) -> str:
     return digest.hexdigest()[:16]
 
 
-def _recipe_file(recipe: str) -> Path:
-    return cache_directory() / f"step_recipe_{recipe}.txt"
-
-
-def _known_step_function(recipe: str) -> ca.Function | None:
-    """The native library built before from this recipe, loaded without building its expression again (that
-    costs 0.6 s of a process's start on the plane, 1.3 s on a terrain); None when there is none."""
-    try:
-        name, library = _recipe_file(recipe).read_text().split()
-        path = cache_directory() / library
-        return ca.external(name, str(path)) if path.exists() else None
-    except (OSError, ValueError, RuntimeError):  # no record, a torn one, a library that does not load
-        return None
-
-
-def _native_step_function(function: ca.Function, recipe: str) -> ca.Function:
-    """`compile_function(function)`, its library recorded under `recipe` for the next process."""
-    def write(path: Path) -> None:  # as compile_function writes it: the same source, the same cached library
-        generator = ca.CodeGenerator(path.name, {"with_header": False})
-        generator.add(function)
-        generator.generate(str(path.parent) + os.sep)
-
-    library = shared_library(function.name(), write)
-    if library is None:
-        return compile_function(function)  # no compiler, or a failed build: interpreted, as it says
-    record = _recipe_file(recipe)
-    partial = record.with_suffix(f".{os.getpid()}.tmp")
-    partial.write_text(f"{function.name()} {library.name}\n")
-    os.replace(partial, record)  # atomic: a reader never sees half a record
-    return ca.external(function.name(), str(library))
-
-
 @lru_cache(maxsize=64)
 def _step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int,
                    beacons: int | None = None, terrain: bool = True,
                    surface_shape: tuple[int, int] | None = None) -> ca.Function:
+    # Loaded by its recipe, the expression is not built again (0.6 s of a process's start on the plane, 1.3 s
+    # on a terrain).
     recipe = _recipe(robots, dt, substeps, scheme, batch, beacons, terrain, surface_shape)
-    known = _known_step_function(recipe)
+    known = compiled_by_recipe(recipe)
     if known is not None:
         return known
-    return _native_step_function(_build_step_function(robots, dt, substeps, scheme, batch, beacons, terrain,
-                                                      surface_shape), recipe)
+    return compile_function(_build_step_function(robots, dt, substeps, scheme, batch, beacons, terrain,
+                                                 surface_shape), recipe)
 
 
 def _build_step_function(robots: int, dt: float, substeps: int, scheme: str, batch: int, beacons: int | None,

@@ -147,7 +147,7 @@ def test_a_step_function_loaded_by_its_recipe_is_the_one_built_from_scratch():
     assert batch._recipe(*arguments) != batch._recipe(*arguments[:2], substeps + 1, *arguments[3:])
     built = batch.compile_function(batch._build_step_function(*arguments))
     batch._step_function(*arguments)  # records the recipe on a machine that had none
-    known = batch._known_step_function(batch._recipe(*arguments))
+    known = batch.compiled_by_recipe(batch._recipe(*arguments))
     if known is None:
         pytest.skip("no native step library (no compiler?)")
     rng = np.random.default_rng(11)
