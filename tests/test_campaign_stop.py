@@ -7,11 +7,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import psutil
 import pytest
+from conftest import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,11 +44,13 @@ def test_a_stopped_sil_campaign_leaves_no_process_and_writes_what_it_finished(tm
                                  str(ROOT / "mission_profiles" / "climb_up_15deg_process_faults.toml"), "--runs", "3",
                                  "--sil", "--out", str(out), "--quiet"], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 240  # a hang guard only: a run's robots are up in seconds
     processes: list[psutil.Process] = []
-    while not processes and campaign.poll() is None and time.monotonic() < deadline:
-        processes = _a_run_is_flying(campaign.pid)
-        time.sleep(0.1)
+
+    def flying() -> bool:
+        processes[:] = _a_run_is_flying(campaign.pid)
+        return bool(processes) or campaign.poll() is not None
+
+    wait_for(flying, "a run's robots up", 240.0)  # a hang guard only: a run's robots are up in seconds
     assert processes, "no run started"
     campaign.send_signal(how)
     stdout, stderr = campaign.communicate(timeout=120)

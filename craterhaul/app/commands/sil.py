@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import os
 import re
 import signal
@@ -256,9 +257,7 @@ class Supervisor:
 
     def serve(self, wait_s: float) -> None:
         """Carry out the requests that come within `wait_s`."""
-        import json
-
-        from craterhaul.bus import payload_of, robot_role
+        from craterhaul.bus import payload_of, robot_role  # loaded with the bus already (Supervisor opened one)
 
         sample = self.requests.recv(timeout_s=wait_s)
         while sample is not None:
