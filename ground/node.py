@@ -96,7 +96,7 @@ class TeamView:
     diverged_at: int | None = None
     plant_end: str = ""  # the plant's `end` event: its log is complete
     stats: dict[str, dict] = field(default_factory=dict)  # each process's lockstep counters, by `stats/<who>`
-    outages: OutageWatch | None = None  # the scheduled kills and hangs, timed (set with the team's size)
+    outages: OutageWatch = field(init=False)  # the scheduled kills and hangs, timed (made for the team's size)
     slips: int = 0  # times a robot's grip sensing turned SLIPPING
 
     def __post_init__(self) -> None:
