@@ -222,14 +222,17 @@ def run_in_process(profile: Profile, spec: RunSpec) -> dict:
 # A run as separate processes
 
 
-def _marked_processes(mark: str, variable: str = RUN_MARK) -> list:
-    """Every live process whose environment carries variable=mark (children reparented to init included)."""
+def _marked_processes(mark: str, variable: str = RUN_MARK, runs_only: bool = False) -> list:
+    """Every live process whose environment carries variable=mark (children reparented to init included);
+    with `runs_only`, only those that also belong to a --sil run (carry a RUN_MARK): not the cluster's own
+    workers, nannies and resource tracker, which close with the cluster."""
     import psutil
 
     found, own = [], os.getpid()
     for process in psutil.process_iter():
         try:
-            if process.pid != own and process.environ().get(variable) == mark:
+            environment = process.environ() if process.pid != own else {}
+            if environment.get(variable) == mark and (not runs_only or RUN_MARK in environment):
                 found.append(process)
         except (psutil.Error, OSError):
             continue
@@ -255,11 +258,11 @@ def stop_campaign_processes(mark: str, grace_s: float = STOP_GRACE_S) -> int:
     finishes its log), then SIGKILL whatever of the campaign is left after `grace_s`; how many were left."""
     import psutil
 
-    runs = [p for p in _marked_processes(mark, CAMPAIGN_MARK) if _is_sil(p)]
+    runs = [p for p in _marked_processes(mark, CAMPAIGN_MARK, runs_only=True) if _is_sil(p)]
     for process in runs:
         with_suppressed(process.terminate)
     psutil.wait_procs(runs, timeout=grace_s)
-    left = _marked_processes(mark, CAMPAIGN_MARK)
+    left = _marked_processes(mark, CAMPAIGN_MARK, runs_only=True)
     for process in left:
         with_suppressed(process.kill)
     psutil.wait_procs(left, timeout=grace_s)

@@ -179,7 +179,13 @@ def run(args: argparse.Namespace) -> int:
                 print(f"campaign of {args.runs} {'--sil' if args.sil else 'in-process'} runs of "
                       f"{profile.mission.name} (seed {seed}) on {threads} worker thread(s) "
                       f"({args.scheduler or 'local cluster'})", file=sys.stderr, flush=True)
-            rows = run_campaign(client, profile, specs, sil=args.sil, progress=progress)
+            try:
+                rows = run_campaign(client, profile, specs, sil=args.sil, progress=progress)
+            except KeyboardInterrupt:
+                # Stopped while the cluster stands: the runs' processes end first, so each worker's task returns
+                # and the cluster closes in order (closed around a running task, a worker logs a traceback).
+                return _stopped(stop.received or signal.SIGINT, mark, out, profile, seed, args, progress, began,
+                                threads)
     except KeyboardInterrupt:
         return _stopped(stop.received or signal.SIGINT, mark, out, profile, seed, args, progress, began, threads)
     finally:
