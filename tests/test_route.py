@@ -58,25 +58,44 @@ def _with_the_plan(name: str):
 
 class TerrainWatch:
     """Every frame, from the plant's truth: robots and payload off obstacle cells and not deeper below the
-    surface than contact allows (here three times the payload's static Hertz penetration)."""
+    surface than contact allows (here three times the payload's static Hertz penetration). Each frame's bodies
+    are recorded as the mission flies and checked together after it (the terrain's lookups take arrays: one
+    call for every frame, not four bodies times three lookups per frame, which cost more than the mission)."""
 
     def __init__(self, profile) -> None:
         self.allowed_depth_m = None
-        self.breaks: list[tuple[float, str, float, float]] = []
-        self.deepest_m = 0.0
+        self.terrain = None
+        self.times: list[float] = []
+        self.bodies: list[list[list[float]]] = []  # per frame: each robot's position, then the payload's
 
     def __call__(self, plant, robots) -> None:
-        terrain, c = plant.terrain, plant.constants
         if self.allowed_depth_m is None:
-            self.allowed_depth_m = 3 * rest_penetration(c.payload_mass, c)
+            self.terrain = plant.terrain
+            self.allowed_depth_m = 3 * rest_penetration(plant.constants.payload_mass, plant.constants)
         truth = plant.truth()
-        bodies = [*(("robot", p) for p in truth.robot_positions), ("payload", truth.payload_position)]
-        for name, (x, y, z) in bodies:
-            normal = terrain.surface_normal(x, y)
-            depth = float(np.dot([0.0, 0.0, float(terrain.height(x, y)) - z], normal))
-            self.deepest_m = max(self.deepest_m, depth)
-            if bool(terrain.is_obstacle(x, y)) or depth > self.allowed_depth_m:
-                self.breaks.append((truth.time_s, name, float(x), float(y)))
+        self.times.append(truth.time_s)
+        self.bodies.append([*truth.robot_positions, truth.payload_position])
+
+    def _depths_and_breaks(self) -> tuple[np.ndarray, np.ndarray]:
+        bodies = np.asarray(self.bodies, dtype=float).reshape(len(self.bodies), -1, 3)
+        x, y, z = bodies[..., 0], bodies[..., 1], bodies[..., 2]
+        normal = self.terrain.surface_normal(x, y)
+        depth = (self.terrain.height(x, y) - z) * normal[..., 2]  # (0, 0, d - z) . n
+        return depth, self.terrain.is_obstacle(x, y) | (depth > self.allowed_depth_m)
+
+    @property
+    def breaks(self) -> list[tuple[float, str, float, float]]:
+        """(sim time, body, x, y) of every body on an obstacle cell or too deep, in frame order."""
+        if not self.bodies:
+            return []
+        _, broken = self._depths_and_breaks()
+        names = [*(["robot"] * (len(self.bodies[0]) - 1)), "payload"]
+        return [(self.times[frame], names[body], *map(float, self.bodies[frame][body][:2]))
+                for frame, body in zip(*np.nonzero(broken), strict=True)]
+
+    @property
+    def deepest_m(self) -> float:
+        return float(np.nanmax(self._depths_and_breaks()[0], initial=0.0)) if self.bodies else 0.0
 
 
 @pytest.mark.slow
