@@ -105,6 +105,11 @@ class RobotFlightSoftware:
         self.commander.mode = Mode(mode)
 
     @property
+    def slips(self) -> int:
+        """Times this robot's grip sensing turned SLIPPING."""
+        return self.navigation.grip.slips
+
+    @property
     def constants(self):
         """The physical constants the robot believes (not the plant's)."""
         return self.belief.constants

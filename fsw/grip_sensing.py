@@ -33,6 +33,7 @@ class GripSensing:
         self._evidence = 0
         self.expected_load = 0.0
         self.margin = 0.0
+        self.slips = 0  # times the state turned SLIPPING (summary.json's and a campaign row's `slips`)
 
     @property
     def gravity(self) -> np.ndarray:
@@ -70,4 +71,6 @@ class GripSensing:
             self._evidence += 1
             if self._evidence >= self.confirm_ticks:
                 self.state, self._evidence = wanted, 0
+                if wanted == SLIPPING:
+                    self.slips += 1
         return self.state

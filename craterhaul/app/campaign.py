@@ -209,11 +209,10 @@ def run_in_process(profile: Profile, spec: RunSpec) -> dict:
 
     began, cpu = time.perf_counter(), time.process_time()
     run = run_profile(profile, spec)
-    slips = SlipCounter()
-    result = run_mission(run, each_frame=slips)
+    result = run_mission(run)
     since = min((f["start_s"] for f in spec.faults), default=0.0)
     fall_back = payload_fall_back(result.payload_positions, result.times, run, since)
-    row = _row(spec, result.summary, fall_back, slips.slips, time.perf_counter() - began)
+    row = _row(spec, result.summary, fall_back, result.summary.get("slips"), time.perf_counter() - began)
     row["cpu_time_s"] = time.process_time() - cpu  # campaign.json only: what the run cost a core, whatever the load
     return row
 
