@@ -96,7 +96,7 @@ def end_s(fault: FaultLike) -> float:
 
 def is_active(fault: FaultLike, time_s: float) -> bool:
     """Whether `fault` acts at sim time `time_s`: from its start (included) to its end (excluded)."""
-    if not KINDS[FaultKind(fault.kind)].timed:
+    if not KINDS[fault.kind].timed:  # a StrEnum is looked up by its word, so a kind given as a str is found too
         return True
     return fault.start_s <= time_s < end_s(fault)
 
@@ -166,6 +166,8 @@ class SilentPeers:
         self.silent: set[int] = set()
 
     def update(self, seen: Iterable[int], alive: list[bool]) -> list[tuple[str, str]]:
+        if not self.silent and all(alive):  # every frame of a calm run: nothing to say
+            return []
         silent = {i for i in seen if not alive[i]}
         events = [("WARNING", peer_silent_text(self.robot, i)) for i in sorted(silent - self.silent)]
         events += [("INFO", peer_heard_text(self.robot, i)) for i in sorted(self.silent - silent)]

@@ -47,9 +47,12 @@ class PlantFaults:
         """`plant.step` with the faults acting at its sim time."""
         if not self.faults:
             return plant.step(commands)  # a run without faults: nothing to wrap (3% of a run in one process)
-        self.before_step(plant)
-        frames = plant.step(self.commands(commands, plant.time_s))
-        return self.frames(frames, plant.time_s)
+        # Most frames of a faulted run lie outside every fault's window: nothing to change on them.
+        if active(self.faults, plant.time_s):
+            self.before_step(plant)
+            commands = self.commands(commands, plant.time_s)
+        frames = plant.step(commands)
+        return self.frames(frames, plant.time_s) if active(self.faults, plant.time_s) else frames
 
     def commands(self, commands: list[ActuatorCommand], time_s: float) -> list[ActuatorCommand]:
         """The commands the actuators carry out: a weak thruster scales its thrust, a stuck one gives none."""
