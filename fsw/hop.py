@@ -97,8 +97,13 @@ class HopPlan:
         return state[:3], state[3:], self.thrust[k]
 
 
+# A hop NLP that has not converged in this many iterations fails (the next solver, or the commander's retry
+# and hold, takes over). Measured on the crater traverse (the hardest shipped hops): fatrop's successes take
+# at most 54 iterations and IPOPT's, as its fallback, at most 77, while a failing solve ran to the old 300
+# (0.3-0.6 s each, a sixth of the run): 150 leaves each twice the room the hardest success needed.
+MAX_ITERATIONS = 150
 IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
-                 "ipopt.max_iter": 300, "ipopt.mu_strategy": "adaptive"}
+                 "ipopt.max_iter": MAX_ITERATIONS, "ipopt.mu_strategy": "adaptive"}
 IPOPT_WARM_OPTIONS = {**IPOPT_OPTIONS, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
                       "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-5}
 
@@ -110,7 +115,7 @@ class _Solvers:
     Interpreted solvers are ready at once; the chosen solver's native build replaces them when a
     background build finishes (outside the linear algebra a solve is mostly Hessian evaluations,
     which native code does several times faster). IPOPT, when only the fallback, is built on first use,
-    and goes native in the background from then on (a failing fallback runs its 300 iterations: on the
+    and goes native in the background from then on (a failing fallback runs to MAX_ITERATIONS: on the
     crater traverse these were a third of the run). Native and interpreted give the same iterates to the bit.
     """
 
@@ -247,7 +252,8 @@ class HopOptimizer:
         lbg, ubg = np.array(lower, dtype=float), np.array(upper, dtype=float)
         equality = [bool(low == high) for low, high in zip(lower, upper, strict=True)]
         options = {"print_time": False, "equality": equality,
-                   "fatrop": {"print_level": 0, "tol": 1e-7, "max_iter": 300}, "structure_detection": "manual",
+                   "fatrop": {"print_level": 0, "tol": 1e-7, "max_iter": MAX_ITERATIONS},
+                   "structure_detection": "manual",
                    "N": K, "nx": [6] * (K + 1), "nu": [9] * K + [0], "ng": path_counts}
         solvers = _Solvers(nlp, lbg, ubg, times, options)
         if self.solver == "fatrop":
