@@ -189,10 +189,22 @@ def short_climb_runs(sil_runs):
     return run
 
 
+# Halfway along the paper's descent, from R_0 = (3, 8) to R_final = (2.1, 4.1): 21 hops and 70 s of sim time
+# instead of 42 hops and 135 s, the same slope, team, gait and controller to a mission that completes.
+HALF_DESCENT_GOAL = "[2.55, 6.05, 0.0]"
+HALF_DESCENT_HOPS = 21
+
+
+def half_descent(directory: Path) -> Path:
+    """The paper's climb down with its goal halfway along the way (a whole mission, to `complete`)."""
+    return profile_copy(directory, "climb_down_15deg.toml", "half_descent", goal=HALF_DESCENT_GOAL)
+
+
 @pytest.fixture(scope="session")
-def full_descent_run(sil_runs) -> SilRun:
-    """The paper's climb down, whole, in the SIL: read by the in-process comparison and the hung-robot test."""
-    return sil_runs.get("full_descent", lambda directory: PROFILES / "climb_down_15deg.toml")
+def descent_run(sil_runs) -> SilRun:
+    """The climb down to its halfway goal, whole, in the SIL: read by the in-process comparison and the
+    hung-robot test (which flies it again with a hang and compares the two byte for byte)."""
+    return sil_runs.get("half_descent", half_descent)
 
 
 @pytest.fixture(scope="session")
@@ -210,7 +222,7 @@ def crater_plan_run(sil_runs) -> SilRun:
 
 
 # The shared runs' fixtures, most particular first (each of the others asks for sil_runs).
-SHARED_RUNS = ("short_climb_runs", "full_descent_run", "crater_plan_run", "sil_runs")
+SHARED_RUNS = ("short_climb_runs", "descent_run", "crater_plan_run", "sil_runs")
 
 
 def _shared_setup(item) -> str | None:

@@ -11,7 +11,18 @@ import sys
 import time
 
 import pytest
-from conftest import PROFILES, PYTHON, ROOT, lockstep_payloads, log_tails, start_team, stop_all, text_of, wait_for
+from conftest import (
+    HALF_DESCENT_HOPS,
+    PROFILES,
+    PYTHON,
+    ROOT,
+    lockstep_payloads,
+    log_tails,
+    start_team,
+    stop_all,
+    text_of,
+    wait_for,
+)
 
 from craterhaul.app.commands.sil import free_port
 from craterhaul.messages import PlantTruth, RobotStatus
@@ -21,9 +32,8 @@ from ground.judge import ENDINGS
 
 
 @pytest.mark.slow
-def test_a_robot_hung_for_3_s_mid_descent_the_team_holds_resumes_and_the_mission_succeeds(tmp_path,
-                                                                                         full_descent_run):
-    profile = full_descent_run.profile  # the paper's climb down, whole; its calm run is the session's shared one
+def test_a_robot_hung_for_3_s_mid_descent_the_team_holds_resumes_and_the_mission_succeeds(tmp_path, descent_run):
+    profile = descent_run.profile  # the climb down to its halfway goal; its calm run is the session's shared one
     processes = start_team(profile, tmp_path, f"hang{os.getpid()}", tmp_path / "out")
     tails = lambda: log_tails(tmp_path)  # noqa: E731
     try:
@@ -39,7 +49,7 @@ def test_a_robot_hung_for_3_s_mid_descent_the_team_holds_resumes_and_the_mission
     finally:
         stop_all(processes.values())
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["success"] is True and summary["end"] == "complete" and summary["hops"] == 42
+    assert summary["success"] is True and summary["end"] == "complete" and summary["hops"] == HALF_DESCENT_HOPS
     assert summary["robots_lost"] == []
     lockstep = summary["lockstep"]
     plant = lockstep["plant"]
@@ -55,10 +65,10 @@ def test_a_robot_hung_for_3_s_mid_descent_the_team_holds_resumes_and_the_mission
     assert robot_1[:2] == ["gone", "back"] and "lost" not in robot_1 and lockstep["events"][-1]["event"] == "end"
     assert "robot 1 back at frame" in text_of(tmp_path / "ground.log")
     # The world froze while it was gone: the run records what a run without the hang records, byte for byte.
-    calm = full_descent_run.result
+    calm = descent_run.result
     assert calm.returncode == 0, calm.stdout + calm.stderr
     hung = lockstep_payloads(tmp_path / "out" / "run.mcap")
-    assert hung == lockstep_payloads(full_descent_run.mcap) and len(hung) == 7
+    assert hung == lockstep_payloads(descent_run.mcap) and len(hung) == 7
 
 
 def _truth(frame: int, payload_speed: float = 0.0) -> PlantTruth:

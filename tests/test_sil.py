@@ -16,6 +16,7 @@ from conftest import (
     PROFILES,
     PYTHON,
     ROOT,
+    half_descent,
     lockstep_payloads,
     log_tails,
     profile_copy,
@@ -53,20 +54,20 @@ def _messages_so_far(path: Path) -> int:
     return count
 
 
-def test_sil_climb_matches_the_in_process_run(tmp_path, full_descent_run):
-    profile = full_descent_run.profile
+def test_sil_climb_matches_the_in_process_run(tmp_path, descent_run):
+    profile = descent_run.profile
     simulated = subprocess.run([*PYTHON, "simulate", str(profile), "--out", str(tmp_path / "sim"), "--quiet"],
                                capture_output=True, text=True, timeout=300)
     assert simulated.returncode == 0, simulated.stderr
-    sil = full_descent_run.result
+    sil = descent_run.result
     assert sil.returncode == 0, sil.stdout + sil.stderr
     in_process = json.loads((tmp_path / "sim" / "summary.json").read_text())
-    multi = full_descent_run.summary
+    multi = descent_run.summary
     assert multi["success"] and in_process["success"]
     assert multi["hops"] == in_process["hops"]
     distance = sum((a - b) ** 2 for a, b in zip(multi["payload_final"], in_process["payload_final"], strict=True))
     assert distance**0.5 < 0.05
-    with open(full_descent_run.mcap, "rb") as stream:
+    with open(descent_run.mcap, "rb") as stream:
         summary = make_reader(stream).get_summary()
     topics = {channel.topic for channel in summary.channels.values()}
     assert {"truth", "sensor/0", "command/2", "mavlink/down/0/HEARTBEAT", "mavlink/down/1/LOCAL_POSITION_NED"} <= topics
@@ -266,7 +267,7 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
             ip("netns", "exec", ns, "ip", "link", "set", robot_end, "up")
             ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
             ip("netns", "exec", ns, "ip", "route", "add", "default", "via", f"10.231.{robot}.1")
-        profile = PROFILES / "climb_down_15deg.toml"
+        profile = half_descent(tmp_path)  # a whole mission, to its goal: what crosses the network is the point
         # An explicit mesh across the network, as `craterhaul sil` links its processes on one host: each
         # process listens on an address of its own and links to every process before it (plant, ground,
         # robot 0, 1, 2); the plant listens on the host's end of every robot's link.
