@@ -153,8 +153,8 @@ class PositionEstimator:
         P[3:] = HELD_VELOCITY_ROWS  # every tick on the spines for every robot: two slice writes, not five
         P[:3, 3:] = 0.0
         walk, floor = position_walk**2, compliance**2
-        for axis in range(3):
-            P[axis, axis] = max(P[axis, axis] + walk, floor)
+        xx, yy, zz = P.diagonal()[:3].tolist()  # one read of the three variances, as plain floats
+        P[0, 0], P[1, 1], P[2, 2] = max(xx + walk, floor), max(yy + walk, floor), max(zz + walk, floor)
 
     def update_contact_height(self, height: float = 0.0, sigma: float = 0.003) -> None:
         """The foot switch says the robot touches the plane: its height is known (a pseudo-measurement)."""

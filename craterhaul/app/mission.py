@@ -201,9 +201,10 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
                      [Mode(r.mode) for r in robots])
         frame_index += 1
         # A state turned non-finite ends the run, as the SIL's plant does (docs/endings.md). One sum is finite
-        # whenever every value is (a sum that overflows only costs the full look).
+        # whenever every value is (a sum that overflows only costs the full look); a dot product is the cheapest
+        # such sum (a NaN or an infinity makes it non-finite; only squares above 1e308 overflow it).
         state = plant.dynamics.state[0]
-        if not math.isfinite(float(state.sum())) and not np.isfinite(state).all():
+        if not math.isfinite(state.dot(state)) and not np.isfinite(state).all():
             return _diverged(profile, plant, robots, frame_index, began, times, robot_positions, payload_positions,
                              phis, holds, tensions, modes, team)
         payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
