@@ -14,7 +14,13 @@ Then, per profile: the steps its own traverse needs, and the steps per CPU secon
 profile's query with a wall closing the patch, the pre-search checks bypassed), which is what the budget costs
 a query that cannot be solved.
 
-    .venv/bin/python bench/bench_planner.py [--queries 20] [--profiles a.toml,b.toml] [--algorithm NAME]
+With --fly, every solved query is then flown in one process as `craterhaul simulate` flies a profile that
+asks for its plan (`[mavlink] upload_plan`): the profile with the query's payload start and goal, and the
+query's planner.seed and the beacons around the whole patch, planned again by the
+mission and flown; per flight its end, hops, goal error against the profile's tolerance, and the review's
+terrain invariant over the recorded truth (`ground.review_terrain`).
+
+    .venv/bin/python bench/bench_planner.py [--queries 20] [--profiles a.toml,b.toml] [--algorithm NAME] [--fly]
 """
 
 from __future__ import annotations
@@ -93,6 +99,7 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
     payload = payload_from_profile(profile)
     pairs = random_queries(profile, terrain, queries, seed)
     times, cpu, jumps, errors, holds, turns, failures, steps = [], [], [], [], [], [], [], []
+    solved_queries: list[tuple[tuple, tuple, int]] = []
     for k, (payload_start, payload_goal, start, goal) in enumerate(pairs):
         began, began_cpu = time.perf_counter(), time.process_time()
         try:
@@ -110,6 +117,7 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
         holds.append(plan.landing_hold_n)
         turns.append(abs(plan.turn_deg))
         steps.append(sum(plan.steps.values()))
+        solved_queries.append((payload_start, payload_goal, seed + k))
     area = (terrain.extent[1] - terrain.extent[0]) * (terrain.extent[3] - terrain.extent[2])
     solved = len(jumps)
     row = {"profile": Path(path).stem, "area_m2": area, "solved": solved, "queries": len(pairs),
@@ -119,8 +127,37 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
            "max_endpoint_error_m": max(errors, default=float("nan")), "max_hold_n": max(holds, default=float("nan")),
            "limit_n": settings.landing_hold_fraction * payload.thrust_max_n, "max_turn_deg": max(turns, default=0.0),
            "failures": failures, "median_steps": statistics.median(steps) if steps else 0,
-           "max_steps": max(steps, default=0)}
+           "max_steps": max(steps, default=0), "solved_queries": solved_queries}
     return row
+
+
+def fly(path: str, payload_start: tuple, payload_goal: tuple, seed: int) -> dict:
+    """One solved query flown as `craterhaul simulate` flies a profile with upload_plan: planned by the mission
+    from the query's ends and seed, then flown; its end, hops and goal error, and the terrain invariant."""
+    from craterhaul.app.mission import run_mission
+    from craterhaul.profile import profile_from_dict, profile_to_dict
+    from ground.review_terrain import TerrainCheck
+
+    profile = load_profile(ROOT / path)
+    data = profile_to_dict(profile)
+    data["payload"]["start"] = [*map(float, payload_start), data["payload"]["start"][2]]
+    data["payload"]["goal"] = [*map(float, payload_goal), data["payload"]["goal"][2]]
+    data["planner"]["seed"] = seed  # the query's search seed; mission.seed (the terrain's too) stays
+    data["mavlink"]["upload_plan"] = True
+    # Queries span the whole patch, the shipped beacons only their own traverse: for a flight they stand 4 m
+    # outside the patch's corners, 3 m up (as the shipped ones stand around their traverse).
+    x0, x1, y0, y1 = terrain_from_profile(profile).extent
+    data["sensors"]["beacons"] = [[x, y, 3.0] for y in (y0 - 4.0, y1 + 4.0) for x in (x0 - 4.0, x1 + 4.0)]
+    query = profile_from_dict(data, source=profile.source)
+    began = time.process_time()
+    result = run_mission(query)
+    summary = result.summary
+    judgement = TerrainCheck(query).judge(result.times, result.robot_positions, result.payload_positions)
+    first = judgement.first_break
+    return {"end": summary["end"], "success": bool(summary["success"]), "hops": summary["hops"],
+            "goal_error_m": summary.get("goal_error_m"), "tolerance_m": query.mission.goal_tolerance_m,
+            "terrain_break": None if first is None else first.detail(), "sim_s": summary["sim_time_s"],
+            "cpu_s": time.process_time() - began}
 
 
 def own_plan_steps(path: str) -> tuple[dict[str, int], int, float]:
@@ -156,6 +193,7 @@ def main() -> int:
     parser.add_argument("--algorithm", help="override planner.algorithm")
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--no-hopeless", action="store_true", help="skip the hopeless searches (a budget each)")
+    parser.add_argument("--fly", action="store_true", help="fly every solved query in one process (simulate)")
     args = parser.parse_args()
     import ompl
 
@@ -169,8 +207,10 @@ def main() -> int:
     print(f"\n{'profile':<22} {'m^2':>5} {'solved':>7} {'median s':>9} {'p90 s':>7} {'cpu med s':>9} "
           f"{'max jump m':>10} {'hop m':>6} {'end err m':>10} {'hold N':>7} {'limit N':>7} {'turn deg':>8} "
           f"{'steps med':>9} {'steps max':>9}")
+    rows = []
     for path in args.profiles.split(","):
         r = run_profile(path, args.queries, args.seed, args.algorithm)
+        rows.append((path, r))
         print(f"{r['profile']:<22} {r['area_m2']:>5.0f} {r['solved']:>3}/{r['queries']:<3} {r['median_s']:>9.3f} "
               f"{r['p90_s']:>7.3f} {r['median_cpu_s']:>9.3f} {r['max_jump_m']:>10.3f} {r['hop_m']:>6g} "
               f"{r['max_endpoint_error_m']:>10.2e} "
@@ -189,7 +229,27 @@ def main() -> int:
             line += (f"; hopeless: {spent} steps (the budget) in {hopeless_cpu_s:.2f} s CPU, "
                      f"{spent / hopeless_cpu_s:.0f} steps/s")
         print(line, flush=True)
+    if args.fly:
+        fly_all(rows)
     return 0
+
+
+def fly_all(rows: list[tuple[str, dict]]) -> None:
+    """Every solved query of every profile flown; a line per flight and a tally per profile."""
+    print("\nevery solved query flown in one process (simulate, upload_plan): end, hops, goal error, terrain")
+    for path, row in rows:
+        flights = []
+        for k, (start, goal, seed) in enumerate(row["solved_queries"]):
+            flight = fly(path, start, goal, seed)
+            flights.append(flight)
+            error = flight["goal_error_m"]
+            print(f"{row['profile']:<22} query {k:>2}: {flight['end']:<12} {flight['hops']:>4} hops, goal error "
+                  f"{'-' if error is None else f'{error:.3f}'} m of {flight['tolerance_m']:g}, "
+                  f"terrain {'held' if flight['terrain_break'] is None else 'BROKEN: ' + flight['terrain_break']}, "
+                  f"{flight['sim_s']:.0f} s sim in {flight['cpu_s']:.1f} s CPU", flush=True)
+        good = sum(1 for f in flights if f["success"] and f["terrain_break"] is None)
+        print(f"{row['profile']:<22} flown {len(flights)}: {good} succeeded with the terrain invariant held",
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -438,6 +438,9 @@ class PlannerSection:
     min_spacing_m: float = param(0.4, ge=0, le=1e3, doc="m, every pair of robots stays at least this far apart")
     max_hop_m: float = param(0.5, gt=0, le=1e3, doc="m, largest distance between a robot's landing points")
     payload_retries: int = param(3, ge=0, le=100, doc="re-plans with a payload-collision region blocked")
+    seed: int = param(0, ge=0, le=2**32 - 1, doc="seed of the search's random sampling (0: mission.seed, which "
+                                                  "also draws the synthetic terrain and the noise: this varies "
+                                                  "the search alone)")
     simplify: bool = param(True, doc="shortcut the solution path (within the time limit)")
     payload_proxy: bool = param(True, doc="also keep the payload's down-slope rest point clear while "
                                           "planning (the lazy towed-payload check runs regardless)")

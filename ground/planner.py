@@ -965,7 +965,8 @@ def settings_from_profile(profile: Profile) -> PlannerSettings:
                            projection_cell_m=p.projection_cell_m, max_separation_m=p.max_separation_m,
                            min_spacing_m=p.min_spacing_m, max_hop_m=p.max_hop_m,
                            payload_retries=p.payload_retries, simplify=p.simplify,
-                           robot_radius_m=profile.robots.radius_m, seed=profile.mission.seed,
+                           robot_radius_m=profile.robots.radius_m,
+                           seed=p.seed or profile.mission.seed,
                            payload_proxy=p.payload_proxy)
 
 
