@@ -243,15 +243,11 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """A test that reads a shared SIL run is a multi-process test, however quick its own part: slow. With
     pytest-xdist (`--dist loadgroup`), the tests that share a setup run on one worker, so it is made once.
     The files that hold slow tests go first (each file's tests together and in order), so that the two
-    workers do not end on one long test each in turn while the other waits. The SIL runs paced to the wall clock
-    (mark `realtime`) mostly wait, so they go one after another on one worker, beside the other's busy tests,
-    instead of both workers waiting at once."""
+    workers do not end on one long test each in turn while the other waits."""
     for item in items:
         shared = _shared_setup(item)
         if shared in SHARED_RUNS:
             item.add_marker(pytest.mark.slow)
-        if shared is None and item.get_closest_marker("realtime"):
-            shared = "realtime"
         if shared is not None:
             item.add_marker(pytest.mark.xdist_group(shared))
     slow_files = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")}

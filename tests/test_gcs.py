@@ -217,7 +217,6 @@ def _stop(sil: subprocess.Popen) -> str:
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_a_mission_commanded_by_hand_in_realtime(tmp_path):
     """HOLD, an operator HOP_TO, RESUME, a refused RELEASE, and unsigned/forged commands counted and ignored."""
     write_signing_key(tmp_path / "mission.key")

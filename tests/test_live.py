@@ -178,7 +178,6 @@ def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_path):
     # Paced to the wall clock, so the mission outlasts the viewer's start on a busy machine (run as fast as it can
     # go under two CPU hogs, it had ended and taken the stream down before two HEARTBEATs came); stopped below.

@@ -154,7 +154,6 @@ def test_raw_payloads_and_the_grounds_own_values_are_valid_json_under_their_sche
 
 
 @pytest.mark.slow
-@pytest.mark.realtime
 def test_every_message_of_a_sil_run_validates_against_its_channels_schema(tmp_path):
     """A real SIL with an operator asking for parameters (PARAM_VALUE: a char array and a float) and
     commanding every robot, then every message of run.mcap against its channel's schema. In real time, stopped
