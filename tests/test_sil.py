@@ -54,14 +54,14 @@ def _messages_so_far(path: Path) -> int:
     return count
 
 
-def test_sil_climb_matches_the_in_process_run(tmp_path, descent_run):
-    profile = descent_run.profile
-    simulated = subprocess.run([*PYTHON, "simulate", str(profile), "--out", str(tmp_path / "sim"), "--quiet"],
-                               capture_output=True, text=True, timeout=300)
-    assert simulated.returncode == 0, simulated.stderr
+def test_sil_climb_matches_the_in_process_run(descent_run):
+    from craterhaul.app.mission import run_mission
+    from craterhaul.profile import load_profile
+
     sil = descent_run.result
     assert sil.returncode == 0, sil.stdout + sil.stderr
-    in_process = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    # The summary `simulate` writes as summary.json (without its process start and figures).
+    in_process = run_mission(load_profile(descent_run.profile)).summary
     multi = descent_run.summary
     assert multi["success"] and in_process["success"]
     assert multi["hops"] == in_process["hops"]
