@@ -66,10 +66,17 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             client.close()
         return
     count = workers or default_workers()
+    import dask
+
     # The scheduler's HTTP routes on a free port of loopback (its default 8787 would clash between campaigns);
     # no memory limit (a run is small, and the default share of RAM per worker pauses workers on a loaded machine).
-    cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           memory_limit=0, silence_logs=logging.ERROR, scheduler_port=0, host="127.0.0.1")
+    # No statistical profiler in the workers (the nannies hand them this config): it samples the running task's
+    # stack every 10 ms under the GIL, and a campaign never reads the profiles (an idle worker: 2.7% of a core
+    # with it off, 5% on, more beside a busy task).
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,
+                               dashboard_address="127.0.0.1:0", memory_limit=0, silence_logs=logging.ERROR,
+                               scheduler_port=0, host="127.0.0.1")
     try:
         with Client(cluster) as client:
             yield client
