@@ -116,7 +116,7 @@ class Commander:
         if mode == GRIPPED:
             action = self._gripped(frame, grip_state, peers, alive)
         elif mode == RELEASING:
-            action = self._releasing(now, grip_state)
+            action = self._releasing(now, frame, grip_state)
         elif mode == THRUSTING:
             action = self._thrusting(now, frame)
         elif mode == GRIP_ATTEMPT:
@@ -203,6 +203,7 @@ class Commander:
             # an operator hop takes its robot's release slot so that it never overlaps another one.
             if now - self.settled_since_s >= self._settle_needed_s() and (not manual or self.release_slot(frame.frame)):
                 self._enter(RELEASING, now)
+                self._hold_at_release(frame)
                 return self._grip(engage=False)
         else:
             self.settled_since_s = None
@@ -259,7 +260,16 @@ class Commander:
         width = self.status_latency_frames + 1
         return frame_index % (self.gait.robots * width) == self.robot * width
 
-    def _releasing(self, now: float, grip_state: GripState) -> str:
+    def _hold_at_release(self, frame: SensorFrame) -> None:
+        """On a terrain, hold thrust from the release command on: a robot whose spines let go on a steep wall
+        against its tether otherwise slides (metres a second within the release's few frames) before its hop's
+        thrust begins, and lands against a tether the slide has stretched. On the plane the paper's release
+        (no thrust until the hop) stands."""
+        if self.navigation.belief.terrain is not None:
+            self.controller.hold(frame, self.navigation.estimator.position)
+
+    def _releasing(self, now: float, frame: SensorFrame, grip_state: GripState) -> str:
+        self._hold_at_release(frame)
         if grip_state == RELEASED or now - self.mode_entered_s > RELEASE_TIMEOUT_S:
             self.attempts = 0
             if self.plan_hop(now):
@@ -275,7 +285,7 @@ class Commander:
     def _thrusting(self, now: float, frame: SensorFrame) -> str:
         estimator = self.navigation.estimator
         if self.controller.track(now, estimator.position, estimator.velocity):
-            self.controller.hold(frame)
+            self.controller.hold(frame, self.controller.target)
             self._enter(GRIP_ATTEMPT, now)
             return self._grip(engage=True)
         return KEEP

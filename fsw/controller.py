@@ -39,6 +39,7 @@ class HopController:
         self.ramp_end_s = self.ramp_start_s + THRUST_RAMP_S
         self.plan: HopPlan | None = None
         self.plan_started_s = 0.0
+        self.hold_position: np.ndarray | None = None  # where the holding thrust is for (terrain: its normal)
         self.target = np.zeros(3)
         self.thrust = NO_THRUST
         self.hop_solve_times: list[float] = []
@@ -64,8 +65,11 @@ class HopController:
         self.thrust = feedforward + feedback
         return t >= self.plan.duration
 
-    def hold(self, frame: SensorFrame) -> None:
-        """At the landing point: the thrust that holds the robot there so the spines can catch."""
+    def hold(self, frame: SensorFrame, position: np.ndarray | None = None) -> None:
+        """The thrust that holds the robot where it is (at the landing point, so the spines can catch; on a
+        terrain also at a release, so it does not slide off as the spines let go). `position`: where it is
+        (on a terrain its surface's normal orients the hold; the plane's is z)."""
+        self.hold_position = position
         self.thrust = self._holding_thrust(frame)
 
     def ramp_off(self, elapsed: float, frame: SensorFrame) -> float:
@@ -89,10 +93,19 @@ class HopController:
         return thrust, True
 
     def _holding_thrust(self, frame: SensorFrame) -> np.ndarray:
-        """In-plane thrust that cancels the tether and the slope's pull, so the spines can catch."""
+        """Thrust that cancels the tether's and gravity's pull along the surface and presses the spines into the
+        rock (a fraction of the weight's normal part), so they can catch. On the plane: in the plane, pressing
+        along z (the paper's). On a terrain, along the local surface at `hold_position`, pressing along its
+        normal, and cancelling any normal pull that would lift the robot off the rock."""
         constants = self.constants
         tether = frame.tether_tension_n * np.asarray(frame.tether_direction)
-        pull = tether + constants.robot_mass * constants.gravity_vector
-        # Press the spines into the rock (a fraction of the normal weight) so they can catch.
-        press = PRESS_FRACTION * constants.robot_mass * constants.gravity_vector[2]
-        return np.array([-pull[0], -pull[1], press])
+        weight = constants.robot_mass * constants.gravity_vector
+        pull = tether + weight
+        terrain = getattr(self.hop_optimizer, "terrain", None)
+        if terrain is None or self.hold_position is None:
+            press = PRESS_FRACTION * weight[2]
+            return np.array([-pull[0], -pull[1], press])
+        normal = np.array(terrain.normal_at(float(self.hold_position[0]), float(self.hold_position[1])))
+        pull_normal = float(pull @ normal)
+        press = PRESS_FRACTION * float(weight @ normal)  # negative: into the rock
+        return -(pull - pull_normal * normal) + (press - max(pull_normal, 0.0)) * normal
