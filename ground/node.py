@@ -72,8 +72,11 @@ if TYPE_CHECKING:
     import zenoh
 
 STARTUP_TIMEOUT_S = 60.0
-# After the stop, how long to wait for every process's lockstep counters (they come within milliseconds).
-STATS_WAIT_S = 2.0
+# After the stop, how long at most to wait for the lockstep counters of every process still on the bus: they
+# come within milliseconds on an idle machine, and the wait ends as soon as they are in. On a starved machine
+# (load 7 on 2 cores) 2 s was too short: the summary had no lockstep counters and run.mcap lacked the
+# trailing frames, so two same-seed runs differed.
+STATS_WAIT_S = 10.0
 # Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
 # Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
 PLANT_SILENCE_S = 15.0
