@@ -25,9 +25,11 @@ run: $(STAMP)
 simulate: $(STAMP)
 	$(VENV)/bin/craterhaul simulate $(PROFILE) --out out/simulate
 
+# The suite starts a few hundred Python processes (SIL runs): with bytecode caching on (PYTHONDONTWRITEBYTECODE
+# unset) each loads the project's compiled modules instead of compiling them again (0.3 CPU-s a process).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest -q
+	env -u PYTHONDONTWRITEBYTECODE $(VENV)/bin/python -m pytest -q
 
 bench: $(STAMP)
 	for f in bench/bench_*.py; do $(VENV)/bin/python $$f || exit 1; done
