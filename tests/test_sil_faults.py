@@ -122,10 +122,7 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
     assert 0 < summary["detection_latency_s"] <= 1.0 and summary["hold_latency_s"] <= 1.0
     assert summary["robots_lost"] == [] and summary["end"] == "time limit" and summary["truths_missed"] == 0
 
-    from craterhaul.app.campaign import SlipCounter
-
-    slips = SlipCounter()
-    in_process = run_mission(profile, record_every=1, each_frame=slips)
+    in_process = run_mission(profile, record_every=1)
     # The same world, frame by frame, to the bit: the faults acted on the same frames in both drivers.
     truths = _truths(directory / "a" / "run.mcap")
     compared = 0
@@ -139,7 +136,9 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
     assert compared >= 600
     for key in ("hops", "detection_latency_s", "hold_latency_s", "robots_lost", "status_drops"):
         assert summary[key] == in_process.summary[key], key
-    assert summary["slips"] == slips.slips >= 1  # robot 2's grip cut to 1% at 3 s: it slipped in both
+    # robot 2's grip cut to 1% at 3 s: it slipped in both (the SIL's ground counts the statuses saying so, the
+    # in-process runner the robots' own grip sensing)
+    assert summary["slips"] == in_process.summary["slips"] >= 1
     # The review knows the outage from the plant's log: the frames robot 1 was not sent break no counter.
     from ground.review import review_log
 

@@ -174,23 +174,6 @@ def payload_fall_back(payload_positions: np.ndarray, times: np.ndarray, profile:
     return float(drop[after].max()) if after.any() else 0.0
 
 
-class SlipCounter:
-    """`each_frame` hook of `run_mission`: counts every robot's grip sensing turning to SLIPPING."""
-
-    def __init__(self) -> None:
-        self.slips = 0
-        self._last: dict[int, str] = {}
-
-    def __call__(self, plant, robots) -> None:
-        from craterhaul.modes import GripState
-
-        for robot in robots:
-            state = robot.grip.state
-            if state == GripState.SLIPPING and self._last.get(robot.robot) != GripState.SLIPPING:
-                self.slips += 1
-            self._last[robot.robot] = state
-
-
 def _row(spec: RunSpec, summary: dict, fall_back: float | None, slips: int | None, wall_s: float) -> dict:
     latency = summary.get("detection_latency_s")
     return {"run": spec.index, "seed": spec.seed, "surface_seed": spec.surface_seed,
