@@ -150,7 +150,12 @@ def fly(path: str, payload_start: tuple, payload_goal: tuple, seed: int) -> dict
     data["sensors"]["beacons"] = [[x, y, 3.0] for y in (y0 - 4.0, y1 + 4.0) for x in (x0 - 4.0, x1 + 4.0)]
     query = profile_from_dict(data, source=profile.source)
     began = time.process_time()
-    result = run_mission(query)
+    try:
+        result = run_mission(query)
+    except PlanningFailed as error:  # planned again by the mission: its checks may refuse what plan_team passed
+        return {"end": "no plan", "success": False, "hops": 0, "goal_error_m": None,
+                "tolerance_m": query.mission.goal_tolerance_m, "terrain_break": None, "sim_s": 0.0,
+                "cpu_s": time.process_time() - began, "why": str(error)}
     summary = result.summary
     judgement = TerrainCheck(query).judge(result.times, result.robot_positions, result.payload_positions)
     first = judgement.first_break

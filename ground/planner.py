@@ -235,6 +235,12 @@ class TeamSpace:
             self.robot_blocked = ndimage.binary_dilation(terrain.obstacle_map, structure=disk)
         else:
             self.robot_blocked = terrain.obstacle_map.copy()
+        # The map's edge is an obstacle for a robot as for the payload: its disk stays on the map, so a landing a
+        # few centimetres off its point (the flight's landing error) still lands on the terrain.
+        xs, ys = terrain.node_coordinates()
+        x0, x1, y0, y1 = terrain.extent
+        edge = np.minimum(np.minimum(xs - x0, x1 - xs)[None, :], np.minimum(ys - y0, y1 - ys)[:, None])
+        self.robot_blocked |= edge < settings.robot_radius_m
         # Payload clearance: metres from each node to the nearest obstacle node (uninflated) or the map's edge.
         # A disk there must stay on the map too: the edge counts as an obstacle.
         xs, ys = terrain.node_coordinates()
@@ -624,14 +630,24 @@ def _solve_ompl(space: TeamSpace, start: np.ndarray, goal: np.ndarray, settings:
 _PULL_CACHE: list = []  # [(weakref to a terrain, gravity, footprint, SurfacePull)]: queries on one terrain share it
 
 
-def _surface_pull(terrain: Terrain, gravity_m_s2: float, footprint_m: float) -> SurfacePull:
-    """The disk rests on the ground under it: its pull is averaged over its radius (docs/planning.md). The
-    table costs about 0.1 s on a crater patch, so the last terrain's is kept (the terrain is not changed)."""
+def _surface_pull(terrain: Terrain, gravity_m_s2: float, footprint_m: float | None) -> SurfacePull:
+    """Gravity's pull on the payload along the surface. footprint_m: averaged over the disk (docs/planning.md),
+    smooth enough for the payload's rest to follow a path continuously; None: along the tangent plane of the
+    relief under its centre, as the plant's contact puts it (`Terrain.surface_normal`, the unsmoothed
+    gradient), which is where the flown payload comes to rest. A table costs about 0.1 s on a crater patch, so
+    the last terrain's are kept (the terrain is not changed)."""
     for ref, g, f, pull in _PULL_CACHE:
         if ref() is terrain and g == gravity_m_s2 and f == footprint_m:
             return pull
-    pull = SurfacePull.of_terrain(terrain, gravity_m_s2, footprint_m)
-    _PULL_CACHE[:] = [(weakref.ref(terrain), gravity_m_s2, footprint_m, pull)]
+    if footprint_m is None:
+        normal = terrain.surface_normal(*np.meshgrid(*terrain.node_coordinates()))
+        down = -terrain.true_vertical
+        along = gravity_m_s2 * (down - (normal @ down)[..., None] * normal)
+        pull = SurfacePull(along[..., 0], along[..., 1], terrain.origin_m, terrain.cell_size_m)
+    else:
+        pull = SurfacePull.of_terrain(terrain, gravity_m_s2, footprint_m)
+    _PULL_CACHE[:] = [entry for entry in _PULL_CACHE if entry[0]() is terrain][-1:]
+    _PULL_CACHE.append((weakref.ref(terrain), gravity_m_s2, footprint_m, pull))
     return pull
 
 
@@ -643,6 +659,7 @@ class PayloadStatics:
         self.payload = payload
         self.constants = payload.constants()
         self.pull = _surface_pull(terrain, payload.gravity_m_s2, payload.radius_m)
+        self.contact_pull = _surface_pull(terrain, payload.gravity_m_s2, None)
         self.nodes = node_positions_body(list(payload.attach_angles_deg), payload.radius_m)
 
     def rest(self, config: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -663,10 +680,38 @@ class PayloadStatics:
         turn = bearings - np.radians(self.payload.attach_angles_deg)
         return np.array([near_m[0], near_m[1], math.atan2(np.sin(turn).sum(), np.cos(turn).sum())])
 
-    def formation(self, payload_xy: tuple[float, float]) -> tuple[np.ndarray, float]:
-        """Robots (N x 2) and heading (rad) that rest the payload at payload_xy."""
-        return equilibrium_formation(payload_xy, list(self.payload.attach_angles_deg), self.payload.radius_m,
-                                     self.constants, self.pull)
+    def settle(self, config: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Where the payload comes to rest on the ground itself (the plant's contact pull) under `config`, from
+        its rest under the disk-averaged pull: on rough relief the two differ by tenths of a metre."""
+        x, y, phi, ok = payload_equilibrium(config, self.nodes, self.constants, self.contact_pull, tuple(rest))
+        return np.array([x, y, phi]), ok
+
+    def formation(self, payload_xy: tuple[float, float], settled: bool = False) -> tuple[np.ndarray, float]:
+        """Robots (N x 2) and heading (rad) that rest the payload at payload_xy under the disk-averaged pull (the
+        kernel's `equilibrium_formation`, where the plant starts the robots); `settled`: shifted until the payload
+        settles there on the ground itself (`settle`), to a millimetre, as a goal formation must."""
+        robots, heading = equilibrium_formation(payload_xy, list(self.payload.attach_angles_deg),
+                                                self.payload.radius_m, self.constants, self.pull)
+        if not settled:
+            return robots, heading
+        wanted = np.asarray(payload_xy, dtype=float)[:2]
+
+        def miss(team: np.ndarray) -> np.ndarray:
+            rest, _ = self.rest(team, np.array([wanted[0], wanted[1], heading]))
+            return wanted - self.settle(team, rest)[0][:2]
+
+        for _ in range(20):  # Newton on the team's translation, as equilibrium_formation's
+            here = miss(robots)
+            if math.hypot(*here) < 1e-3:
+                break
+            delta = 1e-4
+            jacobian = np.column_stack([(here - miss(robots + step)) / delta for step in ((delta, 0.0), (0.0, delta))])
+            try:
+                shift = np.linalg.solve(jacobian, here)
+            except np.linalg.LinAlgError:
+                shift = here
+            robots = robots + shift * min(1.0, 0.3 / max(float(np.hypot(*shift)), 1e-300))
+        return robots, heading
 
     def path(self, team_path: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int | None]:
         """The payload's rest (K x 3) at every state of team_path by continuation from `first` (the start's rest),
@@ -838,6 +883,12 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
         raise PlanningFailed(cut)
     search = _Search(space, statics, settings, start, goal, rests[0])
     team_path, payload_states, hops = search.run()
+    # The path ends where the payload settles on the ground itself under the goal formation (what the flown
+    # payload's goal error is); it starts at the disk-averaged rest under the formation the plant starts the
+    # robots in (`craterhaul.statics.initial_robot_positions`).
+    settled, ok = statics.settle(team_path[-1], payload_states[-1])
+    if ok:
+        payload_states[-1] = settled
     misses = [None if given is None else float(np.hypot(*(point[:2] - np.asarray(given))))
               for given, point in zip(wanted, (payload_states[0], payload_states[-1]), strict=True)]
     return TeamPlan(team_path=team_path, landings=hops[0], hop_order=hops[1], payload_path=payload_states[:, :2],
@@ -972,7 +1023,8 @@ def settings_from_profile(profile: Profile) -> PlannerSettings:
 
 def team_endpoints(profile: Profile, terrain: Terrain | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Start and goal robot positions: planner.start_m / goal_m, or the formations that rest the payload at
-    payload.start / goal on the terrain (turned to face the local pull; the plane's `formation_slots` there)."""
+    payload.start / goal on the terrain (turned to face the local pull; the plane's `formation_slots` there), the
+    goal's where the payload settles on the ground itself (`PayloadStatics.formation(settled=True)`)."""
     statics = None
     out = []
     for key, payload_key in (("start_m", "start"), ("goal_m", "goal")):
@@ -988,7 +1040,7 @@ def team_endpoints(profile: Profile, terrain: Terrain | None = None) -> tuple[np
 
             statics = PayloadStatics(terrain if terrain is not None else terrain_from_profile(profile),
                                      payload_from_profile(profile))
-        out.append(statics.formation(tuple(getattr(profile.payload, payload_key)[:2]))[0])
+        out.append(statics.formation(tuple(getattr(profile.payload, payload_key)[:2]), settled=key == "goal_m")[0])
     return out[0], out[1]
 
 
