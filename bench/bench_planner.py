@@ -50,7 +50,6 @@ from ground.planner import (  # noqa: E402
     payload_collision,
     payload_from_profile,
     plan_from_profile,
-    plan_team,
     settings_from_profile,
     team_endpoints,
 )
@@ -100,11 +99,10 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
     pairs = random_queries(profile, terrain, queries, seed)
     times, cpu, jumps, errors, holds, turns, failures, steps = [], [], [], [], [], [], [], []
     solved_queries: list[tuple[tuple, tuple, int]] = []
-    for k, (payload_start, payload_goal, start, goal) in enumerate(pairs):
+    for k, (payload_start, payload_goal, _, _) in enumerate(pairs):
         began, began_cpu = time.perf_counter(), time.process_time()
-        try:
-            plan = plan_team(terrain, start, goal, dataclasses.replace(settings, seed=seed + k), payload,
-                             payload_start, payload_goal)
+        try:  # planned as the flight plans it (`plan_from_profile`: the profile's goal formation, its checks)
+            _, plan = plan_from_profile(query_profile(path, payload_start, payload_goal, seed + k, algorithm))
         except (PlanningFailed, UserError) as error:
             times.append(time.perf_counter() - began)
             cpu.append(time.process_time() - began_cpu)
@@ -131,24 +129,33 @@ def run_profile(path: str, queries: int, seed: int, algorithm: str | None) -> di
     return row
 
 
-def fly(path: str, payload_start: tuple, payload_goal: tuple, seed: int) -> dict:
-    """One solved query flown as `craterhaul simulate` flies a profile with upload_plan: planned by the mission
-    from the query's ends and seed, then flown; its end, hops and goal error, and the terrain invariant."""
-    from craterhaul.app.mission import run_mission
+def query_profile(path: str, payload_start: tuple, payload_goal: tuple, seed: int, algorithm: str | None = None):
+    """The profile with the query's payload start and goal, its search seed and upload_plan: what is planned and
+    flown for one query."""
     from craterhaul.profile import profile_from_dict, profile_to_dict
-    from ground.review_terrain import TerrainCheck
 
     profile = load_profile(ROOT / path)
     data = profile_to_dict(profile)
     data["payload"]["start"] = [*map(float, payload_start), data["payload"]["start"][2]]
     data["payload"]["goal"] = [*map(float, payload_goal), data["payload"]["goal"][2]]
     data["planner"]["seed"] = seed  # the query's search seed; mission.seed (the terrain's too) stays
+    if algorithm:
+        data["planner"]["algorithm"] = algorithm
     data["mavlink"]["upload_plan"] = True
     # Queries span the whole patch, the shipped beacons only their own traverse: for a flight they stand 4 m
     # outside the patch's corners, 3 m up (as the shipped ones stand around their traverse).
     x0, x1, y0, y1 = terrain_from_profile(profile).extent
     data["sensors"]["beacons"] = [[x, y, 3.0] for y in (y0 - 4.0, y1 + 4.0) for x in (x0 - 4.0, x1 + 4.0)]
-    query = profile_from_dict(data, source=profile.source)
+    return profile_from_dict(data, source=profile.source)
+
+
+def fly(path: str, payload_start: tuple, payload_goal: tuple, seed: int) -> dict:
+    """One solved query flown as `craterhaul simulate` flies a profile with upload_plan: planned by the mission
+    from the query's ends and seed, then flown; its end, hops and goal error, and the terrain invariant."""
+    from craterhaul.app.mission import run_mission
+    from ground.review_terrain import TerrainCheck
+
+    query = query_profile(path, payload_start, payload_goal, seed)
     began = time.process_time()
     try:
         result = run_mission(query)

@@ -700,10 +700,13 @@ class PayloadStatics:
             rest, _ = self.rest(team, np.array([wanted[0], wanted[1], heading]))
             return wanted - self.settle(team, rest)[0][:2]
 
+        best, best_miss = robots, miss(robots)
         for _ in range(20):  # Newton on the team's translation, as equilibrium_formation's
             here = miss(robots)
+            if math.hypot(*here) < math.hypot(*best_miss):
+                best, best_miss = robots, here
             if math.hypot(*here) < 1e-3:
-                break
+                return robots, heading
             delta = 1e-4
             jacobian = np.column_stack([(here - miss(robots + step)) / delta for step in ((delta, 0.0), (0.0, delta))])
             try:
@@ -711,7 +714,17 @@ class PayloadStatics:
             except np.linalg.LinAlgError:
                 shift = here
             robots = robots + shift * min(1.0, 0.3 / max(float(np.hypot(*shift)), 1e-300))
-        return robots, heading
+        # Where the ground's small relief makes the settled rest jump with the team's position (Newton's finite
+        # differences see the jumps), shift by half the miss at a time: the rest moves about as the team does.
+        robots = best
+        for _ in range(40):
+            here = miss(robots)
+            if math.hypot(*here) < math.hypot(*best_miss):
+                best, best_miss = robots, here
+            if math.hypot(*here) < 1e-3:
+                break
+            robots = robots + 0.5 * here
+        return best, heading
 
     def path(self, team_path: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, int | None]:
         """The payload's rest (K x 3) at every state of team_path by continuation from `first` (the start's rest),
@@ -1067,4 +1080,10 @@ def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:
     start, goal = team_endpoints(profile, terrain)
     plan = plan_team(terrain, start, goal, settings_from_profile(profile), payload_from_profile(profile),
                      tuple(profile.payload.start[:2]), tuple(profile.payload.goal[:2]))
+    tolerance = profile.mission.goal_tolerance_m
+    if plan.payload_goal_miss_m > tolerance:
+        # Rough ground has no rest for the payload near some points under any nearby formation: a plan that ends
+        # beyond the tolerance is no plan (flown, its payload missed the goal by as much).
+        raise PlanningFailed(f"goal: the payload settles {plan.payload_goal_miss_m:.2f} m from payload.goal on the "
+                             f"ground under the goal formation, over mission.goal_tolerance_m = {tolerance:g}")
     return terrain, plan
