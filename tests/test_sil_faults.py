@@ -158,6 +158,13 @@ def test_same_seed_sil_runs_with_faults_record_identical_lockstep_payloads(hung_
     channels = ("sensor/", "command/", "truth", "lockstep/event")
     first, second = (lockstep_payloads(directory / name / "run.mcap", channels) for name in ("a", "b"))
     assert set(first) == set(second) and len(first) == 8
+    # A robot gone from the bus and back ("gone", "back") is what its link's lease saw in wall time: a hung
+    # robot's link may drop while the plant holds it (any frame of the outage) or, on a starved machine, only
+    # once it is continued. Every other event is the lockstep's own, stamped with its frame: byte for byte.
+    for run in (first, second):
+        run["lockstep/event"] = [event for event in run["lockstep/event"]
+                                 if json.loads(event)["event"] not in ("gone", "back")]
+    assert [json.loads(event)["event"] for event in first["lockstep/event"]][-1] == "end"
     for topic in first:
         assert first[topic] == second[topic], topic
 
