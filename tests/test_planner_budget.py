@@ -5,6 +5,7 @@ wall-clock guard, and its message says so."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 import types
 from pathlib import Path
@@ -78,6 +79,9 @@ def test_a_slowed_run_plans_the_same_even_on_a_budget_just_large_enough(query, q
     assert slowed == []  # made before the slowdown
     needed = sum(quiet.steps.values())
     assert quiet.attempts == 1 and 0 < needed < PlannerSettings().search_budget
+    # Just large enough: the search's and the simplifier's steps, and a budget whose simplifier share
+    # (SIMPLIFY_SHARE of it) holds the simplifier's steps.
+    needed = max(needed, math.ceil(quiet.steps["simplify"] / planner_module.SIMPLIFY_SHARE))
     busy = plan(query, search_budget=needed)  # every check slowed, and not one step to spare
     assert len(slowed) > 1000
     assert same_plan(quiet, busy)
