@@ -9,6 +9,8 @@ which makes the tethers' torques vanish, and picks the least-norm non-negative s
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -264,11 +266,32 @@ def equilibrium_formation(payload_xy, attach_angles_deg, radius: float, constant
         ex, ey, _, _ = payload_equilibrium(team, body, constants, pull, (x, y, heading))
         return np.array([x - ex, y - ey])
 
-    # Newton on the team's translation (where the pull turns fast, shifting by the miss alone overshoots).
-    for _ in range(20):
+    return translate_team(robots, miss, 1e-6).robots, heading
+
+
+@dataclass(frozen=True)
+class TeamTranslation:
+    """What `translate_team` found: the team where it stopped, whether its miss got under the tolerance, and
+    the team of the smallest miss seen (with that miss)."""
+
+    robots: np.ndarray
+    converged: bool
+    best: np.ndarray
+    best_miss: np.ndarray
+
+
+def translate_team(robots: np.ndarray, miss: Callable[[np.ndarray], np.ndarray], tolerance_m: float,
+                   iterations: int = 20) -> TeamTranslation:
+    """Newton on the team's translation (the N x 2 robots shifted together) until `miss(team)`, the 2-vector
+    from where the payload rests to where it should, is under `tolerance_m`: finite differences of 0.1 mm,
+    steps of at most 0.3 m (where the pull turns fast, shifting by the miss alone overshoots)."""
+    best, best_miss = robots, None
+    for _ in range(iterations):
         here = miss(robots)
-        if math.hypot(*here) < 1e-6:
-            break
+        if best_miss is None or math.hypot(*here) < math.hypot(*best_miss):
+            best, best_miss = robots, here
+        if math.hypot(*here) < tolerance_m:
+            return TeamTranslation(robots, True, best, best_miss)
         delta = 1e-4
         jacobian = np.column_stack([(here - miss(robots + step)) / delta for step in ((delta, 0.0), (0.0, delta))])
         try:
@@ -276,4 +299,4 @@ def equilibrium_formation(payload_xy, attach_angles_deg, radius: float, constant
         except np.linalg.LinAlgError:
             shift = here
         robots = robots + shift * min(1.0, 0.3 / max(float(np.hypot(*shift)), 1e-300))
-    return robots, heading
+    return TeamTranslation(robots, False, best, best_miss)

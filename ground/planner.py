@@ -36,6 +36,7 @@ from craterhaul.statics import (
     node_positions_body,
     payload_equilibrium,
     tether_pulls,
+    translate_team,
 )
 from craterhaul.terrain import Terrain
 
@@ -700,23 +701,13 @@ class PayloadStatics:
             rest, _ = self.rest(team, np.array([wanted[0], wanted[1], heading]))
             return wanted - self.settle(team, rest)[0][:2]
 
-        best, best_miss = robots, miss(robots)
-        for _ in range(20):  # Newton on the team's translation, as equilibrium_formation's
-            here = miss(robots)
-            if math.hypot(*here) < math.hypot(*best_miss):
-                best, best_miss = robots, here
-            if math.hypot(*here) < 1e-3:
-                return robots, heading
-            delta = 1e-4
-            jacobian = np.column_stack([(here - miss(robots + step)) / delta for step in ((delta, 0.0), (0.0, delta))])
-            try:
-                shift = np.linalg.solve(jacobian, here)
-            except np.linalg.LinAlgError:
-                shift = here
-            robots = robots + shift * min(1.0, 0.3 / max(float(np.hypot(*shift)), 1e-300))
+        newton = translate_team(robots, miss, 1e-3)  # as equilibrium_formation's, to a millimetre
+        if newton.converged:
+            return newton.robots, heading
         # Where the ground's small relief makes the settled rest jump with the team's position (Newton's finite
         # differences see the jumps), shift by half the miss at a time: the rest moves about as the team does.
-        robots = best
+        robots = best = newton.best
+        best_miss = newton.best_miss
         for _ in range(40):
             here = miss(robots)
             if math.hypot(*here) < math.hypot(*best_miss):
