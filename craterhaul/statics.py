@@ -117,6 +117,15 @@ class SurfacePull:
         return cls(pull_x, pull_y, terrain.origin_m, terrain.cell_size_m)
 
     @classmethod
+    def of_contact(cls, terrain, gravity_m_s2: float) -> SurfacePull:
+        """The pull along the tangent plane of the relief under a point (`Terrain.surface_normal`, the unsmoothed
+        gradient the plant's contact uses): where a payload resting on the ground itself comes to rest."""
+        normal = terrain.surface_normal(*np.meshgrid(*terrain.node_coordinates()))
+        down = -terrain.true_vertical
+        along = gravity_m_s2 * (down - (normal @ down)[..., None] * normal)
+        return cls(along[..., 0], along[..., 1], terrain.origin_m, terrain.cell_size_m)
+
+    @classmethod
     def plane(cls, constants: PhysicalConstants) -> SurfacePull:
         g = constants.gravity_vector
         return cls(np.full((2, 2), g[0]), np.full((2, 2), g[1]), (0.0, 0.0), 1e6)

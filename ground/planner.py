@@ -634,17 +634,14 @@ _PULL_CACHE: list = []  # [(weakref to a terrain, gravity, footprint, SurfacePul
 def _surface_pull(terrain: Terrain, gravity_m_s2: float, footprint_m: float | None) -> SurfacePull:
     """Gravity's pull on the payload along the surface. footprint_m: averaged over the disk (docs/planning.md),
     smooth enough for the payload's rest to follow a path continuously; None: along the tangent plane of the
-    relief under its centre, as the plant's contact puts it (`Terrain.surface_normal`, the unsmoothed
-    gradient), which is where the flown payload comes to rest. A table costs about 0.1 s on a crater patch, so
-    the last terrain's are kept (the terrain is not changed)."""
+    relief under its centre, as the plant's contact puts it (`SurfacePull.of_contact`), which is where the
+    flown payload comes to rest. A table costs about 0.1 s on a crater patch, so the last terrain's are kept
+    (the terrain is not changed)."""
     for ref, g, f, pull in _PULL_CACHE:
         if ref() is terrain and g == gravity_m_s2 and f == footprint_m:
             return pull
     if footprint_m is None:
-        normal = terrain.surface_normal(*np.meshgrid(*terrain.node_coordinates()))
-        down = -terrain.true_vertical
-        along = gravity_m_s2 * (down - (normal @ down)[..., None] * normal)
-        pull = SurfacePull(along[..., 0], along[..., 1], terrain.origin_m, terrain.cell_size_m)
+        pull = SurfacePull.of_contact(terrain, gravity_m_s2)
     else:
         pull = SurfacePull.of_terrain(terrain, gravity_m_s2, footprint_m)
     _PULL_CACHE[:] = [entry for entry in _PULL_CACHE if entry[0]() is terrain][-1:]
