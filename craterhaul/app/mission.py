@@ -216,8 +216,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
                         truth.time_s, time.perf_counter() - began, judge.finished)
     summary["end"] = ending(judge.reason, summary["success"])  # the SIL's names for the same endings
     summary["end_message"] = ENDINGS[summary["end"]][1] if summary["end"] in ENDINGS else ""
-    summary["failed_grips"] = int(sum(r.failed_grips for r in robots))
-    summary["slips"] = int(sum(r.slips for r in robots))  # the SIL's ground counts them from the statuses
+    summary.update(_grip_counts(robots))
     summary["final_modes"] = final_modes({r.robot: r.mode for r in robots})  # as the SIL's summary.json
     solve_times = [t for r in robots for t in r.hop_solve_times]
     summary["hop_solve_ms_median"] = float(np.median(solve_times) * 1e3) if solve_times else None
@@ -231,6 +230,11 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
                          hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)
 
 
+def _grip_counts(robots: list[RobotFlightSoftware]) -> dict[str, int]:
+    """The team's failed grips and slips (the SIL's ground counts the same from the robots' statuses)."""
+    return {"failed_grips": int(sum(r.failed_grips for r in robots)), "slips": int(sum(r.slips for r in robots))}
+
+
 def _diverged(profile: Profile, plant, robots, frames: int, began: float, times, robot_positions, payload_positions,
               phis, holds, tensions, modes, team) -> MissionResult:
     """The run's end when the plant's state turned non-finite: a summary that is valid JSON (no NaN), the
@@ -239,8 +243,7 @@ def _diverged(profile: Profile, plant, robots, frames: int, began: float, times,
     summary = {"profile": profile.mission.name, "success": False, "end": "diverged", "end_message": message,
                "sim_time_s": float(plant.time_s), "wall_time_s": time.perf_counter() - began,
                "hops": int(sum(r.hops_done for r in robots)), "seed": profile.mission.seed,
-               "failed_grips": int(sum(r.failed_grips for r in robots)), "slips": int(sum(r.slips for r in robots)),
-               "final_modes": final_modes({r.robot: r.mode for r in robots})}
+               **_grip_counts(robots), "final_modes": final_modes({r.robot: r.mode for r in robots})}
     return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
                          payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
                          hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)
