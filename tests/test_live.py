@@ -68,7 +68,8 @@ class Client:
         """Read until `condition()` holds, calling `on_each()` between reads (a deadline, no fixed sleeps)."""
         deadline = time.monotonic() + DEADLINE_S
         while not condition():
-            assert time.monotonic() < deadline, f"advertised {sorted(self.channels)}, got {sorted(self.received)}"
+            counts = {topic: len(got) for topic, got in sorted(self.received.items())}
+            assert time.monotonic() < deadline, f"advertised {sorted(self.channels)}, got {counts}"
             if on_each is not None:
                 on_each()
             try:
@@ -83,6 +84,10 @@ class Client:
             self.subscribed[subscription] = topic
             subscriptions.append({"id": subscription, "channelId": self.channels[topic]["id"]})
         await self.socket.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+
+
+def _since(start: float) -> str:
+    return f"{time.monotonic() - start:.1f} s after its start"
 
 
 def _mcap_schemas(path: Path) -> dict[str, tuple[str, str]]:
@@ -181,7 +186,8 @@ def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
 def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_path):
     # Paced to the wall clock, so the mission outlasts the viewer's start on a busy machine (run as fast as it can
     # go under two CPU hogs, it had ended and taken the stream down before two HEARTBEATs came); stopped below.
-    profile, out = profile_copy(tmp_path, time_limit_s="120.0"), tmp_path / "sil"
+    profile, out = profile_copy(tmp_path, time_limit_s="600.0"), tmp_path / "sil"
+    started = time.monotonic()
     sil = subprocess.Popen([*PYTHON, "sil", str(profile), "--out", str(out), "--quiet", "--realtime"],
                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     live = None
@@ -207,7 +213,14 @@ def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_pa
                 await client.until(lambda: all(len(client.received.get(topic, [])) >= 2 for topic in wanted))
                 return client
 
-        client = asyncio.run(watch())
+        try:
+            client = asyncio.run(watch())
+        except AssertionError as error:  # what the SIL and the live view said is the clue to a stream that stopped
+            sil_state = f"SIL {'running' if sil.poll() is None else f'ended {sil.returncode}'} at {_since(started)}"
+            live.send_signal(signal.SIGTERM)
+            live_said = live.communicate(timeout=60)[1]
+            logs = {log.name: log.read_text(errors="replace").splitlines()[-3:] for log in (out / "logs").glob("*.log")}
+            raise AssertionError(f"{error}; {sil_state}; live's stderr: {live_said!r}; logs: {logs}") from None
         _check_messages(client, wanted)
         live.send_signal(signal.SIGTERM)
         assert live.wait(timeout=60) == 0, live.stderr.read()
