@@ -145,17 +145,31 @@ def _notice(text: str) -> None:
     print(f"craterhaul: {text}", file=sys.stderr, flush=True)
 
 
-def shared_library(name: str, write_source, optimisation: str = "-O2") -> Path | None:
+def shared_library(name: str, write_source, optimisation: str = "-O2", recipe: str | None = None) -> Path | None:
     """The cached shared object built from the C that `write_source(path)` writes, or None: no compiler,
     or a build that failed or passed its bounds (`BUILD_TIME_LIMIT_S`, `BUILD_MEMORY_LIMIT_BYTES`; one line
     on stderr says which). The compiler dies with this process, even a killed one (Linux).
 
     The library is keyed by the hash of its source; a file lock makes concurrent processes (a SIL
-    mission's robots starting together) build it once while the others wait for it.
+    mission's robots starting together) build it once while the others wait for it. With a `recipe` (a
+    digest of everything the source is written from), the library is recorded under it, and a later call
+    with the same recipe finds it without writing the source again (for the hop NLP, 0.56 CPU-s of every
+    robot process's start).
     """
     compiler = _compiler()
     if compiler is None:
         return None
+    if recipe is not None:
+        known = library_by_recipe(recipe)
+        if known is not None:
+            return known
+    library = _shared_library(name, write_source, optimisation, compiler)
+    if library is not None and recipe is not None:
+        _record_recipe(recipe, name, library)
+    return library
+
+
+def _shared_library(name: str, write_source, optimisation: str, compiler: str) -> Path | None:
     with tempfile.TemporaryDirectory() as scratch:
         source_path = Path(scratch, f"{name}.c")
         write_source(source_path)
@@ -196,14 +210,9 @@ def compile_function(function: ca.Function, recipe: str | None = None) -> ca.Fun
         generator.add(function)
         generator.generate(str(path.parent) + os.sep)
 
-    library = shared_library(name, write)
+    library = shared_library(name, write, recipe=recipe)
     if library is None:
         return function
-    if recipe is not None:
-        record = _recipe_file(recipe)
-        partial = record.with_suffix(f".{os.getpid()}.tmp")
-        partial.write_text(f"{name} {library.name}\n")
-        os.replace(partial, record)  # atomic: a reader never sees half a record
     return _load(name, library)
 
 
@@ -211,11 +220,28 @@ def compiled_by_recipe(recipe: str) -> ca.Function | None:
     """The native function `compile_function` built before under `recipe`, loaded without building its
     expression again; None when there is none (no record, a torn one, a library gone or not loading)."""
     try:
-        name, library = _recipe_file(recipe).read_text().split()
-        path = cache_directory() / library
-        return _load(name, path) if path.exists() else None
+        name, _ = _recipe_file(recipe).read_text().split()
+        library = library_by_recipe(recipe)
+        return _load(name, library) if library is not None else None
     except (OSError, ValueError, RuntimeError):
         return None
+
+
+def library_by_recipe(recipe: str) -> Path | None:
+    """The shared library recorded under `recipe`, if the record is whole and the library still there."""
+    try:
+        _, library = _recipe_file(recipe).read_text().split()
+    except (OSError, ValueError):
+        return None
+    path = cache_directory() / library
+    return path if path.exists() else None
+
+
+def _record_recipe(recipe: str, name: str, library: Path) -> None:
+    record = _recipe_file(recipe)
+    partial = record.with_suffix(f".{os.getpid()}.tmp")
+    partial.write_text(f"{name} {library.name}\n")
+    os.replace(partial, record)  # atomic: a reader never sees half a record
 
 
 def _recipe_file(recipe: str) -> Path:

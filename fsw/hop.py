@@ -28,7 +28,9 @@ once per problem structure and reused for every hop.
 
 from __future__ import annotations
 
+import hashlib
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -39,6 +41,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+import craterhaul.model
+import craterhaul.native
 from craterhaul.checks import check_number
 from craterhaul.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
 from craterhaul.native import shared_library
@@ -128,6 +132,7 @@ class _Solvers:
     ipopt_cold: ca.Function | None = None
     ipopt_warm: ca.Function | None = None
     native: bool = False
+    recipe: str = ""             # what its native NLP is written from (`_recipe`): the cache finds it by this
     builder: threading.Thread | None = None
     fallback_builder: threading.Thread | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -175,6 +180,7 @@ class HopOptimizer:
         with _SOLVERS_LOCK:
             if key not in _SOLVERS:
                 _SOLVERS[key] = self._build()
+                _SOLVERS[key].recipe = _recipe(key)
             solvers = _SOLVERS[key]
             if native and solvers.builder is None:  # (one built for a robot that wanted none may go native later)
                 solvers.builder = threading.Thread(target=_go_native, args=(solvers, solver), daemon=True,
@@ -424,7 +430,7 @@ def _go_native(solvers: _Solvers, solver: str) -> None:
         if solver == "fatrop":
             interpreted = solvers.fatrop
             library = shared_library("hop_nlp_fatrop", lambda path: _write_nlp_source(interpreted, path),
-                                     optimisation="-O1")
+                                     optimisation="-O1", recipe=f"{solvers.recipe}_fatrop")
             if library is None:
                 return
             solvers.fatrop = ca.nlpsol("hop", "fatrop", str(library), solvers.fatrop_options)
@@ -440,7 +446,7 @@ def _ipopt_native(solvers: _Solvers) -> bool:
     try:
         interpreted = solvers.ipopt(False)
         library = shared_library("hop_nlp_ipopt", lambda path: _write_nlp_source(interpreted, path),
-                                 optimisation="-O1")
+                                 optimisation="-O1", recipe=f"{solvers.recipe}_ipopt")
         if library is None:
             return False
         cold = ca.nlpsol("hop_ipopt", "ipopt", str(library), IPOPT_OPTIONS)
@@ -450,6 +456,15 @@ def _ipopt_native(solvers: _Solvers) -> bool:
         return True
     except Exception:  # noqa: BLE001 - a failed build only costs speed
         return False
+
+
+def _recipe(key: tuple) -> str:
+    """What a problem structure's native NLP is written from: its key (constants, bounds, intervals, ...),
+    CasADi's version and the source of every module that builds or writes it."""
+    digest = hashlib.sha256(repr((key, ca.__version__)).encode())
+    for module in (craterhaul.model, craterhaul.native, sys.modules[__name__]):
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def _write_nlp_source(solver: ca.Function, path: Path) -> None:

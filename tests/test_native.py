@@ -108,6 +108,26 @@ def test_a_build_past_its_time_limit_runs_interpreted_with_one_line(tmp_path, mo
     assert [path.name for path in (tmp_path / "craterhaul" / "native").iterdir() if path.suffix != ".lock"] == []
 
 
+def test_a_library_recorded_under_a_recipe_is_found_without_writing_its_source_again(tmp_path, monkeypatch):
+    """What a robot process's start skips: the hop NLP's C source (0.56 CPU-s) once its recipe is on record."""
+    if not _compiler_available():
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("CRATERHAUL_CACHE", str(tmp_path))
+    written = []
+
+    def write(path):
+        written.append(path.name)
+        path.write_text("double twice(double x) { return 2 * x; }\n")
+
+    first = native.shared_library("recipe_probe", write, recipe="probe1")
+    assert first is not None and written == ["recipe_probe.c"]
+    assert native.shared_library("recipe_probe", write, recipe="probe1") == first and len(written) == 1
+    assert native.shared_library("recipe_probe", write, recipe="probe2") == first and len(written) == 2  # new recipe
+    first.unlink()  # a library gone from the cache: built again from its source, not a dangling record
+    again = native.shared_library("recipe_probe", write, recipe="probe1")
+    assert again == first and again.exists() and len(written) == 3
+
+
 def test_a_build_past_its_memory_limit_runs_interpreted_with_one_line(tmp_path, monkeypatch, capfd):
     if not _compiler_available():
         pytest.skip("no C compiler")
