@@ -9,6 +9,7 @@ import re
 import signal
 import struct
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -202,6 +203,11 @@ def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_pa
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         line = live.stderr.readline()
         port = int(re.search(r"ws://127\.0\.0\.1:(\d+)", line).group(1))
+        # The rest of its stderr is read as it comes: a pipe left unread fills at 64 KiB (a warning a message
+        # under load) and then blocks the live view's next write, and with it the stream.
+        live_said: list[str] = []
+        reader = threading.Thread(target=lambda: live_said.extend(live.stderr), daemon=True)
+        reader.start()
         wanted = ["foxglove/scene", "foxglove/tf", "truth", "sensor/0", "command/2", "mavlink/down/1/HEARTBEAT"]
 
         async def watch() -> Client:
@@ -218,12 +224,13 @@ def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_pa
         except AssertionError as error:  # what the SIL and the live view said is the clue to a stream that stopped
             sil_state = f"SIL {'running' if sil.poll() is None else f'ended {sil.returncode}'} at {_since(started)}"
             live.send_signal(signal.SIGTERM)
-            live_said = live.communicate(timeout=60)[1]
+            live.wait(timeout=60)
+            reader.join(timeout=10)
             logs = {log.name: log.read_text(errors="replace").splitlines()[-3:] for log in (out / "logs").glob("*.log")}
-            raise AssertionError(f"{error}; {sil_state}; live's stderr: {live_said!r}; logs: {logs}") from None
+            raise AssertionError(f"{error}; {sil_state}; live's stderr: {live_said[-20:]}; logs: {logs}") from None
         _check_messages(client, wanted)
         live.send_signal(signal.SIGTERM)
-        assert live.wait(timeout=60) == 0, live.stderr.read()
+        assert live.wait(timeout=60) == 0, live_said[-20:]
     finally:
         for process in (live, sil):
             if process is not None and process.poll() is None:
