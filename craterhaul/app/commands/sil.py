@@ -23,6 +23,7 @@ import argparse
 import ctypes
 import json
 import os
+import random
 import re
 import signal
 import socket
@@ -61,12 +62,43 @@ def free_port() -> int:
     return free_ports(1)[0]
 
 
-def free_ports(count: int) -> list[int]:
-    """`count` different loopback ports free now (all held at once while chosen, so none repeats)."""
-    probes = [socket.socket(socket.AF_INET, socket.SOCK_STREAM) for _ in range(count)]
+# Where the SIL's own ports are drawn from: below the kernel's ephemeral range, which every port-0 bind and
+# every outgoing connection takes its port from. A port drawn from inside it could be taken by any process's
+# next connection in the seconds between choosing it and the child's listen (a robot then stops with "address
+# already in use"); below it, only another process choosing ports the same way can, and the probe sees one that did.
+CHOSEN_PORTS_BELOW_EPHEMERAL = 12000
+_port_draw = random.SystemRandom()  # not a simulation draw: no seed, two concurrent SILs must differ
+
+
+def _ephemeral_range() -> tuple[int, int]:
     try:
-        for probe in probes:
+        low, high = (int(part) for part in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default
+
+
+def free_ports(count: int) -> list[int]:
+    """`count` different loopback ports free now, none in the kernel's ephemeral range (all held at once while
+    chosen, so none repeats)."""
+    low = _ephemeral_range()[0]
+    candidates = range(max(1024, low - CHOSEN_PORTS_BELOW_EPHEMERAL), low)
+    probes: list[socket.socket] = []
+    try:
+        for port in _port_draw.sample(candidates, min(len(candidates), 50 * count)):
+            probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                probe.close()
+                continue
+            probes.append(probe)
+            if len(probes) == count:
+                return [probe.getsockname()[1] for probe in probes]
+        while len(probes) < count:  # a crowded range below the ephemeral one: the kernel's choice, as before
+            probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             probe.bind(("127.0.0.1", 0))
+            probes.append(probe)
         return [probe.getsockname()[1] for probe in probes]
     finally:
         for probe in probes:
