@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from craterhaul.messages import ActuatorCommand, PlantTruth, SensorFrame, command_problem
+from craterhaul.messages import GRIP_COMMANDS, ActuatorCommand, PlantTruth, SensorFrame, command_problem
 from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
 from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration
@@ -111,6 +111,8 @@ class Plant:
         self._beacon_every = max(1, int(round(sim.fsw_rate_hz / sensors.beacon_rate_hz)))
         self._fix_every = max(1, int(round(sim.fsw_rate_hz / sensors.payload_fix_rate_hz)))
         self._hold_slice = self.dynamics.slices["hold"]
+        self._hold = self.dynamics.state[0, self._hold_slice]  # views: the dynamics step these arrays in place
+        self._thrust = self.dynamics.thrust[0]
         self._noise = self.dynamics.noise[0]  # the view the native step reads its draws from
         # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, the sigmas.
         layout = self.dynamics.sensor_layout
@@ -194,35 +196,51 @@ class Plant:
         """Advance one frame with these commands (one per robot, any order); `truth()` on demand."""
         d = self.dynamics
         limit = self.profile.robots.thrust_max_n
-        commanded: set[int] = set()
-        for command in commands:  # all checked before any is applied: a bad one changes nothing
-            problem = _command_problem(command, len(self.spines), commanded)
-            if problem is not None:  # one bad command would spread NaN through the whole team
-                raise ValueError(f"command for robot {command.robot}, frame {command.frame}: {problem}")
-            commanded.add(command.robot)
+        self._check_commands(commands)
+        thrust, spines = self._thrust, self.spines
         for command in commands:
             tx, ty, tz = command.thrust
             magnitude = math.sqrt(tx * tx + ty * ty + tz * tz)
-            scale = limit / magnitude if magnitude > limit else 1.0  # weak thrusters: sim_hil/faults.py
-            d.thrust[0, command.robot] = (tx * scale, ty * scale, tz * scale)
-            if command.grip != "keep" or self.spines[command.robot].phase in ("engaging", "releasing"):
+            if magnitude > limit:  # weak thrusters: sim_hil/faults.py
+                scale = limit / magnitude
+                tx, ty, tz = tx * scale, ty * scale, tz * scale
+            thrust[command.robot] = (tx, ty, tz)
+            if command.grip != "keep" or spines[command.robot].phase in ("engaging", "releasing"):
                 self._apply_grip(command.robot, command.grip)
         # All of a frame's sensor noise in one draw; the native step scales it per column.
         self._sensor_rng.standard_normal(out=self._noise)
         d.advance()
-        hold = d.state[0, self._hold_slice]
-        for robot, spines in enumerate(self.spines):
-            spines.timer_s += self.frame_period
-            if spines.phase == "engaged" and hold[robot] < 0.5:
+        period = self.frame_period
+        for spines, hold in zip(self.spines, self._hold.tolist(), strict=True):
+            spines.timer_s += period
+            if hold < 0.5 and spines.phase == "engaged":
                 spines.phase = "free"  # the spines slipped off: the robot must grip again
         self.frame += 1
         self.time_s = self.frame * self.frame_period
         return self._frames(d.readings[0])
 
+    def _check_commands(self, commands: list[ActuatorCommand]) -> None:
+        """Every command checked before any is applied: a bad one changes nothing (one would spread NaN through the
+        whole team). Most frames carry one good command per robot: three finite numbers and a grip word, which
+        a sum and a look-up confirm; anything else is judged by `_command_problem`, which names the problem."""
+        robots = len(self.spines)
+        commanded: set[int] = set()
+        for command in commands:
+            robot, thrust = command.robot, command.thrust
+            if (type(robot) is int and 0 <= robot < robots and robot not in commanded and type(thrust) is list
+                    and len(thrust) == 3 and command.grip in GRIP_COMMANDS
+                    and math.isfinite(thrust[0] + thrust[1] + thrust[2])):
+                commanded.add(robot)
+                continue
+            problem = _command_problem(command, robots, commanded)
+            if problem is not None:
+                raise ValueError(f"command for robot {command.robot}, frame {command.frame}: {problem}")
+            commanded.add(robot)
+
     @property
     def released_count(self) -> int:
         """How many robots are not held by their spines right now (truth)."""
-        return sum(1 for hold in self.dynamics.state[0, self._hold_slice].tolist() if hold < 0.5)
+        return sum(1 for hold in self._hold.tolist() if hold < 0.5)
 
     # ------------------------------------------------------------------------------------------
 
@@ -235,9 +253,9 @@ class Plant:
         ranges, fix = columns["ranges"], columns["fix"]
         load, tension, contact = columns["spine_load"].start, columns["tension"].start, columns["contact"].start
         frame, time_s = self.frame, self.time_s
-        return [SensorFrame(robot=i, frame=frame, time_s=time_s, imu_specific_force=row[force], spine_load_n=row[load],
-                            tether_tension_n=row[tension], tether_direction=row[direction], contact=row[contact] > 0.5,
-                            beacon_ranges=row[ranges] if ranging else None, payload_fix=row[fix] if fixing else None)
+        # Positional, in SensorFrame's field order: built for every robot every frame.
+        return [SensorFrame(i, frame, time_s, row[force], row[load], row[tension], row[direction], row[contact] > 0.5,
+                            row[ranges] if ranging else None, row[fix] if fixing else None)
                 for i, row in enumerate(readings.tolist())]
 
     def truth(self) -> PlantTruth:
