@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.faults import FaultKind, SilentPeers, answering, outage_action
+from craterhaul.faults import FaultKind, SilentPeers, end_s, outage_action
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
 from craterhaul.modes import Mode
 from craterhaul.profile import Profile
@@ -91,8 +91,11 @@ class FaultedTeam:
         self.profile, self.robots = profile, robots
         self.faults = list(profile.faults)
         # The robots a kill or hang may strike: only they are asked of the schedule each frame.
-        self.may_stop = tuple(sorted({f.target for f in self.faults
-                                      if f.kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)}))
+        stops = [f for f in self.faults if f.kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)]
+        self.may_stop = tuple(sorted({f.target for f in stops}))
+        # Each such robot's windows [start, end) of not answering (`craterhaul.faults.answering`, kept as numbers).
+        self._stopped_windows = {robot: [(f.start_s, end_s(f)) for f in stops if f.target == robot]
+                                 for robot in self.may_stop}
         self.forwarding = StatusForwarding(profile)
         self.seen: list[set[int]] = [set() for _ in robots]
         self.silent = [SilentPeers(robot.robot) for robot in robots]
@@ -104,11 +107,13 @@ class FaultedTeam:
     def step(self, frames: list[SensorFrame], statuses: dict[int, RobotStatus]):
         """Every answering robot steps on its frame and the statuses its links let through."""
         time_s = frames[0].time_s
+        # Who answers this frame is settled first, as the SIL's plant settles it before it sends the frame.
+        stopped = {robot for robot in self.may_stop if not self._answering(robot, time_s)}
+        if not stopped and not self.forwarding.links and len(statuses) == len(self.robots):
+            return self._step_calm(frames, statuses)
         views = self.forwarding.deliver(time_s, statuses, [robot.robot for robot in self.robots])
         commands: list[ActuatorCommand] = []
         new_statuses: dict[int, RobotStatus] = {}
-        # Who answers this frame is settled first, as the SIL's plant settles it before it sends the frame.
-        stopped = {robot for robot in self.may_stop if not self._answering(robot, time_s)}
         for robot, frame in zip(self.robots, frames, strict=True):
             if robot.robot in stopped:
                 commands.append(idle_command(robot.robot, frame.frame))  # thrusters off, spines as they are
@@ -127,10 +132,38 @@ class FaultedTeam:
         self.outages.on_truth(new_statuses, self.lost_at)
         return commands, new_statuses
 
+    def _step_calm(self, frames: list[SensorFrame], statuses: dict[int, RobotStatus]):
+        """`step` on a frame where every robot answers and every status reaches every peer (no robot stopped, no
+        link fault in the run, and each robot's status in): each robot hears all its peers, so all are alive and its
+        links ok. The same steps as `step` takes then, without the per-robot views it builds (most frames of
+        most runs; 8% of a climb in one process went to them)."""
+        time_s = frames[0].time_s
+        commands: list[ActuatorCommand] = []
+        new_statuses: dict[int, RobotStatus] = {}
+        count = len(self.robots)
+        for robot, frame in zip(self.robots, frames, strict=True):
+            index = robot.robot
+            peers = {i: status for i, status in statuses.items() if i != index}
+            seen = self.seen[index]
+            if len(seen) < count - 1:
+                seen.update(peers)
+            command, status = robot.step(frame, peers, links_ok=True, alive=[True] * count)
+            commands.append(command)
+            new_statuses[index] = status
+            events = robot.take_events()
+            silent = self.silent[index]
+            if silent.silent:  # every peer heard again: SilentPeers says so
+                events += silent.update(seen, [True] * count)
+            for severity, text in events:
+                self.events.append((time_s, index, severity, text))
+                self.outages.on_robot_event(time_s, index, text)
+        self.outages.on_truth(new_statuses, self.lost_at)
+        return commands, new_statuses
+
     def _answering(self, robot: int, time_s: float) -> bool:
         if robot in self.lost_at:
             return False
-        if answering(self.faults, robot, time_s):
+        if not any(start <= time_s < end for start, end in self._stopped_windows[robot]):
             if self.gone_since.pop(robot, None) is not None:
                 self.outages.on_lockstep_event({"event": "resumed", "robot": robot, "time_s": time_s})
                 self.events.append((time_s, robot, "INFO", f"robot {robot}: answering again"))
@@ -150,6 +183,8 @@ class FaultedTeam:
 
     def robots_lost(self, time_s: float) -> int:
         """Robots lost at least `sil.loss_watch_s` ago: the survivors have been watched holding that long."""
+        if not self.lost_at:
+            return 0
         return sum(1 for at in self.lost_at.values() if time_s - at >= self.profile.sil.loss_watch_s)
 
     def fault_summary(self) -> dict:
@@ -180,6 +215,8 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     delay_line = CommandDelayLine(len(robots), profile.simulation.command_delay_frames)
     times, robot_positions, payload_positions, phis, holds, tensions, modes = [], [], [], [], [], [], []
     frame_index = 0
+    state = plant.dynamics.state[0]  # the plant's state row: stepped in place, so these views stay current
+    payload_velocity = plant.dynamics.view("V")[0, :2]
     while True:
         commands, new_statuses = team.step(frames, statuses)
         due_commands, statuses = delay_line.push(commands, new_statuses)
@@ -203,11 +240,10 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
         # A state turned non-finite ends the run, as the SIL's plant does (docs/endings.md). One sum is finite
         # whenever every value is (a sum that overflows only costs the full look); a dot product is the cheapest
         # such sum (a NaN or an infinity makes it non-finite; only squares above 1e308 overflow it).
-        state = plant.dynamics.state[0]
         if not math.isfinite(state.dot(state)) and not np.isfinite(state).all():
             return _diverged(profile, plant, robots, frame_index, began, times, robot_positions, payload_positions,
                              phis, holds, tensions, modes, team)
-        payload_vx, payload_vy = plant.dynamics.view("V")[0, :2].tolist()
+        payload_vx, payload_vy = payload_velocity.tolist()
         if judge.observe(plant.time_s, math.hypot(payload_vx, payload_vy), plant.released_count,
                          team_modes, robots_lost=team.robots_lost(plant.time_s)):
             break
