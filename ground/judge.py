@@ -44,8 +44,10 @@ class MissionJudge:
     def observe(self, time_s: float, payload_speed: float, released: int, modes: Sequence[Mode | str],
                 robots_lost: int = 0) -> bool:
         """Take one frame's facts; True once the mission is over (then see `finished`, `reason`)."""
-        self.max_released = max(self.max_released, released)
-        if not self.finished and modes and all(mode == DONE for mode in modes):
+        if released > self.max_released:
+            self.max_released = released
+        # count: one C loop of the same == comparisons as all(mode == DONE for mode in modes), every frame
+        if not self.finished and modes and modes.count(DONE) == len(modes):
             self.finished = True
             self._settle_until_s = time_s + SETTLE_LIMIT_S
         if self.finished:
