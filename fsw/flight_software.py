@@ -159,19 +159,20 @@ class RobotFlightSoftware:
         thrust, finite = controller.burn(self.dt)
         if not finite:  # never fire a thrust that is not a number
             grip_action, thrust = commander.cut_thrust(now, thrust), [0.0, 0.0, 0.0]
-        command = ActuatorCommand(robot=self.robot, frame=frame.frame, thrust=thrust, grip=grip_action)
+        # Positional, in the messages' field order: two of each a tick for every robot.
+        robot = self.robot
+        command = ActuatorCommand(robot, frame.frame, thrust, grip_action)
         ekf = self.navigation.estimator.ekf
-        status = RobotStatus(robot=self.robot, time_s=now, mode=commander.mode, grip_state=grip_state,
-                             hops_done=commander.hops_done, position=ekf.x[:3].tolist(),
-                             position_sigma=_position_sigmas(ekf.P),
-                             failed_grips=commander.failed_grips, hold_reason=commander.hold_reason)
+        variance_x, variance_y, variance_z = ekf.P.diagonal()[:3].tolist()
+        # The position's one-sigma per axis, as plain floats (NaN for a variance a diverging filter made negative,
+        # as numpy's square root gives)
+        sigmas = [math.sqrt(variance_x) if variance_x >= 0.0 else math.nan,
+                  math.sqrt(variance_y) if variance_y >= 0.0 else math.nan,
+                  math.sqrt(variance_z) if variance_z >= 0.0 else math.nan]
+        status = RobotStatus(robot, now, commander.mode, grip_state, commander.hops_done, ekf.x[:3].tolist(), sigmas,
+                             commander.failed_grips, commander.hold_reason)
         return command, status
 
     def take_events(self) -> list[tuple[str, str]]:
         return self.commander.take_events()
 
-
-def _position_sigmas(covariance: np.ndarray) -> list[float]:
-    """The position's one-sigma per axis, as plain floats (NaN for a variance a diverging filter made negative,
-    as numpy's square root gives): one numpy call a tick instead of three."""
-    return [math.sqrt(variance) if variance >= 0.0 else math.nan for variance in covariance.diagonal()[:3].tolist()]

@@ -57,7 +57,7 @@ class Gait:
     def is_turn(self, robot: int, hops_done: list[int], alive: list[bool] | None = None) -> bool:
         """Robot's turn: every earlier live robot has done one hop more, every later one as many."""
         mine = hops_done[robot]
-        if mine >= self.rounds:
+        if mine >= len(self.waypoints) - 1:  # the rounds, without the property's call (every gripped tick)
             return False
         for other, count in enumerate(hops_done):
             if other == robot or (alive is not None and not alive[other]):
@@ -68,8 +68,8 @@ class Gait:
         return True
 
     def finished(self, hops_done: list[int]) -> bool:
-        rounds = self.rounds  # read once: this runs every tick a robot waits on its spines
-        return all(count >= rounds for count in hops_done)
+        # Every count at least the rounds, as one C call: this runs every tick a robot waits on its spines.
+        return not hops_done or min(hops_done) >= len(self.waypoints) - 1
 
 
 class PlannedRoute:
