@@ -88,6 +88,10 @@ class PositionEstimator:
         ekf.R = np.eye(len(self.beacons)) * range_noise**2
         ekf.B = np.vstack([0.5 * dt**2 * np.eye(3), dt * np.eye(3)])
         self.ekf = ekf
+        # hold_still's last covariance and state (the very arrays) and the position variances it wrote there.
+        self._held_covariance: np.ndarray | None = None
+        self._held_state: np.ndarray | None = None
+        self._held_variances = (0.0, 0.0, 0.0)
         # The range update's buffers, bound once to its native function (see update_ranges).
         count = len(self.beacons)
         self._x_in, self._p_in, self._z_in = np.zeros(6), np.zeros((6, 6)), np.zeros(count)
@@ -148,13 +152,20 @@ class PositionEstimator:
         variance never drops below `compliance` squared.
         """
         ekf = self.ekf
-        ekf.x[3:] = 0.0
         P = ekf.P
-        P[3:] = HELD_VELOCITY_ROWS  # every tick on the spines for every robot: two slice writes, not five
-        P[:3, 3:] = 0.0
+        if P is self._held_covariance and ekf.x is self._held_state:
+            # Held on the last tick and nothing since (every other step here puts new arrays in place, and
+            # nothing else writes into them): the velocity is still pinned, the variances are those written.
+            xx, yy, zz = self._held_variances
+        else:
+            ekf.x[3:] = 0.0
+            P[3:] = HELD_VELOCITY_ROWS  # every tick on the spines for every robot: two slice writes, not five
+            P[:3, 3:] = 0.0
+            xx, yy, zz = P.diagonal()[:3].tolist()  # one read of the three variances, as plain floats
+            self._held_covariance, self._held_state = P, ekf.x
         walk, floor = position_walk**2, compliance**2
-        xx, yy, zz = P.diagonal()[:3].tolist()  # one read of the three variances, as plain floats
-        P[0, 0], P[1, 1], P[2, 2] = max(xx + walk, floor), max(yy + walk, floor), max(zz + walk, floor)
+        variances = self._held_variances = max(xx + walk, floor), max(yy + walk, floor), max(zz + walk, floor)
+        P[0, 0], P[1, 1], P[2, 2] = variances
 
     def update_contact_height(self, height: float = 0.0, sigma: float = 0.003) -> None:
         """The foot switch says the robot touches the plane: its height is known (a pseudo-measurement)."""
