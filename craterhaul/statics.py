@@ -65,18 +65,42 @@ def initial_robot_positions(profile, terrain=None) -> np.ndarray:
     The plant places the robots here and each robot's flight software starts its estimate here. With a
     (slope-frame) terrain, the slots are `equilibrium_formation`'s, the planner's start formation (the pull
     averaged over the payload's disk); z stays the plane's rest penetration (the plant seats bodies on the
-    local normal). On a plane terrain they are the plane's slots to the bit.
+    local normal). Without `terrain`, a profile whose [terrain] is not the plane uses its own terrain
+    (`terrain_from_profile`), so every caller starts the team where the planner's plan starts; a plane profile
+    gets the plane's slots to the bit, as does a plane terrain.
     """
     constants = PhysicalConstants.from_profile(profile)
     nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
+    if terrain is None and profile.terrain.model != "plane":
+        from craterhaul.terrain import terrain_from_profile  # here: statics is imported by terrain's users
+
+        terrain = terrain_from_profile(profile)
     if terrain is None:
         slots = formation_slots(np.asarray(profile.payload.start)[:2], nodes, constants)
     else:
-        pull = SurfacePull.of_terrain(terrain, constants.gravity, profile.payload.radius_m)
-        slots, _ = equilibrium_formation(np.asarray(profile.payload.start)[:2], profile.robots.attach_angles_deg,
-                                         profile.payload.radius_m, constants, pull)
+        slots = _terrain_start_slots(terrain, tuple(float(v) for v in profile.payload.start[:2]),
+                                     tuple(profile.robots.attach_angles_deg), profile.payload.radius_m, constants)
     height = -rest_penetration(constants.robot_mass, constants)
     return np.column_stack([slots, np.full(len(nodes), height)])
+
+
+_START_SLOTS: list[tuple[object, tuple, np.ndarray]] = []  # [(terrain, its query, slots)]: the last few
+
+
+def _terrain_start_slots(terrain, payload_xy: tuple[float, float], attach_angles_deg: tuple[float, ...],
+                         radius: float, constants: PhysicalConstants) -> np.ndarray:
+    """`equilibrium_formation`'s robots on `terrain` (the disk-averaged pull), kept for the last few queries:
+    the plant, every robot's belief and the ground ask for the same start, each formation costs tenths of a
+    second on a crater patch."""
+    query = (payload_xy, attach_angles_deg, radius, repr(constants))
+    for known, asked, slots in _START_SLOTS:
+        if known is terrain and asked == query:
+            return slots.copy()
+    pull = SurfacePull.of_terrain(terrain, constants.gravity, radius)
+    slots, _ = equilibrium_formation(np.asarray(payload_xy), list(attach_angles_deg), radius, constants, pull)
+    _START_SLOTS[:] = _START_SLOTS[-3:]
+    _START_SLOTS.append((terrain, query, slots))
+    return slots.copy()
 
 
 # --------------------------------------------------------------------------------------------
@@ -89,9 +113,13 @@ class SurfacePull:
     From `Terrain.downslope` (unit gravity projected on the tangent plane) on the grid's nodes, times g,
     interpolated bilinearly (so continuous along any path) with a scalar lookup of a few microseconds, which the
     equilibrium's Newton steps call many times per path point. `plane` gives the paper's constant f_g[:2].
+    `heights`: the relief on the same nodes (the terrain's own, never averaged), so the equilibrium can take
+    each tether's length in 3-D, from its robot on the ground to its node at the payload's height, as the plant
+    does; None (the plane's): tethers in the slope frame's xy.
     """
 
-    def __init__(self, pull_x: np.ndarray, pull_y: np.ndarray, origin_m: tuple[float, float], cell_m: float) -> None:
+    def __init__(self, pull_x: np.ndarray, pull_y: np.ndarray, origin_m: tuple[float, float], cell_m: float,
+                 heights: np.ndarray | None = None) -> None:
         d_x = np.gradient(pull_x, cell_m)  # (d/dy, d/dx)
         d_y = np.gradient(pull_y, cell_m)
         table = np.stack([pull_x, pull_y, d_x[1], d_x[0], d_y[1], d_y[0]], axis=-1)
@@ -100,6 +128,8 @@ class SurfacePull:
         self._table = table.ravel().tolist()
         self._origin = (float(origin_m[0]), float(origin_m[1]))
         self._inverse_cell = 1.0 / cell_m
+        self.has_heights = heights is not None and bool(np.any(heights))  # a plane's zeros: tethers in xy
+        self._heights = np.asarray(heights, dtype=float).ravel().tolist() if self.has_heights else None
 
     @classmethod
     def of_terrain(cls, terrain, gravity_m_s2: float, footprint_m: float = 0.0) -> SurfacePull:
@@ -114,7 +144,7 @@ class SurfacePull:
             sigma = 0.5 * footprint_m / terrain.cell_size_m
             pull_x = ndimage.gaussian_filter(pull_x, sigma, mode="nearest")
             pull_y = ndimage.gaussian_filter(pull_y, sigma, mode="nearest")
-        return cls(pull_x, pull_y, terrain.origin_m, terrain.cell_size_m)
+        return cls(pull_x, pull_y, terrain.origin_m, terrain.cell_size_m, terrain.filled_heights)
 
     @classmethod
     def of_contact(cls, terrain, gravity_m_s2: float) -> SurfacePull:
@@ -123,7 +153,7 @@ class SurfacePull:
         normal = terrain.surface_normal(*np.meshgrid(*terrain.node_coordinates()))
         down = -terrain.true_vertical
         along = gravity_m_s2 * (down - (normal @ down)[..., None] * normal)
-        return cls(along[..., 0], along[..., 1], terrain.origin_m, terrain.cell_size_m)
+        return cls(along[..., 0], along[..., 1], terrain.origin_m, terrain.cell_size_m, terrain.filled_heights)
 
     @classmethod
     def plane(cls, constants: PhysicalConstants) -> SurfacePull:
@@ -142,16 +172,30 @@ class SurfacePull:
         return tuple(w00 * t[k + m] + w10 * t[k + 6 + m] + w01 * t[k + row + m] + w11 * t[k + row + 6 + m]
                      for m in range(6))
 
+    def height(self, x: float, y: float) -> float:
+        """The relief at (x, y), bilinear as `Terrain.height` (the edge's beyond the grid); 0 without heights."""
+        if self._heights is None:
+            return 0.0
+        nx, ny = self._nx, self._ny
+        fi = min(max((x - self._origin[0]) * self._inverse_cell, 0.0), nx - 1.0)
+        fj = min(max((y - self._origin[1]) * self._inverse_cell, 0.0), ny - 1.0)
+        i, j = min(int(fi), nx - 2), min(int(fj), ny - 2)
+        u, v = fi - i, fj - j
+        h, k = self._heights, j * nx + i
+        return (1 - u) * (1 - v) * h[k] + u * (1 - v) * h[k + 1] + (1 - u) * v * h[k + nx] + u * v * h[k + nx + 1]
 
-def _tether_terms(robots, nodes, x: float, y: float, phi: float, stiffness: float, rest: float):
-    """Energy gradient (x, y, phi) and Hessian of the N tethers (eq. 2's springs, slack when short)."""
+
+def _tether_terms(robots, nodes, x: float, y: float, phi: float, stiffness: float, rest: float,
+                  rises: list[float] | None = None):
+    """Energy gradient (x, y, phi) and Hessian of the N tethers (eq. 2's springs, slack when short). `rises`: each
+    node's height over its robot (the tethers' lengths in 3-D, the rises held fixed for the derivatives)."""
     c, s = math.cos(phi), math.sin(phi)
     gx = gy = gp = 0.0
     hxx = hxy = hyy = hxp = hyp = hpp = 0.0
-    for (rx, ry), (px, py) in zip(robots, nodes, strict=True):
+    for i, ((rx, ry), (px, py)) in enumerate(zip(robots, nodes, strict=True)):
         qx, qy = c * px - s * py, s * px + c * py  # A(phi) p_i
         lx, ly = x + qx - rx, y + qy - ry  # l_i: from the robot to its node
-        length = math.hypot(lx, ly)
+        length = math.hypot(lx, ly) if rises is None else math.sqrt(lx * lx + ly * ly + rises[i] * rises[i])
         stretch = length - rest
         if stretch <= 0.0 or length < 1e-12:
             continue
@@ -212,15 +256,20 @@ def payload_equilibrium(robots_xy, nodes_body: np.ndarray, constants: PhysicalCo
     A(phi) p_i), gravity along the surface (`pull`, on the payload's mass) and the torsion k_r phi balance; the
     contact carries the rest along the normal. Damped Newton from `guess` (continuation: the previous point of
     a path), steps at most 0.1 m and 0.1 rad and shifted to a descent direction where the Hessian is not
-    positive, so it follows the stable equilibrium it starts by. Tethers are taken in the slope frame's xy.
+    positive, so it follows the stable equilibrium it starts by. Where `pull` knows the relief, each tether's
+    length is 3-D (its robot on the ground, its node at the ground's height under the payload's centre, as the
+    plant's bodies rest): a robot a metre above or below the payload pulls harder than its xy distance says.
+    Otherwise tethers are taken in the slope frame's xy.
     """
     x, y, phi = (float(v) for v in guess)
     nodes = [(float(a), float(b)) for a, b in np.asarray(nodes_body, dtype=float)]
-    robots = [(float(a), float(b)) for a, b in np.asarray(robots_xy, dtype=float)]
+    robots = [(float(a), float(b)) for a, b in np.asarray(robots_xy, dtype=float)[:, :2]]
     k, rest, kr, mass = (constants.tether_stiffness, constants.tether_rest_length, constants.torsion_stiffness,
                          constants.payload_mass)
+    grounds = [pull.height(rx, ry) for rx, ry in robots] if pull.has_heights else None
     for _ in range(iterations):
-        (gx, gy, gp), (hxx, hxy, hyy, hxp, hyp, hpp) = _tether_terms(robots, nodes, x, y, phi, k, rest)
+        rises = None if grounds is None else [pull.height(x, y) - ground for ground in grounds]
+        (gx, gy, gp), (hxx, hxy, hyy, hxp, hyp, hpp) = _tether_terms(robots, nodes, x, y, phi, k, rest, rises)
         ax, ay, axx, axy, ayx, ayy = pull.at(x, y)
         gx, gy, gp = gx - mass * ax, gy - mass * ay, gp + kr * phi
         hxx, hyy, hpp = hxx - mass * axx, hyy - mass * ayy, hpp + kr
@@ -234,12 +283,17 @@ def payload_equilibrium(robots_xy, nodes_body: np.ndarray, constants: PhysicalCo
 
 
 def tether_pulls(robots_xy, nodes_body: np.ndarray, constants: PhysicalConstants,
-                 payload: tuple[float, float, float]) -> np.ndarray:
-    """(N x 2): each tether's pull on its robot (eq. 2 without damping, towards its node; zero when slack)."""
+                 payload: tuple[float, float, float], pull: SurfacePull | None = None) -> np.ndarray:
+    """(N x 2): each tether's pull on its robot (eq. 2 without damping, towards its node; zero when slack).
+    With a `pull` that knows the relief, (N x 3): in 3-D, robots on the ground, nodes at the ground's height under
+    the payload's centre (as `payload_equilibrium` takes them)."""
     x, y, phi = payload
     rotation = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
     ends = np.array([x, y]) + np.asarray(nodes_body, dtype=float) @ rotation.T
-    lines = ends - np.asarray(robots_xy, dtype=float)
+    lines = ends - np.asarray(robots_xy, dtype=float)[:, :2]
+    if pull is not None and pull.has_heights:
+        rises = [pull.height(x, y) - pull.height(float(rx), float(ry)) for rx, ry in np.asarray(robots_xy)[:, :2]]
+        lines = np.column_stack([lines, rises])
     lengths = np.linalg.norm(lines, axis=1)
     stretch = np.clip(lengths - constants.tether_rest_length, 0.0, None)
     return (constants.tether_stiffness * stretch / np.maximum(lengths, 1e-12))[:, None] * lines

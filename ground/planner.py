@@ -655,6 +655,7 @@ class PayloadStatics:
 
     def __init__(self, terrain: Terrain, payload: PayloadModel) -> None:
         self.payload = payload
+        self.terrain = terrain
         self.constants = payload.constants()
         self.pull = _surface_pull(terrain, payload.gravity_m_s2, payload.radius_m)
         self.contact_pull = _surface_pull(terrain, payload.gravity_m_s2, None)
@@ -726,12 +727,21 @@ class PayloadStatics:
             out[k] = state
         return out, failed
 
-    def hold_need(self, config: np.ndarray, robot: int, state: np.ndarray) -> float:
+    def hold_need(self, config: np.ndarray, robot: int, state: np.ndarray, lift: bool = False) -> float:
         """Thrust (N) that robot needs to hold at its landing: its tether's pull with the payload at rest
         (`state`) plus its own weight along the surface. The payload settles within mu_v / (N k_t) (0.3 s
         for the paper's team) of a 1.5 s hop, so at landing it rests where the new configuration puts it."""
-        pull = tether_pulls(config, self.nodes, self.constants, tuple(state))[robot]
         x, y = float(config[robot, 0]), float(config[robot, 1])
+        if self.terrain is not None and self.pull.has_heights:
+            # As the flight software checks its landing (`fsw.hop.HopOptimizer.landing_hold_need`): the tether's
+            # pull in 3-D plus the weight, less their part along the surface's normal at the robot (the rock's).
+            force = tether_pulls(config, self.nodes, self.constants, tuple(state), self.pull)[robot]
+            force = force - self.payload.robot_mass_kg * self.payload.gravity_m_s2 * self.terrain.true_vertical
+            if lift:  # off the rock (a hop's NLP has no contact force): the whole pull
+                return float(np.linalg.norm(force))
+            normal = np.array(self.terrain.normal_at(x, y))
+            return float(np.linalg.norm(force - float(force @ normal) * normal))
+        pull = tether_pulls(config, self.nodes, self.constants, tuple(state))[robot]
         ax, ay = self.pull.at(x, y)[:2]
         return math.hypot(pull[0] + self.payload.robot_mass_kg * ax, pull[1] + self.payload.robot_mass_kg * ay)
 
@@ -751,10 +761,17 @@ def payload_collision(space: TeamSpace, payload_path: np.ndarray, payload: Paylo
 class LandingNotHeld(Exception):
     """A landing the robot's thrust cannot hold even one checking step ahead (internal: plan_team re-plans)."""
 
-    def __init__(self, robot: int, point: np.ndarray, need_n: float, limit_n: float, payload_xy: np.ndarray):
-        super().__init__(f"robot {robot}'s landing at ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N to "
-                         f"hold against its tether and gravity, over the {limit_n:.1f} N allowed "
-                         "(planner landing_hold_fraction x robots.thrust_max_n)")
+    def __init__(self, robot: int, point: np.ndarray, need_n: float, limit_n: float, payload_xy: np.ndarray,
+                 lift: bool = False):
+        if lift:
+            text = (f"robot {robot}'s hop to ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N off the rock "
+                    f"against its tether and gravity, over the {limit_n:.1f} N allowed (planner "
+                    "landing_hold_fraction x robots.thrust_max_n)")
+        else:
+            text = (f"robot {robot}'s landing at ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N to "
+                    f"hold against its tether and gravity, over the {limit_n:.1f} N allowed "
+                    "(planner landing_hold_fraction x robots.thrust_max_n)")
+        super().__init__(text)
         self.payload_xy = payload_xy
 
 
@@ -822,15 +839,24 @@ def _round_order(space: TeamSpace, here: np.ndarray, there: np.ndarray, statics:
     for sequence in orders:
         config, rests, rest, ok = here.copy(), [], state, True
         for position, r in enumerate(sequence):
+            # The thrust holds the robot from its release (on a terrain) to its landing: off the rock (the whole
+            # pull, as the hop's NLP has no contact) at the lift-off with the payload where it rests now and at
+            # touchdown with the payload where it will rest (`fsw.hop.HopOptimizer.solve`'s node at landing), and
+            # on the rock once the payload has settled.
+            needs = [] if statics is None else [statics.hold_need(config, int(r), rest, lift=True)]
             config[r] = there[r]
             if position < n - 1 and not (space.robots_free(config) and space.separation_ok(config)):
                 ok = False
                 break
             if statics is not None:
                 rest, _ = statics.rest(config, rest)
+                needs.append(statics.hold_need(config, int(r), rest, lift=True))
                 need = statics.hold_need(config, int(r), rest)
                 if need > limit_n:
                     result, ok = LandingNotHeld(int(r), there[r], need, limit_n, rest[:2]), False
+                    break
+                if max(needs) > limit_n:  # the same margin for the hop's feedback and its lift-off's kick
+                    result, ok = LandingNotHeld(int(r), there[r], max(needs), limit_n, rest[:2], lift=True), False
                     break
             rests.append(rest)
         if ok:

@@ -117,7 +117,9 @@ def test_same_seed_same_plan(terrain) -> None:
 
 
 def test_other_planner_by_name(terrain) -> None:
-    plan = plan_team(terrain, START, GOAL, PlannerSettings(algorithm="RRTConnect"), PAYLOAD, (4.0, 1.5))
+    # RRTConnect's paths hug the wall, where the hops' lift-off needs most thrust: it takes re-plans to clear them.
+    plan = plan_team(terrain, START, GOAL, PlannerSettings(algorithm="RRTConnect", payload_retries=10), PAYLOAD,
+                     (4.0, 1.5))
     assert plan.planner == "RRTConnect" and len(plan.hop_order) > 0
     with pytest.raises(UserError, match="not an OMPL geometric planner"):
         plan_team(terrain, START, GOAL, PlannerSettings(algorithm="NoSuchPlanner"), PAYLOAD)
@@ -360,9 +362,11 @@ def test_every_landing_can_be_held_and_a_team_too_weak_gets_no_plan(terrain, pla
     assert max(needs) <= settings.landing_hold_fraction * PAYLOAD.thrust_max_n + 1e-9
     assert max(needs) == pytest.approx(plan.landing_hold_n, rel=1e-6)
     # Thrust that holds the team at rest but not a robot that has hopped ahead of it: no plan, and why.
-    weak = dataclasses.replace(PAYLOAD, thrust_max_n=6.7)
+    # (8.6 N: the start's robots need up to 7.3 N, their tethers taken in 3-D over the walled slope's relief.)
+    weak = dataclasses.replace(PAYLOAD, thrust_max_n=8.6)
     searches.clear()
-    with pytest.raises(PlanningFailed, match=r"needs [0-9.]+ N to hold .* over the [0-9.]+ N allowed") as caught:
+    with pytest.raises(PlanningFailed, match=r"needs [0-9.]+ N (to hold|off the rock) .* over the [0-9.]+ N "
+                       ) as caught:
         plan_team(terrain, START, GOAL, PlannerSettings(seed=3, payload_retries=1), weak, (4.0, 1.5))
     assert "the team found" in str(caught.value) and len(searches) >= 1
     # Weaker still, the start itself cannot be held: said before any search.
