@@ -7,7 +7,8 @@
 
 Over a terrain (`HopOptimizer(terrain=...)`, the robot's belief of the ground) the floor is the ground
 itself: the relief d(x, y) sampled at the K+1 points of the straight line from start to target enters the
-NLP as parameters, and z_k >= d_k + clearance * 4 t (tau - t) / tau^2; the target is where the flight
+NLP as parameters, and z_k >= d_k + clearance * 4 t (tau - t) / tau^2 (where no hop meets it, the floor flat at
+both ends, `gentle_floor`, folded into the relief parameters); the target is where the flight
 software lands (its resting height). Before any solve, the landing is checked to be holdable: the eq. 2
 tether pull at the target plus the robot's weight, along the surface, within |T| <= T_max, or the hop is
 infeasible with that reason (instead of a landing the thrusters cannot hold). On the plane (no terrain)
@@ -60,6 +61,15 @@ STAGE_SIZE = {"fatrop": 15, "ipopt": 9}
 # anything deeper is inside the rock. It is refused rather than solved: the clearance floor is measured
 # from the lower of start and target, so a buried target would drag the whole trajectory underground.
 TARGET_DEPTH_TOLERANCE_M = 0.05
+
+
+def gentle_floor(fractions: np.ndarray) -> np.ndarray:
+    """A clearance floor's shape of the hop's time fraction f, 16 f^2 (1 - f)^2: 1 at mid-hop like the paper's
+    4 f (1 - f), but flat at lift-off and touchdown. The paper's parabola asks for 1.3 cm of height 0.05 s after
+    lift-off (a 10 m/s^2 kick for the paper's hop), which a robot whose thrust is mostly holding against its
+    tether cannot add: on Mars' 3.7 m/s^2, short terrain hops under 11-12 N of tether had no solution. This one
+    asks for a seventh of that kick; a terrain hop falls back to it (`HopOptimizer.solve`)."""
+    return 16.0 * fractions**2 * (1.0 - fractions) ** 2
 
 
 class HopInfeasible(RuntimeError):
@@ -344,9 +354,16 @@ class HopOptimizer:
         self.check_landing_hold(target, landing_node)
         if relief is None:
             parameter_sets = [np.concatenate([start, target, node])]
-        else:  # the node held where it is first (the paper's model); moving to its landing place if that fails
-            parameter_sets = [np.concatenate([start, target, node, relief, end]) for end in
-                              ([node] if np.array_equal(landing_node, node) else [node, landing_node])]
+        else:  # the node held where it is first (the paper's model); moving to its landing place if that fails;
+            # then already there (a robot hopping away from the payload drags it along: held back, no hop exists)
+            moves = [(node, node)] if np.array_equal(landing_node, node) else \
+                [(node, node), (node, landing_node), (landing_node, landing_node)]
+            # Each with the paper's floor, then with the gentle one: the NLP's floor is the paper's parabola over
+            # the relief parameters, so the relief passed is lifted by the difference of the two.
+            fractions = self._times / self.duration
+            gentle = relief + self.clearance * (gentle_floor(fractions) - 4 * fractions * (1 - fractions))
+            parameter_sets = [np.concatenate([start, target, now, ground, end]) for now, end in moves
+                              for ground in (relief, gentle)]
         solvers = self._solvers
         guess = {"x0": self._initial_guess(start, target, relief)}
         if self.solver == "fatrop":
