@@ -169,7 +169,25 @@ def fly(path: str, payload_start: tuple, payload_goal: tuple, seed: int) -> dict
     return {"end": summary["end"], "success": bool(summary["success"]), "hops": summary["hops"],
             "goal_error_m": summary.get("goal_error_m"), "tolerance_m": query.mission.goal_tolerance_m,
             "terrain_break": None if first is None else first.detail(), "sim_s": summary["sim_time_s"],
-            "cpu_s": time.process_time() - began}
+            "cpu_s": time.process_time() - began, "why": failure_notes(result)}
+
+
+def failure_notes(result) -> str:
+    """Why a flight failed, in a line: its first warnings (failed grips, infeasible hops, SAFE), each with the
+    robot's tether tension and speed then (from the recorded truth), and the payload's slide in the first 5 s."""
+    times, robots, tensions = result.times, result.robot_positions, result.tensions
+    notes = []
+    for time_s, robot, severity, text in result.events:
+        if severity not in ("WARNING", "CRITICAL") or len(notes) >= 3:
+            continue
+        k = int(np.clip(np.searchsorted(times, time_s), 1, len(times) - 1))
+        speed = np.linalg.norm(robots[k, robot] - robots[k - 1, robot]) / max(times[k] - times[k - 1], 1e-9)
+        notes.append(f"t {time_s:.1f} s {text.split(': ', 1)[-1]} (tether {tensions[k, robot]:.1f} N, "
+                     f"{speed:.2f} m/s)")
+    early = int(np.searchsorted(times, 5.0))
+    slide = float(np.linalg.norm(result.payload_positions[min(early, len(times) - 1), :2]
+                                 - result.payload_positions[0, :2]))
+    return "; ".join(notes) + f"; payload slid {slide:.2f} m in the first 5 s"
 
 
 def own_plan_steps(path: str) -> tuple[dict[str, int], int, float]:
@@ -259,6 +277,9 @@ def fly_all(rows: list[tuple[str, dict]]) -> None:
                   f"{'-' if error is None else f'{error:.3f}'} m of {flight['tolerance_m']:g}, "
                   f"terrain {'held' if flight['terrain_break'] is None else 'BROKEN: ' + flight['terrain_break']}, "
                   f"{flight['sim_s']:.0f} s sim in {flight['cpu_s']:.1f} s CPU", flush=True)
+            if not flight["success"] or flight["terrain_break"] is not None:
+                print(f"{'':<22} payload ({start[0]:.2f}, {start[1]:.2f}) to ({goal[0]:.2f}, {goal[1]:.2f}), "
+                      f"planner.seed {seed}: {flight['why']}", flush=True)
         good = sum(1 for f in flights if f["success"] and f["terrain_break"] is None)
         print(f"{row['profile']:<22} flown {len(flights)}: {good} succeeded with the terrain invariant held",
               flush=True)
