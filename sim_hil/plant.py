@@ -265,7 +265,7 @@ class Plant:
             robot_positions=d.view("r")[0].tolist(), robot_velocities=d.view("v")[0].tolist(),
             payload_position=d.view("R")[0].tolist(), payload_velocity=d.view("V")[0].tolist(),
             payload_phi=float(d.view("phi")[0, 0]),
-            hold=[bool(h > 0.5) for h in d.view("hold")[0]],
+            hold=[h > 0.5 for h in self._hold.tolist()],  # floats compared: plain bools, no numpy scalars
             tensions_n=d.tensions[0].tolist(), grip_loads_n=d.grip_loads[0].tolist(),
             capacities_n=d.capacity[0].tolist(),
         )
