@@ -72,10 +72,12 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     # no memory limit (a run is small, and the default share of RAM per worker pauses workers on a loaded machine).
     # No statistical profiler in the workers (the nannies hand them this config): it samples the running task's
     # stack every 10 ms under the GIL, and a campaign never reads the profiles (an idle worker: 2.7% of a core
-    # with it off, 5% on, more beside a busy task).
+    # with it off, 5% on, more beside a busy task). Dask's own log is kept off the terminal below CRITICAL: a
+    # stopped campaign's workers, still beating while the scheduler closed, each printed a heartbeat traceback;
+    # what matters to a campaign (a run that raised, a worker that died) reaches it through its futures.
     with dask.config.set({"distributed.worker.profile.enabled": False}):
         cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,
-                               dashboard_address="127.0.0.1:0", memory_limit=0, silence_logs=logging.ERROR,
+                               dashboard_address="127.0.0.1:0", memory_limit=0, silence_logs=logging.CRITICAL,
                                scheduler_port=0, host="127.0.0.1")
     try:
         with Client(cluster) as client:
