@@ -228,7 +228,10 @@ def compiled_by_recipe(recipe: str) -> ca.Function | None:
 
 
 def library_by_recipe(recipe: str) -> Path | None:
-    """The shared library recorded under `recipe`, if the record is whole and the library still there."""
+    """The shared library recorded under `recipe`, if the record is whole and the library still there (and
+    native code is wanted: none without a compiler or with CRATERHAUL_NO_COMPILE)."""
+    if _compiler() is None:
+        return None
     try:
         _, library = _recipe_file(recipe).read_text().split()
     except (OSError, ValueError):

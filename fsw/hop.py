@@ -46,7 +46,7 @@ import craterhaul.model
 import craterhaul.native
 from craterhaul.checks import check_number
 from craterhaul.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
-from craterhaul.native import shared_library
+from craterhaul.native import library_by_recipe, shared_library
 from craterhaul.terrain import Terrain
 
 # Rounding of the tether's slack/taut switch for the solvers (metres of stretch); the plant is exact.
@@ -189,8 +189,11 @@ class HopOptimizer:
         key = (constants, thrust_max, duration, intervals, clearance, tether, solver, terrain is not None)
         with _SOLVERS_LOCK:
             if key not in _SOLVERS:
-                _SOLVERS[key] = self._build()
-                _SOLVERS[key].recipe = _recipe(key)
+                recipe = _recipe(key)
+                # A native NLP on record is taken at once: its interpreted twin (0.18 CPU-s) is not built.
+                known = library_by_recipe(f"{recipe}_fatrop") if native and solver == "fatrop" else None
+                _SOLVERS[key] = self._build(known)
+                _SOLVERS[key].recipe = recipe
             solvers = _SOLVERS[key]
             if native and solvers.builder is None:  # (one built for a robot that wanted none may go native later)
                 solvers.builder = threading.Thread(target=_go_native, args=(solvers, solver), daemon=True,
@@ -199,7 +202,7 @@ class HopOptimizer:
         self._solvers = solvers
         self._lbg, self._ubg, self._times = self._solvers.lbg, self._solvers.ubg, self._solvers.times
 
-    def _build(self) -> _Solvers:
+    def _build(self, native_library: Path | None = None) -> _Solvers:
         # The constants are folded in as numbers: the Hessian the solver evaluates is several times smaller.
         c_sym = ca.DM(self.constants.as_vector())
         c = {name: c_sym[i] for i, name in enumerate(CONSTANT_NAMES)}
@@ -273,7 +276,9 @@ class HopOptimizer:
                    "N": K, "nx": [6] * (K + 1), "nu": [9] * K + [0], "ng": path_counts}
         solvers = _Solvers(nlp, lbg, ubg, times, options)
         if self.solver == "fatrop":
-            solvers.fatrop = ca.nlpsol("hop", "fatrop", nlp, options)
+            source = nlp if native_library is None else str(native_library)
+            solvers.fatrop = ca.nlpsol("hop", "fatrop", source, options)
+            solvers.native = native_library is not None
         return solvers
 
     def relief_along(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
