@@ -32,6 +32,9 @@ from sim_hil.sensors import CONTACT_HEIGHT_M, build_sensor_function
 
 # How long deployed spines wait for a touchdown before the attempt counts as failed.
 ENGAGE_WINDOW_S = 0.5
+# Frames of sensor noise drawn at once: one Generator call per block instead of one per frame, the same numbers in
+# the same order (a Generator's standard normals are the same drawn in one call or frame by frame).
+NOISE_BLOCK_FRAMES = 250
 
 
 def _command_problem(command: ActuatorCommand, robots: int, commanded: set[int]) -> str | None:
@@ -114,6 +117,8 @@ class Plant:
         self._hold = self.dynamics.state[0, self._hold_slice]  # views: the dynamics step these arrays in place
         self._thrust = self.dynamics.thrust[0]
         self._noise = self.dynamics.noise[0]  # the view the native step reads its draws from
+        self._noise_block = np.zeros((NOISE_BLOCK_FRAMES, *self._noise.shape))
+        self._noise_next = NOISE_BLOCK_FRAMES  # none drawn yet
         # Constant per run: what the IMU adds to the true acceleration (bias - f_g), the beacons, the sigmas.
         layout = self.dynamics.sensor_layout
         self.dynamics.sensor_parameters[0] = layout.parameters(
@@ -207,8 +212,7 @@ class Plant:
             thrust[command.robot] = (tx, ty, tz)
             if command.grip != "keep" or spines[command.robot].phase in ("engaging", "releasing"):
                 self._apply_grip(command.robot, command.grip)
-        # All of a frame's sensor noise in one draw; the native step scales it per column.
-        self._sensor_rng.standard_normal(out=self._noise)
+        self._draw_noise()
         d.advance()
         period = self.frame_period
         for spines, hold in zip(self.spines, self._hold.tolist(), strict=True):
@@ -218,6 +222,15 @@ class Plant:
         self.frame += 1
         self.time_s = self.frame * self.frame_period
         return self._frames(d.readings[0])
+
+    def _draw_noise(self) -> None:
+        """The next frame's standard normal draws (all its sensor noise; the native step scales it per column) into
+        the buffer the step reads, from the block drawn last (`NOISE_BLOCK_FRAMES`)."""
+        if self._noise_next == NOISE_BLOCK_FRAMES:
+            self._sensor_rng.standard_normal(out=self._noise_block)
+            self._noise_next = 0
+        self._noise[...] = self._noise_block[self._noise_next]
+        self._noise_next += 1
 
     def _check_commands(self, commands: list[ActuatorCommand]) -> None:
         """Every command checked before any is applied: a bad one changes nothing (one would spread NaN through the
@@ -273,7 +286,7 @@ class Plant:
     def sense_initial(self) -> list[SensorFrame]:
         """Frame 0: what the robots sense before any command (the plant at rest, no acceleration yet)."""
         d = self.dynamics
-        self._sensor_rng.standard_normal(out=d.noise[0])
+        self._draw_noise()
         sense = build_sensor_function(self.robots, len(self._beacons), self.frame_period)
         state = d.state[0]
         d.inputs[0, d.input_layout.slices()["surface"]] = d.surface[0].ravel()  # the foot switch's planes
