@@ -48,6 +48,12 @@ class GripSensing:
 
     def expected_spine_load(self, tension: float, direction, thrust) -> float:
         """The tangential load the spines must bear if they hold: tether + weight + thrust, in-plane."""
+        # Arrays (the controller's thrust, a direction turned on a terrain) read as plain floats: the same sums,
+        # without numpy scalars in them (every robot, every tick).
+        if type(thrust) is np.ndarray:
+            thrust = thrust.tolist()
+        if type(direction) is np.ndarray:
+            direction = direction.tolist()
         return math.hypot(tension * direction[0] + self._weight_x + thrust[0],
                           tension * direction[1] + self._weight_y + thrust[1])
 
