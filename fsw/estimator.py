@@ -109,9 +109,11 @@ class PositionEstimator:
         """filterpy's `ExtendedKalmanFilter.predict` with u = specific force + f_g: the same products in the same
         order, without the copies of the prior it keeps (nothing here reads them; this runs every tick in flight)."""
         ekf = self.ekf
-        u = np.asarray(specific_force, dtype=float) + self.gravity
-        ekf.x = np.dot(ekf.F, ekf.x) + np.dot(ekf.B, u)
-        ekf.P = np.dot(ekf.F, ekf.P).dot(ekf.F.T) + ekf.Q
+        F = ekf.F
+        u = self.gravity + specific_force  # (the sum commutes to the bit)
+        # ndarray.dot is np.dot (one C function) without np.dot's dispatch: a microsecond a tick in flight
+        ekf.x = F.dot(ekf.x) + ekf.B.dot(u)
+        ekf.P = F.dot(ekf.P).dot(F.T) + ekf.Q
 
     def _range_model(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """h(x) and H evaluated (for checks against filterpy's update; the filter itself runs them native)."""
@@ -161,7 +163,7 @@ class PositionEstimator:
             ekf.x[3:] = 0.0
             P[3:] = HELD_VELOCITY_ROWS  # every tick on the spines for every robot: two slice writes, not five
             P[:3, 3:] = 0.0
-            xx, yy, zz = P.diagonal()[:3].tolist()  # one read of the three variances, as plain floats
+            xx, yy, zz = P.item(0), P.item(7), P.item(14)  # the three variances (6 x 6: by flat index), as floats
             self._held_covariance, self._held_state = P, ekf.x
         walk, floor = position_walk**2, compliance**2
         variances = self._held_variances = max(xx + walk, floor), max(yy + walk, floor), max(zz + walk, floor)

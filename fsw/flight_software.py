@@ -163,7 +163,8 @@ class RobotFlightSoftware:
         robot = self.robot
         command = ActuatorCommand(robot, frame.frame, thrust, grip_action)
         ekf = self.navigation.estimator.ekf
-        variance_x, variance_y, variance_z = ekf.P.diagonal()[:3].tolist()
+        P = ekf.P  # 6 x 6: its diagonal's first three by flat index, as floats (a third of diagonal()'s cost)
+        variance_x, variance_y, variance_z = P.item(0), P.item(7), P.item(14)
         # The position's one-sigma per axis, as plain floats (NaN for a variance a diverging filter made negative,
         # as numpy's square root gives)
         sigmas = [math.sqrt(variance_x) if variance_x >= 0.0 else math.nan,
