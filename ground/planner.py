@@ -910,12 +910,10 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
         raise PlanningFailed(cut)
     search = _Search(space, statics, settings, start, goal, rests[0])
     team_path, payload_states, hops = search.run()
-    # The path ends where the payload settles on the ground itself under the goal formation (what the flown
+    # The path ends where the payload settles on the ground itself, having come the plan's way (what the flown
     # payload's goal error is); it starts at the disk-averaged rest under the formation the plant starts the
     # robots in (`craterhaul.statics.initial_robot_positions`).
-    settled, ok = statics.settle(team_path[-1], payload_states[-1])
-    if ok:
-        payload_states[-1] = settled
+    payload_states[-1] = _settled_along(statics, hops[0], hops[1], payload_states[0])
     misses = [None if given is None else float(np.hypot(*(point[:2] - np.asarray(given))))
               for given, point in zip(wanted, (payload_states[0], payload_states[-1]), strict=True)]
     return TeamPlan(team_path=team_path, landings=hops[0], hop_order=hops[1], payload_path=payload_states[:, :2],
@@ -926,6 +924,22 @@ def plan_team(terrain: Terrain, start: np.ndarray, goal: np.ndarray, settings: P
                     payload_heading_deg=np.degrees(payload_states[:, 2]),
                     payload_max_jump_m=_largest_jump(payload_states), landing_hold_n=hops[2],
                     thrust_limit_n=search.limit_n)
+
+
+def _settled_along(statics: PayloadStatics, landings: list[np.ndarray], order: list[tuple[int, int]],
+                   first: np.ndarray) -> np.ndarray:
+    """Where the payload comes to rest on the ground itself (`PayloadStatics.settle`) after the plan's last hop,
+    followed landing by landing from the start (continuation). On rough relief the point-contact pull has rests
+    side by side under one formation, and the flown payload ends in the one it comes to first: on crater queries a
+    settle from the disk-averaged rest said 0.06-0.18 m from the goal where flights ended 0.28-0.56 m off, and
+    this says 0.26-0.46 m. Newton's last iterate stands where it does not converge to 1e-9 m: the contact pull is
+    bilinear per cell, and a rest on a cell's edge makes its steps alternate there, micrometres apart."""
+    config = np.array([points[0] for points in landings], dtype=float)
+    state, _ = statics.settle(config, first)
+    for robot, index in order:
+        config[robot] = landings[robot][index]
+        state, _ = statics.settle(config, state)
+    return state
 
 
 def _largest_jump(states: np.ndarray) -> float:
@@ -1099,5 +1113,6 @@ def plan_from_profile(profile: Profile) -> tuple[Terrain, TeamPlan]:
         # Rough ground has no rest for the payload near some points under any nearby formation: a plan that ends
         # beyond the tolerance is no plan (flown, its payload missed the goal by as much).
         raise PlanningFailed(f"goal: the payload settles {plan.payload_goal_miss_m:.2f} m from payload.goal on the "
-                             f"ground under the goal formation, over mission.goal_tolerance_m = {tolerance:g}")
+                             "ground under the goal formation, come the plan's way, over mission.goal_tolerance_m = "
+                             f"{tolerance:g}")
     return terrain, plan
