@@ -365,6 +365,20 @@ def test_a_process_that_stops_on_bad_input_ends_the_sil_at_once_naming_it(tmp_pa
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["end"] == "interrupted before the start"
 
 
+def test_the_sils_ports_are_free_different_and_outside_the_kernels_ephemeral_range():
+    """No process's outgoing connection can take a port the SIL chose before its child listens on it."""
+    import socket
+
+    from craterhaul.app.commands.sil import _ephemeral_range
+
+    low, high = _ephemeral_range()
+    ports = free_ports(8)
+    assert len(set(ports)) == 8 and not any(low <= port <= high for port in ports), (ports, low, high)
+    for port in ports:
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", port))  # free: nothing of the choosing is left holding it
+
+
 def test_a_port_whose_last_connections_linger_in_time_wait_is_free_to_run_on_again():
     """Rerunning `sil --port P` straight after a run: Zenoh can listen there, so the check must agree."""
     import socket
