@@ -7,6 +7,7 @@ Imports inside functions count as much as those at the top: a lazy import is sti
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,7 @@ def imports_of(path: Path, modules: dict[str, Path]) -> set[str]:
     return found
 
 
+@functools.cache  # parsed once a worker for the three tests that read it (none changes it)
 def import_graph() -> dict[str, set[str]]:
     modules = module_files()
     graph = {}
