@@ -90,3 +90,24 @@ def test_robots_keep_their_radius_off_the_maps_edge():
     assert not terrain.is_obstacle(inside, y) and not terrain.is_obstacle(x1 - 0.02, y)
     assert bool(space.robots_free(np.array([[inside, y]])))
     assert not bool(space.robots_free(np.array([[x1 - 0.02, y]])))  # the flight's landing error would leave the map
+
+
+def test_the_team_starts_in_the_plans_start_formation_and_planner_and_robot_agree_on_a_landings_hold():
+    """initial_robot_positions finds the profile's terrain itself (the plant's and the beliefs' call); the planner's
+    hold need takes the tether in 3-D as the robot's landing check does, to a millinewton."""
+    from craterhaul.statics import initial_robot_positions, rotated_nodes
+    from ground.planner import PayloadStatics, payload_from_profile, team_endpoints
+
+    terrain = terrain_from_profile(CRATER)
+    start, _ = team_endpoints(CRATER, terrain)
+    np.testing.assert_array_equal(initial_robot_positions(CRATER)[:, :2], start)
+    statics = PayloadStatics(terrain, payload_from_profile(CRATER))
+    rest, ok = statics.rest(start, statics.guess(start, tuple(CRATER.payload.start[:2])))
+    assert ok
+    hop = RobotFlightSoftware(CRATER, 0).controller.hop_optimizer
+    nodes = rotated_nodes(CRATER.robots.attach_angles_deg, CRATER.payload.radius_m, rest[2]) + rest[:2]
+    for robot in range(3):
+        node = np.array([*nodes[robot], float(terrain.height(*rest[:2]))])
+        target = np.array([*start[robot], float(terrain.height(*start[robot]))])
+        need, _ = hop.landing_hold_need(target, node)
+        assert statics.hold_need(start, robot, rest) == pytest.approx(need, abs=1e-3)
