@@ -117,8 +117,13 @@ def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path
         summaries.append(json.loads((out / "summary.json").read_text()))
     first, second = runs
     assert set(first) == set(second) and len(first) == 7
+    # A lockstep batch that never reached the ground shows as frames missing from one log (truths_missed; the
+    # ground's WARNING names them): said with the counts, as it is the recording that lost them.
+    said = [[line for line in result.stderr.splitlines() if "WARNING: truths" in line or "batch dropped" in line]
+            for result in (shared.result, again)]
+    missed = [summary.get("truths_missed") for summary in summaries]
     assert {topic: len(payloads) for topic, payloads in first.items()} == {
-        topic: len(payloads) for topic, payloads in second.items()}
+        topic: len(payloads) for topic, payloads in second.items()}, (missed, said)
     for topic in first:
         assert len(first[topic]) > 600
         assert first[topic] == second[topic], topic
