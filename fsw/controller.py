@@ -74,7 +74,7 @@ class HopController:
 
     def ramp_off(self, elapsed: float, frame: SensorFrame) -> float:
         """The holding thrust ramped off, `elapsed` seconds after the grip command; the fraction gone (0 to 1)."""
-        fraction = float(np.clip((elapsed - self.ramp_start_s) / THRUST_RAMP_S, 0.0, 1.0))
+        fraction = float(min(max((elapsed - self.ramp_start_s) / THRUST_RAMP_S, 0.0), 1.0))  # np.clip: 2.5% of a climb
         self.thrust = (1.0 - fraction) * self._holding_thrust(frame)
         return fraction
 

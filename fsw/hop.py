@@ -150,9 +150,12 @@ class _Solvers:
     def ipopt(self, warm: bool) -> ca.Function:
         with self.lock:
             if self.ipopt_cold is None:
-                self.ipopt_cold = ca.nlpsol("hop_ipopt", "ipopt", self.nlp, IPOPT_OPTIONS)
-                self.ipopt_warm = ca.nlpsol("hop_ipopt_warm", "ipopt", self.nlp, IPOPT_WARM_OPTIONS)
-                if self.fatrop is not None and self.builder is not None:  # fatrop's fallback, native wanted
+                # Native wanted and on record: taken at once (the fallback's first solves ran interpreted).
+                library = library_by_recipe(f"{self.recipe}_ipopt") if self.builder is not None else None
+                source = self.nlp if library is None else str(library)
+                self.ipopt_cold = ca.nlpsol("hop_ipopt", "ipopt", source, IPOPT_OPTIONS)
+                self.ipopt_warm = ca.nlpsol("hop_ipopt_warm", "ipopt", source, IPOPT_WARM_OPTIONS)
+                if library is None and self.fatrop is not None and self.builder is not None:  # fatrop's fallback
                     self.fallback_builder = threading.Thread(target=_ipopt_native, args=(self,), daemon=True,
                                                              name="hop-ipopt-build")
                     self.fallback_builder.start()
