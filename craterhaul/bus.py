@@ -154,7 +154,8 @@ class BusConfig:
     """How one process joins the bus.
 
     listen/connect: Zenoh endpoints. lowlatency: Zenoh's low-latency unicast transport (no batching,
-    no priorities; every peer must agree) - it raised the lockstep floor, see docs/benchmarks.md.
+    no priorities; every peer must agree). Off: it lost messages (whole lockstep batches at a run's start, in
+    about 1 SIL run in 13 with two at once; large puts outright), the default transport none; see docs/bus.md.
     lease_ms: how long a silent peer is trusted; 1000 drops a hung peer in about 1 s (default 10 s).
     connect_retry_ms: first retry period when the plant is not listening yet.
     gossip: find the other processes through the plant (gossip). False: an explicit mesh, every link
@@ -167,7 +168,7 @@ class BusConfig:
     mission: str = "sil"
     listen: list[str] = field(default_factory=lambda: [f"tcp/{DEFAULT_HOST}:{DEFAULT_PORT}"])
     connect: list[str] = field(default_factory=list)
-    lowlatency: bool = True
+    lowlatency: bool = False
     lease_ms: int = 1000
     connect_retry_ms: int = 100
     gossip: bool = True
