@@ -19,7 +19,9 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Iterable
 from pathlib import Path
+from types import ModuleType
 
 import casadi as ca
 
@@ -219,25 +221,40 @@ def compile_function(function: ca.Function, recipe: str | None = None) -> ca.Fun
 def compiled_by_recipe(recipe: str) -> ca.Function | None:
     """The native function `compile_function` built before under `recipe`, loaded without building its
     expression again; None when there is none (no record, a torn one, a library gone or not loading)."""
-    try:
-        name, _ = _recipe_file(recipe).read_text().split()
-        library = library_by_recipe(recipe)
-        return _load(name, library) if library is not None else None
-    except (OSError, ValueError, RuntimeError):
+    record = _recipe_record(recipe) if _compiler() is not None else None
+    if record is None:
         return None
+    try:
+        return _load(*record)
+    except RuntimeError:
+        return None
+
+
+def recipe_of(arguments: object, modules: Iterable[ModuleType]) -> str:
+    """A recipe: the digest of what a native function is made from (the `arguments` it is built from, CasADi's
+    version and the source of every module that builds or writes it, this one included). Two builds from one
+    recipe give the same function."""
+    digest = hashlib.sha256(repr((arguments, ca.__version__)).encode())
+    for module in (*modules, sys.modules[__name__]):
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def library_by_recipe(recipe: str) -> Path | None:
     """The shared library recorded under `recipe`, if the record is whole and the library still there (and
     native code is wanted: none without a compiler or with CRATERHAUL_NO_COMPILE)."""
-    if _compiler() is None:
-        return None
+    record = _recipe_record(recipe) if _compiler() is not None else None
+    return None if record is None else record[1]
+
+
+def _recipe_record(recipe: str) -> tuple[str, Path] | None:
+    """(function name, library) recorded under `recipe`; None for no record, a torn one or a library gone."""
     try:
-        _, library = _recipe_file(recipe).read_text().split()
+        name, library = _recipe_file(recipe).read_text().split()
     except (OSError, ValueError):
         return None
     path = cache_directory() / library
-    return path if path.exists() else None
+    return (name, path) if path.exists() else None
 
 
 def _record_recipe(recipe: str, name: str, library: Path) -> None:

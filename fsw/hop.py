@@ -29,7 +29,6 @@ once per problem structure and reused for every hop.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import sys
 import threading
@@ -43,10 +42,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 import craterhaul.model
-import craterhaul.native
 from craterhaul.checks import check_number
 from craterhaul.model import CONSTANT_NAMES, PhysicalConstants, gravity_vector, tether_tension
-from craterhaul.native import library_by_recipe, shared_library
+from craterhaul.native import library_by_recipe, recipe_of, shared_library
 from craterhaul.terrain import Terrain
 
 # Rounding of the tether's slack/taut switch for the solvers (metres of stretch); the plant is exact.
@@ -142,7 +140,7 @@ class _Solvers:
     ipopt_cold: ca.Function | None = None
     ipopt_warm: ca.Function | None = None
     native: bool = False
-    recipe: str = ""             # what its native NLP is written from (`_recipe`): the cache finds it by this
+    recipe: str = ""             # what its native NLP is written from (`craterhaul.native.recipe_of`)
     builder: threading.Thread | None = None
     fallback_builder: threading.Thread | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -192,7 +190,7 @@ class HopOptimizer:
         key = (constants, thrust_max, duration, intervals, clearance, tether, solver, terrain is not None)
         with _SOLVERS_LOCK:
             if key not in _SOLVERS:
-                recipe = _recipe(key)
+                recipe = recipe_of(key, (craterhaul.model, sys.modules[__name__]))
                 # A native NLP on record is taken at once: its interpreted twin (0.18 CPU-s) is not built.
                 known = library_by_recipe(f"{recipe}_fatrop") if native and solver == "fatrop" else None
                 _SOLVERS[key] = self._build(known)
@@ -481,15 +479,6 @@ def _ipopt_native(solvers: _Solvers) -> bool:
         return True
     except Exception:  # noqa: BLE001 - a failed build only costs speed
         return False
-
-
-def _recipe(key: tuple) -> str:
-    """What a problem structure's native NLP is written from: its key (constants, bounds, intervals, ...),
-    CasADi's version and the source of every module that builds or writes it."""
-    digest = hashlib.sha256(repr((key, ca.__version__)).encode())
-    for module in (craterhaul.model, craterhaul.native, sys.modules[__name__]):
-        digest.update(Path(module.__file__).read_bytes())
-    return digest.hexdigest()[:16]
 
 
 def _write_nlp_source(solver: ca.Function, path: Path) -> None:

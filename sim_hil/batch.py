@@ -7,19 +7,16 @@ function buffer, so one control interval of a whole population is a single C cal
 
 from __future__ import annotations
 
-import hashlib
 import sys
 from functools import lru_cache
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 import craterhaul.model
-import craterhaul.native
 import sim_hil.sensors
 from craterhaul.model import CONSTANT_NAMES, InputLayout, StateLayout, build_step_function
-from craterhaul.native import compile_function, compiled_by_recipe
+from craterhaul.native import compile_function, compiled_by_recipe, recipe_of
 from craterhaul.terrain import Terrain
 from sim_hil.sensors import SensorLayout, build_sensor_function
 
@@ -59,12 +56,8 @@ def _with_surface_lookup(single: ca.Function, robots: int, nx: int, ny: int) -> 
 
 
 def _recipe(*arguments: object) -> str:
-    """What a step function is made of: the arguments it is built from, CasADi's version and the source of every
-    module that writes or compiles it. Two builds from one recipe give the same function."""
-    digest = hashlib.sha256(repr((arguments, ca.__version__)).encode())
-    for module in (craterhaul.model, sim_hil.sensors, craterhaul.native, sys.modules[__name__]):
-        digest.update(Path(module.__file__).read_bytes())
-    return digest.hexdigest()[:16]
+    """What a step function is made of: the arguments it is built from and the modules that write it."""
+    return recipe_of(arguments, (craterhaul.model, sim_hil.sensors, sys.modules[__name__]))
 
 
 @lru_cache(maxsize=64)
