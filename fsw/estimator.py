@@ -59,6 +59,12 @@ def _range_update_function(beacons: int) -> ca.Function:
 
 
 # The velocity rows of P while the spines hold: no velocity, no cross terms, a variance of 1e-6 (m/s)^2.
+def position_variances(covariance: np.ndarray) -> tuple[float, float, float]:
+    """The x, y, z variances of the 6 x 6 covariance P, as plain floats: read by flat index (a third of
+    `diagonal()`'s cost; every robot reads them every tick)."""
+    return covariance.item(0), covariance.item(7), covariance.item(14)
+
+
 HELD_VELOCITY_ROWS = np.hstack([np.zeros((3, 3)), 1e-6 * np.eye(3)])
 HELD_VELOCITY_ROWS.flags.writeable = False
 # The foot switch's measurement row (the height z) and the identity, built once.
@@ -163,7 +169,7 @@ class PositionEstimator:
             ekf.x[3:] = 0.0
             P[3:] = HELD_VELOCITY_ROWS  # every tick on the spines for every robot: two slice writes, not five
             P[:3, 3:] = 0.0
-            xx, yy, zz = P.item(0), P.item(7), P.item(14)  # the three variances (6 x 6: by flat index), as floats
+            xx, yy, zz = position_variances(P)
             self._held_covariance, self._held_state = P, ekf.x
         walk, floor = position_walk**2, compliance**2
         variances = self._held_variances = max(xx + walk, floor), max(yy + walk, floor), max(zz + walk, floor)

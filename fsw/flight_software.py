@@ -28,6 +28,7 @@ from craterhaul.profile import Profile
 from fsw.belief import RobotBelief
 from fsw.commander import Commander
 from fsw.controller import NO_THRUST, POSITION_GAIN_N_M, VELOCITY_GAIN_N_S_M, HopController
+from fsw.estimator import position_variances
 from fsw.gait import Gait, PlannedRoute
 from fsw.hop import HopOptimizer
 from fsw.navigation import Navigation
@@ -163,17 +164,15 @@ class RobotFlightSoftware:
         robot = self.robot
         command = ActuatorCommand(robot, frame.frame, thrust, grip_action)
         ekf = self.navigation.estimator.ekf
-        P = ekf.P  # 6 x 6: its diagonal's first three by flat index, as floats (a third of diagonal()'s cost)
-        variance_x, variance_y, variance_z = P.item(0), P.item(7), P.item(14)
-        # The position's one-sigma per axis, as plain floats (NaN for a variance a diverging filter made negative,
-        # as numpy's square root gives)
-        sigmas = [math.sqrt(variance_x) if variance_x >= 0.0 else math.nan,
-                  math.sqrt(variance_y) if variance_y >= 0.0 else math.nan,
-                  math.sqrt(variance_z) if variance_z >= 0.0 else math.nan]
-        status = RobotStatus(robot, now, commander.mode, grip_state, commander.hops_done, ekf.x[:3].tolist(), sigmas,
-                             commander.failed_grips, commander.hold_reason)
+        status = RobotStatus(robot, now, commander.mode, grip_state, commander.hops_done, ekf.x[:3].tolist(),
+                             _position_sigmas(ekf.P), commander.failed_grips, commander.hold_reason)
         return command, status
 
     def take_events(self) -> list[tuple[str, str]]:
         return self.commander.take_events()
 
+
+def _position_sigmas(covariance: np.ndarray) -> list[float]:
+    """The position's one-sigma per axis, as plain floats (NaN for a variance a diverging filter made negative,
+    as numpy's square root gives)."""
+    return [math.sqrt(variance) if variance >= 0.0 else math.nan for variance in position_variances(covariance)]

@@ -30,6 +30,7 @@ class Gait:
         self.constants = constants
         self._stretches = equilibrium_stretches(self.nodes, constants)
         self.waypoints = self._make_waypoints(step, path)
+        self.rounds = len(self.waypoints) - 1  # round k (1-based) draws the payload to waypoints[k]
 
     def _make_waypoints(self, step: float, path) -> np.ndarray:
         points = np.vstack([self.start, *(np.asarray(path, dtype=float)[:, :2] if path else []), self.goal])
@@ -39,11 +40,6 @@ class Gait:
         distances = np.linspace(0, total, rounds + 1)
         cumulative = np.concatenate([[0], np.cumsum(segments)])
         return np.column_stack([np.interp(distances, cumulative, points[:, axis]) for axis in (0, 1)])
-
-    @property
-    def rounds(self) -> int:
-        """Number of rounds; round k (1-based) draws the payload to waypoints[k]."""
-        return len(self.waypoints) - 1
 
     @property
     def total_hops(self) -> int:
@@ -57,7 +53,7 @@ class Gait:
     def is_turn(self, robot: int, hops_done: list[int], alive: list[bool] | None = None) -> bool:
         """Robot's turn: every earlier live robot has done one hop more, every later one as many."""
         mine = hops_done[robot]
-        if mine >= len(self.waypoints) - 1:  # the rounds, without the property's call (every gripped tick)
+        if mine >= self.rounds:
             return False
         for other, count in enumerate(hops_done):
             if other == robot or (alive is not None and not alive[other]):
@@ -69,7 +65,7 @@ class Gait:
 
     def finished(self, hops_done: list[int]) -> bool:
         # Every count at least the rounds, as one C call: this runs every tick a robot waits on its spines.
-        return not hops_done or min(hops_done) >= len(self.waypoints) - 1
+        return not hops_done or min(hops_done) >= self.rounds
 
 
 class PlannedRoute:
