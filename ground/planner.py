@@ -763,15 +763,10 @@ class LandingNotHeld(Exception):
 
     def __init__(self, robot: int, point: np.ndarray, need_n: float, limit_n: float, payload_xy: np.ndarray,
                  lift: bool = False):
-        if lift:
-            text = (f"robot {robot}'s hop to ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N off the rock "
-                    f"against its tether and gravity, over the {limit_n:.1f} N allowed (planner "
-                    "landing_hold_fraction x robots.thrust_max_n)")
-        else:
-            text = (f"robot {robot}'s landing at ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N to "
-                    f"hold against its tether and gravity, over the {limit_n:.1f} N allowed "
-                    "(planner landing_hold_fraction x robots.thrust_max_n)")
-        super().__init__(text)
+        where = (f"hop to ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N off the rock" if lift else
+                 f"landing at ({point[0]:.2f}, {point[1]:.2f}) needs {need_n:.1f} N to hold")
+        super().__init__(f"robot {robot}'s {where} against its tether and gravity, over the {limit_n:.1f} N allowed "
+                         "(planner landing_hold_fraction x robots.thrust_max_n)")
         self.payload_xy = payload_xy
 
 

@@ -69,8 +69,9 @@ class Client:
         """Read until `condition()` holds, calling `on_each()` between reads (a deadline, no fixed sleeps)."""
         deadline = time.monotonic() + DEADLINE_S
         while not condition():
-            counts = {topic: len(got) for topic, got in sorted(self.received.items())}
-            assert time.monotonic() < deadline, f"advertised {sorted(self.channels)}, got {counts}"
+            if time.monotonic() >= deadline:  # a guard against a hang, not a duration
+                counts = {topic: len(got) for topic, got in sorted(self.received.items())}
+                raise TimeoutError(f"advertised {sorted(self.channels)}, got {counts}")
             if on_each is not None:
                 on_each()
             try:
@@ -221,13 +222,13 @@ def test_craterhaul_live_on_a_running_sil_streams_the_scene_and_telemetry(tmp_pa
 
         try:
             client = asyncio.run(watch())
-        except AssertionError as error:  # what the SIL and the live view said is the clue to a stream that stopped
+        except TimeoutError as error:  # what the SIL and the live view said is the clue to a stream that stopped
             sil_state = f"SIL {'running' if sil.poll() is None else f'ended {sil.returncode}'} at {_since(started)}"
             live.send_signal(signal.SIGTERM)
             live.wait(timeout=60)
             reader.join(timeout=10)
             logs = {log.name: log.read_text(errors="replace").splitlines()[-3:] for log in (out / "logs").glob("*.log")}
-            raise AssertionError(f"{error}; {sil_state}; live's stderr: {live_said[-20:]}; logs: {logs}") from None
+            pytest.fail(f"{error}; {sil_state}; live's stderr: {live_said[-20:]}; logs: {logs}")
         _check_messages(client, wanted)
         live.send_signal(signal.SIGTERM)
         assert live.wait(timeout=60) == 0, live_said[-20:]

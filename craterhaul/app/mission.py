@@ -125,10 +125,8 @@ class FaultedTeam:
             command, status = robot.step(frame, peers, links_ok=all(alive), alive=alive)
             commands.append(command)
             new_statuses[robot.robot] = status
-            events = robot.take_events() + self.silent[robot.robot].update(self.seen[robot.robot], alive)
-            for severity, text in events:
-                self.events.append((time_s, robot.robot, severity, text))
-                self.outages.on_robot_event(time_s, robot.robot, text)
+            self._record_events(time_s, robot.robot,
+                                robot.take_events() + self.silent[robot.robot].update(self.seen[robot.robot], alive))
         self.outages.on_truth(new_statuses, self.lost_at)
         return commands, new_statuses
 
@@ -154,11 +152,14 @@ class FaultedTeam:
             silent = self.silent[index]
             if silent.silent:  # every peer heard again: SilentPeers says so
                 events += silent.update(seen, [True] * count)
-            for severity, text in events:
-                self.events.append((time_s, index, severity, text))
-                self.outages.on_robot_event(time_s, index, text)
+            self._record_events(time_s, index, events)
         self.outages.on_truth(new_statuses, self.lost_at)
         return commands, new_statuses
+
+    def _record_events(self, time_s: float, robot: int, events: list[tuple[str, str]]) -> None:
+        for severity, text in events:
+            self.events.append((time_s, robot, severity, text))
+            self.outages.on_robot_event(time_s, robot, text)
 
     def _answering(self, robot: int, time_s: float) -> bool:
         if robot in self.lost_at:
