@@ -9,6 +9,7 @@ its own figures.
     .venv/bin/python bench/bench_lockstep_floor.py                 # N = 3 and N = 12
     .venv/bin/python bench/bench_lockstep_floor.py --robots 3 --receive block poll timed
     .venv/bin/python bench/bench_lockstep_floor.py --robots 3 --depth 1 2   # two frames in flight
+    .venv/bin/python bench/bench_lockstep_floor.py --robots 3 --transport default lowlatency no-qos no-batching
 """
 
 from __future__ import annotations
@@ -38,6 +39,15 @@ REPLY_BYTES = 100
 RECEIVE_MODES = ("timed", "block", "poll")
 STEP_TIMEOUT_S = 5.0  # a lost reply fails the bench instead of hanging it
 STARTUP_TIMEOUT_S = 30.0
+# Zenoh transports to compare, as BusConfig options: "default" is what the SIL runs (craterhaul.bus).
+TRANSPORTS: dict[str, dict] = {
+    "default": {},
+    "lowlatency": {"lowlatency": True},
+    "no-qos": {"extra": {"transport/unicast/qos/enabled": False}},
+    "no-batching": {"extra": {"transport/link/tx/queue/batching/enabled": False}},
+    "no-qos-no-batching": {"extra": {"transport/unicast/qos/enabled": False,
+                                     "transport/link/tx/queue/batching/enabled": False}},
+}
 
 
 def free_port() -> int:
@@ -73,9 +83,9 @@ def machine() -> dict:
     }
 
 
-def run_robot(robot: int, port: int, mission: str, mode: str, lowlatency: bool, lease_ms: int) -> None:
+def run_robot(robot: int, port: int, mission: str, mode: str, transport: str, lease_ms: int) -> None:
     """A robot that answers each frame with a reply carrying the frame's number; b'stop' ends it."""
-    config = BusConfig.for_process(robot_role(robot), port, mission, lowlatency=lowlatency, lease_ms=lease_ms)
+    config = BusConfig.for_process(robot_role(robot), port, mission, lease_ms=lease_ms, **TRANSPORTS[transport])
     with open_bus(config, announce=False) as bus:
         sensor = bus.subscribe(bus.topics.sensor(robot))
         reply_key = bus.topics.command(robot)
@@ -102,19 +112,22 @@ def measure_floor(
     steps: int = 2000,
     repeats: int = 3,
     receive_mode: str = "timed",
-    lowlatency: bool = True,
+    transport: str = "default",
     warmup_steps: int = 200,
     lease_ms: int = 1000,
     depth: int = 1,
 ) -> dict:
     """Run the floor in fresh processes and return its figures (steps/s per repeat and median, round
     trip median and p99 in microseconds, the machine). depth: frames kept in flight (1 is strict
-    lockstep; 2 is the SIL with a command delay of one frame), where the "round trip" is a step's time."""
+    lockstep; 2 is the SIL with a command delay of one frame), where the "round trip" is a step's time.
+    transport: a key of TRANSPORTS (every process uses the same)."""
     if receive_mode not in RECEIVE_MODES:
         raise ValueError(f"receive_mode must be one of {RECEIVE_MODES}")
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport must be one of {sorted(TRANSPORTS)}")
     port = free_port()
     mission = f"floor{uuid.uuid4().hex[:8]}"
-    config = BusConfig.for_process("plant", port, mission, lowlatency=lowlatency, lease_ms=lease_ms)
+    config = BusConfig.for_process("plant", port, mission, lease_ms=lease_ms, **TRANSPORTS[transport])
     children: list[subprocess.Popen] = []
     with open_bus(config) as bus:
         topics = bus.topics
@@ -133,7 +146,7 @@ def measure_floor(
                 children.append(
                     subprocess.Popen(
                         [sys.executable, __file__, "--as-robot", str(robot), "--port", str(port), "--mission", mission,
-                         "--receive", receive_mode, "--transport", "lowlatency" if lowlatency else "default",
+                         "--receive", receive_mode, "--transport", transport,
                          "--lease-ms", str(lease_ms)]
                     )
                 )
@@ -196,7 +209,7 @@ def measure_floor(
         "repeats": repeats,
         "receive": receive_mode,
         "depth": depth,
-        "transport": "lowlatency" if lowlatency else "default",
+        "transport": transport,
         "frame_bytes": FRAME_BYTES,
         "steps_per_s": statistics.median(rates),
         "steps_per_s_all": rates,
@@ -212,7 +225,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--receive", nargs="+", default=["timed"], choices=RECEIVE_MODES)
-    parser.add_argument("--transport", nargs="+", default=["lowlatency"], choices=("lowlatency", "default"))
+    parser.add_argument("--transport", nargs="+", default=["default"], choices=sorted(TRANSPORTS))
     parser.add_argument("--lease-ms", type=int, default=1000, help="Zenoh link lease (the SIL uses 1000)")
     parser.add_argument("--depth", type=int, nargs="+", default=[1],
                         help="frames in flight: 1 strict lockstep, 2 with a command delay of one frame")
@@ -223,14 +236,13 @@ def main() -> None:
     args = parser.parse_args()
     zenoh.try_init_log_from_env()  # RUST_LOG=info shows links closing (a lease lost under load)
     if args.as_robot is not None:
-        lowlatency = args.transport[0] == "lowlatency"
-        run_robot(args.as_robot, args.port, args.mission, args.receive[0], lowlatency, args.lease_ms)
+        run_robot(args.as_robot, args.port, args.mission, args.receive[0], args.transport[0], args.lease_ms)
         return
     printed_machine = False
     for transport in args.transport:
         for mode in args.receive:
             for robots, depth in [(r, d) for r in args.robots for d in args.depth]:
-                result = measure_floor(robots, args.steps, args.repeats, mode, transport == "lowlatency",
+                result = measure_floor(robots, args.steps, args.repeats, mode, transport,
                                        lease_ms=args.lease_ms, depth=depth)
                 if args.json:
                     print(json.dumps(result), flush=True)
@@ -241,7 +253,7 @@ def main() -> None:
                     printed_machine = True
                 each = ", ".join(f"{rate:.0f}" for rate in result["steps_per_s_all"])
                 print(
-                    f"plant + {robots:2d} robots  {transport:10s} {mode:5s} depth {depth}  "
+                    f"plant + {robots:2d} robots  {transport:18s} {mode:5s} depth {depth}  "
                     f"{result['steps_per_s']:7.0f} steps/s (repeats {each})  round trip median "
                     f"{result['round_trip_median_us']:6.0f} us  p99 {result['round_trip_p99_us']:6.0f} us",
                     flush=True,
