@@ -16,6 +16,7 @@ imports nothing of the project, so the profile can take its kind names from here
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -99,6 +100,20 @@ def is_active(fault: FaultLike, time_s: float) -> bool:
     if not KINDS[fault.kind].timed:  # a StrEnum is looked up by its word, so a kind given as a str is found too
         return True
     return fault.start_s <= time_s < end_s(fault)
+
+
+def acting_windows(faults: Iterable[FaultLike]) -> list[tuple[float, float]]:
+    """Each fault's window [start, end) of sim time as plain numbers (a fault of an untimed kind: all of it), for the
+    checks made every frame, where `is_active`'s lookups per fault would cost more than the rest of the check."""
+    return [(fault.start_s, end_s(fault)) if KINDS[fault.kind].timed else (-math.inf, math.inf) for fault in faults]
+
+
+def within_any(windows: Iterable[tuple[float, float]], time_s: float) -> bool:
+    """Whether `time_s` lies in one of `windows` (`acting_windows`): `is_active` of any of their faults."""
+    for start, end in windows:  # a loop, not any() over a generator: twice a frame, one window a run
+        if start <= time_s < end:
+            return True
+    return False
 
 
 def active(faults: Iterable[FaultLike], time_s: float, kind: FaultKind | str | None = None,

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from craterhaul.faults import KINDS, FaultKind, FaultLike, active, end_s, of_kind, on_link
+from craterhaul.faults import KINDS, FaultKind, FaultLike, acting_windows, active, of_kind, on_link, within_any
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
 from craterhaul.profile import Profile
 
@@ -39,10 +39,8 @@ class PlantFaults:
     def __init__(self, profile: Profile, faults: Sequence[FaultLike] | None = None):
         self.faults = list(profile.faults if faults is None else faults)
         # Only the plant's kinds act here (the others change no command, capacity or frame): when one of them
-        # acts, as windows [start, end) compared by `_acting` each frame instead of a scan of every fault.
-        plant = [fault for fault in self.faults if KINDS[fault.kind].layer == "plant"]
-        self._always = any(not KINDS[fault.kind].timed for fault in plant)
-        self._windows = [(fault.start_s, end_s(fault)) for fault in plant]
+        # acts, as windows [start, end) compared each frame instead of a scan of every fault.
+        self._windows = acting_windows(fault for fault in self.faults if KINDS[fault.kind].layer == "plant")
         self._rng = fault_rng(profile, 0)
         self._stuck_load: dict[int, float] = {}      # load_cell_stuck: the reading it repeats, by robot
         self._capacity_set: dict[int, float] = {}    # grip faults: the capacity this wrapper last wrote
@@ -53,20 +51,11 @@ class PlantFaults:
         if not self._windows:
             return plant.step(commands)  # no plant fault in the run: nothing to wrap (3% of a run in one process)
         # Most frames of a faulted run lie outside every fault's window: nothing to change on them.
-        if self._acting(plant.time_s):
+        if within_any(self._windows, plant.time_s):
             self.before_step(plant)
             commands = self.commands(commands, plant.time_s)
         frames = plant.step(commands)
-        return self.frames(frames, plant.time_s) if self._acting(plant.time_s) else frames
-
-    def _acting(self, time_s: float) -> bool:
-        """Whether a plant fault acts at `time_s` (`craterhaul.faults.is_active` on the windows kept)."""
-        if self._always:
-            return True
-        for start, end in self._windows:  # a loop, not any() over a generator: twice a frame, one window a run
-            if start <= time_s < end:
-                return True
-        return False
+        return self.frames(frames, plant.time_s) if within_any(self._windows, plant.time_s) else frames
 
     def commands(self, commands: list[ActuatorCommand], time_s: float) -> list[ActuatorCommand]:
         """The commands the actuators carry out: a weak thruster scales its thrust, a stuck one gives none."""

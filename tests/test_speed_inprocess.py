@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from craterhaul.app.mission import FaultedTeam, make_flight_software
-from craterhaul.faults import active
+from craterhaul.faults import acting_windows, active, is_active, within_any
 from craterhaul.messages import ActuatorCommand
 from craterhaul.profile import load_profile, profile_from_dict, profile_to_dict
 from sim_hil.faults import PlantFaults
@@ -51,9 +51,13 @@ def test_the_plant_faults_act_exactly_when_a_plant_fault_is_active():
     profile = _with_faults(faults)
     wrapper = PlantFaults(profile)
     plant_kinds = [f for f in profile.faults if f.kind in ("beacon_bias", "thruster_weak")]
-    for time_s in np.round(np.arange(0.0, 4.0, 0.02), 2).tolist() + [0.999999, 1.5, 1.500001, 2.0]:
-        assert wrapper._acting(time_s) == bool(active(plant_kinds, time_s)), time_s
-    assert not PlantFaults(_with_faults(faults[2:]))._acting(1.0)  # the hang and the belief's fault: nothing
+    times = np.round(np.arange(0.0, 4.0, 0.02), 2).tolist() + [0.999999, 1.5, 1.500001, 2.0]
+    for time_s in times:
+        assert within_any(wrapper._windows, time_s) == bool(active(plant_kinds, time_s)), time_s
+        # The kernel's windows are `is_active` for every kind, the untimed one included (it acts throughout).
+        for fault in profile.faults:
+            assert within_any(acting_windows([fault]), time_s) == is_active(fault, time_s), (fault.kind, time_s)
+    assert not PlantFaults(_with_faults(faults[2:]))._windows  # the hang and the belief's fault: nothing to wrap
 
 
 def test_a_held_estimator_repeats_the_full_hold_to_the_bit():

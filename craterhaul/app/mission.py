@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from craterhaul.faults import FaultKind, SilentPeers, end_s, outage_action
+from craterhaul.faults import FaultKind, SilentPeers, acting_windows, outage_action, within_any
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
 from craterhaul.modes import Mode
 from craterhaul.profile import Profile
@@ -94,7 +94,7 @@ class FaultedTeam:
         stops = [f for f in self.faults if f.kind in (FaultKind.ROBOT_KILLED, FaultKind.ROBOT_HUNG)]
         self.may_stop = tuple(sorted({f.target for f in stops}))
         # Each such robot's windows [start, end) of not answering (`craterhaul.faults.answering`, kept as numbers).
-        self._stopped_windows = {robot: [(f.start_s, end_s(f)) for f in stops if f.target == robot]
+        self._stopped_windows = {robot: acting_windows(f for f in stops if f.target == robot)
                                  for robot in self.may_stop}
         self.forwarding = StatusForwarding(profile)
         self.seen: list[set[int]] = [set() for _ in robots]
@@ -164,7 +164,7 @@ class FaultedTeam:
     def _answering(self, robot: int, time_s: float) -> bool:
         if robot in self.lost_at:
             return False
-        if not any(start <= time_s < end for start, end in self._stopped_windows[robot]):
+        if not within_any(self._stopped_windows[robot], time_s):
             if self.gone_since.pop(robot, None) is not None:
                 self.outages.on_lockstep_event({"event": "resumed", "robot": robot, "time_s": time_s})
                 self.events.append((time_s, robot, "INFO", f"robot {robot}: answering again"))
