@@ -49,10 +49,11 @@ class HopController:
                  landing_node: np.ndarray | None = None) -> None:
         """Solve eq. 9 from `start` to `target` (the tether to `node`; at landing to `landing_node`, if the
         payload will have moved); the hop starts at `now`. Raises `HopInfeasible` (and keeps no plan) when
-        there is none."""
+        there is none. A hop to the landing just flown to is the retry of a failed grip (`HopOptimizer.node_models`)."""
+        retry = bool(np.array_equal(target, self.target))
         self.target = target
         self.plan = None
-        self.plan = self.hop_optimizer.solve(start, target, node, landing_node=landing_node)
+        self.plan = self.hop_optimizer.solve(start, target, node, landing_node=landing_node, retry=retry)
         self.hop_solve_times.append(self.plan.solve_time_s)
         self.plan_started_s = now
 

@@ -94,6 +94,8 @@ class HopPlan:
     iterations: int
     solve_time_s: float
     solver: str = "fatrop"
+    node_model: str = "held"  # over a terrain: "held", "dragged" or "landed" (`HopOptimizer.node_models`)
+    floor: str = "paper"      # the clearance floor it was found under: "paper" or "gentle"
 
     @property
     def duration(self) -> float:
@@ -114,6 +116,9 @@ class HopPlan:
 # at most 54 iterations and IPOPT's, as its fallback, at most 77, while a failing solve ran to the old 300
 # (0.3-0.6 s each, a sixth of the run): 150 leaves each twice the room the hardest success needed.
 MAX_ITERATIONS = 150
+# How much harder (N) a hop's tether may pull at the target, the payload not moved, than at the landing's rest
+# before the hop counts as dragging the payload (`HopOptimizer._terrain_parameter_sets`).
+DRAG_TOLERANCE_N = 1.0
 IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
                  "ipopt.max_iter": MAX_ITERATIONS, "ipopt.mu_strategy": "adaptive"}
 IPOPT_WARM_OPTIONS = {**IPOPT_OPTIONS, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
@@ -202,6 +207,8 @@ class HopOptimizer:
                 solvers.builder.start()
         self._solvers = solvers
         self._lbg, self._ubg, self._times = self._solvers.lbg, self._solvers.ubg, self._solvers.times
+        # The taut-tether constraint's allowance that lifts it: |r - node|^2 >= 0 then.
+        self._slack_free = constants.tether_rest_length ** 2 + 1.0
 
     def _build(self, native_library: Path | None = None) -> _Solvers:
         # The constants are folded in as numbers: the Hessian the solver evaluates is several times smaller.
@@ -229,8 +236,10 @@ class HopOptimizer:
             nodes = [node] * (2 * K + 1)
         else:  # the relief under the straight line, sampled by `solve`; the node moves to where it rests at landing
             relief, node_end = ca.SX.sym("relief", K + 1), ca.SX.sym("node_end", 3)
-            params = ca.vertcat(start, target, node, relief, node_end)
+            slack = ca.SX.sym("slack_allowance")  # 0: the tether kept taut (the node moves); SLACK_FREE: any
+            params = ca.vertcat(start, target, node, relief, node_end, slack)
             ground = [relief[k] for k in range(K + 1)]
+            taut_squared = (self.constants.tether_rest_length - TETHER_SMOOTHING_M) ** 2
             # The payload follows as the hop's tether tightens: a smoothstep from the node now to the node at
             # landing, at every collocation point (interval ends and midpoints).
             fractions = np.linspace(0.0, 1.0, 2 * K + 1)
@@ -262,6 +271,8 @@ class HopOptimizer:
                 count += add(states[0] - ca.vertcat(start, 0, 0, 0), 0, 0)
             else:
                 count += add(states[k][2] - floor[k] - ground[k], 0, np.inf)
+                if self.terrain is not None and self.tether:  # the payload is dragged only along a taut tether
+                    count += add(ca.sumsqr(states[k][:3] - nodes[2 * k]) - taut_squared + slack, 0, np.inf)
             # Scaled thrust bound (|T/T_max|^2 <= 1): tens of iterations when active, not hundreds.
             count += add(ca.sumsqr(thrusts[k] / self.thrust_max), -np.inf, 1)
             path_counts.append(count)
@@ -339,11 +350,65 @@ class HopOptimizer:
         guess[size * K:size * K + 3] += shift[-1]
         return guess
 
+    def drags_payload(self, target: np.ndarray, node: np.ndarray, landing_node: np.ndarray) -> bool:
+        """Whether the hop drags the payload: its tether at the target, the payload not moved, would pull more
+        than DRAG_TOLERANCE_N harder than at the landing's rest."""
+        tether = _resting_tether(self.constants)
+        return self.tether and \
+            float(tether(target, node)[1]) > float(tether(target, landing_node)[1]) + DRAG_TOLERANCE_N
+
+    def node_models(self, target: np.ndarray, node: np.ndarray, landing_node: np.ndarray,
+                    retry: bool = False) -> list[str]:
+        """The node models a terrain hop tries, in turn: "held" where it is (the paper's; a slack tether may
+        swing), "dragged" to where it rests at landing along a tether kept taut, "landed" (already at its
+        landing place, slack allowed). The retry of a landing whose grip failed, on a hop that drags the payload
+        (`drags_payload`), tries "held" last: held, such a hop can be a slingshot, a run-up on a slack tether
+        against a pull that never comes (docs/terrain_flights.md)."""
+        if np.array_equal(landing_node, node):
+            return ["held"]
+        if retry and self.drags_payload(target, node, landing_node):
+            return ["dragged", "landed", "held"]
+        return ["held", "dragged", "landed"]
+
+    def _terrain_parameter_sets(self, start: np.ndarray, target: np.ndarray, node: np.ndarray,
+                                landing_node: np.ndarray, relief: np.ndarray,
+                                retry: bool) -> list[tuple[str, str, np.ndarray]]:
+        """(node model, floor, the NLP's parameters) to try in turn over a terrain: each node model with the
+        paper's floor then the gentle one (folded into the relief: the NLP's floor is the paper's parabola over
+        the relief parameters)."""
+        free = self._slack_free
+        nodes = {"held": (node, node, free), "dragged": (node, landing_node, 0.0),
+                 "landed": (landing_node, landing_node, free)}
+        fractions = self._times / self.duration
+        gentle = relief + self.clearance * (gentle_floor(fractions) - 4 * fractions * (1 - fractions))
+        return [(model, floor, np.concatenate([start, target, nodes[model][0], ground, nodes[model][1],
+                                               [nodes[model][2]]]))
+                for model in self.node_models(target, node, landing_node, retry)
+                for floor, ground in (("paper", relief), ("gentle", gentle))]
+
+    def _first_success(self, parameter_sets: list[tuple[str, str, np.ndarray]],
+                       attempts: list) -> tuple[dict, dict, str, tuple[str, str]]:
+        """(result, stats, solver name, (node model, floor)) of the first solve that succeeds (or of the last).
+
+        Every parameter set with the first solver, then with the next. On the crater traverse fatrop solved 138
+        of its 141 hops in 0.01 s each, while IPOPT after a failed fatrop failed too 28 times in 31, each at its
+        iteration limit (0.2 s, 60% of the run's hop solving): set by set, a hop whose node must move (the
+        third set) paid two of those first."""
+        for name, solver_of, arguments in attempts:
+            for model, floor, params in parameter_sets:
+                solver = solver_of()
+                result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
+                stats = solver.stats()
+                if stats["success"]:
+                    return result, stats, name, (model, floor)
+        return result, stats, name, (model, floor)
+
     def solve(self, start: ArrayLike, target: ArrayLike, node: ArrayLike, warm: bool = True,
-              landing_node: ArrayLike | None = None) -> HopPlan:
+              landing_node: ArrayLike | None = None, retry: bool = False) -> HopPlan:
         """The minimum-effort hop from `start` to `target` with the tether to `node` (all 3-vectors).
         The landing's hold is checked against the tether to `landing_node` (default `node`): where the node
-        will be at touchdown if the payload moves meanwhile.
+        will be at touchdown if the payload moves meanwhile. `retry`: this landing's grip failed before
+        (`node_models`).
 
         fatrop always starts from the straight-line guess: from it, it was faster over a whole climb
         than warm-started (whose worst cases took 40 iterations) and found hops of less effort (warm
@@ -358,18 +423,8 @@ class HopOptimizer:
                                 f"(at most {TARGET_DEPTH_TOLERANCE_M:g} m allowed)")
         landing_node = node if landing_node is None else _position("landing_node", landing_node)
         self.check_landing_hold(target, landing_node)
-        if relief is None:
-            parameter_sets = [np.concatenate([start, target, node])]
-        else:  # the node held where it is first (the paper's model); moving to its landing place if that fails;
-            # then already there (a robot hopping away from the payload drags it along: held back, no hop exists)
-            moves = [(node, node)] if np.array_equal(landing_node, node) else \
-                [(node, node), (node, landing_node), (landing_node, landing_node)]
-            # Each with the paper's floor, then with the gentle one: the NLP's floor is the paper's parabola over
-            # the relief parameters, so the relief passed is lifted by the difference of the two.
-            fractions = self._times / self.duration
-            gentle = relief + self.clearance * (gentle_floor(fractions) - 4 * fractions * (1 - fractions))
-            parameter_sets = [np.concatenate([start, target, now, ground, end]) for now, end in moves
-                              for ground in (relief, gentle)]
+        parameter_sets = [("held", "paper", np.concatenate([start, target, node]))] if relief is None else \
+            self._terrain_parameter_sets(start, target, node, landing_node, relief, retry)
         solvers = self._solvers
         guess = {"x0": self._initial_guess(start, target, relief)}
         if self.solver == "fatrop":
@@ -381,15 +436,7 @@ class HopOptimizer:
                     "x0": self._shifted_previous(start, target), "lam_g0": self._previous["lam_g"],
                     "lam_x0": self._previous["lam_x"]}))
         began = time.perf_counter()
-        for params in parameter_sets:
-            for name, solver_of, arguments in attempts:
-                solver = solver_of()
-                result = solver(p=params, lbg=self._lbg, ubg=self._ubg, **arguments)
-                stats, used = solver.stats(), name
-                if stats["success"]:
-                    break
-            if stats["success"]:
-                break
+        result, stats, used, (node_model, floor) = self._first_success(parameter_sets, attempts)
         elapsed = time.perf_counter() - began
         if not stats["success"]:
             self._previous = None
@@ -407,7 +454,8 @@ class HopOptimizer:
         if peak > self.thrust_max * (1 + 1e-6):
             raise HopInfeasible(f"hop solution needs {peak:.3f} N, above |T|max = {self.thrust_max:g} N")
         return HopPlan(times=self._times.copy(), states=states, thrust=thrust, effort=float(result["f"]),
-                       iterations=int(stats["iter_count"]), solve_time_s=elapsed, solver=used)
+                       iterations=int(stats["iter_count"]), solve_time_s=elapsed, solver=used,
+                       node_model=node_model, floor=floor)
 
 
 @lru_cache(maxsize=8)

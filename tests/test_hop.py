@@ -8,7 +8,7 @@ import pytest
 from craterhaul.model import PhysicalConstants
 from craterhaul.profile import profile_from_dict
 from craterhaul.terrain import Terrain
-from fsw.hop import HopInfeasible, HopOptimizer, analytic_minimum_effort
+from fsw.hop import TETHER_SMOOTHING_M, HopInfeasible, HopOptimizer, analytic_minimum_effort
 
 CONSTANTS = PhysicalConstants.from_profile(profile_from_dict({}))
 
@@ -276,3 +276,44 @@ def test_a_hop_whose_line_leaves_the_terrain_map_is_infeasible():
                              native=False, terrain=_hill_terrain())
     with pytest.raises(HopInfeasible, match="leaves the terrain's map"):
         optimizer.solve([0.0, 1.2, 0.0], [0.0, 1.8, 0.0], [0, 0, 0])
+
+
+def _slack_geometry():
+    """A robot 1.05 m below its node on a flat terrain (taut: l0 = 1 m), hopping 0.4 m straight away from it;
+    the payload will rest 0.3 m nearer the landing (dragged along)."""
+    flat = Terrain(np.zeros((11, 11)), 0.5, origin_m=(0.0, 0.0), source="flat")
+    optimizer = HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=20, clearance=0.1, native=False,
+                             terrain=flat)
+    node, start, target = np.array([2.5, 1.0, 0.0]), np.array([2.5, 2.05, 0.0]), np.array([2.5, 2.45, 0.0])
+    return optimizer, node, start, target, np.array([2.5, 1.3, 0.0])
+
+
+def test_the_retry_of_a_hop_that_drags_the_payload_keeps_its_tether_taut_and_does_not_swing_back():
+    optimizer, node, start, target, landing_node = _slack_geometry()
+    # The tether to the node not moved would pull k (1.45 - l0) = 9 N at the target, at the landing's rest 3 N.
+    assert optimizer.drags_payload(target, node, landing_node)
+    assert optimizer.node_models(target, node, landing_node) == ["held", "dragged", "landed"]
+    assert optimizer.node_models(target, node, landing_node, retry=True) == ["dragged", "landed", "held"]
+    plan = optimizer.solve(start, target, node, landing_node=landing_node, retry=True)
+    assert plan.node_model == "dragged"
+    fractions = plan.times / plan.duration
+    nodes = node + (3 * fractions**2 - 2 * fractions**3)[:, None] * (landing_node - node)  # the NLP's node
+    lengths = np.linalg.norm(plan.states[:, :3] - nodes, axis=1)
+    assert np.all(lengths[1:-1] >= CONSTANTS.tether_rest_length - TETHER_SMOOTHING_M - 1e-6)
+    assert plan.states[:, 1].min() > start[1] - 0.03  # no run-up towards the payload
+    np.testing.assert_allclose(plan.states[-1, :3], target, atol=1e-6)
+    # Held (the payload assumed to stay), the same hop is a slingshot: back 0.2 m on a slack tether, then out.
+    held = optimizer.solve(start, target, node)
+    assert held.node_model == "held"
+    assert held.states[:, 1].min() < start[1] - 0.1
+    assert np.linalg.norm(held.states[:, :3] - node, axis=1).min() < CONSTANTS.tether_rest_length - 0.05
+
+
+def test_a_hop_towards_the_payload_holds_its_node_first_even_on_a_retry():
+    optimizer, node, start, target, _ = _slack_geometry()
+    # Hopping 0.4 m towards the node: the tether goes slack, nothing drags the payload, the paper's model first.
+    towards = np.array([2.5, 1.65, 0.0])
+    assert not optimizer.drags_payload(towards, node, np.array([2.5, 0.9, 0.0]))
+    assert optimizer.node_models(towards, node, np.array([2.5, 0.9, 0.0]), retry=True) == \
+        ["held", "dragged", "landed"]
+    assert optimizer.node_models(towards, node, node) == ["held"]
