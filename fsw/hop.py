@@ -119,6 +119,10 @@ MAX_ITERATIONS = 150
 # How much harder (N) a hop's tether may pull at the target, the payload not moved, than at the landing's rest
 # before the hop counts as dragging the payload (`HopOptimizer._terrain_parameter_sets`).
 DRAG_TOLERANCE_N = 1.0
+# A dragging hop whose tether, the payload not moved, would pull more than this many |T|max at the target tries the
+# dragged node first. On the crater traverse the held NLP failed (twice, 0.08 s each: paper and gentle floor) in 14
+# of the 17 hops above 1.5 |T|max, in none below 15.8 N = 1.3 |T|max, and succeeded at up to 18.5 N.
+HELD_PULL_LIMIT = 1.5
 IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-7,
                  "ipopt.max_iter": MAX_ITERATIONS, "ipopt.mu_strategy": "adaptive"}
 IPOPT_WARM_OPTIONS = {**IPOPT_OPTIONS, "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
@@ -350,23 +354,29 @@ class HopOptimizer:
         guess[size * K:size * K + 3] += shift[-1]
         return guess
 
+    def held_pulls(self, target: np.ndarray, node: np.ndarray, landing_node: np.ndarray) -> tuple[float, float]:
+        """(tether tension at the target with the payload not moved, with it at the landing's rest), at rest."""
+        tether = _resting_tether(self.constants)
+        return float(tether(target, node)[1]) * self.tether, float(tether(target, landing_node)[1]) * self.tether
+
     def drags_payload(self, target: np.ndarray, node: np.ndarray, landing_node: np.ndarray) -> bool:
         """Whether the hop drags the payload: its tether at the target, the payload not moved, would pull more
         than DRAG_TOLERANCE_N harder than at the landing's rest."""
-        tether = _resting_tether(self.constants)
-        return self.tether and \
-            float(tether(target, node)[1]) > float(tether(target, landing_node)[1]) + DRAG_TOLERANCE_N
+        held, landed = self.held_pulls(target, node, landing_node)
+        return held > landed + DRAG_TOLERANCE_N
 
     def node_models(self, target: np.ndarray, node: np.ndarray, landing_node: np.ndarray,
                     retry: bool = False) -> list[str]:
         """The node models a terrain hop tries, in turn: "held" where it is (the paper's; a slack tether may
         swing), "dragged" to where it rests at landing along a tether kept taut, "landed" (already at its
-        landing place, slack allowed). The retry of a landing whose grip failed, on a hop that drags the payload
-        (`drags_payload`), tries "held" last: held, such a hop can be a slingshot, a run-up on a slack tether
-        against a pull that never comes (docs/terrain_flights.md)."""
+        landing place, slack allowed). A hop that drags the payload (`drags_payload`) tries "held" last when it
+        retries a landing whose grip failed (held, such a hop can be a slingshot: a run-up on a slack tether
+        against a pull that never comes, docs/terrain_flights.md), or when the held tether would pull more than
+        HELD_PULL_LIMIT x |T|max at the target (where the held NLP mostly fails, at a cost)."""
         if np.array_equal(landing_node, node):
             return ["held"]
-        if retry and self.drags_payload(target, node, landing_node):
+        held, landed = self.held_pulls(target, node, landing_node)
+        if held > landed + DRAG_TOLERANCE_N and (retry or held > HELD_PULL_LIMIT * self.thrust_max):
             return ["dragged", "landed", "held"]
         return ["held", "dragged", "landed"]
 

@@ -294,6 +294,12 @@ def test_the_retry_of_a_hop_that_drags_the_payload_keeps_its_tether_taut_and_doe
     assert optimizer.drags_payload(target, node, landing_node)
     assert optimizer.node_models(target, node, landing_node) == ["held", "dragged", "landed"]
     assert optimizer.node_models(target, node, landing_node, retry=True) == ["dragged", "landed", "held"]
+    assert optimizer.held_pulls(target, node, landing_node) == pytest.approx(
+        (CONSTANTS.tether_stiffness * 0.45, CONSTANTS.tether_stiffness * 0.15), rel=1e-9)
+    # 9 N held is more than 1.5 |T|max of a 5 N robot: the dragged node first, retry or not.
+    weak = HopOptimizer(CONSTANTS, thrust_max=5.0, duration=1.5, intervals=20, clearance=0.1, native=False,
+                        terrain=optimizer.terrain)
+    assert weak.node_models(target, node, landing_node) == ["dragged", "landed", "held"]
     plan = optimizer.solve(start, target, node, landing_node=landing_node, retry=True)
     assert plan.node_model == "dragged"
     fractions = plan.times / plan.duration
