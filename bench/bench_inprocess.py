@@ -63,12 +63,13 @@ def describe(label: str, rows: list[dict]) -> dict:
     figures = {"first_ratio": statistics.median(r["sim_s"] / r["wall_s"] for r in first),
                "warm_ratio": statistics.median(r["sim_s"] / r["wall_s"] for r in warm),
                "warm_cpu_s": statistics.median(r["cpu_s"] for r in warm),
-               "warm_cpu_min_s": min(r["cpu_s"] for r in warm)}
+               "warm_cpu_min_s": min(r["cpu_s"] for r in warm),
+               "first_cpu_s": statistics.median(r["cpu_s"] for r in first)}
     results = sorted({(r["hops"], r["success"], tuple(r["payload"])) for r in rows})
     planning = [r["planning_s"] for r in rows if r["planning_s"] is not None]
     each_first = ", ".join(f"{r['sim_s'] / r['wall_s']:.1f}" for r in first)
     print(f"  {label}: first run {figures['first_ratio']:.1f}x real time (median of {len(first)}: "
-          f"{each_first}), warm runs "
+          f"{each_first}; CPU {figures['first_cpu_s']:.2f} s), warm runs "
           f"{figures['warm_ratio']:.1f}x, CPU {figures['warm_cpu_s']:.2f} s a run (median of {len(warm)}; "
           f"least {figures['warm_cpu_min_s']:.2f} s)"
           f"{f', planning {statistics.median(planning):.2f} s' if planning else ''}")
@@ -104,7 +105,8 @@ def main() -> None:
         figures = {label: describe(label, rows[label]) for label, _ in trees}
         if args.before:
             before, after = figures["before"], figures["after"]
-            print(f"  after / before: first run {after['first_ratio'] / before['first_ratio']:.2f}x, warm runs "
+            print(f"  after / before: first run {after['first_ratio'] / before['first_ratio']:.2f}x (CPU "
+                  f"{after['first_cpu_s'] / before['first_cpu_s']:.2f}), warm runs "
                   f"{after['warm_ratio'] / before['warm_ratio']:.2f}x, CPU a run "
                   f"{after['warm_cpu_s'] / before['warm_cpu_s']:.2f} (least: "
                   f"{after['warm_cpu_min_s'] / before['warm_cpu_min_s']:.2f})")
