@@ -16,7 +16,9 @@ the NLP is the paper's, unchanged.
 
 The tether force is `craterhaul.model.tether_tension`, the same expression the plant integrates, but
 with the constants the robot believes (`fsw.belief.RobotBelief`), which may differ from the plant's;
-the payload is held still by the gripped robots during a hop, so the node is fixed. Direct
+the payload is held still by the gripped robots during a hop, so the node is fixed (over a terrain, where
+the payload moves as the team does, `HopOptimizer.node_models`: held, dragged along a taut tether, or
+already at its landing rest; docs/terrain_flights.md). Direct
 collocation (Hermite-Simpson) with piecewise-constant thrust, written stage by stage (x_k, T_k,
 and the interval's end state v_k, with x_{k+1} = v_k) so that an optimal-control solver sees its
 structure. Two interior-point solvers: fatrop (IPOPT's filter line-search method on a Riccati
