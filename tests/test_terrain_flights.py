@@ -9,15 +9,17 @@ import numpy as np
 import pytest
 
 from craterhaul.messages import RobotStatus, SensorFrame
+from craterhaul.model import PhysicalConstants
 from craterhaul.modes import GripState, Mode
 from craterhaul.profile import load_profile
 from craterhaul.terrain import terrain_from_profile
-from fsw.controller import NO_THRUST, PRESS_FRACTION
+from fsw.controller import NO_THRUST, PRESS_FRACTION, HopController
 from fsw.flight_software import RobotFlightSoftware
 
 PROFILES = Path(__file__).resolve().parents[1] / "mission_profiles"
 CRATER = load_profile(PROFILES / "crater_wall_traverse.toml")
 PLANE = load_profile(PROFILES / "climb_up_15deg.toml")
+CRATER_CONSTANTS = PhysicalConstants.from_profile(CRATER)
 
 
 def _frame(time_s: float, tension: float, direction) -> SensorFrame:
@@ -111,3 +113,21 @@ def test_the_team_starts_in_the_plans_start_formation_and_planner_and_robot_agre
         target = np.array([*start[robot], float(terrain.height(*start[robot]))])
         need, _ = hop.landing_hold_need(target, node)
         assert statics.hold_need(start, robot, rest) == pytest.approx(need, abs=1e-3)
+
+
+def test_a_hop_planned_again_to_the_landing_just_flown_to_is_a_retry():
+    """The retry of a failed grip (the same landing again) asks the hop NLP for its retry's node models."""
+    class Recorder:
+        def __init__(self):
+            self.retries = []
+
+        def solve(self, start, target, node, landing_node=None, retry=False):
+            self.retries.append(retry)
+            raise RuntimeError("recorded")  # no plan needed
+
+    recorder = Recorder()
+    controller = HopController(CRATER_CONSTANTS, recorder, grip_actuation_s=0.1)
+    for target in ([1.0, 2.0, 0.0], [1.0, 2.0, 0.0], [1.5, 2.0, 0.0]):
+        with pytest.raises(RuntimeError, match="recorded"):
+            controller.plan_hop(0.0, np.zeros(3), np.array(target), np.zeros(3), np.ones(3))
+    assert recorder.retries == [False, True, False]
