@@ -103,6 +103,9 @@ class RobotInput:
 
     sensors: SensorFrame
     peers: list[RobotStatus]
+    # The frame the plant sent this robot before this one (-1: none). A robot steps a frame only after that one,
+    # so a frame lost while a link re-formed (the plant sends it again) is still stepped in its turn.
+    previous_frame: int = -1
 
 
 @dataclass

@@ -47,6 +47,44 @@ GROUND_TOKEN_WAIT_S = 2.0
 KEPT_ANSWERS = 8
 
 
+class FrameOrder:
+    """Which of the plant's frames to step, and when: each once, in the order the plant sent them (pure: no bus).
+
+    Each frame names the one the plant sent this robot before it (`RobotInput.previous_frame`). A frame that comes
+    before that one has been stepped waits for it: the plant sends a frame again until it is answered, so one lost
+    while a link re-formed (a hang as long as the lease) is stepped in its turn, as in one process. The frames a
+    scheduled hang of ours skipped are counted as gaps; a frame already stepped is a repeat (answer it again)."""
+
+    def __init__(self, kept: int = KEPT_ANSWERS) -> None:
+        self.last_frame = -1  # the last frame stepped
+        self.repeated = 0  # frames that came again (a resend)
+        self.gaps = 0  # frames the plant skipped: a frame numbered above the last one plus one
+        self.kept = kept
+        self._waiting: dict[int, RobotInput] = {}  # previous_frame -> the frame that came before it
+
+    def take(self, message: RobotInput) -> list[RobotInput] | None:
+        """The frames to step now, in order (empty: this one waits for an earlier one); None for a repeat."""
+        number = message.sensors.frame
+        if number <= self.last_frame:
+            self.repeated += 1
+            return None
+        if message.previous_frame != self.last_frame:
+            self._waiting[message.previous_frame] = message
+            while len(self._waiting) > self.kept:
+                del self._waiting[min(self._waiting)]
+            return []
+        due = []
+        while message is not None:
+            number = message.sensors.frame
+            self.gaps += max(0, number - self.last_frame - 1)
+            self.last_frame = number
+            due.append(message)
+            message = self._waiting.pop(number, None)  # one that came early and waited for this one
+        for previous in [p for p in self._waiting if p < self.last_frame]:
+            del self._waiting[previous]  # named a frame before ours: it was a resend of one stepped since
+        return due
+
+
 class RobotNode:
     """One robot's flight software on an open bus: answers each lockstep frame once (a resend gets the same
     answer), serves the operator's uplink, and sends telemetry down."""
@@ -67,18 +105,17 @@ class RobotNode:
         self.uplink = bus.subscribe(topics.mavlink_up(robot))
         self.control = bus.subscribe(topics.control())
         self.reply_key, self.down_key = topics.command(robot), topics.mavlink_down(robot)
-        self.last_frame = -1
+        self.order = FrameOrder()
         self.answers: dict[int, bytes] = {}  # frame -> our answer, the last KEPT_ANSWERS frames
         self.seen_peers: set[int] = set()
         self.bad_inputs = FirstFew(f"robot {robot}")  # frames that are no RobotInput, or not ours
         self.heard_at = time.monotonic()
-        self.repeated_frames = 0  # frames that came again (a resend)
-        self.frame_gaps = 0  # frames skipped: a frame numbered above the last one plus one
 
     def run(self) -> int:
         code = self._fly()
-        stats = {"frames": self.last_frame + 1, "repeated_frames": self.repeated_frames,
-                 "frame_gaps": self.frame_gaps, "bad_inputs": self.bad_inputs.count}
+        order = self.order
+        stats = {"frames": order.last_frame + 1, "repeated_frames": order.repeated, "frame_gaps": order.gaps,
+                 "bad_inputs": self.bad_inputs.count}
         print(f"robot-stats {json.dumps(stats)}", file=sys.stderr, flush=True)
         self.bus.put(self.bus.topics.stats(self.robot), json.dumps(stats).encode())
         return code
@@ -110,8 +147,9 @@ class RobotNode:
                 self.bus.put(self.down_key, reply)
 
     def _take_frame(self, payload: bytes) -> bool:
-        """Answer one frame from the plant (stepping only a frame not answered yet); False: stop flying."""
-        if self.last_frame < 0:
+        """Answer one frame from the plant (stepping only a frame not answered yet, in the plant's order: `FrameOrder`);
+        False: stop flying."""
+        if self.order.last_frame < 0:
             # The start came from the ground once it saw the whole team, so the ground and every peer are
             # up: their tokens may just not have reached us yet (each link forms on its own). Without this
             # wait frame 0 would see "link lost" on a loaded machine (runs differ).
@@ -121,20 +159,18 @@ class RobotNode:
         except MessageError as error:  # not our plant's: say so (the first few), keep flying
             self.bad_inputs.report(f"{self.inputs.key}: {error}; dropped")
             return True
-        frame, last_frame = message.sensors, self.last_frame
+        frame, last_frame = message.sensors, self.order.last_frame
         if frame.robot != self.robot or (last_frame >= 0 and frame.frame > last_frame + self.max_frame_jump):
             # Not a frame our plant would send us (another robot's, or far ahead of the lockstep).
             self.bad_inputs.report(f"{self.inputs.key}: frame {frame.frame} for robot {frame.robot} after frame "
                                    f"{last_frame}; dropped")
             return True
-        if frame.frame <= last_frame:
-            self.repeated_frames += 1
+        due = self.order.take(message)
+        if due is None:
             if frame.frame in self.answers:
                 self.bus.put(self.reply_key, self.answers[frame.frame])  # a resend: answer again, never step twice
             return True
-        if frame.frame > last_frame + 1:
-            self.frame_gaps += frame.frame - last_frame - 1
-        return self._step(frame, message)
+        return all(self._step(early.sensors, early) for early in due)  # stops at the first that says stop
 
     def _step(self, frame: SensorFrame, message: RobotInput) -> bool:
         """Step the flight software on a new frame, answer it, and send what the ground is owed."""
@@ -155,7 +191,6 @@ class RobotNode:
         command, status = self.fsw.step(frame, peers, links_ok=links_ok, alive=alive)
         # The first frame a peer heard before is missing, an event: the ground times detection by these.
         events = self.fsw.take_events() + self.silent_peers.update(self.seen_peers, alive)
-        self.last_frame = frame.frame
         if not all(map(math.isfinite, (*command.thrust, *status.position, *status.position_sigma))):
             # JSON has no NaN: the plant could not take this answer and would wait for it for ever.
             print(f"robot {self.robot}: CRITICAL: frame {frame.frame}: a value of the answer is not finite (thrust "

@@ -197,6 +197,7 @@ class PlantNode:
         self.statuses: dict[int, RobotStatus] = {}
         self.frames: list = []  # each robot's SensorFrame of the frame to send
         self.in_flight: dict[int, FrameInFlight] = {}  # with a command delay of L frames, L + 1 of them
+        self.last_sent = [-1] * self.team  # by robot: the frame sent it last (its next frame names it)
         self.round_trips: list[float] = []
         self.bad_answers = FirstFew("plant")  # answers that were no RobotOutput, or not their key's robot's
         self.log: LockstepLog | None = None
@@ -357,7 +358,8 @@ class PlantNode:
                 continue
             view = views[i]
             peers = [view[j] for j in members if j != i and j in view]
-            payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers))
+            payloads[i] = encode(RobotInput(sensors=frames[i], peers=peers, previous_frame=self.last_sent[i]))
+            self.last_sent[i] = self.plant.frame
             bus.put(self.sensor_keys[i], payloads[i])
             log.add(self.sensor_keys[i], payloads[i])
         self.in_flight[self.plant.frame] = FrameInFlight(payloads, time.perf_counter())
