@@ -504,7 +504,8 @@ class MavlinkSection:
 class SilSection:
     """The multi-process run's rules for a robot gone from the bus (docs/endings.md)."""
     robot_lost_after_s: float = param(6.0, gt=0, le=600, doc="s of wall time the lockstep holds for a robot gone "
-                                      "from the bus (a hang or a crash) before it counts as lost")
+                                      "from the bus (a hang or a crash), or on it without answering, before it "
+                                      "counts as lost")
     loss_watch_s: float = param(5.0, ge=0, le=600, doc="s of sim time the survivors are watched holding after a "
                                 "robot is lost before the mission ends in failure (0: at once)")
 

@@ -74,7 +74,8 @@ ENDINGS: dict[str, tuple[str, str]] = {
     "a robot is SAFE": ("1", "a robot gave up (repeated failed grips, an abort)"),
     "robot lost before start": ("1", "a robot left the bus before the start for longer than sil.robot_lost_after_s: "
                                      "the mission never starts"),
-    "robot lost": ("1", "a robot was gone longer than sil.robot_lost_after_s; the survivors held for sil.loss_watch_s"),
+    "robot lost": ("1", "a robot was gone (or silent on the bus) longer than sil.robot_lost_after_s; "
+                        "the survivors held for sil.loss_watch_s"),
     "plant lost": ("1", "the plant was gone from the bus longer than sil.robot_lost_after_s"),
     "plant silent": ("1", "the plant is on the bus but no frame came for 15 s (broken links)"),
     "ground lost": ("1", "the ground station died: `sil` writes the summary"),

@@ -395,7 +395,7 @@ class PlantNode:
                 was, since = self.outage.pop(i)
                 if was == "hang":
                     self.supervisor.ask("resume", i, frame)  # let its process run (to its stop), out of the team
-                self._lose(i, time_s - since, "s of sim time")
+                self._lose(i, f"out {time_s - since:.1f} s of sim time")
 
     def _answers_of(self, robot: int) -> None:
         """Wait until `robot` has answered every frame in flight it was sent."""
@@ -421,6 +421,7 @@ class PlantNode:
         """Take answers until `missing()` (the robots still owed) is empty; False on a stop or a lost ground."""
         replies = self.replies
         waiting_since = time.monotonic()
+        silent_since: dict[int, float] = {}  # robot -> since when it owes an answer, on the bus, resent to
         while owed := missing():
             sample = replies.recv(timeout_s=0.05)
             if sample is not None:
@@ -430,15 +431,28 @@ class PlantNode:
             self._check_the_ground()
             if self.stop.is_set() or self.ending == "ground lost":
                 return False
+            now = time.monotonic()
             if self.gone:  # a hold: the silence that counts starts when the team is back (and resent to)
-                waiting_since = time.monotonic()
-            elif time.monotonic() - waiting_since > RESEND_AFTER_S:
-                self._resend(owed)
-                waiting_since = time.monotonic()
+                waiting_since = now
+                silent_since.clear()
+            elif now - waiting_since > RESEND_AFTER_S:
+                self._lose_the_silent(owed, silent_since, waiting_since)
+                self._resend(owed & set(self.members))
+                waiting_since = now
         if self.gone:  # answers can come before a timeout lets the watch see the robot back: look now
             self._watch_the_team()
         self._end_hold()
         return True
+
+    def _lose_the_silent(self, owed: set[int], silent_since: dict[int, float], waiting_since: float) -> None:
+        """A robot on the bus that has not answered its frames, resent to, for longer than
+        `sil.robot_lost_after_s` is lost as one gone from the bus is (its process may be stuck with its Zenoh
+        threads alive: the lockstep would otherwise wait for it for ever)."""
+        now = time.monotonic()
+        for robot in sorted(owed & set(self.members)):
+            since = silent_since.setdefault(robot, waiting_since)
+            if now - since > self.lost_after_s:
+                self._lose(robot, f"on the bus {now - since:.1f} s without answering")
 
     def _watch_the_team(self) -> None:
         """A robot gone from the bus holds the lockstep; back, it gets its frames in flight again; gone longer
@@ -464,9 +478,9 @@ class PlantNode:
                       f"{frame}", file=sys.stderr, flush=True)
                 self._resend({i})
             elif not present and now - self.gone[i] > self.lost_after_s:
-                self._lose(i, now - self.gone.pop(i))
+                self._lose(i, f"gone {now - self.gone.pop(i):.1f} s")
 
-    def _lose(self, robot: int, away_s: float, unit: str = "s") -> None:
+    def _lose(self, robot: int, how: str) -> None:
         """The robot leaves the team: no frame waits for it, its thrusters stop, its spines stay as they are."""
         self.members.remove(robot)
         self.statuses.pop(robot, None)
@@ -475,8 +489,8 @@ class PlantNode:
         self.counters.robots_lost += 1
         self._event("lost", robot=robot, members=self.members)
         self.log.flush()
-        print(f"plant: robot {robot} LOST at frame {self.plant.frame}: gone {away_s:.1f} {unit}, more than "
-              f"sil.robot_lost_after_s = {self.lost_after_s:g} s", file=sys.stderr, flush=True)
+        print(f"plant: robot {robot} LOST at frame {self.plant.frame}: {how}, more than sil.robot_lost_after_s = "
+              f"{self.lost_after_s:g} s", file=sys.stderr, flush=True)
 
     def _end_hold(self) -> None:
         if self.held_since is not None and not self.gone:

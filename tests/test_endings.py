@@ -183,9 +183,10 @@ def test_every_ending_is_listed_in_the_readme_and_docs_with_its_exit_code():
         assert row in endings_doc, row
 
 
-def _team_that_answers(port: int, key: str, ready, events: list[dict]) -> None:
+def _team_that_answers(port: int, key: str, ready, events: list[dict], silent: tuple[int, int] | None = None) -> None:
     """Stands in for the ground and three idle robots on one session: starts the plant, answers its frames,
-    and stops it once its log says how the lockstep ended."""
+    and stops it once its log says how the lockstep ended. `silent` (robot, frame): from that frame on, that
+    robot stays on the bus (its token up) and answers nothing; the plant is stopped 10 frames after it drops it."""
     from craterhaul.bus import PACE_WINDOW_FRAMES, Bus, BusConfig, pace_payload, payload_of, robot_role
     from craterhaul.messages import (
         ActuatorCommand,
@@ -207,9 +208,17 @@ def _team_that_answers(port: int, key: str, ready, events: list[dict]) -> None:
         bus.put(topics.pace(), pace_payload(PACE_WINDOW_FRAMES))
         bus.put(topics.control(), encode(Control(action="start")))
         ready.set()
-        while not any(e["event"] == "end" for e in events):
+        newest = -1  # the newest frame the plant sent
+        give_up_at = time.monotonic() + 120.0  # a hang guard: the plant is stopped and the test's asserts say why
+        while not any(e["event"] == "end" for e in events) and time.monotonic() < give_up_at:
+            lost_at = next((e["frame"] for e in events if e["event"] == "lost"), None)
+            if lost_at is not None and newest >= lost_at + 10:
+                break
             if (sample := sensors.recv(timeout_s=0.05)) is not None:
                 frame = decode(RobotInput, payload_of(sample)).sensors
+                newest = max(newest, frame.frame)
+                if silent is not None and frame.robot == silent[0] and frame.frame >= silent[1]:
+                    continue
                 status = _statuses(Mode.GRIPPED)[frame.robot]
                 status.time_s = frame.time_s
                 answer = RobotOutput(command=ActuatorCommand(robot=frame.robot, frame=frame.frame, thrust=[0.0] * 3),
@@ -252,3 +261,31 @@ def test_a_plant_whose_state_turns_non_finite_ends_the_run_at_once(monkeypatch):
     assert not team.is_alive()
     assert [(e["event"], e["frame"]) for e in events] == [("team", 0), ("diverged", 5), ("end", 5)]
     assert node.ending == "diverged" and node.counters.frames == 5
+
+
+def test_a_robot_on_the_bus_that_stops_answering_is_lost_and_the_lockstep_steps_on():
+    """A robot whose process is stuck with its Zenoh threads alive keeps its token: the plant resends it its
+    frames and, past sil.robot_lost_after_s without an answer, loses it as one gone from the bus, instead of
+    waiting for it for ever (the ground would end the run "plant silent")."""
+    import dataclasses
+    import threading
+
+    import sim_hil.node
+    from craterhaul.bus import Bus, BusConfig
+    from sim_hil.plant import Plant
+
+    profile = load_profile(PROFILES / "climb_up_15deg.toml")
+    profile = dataclasses.replace(profile, sil=dataclasses.replace(profile.sil, robot_lost_after_s=3.0))
+    port, key = free_port(), f"silent{os.getpid()}"
+    ready, events = threading.Event(), []
+    team = threading.Thread(target=_team_that_answers, args=(port, key, ready, events, (2, 20)), daemon=True)
+    with Bus(BusConfig.for_process("plant", port, key), announce=False) as bus:
+        team.start()
+        node = sim_hil.node.PlantNode(profile, plant := Plant(profile), bus, threading.Event(), realtime=False)
+        node.run()
+    team.join(timeout=60)
+    assert not team.is_alive()
+    [lost] = [e for e in events if e["event"] == "lost"]
+    assert lost["robot"] == 2 and lost["members"] == [0, 1] and lost["frame"] == 20
+    assert node.counters.robots_lost == 1 and node.counters.lost_frames >= 1  # resent to before it was dropped
+    assert plant.frame >= 30  # the lockstep went on without it
