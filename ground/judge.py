@@ -77,7 +77,8 @@ ENDINGS: dict[str, tuple[str, str]] = {
     "robot lost": ("1", "a robot was gone (or silent on the bus) longer than sil.robot_lost_after_s; "
                         "the survivors held for sil.loss_watch_s"),
     "plant lost": ("1", "the plant was gone from the bus longer than sil.robot_lost_after_s"),
-    "plant silent": ("1", "the plant is on the bus but no frame came for 15 s (broken links)"),
+    "plant silent": ("1", "the plant is on the bus but no frame came for 15 s plus sil.robot_lost_after_s "
+                          "(broken links)"),
     "ground lost": ("1", "the ground station died: `sil` writes the summary"),
     "diverged": ("1", "the plant's state turned non-finite: the run ends at once"),
     "plan upload failed": ("1", "[mavlink] upload_plan: the plan was not accepted"),

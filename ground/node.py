@@ -80,6 +80,12 @@ STATS_WAIT_S = 10.0
 # Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
 # Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
 PLANT_SILENCE_S = 15.0
+# What the plant's `lost` event's cause means (sim_hil/node.py, docs/endings.md).
+LOSS_CAUSES = {
+    "gone": "gone from the bus longer than sil.robot_lost_after_s",
+    "silent": "on the bus without answering longer than sil.robot_lost_after_s",
+    "outage": "killed or hung by the profile's faults longer than sil.robot_lost_after_s of sim time",
+}
 PLAN_UPLOAD_TIMEOUT_S = 60.0
 
 
@@ -212,8 +218,9 @@ class Intake:
             self._bad_message(self.index.prefix + "lockstep/event", "an outage event without its fields")
         if kind == "lost":
             view.lost_at[int(event["robot"])] = frame
-            print(f"ground: LOST robot {event['robot']} at frame {frame}: gone from the bus longer than "
-                  "sil.robot_lost_after_s; the survivors hold", file=sys.stderr, flush=True)
+            why = LOSS_CAUSES.get(str(event.get("cause")), "gone longer than sil.robot_lost_after_s")
+            print(f"ground: LOST robot {event['robot']} at frame {frame}: {why}; the survivors hold", file=sys.stderr,
+                  flush=True)
         elif kind == "back":
             print(f"ground: robot {event['robot']} back at frame {frame}: the team resumes", file=sys.stderr,
                   flush=True)
@@ -529,19 +536,21 @@ class GroundNode:
         return time.monotonic() - self.plant_gone_since > self.profile.sil.robot_lost_after_s
 
     def _plant_gone(self, last_truth_at: float) -> bool:
-        """Whether the plant left, or is alive and sent nothing for `PLANT_SILENCE_S` (the run then ends)."""
+        """Whether the plant left, or is alive and sent nothing for `PLANT_SILENCE_S` plus `sil.robot_lost_after_s`
+        (the run then ends)."""
         if self._plant_away():
             self._end("plant lost", "the plant left the bus")
             return True
         if not self.presence.alive("plant"):
             return False
-        # While a robot is gone the plant holds the lockstep (no frames) for up to sil.robot_lost_after_s.
-        holding_s = self.profile.sil.robot_lost_after_s if self.losses.gone else 0.0
-        if time.monotonic() - last_truth_at <= PLANT_SILENCE_S + holding_s:
+        # The plant may hold the lockstep (no frames) for sil.robot_lost_after_s on top of its resends, for a robot
+        # gone from the bus or silent on it, before it loses the robot and steps on: silence beyond that is broken.
+        allowed_s = PLANT_SILENCE_S + self.profile.sil.robot_lost_after_s
+        if time.monotonic() - last_truth_at <= allowed_s:
             return False
         subscriptions = self.subscriptions
         failed = [s for s in subscriptions if s.errors]
-        self._end("plant silent", f"no frames from the plant for {PLANT_SILENCE_S:g} s")
+        self._end("plant silent", f"no frames from the plant for {allowed_s:g} s")
         print(f"ground: {self.end_message} (it is alive: the bus links are broken; "
               f"{sum(s.received for s in subscriptions)} samples came in all, "
               f"{sum(s.errors for s in failed)} failed in their callback"

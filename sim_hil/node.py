@@ -5,7 +5,8 @@ status from the answers it last applied) and the `PlantTruth`, then waits until 
 answered the frame that is due, and steps with those answers: frame k itself, or with a command delay
 of L frames frame k-L, so that L + 1 frames are in flight (`sim_hil.lockstep`).
 An answer for an older frame is a repeat and is counted and dropped; a robot that stays silent gets
-its frame again (counted as resent). A robot whose liveliness token goes (a hang or a crash) holds the
+its frame again (counted as resent), and one still silent `sil.robot_lost_after_s` after the first resend
+is lost (on the bus, but stuck). A robot whose liveliness token goes (a hang or a crash) holds the
 lockstep: the world does not step until it is back (its frames in flight are sent again) or until
 `sil.robot_lost_after_s` has passed; then it is lost, its thrusters stop and its spines stay as they are.
 The plant steps at most to the frame the ground's pace allows, and at the end exactly to the last frame
@@ -395,7 +396,7 @@ class PlantNode:
                 was, since = self.outage.pop(i)
                 if was == "hang":
                     self.supervisor.ask("resume", i, frame)  # let its process run (to its stop), out of the team
-                self._lose(i, f"out {time_s - since:.1f} s of sim time")
+                self._lose(i, f"out {time_s - since:.1f} s of sim time", "outage")
 
     def _answers_of(self, robot: int) -> None:
         """Wait until `robot` has answered every frame in flight it was sent."""
@@ -436,7 +437,7 @@ class PlantNode:
                 waiting_since = now
                 silent_since.clear()
             elif now - waiting_since > RESEND_AFTER_S:
-                self._lose_the_silent(owed, silent_since, waiting_since)
+                self._lose_the_silent(owed, silent_since)
                 self._resend(owed & set(self.members))
                 waiting_since = now
         if self.gone:  # answers can come before a timeout lets the watch see the robot back: look now
@@ -444,15 +445,16 @@ class PlantNode:
         self._end_hold()
         return True
 
-    def _lose_the_silent(self, owed: set[int], silent_since: dict[int, float], waiting_since: float) -> None:
-        """A robot on the bus that has not answered its frames, resent to, for longer than
-        `sil.robot_lost_after_s` is lost as one gone from the bus is (its process may be stuck with its Zenoh
-        threads alive: the lockstep would otherwise wait for it for ever)."""
+    def _lose_the_silent(self, owed: set[int], silent_since: dict[int, float]) -> None:
+        """A robot on the bus that has not answered its frames for longer than `sil.robot_lost_after_s` since they
+        were first resent to it is lost as one gone from the bus is (its process may be stuck with its Zenoh
+        threads alive: the lockstep would otherwise wait for it for ever). Counted from the first resend, so a
+        frame lost with a link is always sent again before anyone is lost, whatever the limit."""
         now = time.monotonic()
         for robot in sorted(owed & set(self.members)):
-            since = silent_since.setdefault(robot, waiting_since)
+            since = silent_since.setdefault(robot, now)  # now: its first resend, just below
             if now - since > self.lost_after_s:
-                self._lose(robot, f"on the bus {now - since:.1f} s without answering")
+                self._lose(robot, f"on the bus {now - since + RESEND_AFTER_S:.1f} s without answering", "silent")
 
     def _watch_the_team(self) -> None:
         """A robot gone from the bus holds the lockstep; back, it gets its frames in flight again; gone longer
@@ -478,16 +480,17 @@ class PlantNode:
                       f"{frame}", file=sys.stderr, flush=True)
                 self._resend({i})
             elif not present and now - self.gone[i] > self.lost_after_s:
-                self._lose(i, f"gone {now - self.gone.pop(i):.1f} s")
+                self._lose(i, f"gone {now - self.gone.pop(i):.1f} s", "gone")
 
-    def _lose(self, robot: int, how: str) -> None:
+    def _lose(self, robot: int, how: str, cause: str) -> None:
         """The robot leaves the team: no frame waits for it, its thrusters stop, its spines stay as they are."""
         self.members.remove(robot)
         self.statuses.pop(robot, None)
         for sent in self.in_flight.values():
             sent.payloads.pop(robot, None)
         self.counters.robots_lost += 1
-        self._event("lost", robot=robot, members=self.members)
+        # The cause is a word (gone from the bus, silent on it, out by the schedule): the event repeats to the byte.
+        self._event("lost", robot=robot, members=self.members, cause=cause)
         self.log.flush()
         print(f"plant: robot {robot} LOST at frame {self.plant.frame}: {how}, more than sil.robot_lost_after_s = "
               f"{self.lost_after_s:g} s", file=sys.stderr, flush=True)
@@ -519,8 +522,10 @@ class PlantNode:
             self.bad_answers.report(f"{key}: {problem}; dropped")
             return
         sent = self.in_flight.get(output.command.frame)
-        if sent is None or output.command.robot in sent.answers:
-            self.counters.repeated_replies += 1  # an answer to a frame already applied, or twice
+        robot = output.command.robot
+        if sent is None or robot in sent.answers or robot not in sent.payloads:
+            # An answer to a frame already applied, or twice, or from a robot lost since (its thrusters stay off).
+            self.counters.repeated_replies += 1
             return
         sent.answers[output.command.robot] = output
 

@@ -286,6 +286,21 @@ def test_a_robot_on_the_bus_that_stops_answering_is_lost_and_the_lockstep_steps_
     team.join(timeout=60)
     assert not team.is_alive()
     [lost] = [e for e in events if e["event"] == "lost"]
-    assert lost["robot"] == 2 and lost["members"] == [0, 1] and lost["frame"] == 20
+    assert (lost["robot"], lost["members"], lost["frame"], lost["cause"]) == (2, [0, 1], 20, "silent")
     assert node.counters.robots_lost == 1 and node.counters.lost_frames >= 1  # resent to before it was dropped
     assert plant.frame >= 30  # the lockstep went on without it
+
+    # The robot wakes and answers a frame still in flight, sent to it before it was lost: dropped, not applied.
+    from types import SimpleNamespace
+
+    from craterhaul.messages import ActuatorCommand, RobotOutput, encode
+    from sim_hil.node import FrameInFlight
+
+    node.in_flight[plant.frame] = FrameInFlight(payloads={0: b"", 1: b""}, sent_at=0.0)
+    status = _statuses(Mode.GRIPPED)[2]
+    late = RobotOutput(command=ActuatorCommand(robot=2, frame=plant.frame, thrust=[1.0, 0.0, 0.0]), status=status,
+                       events=[])
+    before = node.counters.repeated_replies
+    node._take_answer(SimpleNamespace(key_expr=bus.topics.command(2),
+                                      payload=SimpleNamespace(to_bytes=lambda: encode(late))))
+    assert node.in_flight[plant.frame].answers == {} and node.counters.repeated_replies == before + 1
