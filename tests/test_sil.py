@@ -201,7 +201,8 @@ def test_a_plant_that_is_alive_but_sends_no_frames_ends_the_run_in_failure(tmp_p
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert result == 1 and summary["success"] is False
     assert summary["end"] == "plant silent"  # not the 60 s wait for the team: no hang
-    assert summary["end_message"] == "no frames from the plant for 1 s"
+    # The plant may wait sil.robot_lost_after_s (6 s) for a robot on top of the silence the ground allows.
+    assert summary["end_message"] == "no frames from the plant for 7 s"
 
 
 @pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
@@ -251,6 +252,8 @@ def _netns_available() -> str | None:
 def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
     """Each robot in its own namespace behind a veth pair: the team really crosses a network."""
     tag = f"{os.getpid() % 10000}"
+    # A subnet of this session's own: two suites at once on one machine must not give two veths one address.
+    net = f"10.{100 + os.getpid() % 150}"
     namespaces, links = [], []
 
     def ip(*args: str) -> None:
@@ -266,30 +269,30 @@ def test_robots_in_network_namespaces_climb_across_a_real_network(tmp_path):
             ip("link", "add", host_end, "type", "veth", "peer", "name", robot_end)
             links.append(host_end)
             ip("link", "set", robot_end, "netns", ns)
-            ip("addr", "add", f"10.231.{robot}.1/24", "dev", host_end)
+            ip("addr", "add", f"{net}.{robot}.1/24", "dev", host_end)
             ip("link", "set", host_end, "up")
-            ip("netns", "exec", ns, "ip", "addr", "add", f"10.231.{robot}.2/24", "dev", robot_end)
+            ip("netns", "exec", ns, "ip", "addr", "add", f"{net}.{robot}.2/24", "dev", robot_end)
             ip("netns", "exec", ns, "ip", "link", "set", robot_end, "up")
             ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
-            ip("netns", "exec", ns, "ip", "route", "add", "default", "via", f"10.231.{robot}.1")
+            ip("netns", "exec", ns, "ip", "route", "add", "default", "via", f"{net}.{robot}.1")
         profile = half_descent(tmp_path)  # a whole mission, to its goal: what crosses the network is the point
         # An explicit mesh across the network, as `craterhaul sil` links its processes on one host: each
         # process listens on an address of its own and links to every process before it (plant, ground,
         # robot 0, 1, 2); the plant listens on the host's end of every robot's link.
         port, ground_port, key = *free_ports(2), f"netns{tag}"
         robot_ports = [7500 + robot for robot in range(3)]  # each robot has a namespace of its own
-        ground_at = f"tcp/10.231.0.1:{ground_port}"
-        plant_listen = [a for robot in range(3) for a in ("--listen", f"tcp/10.231.{robot}.1:{port}")]
+        ground_at = f"tcp/{net}.0.1:{ground_port}"
+        plant_listen = [a for robot in range(3) for a in ("--listen", f"tcp/{net}.{robot}.1:{port}")]
         processes.append(start_cli(["plant", str(profile), "--port", str(port), "--mission-key", key, "--no-gossip",
                                  *plant_listen], tmp_path / "plant.log"))
         ground = start_cli(["ground", str(profile), "--out", str(tmp_path / "out"), "--mission-key", key, "--no-gossip",
-                         "--listen", ground_at, "--connect", f"tcp/10.231.0.1:{port}"], tmp_path / "ground.log")
+                         "--listen", ground_at, "--connect", f"tcp/{net}.0.1:{port}"], tmp_path / "ground.log")
         processes.append(ground)
         for robot in range(3):
-            earlier = [f"tcp/10.231.{other}.2:{robot_ports[other]}" for other in range(robot)]
-            links = [a for at in (f"tcp/10.231.{robot}.1:{port}", ground_at, *earlier) for a in ("--connect", at)]
+            earlier = [f"tcp/{net}.{other}.2:{robot_ports[other]}" for other in range(robot)]
+            links = [a for at in (f"tcp/{net}.{robot}.1:{port}", ground_at, *earlier) for a in ("--connect", at)]
             command = ["ip", "netns", "exec", namespaces[robot], *PYTHON, "fsw", str(profile), "--robot", str(robot),
-                       "--mission-key", key, "--no-gossip", "--listen", f"tcp/10.231.{robot}.2:{robot_ports[robot]}",
+                       "--mission-key", key, "--no-gossip", "--listen", f"tcp/{net}.{robot}.2:{robot_ports[robot]}",
                        *links]
             processes.append(subprocess.Popen(command, stdout=open(tmp_path / f"robot{robot}.log", "wb"),
                                               stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
@@ -382,6 +385,19 @@ def test_the_sils_ports_are_free_different_and_outside_the_kernels_ephemeral_ran
     for port in ports:
         with socket.socket() as probe:
             probe.bind(("127.0.0.1", port))  # free: nothing of the choosing is left holding it
+
+
+def test_the_mesh_never_hands_the_plants_port_to_another_process(monkeypatch):
+    """The plant's port is chosen first and its probe closed before the mesh is drawn: a draw that offers it again
+    (here, first) must pass it by, or a robot fails to listen with "address already in use" (seen under load)."""
+    from craterhaul.app.commands import sil
+
+    plant_port = sil.free_port()
+    draw = sil._port_draw.sample
+    monkeypatch.setattr(sil._port_draw, "sample", lambda population, k: [plant_port, *draw(population, k)])
+    endpoints, _ = sil.explicit_mesh(["plant", "ground", "robot/0", "robot/1"], plant_port)
+    ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in endpoints.values()]
+    assert ports[0] == plant_port and len(set(ports)) == 4, endpoints
 
 
 def test_a_port_whose_last_connections_linger_in_time_wait_is_free_to_run_on_again():

@@ -30,6 +30,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 from craterhaul.app.commands._bus_args import check_mavlink_out
@@ -78,14 +79,17 @@ def _ephemeral_range() -> tuple[int, int]:
         return 32768, 60999  # Linux's default
 
 
-def free_ports(count: int) -> list[int]:
-    """`count` different loopback ports free now, none in the kernel's ephemeral range (all held at once while
-    chosen, so none repeats)."""
+def free_ports(count: int, taken: Iterable[int] = ()) -> list[int]:
+    """`count` different loopback ports free now, none in the kernel's ephemeral range and none of `taken`
+    (ports already handed out whose listener may not be up yet; all held at once while chosen, so none repeats)."""
     low = _ephemeral_range()[0]
     candidates = range(max(1024, low - CHOSEN_PORTS_BELOW_EPHEMERAL), low)
     probes: list[socket.socket] = []
     try:
+        taken = set(taken)
         for port in _port_draw.sample(candidates, min(len(candidates), 50 * count)):
+            if port in taken:
+                continue
             probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             try:
                 probe.bind(("127.0.0.1", port))
@@ -98,6 +102,9 @@ def free_ports(count: int) -> list[int]:
         while len(probes) < count:  # a crowded range below the ephemeral one: the kernel's choice, as before
             probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             probe.bind(("127.0.0.1", 0))
+            if probe.getsockname()[1] in taken:
+                probe.close()
+                continue
             probes.append(probe)
         return [probe.getsockname()[1] for probe in probes]
     finally:
@@ -154,7 +161,8 @@ def explicit_mesh(roles: list[str], plant_port: int) -> tuple[dict[str, str], di
     (retried until the link stands), so no link depends on gossip succeeding under load: a gossip
     link that fails once is never retried, and peers do not forward for each other (docs/bus.md).
     """
-    ports = iter(free_ports(len(roles)))
+    # The plant's port was chosen before (its probe closed, the plant perhaps not listening yet): never again.
+    ports = iter(free_ports(len(roles) - 1, taken=[plant_port]))
     endpoints = {role: f"tcp/127.0.0.1:{plant_port if role == 'plant' else next(ports)}" for role in roles}
     mesh = {role: ["--no-gossip", "--listen", endpoints[role],
                    *[a for other in roles[: roles.index(role)] for a in ("--connect", endpoints[other])]]
