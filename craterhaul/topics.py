@@ -64,8 +64,8 @@ LOCKSTEP_LOG = Topic("lockstep_log", "log/lockstep", LOCKSTEP_BATCH, "plant", "g
                      "of up to 10 frames")
 LOCKSTEP_EVENT = Topic("lockstep_event", "lockstep/event", "lockstep event (JSON)", "plant", "ground",
                        "the lockstep's own events by frame: the team it steps, a robot gone, back or lost, a state "
-                       "that diverged, the last frame (gone and back are what a link's lease saw in wall time; the "
-                       "rest repeats to the byte with the seed)", in_lockstep_log=True)
+                       "that diverged, the last frame (gone, back and a loss of cause gone or silent are what wall "
+                       "time saw; the rest repeats to the byte with the seed)", in_lockstep_log=True)
 PACE = Topic("pace", "pace", "frame limit (JSON)", "ground", "plant",
              "the last frame the plant may step to (the ground's judged frame and a window; at the end the run's "
              "last frame)")
