@@ -33,6 +33,7 @@ from craterhaul.topics import (
     CONTROL,
     LOCKSTEP_EVENT,
     LOCKSTEP_LOG,
+    LOCKSTEP_LOG_RESEND,
     MAVLINK_DOWN,
     MAVLINK_UP,
     PACE,
@@ -125,6 +126,9 @@ class Topics:
 
     def lockstep_log(self) -> str:
         return self.key(LOCKSTEP_LOG)
+
+    def lockstep_log_resend(self) -> str:
+        return self.key(LOCKSTEP_LOG_RESEND)
 
     def everything(self) -> str:
         """Every data key of the mission (a monitor's wildcard)."""
@@ -615,8 +619,8 @@ class Bus:
             self._publishers[key] = publisher
         return publisher
 
-    def put(self, key: str, payload: bytes) -> None:
-        self.publisher(key).put(payload)
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        self.publisher(key).put(payload, attachment=attachment)
 
     def has_subscribers(self, key: str) -> bool:
         """Whether anyone subscribes to `key` now: a flag kept by a matching listener, so a hot loop

@@ -66,6 +66,9 @@ LOCKSTEP_EVENT = Topic("lockstep_event", "lockstep/event", "lockstep event (JSON
                        "the lockstep's own events by frame: the team it steps, a robot gone, back or lost, a state "
                        "that diverged, the last frame (gone, back and a loss of cause gone or silent are what wall "
                        "time saw; the rest repeats to the byte with the seed)", in_lockstep_log=True)
+LOCKSTEP_LOG_RESEND = Topic("lockstep_log_resend", "log/resend", "batch number (text)", "ground", "plant",
+                            "a lockstep log batch never came: the plant sends its batches again from this one on "
+                            "(each batch's number rides in its put's attachment)")
 PACE = Topic("pace", "pace", "frame limit (JSON)", "ground", "plant",
              "the last frame the plant may step to (the ground's judged frame and a window; at the end the run's "
              "last frame)")
@@ -86,8 +89,8 @@ SUPERVISOR_DONE = Topic("supervisor_done", "supervisor/done", "supervisor answer
 ALIVE = Topic("alive", f"alive/{ROLE}", LIVELINESS, "every process", "every process",
               "roles `plant`, `robot/<i>`, `ground`, ...")
 
-TOPICS: tuple[Topic, ...] = (SENSOR, COMMAND, TRUTH, LOCKSTEP_LOG, LOCKSTEP_EVENT, PACE, STATS, MAVLINK_UP,
-                             MAVLINK_DOWN, CONTROL, SUPERVISOR_REQUEST, SUPERVISOR_DONE, ALIVE)
+TOPICS: tuple[Topic, ...] = (SENSOR, COMMAND, TRUTH, LOCKSTEP_LOG, LOCKSTEP_LOG_RESEND, LOCKSTEP_EVENT, PACE, STATS,
+                             MAVLINK_UP, MAVLINK_DOWN, CONTROL, SUPERVISOR_REQUEST, SUPERVISOR_DONE, ALIVE)
 
 
 class TopicIndex:

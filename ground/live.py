@@ -69,12 +69,22 @@ class LiveFeed:
         self.arrived = threading.Event()
         self.stopped = False  # the mission's stop came
         self.bad_batches = 0
+        self.newest_batch = -1  # the newest numbered lockstep batch shown: one sent again for the ground is not
 
     def keys(self) -> list[str]:
         """What it subscribes to: the truth, and what the ground's recorder takes (the lockstep log included)."""
         return [self.topics.truth(), *self.topics.recorded()]
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        attachment = sample.attachment  # a lockstep batch's number (docs/bus.md)
+        if attachment is not None:
+            try:
+                number = int(bytes(attachment.to_bytes()))
+            except ValueError:
+                number = None
+            if number is not None and number <= self.newest_batch:
+                return  # a resend the ground asked for: shown once already, or too late to show
+            self.newest_batch = max(self.newest_batch, number if number is not None else -1)
         self.inbox.append((str(sample.key_expr), payload_of(sample), time.time_ns()))
         self.arrived.set()
 

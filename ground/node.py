@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -80,6 +81,11 @@ STATS_WAIT_S = 10.0
 # Wall seconds without any truth from a plant that is still alive: the bus is broken, end the run.
 # Far above a frame's worst case here (tens of ms with 14 processes on 2 cores).
 PLANT_SILENCE_S = 15.0
+# No lockstep batch for this long: ask the plant for any it sent since the last one taken (one may be lost).
+RESEND_SILENCE_S = 1.0
+# A lacking batch asked for this long without coming (the plant no longer has it, or cannot hear): the frames
+# after it are taken without it, and counted in truths_missed.
+GAP_GIVE_UP_S = 10.0
 # What the plant's `lost` event's cause means (sim_hil/node.py, docs/endings.md).
 LOSS_CAUSES = {
     "gone": "gone from the bus longer than sil.robot_lost_after_s",
@@ -140,6 +146,48 @@ def upload_plan(profile: Profile, console: BusConsole, out: Path) -> dict:
     return report
 
 
+class BatchOrder:
+    """The plant's lockstep log batches in the plant's order (pure: no bus). Each batch is numbered 0, 1, ... in
+    its put's attachment. One that comes after a gap waits until the missing ones come again (the ground asks
+    for them from `missing`), so the log and the judging see every frame once, in order. A batch without a
+    number (a plant from before the numbering, or a test's) is taken as it comes."""
+
+    def __init__(self) -> None:
+        self.next = 0  # the number of the batch due
+        self.duplicates = 0  # batches that came again after they were taken (a resend overlapping what came)
+        self._held: dict[int, bytes] = {}
+
+    def take(self, number: int | None, payload: bytes) -> list[bytes]:
+        """The batches to take now, in order (empty: this one waits for an earlier one, or came twice)."""
+        if number is None:
+            return [payload]
+        if number < self.next or number in self._held:
+            self.duplicates += 1
+            return []
+        if number > self.next:
+            self._held[number] = payload
+            return []
+        due = [payload]
+        self.next += 1
+        while (held := self._held.pop(self.next, None)) is not None:
+            due.append(held)
+            self.next += 1
+        return due
+
+    @property
+    def missing(self) -> int | None:
+        """The first batch lacking while later ones wait (None: no gap seen)."""
+        return self.next if self._held else None
+
+    def skip_gap(self) -> list[bytes]:
+        """Give the lacking batches up: the waiting ones from the first, in order (the frames of the gap are
+        then missing from the log, as before batches were numbered)."""
+        if not self._held:
+            return []
+        self.next = min(self._held)
+        return self.take(self.next, self._held.pop(self.next))
+
+
 class Intake:
     """The samples the ground takes off the bus: queued on Zenoh's threads (`on_sample`), then recorded and
     read into the team's view by the main loop (`drain`). Which topic a key is comes from the table."""
@@ -161,27 +209,74 @@ class Intake:
         self.bad_messages = FirstFew("ground")  # answers and truths it would judge by that are no such message
         self.last_truth_frame = -1
         self.truths_missed = 0  # frames whose truth never reached us (a lockstep batch lost on the way)
+        self.batches = BatchOrder()
+        self.resend_requests = 0  # times the plant was asked for its batches again
+        self._asked_at = -1.0  # when it was last asked (monotonic)
+        self._gap_since: float | None = None  # when the first batch now lacking was found lacking
+        self.ask_resend: Callable[[int], None] | None = None  # puts the request (the node sets it)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         # On a Zenoh thread: only queue the sample (a slow callback would back-pressure the
         # publishers); the main loop records and decodes.
         key = str(sample.key_expr)
         payload = payload_of(sample)
-        self.inbox.append((key, payload, time.time_ns()))
         if key == self.log_key:
+            attachment = sample.attachment
+            number = None if attachment is None else bytes(attachment.to_bytes())
+            self.inbox.append((key, payload, time.time_ns(), number))
             self.view.new_truth.set()  # the plant's lockstep log: truths, and the robots' answers
         else:
+            self.inbox.append((key, payload, time.time_ns(), None))
             self.console.feed(key, payload)
 
     def drain(self) -> None:
         inbox, topic_of = self.inbox, self.index.topic_of
         while inbox:
-            key, payload, received_ns = inbox.popleft()
+            key, payload, received_ns, number = inbox.popleft()
             topic = topic_of(key)
             if topic is LOCKSTEP_LOG:
-                self._take_batch(payload)
+                self._take_numbered(number, payload)
             else:
                 self._take(key, topic, payload, received_ns)
+        self.ask_for_missing()
+
+    def _take_numbered(self, number: bytes | None, payload: bytes) -> None:
+        try:
+            order = None if number is None else int(number)
+        except ValueError:
+            order = None  # not a number: taken as it comes
+        for batch in self.batches.take(order, payload):
+            self._take_batch(batch)
+
+    def ask_for_missing(self, every_s: float = 0.5) -> None:
+        """Ask the plant for its batches from the first one lacking (again every `every_s` while it lacks); past
+        `GAP_GIVE_UP_S`, go on without it."""
+        if self.batches.missing is None:
+            self._gap_since = None
+            return
+        now = time.monotonic()
+        if self._gap_since is None:
+            self._gap_since = now
+        if now - self._gap_since > GAP_GIVE_UP_S:
+            print(f"ground: lockstep log batch {self.batches.missing} never came again; going on without it",
+                  file=sys.stderr, flush=True)
+            self._gap_since = None
+            for batch in self.batches.skip_gap():
+                self._take_batch(batch)
+            return
+        self._ask(self.batches.missing, every_s)
+
+    def ask_after_silence(self, every_s: float = 1.0) -> None:
+        """No batch for a while: the last ones may be the lost ones (no later one shows the gap), so ask for any
+        from the next number on; a plant that sent none since (holding, or paced) has nothing to send."""
+        self._ask(self.batches.next, every_s)
+
+    def _ask(self, first: int, every_s: float) -> None:
+        now = time.monotonic()
+        if self.ask_resend is not None and now - self._asked_at >= every_s:
+            self._asked_at = now
+            self.resend_requests += 1
+            self.ask_resend(first)
 
     def _bad_message(self, key: str, error: MessageError | str) -> None:
         # Recorded as it came (the log shows what was on the bus), left out of the judging.
@@ -392,6 +487,8 @@ class GroundNode:
         self.view = TeamView(self.team)
         self.intake = Intake(bus.topics, self.team, self.recorder, self.view, self.console,
                              profile.simulation.command_delay_frames)
+        resend_key = bus.topics.lockstep_log_resend()
+        self.intake.ask_resend = lambda first: bus.put(resend_key, str(first).encode())
         # The lockstep's own traffic comes in the plant's log.
         self.subscriptions = [bus.subscribe_callback(key, self.intake.on_sample) for key in bus.topics.recorded()]
         self.losses = LossWatch(self.recorder, stop, began, profile.sil.robot_lost_after_s)
@@ -507,6 +604,8 @@ class GroundNode:
             if view.diverged_at is not None:
                 self._end("diverged", f"the plant's state turned non-finite at frame {view.diverged_at}")
                 break
+            if not view.truths and time.monotonic() - last_truth_at > RESEND_SILENCE_S:
+                self.intake.ask_after_silence()  # the batch before a pace wait may be the lost one
             if not view.truths and self._plant_gone(last_truth_at):
                 break
             if self.progress and woken and time.monotonic() - last_print > 1.0 and view.truth is not None:
@@ -565,7 +664,8 @@ class GroundNode:
         deadline = time.monotonic() + self.profile.sil.robot_lost_after_s + PLANT_SILENCE_S
         view = self.view
         while not view.plant_end and not self.stop.is_set() and time.monotonic() < deadline:
-            view.new_truth.wait(timeout=0.1)
+            if not view.new_truth.wait(timeout=0.1):
+                self.intake.ask_after_silence()  # the batch with the end may be the lost one
             view.new_truth.clear()
             self.intake.drain()
             view.truths.clear()
@@ -654,7 +754,13 @@ class GroundNode:
         summary["slips"] = view.slips
         summary["lockstep_log_batches_dropped"] = self.intake.bad_logs.count
         summary["truths_missed"] = self.intake.truths_missed
+        summary["lockstep_log_resend_requests"] = self.intake.resend_requests
+        summary["lockstep_log_batches_twice"] = self.intake.batches.duplicates
         summary["bad_messages_not_judged"] = self.intake.bad_messages.count
+        # A sample that failed in the ground's own callback is lost to the log: told apart from a loss on the bus.
+        failed = [subscription for subscription in self.subscriptions if subscription.errors]
+        summary["bus_callback_errors"] = sum(subscription.errors for subscription in failed)
+        summary["bus_callback_last_error"] = repr(failed[-1].last_error) if failed else None
         return summary
 
     def _mavlink_summary(self) -> dict:

@@ -36,6 +36,7 @@ import numpy as np
 from craterhaul.bus import (
     Bus,
     BusConfig,
+    Subscription,
     control_actions,
     freeze_startup_objects,
     install_stop_handlers,
@@ -73,6 +74,9 @@ START_TIMEOUT_S = 60.0
 # passed (a paced run), so a killed run loses at most a fraction of a second of it.
 LOG_EVERY_FRAMES = 10
 LOG_EVERY_S = 0.05
+# Lockstep log batches kept for a resend: more than the plant can be ahead of the ground (PACE_WINDOW_FRAMES
+# frames, a batch at least one frame), and at about 9 KB a batch a few MB at most.
+KEPT_LOG_BATCHES = 256
 
 
 # After the lockstep ends, how long the plant waits for the ground's stop before it exits anyway.
@@ -113,6 +117,11 @@ class LockstepLog:
         self._records: list[tuple[str, bytes, int]] = []
         self._frames = 0
         self._sent_at = time.monotonic()
+        # Each batch is numbered (0, 1, ...; in its put's attachment) and the last ones kept: the bus lost one
+        # now and then under load (docs/bus.md), and the ground asks for the batches from the one it lacks.
+        self.sequence = 0
+        self._kept: dict[int, bytes] = {}
+        self.resent = 0
 
     def add(self, key: str, payload: bytes) -> None:
         self._records.append((key, payload, time.time_ns()))
@@ -124,9 +133,28 @@ class LockstepLog:
 
     def flush(self) -> None:
         if self._records:
-            self._bus.put(self._key, pack_records(self._records))
+            batch = pack_records(self._records)
+            self._bus.put(self._key, batch, attachment=str(self.sequence).encode())
+            self._kept[self.sequence] = batch
+            self._kept.pop(self.sequence - KEPT_LOG_BATCHES, None)
+            self.sequence += 1
             self._records = []
         self._frames, self._sent_at = 0, time.monotonic()
+
+    def resend(self, first: int) -> None:
+        """Every batch kept from number `first` on, again (the ground lacks `first`)."""
+        for number in range(max(first, 0), self.sequence):
+            if (batch := self._kept.get(number)) is not None:
+                self._bus.put(self._key, batch, attachment=str(number).encode())
+                self.resent += 1
+
+    def serve(self, requests: Subscription) -> None:
+        """Carry out the ground's resend requests that came (each the number of the first batch it lacks)."""
+        while (sample := requests.try_recv()) is not None:
+            try:
+                self.resend(int(payload_of(sample)))
+            except ValueError:
+                continue  # not a batch number: nothing to send
 
 
 class SupervisorLink:
@@ -204,6 +232,7 @@ class PlantNode:
         self.log: LockstepLog | None = None
         self.loop_began = self.last_step_at = 0.0
         self.pace = bus.subscribe(topics.pace())
+        self.resend_requests = bus.subscribe(topics.lockstep_log_resend())
         self.event_key = topics.lockstep_event()
         self.frame_limit = -1  # the last frame the ground lets us step to
         self.last_frame: int | None = None  # the run's last frame, once the ground names it
@@ -246,6 +275,7 @@ class PlantNode:
         """Stay on the bus until the ground's stop (it may still be reading the log), or it is gone."""
         began = time.monotonic()
         while not self.stop.is_set() and time.monotonic() - began < END_WAIT_S:
+            self.log.serve(self.resend_requests)
             if stop_received(self.control, wait_s=0.1) or "ground" not in self.presence.alive_now:
                 return
 
@@ -314,6 +344,7 @@ class PlantNode:
     def _wait_for_pace(self) -> None:
         """Wait until the ground lets us step further or names the last frame (its judging is behind)."""
         self.log.flush()  # the ground judges from the log: it needs every frame so far to pace us on
+        self.log.serve(self.resend_requests)
         for frame, last in pace_updates(self.pace, wait_s=0.05):
             self.frame_limit = max(self.frame_limit, frame)
             if last:
@@ -350,6 +381,7 @@ class PlantNode:
         """Send each member that answers by the schedule its frame (sensors and the peers' statuses its links
         let through), then the truth."""
         self._follow_the_schedule()
+        self.log.serve(self.resend_requests)
         payloads = {}
         members, frames, log, bus = self.members, self.frames, self.log, self.bus
         # Every robot's view, lost ones included, as in one process (the link faults' draws stay the same).
@@ -554,7 +586,7 @@ class PlantNode:
                  "returns": counters.returns, "held_s": round(counters.held_s, 3), "ending": self.ending,
                  "last_frame": self.plant.frame, "outages": counters.outages,
                  "status_drops": self.forwarding.dropped, "slips_caused": self.plant_faults.slips_caused,
-                 "supervisor_failures": self.supervisor.failures}
+                 "supervisor_failures": self.supervisor.failures, "log_batches_resent": self.log.resent}
         print("plant-stats " + json.dumps(stats), file=sys.stderr)
         print(f"plant: {counters.frames} frames, {counters.lost_frames} resent, {counters.repeated_replies} "
               f"repeated replies dropped, {self.bad_answers.count} bad answers dropped, {counters.departures} "

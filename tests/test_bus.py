@@ -128,7 +128,8 @@ def test_every_topic_of_the_table_has_its_method_and_is_found_by_its_key() -> No
     assert topics.index.topic_of("craterhaul/m1/truth/0") is None
     assert topics.index.topic_of(topics.truth()) is TRUTH  # and again, from what it kept
     # Nothing declared that no process publishes (status, goal and event were, and went).
-    assert {topic.name for topic in TOPICS} == {"sensor", "command", "truth", "lockstep_log", "lockstep_event", "pace",
+    assert {topic.name for topic in TOPICS} == {"sensor", "command", "truth", "lockstep_log", "lockstep_log_resend",
+                                                 "lockstep_event", "pace",
                                                  "stats", "mavlink_up", "mavlink_down", "control", "supervisor_request",
                                                  "supervisor_done", "alive"}
     assert {topic.publisher for topic in TOPICS} == {"plant", "robot", "ground", "plant, robot", "every process",

@@ -132,6 +132,69 @@ def test_two_lockstep_runs_with_the_same_seed_record_identical_payloads(tmp_path
     assert summaries[0]["lockstep"]["plant"]["last_frame"] == 600 + PACE_WINDOW_FRAMES
 
 
+# The plant's process with a bus that loses one lockstep log batch (its 4th) the first time it is put, as
+# Zenoh once did under load (docs/bus.md): what reaches the ground is every batch but that one, until asked.
+_PLANT_LOSING_A_BATCH = """
+import sys
+
+import sim_hil.node as node
+
+flush, lost = node.LockstepLog.flush, []
+
+
+class Nowhere:
+    def put(self, *args, **kwargs):
+        lost.append(args[0])
+
+
+def flush_losing_one(self):
+    if self._records and self.sequence == 3 and not lost:
+        bus, self._bus = self._bus, Nowhere()
+        try:
+            flush(self)
+        finally:
+            self._bus = bus
+        return
+    flush(self)
+
+
+node.LockstepLog.flush = flush_losing_one
+from craterhaul.app.cli import main
+
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_lockstep_batch_lost_on_the_bus_is_sent_again_and_the_log_has_every_frame(tmp_path):
+    from craterhaul.app.commands.sil import explicit_mesh, free_port
+
+    profile = profile_copy(tmp_path, time_limit_s="3.0")
+    port, key = free_port(), f"lose{os.getpid()}"
+    _, mesh = explicit_mesh(["plant", "ground", "robot/0", "robot/1", "robot/2"], port)
+    common = ["--port", str(port), "--mission-key", key]
+    plant = subprocess.Popen([PYTHON[0], "-c", _PLANT_LOSING_A_BATCH, "plant", str(profile), *common, *mesh["plant"]],
+                             stdout=open(tmp_path / "plant.log", "wb"), stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, cwd=ROOT)
+    processes = {"plant": plant}
+    for robot in range(3):
+        processes[f"robot{robot}"] = start_cli(["fsw", str(profile), "--robot", str(robot), *common,
+                                                *mesh[f"robot/{robot}"]], tmp_path / f"robot{robot}.log")
+    processes["ground"] = start_cli(["ground", str(profile), "--out", str(tmp_path / "out"), *common,
+                                     *mesh["ground"]], tmp_path / "ground.log")
+    try:
+        assert processes["ground"].wait(timeout=300) == 1, log_tails(tmp_path)  # the time limit ends it
+    finally:
+        stop_all(processes.values())
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["end"] == "time limit", log_tails(tmp_path)
+    assert summary["lockstep_log_resend_requests"] >= 1 and summary["lockstep"]["plant"]["log_batches_resent"] >= 1
+    assert summary["truths_missed"] == 0  # the lost batch came again, in its turn
+    with open(tmp_path / "out" / "run.mcap", "rb") as stream:
+        frames = [json.loads(message.data)["frame"] for _, channel, message in
+                  make_reader(stream).iter_messages(log_time_order=False) if channel.topic == "truth"]
+    assert frames == list(range(len(frames))) and frames[-1] >= 150, frames[:40]
+
+
 @pytest.mark.parametrize("delay", [0, 1])
 def test_killing_a_robot_mid_climb_the_others_hold_and_the_run_fails_cleanly(tmp_path, delay):
     # With a command delay the plant has two frames in flight when the robot dies.

@@ -120,7 +120,9 @@ def test_a_hung_robot_is_stopped_by_the_supervisor_the_team_holds_and_resumes_as
     assert outage["robot"] == 1 and outage["action"] == "hang"
     assert outage["since_s"] == pytest.approx(5.0) and outage["back_s"] == pytest.approx(8.0)
     assert 0 < summary["detection_latency_s"] <= 1.0 and summary["hold_latency_s"] <= 1.0
-    assert summary["robots_lost"] == [] and summary["end"] == "time limit" and summary["truths_missed"] == 0
+    assert summary["robots_lost"] == [] and summary["end"] == "time limit" and summary["truths_missed"] == 0, \
+        result.stderr
+    assert summary["bus_callback_errors"] == 0 and summary["bus_callback_last_error"] is None
 
     in_process = run_mission(profile, record_every=1)
     # The same world, frame by frame, to the bit: the faults acted on the same frames in both drivers.
