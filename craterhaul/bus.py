@@ -141,7 +141,7 @@ class Topics:
     def recorded(self) -> list[str]:
         """What the recorder subscribes to: every data topic but `lockstep_keys`, whose messages reach it
         in the lockstep log."""
-        return [self.key(topic) for topic in TOPICS if topic.data and not topic.in_lockstep_log]
+        return [self.key(topic) for topic in TOPICS if topic.data and not topic.in_lockstep_log and topic.recorded]
 
     def role_of(self, alive_key: str) -> str | None:
         """The role named by a liveliness key, or None if the key is not one of this mission's."""

@@ -38,6 +38,7 @@ class Topic:
     readers: str
     note: str = ""
     in_lockstep_log: bool = False
+    recorded: bool = True  # False: the recorder leaves it out (a request of the ground's own, not the mission's)
 
     @property
     def data(self) -> bool:
@@ -68,7 +69,7 @@ LOCKSTEP_EVENT = Topic("lockstep_event", "lockstep/event", "lockstep event (JSON
                        "time saw; the rest repeats to the byte with the seed)", in_lockstep_log=True)
 LOCKSTEP_LOG_RESEND = Topic("lockstep_log_resend", "log/resend", "batch number (text)", "ground", "plant",
                             "a lockstep log batch never came: the plant sends its batches again from this one on "
-                            "(each batch's number rides in its put's attachment)")
+                            "(each batch's number rides in its put's attachment)", recorded=False)
 PACE = Topic("pace", "pace", "frame limit (JSON)", "ground", "plant",
              "the last frame the plant may step to (the ground's judged frame and a window; at the end the run's "
              "last frame)")

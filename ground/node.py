@@ -86,6 +86,8 @@ RESEND_SILENCE_S = 1.0
 # A lacking batch asked for this long without coming (the plant no longer has it, or cannot hear): the frames
 # after it are taken without it, and counted in truths_missed.
 GAP_GIVE_UP_S = 10.0
+# A batch numbered further ahead than the plant keeps for a resend is no batch of our plant's run.
+MAX_BATCH_AHEAD = 512
 # What the plant's `lost` event's cause means (sim_hil/node.py, docs/endings.md).
 LOSS_CAUSES = {
     "gone": "gone from the bus longer than sil.robot_lost_after_s",
@@ -194,7 +196,7 @@ class Intake:
 
     def __init__(self, topics: Topics, team: int, recorder: Recorder, view: TeamView, console: BusConsole,
                  delay: int) -> None:
-        self.inbox: deque[tuple[str, bytes, int]] = deque()
+        self.inbox: deque[tuple[str, bytes, int, bytes | None]] = deque()  # key, payload, time, batch number
         self.recorder, self.view, self.console = recorder, view, console
         self.index = topics.index
         self.log_key = topics.lockstep_log()
@@ -213,6 +215,7 @@ class Intake:
         self.resend_requests = 0  # times the plant was asked for its batches again
         self._asked_at = -1.0  # when it was last asked (monotonic)
         self._gap_since: float | None = None  # when the first batch now lacking was found lacking
+        self.last_batch_at = time.monotonic()  # when a lockstep batch last came
         self.ask_resend: Callable[[int], None] | None = None  # puts the request (the node sets it)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -241,12 +244,23 @@ class Intake:
         self.ask_for_missing()
 
     def _take_numbered(self, number: bytes | None, payload: bytes) -> None:
+        self.last_batch_at = time.monotonic()
         try:
             order = None if number is None else int(number)
         except ValueError:
             order = None  # not a number: taken as it comes
+        if order is not None and order > self.batches.next + MAX_BATCH_AHEAD:
+            self.bad_logs.report(f"batch {order} when {self.batches.next} is due: not our plant's; dropped")
+            return
         for batch in self.batches.take(order, payload):
             self._take_batch(batch)
+
+    def take_what_is_held(self) -> None:
+        """At the end: every batch still waiting behind a gap, in order (the gap counts in truths_missed)."""
+        self.drain()
+        while batches := self.batches.skip_gap():
+            for batch in batches:
+                self._take_batch(batch)
 
     def ask_for_missing(self, every_s: float = 0.5) -> None:
         """Ask the plant for its batches from the first one lacking (again every `every_s` while it lacks); past
@@ -266,10 +280,11 @@ class Intake:
             return
         self._ask(self.batches.missing, every_s)
 
-    def ask_after_silence(self, every_s: float = 1.0) -> None:
-        """No batch for a while: the last ones may be the lost ones (no later one shows the gap), so ask for any
+    def ask_after_silence(self, every_s: float = RESEND_SILENCE_S) -> None:
+        """No batch for `every_s`: the last ones may be the lost ones (no later one shows the gap), so ask for any
         from the next number on; a plant that sent none since (holding, or paced) has nothing to send."""
-        self._ask(self.batches.next, every_s)
+        if time.monotonic() - self.last_batch_at >= every_s:
+            self._ask(self.batches.next, every_s)
 
     def _ask(self, first: int, every_s: float) -> None:
         now = time.monotonic()
@@ -604,8 +619,7 @@ class GroundNode:
             if view.diverged_at is not None:
                 self._end("diverged", f"the plant's state turned non-finite at frame {view.diverged_at}")
                 break
-            if not view.truths and time.monotonic() - last_truth_at > RESEND_SILENCE_S:
-                self.intake.ask_after_silence()  # the batch before a pace wait may be the lost one
+            self.intake.ask_after_silence()  # the batch before a pace wait may be the lost one
             if not view.truths and self._plant_gone(last_truth_at):
                 break
             if self.progress and woken and time.monotonic() - last_print > 1.0 and view.truth is not None:
@@ -706,6 +720,7 @@ class GroundNode:
                                                   judge.finished)
         self.bus.put(self.bus.topics.control(), encode(Control(action="stop", reason=judge.reason, success=success)))
         self._wait_for_stats()
+        self.intake.take_what_is_held()  # batches after a gap that never came are still the log's
         summary = self._summary(final if final is not None else resting_truth(self.profile), judge.finished)
         self.console.pump()
         summary["mavlink"] = self._mavlink_summary()

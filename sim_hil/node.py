@@ -28,6 +28,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -74,9 +75,10 @@ START_TIMEOUT_S = 60.0
 # passed (a paced run), so a killed run loses at most a fraction of a second of it.
 LOG_EVERY_FRAMES = 10
 LOG_EVERY_S = 0.05
-# Lockstep log batches kept for a resend: more than the plant can be ahead of the ground (PACE_WINDOW_FRAMES
-# frames, a batch at least one frame), and at about 9 KB a batch a few MB at most.
-KEPT_LOG_BATCHES = 256
+# Lockstep log batches kept for a resend: more than the plant can send while the ground waits for one (the pace
+# window of PACE_WINDOW_FRAMES frames, paced a frame at a time about two batches a frame, and the events'), and
+# at about 9 KB a batch a few MB at most.
+KEPT_LOG_BATCHES = 512
 
 
 # After the lockstep ends, how long the plant waits for the ground's stop before it exits anyway.
@@ -149,12 +151,17 @@ class LockstepLog:
                 self.resent += 1
 
     def serve(self, requests: Subscription) -> None:
-        """Carry out the ground's resend requests that came (each the number of the first batch it lacks)."""
+        """Carry out the ground's resend requests that came (each the number of the first batch it lacks), as one:
+        from the earliest asked for."""
+        first = None
         while (sample := requests.try_recv()) is not None:
             try:
-                self.resend(int(payload_of(sample)))
+                number = int(payload_of(sample))
             except ValueError:
                 continue  # not a batch number: nothing to send
+            first = number if first is None else min(first, number)
+        if first is not None:
+            self.resend(first)
 
 
 class SupervisorLink:
@@ -167,6 +174,7 @@ class SupervisorLink:
         self.done = bus.subscribe(bus.topics.supervisor_done()) if supervised else None
         self.requests = 0
         self.failures: list[str] = []
+        self.while_waiting: Callable[[], None] | None = None  # what the plant keeps doing meanwhile (the log's resends)
 
     def ask(self, action: str, robot: int, frame: int) -> None:
         """Ask for `action` on `robot`'s process and wait for it to be done. Unsupervised (a plant started by
@@ -184,6 +192,8 @@ class SupervisorLink:
         deadline = time.monotonic() + SUPERVISOR_WAIT_S
         while not self.stop.is_set() and time.monotonic() < deadline:
             sample = self.done.recv(timeout_s=0.05)
+            if self.while_waiting is not None:
+                self.while_waiting()
             if sample is None:
                 continue
             try:
@@ -254,6 +264,7 @@ class PlantNode:
         self._join_team()
         self.frames = self.plant.sense_initial()
         self.log = LockstepLog(self.bus)
+        self.supervisor.while_waiting = lambda: self.log.serve(self.resend_requests)
         self._event("team", members=self.members)
         self._lockstep()
         if self.ending == "last frame":
@@ -464,6 +475,7 @@ class PlantNode:
             self._check_the_ground()
             if self.stop.is_set() or self.ending == "ground lost":
                 return False
+            self.log.serve(self.resend_requests)  # the ground may lack a batch sent before this wait
             now = time.monotonic()
             if self.gone:  # a hold: the silence that counts starts when the team is back (and resent to)
                 waiting_since = now

@@ -157,7 +157,9 @@ def test_the_recorder_hears_every_data_key_once_and_the_lockstep_through_the_pla
         key = topics.key(topic, 2)
         in_log = heard(key, topics.lockstep_keys())
         assert in_log == topic.in_lockstep_log, key
-        assert in_log + heard(key, topics.recorded()) == topic.data, key  # presence is liveliness, not data
+        # Presence is liveliness, not data; the log's resend requests are the ground's own, not the mission's.
+        assert in_log + heard(key, topics.recorded()) == (topic.data and topic.recorded), key
+    assert [topic.name for topic in TOPICS if not topic.recorded] == ["lockstep_log_resend"]
 
 
 def test_the_recorder_names_and_types_each_channel_by_the_table(tmp_path) -> None:

@@ -75,3 +75,16 @@ def test_the_plant_keeps_a_window_of_batches_and_resends_what_it_still_has():
     bus.puts.clear()
     log.resend(0)
     assert [int(attachment) for _, attachment in bus.puts] == list(range(5, KEPT_LOG_BATCHES + 5))
+
+
+def test_requests_that_piled_up_are_served_as_one_resend_from_the_earliest():
+    bus = RecordingBus()
+    log = LockstepLog(bus)
+    for frame in range(6):
+        log.add("truth", str(frame).encode())
+        log.flush()
+    bus.puts.clear()
+    queued = [SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda text=text: text)) for text in (b"4", b"x", b"2")]
+    requests = SimpleNamespace(try_recv=lambda: queued.pop(0) if queued else None)
+    log.serve(requests)
+    assert [int(attachment) for _, attachment in bus.puts] == [2, 3, 4, 5]  # once each, not the 4 and 5 twice
