@@ -243,6 +243,17 @@ def payload_of(sample: zenoh.Sample) -> bytes:
     return bytes(sample.payload.to_bytes())
 
 
+def batch_number(sample: zenoh.Sample) -> int | None:
+    """A lockstep log batch's number, from its put's attachment (None: not numbered, or not a number)."""
+    attachment = sample.attachment
+    if attachment is None:
+        return None
+    try:
+        return int(bytes(attachment.to_bytes()))
+    except ValueError:
+        return None
+
+
 def freeze_startup_objects() -> None:
     """Before a node's loop: move everything built so far (modules, solvers, tables: hundreds of
     thousands of objects) out of the cyclic collector's reach, so its collections scan only what the

@@ -19,7 +19,7 @@ import time
 from collections import deque
 from typing import TYPE_CHECKING, Any
 
-from craterhaul.bus import Bus, BusConfig, Topics, install_stop_handlers, payload_of
+from craterhaul.bus import Bus, BusConfig, Topics, batch_number, install_stop_handlers, payload_of
 from craterhaul.errors import UserError
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKeyError, signing_key_for
 from craterhaul.messages import Control, MessageError, decode, unpack_records
@@ -76,15 +76,11 @@ class LiveFeed:
         return [self.topics.truth(), *self.topics.recorded()]
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        attachment = sample.attachment  # a lockstep batch's number (docs/bus.md)
-        if attachment is not None:
-            try:
-                number = int(bytes(attachment.to_bytes()))
-            except ValueError:
-                number = None
-            if number is not None and number <= self.newest_batch:
+        number = batch_number(sample)  # a lockstep batch's number (docs/bus.md)
+        if number is not None:
+            if number <= self.newest_batch:
                 return  # a resend the ground asked for: shown once already, or too late to show
-            self.newest_batch = max(self.newest_batch, number if number is not None else -1)
+            self.newest_batch = number
         self.inbox.append((str(sample.key_expr), payload_of(sample), time.time_ns()))
         self.arrived.set()
 

@@ -39,6 +39,7 @@ from craterhaul.bus import (
     BusConfig,
     Presence,
     Topics,
+    batch_number,
     freeze_startup_objects,
     install_stop_handlers,
     pace_payload,
@@ -196,7 +197,7 @@ class Intake:
 
     def __init__(self, topics: Topics, team: int, recorder: Recorder, view: TeamView, console: BusConsole,
                  delay: int) -> None:
-        self.inbox: deque[tuple[str, bytes, int, bytes | None]] = deque()  # key, payload, time, batch number
+        self.inbox: deque[tuple[str, bytes, int, int | None]] = deque()  # key, payload, time, batch number
         self.recorder, self.view, self.console = recorder, view, console
         self.index = topics.index
         self.log_key = topics.lockstep_log()
@@ -224,9 +225,7 @@ class Intake:
         key = str(sample.key_expr)
         payload = payload_of(sample)
         if key == self.log_key:
-            attachment = sample.attachment
-            number = None if attachment is None else bytes(attachment.to_bytes())
-            self.inbox.append((key, payload, time.time_ns(), number))
+            self.inbox.append((key, payload, time.time_ns(), batch_number(sample)))
             self.view.new_truth.set()  # the plant's lockstep log: truths, and the robots' answers
         else:
             self.inbox.append((key, payload, time.time_ns(), None))
@@ -243,12 +242,8 @@ class Intake:
                 self._take(key, topic, payload, received_ns)
         self.ask_for_missing()
 
-    def _take_numbered(self, number: bytes | None, payload: bytes) -> None:
+    def _take_numbered(self, order: int | None, payload: bytes) -> None:
         self.last_batch_at = time.monotonic()
-        try:
-            order = None if number is None else int(number)
-        except ValueError:
-            order = None  # not a number: taken as it comes
         if order is not None and order > self.batches.next + MAX_BATCH_AHEAD:
             self.bad_logs.report(f"batch {order} when {self.batches.next} is due: not our plant's; dropped")
             return
