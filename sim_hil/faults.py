@@ -27,6 +27,7 @@ from craterhaul.profile import Profile
 
 # Salt of the faults' own random stream (mission.seed is the root of every draw of a run).
 FAULT_STREAM = 0xFA17
+_GRIP_KINDS = (FaultKind.GRIP_CAPACITY_DROP, FaultKind.GRIP_FAIL)
 
 
 def fault_rng(profile: Profile, stream: int) -> np.random.Generator:
@@ -43,8 +44,12 @@ class PlantFaults:
         self._windows = acting_windows(fault for fault in self.faults if KINDS[fault.kind].layer == "plant")
         self._rng = fault_rng(profile, 0)
         self._stuck_load: dict[int, float] = {}      # load_cell_stuck: the reading it repeats, by robot
-        self._capacity_set: dict[int, float] = {}    # grip faults: the capacity this wrapper last wrote
-        self.slips_caused = 0
+        # Grip faults, by their index in `faults`: the plant's count of the robot's grips caught when the fault last
+        # looked (`Plant.grips_caught`). A new grip is one more caught, not a capacity that changed: with the profile's
+        # constant capacity every grip draws the same number, so a grip_fail judged by values never struck.
+        self._grips_seen: dict[int, int] = {}
+        self._struck: dict[int, tuple[int, int]] = {}  # robot -> (its grip a fault cut, its slips then)
+        self.slips_caused = 0  # slips of grips a fault cut or emptied
 
     def step(self, plant, commands: list[ActuatorCommand]) -> list[SensorFrame]:
         """`plant.step` with the faults acting at its sim time."""
@@ -55,7 +60,18 @@ class PlantFaults:
             self.before_step(plant)
             commands = self.commands(commands, plant.time_s)
         frames = plant.step(commands)
+        if self._struck:
+            self._count_slips(plant)
         return self.frames(frames, plant.time_s) if within_any(self._windows, plant.time_s) else frames
+
+    def _count_slips(self, plant) -> None:
+        """A struck grip that slipped is a slip the faults caused; one the robot let go of, or replaced, is not."""
+        for robot, (grip, slips) in list(self._struck.items()):
+            if plant.slips[robot] > slips:
+                self.slips_caused += 1
+                del self._struck[robot]
+            elif plant.grips_caught[robot] != grip or plant.spines[robot].phase != "engaged":
+                del self._struck[robot]
 
     def commands(self, commands: list[ActuatorCommand], time_s: float) -> list[ActuatorCommand]:
         """The commands the actuators carry out: a weak thruster scales its thrust, a stuck one gives none."""
@@ -74,23 +90,26 @@ class PlantFaults:
 
     def before_step(self, plant) -> None:
         """Grip faults on the plant's capacities (`plant.dynamics.capacity`): a drop cuts the grip the robot
-        holds (and each new one while it lasts) to (1 - magnitude); a grip fail empties a grip just caught."""
+        holds at the fault's start (and each new one while it lasts) to (1 - magnitude); a grip fail empties a grip
+        caught meanwhile with its probability. Each fault acts on each grip once, so two on one robot compound."""
         capacity = plant.dynamics.capacity[0]
-        for fault in of_kind(self.faults, FaultKind.GRIP_CAPACITY_DROP, FaultKind.GRIP_FAIL):
+        for index, fault in enumerate(self.faults):
+            if fault.kind not in _GRIP_KINDS or not active([fault], plant.time_s):
+                continue
             robot = fault.target
-            if not active([fault], plant.time_s):
-                continue
-            now = float(capacity[robot])
-            if self._capacity_set.get(robot) == now:
-                continue  # the grip this wrapper already cut
-            if fault.kind == FaultKind.GRIP_FAIL and robot not in self._capacity_set:
-                self._capacity_set[robot] = now  # the grip held at the start is not one caught meanwhile
-                continue
+            caught = plant.grips_caught[robot]
+            seen = self._grips_seen.get(index)
+            if seen == caught:
+                continue  # the grip this fault already struck (or, for a fail, the one held at its start)
+            self._grips_seen[index] = caught
             if fault.kind == FaultKind.GRIP_CAPACITY_DROP:
-                capacity[robot] = now * (1.0 - fault.magnitude)
-            elif self._rng.random() < fault.magnitude:  # grip_fail: a new grip (its capacity freshly drawn)
+                capacity[robot] = float(capacity[robot]) * (1.0 - fault.magnitude)
+            elif seen is not None and self._rng.random() < fault.magnitude:  # grip_fail: a grip caught meanwhile
                 capacity[robot] = 0.0
-            self._capacity_set[robot] = float(capacity[robot])
+            else:
+                continue
+            if plant.spines[robot].phase == "engaged":
+                self._struck[robot] = (caught, plant.slips[robot])
 
     def frames(self, frames: list[SensorFrame], time_s: float) -> list[SensorFrame]:
         """The frames the robots read: biased or missing ranges, a biased IMU, a load cell stuck."""

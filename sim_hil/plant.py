@@ -130,6 +130,10 @@ class Plant:
         self.time_s = 0.0
         self.spines = [_Spines() for _ in range(self.robots)]
         self.failed_engagements = 0
+        # Grips each robot's spines have caught since the start (the one held at the start not counted): how the grip
+        # faults tell a new grip from the one held, whatever capacities the two were drawn.
+        self.grips_caught = [0] * self.robots
+        self.slips = [0] * self.robots  # times each robot's engaged spines slipped off (truth, not its sensing)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -184,6 +188,7 @@ class Plant:
                     d.anchor[0, robot] = position[:2]  # on the surface: the spines catch where the foot is
                     d.capacity[0, robot] = capacity
                     d.view("hold")[0, robot] = 1.0
+                    self.grips_caught[robot] += 1
                 else:
                     self._fail_engagement(robot)
             elif spines.timer_s >= grip.actuation_time_s + ENGAGE_WINDOW_S:
@@ -215,10 +220,11 @@ class Plant:
         self._draw_noise()
         d.advance()
         period = self.frame_period
-        for spines, hold in zip(self.spines, self._hold.tolist(), strict=True):
+        for robot, (spines, hold) in enumerate(zip(self.spines, self._hold.tolist(), strict=True)):
             spines.timer_s += period
             if hold < 0.5 and spines.phase == "engaged":
                 spines.phase = "free"  # the spines slipped off: the robot must grip again
+                self.slips[robot] += 1
         self.frame += 1
         self.time_s = self.frame * self.frame_period
         return self._frames(d.readings[0])
