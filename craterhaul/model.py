@@ -404,6 +404,10 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
     """
     if scheme not in SCHEMES:
         raise ValueError(f"integrator scheme {scheme!r}: must be one of {SCHEMES}")
+    if not (isinstance(robots, int) and robots >= 1):
+        raise ValueError(f"robots = {robots!r}: must be an integer >= 1")
+    if not (math.isfinite(dt) and dt > 0):  # a zero, negative or NaN step builds, and steps nowhere or to NaN
+        raise ValueError(f"dt = {dt!r}: must be a finite number of seconds > 0")
     if substeps < 0:
         raise ValueError(f"substeps = {substeps!r}: must be >= 0")
     chunk = max(1, UNROLLED_ROBOT_STEPS // robots) if unroll is None else unroll

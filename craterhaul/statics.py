@@ -18,13 +18,20 @@ from craterhaul.model import PhysicalConstants
 
 
 def node_positions_body(attach_angles_deg: list[float] | np.ndarray, radius: float) -> np.ndarray:
-    """p_i: the tether nodes on the payload rim in the body frame, (N x 2)."""
+    """p_i: the tether nodes on the payload rim in the body frame, (N x 2); the radius finite and > 0 (a node at
+    the centre has no direction for its robot to stand out along, a negative radius turns every node about)."""
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius = {radius!r}: must be a finite number of metres > 0")
     angles = np.radians(np.asarray(attach_angles_deg, dtype=float))
+    if not np.isfinite(angles).all():
+        raise ValueError(f"attach_angles_deg = {np.asarray(attach_angles_deg).tolist()!r}: every angle must be finite")
     return radius * np.column_stack([np.cos(angles), np.sin(angles)])
 
 
 def rest_penetration(mass: float, constants: PhysicalConstants) -> float:
     """delta at rest under the normal weight: k_c delta^1.5 = m g cos(theta)."""
+    if not (math.isfinite(mass) and mass > 0):  # a negative weight has no rest: the power turns it to NaN
+        raise ValueError(f"mass = {mass!r}: must be a finite number of kg > 0")
     normal_weight = mass * constants.gravity * np.cos(constants.slope)
     return float((normal_weight / constants.contact_stiffness) ** (2.0 / 3.0))
 
@@ -34,8 +41,13 @@ def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, activ
     """Least-norm non-negative tether stretches e_i that hold the payload still on the slope.
 
     pull: gravity along the surface at the payload per unit mass (xy, m/s^2); default the plane's f_g[:2].
+    Tethers that cannot hold it (none pulls up the slope) get the stretches that leave the least unbalanced
+    (`unbalanced_pull` says how much): the optimizer scores such formations, it does not refuse them.
     """
-    directions = nodes / np.linalg.norm(nodes, axis=1, keepdims=True)
+    directions = _directions("nodes", nodes)
+    if not constants.tether_stiffness > 0:
+        raise ValueError(f"tether_stiffness = {constants.tether_stiffness!r}: a tether of no stiffness holds "
+                         "nothing; must be > 0")
     if active is not None:
         directions = directions * np.asarray(active, dtype=float)[:, None]
     gravity = constants.gravity_vector[:2] if pull is None else np.asarray(pull, dtype=float)
@@ -48,15 +60,41 @@ def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, activ
     return lsq_linear(matrix, target, bounds=(0.0, np.inf)).x
 
 
+def _directions(name: str, nodes: np.ndarray) -> np.ndarray:
+    """Each node's unit direction from the payload's centre; ValueError for a node at the centre (or not finite)."""
+    nodes = np.asarray(nodes, dtype=float)
+    lengths = np.linalg.norm(nodes, axis=1, keepdims=True) if nodes.size else np.zeros((len(nodes), 1))
+    bad = ~(np.isfinite(lengths[:, 0]) & (lengths[:, 0] > 0))
+    if bad.any():
+        first = int(np.argmax(bad))
+        raise ValueError(f"{name}[{first}] = {nodes[first].tolist()!r}: a tether node must lie off the payload's "
+                         "centre (finite, at a radius > 0)")
+    return nodes / lengths
+
+
+def unbalanced_pull(nodes: np.ndarray, constants: PhysicalConstants, stretches: np.ndarray | None = None,
+                    pull: np.ndarray | None = None) -> float:
+    """The payload's weight along the surface (N) the tethers at `stretches` (default: `equilibrium_stretches`)
+    leave unbalanced: 0 where they hold it, the whole weight where none pulls up the slope."""
+    if stretches is None:
+        stretches = equilibrium_stretches(nodes, constants, pull=pull)
+    gravity = constants.gravity_vector[:2] if pull is None else np.asarray(pull, dtype=float)
+    held = constants.tether_stiffness * (np.asarray(stretches, dtype=float) @ _directions("nodes", nodes))
+    return float(np.linalg.norm(held + constants.payload_mass * gravity))
+
+
 def formation_slots(payload_xy: np.ndarray, nodes: np.ndarray, constants: PhysicalConstants,
                     stretches: np.ndarray | None = None, pull: np.ndarray | None = None) -> np.ndarray:
     """Where each robot grips (N x 2) so that a payload at `payload_xy` is in equilibrium (nodes as turned by
     phi; pull as in `equilibrium_stretches`)."""
     if stretches is None:
         stretches = equilibrium_stretches(nodes, constants, pull=pull)
-    directions = nodes / np.linalg.norm(nodes, axis=1, keepdims=True)
+    directions = _directions("nodes", nodes)
+    payload_xy = np.asarray(payload_xy, dtype=float)[:2]
+    if not np.isfinite(payload_xy).all():
+        raise ValueError(f"payload_xy = {payload_xy.tolist()!r}: must be finite")
     reach = constants.tether_rest_length + stretches
-    return np.asarray(payload_xy, dtype=float)[:2] + nodes + reach[:, None] * directions
+    return payload_xy + nodes + reach[:, None] * directions
 
 
 def initial_robot_positions(profile, terrain=None) -> np.ndarray:
@@ -262,6 +300,8 @@ def payload_equilibrium(robots_xy, nodes_body: np.ndarray, constants: PhysicalCo
     Otherwise tethers are taken in the slope frame's xy.
     """
     x, y, phi = (float(v) for v in guess)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(phi)):  # Newton from NaN stays NaN
+        raise ValueError(f"guess = {[x, y, phi]!r}: must be finite")
     nodes = [(float(a), float(b)) for a, b in np.asarray(nodes_body, dtype=float)]
     robots = [(float(a), float(b)) for a, b in np.asarray(robots_xy, dtype=float)[:, :2]]
     k, rest, kr, mass = (constants.tether_stiffness, constants.tether_rest_length, constants.torsion_stiffness,

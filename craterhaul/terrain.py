@@ -129,15 +129,20 @@ class Terrain:
 
     # ---- queries, vectorised over arrays of points
     def _bilinear(self, grid: np.ndarray, x: ArrayLike, y: ArrayLike) -> np.ndarray:
-        """`grid` (on the nodes) interpolated bilinearly; points outside take the nearest edge's values."""
+        """`grid` (on the nodes) interpolated bilinearly; points outside take the nearest edge's values, a NaN
+        point gives NaN (its index would be garbage)."""
         fi, fj = self._fractional_index(x, y)
         ny, nx = self.heights.shape
         fi, fj = np.clip(fi, 0, nx - 1), np.clip(fj, 0, ny - 1)
+        unknown = np.isnan(fi) | np.isnan(fj)
+        if unknown.any():
+            fi, fj = np.where(unknown, 0.0, fi), np.where(unknown, 0.0, fj)
         i0 = np.minimum(np.floor(fi), nx - 2).astype(np.intp)
         j0 = np.minimum(np.floor(fj), ny - 2).astype(np.intp)
         u, v = fi - i0, fj - j0
-        return ((1 - u) * (1 - v) * grid[j0, i0] + u * (1 - v) * grid[j0, i0 + 1]
-                + (1 - u) * v * grid[j0 + 1, i0] + u * v * grid[j0 + 1, i0 + 1])
+        value = ((1 - u) * (1 - v) * grid[j0, i0] + u * (1 - v) * grid[j0, i0 + 1]
+                 + (1 - u) * v * grid[j0 + 1, i0] + u * v * grid[j0 + 1, i0 + 1])
+        return np.where(unknown, np.nan, value) if unknown.any() else value
 
     def height(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
         """z (the relief d in a slope frame) by bilinear interpolation; NaN outside the grid."""
@@ -175,6 +180,8 @@ class Terrain:
         30 us for four); outside the grid, the plane at the nearest edge point. `plane_table` holds the
         (d, dd/dx, dd/dy) per node that it and the plant's native lookup read.
         """
+        if x != x or y != y:  # NaN: min and max would pass it on to an index
+            raise ValueError(f"plane_coefficients at ({x!r}, {y!r}): the point must not be NaN")
         table = self.plane_table
         ny, nx = self.heights.shape
         x_min, x_max, y_min, y_max = self.extent
@@ -201,6 +208,9 @@ class Terrain:
         """z of a body of `mass` at rest on the surface at (x, y): its static Hertz penetration along the local
         normal, k_c delta^1.5 = m g_n (g_n: gravity's part into the surface). Where the plant starts its bodies
         and the flight software should start its estimate; on the plane, -(m g cos theta / k_c)^(2/3)."""
+        if not (math.isfinite(mass) and mass > 0 and math.isfinite(contact_stiffness) and contact_stiffness > 0):
+            raise ValueError(f"resting_height: mass = {mass!r} kg and contact_stiffness = {contact_stiffness!r} "
+                             "must be finite and > 0")
         c, a, b = self.plane_coefficients(x, y)
         norm = math.sqrt(1 + a * a + b * b)
         into = -mass * float(np.dot(gravity_vector, [-a / norm, -b / norm, 1 / norm]))
@@ -344,6 +354,8 @@ def _gravity_along_surface(gx: ArrayLike, gy: ArrayLike, mean_slope_deg: float) 
 def tilted_plane(size_m: tuple[float, float], cell_size_m: float, slope_deg: float,
                  direction_deg: float = 90.0, **limits: float) -> Terrain:
     """A plane rising at slope_deg towards direction_deg (90: up +y, the paper's inclined plane)."""
+    if not (math.isfinite(slope_deg) and -90 < slope_deg < 90):  # tan(90 deg) is 1.6e16, not a plane
+        raise ValueError(f"slope_deg = {slope_deg!r}: must be within (-90, 90)")
     nx = int(round(size_m[0] / cell_size_m)) + 1
     ny = int(round(size_m[1] / cell_size_m)) + 1
     x, y = np.meshgrid(np.arange(nx) * cell_size_m, np.arange(ny) * cell_size_m)

@@ -8,6 +8,7 @@ gravity, beacons and noises are the robot's belief (`fsw.belief`); `fsw.navigati
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import casadi as ca
@@ -23,7 +24,10 @@ def _range_measurement(x: ca.SX, positions: ca.SX) -> tuple[ca.SX, ca.SX]:
     beacons = positions.shape[0]
     offsets = ca.repmat(x[:3].T, beacons, 1) - positions
     predicted = ca.sqrt(ca.sum2(offsets * offsets))
-    return predicted, ca.horzcat(offsets / ca.repmat(predicted, 1, 3), ca.SX.zeros(beacons, 3))
+    # A robot on a beacon has no direction to it: its row of H is 0 there (the range says nothing of where it
+    # moves), not 0/0, whose NaN would take the whole estimate for good.
+    distance = ca.fmax(predicted, 1e-9)
+    return predicted, ca.horzcat(offsets / ca.repmat(distance, 1, 3), ca.SX.zeros(beacons, 3))
 
 
 @lru_cache(maxsize=8)
@@ -79,6 +83,18 @@ class PositionEstimator:
 
     def __init__(self, initial_position, gravity_vector, dt: float, beacons, *, imu_noise: float,
                  range_noise: float, initial_sigma: float = 0.05, bias_walk: float = 0.005):
+        if not (math.isfinite(dt) and dt > 0):  # dt 0 gives a filter that never moves, NaN one of NaN
+            raise ValueError(f"dt = {dt!r}: must be a finite number of seconds > 0")
+        start = np.asarray(initial_position, dtype=float)
+        if start.shape != (3,) or not np.isfinite(start).all():
+            raise ValueError(f"initial_position = {start.tolist()!r}: must be three finite numbers (m)")
+        for name, value in (("imu_noise", imu_noise), ("range_noise", range_noise), ("initial_sigma", initial_sigma),
+                            ("bias_walk", bias_walk)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} = {value!r}: must be a finite number >= 0")
+        rows = np.asarray(beacons, dtype=float)
+        if rows.size and (rows.ndim != 2 or rows.shape[1] != 3 or not np.isfinite(rows).all()):
+            raise ValueError(f"beacons = {rows.tolist()!r}: must be rows of three finite numbers (m)")
         self.dt = dt
         self.gravity = np.asarray(gravity_vector, dtype=float)
         self.beacons = np.asarray(beacons, dtype=float)
@@ -140,6 +156,8 @@ class PositionEstimator:
         update with `_ranges`/`_range_jacobian`. Sets x, P, K, y and z as filterpy's update does.
         """
         ekf = self.ekf
+        if len(ranges) != len(self._z_in):
+            raise ValueError(f"ranges: {len(ranges)} given for {len(self._z_in)} beacons")
         self._x_in[:] = ekf.x
         self._p_in[...] = ekf.P
         self._z_in[:] = ranges

@@ -25,6 +25,11 @@ class Gait:
                  path: list[list[float]] | None = None):
         self.start = np.asarray(start, dtype=float)[:2]
         self.goal = np.asarray(goal, dtype=float)[:2]
+        for name, point in (("start", self.start), ("goal", self.goal)):
+            if not np.isfinite(point).all():
+                raise ValueError(f"{name} = {point.tolist()!r}: must be finite")
+        if not (math.isfinite(step) and step > 0):  # 0 divides by zero, a negative step makes one round of it all
+            raise ValueError(f"step = {step!r}: must be a finite number of metres > 0")
         self.nodes = np.asarray(nodes, dtype=float)
         self.robots = len(self.nodes)
         self.constants = constants

@@ -39,6 +39,7 @@ class Navigation:
         self.belief = belief
         self._frame_key: tuple[int, int] | None = None  # the local surface frame's cell (terrain only)
         self._frame = np.eye(3)
+        self.rejected_readings = 0  # readings not numbers (IMU, ranges, payload fix): left out of the estimate
 
     def step(self, frame: SensorFrame, *, grounded: bool, engage_commanded: bool, thrust: np.ndarray) -> GripState:
         """Sense one frame. `grounded`: the commander's mode keeps the robot on its spines;
@@ -47,18 +48,30 @@ class Navigation:
         if grounded and self.grip.state == ENGAGED:  # anchored: it cannot move
             estimator.hold_still()
         else:
-            estimator.predict(frame.imu_specific_force)
+            force = frame.imu_specific_force
+            if not math.isfinite(force[0] + force[1] + force[2]):
+                # A reading that is not a number would make the estimate NaN for good: coast on the velocity instead
+                # (no acceleration known: u = f + f_g = 0).
+                self.rejected_readings += 1
+                force = -estimator.gravity
+            estimator.predict(force)
             if frame.contact:  # on the ground: at its resting height where the estimate is (the plane: 0)
                 if self.belief.terrain is None:
                     estimator.update_contact_height()
                 else:
                     x, y = estimator.ekf.x[:2].tolist()  # plain floats: cheaper terrain arithmetic
                     estimator.update_contact_height(self.belief.landing_height(x, y))
-        if frame.beacon_ranges is not None:
-            estimator.update_ranges(frame.beacon_ranges)
-        if frame.payload_fix is not None:
-            fix = np.asarray(frame.payload_fix, dtype=float)
-            self.payload_fix += PAYLOAD_FIX_GAIN * (fix - self.payload_fix)
+        ranges, fix = frame.beacon_ranges, frame.payload_fix
+        if ranges is not None:
+            if math.isfinite(sum(ranges)):
+                estimator.update_ranges(ranges)
+            else:  # as an epoch with no ranges (a dropout), not one that poisons the filter
+                self.rejected_readings += 1
+        if fix is not None:
+            if math.isfinite(sum(fix)):
+                self.payload_fix += PAYLOAD_FIX_GAIN * (np.asarray(fix, dtype=float) - self.payload_fix)
+            else:
+                self.rejected_readings += 1
         direction = frame.tether_direction
         # The spines bear the load along the local surface, not the mean plane (judged only while they engage or
         # hold: released, only the load cell's reading counts).

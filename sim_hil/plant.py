@@ -25,7 +25,7 @@ import numpy as np
 from craterhaul.messages import GRIP_COMMANDS, ActuatorCommand, PlantTruth, SensorFrame, command_problem
 from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
-from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration
+from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration, unbalanced_pull
 from craterhaul.terrain import Terrain, terrain_from_profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.sensors import CONTACT_HEIGHT_M, build_sensor_function
@@ -50,14 +50,34 @@ def check_world(profile: Profile) -> None:
     """Refuse what the plant would refuse of the profile's world, before a run writes anything: a terrain
     that folds over the mean plane (`terrain_from_profile` names where) and a grip surface of a material
     the grip model does not know. The profile loader cannot check these (it sits below the models)."""
+    from craterhaul.errors import UserError
+
     terrain_from_profile(profile)  # cached: the plant built later takes the same object
+    _check_tethers_hold(profile)
     if profile.grip.use_surface:
-        from craterhaul.errors import UserError
         from sim_hil.grip.materials import MATERIALS
 
         if profile.surface.material not in MATERIALS:
             raise UserError(f"surface.material = {profile.surface.material!r}: must be one of "
                             f"{', '.join(MATERIALS)}")
+
+
+def _check_tethers_hold(profile: Profile) -> None:
+    """On the plane the team's formation is the least-norm stretches of the tethers as attached: tethers none of
+    which pulls up the slope leave the payload sliding, and the team hops after it to the time limit. (On a terrain
+    the start formation is turned to face the pull, `craterhaul.statics.equilibrium_formation`.)"""
+    if profile.terrain.model != "plane":
+        return
+    from craterhaul.errors import UserError
+
+    constants = PhysicalConstants.from_profile(profile)
+    nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
+    weight = constants.payload_mass * float(np.linalg.norm(constants.gravity_vector[:2]))
+    left = unbalanced_pull(nodes, constants)
+    if left > 1e-3 * weight + 1e-9:
+        raise UserError(f"robots.attach_angles_deg = {list(profile.robots.attach_angles_deg)!r}: the tethers cannot "
+                        f"hold the payload on the slope ({left:.3g} N of its {weight:.3g} N weight along the slope "
+                        "left unbalanced); some must pull up it (angles between 0 and 180 deg)")
 
 
 def capacity_source(profile: Profile) -> Callable[[np.random.Generator], float]:
@@ -203,7 +223,7 @@ class Plant:
         self.dynamics.view("hold")[0, robot] = 0.0
 
     def step(self, commands: list[ActuatorCommand]) -> list[SensorFrame]:
-        """Advance one frame with these commands (one per robot, any order); `truth()` on demand."""
+        """Advance one frame with these commands (exactly one per robot, any order); `truth()` on demand."""
         d = self.dynamics
         limit = self.profile.robots.thrust_max_n
         self._check_commands(commands)
@@ -255,6 +275,10 @@ class Plant:
             if problem is not None:
                 raise ValueError(f"command for robot {command.robot}, frame {command.frame}: {problem}")
             commanded.add(robot)
+        if len(commanded) < robots:  # the thrust buffer keeps the last frame's: a robot left out would fire it on
+            missing = sorted(set(range(robots)) - commanded)
+            raise ValueError(f"commands for frame {self.frame}: none for robot(s) {missing} (each robot needs one a "
+                             "frame; `sim_hil.lockstep.idle_command` for one that does not answer)")
 
     @property
     def released_count(self) -> int:
