@@ -11,11 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from craterhaul.app.mission import run_mission
 from craterhaul.errors import UserError
 from craterhaul.messages import ActuatorCommand, SensorFrame
-from craterhaul.model import PhysicalConstants, build_step_function
+from craterhaul.model import PhysicalConstants, build_energy_function, build_step_function
 from craterhaul.profile import load_profile, profile_from_dict, profile_to_dict
 from craterhaul.statics import (
     SurfacePull,
@@ -32,7 +34,10 @@ from fsw.estimator import PositionEstimator
 from fsw.gait import Gait
 from fsw.grip_sensing import GripSensing
 from fsw.navigation import Navigation
+from sim_hil.batch import BatchDynamics
 from sim_hil.faults import PlantFaults
+from sim_hil.grip import MATERIALS, minimum_grip_angle, spine_capacity_n
+from sim_hil.grip.capacity import effective_radius_um
 from sim_hil.lockstep import idle_command
 from sim_hil.plant import Plant, check_world
 
@@ -220,3 +225,123 @@ def test_a_robot_on_a_beacon_keeps_a_finite_estimate() -> None:
     estimator.update_ranges([float(np.linalg.norm(truth - beacon)) for beacon in np.array(BEACONS)])
     assert np.isfinite(estimator.ekf.x).all()
     assert np.linalg.norm(estimator.position - truth) < 0.01
+
+
+# ------------------------------------------------------------------------------------------------
+# Invariants
+
+
+# Teams whose tethers all pull up the slope (attach angles in [10, 170] deg) and hold it: a node either side of
+# straight up (its mirror image about 90 deg is added), on slopes of 1 to 40 deg.
+teams = st.lists(st.floats(10.0, 170.0), min_size=1, max_size=4).map(lambda angles: [*angles, 180.0 - angles[0]])
+slopes = st.floats(1.0, 40.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(angles=teams, slope_deg=slopes, mass=st.floats(1.0, 50.0), stiffness=st.floats(5.0, 200.0))
+def test_the_formation_holds_the_payload_in_static_equilibrium(angles, slope_deg, mass, stiffness) -> None:
+    """Each robot stands radially out from its node at l_0 + e_i with e_i >= 0, so its tether pulls k e_i along the
+    node's direction (no torque about the centre), and the pulls balance the weight along the slope (eq. 1 at rest,
+    eq. 4's friction zero)."""
+    constants = dataclasses.replace(CONSTANTS, slope=math.radians(slope_deg), payload_mass=mass,
+                                    tether_stiffness=stiffness)
+    nodes = node_positions_body(angles, 1.0)
+    stretches = equilibrium_stretches(nodes, constants)
+    assert (stretches >= 0).all()
+    payload = np.array([3.0, 4.0])
+    robots = formation_slots(payload, nodes, constants, stretches)
+    lines = payload + nodes - robots  # from each robot to its node
+    lengths = np.linalg.norm(lines, axis=1)
+    np.testing.assert_allclose(lengths, constants.tether_rest_length + stretches, rtol=1e-12)
+    pulls = (constants.tether_stiffness * stretches / lengths)[:, None] * lines  # on each robot, towards its node
+    torque = nodes[:, 0] * -pulls[:, 1] - nodes[:, 1] * -pulls[:, 0]  # each node's arm x the pull on the payload
+    weight = constants.payload_mass * constants.gravity_vector[:2]
+    np.testing.assert_allclose(torque, 0.0, atol=1e-9 * stiffness)
+    # The tethers pull the payload by -pulls: with the weight they sum to zero, to the bounded least squares'
+    # precision (its regularisation and lsq_linear's tolerance: up to 1.3e-4 of the weight seen; check_world's 1e-3).
+    np.testing.assert_allclose(-pulls.sum(axis=0) + weight, 0.0, atol=1e-3 * np.linalg.norm(weight))
+    assert unbalanced_pull(nodes, constants, stretches) <= 1e-3 * np.linalg.norm(weight)
+
+
+@settings(max_examples=30, deadline=None)
+@given(angles=teams, slope_deg=slopes)
+def test_the_payload_under_its_formation_rests_where_the_formation_was_made_for(angles, slope_deg) -> None:
+    """payload_equilibrium (damped Newton on the tethers, gravity and torsion) at the robots of formation_slots, from
+    a guess 0.2 m off, returns to the waypoint the slots were made for: the two statics agree."""
+    constants = dataclasses.replace(CONSTANTS, slope=math.radians(slope_deg))
+    nodes = node_positions_body(angles, 1.0)
+    robots = formation_slots(np.array([3.0, 4.0]), nodes, constants)
+    x, y, phi, converged = payload_equilibrium(robots, nodes, constants, SurfacePull.plane(constants),
+                                               (3.1, 3.8, 0.05))
+    assert converged
+    # One tether alone leaves phi free but for the torsion spring; the least-norm stretches are held to 1e-6.
+    assert math.hypot(x - 3.0, y - 4.0) < 1e-4 and abs(phi) < 1e-4
+
+
+radii = st.floats(0.5, 500.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(tip=radii, asperity=radii, larger=st.floats(1.01, 10.0), material=st.sampled_from(sorted(MATERIALS)))
+def test_spine_capacity_grows_with_either_radius_and_stays_within_the_tips(tip, asperity, larger, material) -> None:
+    """Eq. 7: R = 1 / (1/r_s + 1/r_a) grows with either radius and stays below both; eq. 6: f_max grows as R^2."""
+    radius = float(effective_radius_um(tip, asperity))
+    assert radius < min(tip, asperity)
+    assert float(effective_radius_um(tip * larger, asperity)) > radius
+    assert float(effective_radius_um(tip, asperity * larger)) > radius
+    rock = MATERIALS[material]
+    ratio = float(spine_capacity_n(radius * larger, rock)) / float(spine_capacity_n(radius, rock))
+    assert ratio == pytest.approx(larger**2, rel=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(load=st.floats(-80.0, 80.0), more=st.floats(0.1, 5.0), friction=st.floats(0.0, 2.0))
+def test_a_steeper_pull_or_less_friction_asks_for_a_steeper_face(load, more, friction) -> None:
+    """Eq. 5: psi_min = psi_load + arccot(mu) grows with the pull's angle and falls as the friction grows."""
+    base = minimum_grip_angle(math.radians(load), friction)
+    assert minimum_grip_angle(math.radians(min(load + more, 89.9)), friction) >= base
+    assert minimum_grip_angle(math.radians(load), friction + more) < base
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), height=st.floats(0.05, 0.5), spread=st.floats(1.6, 2.6))
+def test_energy_is_conserved_with_damping_off_from_any_start(seed, height, spread) -> None:
+    """Velocity Verlet with every damper and the friction off, from random velocities of robots above the slope on
+    taut or slack tethers: over 2 s the mechanical energy drifts under 1e-3 of the kinetic energy that moved."""
+    constants = CONSTANTS.without_dissipation()
+    system = BatchDynamics(3, 1, 1e-3, 10, "verlet")
+    system.constants[0] = constants.as_vector()
+    system.nodes[0] = NODES
+    rng = np.random.default_rng(seed)
+    system.view("r")[0] = np.column_stack([NODES * spread + [3.0, 4.0], np.full(3, height)])
+    system.view("v")[0] = rng.normal(0, 0.4, (3, 3))
+    system.view("R")[0] = [3.0, 4.0, 0.0]
+    system.view("V")[0] = [*rng.normal(0, 0.2, 2), 0.0]
+    system.view("omega")[0] = rng.normal(0, 0.3)
+    system.view("hold")[0] = 0.0
+    energy = build_energy_function(3)
+
+    def total() -> float:
+        return float(energy(system.state[0], system.inputs[0], system.constants[0]))
+
+    start, drift, kinetic_scale = total(), 0.0, 0.0
+    for _ in range(200):
+        system.advance()
+        v, V = system.view("v")[0], system.view("V")[0]
+        kinetic = 0.5 * constants.robot_mass * np.sum(v**2) + 0.5 * constants.payload_mass * np.sum(V**2)
+        kinetic_scale = max(kinetic_scale, kinetic)
+        drift = max(drift, abs(total() - start))
+    assert kinetic_scale > 0.01
+    assert drift < 1e-3 * kinetic_scale
+
+
+def test_same_seed_same_grip_draws_and_another_seed_other_ones() -> None:
+    """The basalt climb draws every grip's capacity from the surface model: one seed, one sequence."""
+    data = profile_to_dict(load_profile(ROOT / "mission_profiles" / "climb_up_15deg_basalt.toml"))
+
+    def capacities(seed: int) -> list[float]:
+        data["mission"]["seed"] = seed
+        plant = Plant(profile_from_dict(data))
+        return [plant._draw_capacity(plant._grip_rng) for _ in range(20)]
+
+    assert capacities(5) == capacities(5) != capacities(6)
