@@ -68,6 +68,63 @@ def _link_robot(topic: str) -> int:
     """The robot of a mavlink/up/<i>/... or mavlink/down/<i>/... channel."""
     return int(topic.split("/")[2])
 
+
+# A robot index in a topic (sensor/<i>, command/<i>, mavlink/up/<i>/...): ASCII digits of a MAVLink system id
+# (1-254, robot i is system i + 1). Anything else is no robot's channel: only counted (a foreign log's
+# `command/99999999` would otherwise make the review look up every index below it).
+MAX_ROBOT_INDEX = 253
+
+
+def _robot_index(text: str) -> int | None:
+    return int(text) if text.isascii() and text.isdigit() and int(text) <= MAX_ROBOT_INDEX else None
+
+
+# What a message of the log must hold before the review keeps anything of it: a value of another type
+# (a foreign or damaged log) raises TypeError here, so `sink` counts the message as unparsable and skips it
+# whole, instead of a half-kept sample or a crash in the figures after the pass.
+def _integer(value: Any, name: str) -> int:
+    if type(value) is not int:
+        raise TypeError(f"{name} = {value!r:.40}: not an integer")
+    return value
+
+
+def _time(value: Any, name: str = "time_s") -> float:
+    if type(value) not in (int, float) or not math.isfinite(value):
+        raise TypeError(f"{name} = {value!r:.40}: not a finite number")
+    return float(value)
+
+
+def _word(value: Any, name: str) -> str:
+    if type(value) is not str:
+        raise TypeError(f"{name} = {value!r:.40}: not a string")
+    return value
+
+
+def _numbers(value: Any, name: str, length: int | None = None) -> list:
+    """A list of numbers (null: a non-finite value, which orjson writes as null) of `length` if given."""
+    if type(value) is not list or (length is not None and len(value) != length) \
+            or not all(type(v) in (int, float) or v is None for v in value):
+        raise TypeError(f"{name} = {value!r:.40}: not a list of {length or 'N'} numbers")
+    return value
+
+
+def _points(value: Any, name: str, length: int) -> list:
+    """`length` points [x, y, z]."""
+    if type(value) is not list or len(value) != length:
+        raise TypeError(f"{name} = {value!r:.40}: not a list of {length} points")
+    for point in value:
+        _numbers(point, name, 3)
+    return value
+
+
+def _table(value: Any, name: str) -> dict:
+    if type(value) is not dict:
+        raise TypeError(f"{name} = {value!r:.40}: not a JSON object")
+    return value
+
+# The first part of every topic the ground's recorder writes (ground/recorder.py, craterhaul/topics.py).
+RECORDER_HEADS = frozenset({"truth", "sensor", "command", "mavlink", "ground", "control", "lockstep"})
+
 # Every figure `review_plots.plot_review` can write, by file name (a rerun removes the ones it did not write).
 FIGURES = ("robot_heights.png", "payload_path.png", "tether_tensions.png", "grip_timeline.png",
            "estimator_error.png")
@@ -264,7 +321,7 @@ class LogReview:
         if handler is not None:
             try:
                 handler[0](handler[1], log_time_ns, data)
-            except (orjson.JSONDecodeError, KeyError, TypeError, IndexError, ValueError) as error:
+            except (orjson.JSONDecodeError, KeyError, TypeError, IndexError, ValueError, AttributeError) as error:
                 # A malformed message is counted and skipped; it must not stop the review.
                 self.parse_errors += 1
                 if not self.first_parse_error:
@@ -292,11 +349,12 @@ class LogReview:
         head = parts[0]
         if info.topic == "truth":
             return self._truth, None
-        if head == "sensor" and len(parts) == 2 and parts[1].isdigit():
-            return self._sensor, int(parts[1])
-        if head == "command" and len(parts) == 2 and parts[1].isdigit():
-            return self._command, int(parts[1])
-        if head == "mavlink" and len(parts) == 4:
+        robot = _robot_index(parts[1]) if len(parts) == 2 else None
+        if head == "sensor" and robot is not None:
+            return self._sensor, robot
+        if head == "command" and robot is not None:
+            return self._command, robot
+        if head == "mavlink" and len(parts) == 4 and _robot_index(parts[2]) is not None:
             kind = parts[3]
             if parts[1] == "up" and kind in ("COMMAND_LONG", "COMMAND_INT"):
                 return self._mavlink_command, info.topic
@@ -312,8 +370,15 @@ class LogReview:
     # -- handlers ------------------------------------------------------------------------------------
 
     def _truth(self, _: None, log_time_ns: int, data: bytes) -> None:
-        truth = orjson.loads(data)
-        frame, time_s, hold = truth["frame"], truth["time_s"], truth["hold"]
+        truth = _table(orjson.loads(data), "truth")
+        frame, time_s, hold = _integer(truth["frame"], "frame"), _time(truth["time_s"]), truth["hold"]
+        if type(hold) is not list or not all(type(held) is bool for held in hold):
+            raise TypeError(f"hold = {hold!r:.40}: not a list of true/false")
+        robots = len(hold)
+        tensions, loads, capacities = (_numbers(truth[key], key, robots)
+                                       for key in ("tensions_n", "grip_loads_n", "capacities_n"))
+        positions = _points(truth["robot_positions"], "robot_positions", robots)
+        payload = _numbers(truth["payload_position"], "payload_position", 3)
         self.sim_now = time_s
         last = self.last_truth_frame
         if last is not None and frame != last + 1:
@@ -329,11 +394,11 @@ class LogReview:
         self.robot_count = max(self.robot_count, len(hold))
         self.truth_times.append(time_s)
         self.truth_hold.append(hold)
-        self.truth_tensions.append(truth["tensions_n"])
-        self.truth_loads.append(truth["grip_loads_n"])
-        self.truth_capacities.append(truth["capacities_n"])
-        self.truth_positions.append(truth["robot_positions"])
-        self.truth_payload.append(truth["payload_position"])
+        self.truth_tensions.append(tensions)
+        self.truth_loads.append(loads)
+        self.truth_capacities.append(capacities)
+        self.truth_positions.append(positions)
+        self.truth_payload.append(payload)
 
     def _sensor(self, robot: int, log_time_ns: int, data: bytes) -> None:
         # Only the frame counter is needed: read it from the head of the JSON (orjson writes the
@@ -343,47 +408,54 @@ class LogReview:
         if end > 0 and data.startswith(b'{"sensors":{'):
             frame = int(data[at + 8:end])
         else:
-            frame = orjson.loads(data)["sensors"]["frame"]
+            frame = _integer(_table(orjson.loads(data), "sensor")["sensors"]["frame"], "frame")
         track = self.robots[robot]
         last = track.last_sensor_frame
         if last is not None and frame <= last:
             track.resent_frames += 1  # a frame in flight sent again (the plant's resend): the protocol, no break
             return
         if last is not None and frame != last + 1 and not self._outage_between(robot, last, frame):
-            time_s = orjson.loads(data)["sensors"]["time_s"]
+            time_s = _time(orjson.loads(data)["sensors"]["time_s"])
             self.invariants["frame_counters"].broken(
                 time_s, f"robot {robot} sensor frame {frame} followed frame {last} at t = {time_s:.3f} s"
                         f" ({_gap(last, frame)})")
         track.last_sensor_frame = frame
 
     def _command(self, robot: int, log_time_ns: int, data: bytes) -> None:
-        output = orjson.loads(data)
-        status, command = output["status"], output["command"]
-        time_s = status["time_s"]
+        output = _table(orjson.loads(data), "command")
+        status, command = _table(output["status"], "status"), _table(output["command"], "command")
+        time_s, frame = _time(status["time_s"]), _integer(command["frame"], "frame")
+        grip_state, mode, grip = (_word(table[key], key) for table, key in ((status, "grip_state"),
+                                                                            (status, "mode"), (command, "grip")))
+        hops, failed = _integer(status["hops_done"], "hops_done"), _integer(status["failed_grips"], "failed_grips")
+        position, sigma = _numbers(status["position"], "position", 3), \
+            _numbers(status["position_sigma"], "position_sigma", 3)
+        events = output["events"]
+        if type(events) is not list or not all(type(event) is list and len(event) == 2
+                                               and all(type(part) is str for part in event) for event in events):
+            raise TypeError(f"events = {events!r:.40}: not a list of [severity, text]")
         if self.sim_now is None or time_s > self.sim_now:
             self.sim_now = time_s
         track = self.robots[robot]
         if not track.frames and self.gaps:
             track.frames_at_gaps.add(-1)  # its first report came after a lost part: earlier ones may be in it
-        grip_state = status["grip_state"]
         if grip_state != track.grip_state:
             track.grip_changes.append((time_s, grip_state))
             if grip_state == GripState.SLIPPING:
                 track.slips += 1
-        frame = command["frame"]
-        if command["grip"] == "release":
+        if grip == "release":
             track.releases += 1
             self.release_commands.append((robot, time_s, frame))
         track.grip_state = grip_state
         track.frames.append(frame)
         track.states.append(grip_state)
-        track.modes.append(status["mode"])
-        track.hops, track.failed_grips, track.mode = status["hops_done"], status["failed_grips"], status["mode"]
+        track.modes.append(mode)
+        track.hops, track.failed_grips, track.mode = hops, failed, mode
         if self.keep_series:
             track.times.append(time_s)
-            track.positions.append(status["position"])
-            track.sigmas.append(status["position_sigma"])
-        for severity, text in output["events"]:
+            track.positions.append(position)
+            track.sigmas.append(sigma)
+        for severity, text in events:
             self.events[severity] += 1
             self.event_log.append((time_s, f"robot {robot}", severity, text))
 
@@ -410,11 +482,12 @@ class LogReview:
                         + ", ".join(breaking))
 
     def _mavlink_command(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        message = orjson.loads(data)
+        message = _table(orjson.loads(data), topic)
         robot = _link_robot(topic)
+        _integer(message["target_system"], "target_system"), _integer(message["command"], "command")
         # The recorder's verdict on the frame's signature (docs/logs.md): a robot drops what fails it, so a
         # forgery expects no answer. Logs older than the verdict ("unchecked") are judged as before.
-        verdict = message.get("link_check", "unchecked")
+        verdict = _word(message.get("link_check", "unchecked"), "link_check")
         if verdict not in ACCEPTED_LINK_CHECKS:
             self.uplink_rejected[verdict] += 1
             return
@@ -440,13 +513,13 @@ class LogReview:
         book.open.append(_Command(self.sim_now, log_time_ns, topic))
 
     def _mavlink_ack(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        message = orjson.loads(data)
-        result = message["result"]
+        message = _table(orjson.loads(data), topic)
+        result, command_id = _integer(message["result"], "result"), _integer(message["command"], "command")
         if result == IN_PROGRESS:
             self.in_progress_acks += 1
             return
         # Matched by the link it came down, as commands are by the link they went up.
-        system, command_id = _link_robot(topic) + 1, message["command"]
+        system = _link_robot(topic) + 1
         self.final_acks[MAV_RESULTS.get(result, str(result))] += 1
         self.per_command[command_id][MAV_RESULTS.get(result, str(result))] += 1
         book = self.acks[(system, command_id)]
@@ -469,12 +542,11 @@ class LogReview:
             self.invariants["command_acks"].broken(time_s, detail)
 
     def _statustext(self, _: None, log_time_ns: int, data: bytes) -> None:
-        message = orjson.loads(data)
-        severity = message.get("severity", 6)
+        severity = _integer(_table(orjson.loads(data), "STATUSTEXT").get("severity", 6), "severity")
         self.statustext[STATUSTEXT_SEVERITIES[severity] if 0 <= severity < 8 else str(severity)] += 1
 
     def _summary(self, _: None, log_time_ns: int, data: bytes) -> None:
-        self.mission_summary = orjson.loads(data)
+        self.mission_summary = _table(orjson.loads(data), "ground/summary")
 
     def _profile(self, _: None, log_time_ns: int, data: bytes) -> None:
         if self.profile_from == "given":
@@ -487,16 +559,19 @@ class LogReview:
         self.profile_from = "log"
 
     def _lockstep_event(self, _: None, log_time_ns: int, data: bytes) -> None:
-        event = orjson.loads(data)
+        event = _table(orjson.loads(data), "lockstep/event")
         kind = event.get("event")
+        if kind not in ("outage", "resumed"):
+            return
+        robot, frame = _integer(event["robot"], "robot"), _integer(event["frame"], "frame")
+        time_s = _time(event["time_s"])
         if kind == "outage":
-            self.outages.append({"robot": int(event["robot"]), "action": str(event.get("action", "")),
-                                 "since_s": float(event["time_s"]), "since_frame": int(event["frame"]),
-                                 "back_s": None, "back_frame": None})
-        elif kind == "resumed":
+            self.outages.append({"robot": robot, "action": str(event.get("action", "")), "since_s": time_s,
+                                 "since_frame": frame, "back_s": None, "back_frame": None})
+        else:
             for outage in self.outages:
-                if outage["robot"] == int(event["robot"]) and outage["back_frame"] is None:
-                    outage["back_s"], outage["back_frame"] = float(event["time_s"]), int(event["frame"])
+                if outage["robot"] == robot and outage["back_frame"] is None:
+                    outage["back_s"], outage["back_frame"] = time_s, frame
 
     def _outage_between(self, robot: int, last: int, frame: int) -> bool:
         """Whether the frames between `last` and `frame` are a scheduled outage's: the robot got none of them."""
@@ -504,7 +579,7 @@ class LogReview:
                    for o in self.outages)
 
     def _ground_event(self, _: None, log_time_ns: int, data: bytes) -> None:
-        event = orjson.loads(data)
+        event = _table(orjson.loads(data), "ground/event")
         severity, text = str(event.get("severity", "INFO")), str(event.get("text", ""))
         self.events[severity] += 1
         self.event_log.append((self.sim_now, "ground", severity, text))
@@ -515,7 +590,7 @@ class LogReview:
             self.lost_at.setdefault(robot, self.sim_now if self.sim_now is not None else -math.inf)
 
     def _control(self, _: None, log_time_ns: int, data: bytes) -> None:
-        self.control.append((log_time_ns, str(orjson.loads(data).get("action", ""))))
+        self.control.append((log_time_ns, str(_table(orjson.loads(data), "control").get("action", ""))))
 
     # -- results -------------------------------------------------------------------------------------
 
@@ -664,6 +739,14 @@ class LogReview:
     def checked(self) -> bool:
         """Whether the invariants could be checked at all: at least one message was read."""
         return self.messages > 0
+
+    @property
+    def recorded_by_us(self) -> bool:
+        """Whether a message read is on a channel the ground's recorder writes: a log of another tool has
+        none, and its invariants would hold over nothing."""
+        assert self.state is not None
+        return any(channel_info(self.state, channel).topic.split("/")[0] in RECORDER_HEADS
+                   for channel in self.first_ns)
 
     def invariant_report(self) -> dict[str, dict[str, Any]]:
         return {name: invariant.as_dict(self.checked) for name, invariant in self.invariants.items()}

@@ -3,7 +3,8 @@
 Prints the summary and the safety invariants; with `--out` also writes review.json and the figures.
 `--channels` and `--export` only list or export (no review). Exit 0 when the whole log was read and
 every invariant held, 1 when one broke, 3 when none broke but part of the log could not be read (cut
-or damaged: the invariants held in what was read), 2 for a bad file or flag (nothing written).
+or damaged, or messages that do not parse: the invariants held in what was read), 2 for a bad file or
+flag, or a log with none of the ground's channels (nothing written).
 `--repair OUT.mcap` writes a finalized, indexed copy of a crashed log instead (docs/logs.md).
 """
 
@@ -13,6 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from craterhaul.errors import UserError
 from craterhaul.profile import load_profile
 
 
@@ -45,8 +47,6 @@ def _counts(values: dict[str, int]) -> str:
 
 def _check_flags(args: argparse.Namespace) -> None:
     """Contradictory or meaningless flag combinations: one line, before anything is read or written."""
-    from craterhaul.errors import UserError
-
     if args.repair is not None:
         other = [flag for flag, given in (("--channels", args.channels), ("--export", args.export),
                                           ("--out", args.out), ("--no-plots", args.no_plots)) if given]
@@ -113,6 +113,10 @@ def run(args: argparse.Namespace) -> int:
     review = review_log(log, profile=profile)
     if not review.checked:
         raise nothing_read(log, review.state)
+    if not review.recorded_by_us:  # every invariant would hold over nothing: exit 0 would say "safe"
+        raise UserError(f"{log}: none of its channels is one the ground records (truth, sensor/N, command/N, "
+                        "mavlink/..., ground/...): a log of another tool? --channels lists them, --export TOPIC "
+                        "writes one")
     # The output directory only once the log is known to be worth it: a bad file leaves nothing behind.
     out = _review_output(args.out, log) if args.out else None
     summary, invariants, file = review.summary(), review.invariant_report(), review.file_report()
@@ -122,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
                                          "file": file, "channels": review.channels()}, args.no_plots)
     if not all(i["held"] for i in invariants.values()):
         return 1
-    return 0 if file["complete"] else 3
+    # An unparsable message is a part of the log not read, as a damaged chunk is: held only in the rest.
+    return 0 if file["complete"] and not summary["parse_errors"] else 3
 
 
 def _repair(log: Path, out: str, overwrite: bool) -> int:
