@@ -52,9 +52,9 @@ class RepairReport:
 def check_target(log: Path, out: str | Path, overwrite: bool) -> Path:
     """Where the copy may go, or a one-line UserError: never the log itself, an existing file only with
     `overwrite`, never a directory, and into a directory that exists."""
-    out = Path(out)
-    if str(out) == "":
+    if str(out) == "":  # before Path, which reads '' as '.'
         raise UserError("--repair '': name the file for the repaired copy")
+    out = Path(out)
     if out.exists() and (out.resolve() == log.resolve() or os.path.samefile(out, log)):
         raise UserError(f"--repair {out}: that is the log itself; write the copy to another file (the crashed log "
                         "is the evidence)")
@@ -64,6 +64,8 @@ def check_target(log: Path, out: str | Path, overwrite: bool) -> Path:
         raise UserError(f"--repair {out}: already exists; add --overwrite to replace it")
     if not out.parent.is_dir():
         raise UserError(f"--repair {out}: directory {out.parent} does not exist")
+    if not os.access(out.parent, os.W_OK | os.X_OK):  # the copy is made beside its name, then renamed onto it
+        raise UserError(f"--repair {out}: directory {out.parent} is not writable")
     return out
 
 
@@ -91,13 +93,19 @@ def repair_log(log: str | Path, out: str | Path, overwrite: bool = False) -> Rep
         raise nothing_read(log, state)
     with open(log, "rb") as stream:
         profile, library = _header(stream.read(64 * 1024))
-    descriptor, temporary = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial")
+    try:
+        descriptor, temporary = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial")
+    except OSError as error:
+        raise UserError(f"--repair {out}: cannot write in {out.parent} ({error.strerror})") from None
     try:
         with os.fdopen(descriptor, "wb") as stream:
             report = _write_copy(stream, log, out, messages, state, profile, library)
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(temporary, out)
+    except OSError as error:  # a full disk, a quota: no half copy is left, the log is untouched
+        Path(temporary).unlink(missing_ok=True)
+        raise UserError(f"--repair {out}: cannot write the copy ({error.strerror})") from None
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
