@@ -5,7 +5,8 @@ Each run's seed, sensor noise and faults are drawn from the profile's [campaign]
 of `--scheduler tcp://HOST:PORT`; each is the mission in the worker's process, or with --sil a whole
 `craterhaul sil` run. Writes DIR/campaign.json, DIR/campaign.csv (one row per run) and the figures
 DIR/success_by_fault.png, DIR/fall_back.png, DIR/detection_latency_cdf.png. A DIR that holds a
-campaign already is refused (nothing in it is touched). Exit 0 when every run gave its row, 1 when a
+campaign already is refused (nothing in it is touched); an earlier run of another command there is
+moved aside to DIR.previous-<time> (craterhaul.output.claim_output_dir). Exit 0 when every run gave its row, 1 when a
 run raised or had to be stopped, 2 on bad input (nothing written).
 """
 
@@ -21,7 +22,7 @@ import uuid
 from pathlib import Path
 
 from craterhaul.errors import UserError
-from craterhaul.output import prepare_output_directory, table, write_atomically, write_json
+from craterhaul.output import check_output_path, claim_output_dir, table, write_atomically, write_json
 from craterhaul.profile import Profile, load_profile
 
 CAMPAIGN_FILES = ("campaign.json", "campaign.csv")
@@ -61,9 +62,7 @@ def _checked(args: argparse.Namespace) -> Profile:
 
     if args.scheduler is not None:
         check_scheduler_address(args.scheduler)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a directory")
+    out = check_output_path(args.out)  # empty, a file, under a file: refused before the cluster starts
     held = [name for name in CAMPAIGN_FILES if (out / name).exists()]
     if held:
         raise UserError(f"--out {out}: holds a campaign already ({', '.join(held)}); refused, nothing touched: "
@@ -173,7 +172,9 @@ def run(args: argparse.Namespace) -> int:
     stop = _StopOnSignal()
     try:
         with dask_client(args.scheduler, workers) as client:
-            out = prepare_output_directory(args.out)  # once the cluster stands: a refused --scheduler writes nothing
+            # Once the cluster stands (a refused --scheduler writes nothing); an earlier run of another command
+            # there is moved aside, said so, as every command does (a campaign there was refused in _checked).
+            out = claim_output_dir(args.out, "campaign")
             threads = cluster_threads(client)
             if not args.quiet:
                 print(f"campaign of {args.runs} {'--sil' if args.sil else 'in-process'} runs of "

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from craterhaul.checks import SEED_MAX, check_flag_integer
 from craterhaul.errors import UserError
 from craterhaul.output import claim_output_dir, save_figure, table, write_atomically, write_json
 from craterhaul.profile import Profile, ProfileError, dump_toml, load_profile, profile_from_dict, profile_to_dict
@@ -40,9 +41,8 @@ def _overridden(profile: Profile, args: argparse.Namespace) -> Profile:
             if value < least:
                 raise UserError(f"--{flag} {value}: must be >= {least}")
             optimizer = dataclasses.replace(optimizer, **{flag: value})
+    check_flag_integer("--seed", args.seed, 0, SEED_MAX)  # named as the flag, not as mission.seed
     if args.seed is not None:
-        if args.seed < 0:
-            raise UserError(f"--seed {args.seed}: must be >= 0")
         mission = dataclasses.replace(mission, seed=args.seed)
     # Checked again as a whole, so a flag meets the same bounds as the profile's own value.
     overridden = dataclasses.replace(profile, optimizer=optimizer, mission=mission)
