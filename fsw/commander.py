@@ -35,6 +35,10 @@ from fsw.navigation import Navigation
 
 GRIP_CONFIRM_TIMEOUT_S = 0.6   # after the thrust ramp: how long the spines may take to report ENGAGED
 RELEASE_TIMEOUT_S = 0.5        # the load cells should read zero by then; fly anyway
+# A gait hop whose grip catches farther than this from its target (by the estimate) did not reach its landing: the
+# robot fell (a thruster fault) and flies the hop again, SAFE after `max_attempts` such misses. Landings miss by
+# 0.04 m on the paper's climbs and by up to 0.73 m on the crater traverse, a thruster-less hop by 2.5 m.
+LANDING_TOLERANCE_M = 1.0
 # The members as module names: a global is read about ten times faster than an enum class attribute.
 GRIPPED, RELEASING, THRUSTING, GRIP_ATTEMPT = Mode.GRIPPED, Mode.RELEASING, Mode.THRUSTING, Mode.GRIP_ATTEMPT
 HOLD, SAFE, DONE = Mode.HOLD, Mode.SAFE, Mode.DONE
@@ -60,6 +64,7 @@ class Commander:
         self.hops_done = 0
         self.failed_grips = 0
         self.attempts = 0                         # grip attempts at the current landing
+        self.missed_landings = 0                  # gait hops in a row that gripped short of their landing
         self.hold_reason = ""
         self.settled_since_s: float | None = None
         self.engage_commanded = True
@@ -294,20 +299,38 @@ class Commander:
         elapsed = now - self.mode_entered_s
         fraction = self.controller.ramp_off(elapsed, frame)
         if fraction >= 1.0 and grip_state == ENGAGED:
-            self._landed(now)
+            return self._landed(now)
         elif elapsed > self.controller.ramp_end_s + GRIP_CONFIRM_TIMEOUT_S:
             return self._grip_failed(now)
         return KEEP
 
-    def _landed(self, now: float) -> None:
+    def _landed(self, now: float) -> str:
         self.settled_since_s = None
         if self.manual_hop:
             # An operator hop is not part of the gait: hold where it landed until RESUME.
             self.manual_target, self.manual_hop, self.operator_holding = None, False, True
             self._event("INFO", f"robot {self.robot}: operator hop done, holding")
+        elif (miss := self._landing_miss()) > LANDING_TOLERANCE_M:
+            # Gripped, but not where the hop was for: not a hop done (the team's formation would be wrong for
+            # the round), so its turn stays and it flies the hop again from here.
+            self.missed_landings += 1
+            x, y = self.controller.target[:2].tolist()
+            self._event("WARNING", f"robot {self.robot}: gripped {miss:.2f} m from hop {self.hops_done + 1}'s target "
+                                   f"[{x:.2f}, {y:.2f}]: not counted ({self.missed_landings} in a row)")
+            if self.missed_landings >= self.max_attempts:
+                self._event("CRITICAL", f"robot {self.robot}: {self.missed_landings} landings missed, SAFE")
+                self._enter(SAFE, now)
+                return KEEP
         else:
+            self.missed_landings = 0
             self.hops_done += 1
         self._enter(GRIPPED, now)
+        return KEEP
+
+    def _landing_miss(self) -> float:
+        """How far (m, along the slope) the estimate lies from the hop's target."""
+        position, target = self.navigation.estimator.ekf.x, self.controller.target
+        return float(np.hypot(position[0] - target[0], position[1] - target[1]))
 
     def _grip_failed(self, now: float) -> str:
         """No grip at the landing: fly the hop again from where it is, or SAFE after `max_attempts`."""

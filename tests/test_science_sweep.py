@@ -345,3 +345,27 @@ def test_same_seed_same_grip_draws_and_another_seed_other_ones() -> None:
         return [plant._draw_capacity(plant._grip_rng) for _ in range(20)]
 
     assert capacities(5) == capacities(5) != capacities(6)
+
+
+# ------------------------------------------------------------------------------------------------
+# Thrust faults
+
+
+def test_a_robot_whose_thrust_dies_mid_hop_does_not_count_the_hop_it_fell_from() -> None:
+    """Robot 0's thrusters give nothing from 1.6 s, 0.4 s into its first hop: it falls and grips 2.5 m from its
+    landing. That hop (and each retry's) counted as done, so the team went on to the time limit with a wrong
+    formation and a hop count of hops never flown; now the miss is said and the hop flown again, and the robot is
+    SAFE after hop.max_attempts misses or failed grips."""
+    profile = climb([{"kind": "thruster_weak", "target": 0, "start_s": 1.6, "magnitude": 1.0}], time_limit_s=60.0)
+    result = run_mission(profile)
+    summary = result.summary
+    assert summary["end"] == "a robot is SAFE" and summary["hops"] == 0 and summary["final_modes"]["0"] == "SAFE"
+    misses = [text for _, robot, severity, text in result.events if robot == 0 and "not counted" in text]
+    assert misses and all(severity == "WARNING" for _, robot, severity, text in result.events if text in misses)
+    assert float(misses[0].split(" m from ")[0].rsplit(" ", 1)[1]) > 2.0
+
+
+def test_thrusters_dead_on_every_robot_from_the_start_give_up_safe_with_no_hop_counted() -> None:
+    profile = climb([{"kind": "thruster_stuck_off", "target": robot, "start_s": 0.0} for robot in range(3)])
+    summary = run_mission(profile).summary
+    assert summary["end"] == "a robot is SAFE" and summary["hops"] == 0 and summary["max_released_at_once"] == 1
