@@ -369,3 +369,28 @@ def test_thrusters_dead_on_every_robot_from_the_start_give_up_safe_with_no_hop_c
     profile = climb([{"kind": "thruster_stuck_off", "target": robot, "start_s": 0.0} for robot in range(3)])
     summary = run_mission(profile).summary
     assert summary["end"] == "a robot is SAFE" and summary["hops"] == 0 and summary["max_released_at_once"] == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# The in-process runner
+
+
+def test_a_run_that_diverges_under_a_fault_still_says_its_faults_in_valid_json() -> None:
+    import json
+
+    profile = climb([{"kind": "beacon_bias", "target": 0, "start_s": 0.0, "magnitude": 0.1}], time_limit_s=5.0)
+
+    def blow_up(plant, robots) -> None:
+        if plant.time_s > 0.5:
+            plant.dynamics.state[0][0] = math.nan  # as a blown-up integration would leave it
+
+    summary = run_mission(profile, each_frame=blow_up).summary
+    assert summary["end"] == "diverged" and summary["faults"][0]["kind"] == "beacon_bias"
+    assert summary["robots_lost"] == [] and summary["outages"] == []
+    json.dumps(summary, allow_nan=False)
+
+
+@pytest.mark.parametrize("every", [0, -1, 2.5])
+def test_a_record_interval_that_is_not_a_whole_number_of_frames_is_refused(every) -> None:
+    with pytest.raises(ValueError, match=re.escape(f"record_every = {every!r}")):
+        run_mission(PROFILE, record_every=every)

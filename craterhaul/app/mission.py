@@ -199,6 +199,8 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     """The mission in lockstep; `progress(sim time, hops, payload position, modes)` every 500 frames;
     `beliefs`: one per robot (default: the profile's, or its model mismatches); `each_frame(plant, robots)`
     after every plant step."""
+    if not (isinstance(record_every, int) and record_every >= 1):  # 0 divides by zero, a negative records every frame
+        raise ValueError(f"record_every = {record_every!r}: must be an integer >= 1 (frames between records)")
     began = time.perf_counter()
     plant = Plant(profile)
     beliefs = beliefs if beliefs is not None else beliefs_for_faults(profile)
@@ -280,7 +282,8 @@ def _diverged(profile: Profile, plant, robots, frames: int, began: float, times,
     summary = {"profile": profile.mission.name, "success": False, "end": "diverged", "end_message": message,
                "sim_time_s": float(plant.time_s), "wall_time_s": time.perf_counter() - began,
                "hops": int(sum(r.hops_done for r in robots)), "seed": profile.mission.seed,
-               **_grip_counts(robots), "final_modes": final_modes({r.robot: r.mode for r in robots})}
+               **_grip_counts(robots), "final_modes": final_modes({r.robot: r.mode for r in robots}),
+               **team.fault_summary()}  # the faults that were acting, as every other ending says them
     return MissionResult(summary=summary, times=np.array(times), robot_positions=np.array(robot_positions),
                          payload_positions=np.array(payload_positions), payload_phi=np.array(phis),
                          hold=np.array(holds), tensions=np.array(tensions), modes=modes, events=team.events)
