@@ -324,9 +324,22 @@ class LogReview:
             except (orjson.JSONDecodeError, KeyError, TypeError, IndexError, ValueError, AttributeError) as error:
                 # A malformed message is counted and skipped; it must not stop the review.
                 self.parse_errors += 1
+                topic = self.state.channels[channel].topic if self.state else channel
                 if not self.first_parse_error:
-                    topic = self.state.channels[channel].topic if self.state else channel
                     self.first_parse_error = f"{topic}: {type(error).__name__}: {error}"
+                self._counter_lost(handler, topic)
+
+    def _counter_lost(self, handler: tuple[Callable[[Any, int, bytes], None], Any], topic: Any) -> None:
+        """An unparsable truth or sensor message is a frame lost, as in a skipped part: its counter is not
+        compared across it (`not_judged`), neither held nor broken."""
+        if handler[0] == self._truth and self.last_truth_frame is not None:
+            self.last_truth_frame = None
+        elif handler[0] == self._sensor and self.robots[handler[1]].last_sensor_frame is not None:
+            self.robots[handler[1]].last_sensor_frame = None
+        else:
+            return
+        self.invariants["frame_counters"].unjudged(f"frames before and after an unparsable {topic} message "
+                                                   "not compared")
 
     def skipped(self, skip: Skipped) -> None:
         """The reader stepped over a damaged part of the log: nothing is judged across it."""
