@@ -51,7 +51,8 @@ class Gait:
         return self.rounds * self.robots
 
     def landing(self, robot: int, round_index: int) -> np.ndarray:
-        """Where `robot` lands in round `round_index` (1-based), as [x, y]."""
+        """Where `robot` lands in round `round_index` (1-based; 0: the start formation), as [x, y]."""
+        _check_landing(robot, round_index, self.robots)
         waypoint = self.waypoints[min(round_index, self.rounds)]
         return formation_slots(waypoint, self.nodes, self.constants, self._stretches)[robot]
 
@@ -73,6 +74,14 @@ class Gait:
         return not hops_done or min(hops_done) >= self.rounds
 
 
+def _check_landing(robot: int, index: int, robots: int) -> None:
+    """A negative robot or round would index from the end: robot -1 is the last robot, round -5 five from the goal."""
+    if not 0 <= robot < robots:
+        raise ValueError(f"robot = {robot!r}: the team's robots are 0 to {robots - 1}")
+    if index < 0:
+        raise ValueError(f"round_index = {index!r}: must be >= 0")
+
+
 class PlannedRoute:
     """A hop plan from the ground's planner: each robot's landings and the team's hop order.
 
@@ -90,6 +99,7 @@ class PlannedRoute:
         return len(self.hop_order)
 
     def landing(self, robot: int, hop_index: int) -> np.ndarray:
+        _check_landing(robot, hop_index, self.robots)
         points = self.landings[robot]
         return points[min(hop_index, len(points) - 1)]
 

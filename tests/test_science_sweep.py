@@ -141,6 +141,8 @@ def _estimator(**changes):
     (lambda: Gait([3.0, 2.0], [3.0, 8.0], 0.0, NODES, CONSTANTS), "step = 0.0"),
     (lambda: Gait([3.0, 2.0], [3.0, 8.0], -0.3, NODES, CONSTANTS), "step = -0.3"),
     (lambda: Gait([3.0, 2.0], [3.0, INF], 0.3, NODES, CONSTANTS), "goal = [3.0, inf]"),
+    (lambda: Gait([3.0, 2.0], [3.0, 8.0], 0.3, NODES, CONSTANTS).landing(-1, 1), "robot = -1"),  # was robot 2's
+    (lambda: Gait([3.0, 2.0], [3.0, 8.0], 0.3, NODES, CONSTANTS).landing(0, -5), "round_index = -5"),
     (lambda: _estimator(dt=0.0), "dt = 0.0"),
     (lambda: _estimator(initial_position=[NAN, 0.0, 0.0]), "initial_position = [nan, 0.0, 0.0]"),
     (lambda: _estimator(initial_sigma=-1.0), "initial_sigma = -1.0"),
