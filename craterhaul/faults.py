@@ -88,6 +88,12 @@ class FaultLike(Protocol):
     quantity: str
 
 
+# Sim times are frame counts times the frame period, bounds sums of decimals: 0.2 + 0.1 is 0.30000000000000004, above
+# frame 15's 0.3, so a 0.1 s window from 0.2 s held six frames of 50 Hz (1% of such ends, scanned). Both bounds are
+# compared this much early, which moves only a time within it of a bound (frames lie 1e-2 s apart and more).
+TIME_TOLERANCE_S = 1e-9
+
+
 def end_s(fault: FaultLike) -> float:
     """When the fault stops acting: start + duration; a kill, or a duration of 0, lasts to the end."""
     if fault.kind == FaultKind.ROBOT_KILLED or fault.duration_s == 0:
@@ -99,13 +105,14 @@ def is_active(fault: FaultLike, time_s: float) -> bool:
     """Whether `fault` acts at sim time `time_s`: from its start (included) to its end (excluded)."""
     if not KINDS[fault.kind].timed:  # a StrEnum is looked up by its word, so a kind given as a str is found too
         return True
-    return fault.start_s <= time_s < end_s(fault)
+    return fault.start_s - TIME_TOLERANCE_S <= time_s < end_s(fault) - TIME_TOLERANCE_S
 
 
 def acting_windows(faults: Iterable[FaultLike]) -> list[tuple[float, float]]:
     """Each fault's window [start, end) of sim time as plain numbers (a fault of an untimed kind: all of it), for the
     checks made every frame, where `is_active`'s lookups per fault would cost more than the rest of the check."""
-    return [(fault.start_s, end_s(fault)) if KINDS[fault.kind].timed else (-math.inf, math.inf) for fault in faults]
+    return [(fault.start_s - TIME_TOLERANCE_S, end_s(fault) - TIME_TOLERANCE_S) if KINDS[fault.kind].timed
+            else (-math.inf, math.inf) for fault in faults]
 
 
 def within_any(windows: Iterable[tuple[float, float]], time_s: float) -> bool:

@@ -43,7 +43,9 @@ class PlantFaults:
         # acts, as windows [start, end) compared each frame instead of a scan of every fault.
         self._windows = acting_windows(fault for fault in self.faults if KINDS[fault.kind].layer == "plant")
         self._rng = fault_rng(profile, 0)
-        self._stuck_load: dict[int, float] = {}      # load_cell_stuck: the reading it repeats, by robot
+        # load_cell_stuck: the reading each fault repeats, by the fault (a robot's second such fault repeats the reading
+        # of its own first frame, not the first fault's)
+        self._stuck_load: dict[int, float] = {}
         # Grip faults, by their index in `faults`: the plant's count of the robot's grips caught when the fault last
         # looked (`Plant.grips_caught`). A new grip is one more caught, not a capacity that changed: with the profile's
         # constant capacity every grip draws the same number, so a grip_fail judged by values never struck.
@@ -127,7 +129,7 @@ class PlantFaults:
                     force[0] += fault.magnitude
                     changes["imu_specific_force"] = force
                 elif fault.kind == FaultKind.LOAD_CELL_STUCK:
-                    changes["spine_load_n"] = self._stuck_load.setdefault(frame.robot, frame.spine_load_n)
+                    changes["spine_load_n"] = self._stuck_load.setdefault(id(fault), frame.spine_load_n)
             out.append(dataclasses.replace(frame, **changes) if changes else frame)
         return out
 

@@ -396,3 +396,35 @@ def test_a_run_that_diverges_under_a_fault_still_says_its_faults_in_valid_json()
 def test_a_record_interval_that_is_not_a_whole_number_of_frames_is_refused(every) -> None:
     with pytest.raises(ValueError, match=re.escape(f"record_every = {every!r}")):
         run_mission(PROFILE, record_every=every)
+
+
+# ------------------------------------------------------------------------------------------------
+# Fault windows
+
+
+def _readings(profile, frames: int) -> list[tuple[float, float]]:
+    """(sim time, robot 0's spine load reading) of each frame of a gripped team at rest, through the plant's faults."""
+    plant, faults = Plant(profile), PlantFaults(profile)
+    out = []
+    for frame in range(frames):
+        sensed = faults.step(plant, [idle_command(robot, frame) for robot in range(plant.robots)])
+        out.append((sensed[0].time_s, sensed[0].spine_load_n))
+    return out
+
+
+def test_a_fault_window_holds_its_duration_in_frames_whatever_the_rounding_of_its_end() -> None:
+    """0.2 + 0.1 is 0.30000000000000004, above frame 15's time 0.3: the window held six 50 Hz frames, not five."""
+    profile = climb([{"kind": "load_cell_stuck", "target": 0, "start_s": 0.2, "duration_s": 0.1}])
+    readings = _readings(profile, 20)
+    assert round(readings[9][0], 2) == 0.2  # the frame ending at 0.2 s: the window's first
+    stuck = [time_s for time_s, load in readings if load == readings[9][1]]
+    assert [round(t, 2) for t in stuck] == [0.2, 0.22, 0.24, 0.26, 0.28]
+
+
+def test_a_second_stuck_load_cell_repeats_its_own_first_reading() -> None:
+    """Two load_cell_stuck windows on one robot: the second repeated the first one's reading (kept by robot)."""
+    profile = climb([{"kind": "load_cell_stuck", "target": 0, "start_s": 0.2, "duration_s": 0.1},
+                     {"kind": "load_cell_stuck", "target": 0, "start_s": 0.6, "duration_s": 0.1}])
+    readings = dict((round(t, 2), load) for t, load in _readings(profile, 40))
+    assert readings[0.62] == readings[0.6] != readings[0.2] == readings[0.28]
+    assert readings[0.58] != readings[0.6]  # noise: each frame's reading differs
