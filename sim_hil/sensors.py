@@ -10,6 +10,7 @@ sensing is part of the same native call as its physics instead of two dozen nump
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -65,6 +66,10 @@ def build_sensor_function(robots: int, beacons: int, frame_period: float) -> ca.
     `noise` and `readings` are (columns x robots) column-major, that is one C-order row per robot.
     The loads are clamped at zero after the noise is added: a load cell reads no negative tension.
     """
+    if not (isinstance(robots, int) and robots >= 1 and isinstance(beacons, int) and beacons >= 0):
+        raise ValueError(f"robots = {robots!r}, beacons = {beacons!r}: must be integers >= 1 and >= 0")
+    if not (math.isfinite(frame_period) and frame_period > 0):  # the IMU divides by it
+        raise ValueError(f"frame_period = {frame_period!r}: must be a finite number of seconds > 0")
     layout = SensorLayout(robots, beacons)
     s = StateLayout(robots).slices()
     before = ca.SX.sym("state_before", StateLayout(robots).size)

@@ -40,6 +40,7 @@ from sim_hil.grip import MATERIALS, minimum_grip_angle, spine_capacity_n
 from sim_hil.grip.capacity import effective_radius_um
 from sim_hil.lockstep import idle_command
 from sim_hil.plant import Plant, check_world
+from sim_hil.sensors import build_sensor_function
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIMB = profile_to_dict(load_profile(ROOT / "mission_profiles" / "climb_up_15deg.toml"))
@@ -153,6 +154,8 @@ def _estimator(**changes):
     (lambda: Terrain(np.zeros((3, 3)), 1.0).resting_height(1.0, 1.0, -1.0, CONSTANTS.gravity_vector, 1e5),
      "mass = -1.0"),
     (lambda: tilted_plane((1.0, 1.0), 0.1, 90.0), "slope_deg = 90.0"),
+    (lambda: build_sensor_function(3, 4, 0.0), "frame_period = 0.0"),
+    (lambda: build_sensor_function(0, 4, 0.02), "robots = 0"),
 ])
 def test_a_meaningless_argument_is_one_value_error_naming_it(call, named) -> None:
     with pytest.raises(ValueError, match=re.escape(named)):
