@@ -431,3 +431,27 @@ def test_a_second_stuck_load_cell_repeats_its_own_first_reading() -> None:
     readings = dict((round(t, 2), load) for t, load in _readings(profile, 40))
     assert readings[0.62] == readings[0.6] != readings[0.2] == readings[0.28]
     assert readings[0.58] != readings[0.6]  # noise: each frame's reading differs
+
+
+class Released:
+    """`each_frame` hook: the most robots off their grips in any frame, by the plant's truth."""
+
+    def __init__(self) -> None:
+        self.most = 0
+
+    def __call__(self, plant, robots) -> None:
+        self.most = max(self.most, plant.released_count)
+
+
+@pytest.mark.parametrize(("faults", "released"), [
+    # Robot 1's grip cut while robot 0 is in its first hop (1.2 to 2.7 s): two off their grips at once.
+    ([{"kind": "grip_capacity_drop", "target": 1, "start_s": 1.8, "duration_s": 0.3, "magnitude": 0.99}], 2),
+    # Every robot's grip cut at once, all three gripped: the whole team slips.
+    ([{"kind": "grip_capacity_drop", "target": robot, "start_s": 3.0, "duration_s": 0.5, "magnitude": 0.99}
+      for robot in range(3)], 3),
+])
+def test_slips_mid_hop_and_on_every_robot_at_once_are_reported_as_the_truth_had_them(faults, released) -> None:
+    watch = Released()
+    summary = run_mission(climb(faults, time_limit_s=12.0), each_frame=watch).summary
+    assert watch.most == released == summary["max_released_at_once"]
+    assert summary["slips"] >= len(faults) and summary["hops"] >= 3  # the team gripped again and climbed on
