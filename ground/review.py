@@ -41,8 +41,9 @@ from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import msgspec
 import numpy as np
 import orjson
 
@@ -80,8 +81,48 @@ def _robot_index(text: str) -> int | None:
 
 
 # What a message of the log must hold before the review keeps anything of it: a value of another type
-# (a foreign or damaged log) raises TypeError here, so `sink` counts the message as unparsable and skips it
-# whole, instead of a half-kept sample or a crash in the figures after the pass.
+# (a foreign or damaged log) fails msgspec's typed decoding (a ValueError), so `sink` counts the message as
+# unparsable and skips it whole, instead of a half-kept sample or a crash in the figures after the pass.
+# Typed decoding is also faster than orjson's dict and a check in Python. Unknown fields are ignored (a newer
+# writer's), a number may be null (orjson writes a non-finite one so).
+_Point = Annotated[list[float | None], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class _Truth(msgspec.Struct):
+    frame: int
+    time_s: float
+    hold: list[bool]
+    tensions_n: list[float | None]
+    grip_loads_n: list[float | None]
+    capacities_n: list[float | None]
+    robot_positions: list[_Point]
+    payload_position: _Point
+
+
+class _Actuator(msgspec.Struct):
+    frame: int
+    grip: str
+
+
+class _Status(msgspec.Struct):
+    time_s: float
+    mode: str
+    grip_state: str
+    hops_done: int
+    position: _Point
+    position_sigma: _Point
+    failed_grips: int
+
+
+class _Output(msgspec.Struct):
+    command: _Actuator
+    status: _Status
+    events: list[tuple[str, str]]
+
+
+_TRUTH, _OUTPUT = msgspec.json.Decoder(_Truth), msgspec.json.Decoder(_Output)
+
+
 def _integer(value: Any, name: str) -> int:
     if type(value) is not int:
         raise TypeError(f"{name} = {value!r:.40}: not an integer")
@@ -100,27 +141,11 @@ def _word(value: Any, name: str) -> str:
     return value
 
 
-def _numbers(value: Any, name: str, length: int | None = None) -> list:
-    """A list of numbers (null: a non-finite value, which orjson writes as null) of `length` if given."""
-    if type(value) is not list or (length is not None and len(value) != length) \
-            or not all(type(v) in (int, float) or v is None for v in value):
-        raise TypeError(f"{name} = {value!r:.40}: not a list of {length or 'N'} numbers")
-    return value
-
-
-def _points(value: Any, name: str, length: int) -> list:
-    """`length` points [x, y, z]."""
-    if type(value) is not list or len(value) != length:
-        raise TypeError(f"{name} = {value!r:.40}: not a list of {length} points")
-    for point in value:
-        _numbers(point, name, 3)
-    return value
-
-
 def _table(value: Any, name: str) -> dict:
     if type(value) is not dict:
         raise TypeError(f"{name} = {value!r:.40}: not a JSON object")
     return value
+
 
 # The first part of every topic the ground's recorder writes (ground/recorder.py, craterhaul/topics.py).
 RECORDER_HEADS = frozenset({"truth", "sensor", "command", "mavlink", "ground", "control", "lockstep"})
@@ -383,15 +408,12 @@ class LogReview:
     # -- handlers ------------------------------------------------------------------------------------
 
     def _truth(self, _: None, log_time_ns: int, data: bytes) -> None:
-        truth = _table(orjson.loads(data), "truth")
-        frame, time_s, hold = _integer(truth["frame"], "frame"), _time(truth["time_s"]), truth["hold"]
-        if type(hold) is not list or not all(type(held) is bool for held in hold):
-            raise TypeError(f"hold = {hold!r:.40}: not a list of true/false")
+        truth = _TRUTH.decode(data)
+        frame, time_s, hold = truth.frame, _time(truth.time_s), truth.hold
         robots = len(hold)
-        tensions, loads, capacities = (_numbers(truth[key], key, robots)
-                                       for key in ("tensions_n", "grip_loads_n", "capacities_n"))
-        positions = _points(truth["robot_positions"], "robot_positions", robots)
-        payload = _numbers(truth["payload_position"], "payload_position", 3)
+        if not len(truth.tensions_n) == len(truth.grip_loads_n) == len(truth.capacities_n) == \
+                len(truth.robot_positions) == robots:
+            raise ValueError(f"truth frame {frame}: not one tension, load, capacity and position per robot of hold")
         self.sim_now = time_s
         last = self.last_truth_frame
         if last is not None and frame != last + 1:
@@ -407,11 +429,11 @@ class LogReview:
         self.robot_count = max(self.robot_count, len(hold))
         self.truth_times.append(time_s)
         self.truth_hold.append(hold)
-        self.truth_tensions.append(tensions)
-        self.truth_loads.append(loads)
-        self.truth_capacities.append(capacities)
-        self.truth_positions.append(positions)
-        self.truth_payload.append(payload)
+        self.truth_tensions.append(truth.tensions_n)
+        self.truth_loads.append(truth.grip_loads_n)
+        self.truth_capacities.append(truth.capacities_n)
+        self.truth_positions.append(truth.robot_positions)
+        self.truth_payload.append(truth.payload_position)
 
     def _sensor(self, robot: int, log_time_ns: int, data: bytes) -> None:
         # Only the frame counter is needed: read it from the head of the JSON (orjson writes the
@@ -435,18 +457,9 @@ class LogReview:
         track.last_sensor_frame = frame
 
     def _command(self, robot: int, log_time_ns: int, data: bytes) -> None:
-        output = _table(orjson.loads(data), "command")
-        status, command = _table(output["status"], "status"), _table(output["command"], "command")
-        time_s, frame = _time(status["time_s"]), _integer(command["frame"], "frame")
-        grip_state, mode, grip = (_word(table[key], key) for table, key in ((status, "grip_state"),
-                                                                            (status, "mode"), (command, "grip")))
-        hops, failed = _integer(status["hops_done"], "hops_done"), _integer(status["failed_grips"], "failed_grips")
-        position, sigma = _numbers(status["position"], "position", 3), \
-            _numbers(status["position_sigma"], "position_sigma", 3)
-        events = output["events"]
-        if type(events) is not list or not all(type(event) is list and len(event) == 2
-                                               and all(type(part) is str for part in event) for event in events):
-            raise TypeError(f"events = {events!r:.40}: not a list of [severity, text]")
+        output = _OUTPUT.decode(data)
+        status, command = output.status, output.command
+        time_s, frame, grip_state, mode = _time(status.time_s), command.frame, status.grip_state, status.mode
         if self.sim_now is None or time_s > self.sim_now:
             self.sim_now = time_s
         track = self.robots[robot]
@@ -456,19 +469,19 @@ class LogReview:
             track.grip_changes.append((time_s, grip_state))
             if grip_state == GripState.SLIPPING:
                 track.slips += 1
-        if grip == "release":
+        if command.grip == "release":
             track.releases += 1
             self.release_commands.append((robot, time_s, frame))
         track.grip_state = grip_state
         track.frames.append(frame)
         track.states.append(grip_state)
         track.modes.append(mode)
-        track.hops, track.failed_grips, track.mode = hops, failed, mode
+        track.hops, track.failed_grips, track.mode = status.hops_done, status.failed_grips, mode
         if self.keep_series:
             track.times.append(time_s)
-            track.positions.append(position)
-            track.sigmas.append(sigma)
-        for severity, text in events:
+            track.positions.append(status.position)
+            track.sigmas.append(status.position_sigma)
+        for severity, text in output.events:
             self.events[severity] += 1
             self.event_log.append((time_s, f"robot {robot}", severity, text))
 
