@@ -791,7 +791,7 @@ def _read_text(path: Path) -> str:
         raise ProfileError(f"{path}: more than {MAX_PROFILE_BYTES // 1024} KiB; a profile is a few kB of TOML "
                            f"(the shipped ones are under 4 KiB)")
     try:
-        return data.decode("utf-8")
+        return data.decode("utf-8-sig")  # an editor's byte order mark is no TOML, and no mistake of the user's
     except UnicodeDecodeError as error:
         line = data.count(b"\n", 0, error.start) + 1
         column = error.start - (data.rfind(b"\n", 0, error.start) + 1) + 1

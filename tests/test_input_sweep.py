@@ -295,3 +295,12 @@ def test_the_synthetic_log_is_still_complete_and_held(tmp_path, capsys):
     code, _, _ = _run(["review", str(tmp_path / "run.mcap")], capsys)
     assert code == 0
     shutil.rmtree(tmp_path)
+
+
+def test_a_profile_saved_with_a_byte_order_mark_loads_as_without(tmp_path):
+    from craterhaul.profile import load_profile
+
+    source = ROOT / "mission_profiles" / "climb_up_15deg.toml"
+    marked = tmp_path / "marked.toml"
+    marked.write_bytes(b"\xef\xbb\xbf" + source.read_bytes())  # Notepad's UTF-8: it was "not valid TOML", line 1
+    assert load_profile(marked).mission == load_profile(source).mission
