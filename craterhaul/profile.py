@@ -834,7 +834,18 @@ def load_profile(path: str | Path) -> Profile:
         raise ProfileError(f"{path}: an empty profile (no tables); mission_profiles/ holds whole scenarios")
     profile = profile_from_dict(raw, source=str(path))
     _check_complete(raw, path)  # after the values: a bad one is named even in a partial file
+    _check_faults_in_time(profile)
     return profile
+
+
+def _check_faults_in_time(profile: Profile) -> None:
+    """A file's [[faults]] entry starting at or after mission.time_limit_s never acts: a typo (seconds for
+    frames, a limit cut), refused. Only for a file: a campaign's drawn runs have their own limit."""
+    limit = profile.mission.time_limit_s
+    for i, fault in enumerate(profile.faults):
+        if fault.start_s >= limit and fault.kind != FaultKind.MODEL_MISMATCH:  # a belief holds from the start
+            raise ProfileError(f"faults[{i}].start_s = {fault.start_s!r}: at or after mission.time_limit_s = "
+                               f"{limit!r}; the run ends before the fault acts")
 
 
 def profile_to_dict(profile: Profile) -> dict[str, Any]:

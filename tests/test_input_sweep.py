@@ -304,3 +304,16 @@ def test_a_profile_saved_with_a_byte_order_mark_loads_as_without(tmp_path):
     marked = tmp_path / "marked.toml"
     marked.write_bytes(b"\xef\xbb\xbf" + source.read_bytes())  # Notepad's UTF-8: it was "not valid TOML", line 1
     assert load_profile(marked).mission == load_profile(source).mission
+
+
+@pytest.mark.parametrize("kind, refused", [("robot_killed", True), ("beacon_bias", True), ("model_mismatch", False)])
+def test_a_fault_starting_after_the_time_limit_is_refused_as_never_acting(kind, refused, tmp_path, capsys):
+    profile = tmp_path / "late.toml"
+    profile.write_text(f'[[faults]]\nkind = "{kind}"\ntarget = 1\nstart_s = 950.0\n\n'
+                       + (ROOT / "mission_profiles" / "climb_up_15deg.toml").read_text())  # time_limit_s = 900
+    code, _, err = _run(["plan", str(profile), "--out", str(tmp_path / "out"), "--algorithm", "no such planner"],
+                        capsys)
+    assert code == 2 and _one_line(err)
+    # model_mismatch holds from the start: not refused for its start, the run goes on to the next check.
+    assert ("faults[0].start_s = 950.0: at or after mission.time_limit_s = 900.0" in err) == refused, err
+    assert not (tmp_path / "out").exists()
