@@ -104,7 +104,10 @@ class HopPlan:
         return float(self.times[-1])
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, thrust) at time t into the hop: states interpolated, thrust held."""
+        """(position, velocity, thrust) at time t into the hop: states interpolated, thrust held (t clamped to the
+        hop; NaN is a ValueError, which min and max would pass on to an index)."""
+        if t != t:
+            raise ValueError(f"HopPlan.sample: t = {t!r} s must be a number")
         t = min(max(t, 0.0), self.duration)
         step = self.times[1] - self.times[0]
         k = min(int(t / step), len(self.thrust) - 1)
@@ -559,4 +562,6 @@ def analytic_minimum_effort(distance: float, duration: float, gravity: float, ma
 
     With a = T/m + f_g and |T|^2 minimised, a(t) is linear: 12 d^2 / tau^3 + g^2 tau per unit mass squared.
     """
+    if not (np.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration = {duration!r}: must be a finite number of seconds > 0")
     return mass**2 * (12 * distance**2 / duration**3 + gravity**2 * duration)

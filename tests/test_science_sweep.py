@@ -33,6 +33,7 @@ from fsw.belief import RobotBelief
 from fsw.estimator import PositionEstimator
 from fsw.gait import Gait
 from fsw.grip_sensing import GripSensing
+from fsw.hop import HopPlan, analytic_minimum_effort
 from fsw.navigation import Navigation
 from sim_hil.batch import BatchDynamics
 from sim_hil.faults import PlantFaults
@@ -156,6 +157,8 @@ def _estimator(**changes):
     (lambda: tilted_plane((1.0, 1.0), 0.1, 90.0), "slope_deg = 90.0"),
     (lambda: build_sensor_function(3, 4, 0.0), "frame_period = 0.0"),
     (lambda: build_sensor_function(0, 4, 0.02), "robots = 0"),
+    (lambda: analytic_minimum_effort(0.3, 0.0, 1.62), "duration = 0.0"),
+    (lambda: HopPlan(np.linspace(0, 1.5, 4), np.zeros((4, 6)), np.zeros((3, 3)), 0.0, 1, 0.0).sample(NAN), "t = nan"),
 ])
 def test_a_meaningless_argument_is_one_value_error_naming_it(call, named) -> None:
     with pytest.raises(ValueError, match=re.escape(named)):
