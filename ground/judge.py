@@ -71,7 +71,7 @@ ENDINGS: dict[str, tuple[str, str]] = {
                       "lost after that is noted in robots_lost_after_complete)"),
     "goal missed": ("1", "every robot DONE, but the payload outside the goal tolerance or two robots released at once"),
     "time limit": ("1", "mission.time_limit_s of sim time passed"),
-    "a robot is SAFE": ("1", "a robot gave up (repeated failed grips, an abort)"),
+    "a robot is SAFE": ("1", "a robot gave up (repeated failed grips or missed landings, an abort)"),
     "robot lost before start": ("1", "a robot left the bus before the start for longer than sil.robot_lost_after_s: "
                                      "the mission never starts"),
     "robot lost": ("1", "a robot was gone (or silent on the bus) longer than sil.robot_lost_after_s; "
