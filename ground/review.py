@@ -48,7 +48,7 @@ import numpy as np
 import orjson
 
 from craterhaul.modes import AIRBORNE, GripState
-from ground.review_reader import ChannelInfo, ReadState, Skipped, channel_info, read_messages
+from ground.review_reader import TRAILING_BYTES, ChannelInfo, ReadState, Skipped, channel_info, read_messages
 from ground.review_terrain import PROFILE_TOPIC, TerrainCheck, TerrainJudgement, profile_from_record
 
 IN_PROGRESS = 5  # MAV_RESULT_IN_PROGRESS: not a final answer
@@ -369,6 +369,8 @@ class LogReview:
     def skipped(self, skip: Skipped) -> None:
         """The reader stepped over a damaged part of the log: nothing is judged across it."""
         self.gaps.append((skip, self.sim_now, len(self.truth_times)))
+        if skip.what == TRAILING_BYTES:  # after the log's end: no counter or command goes on across it
+            return
         where = f"bytes {skip.start_byte}-{skip.end_byte}"
         if self.last_truth_frame is not None or any(t.last_sensor_frame is not None for t in self.robots.values()):
             self.invariants["frame_counters"].unjudged(f"frames before and after the lost {where} not compared")

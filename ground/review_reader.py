@@ -35,6 +35,7 @@ from mcap.records import Channel, Chunk, ChunkIndex, Footer, MessageIndex, Schem
 from craterhaul.errors import UserError
 
 MAGIC = b"\x89MCAP0\r\n"
+TRAILING_BYTES = "trailing bytes"  # a Skipped part after the closing magic: nothing of the log follows it
 OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = (Opcode.FOOTER, Opcode.SCHEMA, Opcode.CHANNEL,
                                                         Opcode.MESSAGE, Opcode.CHUNK)
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX = Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX
@@ -364,6 +365,8 @@ class _Walk:
                 state.complete = self.data[after:after + len(MAGIC)] == MAGIC
                 if not state.complete:
                     state.stop_reason = "the footer is not followed by the closing magic"
+                elif len(self.data) > after + len(MAGIC):  # not the log's: appended, or a file written over
+                    self._trailing_bytes(after + len(MAGIC))
                 return False
             elif opcode in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
                 _records(bytes(view[offset:after]), state, self.sink, offset, strict=True)
@@ -378,6 +381,16 @@ class _Walk:
             if self.on_skip is not None:
                 self.on_skip(self.last_skip)
         return True
+
+    def _trailing_bytes(self, end: int) -> None:
+        """Bytes after the closing magic: the log was read whole, but the file is not only the log (a write
+        appended to it, or the rest of a longer file it was written over); a skipped part, so not `complete`."""
+        skip = Skipped(end, len(self.data), TRAILING_BYTES, "after the footer and the closing magic, not part "
+                       "of the log (appended to it, or left of a longer file written over)", messages=0)
+        self.state.skipped.append(skip)
+        self.state.good_until_byte = len(self.data)
+        if self.on_skip is not None:
+            self.on_skip(skip)
 
     def _read_on(self, at: int, what: str, reason: str) -> int | None:
         """Where to read on after a length that cannot be followed, from the summary's chunk index (None:

@@ -317,3 +317,20 @@ def test_a_fault_starting_after_the_time_limit_is_refused_as_never_acting(kind, 
     # model_mismatch holds from the start: not refused for its start, the run goes on to the next check.
     assert ("faults[0].start_s = 950.0: at or after mission.time_limit_s = 900.0" in err) == refused, err
     assert not (tmp_path / "out").exists()
+
+
+def test_bytes_after_the_closing_magic_are_not_a_complete_log(tmp_path, capsys):
+    """A whole log with 64 kB more behind it (a write appended, the rest of a longer file written over) read as
+    `complete`, exit 0: every message is still read, but the file is not only the log (exit 3), and nothing is
+    left unjudged for it (it follows the log's end)."""
+    log = tmp_path / "run.mcap"
+    write_log(log, 100, command_every=40)
+    whole = review_log(log)
+    with open(log, "ab") as stream:
+        stream.write(b"\x00" * 65536)
+    review = review_log(log)
+    file = review.file_report()
+    assert not file["complete"] and file["read_to_the_end"] and file["skipped"][0]["what"] == "trailing bytes"
+    assert review.messages == whole.messages and review.invariant_report() == whole.invariant_report()
+    code, out, err = _run(["review", str(log)], capsys)
+    assert code == 3 and "bytes follow" not in err and "trailing bytes" in out
