@@ -182,6 +182,11 @@ def _parameter(args: argparse.Namespace) -> tuple[str | None, float | None]:
 def _keygen(args: argparse.Namespace) -> int:
     from craterhaul.mavlink.codec import SigningKeyError, passphrase_key, write_signing_key
 
+    # Checked before the passphrase is read: Path('') is '.', and O_EXCL on a directory says only "exists".
+    if not args.file.strip():
+        raise UserError(f"signing key file {args.file!r}: an empty path; name the key file to write")
+    if Path(args.file).is_dir():
+        raise UserError(f"signing key file {args.file}: is a directory; name a key file inside it")
     try:
         key = passphrase_key(sys.stdin.readline().rstrip("\r\n")) if args.passphrase_stdin else None
         key = write_signing_key(args.file, key)
