@@ -220,6 +220,13 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join(lines)
 
 
+def robots_named(indices: Sequence[int]) -> str:
+    """Robot indices for a result table: "none", "robot 0", "robots 0, 2" (a bare "0" read as a count)."""
+    if not indices:
+        return "none"
+    return f"robot{'s' if len(indices) > 1 else ''} {', '.join(map(str, indices))}"
+
+
 class FirstFew:
     """Counts problems of one kind and prints the first `shown` of them, one line each, to stderr: a
     publisher gone wrong could otherwise flood a process's log. `count` is every one of them."""

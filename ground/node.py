@@ -60,7 +60,7 @@ from craterhaul.messages import (
     unpack_records,
 )
 from craterhaul.modes import GripState
-from craterhaul.output import FirstFew, table, write_json
+from craterhaul.output import FirstFew, robots_named, table, write_json
 from craterhaul.profile import Profile
 from craterhaul.topics import COMMAND, LOCKSTEP_EVENT, LOCKSTEP_LOG, STATS, TRUTH, Topic
 from ground.gcs import GROUND_COMPONENT, BusConsole, TeamConsole, result_name
@@ -787,7 +787,7 @@ class GroundNode:
         rows = [("payload final", f"[{summary['payload_final'][0]:.3f}, {summary['payload_final'][1]:.3f}]"),
                 ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
                 ("failed grips", summary["failed_grips"]), ("most released at once", summary["max_released_at_once"]),
-                ("robots lost", ", ".join(map(str, summary["robots_lost"])) or "none"),
+                ("robots lost", robots_named(summary["robots_lost"])),
                 ("sim time (s)", f"{summary['sim_time_s']:.1f}"), ("wall time (s)", f"{summary['wall_time_s']:.2f}"),
                 ("end", summary["end"]), ("result", "SUCCESS" if summary["success"] else "FAILURE")]
         print(table(["", self.profile.mission.name + " (SIL)"], rows))

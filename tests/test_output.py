@@ -134,3 +134,11 @@ def test_an_output_path_that_cannot_be_a_folder_is_refused_and_nothing_is_create
     with pytest.raises(UserError, match=expected):
         check_output_path(name)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]
+
+
+def test_robots_in_a_result_table_are_named_as_robots_not_as_a_count():
+    from craterhaul.output import robots_named
+
+    assert robots_named([]) == "none"
+    assert robots_named([0]) == "robot 0"  # a bare "0" in the "robots lost" row read as none lost
+    assert robots_named([0, 2]) == "robots 0, 2"

@@ -7,7 +7,7 @@ import sys
 
 from craterhaul.checks import SEED_MAX, check_flag_integer
 from craterhaul.errors import one_line_errors
-from craterhaul.output import check_output_path, claim_output_dir, table, write_json
+from craterhaul.output import check_output_path, claim_output_dir, robots_named, table, write_json
 from craterhaul.profile import load_profile
 
 
@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
             ("goal error (m)", f"{summary['goal_error_m']:.3f}"), ("hops", summary["hops"]),
             ("failed grips", summary["failed_grips"]), ("most released at once", summary["max_released_at_once"]),
             ("sim time (s)", f"{summary['sim_time_s']:.1f}"), ("wall time (s)", f"{summary['wall_time_s']:.2f}"),
-            ("robots lost", ", ".join(map(str, summary["robots_lost"])) or "none"),
+            ("robots lost", robots_named(summary["robots_lost"])),
             ("loss detected after (s)", _seconds(summary["detection_latency_s"])),
             ("team held after (s)", _seconds(summary["hold_latency_s"])),
             ("end", summary["end"]), ("result", "SUCCESS" if summary["success"] else "FAILURE")]
