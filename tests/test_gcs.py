@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
 
-from conftest import PROFILES, PYTHON, free_udp_port, profile_copy  # noqa: E402
+from conftest import PROFILES, PYTHON, free_udp_port, log_tails, profile_copy  # noqa: E402
 
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, write_signing_key  # noqa: E402
 from craterhaul.mavlink.interfaces import Command, HopPoint, Result  # noqa: E402
@@ -197,16 +197,21 @@ def _status(out: Path) -> list[dict]:
     return json.loads(result.stdout) if result.stdout.strip() else []
 
 
-def _wait_for_team(out: Path, sil: subprocess.Popen, timeout_s: float = 60.0) -> list[dict]:
+# A hang guard, not a duration: under two CPU hogs and a second test worker a realtime team took 48 s to come
+# up (three robot processes importing and building their hop solvers), past the 60 s this guard once was.
+HANG_GUARD_S = 300.0
+
+
+def _wait_for_team(out: Path, sil: subprocess.Popen, timeout_s: float = HANG_GUARD_S) -> list[dict]:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         assert sil.poll() is None, sil.stdout.read()
         if (out / "bus.json").exists():
-            rows = _status(out)
+            rows = _status(out)  # a console process each time: not polled faster than it can answer
             if rows and all(row["link_age_s"] is not None and row["grip"] != "?" for row in rows):
                 return rows
-        time.sleep(0.5)
-    raise AssertionError("the team never showed up on the console")
+        time.sleep(1.0)
+    raise AssertionError(f"the team never showed up on the console within {timeout_s:g} s" + log_tails(out / "logs"))
 
 
 def _stop(sil: subprocess.Popen) -> str:
@@ -237,7 +242,7 @@ def test_a_mission_commanded_by_hand_in_realtime(tmp_path):
         held = _gcs(out, "cmd", "all", "hold")
         assert held.returncode == 0, held.stdout + held.stderr
         assert held.stdout.count("HOLD ACCEPTED") == 3
-        deadline = time.monotonic() + 120  # a hang guard: a robot mid-hop lands first, slowly on a busy machine
+        deadline = time.monotonic() + HANG_GUARD_S  # a robot mid-hop lands first, slowly on a busy machine
         rows = _status(out)
         while not all(row["mode"] == "HOLD" for row in rows):
             assert time.monotonic() < deadline, rows
@@ -352,7 +357,7 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
     acks = []
     sent_at = None
     try:
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + HANG_GUARD_S  # the team's start-up included
         while time.monotonic() < deadline and sil.poll() is None:
             message = client.recv_match(blocking=True, timeout=0.5)
             if message is None:
@@ -367,7 +372,7 @@ def test_a_standard_mavlink_client_sees_every_robot_and_commands_one(tmp_path):
                 client.mav.command_long_send(2, 1, int(Command.HOLD), 0, 0, 0, 0, 0, 0, 0, 0)
                 sent_at = time.monotonic()
             # Once the HOLD's answer is in, a little longer for any answer the ABORT should never get; on a
-            # starved machine the answer may take long (the loop's 90 s deadline is the hang guard).
+            # starved machine the answer may take long (the loop's deadline is the hang guard).
             if sent_at is not None and acks and time.monotonic() - sent_at > 3.0:
                 break
     finally:
