@@ -40,13 +40,15 @@ from __future__ import annotations
 import array
 import dataclasses
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from craterhaul.errors import UserError
+from craterhaul.errors import UserError, one_line
 
 if TYPE_CHECKING:
     from craterhaul.profile import Profile
@@ -94,7 +96,7 @@ class Terrain:
         if not (self.cell_size_m > 0 and math.isfinite(self.cell_size_m)):
             raise UserError(f"{self.source}: cell size {self.cell_size_m!r} must be a positive number")
         if np.isnan(self.heights).all():
-            raise UserError(f"{self.source}: height map has no valid heights (all NaN)")
+            raise UserError(f"{self.source}: height map has no valid heights (all no data: NaN, or inf in a file)")
         if not (math.isfinite(self.mean_slope_deg) and -90 < self.mean_slope_deg < 90):
             raise UserError(f"{self.source}: mean slope {self.mean_slope_deg!r} deg must be within (-90, 90)")
 
@@ -676,12 +678,24 @@ def _pair(path: Path, name: str, value: np.ndarray) -> tuple[float, float]:
     return (float(flat[0]), float(flat[-1]))
 
 
+# Heights beyond this (m) are no surface's: Mars spans -8 to +22 km. A float32 GeoTIFF's no-data fill
+# (-3.4e38) without its GDAL_NODATA tag lands here, and would overflow the gradients (1e308 / 0.05 m).
+MAX_HEIGHT_M = 1e6
+
+
 def load_height_map(path: str | Path, cell_size_m: float | None = None, **limits: float) -> Terrain:
     """A map-frame DEM (z true vertical) from .npy (2-D array), .npz (array 'heights', optional
     'cell_size_m' (one number or [dx, dy]) and 'origin_m' (one number or [x, y])), .tif/.tiff
     (GeoTIFF through tifffile: ModelPixelScale and ModelTiepoint), or a mesh .obj / ascii .ply
-    rasterised at cell_size_m. Cells that are not square are resampled to square ones of the smaller side."""
+    rasterised at cell_size_m. Cells that are not square are resampled to square ones of the smaller side.
+
+    No data: NaN, and +-inf too, is no data (an obstacle), as the mesh loader's uncovered nodes (its -inf
+    fill) and a GeoTIFF's GDAL_NODATA value are: tools write inf as a no-data fill, and no surface has an
+    infinite height (kept, it overflowed the slope frame's rows or folded the map). A finite height beyond
+    +-MAX_HEIGHT_M is refused in one line: it is a no-data fill that is not marked as one."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, not a terrain file")
     if not path.is_file():
         raise UserError(f"{path}: no such terrain file")
     suffix = path.suffix.lower()
@@ -692,10 +706,7 @@ def load_height_map(path: str | Path, cell_size_m: float | None = None, **limits
     origin = (0.0, 0.0)
     cells = None if cell_size_m is None else (float(cell_size_m), float(cell_size_m))
     if suffix == ".npy":
-        try:
-            heights = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as error:
-            raise UserError(f"{path}: not a readable .npy array ({error})") from None
+        heights = _load_npy(path)
     elif suffix == ".npz":
         heights, file_cells, file_origin = _load_npz(path)
         cells, origin = file_cells or cells, file_origin or origin
@@ -711,11 +722,44 @@ def load_height_map(path: str | Path, cell_size_m: float | None = None, **limits
         raise UserError(f"{path}: no cell size in the file; set terrain.cell_size_m")
     if not all(math.isfinite(v) and v > 0 for v in cells):
         raise UserError(f"{path}: cell size {list(cells)} must be positive")
-    heights, cell = square_cells(heights.astype(float), cells)
+    heights, cell = square_cells(_no_data_as_nan(path, heights), cells)
     return Terrain(heights, cell, origin_m=origin, source=str(path), **limits)
 
 
+def _no_data_as_nan(path: Path, heights: np.ndarray) -> np.ndarray:
+    """The file's heights as floats, +-inf as NaN (no data, `load_height_map`); a height beyond MAX_HEIGHT_M refused."""
+    heights = heights.astype(float)  # a copy: the file's own array is not changed
+    heights[np.isinf(heights)] = np.nan
+    with np.errstate(invalid="ignore"):
+        beyond = np.abs(heights) > MAX_HEIGHT_M
+    if beyond.any():
+        row, column = (int(k[0]) for k in np.nonzero(beyond))
+        raise UserError(f"{path}: height {heights[row, column]:.6g} m at row {row}, column {column} is beyond "
+                        f"+-{MAX_HEIGHT_M:g} m, no surface's (an unmarked no-data fill? write NaN there)")
+    return heights
+
+
+def _magic(path: Path, length: int) -> bytes:
+    try:
+        with path.open("rb") as handle:
+            return handle.read(length)
+    except OSError as error:
+        raise UserError(f"{path}: cannot read ({error.strerror})") from None
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    # Without numpy's magic, np.load takes the file for a pickle and says so, which names nothing the user did.
+    if _magic(path, 6) != b"\x93NUMPY":
+        raise UserError(f"{path}: not a readable .npy array (no NumPy header: not written by numpy.save)")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as error:  # a cut file, or one of objects
+        raise UserError(f"{path}: not a readable .npy array ({error})") from None
+
+
 def _load_npz(path: Path) -> tuple[np.ndarray, tuple[float, float] | None, tuple[float, float] | None]:
+    if _magic(path, 4) != b"PK\x03\x04":  # an .npz is a zip; np.load would take anything else for a pickle
+        raise UserError(f"{path}: not a readable .npz archive (not a zip file: not written by numpy.savez)")
     try:
         with np.load(path, allow_pickle=False) as archive:
             names = list(archive.keys())
@@ -726,7 +770,7 @@ def _load_npz(path: Path) -> tuple[np.ndarray, tuple[float, float] | None, tuple
             heights = archive[key]
             cells = _pair(path, "cell_size_m", archive["cell_size_m"]) if "cell_size_m" in names else None
             origin = _pair(path, "origin_m", archive["origin_m"]) if "origin_m" in names else None
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as error:  # a cut or overwritten archive
         raise UserError(f"{path}: not a readable .npz archive ({error})") from None
     return heights, cells, origin
 
@@ -837,13 +881,20 @@ def load_mesh(path: str | Path, cell_size_m: float, **limits: float) -> Terrain:
                         "need a surface")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise UserError(f"{path}: a face refers to a vertex that does not exist")
+    unplaced = ~np.isfinite(vertices[:, :2]).all(axis=1)  # a z of inf or NaN is no data; an x or y places nothing
+    if unplaced.any():
+        k = int(np.argmax(unplaced))
+        raise UserError(f"{path}: vertex {k + 1} at x, y = {float(vertices[k, 0])!r}, {float(vertices[k, 1])!r}: "
+                        "must be finite numbers")
     x_min, y_min = vertices[:, 0].min(), vertices[:, 1].min()
     nx = int(math.floor((vertices[:, 0].max() - x_min) / cell_size_m + 1e-9)) + 1
     ny = int(math.floor((vertices[:, 1].max() - y_min) / cell_size_m + 1e-9)) + 1
     if nx < 2 or ny < 2:
         raise UserError(f"{path}: mesh spans less than two cells of {cell_size_m:g} m")
     heights = np.full((ny, nx), -np.inf)
-    for a, b, c in vertices[faces]:
+    triangles = vertices[faces]
+    # A triangle with a vertex of no height (inf or NaN z) is no data: its nodes stay uncovered unless others cover.
+    for a, b, c in triangles[np.isfinite(triangles[:, :, 2]).all(axis=1)]:
         lo = np.floor((np.minimum(np.minimum(a, b), c)[:2] - (x_min, y_min)) / cell_size_m - 1e-9)
         hi = np.ceil((np.maximum(np.maximum(a, b), c)[:2] - (x_min, y_min)) / cell_size_m + 1e-9)
         i0, j0 = max(0, int(lo[0])), max(0, int(lo[1]))
@@ -862,7 +913,7 @@ def load_mesh(path: str | Path, cell_size_m: float, **limits: float) -> Terrain:
         z = w0 * a[2] + w1 * b[2] + w2 * c[2]
         view = heights[j0:j1 + 1, i0:i1 + 1]
         np.copyto(view, np.maximum(view, np.where(inside, z, -np.inf)))
-    heights[np.isinf(heights)] = np.nan  # nodes no triangle covers: no data, hence obstacles
+    heights = _no_data_as_nan(path, heights)  # nodes no triangle covers (-inf): no data, hence obstacles
     return Terrain(heights, cell_size_m, origin_m=(float(x_min), float(y_min)), source=str(path), **limits)
 
 
@@ -946,7 +997,11 @@ def _build_terrain(profile: Profile) -> Terrain:
                                         section.cell_size_m, env.slope_deg, **limits)
     if not section.file:
         raise UserError("terrain.file is empty: model = 'file' needs a height-map or mesh path")
-    return file_in_slope_frame(load_height_map(_terrain_path(profile), section.cell_size_m, **limits), env.slope_deg)
+    try:
+        return file_in_slope_frame(load_height_map(_terrain_path(profile), section.cell_size_m, **limits),
+                                   env.slope_deg)
+    except UserError as error:  # the file's own words, after the profile field that named it
+        raise UserError(one_line(f"terrain.file = {section.file!r}: {error}")) from None
 
 
 def file_in_slope_frame(terrain: Terrain, slope_deg: float) -> Terrain:
