@@ -95,8 +95,35 @@ def tether_tensions_figure(times: np.ndarray, tensions: np.ndarray, title: str):
     return figure
 
 
+# A path figure draws only the samples whose x and y are finite and within this many metres of the payload's
+# median position: a diverging plant's last frames or a corrupted log (1e18 m) would otherwise set the axes'
+# extent (with an equal aspect, matplotlib's transform then fails with "Singular matrix") and squash the path
+# into a point. 100 km is far beyond any mission's patch, yet a float there still resolves well under a micrometre.
+SANE_EXTENT_M = 1e5
+
+
+def sane_xy(positions: np.ndarray, payload: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of the robots' (time, robot, >= 2) and the payload's (time, >= 2) samples with x and y set to NaN
+    where they are not finite or lie farther than `SANE_EXTENT_M` from the payload's median (NaN: not drawn)."""
+    positions = np.array(positions, dtype=float)
+    payload = np.array(payload, dtype=float)
+    finite = payload[..., :2][np.isfinite(payload[..., :2]).all(axis=-1)]
+    if not len(finite):  # no payload sample to centre on: the robots' finite ones
+        xy = positions[..., :2].reshape(-1, 2)
+        finite = xy[np.isfinite(xy).all(axis=-1)]
+    centre = np.median(finite, axis=0) if len(finite) else np.zeros(2)
+    for samples in (positions, payload):
+        xy = samples[..., :2]
+        with np.errstate(invalid="ignore"):
+            kept = (np.abs(xy - centre) <= SANE_EXTENT_M).all(axis=-1)  # NaN and inf compare False
+        xy[~kept] = np.nan
+    return positions, payload
+
+
 def payload_path_figure(positions: np.ndarray, payload: np.ndarray, title: str, terrain=None, goal=None):
-    """The robots' and the payload's paths on the slope; over the relief on a terrain run."""
+    """The robots' and the payload's paths on the slope; over the relief on a terrain run. Only the samples
+    `sane_xy` keeps are drawn; the payload's start and end marks are its first and last such samples."""
+    positions, payload = sane_xy(positions, payload)
     drawn = is_terrain_run(terrain)
     figure, axis = plt.subplots(figsize=(6.2 if drawn else 5, 6))
     obstacle = None
@@ -107,11 +134,13 @@ def payload_path_figure(positions: np.ndarray, payload: np.ndarray, title: str, 
         axis.plot(positions[:, i, 0], positions[:, i, 1], color=robot_colour(i), lw=1.0 if drawn else 0.6,
                   alpha=0.9 if drawn else 0.5, label=f"robot {i}")
     axis.plot(payload[:, 0], payload[:, 1], color="k", lw=1.5, label="payload")
-    axis.plot(payload[0, 0], payload[0, 1], "ko", ms=6, mfc="w", label="payload start")
-    axis.plot(payload[-1, 0], payload[-1, 1], "k^", ms=7, label="payload end")
+    kept = np.flatnonzero(np.isfinite(payload[:, :2]).all(axis=-1))
+    if len(kept):
+        axis.plot(payload[kept[0], 0], payload[kept[0], 1], "ko", ms=6, mfc="w", label="payload start")
+        axis.plot(payload[kept[-1], 0], payload[kept[-1], 1], "k^", ms=7, label="payload end")
     if goal is not None:
         axis.plot(goal[0], goal[1], "k+", ms=10, mew=1.5, label="payload goal")
-    if drawn:
+    if drawn and np.isfinite(positions[:, :, :2]).any() and np.isfinite(payload[:, 1]).any():
         margin = 1.5
         axis.set_xlim(np.nanmin(positions[:, :, 0]) - margin, np.nanmax(positions[:, :, 0]) + margin)
         axis.set_ylim(np.nanmin(payload[:, 1]) - margin, np.nanmax(positions[:, :, 1]) + margin)
