@@ -52,12 +52,17 @@ def equilibrium_stretches(nodes: np.ndarray, constants: PhysicalConstants, activ
         directions = directions * np.asarray(active, dtype=float)[:, None]
     gravity = constants.gravity_vector[:2] if pull is None else np.asarray(pull, dtype=float)
     load = -constants.payload_mass * gravity / constants.tether_stiffness
+    scale = float(np.linalg.norm(load))
+    if scale == 0.0:  # a level plane: nothing to hold
+        return np.zeros(len(nodes))
     regularisation = 1e-6
     matrix = np.vstack([directions.T, np.sqrt(regularisation) * np.eye(len(nodes))])
-    target = np.concatenate([load, np.zeros(len(nodes))])
+    # Solved for e / |load| (the same minimiser: the problem is linear in the load): lsq_linear's tolerances are
+    # absolute, and a load of 1e-4 m (a light payload on stiff tethers at 1 deg) was left 1.4e-3 unbalanced.
+    target = np.concatenate([load / scale, np.zeros(len(nodes))])
     from scipy.optimize import lsq_linear  # here, not at the top: scipy.optimize costs 0.3 s to import
 
-    return lsq_linear(matrix, target, bounds=(0.0, np.inf)).x
+    return lsq_linear(matrix, target, bounds=(0.0, np.inf)).x * scale
 
 
 def _directions(name: str, nodes: np.ndarray) -> np.ndarray:
@@ -70,6 +75,12 @@ def _directions(name: str, nodes: np.ndarray) -> np.ndarray:
         raise ValueError(f"{name}[{first}] = {nodes[first].tolist()!r}: a tether node must lie off the payload's "
                          "centre (finite, at a radius > 0)")
     return nodes / lengths
+
+
+# The fraction of the payload's weight along the slope that `equilibrium_stretches` may leave unbalanced on a team
+# that can hold it: the regularisation's bias and lsq_linear's tolerance (up to 1.6e-5 in 5,000 random teams
+# pulling up the slope). A team that cannot hold it leaves about all of it ([0, 180, 0]: 1.0).
+BALANCE_TOLERANCE = 1e-3
 
 
 def unbalanced_pull(nodes: np.ndarray, constants: PhysicalConstants, stretches: np.ndarray | None = None,

@@ -25,7 +25,13 @@ import numpy as np
 from craterhaul.messages import GRIP_COMMANDS, ActuatorCommand, PlantTruth, SensorFrame, command_problem
 from craterhaul.model import PhysicalConstants
 from craterhaul.profile import Profile
-from craterhaul.statics import initial_robot_positions, node_positions_body, rest_penetration, unbalanced_pull
+from craterhaul.statics import (
+    BALANCE_TOLERANCE,
+    initial_robot_positions,
+    node_positions_body,
+    rest_penetration,
+    unbalanced_pull,
+)
 from craterhaul.terrain import Terrain, terrain_from_profile
 from sim_hil.batch import BatchDynamics
 from sim_hil.sensors import CONTACT_HEIGHT_M, build_sensor_function
@@ -74,7 +80,7 @@ def _check_tethers_hold(profile: Profile) -> None:
     nodes = node_positions_body(profile.robots.attach_angles_deg, profile.payload.radius_m)
     weight = constants.payload_mass * float(np.linalg.norm(constants.gravity_vector[:2]))
     left = unbalanced_pull(nodes, constants)
-    if left > 1e-3 * weight + 1e-9:
+    if left > BALANCE_TOLERANCE * weight + 1e-9:
         raise UserError(f"robots.attach_angles_deg = {list(profile.robots.attach_angles_deg)!r}: the tethers cannot "
                         f"hold the payload on the slope ({left:.3g} N of its {weight:.3g} N weight along the slope "
                         "left unbalanced); some must pull up it (angles between 0 and 180 deg)")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from craterhaul.app.mission import run_mission
@@ -20,6 +20,7 @@ from craterhaul.messages import ActuatorCommand, SensorFrame
 from craterhaul.model import PhysicalConstants, build_energy_function, build_step_function
 from craterhaul.profile import load_profile, profile_from_dict, profile_to_dict
 from craterhaul.statics import (
+    BALANCE_TOLERANCE,
     SurfacePull,
     equilibrium_stretches,
     formation_slots,
@@ -247,6 +248,9 @@ slopes = st.floats(1.0, 40.0)
 
 @settings(max_examples=60, deadline=None)
 @given(angles=teams, slope_deg=slopes, mass=st.floats(1.0, 50.0), stiffness=st.floats(5.0, 200.0))
+# Found by this test: a light payload on stiff tethers at 1 deg (a load of 1e-4 m) was left 1.1e-3 unbalanced
+# while lsq_linear's tolerances were absolute (equilibrium_stretches now solves for e / |load|).
+@example(angles=[79.0, 98.0, 124.0, 101.0], slope_deg=1.0, mass=1.0, stiffness=33.0)
 def test_the_formation_holds_the_payload_in_static_equilibrium(angles, slope_deg, mass, stiffness) -> None:
     """Each robot stands radially out from its node at l_0 + e_i with e_i >= 0, so its tether pulls k e_i along the
     node's direction (no torque about the centre), and the pulls balance the weight along the slope (eq. 1 at rest,
@@ -266,9 +270,9 @@ def test_the_formation_holds_the_payload_in_static_equilibrium(angles, slope_deg
     weight = constants.payload_mass * constants.gravity_vector[:2]
     np.testing.assert_allclose(torque, 0.0, atol=1e-9 * stiffness)
     # The tethers pull the payload by -pulls: with the weight they sum to zero, to the bounded least squares'
-    # precision (its regularisation and lsq_linear's tolerance: up to 1.3e-4 of the weight seen; check_world's 1e-3).
-    np.testing.assert_allclose(-pulls.sum(axis=0) + weight, 0.0, atol=1e-3 * np.linalg.norm(weight))
-    assert unbalanced_pull(nodes, constants, stretches) <= 1e-3 * np.linalg.norm(weight)
+    # precision (its regularisation's bias: BALANCE_TOLERANCE, which check_world uses too).
+    np.testing.assert_allclose(-pulls.sum(axis=0) + weight, 0.0, atol=BALANCE_TOLERANCE * np.linalg.norm(weight))
+    assert unbalanced_pull(nodes, constants, stretches) <= BALANCE_TOLERANCE * np.linalg.norm(weight)
 
 
 @settings(max_examples=30, deadline=None)
