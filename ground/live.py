@@ -70,6 +70,7 @@ class LiveFeed:
         self.stopped = False  # the mission's stop came
         self.bad_batches = 0
         self.newest_batch = -1  # the newest numbered lockstep batch shown: one sent again for the ground is not
+        self._batch_lock = threading.Lock()  # samples of different subscribers may come on different threads
 
     def keys(self) -> list[str]:
         """What it subscribes to: the truth, and what the ground's recorder takes (the lockstep log included)."""
@@ -78,9 +79,10 @@ class LiveFeed:
     def on_sample(self, sample: zenoh.Sample) -> None:
         number = batch_number(sample)  # a lockstep batch's number (docs/bus.md)
         if number is not None:
-            if number <= self.newest_batch:
-                return  # a resend the ground asked for: shown once already, or too late to show
-            self.newest_batch = number
+            with self._batch_lock:
+                if number <= self.newest_batch:
+                    return  # a resend the ground asked for: shown once already, or too late to show
+                self.newest_batch = number
         self.inbox.append((str(sample.key_expr), payload_of(sample), time.time_ns()))
         self.arrived.set()
 
