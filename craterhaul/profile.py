@@ -8,6 +8,7 @@ message naming the key path, the value and what is allowed. Components receive t
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
 import functools
 import math
@@ -300,7 +301,8 @@ class HopSection:
                         doc="eq. 9's NLP solver: fatrop (IPOPT as its fallback) or IPOPT alone")
     settle_s: float = param(1.0, ge=0, le=30, doc="s, wait after a grip before the next robot releases "
                                                    "(MAVLink HOP_SETTLE_S allows 0-30)")
-    max_attempts: int = param(4, ge=1, le=20, doc="grip attempts at one landing before SAFE (HOP_ATTEMPTS: 1-20)")
+    max_attempts: int = param(4, ge=1, le=20, doc="grip attempts at one landing, and landings in a row missed by "
+                                                     "over 1 m, before SAFE (HOP_ATTEMPTS: 1-20)")
 
 
 @dataclass(frozen=True)
@@ -790,8 +792,9 @@ def _read_text(path: Path) -> str:
     if len(data) > MAX_PROFILE_BYTES:
         raise ProfileError(f"{path}: more than {MAX_PROFILE_BYTES // 1024} KiB; a profile is a few kB of TOML "
                            f"(the shipped ones are under 4 KiB)")
+    data = data.removeprefix(codecs.BOM_UTF8)  # an editor's byte order mark is no TOML, and no mistake of the user's
     try:
-        return data.decode("utf-8-sig")  # an editor's byte order mark is no TOML, and no mistake of the user's
+        return data.decode("utf-8")  # (after the mark: the line and column below count the user's bytes)
     except UnicodeDecodeError as error:
         line = data.count(b"\n", 0, error.start) + 1
         column = error.start - (data.rfind(b"\n", 0, error.start) + 1) + 1
@@ -840,10 +843,11 @@ def load_profile(path: str | Path) -> Profile:
 
 def _check_faults_in_time(profile: Profile) -> None:
     """A file's [[faults]] entry starting at or after mission.time_limit_s never acts: a typo (seconds for
-    frames, a limit cut), refused. Only for a file: a campaign's drawn runs have their own limit."""
+    frames, a limit cut), refused. A campaign's runs are checked against their own limit before the first
+    (`craterhaul.app.campaign.check_campaign`), so a `--sil` run's file always passes."""
     limit = profile.mission.time_limit_s
     for i, fault in enumerate(profile.faults):
-        if fault.start_s >= limit and fault.kind != FaultKind.MODEL_MISMATCH:  # a belief holds from the start
+        if fault.start_s >= limit and KINDS[FaultKind(fault.kind)].timed:  # an untimed one acts from the start
             raise ProfileError(f"faults[{i}].start_s = {fault.start_s!r}: at or after mission.time_limit_s = "
                                f"{limit!r}; the run ends before the fault acts")
 

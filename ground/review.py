@@ -357,10 +357,11 @@ class LogReview:
     def _counter_lost(self, handler: tuple[Callable[[Any, int, bytes], None], Any], topic: Any) -> None:
         """An unparsable truth or sensor message is a frame lost, as in a skipped part: its counter is not
         compared across it (`not_judged`), neither held nor broken."""
-        if handler[0] == self._truth and self.last_truth_frame is not None:
+        track = self.robots.get(handler[1]) if handler[0] == self._sensor else None  # .get: a bad message makes
+        if handler[0] == self._truth and self.last_truth_frame is not None:  # no robot track of its own
             self.last_truth_frame = None
-        elif handler[0] == self._sensor and self.robots[handler[1]].last_sensor_frame is not None:
-            self.robots[handler[1]].last_sensor_frame = None
+        elif track is not None and track.last_sensor_frame is not None:
+            track.last_sensor_frame = None
         else:
             return
         self.invariants["frame_counters"].unjudged(f"frames before and after an unparsable {topic} message "

@@ -21,6 +21,7 @@ from conftest import wait_for
 from craterhaul.app.campaign import (
     RUN_MARK,
     RunSpec,
+    check_campaign,
     draw_runs,
     payload_fall_back,
     run_profile,
@@ -29,7 +30,15 @@ from craterhaul.app.campaign import (
 from craterhaul.app.cli import main
 from craterhaul.app.commands.sil import free_port
 from craterhaul.faults import MISMATCH_QUANTITIES
-from craterhaul.profile import Fault, ProfileError, dump_toml, load_profile, profile_from_dict, profile_to_dict
+from craterhaul.profile import (
+    Fault,
+    ProfileError,
+    _check_faults_in_time,
+    dump_toml,
+    load_profile,
+    profile_from_dict,
+    profile_to_dict,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIMB = ROOT / "mission_profiles" / "climb_up_15deg.toml"
@@ -158,9 +167,17 @@ def test_bad_flags_are_refused_in_one_line(tmp_path, capsys, flags, message):
     ({"targets": [3]}, "campaign.targets[0] = 3: must be below robots.count = 3"),
     ({"magnitude": [0.5, 1.5], "fault_kinds": ["grip_fail"]}, "campaign.fault_kinds 'grip_fail' with"),
     ({"time_limit_s": -1.0}, "campaign.time_limit_s = -1.0"),
+    # Faults drawn past the runs' end never act, and the run would count as one that survived them.
+    ({"time_limit_s": 100.0}, "campaign.start_s = [20.0, 150.0]: a fault drawn to start at 150 s never acts in runs "
+                              "of campaign.time_limit_s = 100 s"),
+    ({"time_limit_s": 40.0, "start_s": [0.0, 10.0], "faults": [{"kind": "robot_hung", "start_s": 50.0,
+                                                                 "duration_s": 1.0}]},
+     "faults[0].start_s = 50.0: at or after campaign.time_limit_s = 40 s"),
 ])
 def test_bad_campaign_values_are_refused_in_one_line(tmp_path, capsys, campaign, message):
     data = profile_to_dict(load_profile(CLIMB))
+    campaign = dict(campaign)
+    data["faults"] = campaign.pop("faults", data["faults"])
     data["campaign"].update(campaign)
     path = tmp_path / "bad.toml"
     path.write_text(dump_toml(data))
@@ -169,6 +186,20 @@ def test_bad_campaign_values_are_refused_in_one_line(tmp_path, capsys, campaign,
     error = capsys.readouterr().err
     assert message in error and len(error.strip().splitlines()) == 1, error
     assert not out.exists()
+
+
+def test_a_campaign_of_untimed_faults_may_outlast_its_runs_and_its_sil_runs_load():
+    """model_mismatch acts from the start: its start_s range is unused, so a short run limit is no error; and a
+    drawn run of a checked campaign is a file the loader (what `--sil` runs start from) accepts."""
+    data = profile_to_dict(load_profile(CLIMB))
+    data["campaign"].update({"time_limit_s": 100.0, "fault_kinds": ["none", "model_mismatch"]})
+    profile = profile_from_dict(data)
+    check_campaign(profile)
+    data["campaign"].update({"fault_kinds": ["none", "robot_hung"], "start_s": [20.0, 99.0], "faults_per_run": 3})
+    profile = profile_from_dict(data)
+    check_campaign(profile)
+    for spec in draw_runs(profile, 20, 1):
+        _check_faults_in_time(run_profile(profile, spec))  # what load_profile asks of each --sil run's file
 
 
 def test_an_out_holding_a_campaign_is_refused_untouched(tmp_path, capsys):

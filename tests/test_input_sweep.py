@@ -306,6 +306,16 @@ def test_a_profile_saved_with_a_byte_order_mark_loads_as_without(tmp_path):
     assert load_profile(marked).mission == load_profile(source).mission
 
 
+def test_a_bad_byte_after_a_byte_order_mark_is_named_where_the_user_sees_it(tmp_path):
+    from craterhaul.profile import ProfileError, load_profile
+
+    text = '[mission]\nname = "caf\xe9"\n'.encode("latin-1")  # Latin-1, not UTF-8: byte 0xe9 at column 12
+    for prefix in (b"", b"\xef\xbb\xbf"):
+        (tmp_path / "bad.toml").write_bytes(prefix + text)
+        with pytest.raises(ProfileError, match="byte 0xe9 at line 2, column 12 is not UTF-8"):
+            load_profile(tmp_path / "bad.toml")
+
+
 @pytest.mark.parametrize("kind, refused", [("robot_killed", True), ("beacon_bias", True), ("model_mismatch", False)])
 def test_a_fault_starting_after_the_time_limit_is_refused_as_never_acting(kind, refused, tmp_path, capsys):
     profile = tmp_path / "late.toml"
@@ -334,3 +344,12 @@ def test_bytes_after_the_closing_magic_are_not_a_complete_log(tmp_path, capsys):
     assert review.messages == whole.messages and review.invariant_report() == whole.invariant_report()
     code, out, err = _run(["review", str(log)], capsys)
     assert code == 3 and "bytes follow" not in err and "trailing bytes" in out
+
+
+def test_an_unparsable_sensor_message_of_a_robot_not_in_the_team_adds_no_robot(tmp_path):
+    clean, broken = tmp_path / "clean.mcap", tmp_path / "broken.mcap"
+    write_log(clean, 100)
+    _rewrite(clean, broken, lambda t, i, data: data, extra=[("sensor/7", b'{"frame": "not a number"}')])
+    review = review_log(broken)
+    assert review.parse_errors == 1
+    assert sorted(review.robots) == sorted(review_log(clean).robots)  # robot 7 was made by the failed parse

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from craterhaul.faults import EVERY_PEER, KIND_NAMES, LINK_KINDS, MISMATCH_QUANTITIES, FaultKind
+from craterhaul.faults import EVERY_PEER, KIND_NAMES, KINDS, LINK_KINDS, MISMATCH_QUANTITIES, FaultKind
 from craterhaul.profile import Profile, ProfileError, dump_toml, profile_from_dict, profile_to_dict
 
 NO_FAULT = "none"
@@ -127,6 +127,7 @@ def check_campaign(profile: Profile) -> None:
         if kind not in (NO_FAULT, *KIND_NAMES):
             raise ProfileError(f"campaign.fault_kinds[{i}] = {kind!r}: not a fault kind (allowed: "
                                f"{', '.join((NO_FAULT, *KIND_NAMES))})")
+    _check_faults_within_the_runs(profile)
     peer = EVERY_PEER
     for kind in dict.fromkeys(campaign.fault_kinds):
         for magnitude in dict.fromkeys(campaign.magnitude):
@@ -143,6 +144,23 @@ def check_campaign(profile: Profile) -> None:
                         raise
                     raise ProfileError(f"campaign.fault_kinds {kind!r} with campaign.magnitude {magnitude:g} and "
                                        f"sensor_noise_scale {noise:g}: {text}") from None
+
+
+def _check_faults_within_the_runs(profile: Profile) -> None:
+    """A fault drawn, or given in the profile, to start at or after the runs' time limit never acts: its run would
+    count as one that survived it (and a `--sil` run's profile file is refused by the loader)."""
+    campaign = profile.campaign
+    limit = campaign.time_limit_s or profile.mission.time_limit_s
+    named = "campaign.time_limit_s" if campaign.time_limit_s else "mission.time_limit_s"
+    timed = [kind for kind in campaign.fault_kinds if kind != NO_FAULT and KINDS[FaultKind(kind)].timed]
+    if timed and campaign.faults_per_run and campaign.start_s[1] >= limit:
+        raise ProfileError(f"campaign.start_s = {list(campaign.start_s)!r}: a fault drawn to start at "
+                           f"{campaign.start_s[1]:g} s never acts in runs of {named} = {limit:g} s; keep the "
+                           "range below it")
+    for i, fault in enumerate(profile.faults):
+        if KINDS[FaultKind(fault.kind)].timed and fault.start_s >= limit:
+            raise ProfileError(f"faults[{i}].start_s = {fault.start_s!r}: at or after {named} = {limit:g} s; "
+                               "the campaign's runs end before it acts")
 
 
 def describe_faults(faults: Sequence[dict]) -> str:
