@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from craterhaul.checks import check_number
 from craterhaul.profile import Profile
 
 # A CasADi expression (SX in the step function and the hop NLP; numbers and arrays are taken too), and
@@ -404,10 +405,8 @@ def build_step_function(robots: int, dt: float, substeps: int, scheme: str = "ve
     """
     if scheme not in SCHEMES:
         raise ValueError(f"integrator scheme {scheme!r}: must be one of {SCHEMES}")
-    if not (isinstance(robots, int) and robots >= 1):
-        raise ValueError(f"robots = {robots!r}: must be an integer >= 1")
-    if not (math.isfinite(dt) and dt > 0):  # a zero, negative or NaN step builds, and steps nowhere or to NaN
-        raise ValueError(f"dt = {dt!r}: must be a finite number of seconds > 0")
+    check_number("robots", robots, 1, integer=True)
+    check_number("dt", dt)  # a zero, negative or NaN step builds, and steps nowhere or to NaN
     if substeps < 0:
         raise ValueError(f"substeps = {substeps!r}: must be >= 0")
     chunk = max(1, UNROLLED_ROBOT_STEPS // robots) if unroll is None else unroll

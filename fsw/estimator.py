@@ -8,13 +8,13 @@ gravity, beacons and noises are the robot's belief (`fsw.belief`); `fsw.navigati
 
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from craterhaul.checks import check_number
 from craterhaul.native import compile_function
 
 
@@ -83,15 +83,13 @@ class PositionEstimator:
 
     def __init__(self, initial_position, gravity_vector, dt: float, beacons, *, imu_noise: float,
                  range_noise: float, initial_sigma: float = 0.05, bias_walk: float = 0.005):
-        if not (math.isfinite(dt) and dt > 0):  # dt 0 gives a filter that never moves, NaN one of NaN
-            raise ValueError(f"dt = {dt!r}: must be a finite number of seconds > 0")
+        check_number("dt", dt)  # dt 0 gives a filter that never moves, NaN one of NaN
         start = np.asarray(initial_position, dtype=float)
         if start.shape != (3,) or not np.isfinite(start).all():
             raise ValueError(f"initial_position = {start.tolist()!r}: must be three finite numbers (m)")
         for name, value in (("imu_noise", imu_noise), ("range_noise", range_noise), ("initial_sigma", initial_sigma),
                             ("bias_walk", bias_walk)):
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} = {value!r}: must be a finite number >= 0")
+            check_number(name, value, strict=False)
         rows = np.asarray(beacons, dtype=float)
         if rows.size and (rows.ndim != 2 or rows.shape[1] != 3 or not np.isfinite(rows).all()):
             raise ValueError(f"beacons = {rows.tolist()!r}: must be rows of three finite numbers (m)")

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from craterhaul.checks import check_number
 from craterhaul.model import PhysicalConstants
 from craterhaul.statics import equilibrium_stretches, formation_slots
 
@@ -28,8 +29,7 @@ class Gait:
         for name, point in (("start", self.start), ("goal", self.goal)):
             if not np.isfinite(point).all():
                 raise ValueError(f"{name} = {point.tolist()!r}: must be finite")
-        if not (math.isfinite(step) and step > 0):  # 0 divides by zero, a negative step makes one round of it all
-            raise ValueError(f"step = {step!r}: must be a finite number of metres > 0")
+        check_number("step", step)  # 0 divides by zero, a negative step makes one round of it all
         self.nodes = np.asarray(nodes, dtype=float)
         self.robots = len(self.nodes)
         self.constants = constants

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from craterhaul.checks import check_number
 from craterhaul.modes import GripState
 
 # The kernel's enum members as module names: fsw.link and fsw.node import them, and a global is read
@@ -26,13 +27,10 @@ class GripSensing:
 
     def __init__(self, robot_mass: float, gravity_vector, *, confirm_ticks: int = 5, slip_speed: float = 0.05,
                  bearing_ratio: float = 0.6):
-        if not (math.isfinite(robot_mass) and robot_mass > 0):
-            raise ValueError(f"robot_mass = {robot_mass!r}: must be a finite number of kg > 0")
-        if not (isinstance(confirm_ticks, int) and confirm_ticks >= 1):  # 0 would flip on every noisy sample
-            raise ValueError(f"confirm_ticks = {confirm_ticks!r}: must be an integer >= 1")
-        for name, value in (("slip_speed", slip_speed), ("bearing_ratio", bearing_ratio)):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} = {value!r}: must be a finite number > 0")
+        check_number("robot_mass", robot_mass)
+        check_number("confirm_ticks", confirm_ticks, 1, integer=True)  # 0 would flip on every noisy sample
+        check_number("slip_speed", slip_speed)
+        check_number("bearing_ratio", bearing_ratio)
         self.robot_mass = robot_mass
         self.gravity = gravity_vector
         self.confirm_ticks, self.slip_speed, self.bearing_ratio = confirm_ticks, slip_speed, bearing_ratio

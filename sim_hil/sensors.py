@@ -10,12 +10,12 @@ sensing is part of the same native call as its physics instead of two dozen nump
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
+from craterhaul.checks import check_number
 from craterhaul.model import InputLayout, StateLayout, surface_gap
 
 # Spines can catch only when the robot is touching the surface: its lowest point within this gap of the
@@ -66,10 +66,9 @@ def build_sensor_function(robots: int, beacons: int, frame_period: float) -> ca.
     `noise` and `readings` are (columns x robots) column-major, that is one C-order row per robot.
     The loads are clamped at zero after the noise is added: a load cell reads no negative tension.
     """
-    if not (isinstance(robots, int) and robots >= 1 and isinstance(beacons, int) and beacons >= 0):
-        raise ValueError(f"robots = {robots!r}, beacons = {beacons!r}: must be integers >= 1 and >= 0")
-    if not (math.isfinite(frame_period) and frame_period > 0):  # the IMU divides by it
-        raise ValueError(f"frame_period = {frame_period!r}: must be a finite number of seconds > 0")
+    check_number("robots", robots, 1, integer=True)
+    check_number("beacons", beacons, 0, integer=True)
+    check_number("frame_period", frame_period)  # the IMU divides by it
     layout = SensorLayout(robots, beacons)
     s = StateLayout(robots).slices()
     before = ca.SX.sym("state_before", StateLayout(robots).size)

@@ -462,3 +462,11 @@ def test_slips_mid_hop_and_on_every_robot_at_once_are_reported_as_the_truth_had_
     summary = run_mission(climb(faults, time_limit_s=12.0), each_frame=watch).summary
     assert watch.most == released == summary["max_released_at_once"]
     assert summary["slips"] >= len(faults) and summary["hops"] >= 3  # the team gripped again and climbed on
+
+
+def test_numpy_integers_are_integers_to_the_argument_checks() -> None:
+    """One rule for every argument (craterhaul.checks.check_number): a count from numpy is a count."""
+    GripSensing(1.0, CONSTANTS.gravity_vector, confirm_ticks=np.int64(5))
+    build_sensor_function(np.int64(3), np.int64(4), np.float64(0.02))
+    with pytest.raises(ValueError, match="confirm_ticks = True"):  # a bool is no count
+        GripSensing(1.0, CONSTANTS.gravity_vector, confirm_ticks=True)

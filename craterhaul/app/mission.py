@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from craterhaul.checks import check_number
 from craterhaul.faults import FaultKind, SilentPeers, acting_windows, outage_action, within_any
 from craterhaul.messages import ActuatorCommand, RobotStatus, SensorFrame
 from craterhaul.modes import Mode
@@ -199,8 +200,7 @@ def run_mission(profile: Profile, progress: Callable[[float, int, list[float], l
     """The mission in lockstep; `progress(sim time, hops, payload position, modes)` every 500 frames;
     `beliefs`: one per robot (default: the profile's, or its model mismatches); `each_frame(plant, robots)`
     after every plant step."""
-    if not (isinstance(record_every, int) and record_every >= 1):  # 0 divides by zero, a negative records every frame
-        raise ValueError(f"record_every = {record_every!r}: must be an integer >= 1 (frames between records)")
+    check_number("record_every", record_every, 1, integer=True)  # 0 divides by zero, a negative records every frame
     began = time.perf_counter()
     plant = Plant(profile)
     beliefs = beliefs if beliefs is not None else beliefs_for_faults(profile)
