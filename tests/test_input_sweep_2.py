@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_input_sweep import _rewrite
+from test_input_sweep import _one_line, _rewrite, _run
 
-from craterhaul.app.cli import main
 from craterhaul.errors import UserError
 from craterhaul.profile import load_profile
 from craterhaul.terrain import MAX_HEIGHT_M, load_height_map, load_mesh, terrain_from_profile
@@ -23,17 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 VALLEY = ROOT / "mission_profiles" / "valley_turn.toml"  # terrain.file = "broad_valley.npz", beside it
 
 
-def _run(argv: list[str], capsys) -> tuple[int, str, str]:
-    try:
-        code = main(argv)
-    except SystemExit as stop:
-        code = stop.code
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _one_line(err: str) -> bool:
-    return len(err.strip().splitlines()) == 1 and "Traceback" not in err
+def _command_on(command: str, profile: Path, out: Path, tmp_path: Path) -> list[str]:
+    """The command line of `command` on `profile`: review reads it beside a synthetic log."""
+    if command == "review":
+        write_log(tmp_path / "log.mcap", 60)
+        return ["review", str(tmp_path / "log.mcap"), "--profile", str(profile), "--out", str(out)]
+    return [command, str(profile), "--out", str(out)] + (["--quiet"] if command == "simulate" else [])
 
 
 def _valley_with(tmp_path: Path, name: str) -> Path:
@@ -74,12 +68,7 @@ def test_a_corrupt_npz_terrain_is_one_line_naming_the_field(how, words, command,
     _corrupt_npz(tmp_path / "dem.npz", how)
     profile = _valley_with(tmp_path, "dem.npz")
     out = tmp_path / "out"
-    if command == "review":
-        write_log(tmp_path / "log.mcap", 60)
-        argv = ["review", str(tmp_path / "log.mcap"), "--profile", str(profile), "--out", str(out)]
-    else:
-        argv = [command, str(profile), "--out", str(out)] + (["--quiet"] if command == "simulate" else [])
-    code, _, err = _run(argv, capsys)
+    code, _, err = _run(_command_on(command, profile, out, tmp_path), capsys)
     assert code == 2 and _one_line(err), err
     assert "terrain.file = 'dem.npz'" in err and str(tmp_path / "dem.npz") in err, err
     assert "not a readable .npz archive" in err and words in err, err
@@ -99,12 +88,7 @@ def test_a_directory_named_as_the_terrain_file_is_a_directory(command, tmp_path,
     (tmp_path / "dem.npz").mkdir()
     profile = _valley_with(tmp_path, "dem.npz")
     out = tmp_path / "out"
-    if command == "review":
-        write_log(tmp_path / "log.mcap", 60)
-        argv = ["review", str(tmp_path / "log.mcap"), "--profile", str(profile), "--out", str(out)]
-    else:
-        argv = [command, str(profile), "--out", str(out)]
-    code, _, err = _run(argv, capsys)
+    code, _, err = _run(_command_on(command, profile, out, tmp_path), capsys)
     assert code == 2 and _one_line(err), err
     assert "terrain.file = 'dem.npz'" in err and "is a directory" in err and "no such" not in err, err
     assert not out.exists()

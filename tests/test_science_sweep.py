@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from test_faults import faulted
 
 from craterhaul.app.mission import run_mission
 from craterhaul.errors import UserError
@@ -54,10 +55,8 @@ NAN, INF = math.nan, math.inf
 
 
 def climb(faults: list[dict], time_limit_s: float = 20.0, seed: int = 1):
-    data = copy.deepcopy(CLIMB)
-    data["mission"]["time_limit_s"], data["mission"]["seed"] = time_limit_s, seed
-    data["faults"] = faults
-    return profile_from_dict(data)
+    """The paper's climb with these faults, cut to `time_limit_s` (test_faults' builder, a shorter default)."""
+    return faulted(faults, time_limit_s, seed)
 
 
 class Capacities:
