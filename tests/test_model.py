@@ -83,6 +83,24 @@ def test_contact_never_pulls():
     assert system.view("v")[0, 0, 2] >= 3.0 - 1e-12
 
 
+def energy_drift(system: BatchDynamics, constants: PhysicalConstants, steps: int) -> tuple[float, float, float]:
+    """Step `system` (one system, robots as built) `steps` frames: its mechanical energy at the start, the largest
+    drift from it, and the largest kinetic energy of the bodies on the way (the scale the drift is judged by)."""
+    energy = build_energy_function(system.robots)
+
+    def total() -> float:
+        return float(energy(system.state[0], system.inputs[0], system.constants[0]))
+
+    start, drift, kinetic_scale = total(), 0.0, 0.0
+    for _ in range(steps):
+        system.advance()
+        v, V = system.view("v")[0], system.view("V")[0]
+        kinetic = 0.5 * constants.robot_mass * np.sum(v**2) + 0.5 * constants.payload_mass * np.sum(V**2)
+        kinetic_scale = max(kinetic_scale, kinetic)
+        drift = max(drift, abs(total() - start))
+    return start, drift, kinetic_scale
+
+
 def test_energy_is_conserved_with_every_damper_and_friction_off():
     constants = CONSTANTS.without_dissipation()
     robots = 3
@@ -98,20 +116,7 @@ def test_energy_is_conserved_with_every_damper_and_friction_off():
     system.view("V")[0] = [0.1, -0.2, 0.0]
     system.view("omega")[0] = 0.3
     system.view("hold")[0] = 0.0
-    energy = build_energy_function(robots)
-
-    def total() -> float:
-        return float(energy(system.state[0], system.inputs[0], system.constants[0]))
-
-    start = total()
-    kinetic_scale = 0.0
-    drift = 0.0
-    for _ in range(1000):  # 10 s
-        system.advance()
-        v, V = system.view("v")[0], system.view("V")[0]
-        kinetic = 0.5 * constants.robot_mass * np.sum(v**2) + 0.5 * constants.payload_mass * np.sum(V**2)
-        kinetic_scale = max(kinetic_scale, kinetic)
-        drift = max(drift, abs(total() - start))
+    start, drift, kinetic_scale = energy_drift(system, constants, 1000)  # 10 s
     # The tethers went taut and slack and the bodies touched down: energy moved between forms.
     assert kinetic_scale > 0.1
     # Relative to the whole mechanical energy (potential measured from the slope's origin)...

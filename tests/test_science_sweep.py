@@ -14,11 +14,12 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from test_faults import faulted
+from test_model import energy_drift
 
 from craterhaul.app.mission import run_mission
 from craterhaul.errors import UserError
 from craterhaul.messages import ActuatorCommand, SensorFrame
-from craterhaul.model import PhysicalConstants, build_energy_function, build_step_function
+from craterhaul.model import PhysicalConstants, build_step_function
 from craterhaul.profile import load_profile, profile_from_dict, profile_to_dict
 from craterhaul.statics import (
     BALANCE_TOLERANCE,
@@ -330,18 +331,7 @@ def test_energy_is_conserved_with_damping_off_from_any_start(seed, height, sprea
     system.view("V")[0] = [*rng.normal(0, 0.2, 2), 0.0]
     system.view("omega")[0] = rng.normal(0, 0.3)
     system.view("hold")[0] = 0.0
-    energy = build_energy_function(3)
-
-    def total() -> float:
-        return float(energy(system.state[0], system.inputs[0], system.constants[0]))
-
-    start, drift, kinetic_scale = total(), 0.0, 0.0
-    for _ in range(200):
-        system.advance()
-        v, V = system.view("v")[0], system.view("V")[0]
-        kinetic = 0.5 * constants.robot_mass * np.sum(v**2) + 0.5 * constants.payload_mass * np.sum(V**2)
-        kinetic_scale = max(kinetic_scale, kinetic)
-        drift = max(drift, abs(total() - start))
+    _, drift, kinetic_scale = energy_drift(system, constants, 200)
     assert kinetic_scale > 0.01
     assert drift < 1e-3 * kinetic_scale
 
