@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -299,15 +300,19 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_leaves_a_finished_log(tmp_pat
     assert b"LOST" not in sil.stderr.read()
 
 
+@functools.cache  # asked by the skip's condition and its reason: one probe
 def _netns_available() -> str | None:
     if shutil.which("ip") is None:
         return "no ip command"
     if os.geteuid() != 0:
         return "not root"
-    probe = subprocess.run(["ip", "netns", "add", "chprobe"], capture_output=True, text=True)
+    # A name of this process's own: both xdist workers collect this module at once, and with one shared name the
+    # loser's "File exists" skipped the test (seen in hog runs: 1 skipped).
+    name = f"chprobe{os.getpid()}"
+    probe = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
     if probe.returncode != 0:
         return f"the machine refuses network namespaces ({probe.stderr.strip()})"
-    subprocess.run(["ip", "netns", "del", "chprobe"], capture_output=True)
+    subprocess.run(["ip", "netns", "del", name], capture_output=True)
     return None
 
 
