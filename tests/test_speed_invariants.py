@@ -119,16 +119,21 @@ def test_the_native_ipopt_fallback_gives_the_interpreted_iterates_to_the_bit():
 
     optimizer = hop.HopOptimizer(CONSTANTS, thrust_max=15.0, duration=1.5, intervals=8, clearance=0.1, native=True)
     solvers = optimizer._solvers
-    solvers.builder.join(120)
-    interpreted = solvers.ipopt(False)  # the fallback's first use starts its native build
-    if solvers.fallback_builder is None:
-        pytest.skip("the fatrop NLP did not go native (no compiler?)")
-    solvers.fallback_builder.join(180)
-    native = solvers.ipopt(False)
-    if native is interpreted:
+    interpreted = ca.nlpsol("hop_ipopt", "ipopt", solvers.nlp, hop.IPOPT_OPTIONS)  # what the fallback starts as
+    # The native one, from the machine's cache or built as the fallback's first use builds it. (Taking it only
+    # from the fallback's build skipped this test whenever an earlier run had left it on record.)
+    library = hop.library_by_recipe(f"{solvers.recipe}_ipopt")
+    if library is None:
+        solvers.builder.join(300)  # hang guards: the builds take seconds, far longer on a starved machine
+        solvers.ipopt(False)
+        if solvers.fallback_builder is not None:
+            solvers.fallback_builder.join(300)
+        library = hop.library_by_recipe(f"{solvers.recipe}_ipopt")
+    if library is None:
         if hop.shared_library("probe", lambda path: path.write_text("int x;")) is None:
             pytest.skip("no C compiler on this machine")
-        pytest.fail("the IPOPT fallback did not go native within 180 s")
+        pytest.fail("the IPOPT fallback did not go native")
+    native = ca.nlpsol("hop_ipopt", "ipopt", str(library), hop.IPOPT_OPTIONS)
     start, target, node = np.array([4.04, 3.80, 0.0]), np.array([4.05, 4.09, 0.0]), np.array([3.5, 2.87, 0.0])
     arguments = {"x0": optimizer._initial_guess(start, target), "p": np.concatenate([start, target, node]),
                  "lbg": solvers.lbg, "ubg": solvers.ubg}
