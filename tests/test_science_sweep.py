@@ -14,12 +14,14 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from test_faults import faulted
+from test_interlock import _Watch
 from test_model import energy_drift
 
 from craterhaul.app.mission import run_mission
 from craterhaul.errors import UserError
 from craterhaul.messages import ActuatorCommand, SensorFrame
 from craterhaul.model import PhysicalConstants, build_step_function
+from craterhaul.modes import Mode
 from craterhaul.profile import load_profile, profile_from_dict, profile_to_dict
 from craterhaul.statics import (
     BALANCE_TOLERANCE,
@@ -370,6 +372,27 @@ def test_thrusters_dead_on_every_robot_from_the_start_give_up_safe_with_no_hop_c
     profile = climb([{"kind": "thruster_stuck_off", "target": robot, "start_s": 0.0} for robot in range(3)])
     summary = run_mission(profile).summary
     assert summary["end"] == "a robot is SAFE" and summary["hops"] == 0 and summary["max_released_at_once"] == 1
+
+
+def test_an_operator_hop_that_lands_far_from_its_point_is_held_not_counted_as_a_missed_landing() -> None:
+    """The missed-landing rule is the gait's: an operator HOP_TO holds where it landed, whatever the miss. With its
+    thruster dead, robot 0 asked to hop 1.2 m across the slope slides down on its tether and grips 2 m away."""
+    asked: dict[int, tuple[float, float]] = {}
+
+    def hop_across(robots) -> dict[int, str]:
+        x, y, _ = robots[0].estimator.position
+        asked[0] = (float(x) - 1.2, float(y))
+        return {0: robots[0].request_hop(*asked[0])}
+
+    profile = climb([{"kind": "thruster_stuck_off", "target": 0, "start_s": 0.0}], time_limit_s=12.0)
+    watch = _Watch(lambda plant, robots: plant.time_s >= 0.3 and robots[0].mode is Mode.GRIPPED, hop_across)
+    result = run_mission(profile, each_frame=watch)
+    assert watch.answers == {0: ""}  # queued
+    landed = result.robot_positions[-1][0][:2]
+    assert math.dist(landed, asked[0]) > 1.5  # a gait hop landing here would be a miss
+    texts = [text for _, robot, _, text in result.events if robot == 0]
+    assert "robot 0: operator hop done, holding" in texts and not any("not counted" in t for t in texts)
+    assert result.summary["final_modes"]["0"] == "HOLD" and result.summary["end"] == "time limit"
 
 
 # ------------------------------------------------------------------------------------------------
