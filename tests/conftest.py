@@ -16,6 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (derandomize: a suite that passed passes again, on CI as
+# here); `pytest --hypothesis-profile explore` draws fresh ones, for looking for new counterexamples.
+settings.register_profile("craterhaul", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "craterhaul"))
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = ROOT / "mission_profiles"
