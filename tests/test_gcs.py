@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil: MAVLink 2 framing
 
-from conftest import PROFILES, PYTHON, free_udp_port, log_tails, profile_copy  # noqa: E402
+from conftest import PROFILES, PYTHON, free_udp_port, log_tails, profile_copy, wait_for  # noqa: E402
 
 from craterhaul.mavlink.codec import MavlinkCodec, SigningKey, write_signing_key  # noqa: E402
 from craterhaul.mavlink.interfaces import Command, HopPoint, Result  # noqa: E402
@@ -203,15 +203,17 @@ HANG_GUARD_S = 300.0
 
 
 def _wait_for_team(out: Path, sil: subprocess.Popen, timeout_s: float = HANG_GUARD_S) -> list[dict]:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    rows: list[dict] = []
+
+    def team_on_the_console() -> bool:
         assert sil.poll() is None, sil.stdout.read()
-        if (out / "bus.json").exists():
-            rows = _status(out)  # a console process each time: not polled faster than it can answer
-            if rows and all(row["link_age_s"] is not None and row["grip"] != "?" for row in rows):
-                return rows
-        time.sleep(1.0)
-    raise AssertionError(f"the team never showed up on the console within {timeout_s:g} s" + log_tails(out / "logs"))
+        if not (out / "bus.json").exists():
+            return False
+        rows[:] = _status(out)  # a console process each time, which paces the polling
+        return bool(rows) and all(row["link_age_s"] is not None and row["grip"] != "?" for row in rows)
+
+    wait_for(team_on_the_console, "the team on the console", timeout_s, on_fail=lambda: log_tails(out / "logs"))
+    return rows
 
 
 def _stop(sil: subprocess.Popen) -> str:
