@@ -364,6 +364,16 @@ def stop_received(control: Subscription, wait_s: float = 0.0) -> bool:
 # How many frames the plant may run past the newest frame the ground has judged: enough batches of the
 # lockstep log in flight that the plant seldom waits, few enough that it never runs far past the end.
 PACE_WINDOW_FRAMES = 100
+# Lockstep log batches the plant keeps for a resend (`log/resend`, docs/bus.md): more than it can send while the
+# ground waits for one (the pace window, paced a frame at a time about two batches a frame, and the events'), and
+# at about 9 KB a batch a few MB at most. A batch numbered further ahead of the one due is no batch of the run.
+KEPT_LOG_BATCHES = 512
+# Why the plant lost a robot, its `lost` lockstep event's `cause`, and what each means (docs/endings.md).
+LOSS_CAUSES = {
+    "gone": "gone from the bus longer than sil.robot_lost_after_s",
+    "silent": "on the bus without answering longer than sil.robot_lost_after_s",
+    "outage": "killed or hung by the profile's faults longer than sil.robot_lost_after_s of sim time",
+}
 
 
 def pace_payload(frame: int, last: bool = False) -> bytes:

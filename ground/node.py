@@ -34,6 +34,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from craterhaul.bus import (
+    KEPT_LOG_BATCHES,
+    LOSS_CAUSES,
     PACE_WINDOW_FRAMES,
     Bus,
     BusConfig,
@@ -87,14 +89,6 @@ RESEND_SILENCE_S = 1.0
 # A lacking batch asked for this long without coming (the plant no longer has it, or cannot hear): the frames
 # after it are taken without it, and counted in truths_missed.
 GAP_GIVE_UP_S = 10.0
-# A batch numbered further ahead than the plant keeps for a resend is no batch of our plant's run.
-MAX_BATCH_AHEAD = 512
-# What the plant's `lost` event's cause means (sim_hil/node.py, docs/endings.md).
-LOSS_CAUSES = {
-    "gone": "gone from the bus longer than sil.robot_lost_after_s",
-    "silent": "on the bus without answering longer than sil.robot_lost_after_s",
-    "outage": "killed or hung by the profile's faults longer than sil.robot_lost_after_s of sim time",
-}
 PLAN_UPLOAD_TIMEOUT_S = 60.0
 
 
@@ -244,7 +238,7 @@ class Intake:
 
     def _take_numbered(self, order: int | None, payload: bytes) -> None:
         self.last_batch_at = time.monotonic()
-        if order is not None and order > self.batches.next + MAX_BATCH_AHEAD:
+        if order is not None and order > self.batches.next + KEPT_LOG_BATCHES:
             self.bad_logs.report(f"batch {order} when {self.batches.next} is due: not our plant's; dropped")
             return
         for batch in self.batches.take(order, payload):

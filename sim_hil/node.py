@@ -35,6 +35,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from craterhaul.bus import (
+    KEPT_LOG_BATCHES,
+    LOSS_CAUSES,
     Bus,
     BusConfig,
     Subscription,
@@ -75,10 +77,6 @@ START_TIMEOUT_S = 60.0
 # passed (a paced run), so a killed run loses at most a fraction of a second of it.
 LOG_EVERY_FRAMES = 10
 LOG_EVERY_S = 0.05
-# Lockstep log batches kept for a resend: more than the plant can send while the ground waits for one (the pace
-# window of PACE_WINDOW_FRAMES frames, paced a frame at a time about two batches a frame, and the events'), and
-# at about 9 KB a batch a few MB at most.
-KEPT_LOG_BATCHES = 512
 
 
 # After the lockstep ends, how long the plant waits for the ground's stop before it exits anyway.
@@ -527,7 +525,9 @@ class PlantNode:
                 self._lose(i, f"gone {now - self.gone.pop(i):.1f} s", "gone")
 
     def _lose(self, robot: int, how: str, cause: str) -> None:
-        """The robot leaves the team: no frame waits for it, its thrusters stop, its spines stay as they are."""
+        """The robot leaves the team: no frame waits for it, its thrusters stop, its spines stay as they are.
+        `cause`: a key of `LOSS_CAUSES`."""
+        assert cause in LOSS_CAUSES, cause
         self.members.remove(robot)
         self.statuses.pop(robot, None)
         for sent in self.in_flight.values():
@@ -571,7 +571,7 @@ class PlantNode:
             # An answer to a frame already applied, or twice, or from a robot lost since (its thrusters stay off).
             self.counters.repeated_replies += 1
             return
-        sent.answers[output.command.robot] = output
+        sent.answers[robot] = output
 
     def _step(self, answers: dict[int, RobotOutput]) -> None:
         """Step the world with these answers (a robot without one idles), and look for the ground's stop."""

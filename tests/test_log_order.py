@@ -8,8 +8,9 @@ from types import SimpleNamespace
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from craterhaul.bus import KEPT_LOG_BATCHES
 from ground.node import BatchOrder
-from sim_hil.node import KEPT_LOG_BATCHES, LockstepLog
+from sim_hil.node import LockstepLog
 
 
 def test_a_batch_after_a_gap_waits_and_the_resend_releases_both_in_order():
@@ -51,12 +52,18 @@ class RecordingBus:
         self.puts.append((payload, attachment))
 
 
-def test_the_plant_numbers_its_batches_and_sends_them_again_from_the_one_asked_for():
+def _log_of(batches: int) -> tuple[RecordingBus, LockstepLog]:
+    """A plant's log that has sent `batches` batches of one truth each."""
     bus = RecordingBus()
     log = LockstepLog(bus)
-    for frame in range(4):
+    for frame in range(batches):
         log.add("truth", str(frame).encode())
         log.flush()
+    return bus, log
+
+
+def test_the_plant_numbers_its_batches_and_sends_them_again_from_the_one_asked_for():
+    bus, log = _log_of(4)
     assert [attachment for _, attachment in bus.puts] == [b"0", b"1", b"2", b"3"]
     first_puts = list(bus.puts)
     bus.puts.clear()
@@ -67,22 +74,14 @@ def test_the_plant_numbers_its_batches_and_sends_them_again_from_the_one_asked_f
 
 
 def test_the_plant_keeps_a_window_of_batches_and_resends_what_it_still_has():
-    bus = RecordingBus()
-    log = LockstepLog(bus)
-    for frame in range(KEPT_LOG_BATCHES + 5):
-        log.add("truth", str(frame).encode())
-        log.flush()
+    bus, log = _log_of(KEPT_LOG_BATCHES + 5)
     bus.puts.clear()
     log.resend(0)
     assert [int(attachment) for _, attachment in bus.puts] == list(range(5, KEPT_LOG_BATCHES + 5))
 
 
 def test_requests_that_piled_up_are_served_as_one_resend_from_the_earliest():
-    bus = RecordingBus()
-    log = LockstepLog(bus)
-    for frame in range(6):
-        log.add("truth", str(frame).encode())
-        log.flush()
+    bus, log = _log_of(6)
     bus.puts.clear()
     queued = [SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda text=text: text)) for text in (b"4", b"x", b"2")]
     requests = SimpleNamespace(try_recv=lambda: queued.pop(0) if queued else None)
